@@ -1,0 +1,131 @@
+"""Probability tube: the beta-confidence ellipsoids of the position along a trajectory (paper eq. 6).
+
+At each checked time the vehicle lies, with probability beta, inside
+    E(t) = {w in R^3 : (w - m(t))^T Sigma(t)^{-1} (w - m(t)) <= c^2},
+where c^2 is the beta-quantile of the chi-square distribution with 3 degrees of freedom.
+Units: metres, seconds; covariances in m^2.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import chi2
+
+
+def beta_c2(beta: float, dof: int = 3) -> float:
+    """c^2 such that a chi-square(dof) variable is <= c^2 with probability beta (16.2662 for 0.999, 3)."""
+    beta = float(beta)
+    if not 0.0 < beta < 1.0:
+        raise ValueError(f"beta must lie in (0, 1), got {beta}")
+    if int(dof) != dof or dof < 1:
+        raise ValueError(f"dof must be a positive integer, got {dof}")
+    return float(chi2.ppf(beta, int(dof)))
+
+
+@dataclass(frozen=True)
+class TubeResult:
+    """The checked ellipsoids of a trajectory, M of them.
+
+    t (M,) [s]; center (M,3) [m]; cov (M,3,3) [m^2] symmetrised position covariance;
+    semi_axes (M,3) [m] = c*sqrt(eigenvalues), ascending; rotation (M,3,3) eigenvector columns
+    (det +1), so the ellipsoid is center + rotation @ diag(semi_axes) @ unit ball; quat_wxyz (M,4)
+    the same rotation as a unit quaternion (w >= 0); c2 = c^2; beta; index (M,) the sample
+    indices of the input trajectory that were kept.
+    """
+
+    t: np.ndarray
+    center: np.ndarray
+    cov: np.ndarray
+    semi_axes: np.ndarray
+    rotation: np.ndarray
+    quat_wxyz: np.ndarray
+    c2: float
+    beta: float
+    index: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.t.shape[0])
+
+
+def rotation_to_quat_wxyz(R: np.ndarray) -> np.ndarray:
+    """Unit quaternions (...,4) [w,x,y,z], w >= 0, of proper rotation matrices R (...,3,3)."""
+    R = np.asarray(R, dtype=float)
+    shape = R.shape[:-2]
+    R = R.reshape(-1, 3, 3)
+    m00, m11, m22 = R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]
+    tr = m00 + m11 + m22
+    # Shepperd: pick the largest of 4 candidates for numerical stability.
+    cand = np.stack([tr, m00, m11, m22], axis=1)
+    k = np.argmax(cand, axis=1)
+    q = np.empty((R.shape[0], 4))
+    s = np.sqrt(np.maximum(1.0 + 2.0 * cand[np.arange(len(k)), k] - tr, 0.0)) * 2.0  # = 4*|q_k|
+    r21_12 = R[:, 2, 1] - R[:, 1, 2]
+    r02_20 = R[:, 0, 2] - R[:, 2, 0]
+    r10_01 = R[:, 1, 0] - R[:, 0, 1]
+    r01_10 = R[:, 0, 1] + R[:, 1, 0]
+    r02p20 = R[:, 0, 2] + R[:, 2, 0]
+    r12_21 = R[:, 1, 2] + R[:, 2, 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q0 = np.stack([0.25 * s, r21_12 / s, r02_20 / s, r10_01 / s], axis=1)
+        q1 = np.stack([r21_12 / s, 0.25 * s, r01_10 / s, r02p20 / s], axis=1)
+        q2 = np.stack([r02_20 / s, r01_10 / s, 0.25 * s, r12_21 / s], axis=1)
+        q3 = np.stack([r10_01 / s, r02p20 / s, r12_21 / s, 0.25 * s], axis=1)
+    q = np.choose(k[:, None], [q0, q1, q2, q3])
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q[q[:, 0] < 0] *= -1.0
+    return q.reshape(shape + (4,))
+
+
+def compute_tube(
+    t: np.ndarray,
+    position_mean: np.ndarray,
+    position_cov: np.ndarray,
+    beta: float,
+    check_every: int = 1,
+) -> TubeResult:
+    """beta-ellipsoids at every `check_every`-th sample (the last sample always included).
+
+    t (N,) [s], position_mean (N,3) [m], position_cov (N,3,3) [m^2]. A zero covariance (t=0 with
+    a known initial state) gives semi-axes 0 and the identity rotation. Slightly negative
+    eigenvalues from round-off are clipped to 0.
+    """
+    t = np.asarray(t, dtype=float)
+    mean = np.asarray(position_mean, dtype=float)
+    cov = np.asarray(position_cov, dtype=float)
+    n = t.shape[0] if t.ndim == 1 else -1
+    if t.ndim != 1 or n < 1:
+        raise ValueError("t must be a non-empty 1-D array")
+    if mean.shape != (n, 3):
+        raise ValueError(f"position_mean must have shape ({n}, 3), got {mean.shape}")
+    if cov.shape != (n, 3, 3):
+        raise ValueError(f"position_cov must have shape ({n}, 3, 3), got {cov.shape}")
+    if int(check_every) != check_every or check_every < 1:
+        raise ValueError(f"check_every must be a positive integer, got {check_every}")
+    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))):
+        raise ValueError("tube inputs must be finite")
+    c2 = beta_c2(beta, 3)
+
+    idx = np.arange(0, n, int(check_every))
+    if idx[-1] != n - 1:
+        idx = np.append(idx, n - 1)
+    S = cov[idx]
+    S = 0.5 * (S + np.swapaxes(S, 1, 2))
+    w, V = np.linalg.eigh(S)  # ascending eigenvalues, orthonormal eigenvector columns
+    w = np.maximum(w, 0.0)
+    V = V.copy()
+    flip = np.linalg.det(V) < 0
+    V[flip, :, 2] *= -1.0
+    semi = np.sqrt(c2) * np.sqrt(w)
+    return TubeResult(
+        t=t[idx].copy(),
+        center=mean[idx].copy(),
+        cov=S,
+        semi_axes=semi,
+        rotation=V,
+        quat_wxyz=rotation_to_quat_wxyz(V),
+        c2=c2,
+        beta=float(beta),
+        index=idx,
+    )
