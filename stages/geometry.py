@@ -128,3 +128,89 @@ class ObstacleSet:
     @property
     def names(self) -> list[str]:
         return [p.name for p in self.prisms]
+
+
+def _offset_footprint(vertices: np.ndarray, d: float) -> np.ndarray | None:
+    """The convex polygon {x : n_k . x <= b_k + d} for the edges of CCW `vertices`, or None if empty/degenerate.
+
+    d >= 0 keeps the combinatorics (adjacent offset lines meet); d < 0 may drop edges, so then the
+    vertices are the feasible pairwise intersections of the offset lines, ordered by angle.
+    """
+    v = np.asarray(vertices, dtype=float)
+    e = np.roll(v, -1, axis=0) - v
+    n = np.stack([e[:, 1], -e[:, 0]], axis=1)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    b = np.sum(n * v, axis=1) + d
+    K = len(v)
+    scale = max(float(np.ptp(v[:, 0])), float(np.ptp(v[:, 1])), 1.0)
+    if d >= 0.0:
+        i_prev = np.roll(np.arange(K), 1)
+        M = np.stack([n[i_prev], n], axis=1)  # (K,2,2): vertex k joins edge k-1 and edge k
+        rhs = np.stack([b[i_prev], b], axis=1)
+        return np.linalg.solve(M, rhs[..., None])[..., 0]
+    ii, jj = np.triu_indices(K, 1)
+    M = np.stack([n[ii], n[jj]], axis=1)
+    det = M[:, 0, 0] * M[:, 1, 1] - M[:, 0, 1] * M[:, 1, 0]
+    ok = np.abs(det) > 1e-12
+    p = np.linalg.solve(M[ok], np.stack([b[ii[ok]], b[jj[ok]]], axis=1)[..., None])[..., 0]
+    feas = np.all(p @ n.T <= b + 1e-9 * scale, axis=1)
+    p = p[feas]
+    if len(p) < 3:
+        return None
+    c = p.mean(axis=0)
+    p = p[np.argsort(np.arctan2(p[:, 1] - c[1], p[:, 0] - c[0]))]
+    keep = np.linalg.norm(p - np.roll(p, 1, axis=0), axis=1) > 1e-9 * scale
+    p = p[keep]
+    if len(p) < 3 or _polygon_signed_area(p) <= 1e-12 * scale * scale:
+        return None
+    return p
+
+
+def _prism_grown(self: Prism, d: float) -> Prism:
+    """The prism with every face pushed outward by d [m] (A z <= b + d, paper eq. 11); d < 0 shrinks.
+
+    Footprint edges move d along their unit normals, z_min - d, z_max + d; a box stays a box
+    (half sizes + d, same centre and yaw). Raises ValueError if the result would be empty or flat.
+    """
+    d = float(d)
+    if self.z_max - self.z_min + 2.0 * d <= 0.0:
+        raise ValueError(f"shrinking {self.name!r} by {-d} m leaves no height")
+    if self.is_box:
+        half = np.asarray(self.box_half, dtype=float)
+        if np.any(half[:2] + d <= 0.0):
+            raise ValueError(f"shrinking {self.name!r} by {-d} m leaves no footprint")
+        return Prism.box(
+            self.name, self.box_center[:2], 2.0 * (half[:2] + d), self.z_min - d, self.z_max + d, self.box_yaw
+        )
+    fp = _offset_footprint(self.footprint, d)
+    if fp is None:
+        raise ValueError(f"shrinking {self.name!r} by {-d} m leaves no footprint")
+    return Prism.polygon(self.name, fp, self.z_min - d, self.z_max + d)
+
+
+Prism.grown = _prism_grown  # type: ignore[attr-defined]
+
+
+def chebyshev_radius(prism: Prism) -> float:
+    """Radius [m] of the largest ball inside the prism: min(half height, footprint inradius).
+
+    It is also the most the prism can shrink (A z <= b - r) before it becomes empty.
+    """
+    hz = 0.5 * (prism.z_max - prism.z_min)
+    if prism.is_box:
+        return float(min(hz, prism.box_half[0], prism.box_half[1]))
+    v = prism.footprint
+    e = np.roll(v, -1, axis=0) - v
+    n = np.stack([e[:, 1], -e[:, 0]], axis=1)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    b = np.sum(n * v, axis=1)
+    K = len(v)
+    # LP max r s.t. n_k . p + r <= b_k: the optimum is a vertex, fixed by 3 independent constraints.
+    tri = np.array([(i, j, k) for i in range(K) for j in range(i + 1, K) for k in range(j + 1, K)])
+    M = np.concatenate([n[tri], np.ones(tri.shape + (1,))], axis=2)  # (T,3,3) rows [n, 1]
+    ok = np.abs(np.linalg.det(M)) > 1e-12
+    sol = np.linalg.solve(M[ok], b[tri[ok]][..., None])[..., 0]
+    scale = max(float(np.ptp(v[:, 0])), float(np.ptp(v[:, 1])), 1.0)
+    feas = np.all(sol[:, :2] @ n.T + sol[:, 2:3] <= b + 1e-9 * scale, axis=1)
+    r2 = float(np.max(sol[feas, 2]))
+    return float(min(hz, r2))
