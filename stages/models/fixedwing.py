@@ -1,0 +1,360 @@
+"""Fixed-wing aircraft of the paper's appendix B: point-mass 3D flight in a moving atmosphere,
+inner loops (bank, lift coefficient, thrust lag), outer loops (altitude via gamma_des, lateral
+dynamic-extension loop via V_des, psi_des) and 3-channel Dryden gusts.
+
+World frame x, y horizontal, z up (z is the paper's h); SI units, radians. psi is the heading of
+the air-relative velocity measured from +x towards +y; gamma > 0 climbs; mu > 0 banks towards
+increasing psi. (The paper's appendix mixes an h-down inertial axis into B31-B36 and a mu sign that
+would make mu = kappa_mu (psi_des - psi) destabilizing; these equations are re-derived in the z-up
+frame from m dv/dt = T + D + L + m g, v = V i_D + w.)
+
+State X (14): x, y, z [m], V [m/s] airspeed, psi [rad], gamma [rad], T [N] thrust, V_des [m/s],
+psi_des [rad], eta_u [s^0.5], eta_v1, eta_v2, eta_w1, eta_w2 (second-order channels; the paper's
+12 named states with eta_w, eta_v two scalars each). Noise n (3): unit white noise of the u
+(longitudinal), v (lateral) and w (vertical) channels (MIL-F-8785C naming; the paper swaps the
+v/w labels). Reference (9): r_des, r_des', r_des'' (only x, y of velocity/acceleration, z and z').
+
+Frames: i_D = (cg cp, cg sp, sg) along the air velocity; e_l0 = (-sp, cp, 0); e_n0 = (-sg cp, -sg sp, cg);
+the bank rotates them: e_lat = cm e_l0 - sm e_n0, e_nrm = sm e_l0 + cm e_n0 (lift direction).
+Gust w_g = w_u i_D + w_v e_lat + w_w e_nrm, and (the paper's assumption |w_dot| >> frame rates)
+w_g' = w_u' i_D + w_v' e_lat + w_w' e_nrm.
+
+    [x, y, z]' = V i_D + w_mean + w_g
+    V'     = (T - D)/m - g sg - w_g'.i_D
+    gamma' = (L cm - m g cg)/(m V) - w_g'.e_n0 / V
+    psi'   = L sm/(m V cg) - w_g'.e_l0/(V cg)
+    mu = k_mu (psi_des - psi);  gamma_des = asin((z_des' - k_h (z - z_des)) / V)  (argument clipped to +-0.95)
+    C_L = m g cg / q + k_CL (gamma_des - gamma),  q = rho S V^2 / 2,  L = q C_L,  D = q (C_D0 + K C_L^2)
+    T' = k_T1 (T_bar + k_T2 (V_des - V) - T),  T_bar = m g sg + q C_D0 + K (m g cg)^2 / q
+    e = (x, y) - (x, y)_des, e' = (x', y') - (x', y')_des (ground velocity incl. wind), S = e' + k_eta e
+    [V_des', psi_des'] = A^-1 ((x, y)_des'' - k_eta e' - Lambda S),  A = cg [[cpd, -V_des spd], [spd, V_des cpd]]
+
+The Jacobian is analytic: the chain rule is hand-coded alongside f in one function (one source of
+truth), each intermediate carrying its gradient with respect to [X, n] (17 columns).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+N_STATE = 14
+N_NOISE = 3
+STATE_NAMES = ("x", "y", "z", "V", "psi", "gamma", "T", "V_des", "psi_des",
+               "eta_u", "eta_v1", "eta_v2", "eta_w1", "eta_w2")
+STATE_UNITS = ("m", "m", "m", "m/s", "rad", "rad", "N", "m/s", "rad",
+               "s^0.5", "s^0.5", "s^1.5", "s^0.5", "s^1.5")
+NOISE_NAMES = ("n_u", "n_v", "n_w")
+POSITION = (0, 1, 2)
+VELOCITY = None  # ground velocity is not a state; derived from V, psi, gamma and wind
+GAMMA_ARG_LIMIT = 0.95
+
+# parameter vector layout
+(P_M, P_G, P_RHO, P_S, P_CD0, P_K, P_KMU, P_KCL, P_KT1, P_KT2, P_KH, P_KETA, P_LAM1, P_LAM2,
+ P_SU, P_SV, P_SW, P_LU, P_LV, P_LW, P_WMX, P_WMY, P_WMZ, P_VFLOOR) = range(24)
+N_PARAM = 24
+
+# gradient slots: 0..16 are the inputs (14 states, 3 noises); intermediates follow
+(I_X, I_Y, I_Z, I_V, I_PSI, I_GAM, I_T, I_VD, I_PSID, I_EU, I_EV1, I_EV2, I_EW1, I_EW2,
+ I_N0, I_N1, I_N2) = range(17)
+(S_VT, S_AU, S_CU, S_EUD, S_WU, S_WUD, S_AV, S_CV1, S_CV2, S_EV1D, S_WV, S_WVD, S_AW, S_CW1,
+ S_CW2, S_EW1D, S_WW, S_WWD, S_MU, S_CM, S_SM, S_CG, S_SG, S_CP, S_SP, S_ID0, S_ID1, S_ID2,
+ S_EL0, S_EL1, S_EN0, S_EN1, S_EN2, S_LAT0, S_LAT1, S_LAT2, S_NRM0, S_NRM1, S_NRM2,
+ S_WG0, S_WG1, S_WG2, S_WGD0, S_WGD1, S_WGD2, S_VEL0, S_VEL1, S_VEL2, S_Q, S_ARG, S_GAMD,
+ S_CLB, S_CL, S_L, S_D, S_TB, S_TD, S_WDI, S_WDN, S_WDL, S_NUMG, S_NUMP, S_DEN,
+ S_R0, S_R1, S_CPD, S_SPD, S_NV, S_NP, S_DEN2) = range(17, 17 + 70)
+N_SLOT = 17 + 70
+
+
+def pack_params(mass, air_density, wing_area, cd0, k_induced, kappa_mu, kappa_cl, kappa_t1,
+                kappa_t2, kappa_h, kappa_eta, lambda_f, sigma_uvw, length_uvw, mean_wind,
+                airspeed_floor, gravity=9.80665) -> np.ndarray:
+    """Flat float64 parameter vector for the compiled kernels (SI units)."""
+    p = np.zeros(N_PARAM)
+    p[[P_M, P_G, P_RHO, P_S, P_CD0, P_K]] = [mass, gravity, air_density, wing_area, cd0, k_induced]
+    p[[P_KMU, P_KCL, P_KT1, P_KT2, P_KH, P_KETA]] = [kappa_mu, kappa_cl, kappa_t1, kappa_t2, kappa_h, kappa_eta]
+    p[[P_LAM1, P_LAM2]] = lambda_f
+    p[P_SU:P_SW + 1] = sigma_uvw
+    p[P_LU:P_LW + 1] = length_uvw
+    p[P_WMX:P_WMZ + 1] = mean_wind
+    p[P_VFLOOR] = airspeed_floor
+    return p
+
+
+def trim_thrust(V: float, gamma: float, p: np.ndarray) -> float:
+    """T_bar of (B10) [N] for airspeed V [m/s] and flight-path angle gamma [rad]."""
+    W = p[P_M] * p[P_G]
+    q = 0.5 * p[P_RHO] * p[P_S] * V * V
+    return W * math.sin(gamma) + q * p[P_CD0] + p[P_K] * (W * math.cos(gamma)) ** 2 / q
+
+
+def initial_state(ref0: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Nominal initial state: flying the desired ground velocity at trim, gust filters at rest."""
+    vair = ref0[3:6] - p[P_WMX:P_WMZ + 1]
+    V = float(np.linalg.norm(vair))
+    if V <= 0.0:
+        raise ValueError("the fixed-wing's initial desired airspeed is zero")
+    psi = math.atan2(vair[1], vair[0])
+    gamma = math.asin(vair[2] / V)
+    x0 = np.zeros(N_STATE)
+    x0[0:3] = ref0[0:3]
+    x0[3], x0[4], x0[5] = V, psi, gamma
+    x0[6] = trim_thrust(V, gamma, p)
+    x0[7], x0[8] = V, psi
+    return x0
+
+
+@nb.njit(cache=True, inline="always")
+def _s1(G, d, a, i):
+    for k in range(17):
+        G[d, k] = a * G[i, k]
+
+
+@nb.njit(cache=True, inline="always")
+def _s2(G, d, a, i, b, j):
+    for k in range(17):
+        G[d, k] = a * G[i, k] + b * G[j, k]
+
+
+@nb.njit(cache=True, inline="always")
+def _s3(G, d, a, i, b, j, c, l):
+    for k in range(17):
+        G[d, k] = a * G[i, k] + b * G[j, k] + c * G[l, k]
+
+
+@nb.njit(cache=True, inline="always")
+def _a3(G, d, a, i, b, j, c, l):
+    for k in range(17):
+        G[d, k] += a * G[i, k] + b * G[j, k] + c * G[l, k]
+
+
+@nb.njit(cache=True)
+def evaluate(x, ref, n, p, xdot, want_jac, A, B):
+    """xdot = f(x, ref, n); if want_jac also A = df/dx and B = df/dn (f is affine in n)."""
+    m = p[P_M]
+    g = p[P_G]
+    W = m * g
+    V = x[3]
+    psi = x[4]
+    gam = x[5]
+    T = x[6]
+    Vd = x[7]
+    psid = x[8]
+    cg = math.cos(gam)
+    sg = math.sin(gam)
+    cp = math.cos(psi)
+    sp = math.sin(psi)
+    vf = p[P_VFLOOR]
+    vt = math.sqrt(V * V + vf * vf)
+    # Dryden channels (unit-intensity noise, RMS = sigma)
+    au = vt / p[P_LU]
+    cu = p[P_SU] * math.sqrt(2.0 * au)
+    eud = -au * x[9] + n[0]
+    wu = cu * x[9]
+    wud = cu * eud
+    av = vt / p[P_LV]
+    cv1 = p[P_SV] * math.sqrt(3.0 * av)
+    cv2 = p[P_SV] * av * math.sqrt(av)
+    ev1d = -2.0 * av * x[10] - av * av * x[11] + n[1]
+    wv = cv1 * x[10] + cv2 * x[11]
+    wvd = cv1 * ev1d + cv2 * x[10]
+    aw = vt / p[P_LW]
+    cw1 = p[P_SW] * math.sqrt(3.0 * aw)
+    cw2 = p[P_SW] * aw * math.sqrt(aw)
+    ew1d = -2.0 * aw * x[12] - aw * aw * x[13] + n[2]
+    ww = cw1 * x[12] + cw2 * x[13]
+    wwd = cw1 * ew1d + cw2 * x[12]
+    # frames
+    mu = p[P_KMU] * (psid - psi)
+    cm = math.cos(mu)
+    sm = math.sin(mu)
+    iD = (cg * cp, cg * sp, sg)
+    el0 = (-sp, cp, 0.0)
+    en0 = (-sg * cp, -sg * sp, cg)
+    lat = (cm * el0[0] - sm * en0[0], cm * el0[1] - sm * en0[1], cm * el0[2] - sm * en0[2])
+    nrm = (sm * el0[0] + cm * en0[0], sm * el0[1] + cm * en0[1], sm * el0[2] + cm * en0[2])
+    wg = (wu * iD[0] + wv * lat[0] + ww * nrm[0],
+          wu * iD[1] + wv * lat[1] + ww * nrm[1],
+          wu * iD[2] + wv * lat[2] + ww * nrm[2])
+    wgd = (wud * iD[0] + wvd * lat[0] + wwd * nrm[0],
+           wud * iD[1] + wvd * lat[1] + wwd * nrm[1],
+           wud * iD[2] + wvd * lat[2] + wwd * nrm[2])
+    vel = (V * iD[0] + p[P_WMX] + wg[0], V * iD[1] + p[P_WMY] + wg[1], V * iD[2] + p[P_WMZ] + wg[2])
+    # inner loops
+    q = 0.5 * p[P_RHO] * p[P_S] * V * V
+    num = ref[5] - p[P_KH] * (x[2] - ref[2])
+    arg = num / V
+    clipped = False
+    if arg > GAMMA_ARG_LIMIT:
+        arg = GAMMA_ARG_LIMIT
+        clipped = True
+    elif arg < -GAMMA_ARG_LIMIT:
+        arg = -GAMMA_ARG_LIMIT
+        clipped = True
+    gamd = math.asin(arg)
+    clb = W * cg / q
+    cl = clb + p[P_KCL] * (gamd - gam)
+    L = q * cl
+    D = q * (p[P_CD0] + p[P_K] * cl * cl)
+    tb = W * sg + q * p[P_CD0] + p[P_K] * (W * cg) * (W * cg) / q
+    td = tb + p[P_KT2] * (Vd - V)
+    wdi = wgd[0] * iD[0] + wgd[1] * iD[1] + wgd[2] * iD[2]
+    wdn = wgd[0] * en0[0] + wgd[1] * en0[1] + wgd[2] * en0[2]
+    wdl = wgd[0] * el0[0] + wgd[1] * el0[1]
+    numg = L * cm - W * cg
+    nump = L * sm / m - wdl
+    den = V * cg
+    # lateral outer loop
+    kq = p[P_KETA]
+    e0 = x[0] - ref[0]
+    e1 = x[1] - ref[1]
+    ed0 = vel[0] - ref[3]
+    ed1 = vel[1] - ref[4]
+    r0 = ref[6] - kq * ed0 - p[P_LAM1] * (ed0 + kq * e0)
+    r1 = ref[7] - kq * ed1 - p[P_LAM2] * (ed1 + kq * e1)
+    cpd = math.cos(psid)
+    spd = math.sin(psid)
+    nv = cpd * r0 + spd * r1
+    npd = -spd * r0 + cpd * r1
+    den2 = Vd * cg
+
+    xdot[0] = vel[0]
+    xdot[1] = vel[1]
+    xdot[2] = vel[2]
+    xdot[3] = (T - D) / m - g * sg - wdi
+    xdot[4] = nump / den
+    xdot[5] = numg / (m * V) - wdn / V
+    xdot[6] = p[P_KT1] * (td - T)
+    xdot[7] = nv / cg
+    xdot[8] = npd / den2
+    xdot[9] = eud
+    xdot[10] = ev1d
+    xdot[11] = x[10]
+    xdot[12] = ew1d
+    xdot[13] = x[12]
+    if not want_jac:
+        return
+
+    G = np.zeros((N_SLOT, 17))
+    for k in range(17):
+        G[k, k] = 1.0
+    _s1(G, S_VT, V / vt, I_V)
+    _s1(G, S_AU, 1.0 / p[P_LU], S_VT)
+    _s1(G, S_CU, cu / (2.0 * au), S_AU)
+    _s3(G, S_EUD, -x[9], S_AU, -au, I_EU, 1.0, I_N0)
+    _s2(G, S_WU, x[9], S_CU, cu, I_EU)
+    _s2(G, S_WUD, eud, S_CU, cu, S_EUD)
+    _s1(G, S_AV, 1.0 / p[P_LV], S_VT)
+    _s1(G, S_CV1, cv1 / (2.0 * av), S_AV)
+    _s1(G, S_CV2, 1.5 * cv2 / av, S_AV)
+    _s3(G, S_EV1D, -2.0 * x[10] - 2.0 * av * x[11], S_AV, -2.0 * av, I_EV1, -av * av, I_EV2)
+    _a3(G, S_EV1D, 1.0, I_N1, 0.0, I_N1, 0.0, I_N1)
+    _s2(G, S_WV, x[10], S_CV1, cv1, I_EV1)
+    _a3(G, S_WV, x[11], S_CV2, cv2, I_EV2, 0.0, I_EV2)
+    _s2(G, S_WVD, ev1d, S_CV1, cv1, S_EV1D)
+    _a3(G, S_WVD, x[10], S_CV2, cv2, I_EV1, 0.0, I_EV1)
+    _s1(G, S_AW, 1.0 / p[P_LW], S_VT)
+    _s1(G, S_CW1, cw1 / (2.0 * aw), S_AW)
+    _s1(G, S_CW2, 1.5 * cw2 / aw, S_AW)
+    _s3(G, S_EW1D, -2.0 * x[12] - 2.0 * aw * x[13], S_AW, -2.0 * aw, I_EW1, -aw * aw, I_EW2)
+    _a3(G, S_EW1D, 1.0, I_N2, 0.0, I_N2, 0.0, I_N2)
+    _s2(G, S_WW, x[12], S_CW1, cw1, I_EW1)
+    _a3(G, S_WW, x[13], S_CW2, cw2, I_EW2, 0.0, I_EW2)
+    _s2(G, S_WWD, ew1d, S_CW1, cw1, S_EW1D)
+    _a3(G, S_WWD, x[12], S_CW2, cw2, I_EW1, 0.0, I_EW1)
+    # trig and frames
+    _s2(G, S_MU, p[P_KMU], I_PSID, -p[P_KMU], I_PSI)
+    _s1(G, S_CM, -sm, S_MU)
+    _s1(G, S_SM, cm, S_MU)
+    _s1(G, S_CG, -sg, I_GAM)
+    _s1(G, S_SG, cg, I_GAM)
+    _s1(G, S_CP, -sp, I_PSI)
+    _s1(G, S_SP, cp, I_PSI)
+    _s2(G, S_ID0, cp, S_CG, cg, S_CP)
+    _s2(G, S_ID1, sp, S_CG, cg, S_SP)
+    _s1(G, S_ID2, 1.0, S_SG)
+    _s1(G, S_EL0, -1.0, S_SP)
+    _s1(G, S_EL1, 1.0, S_CP)
+    _s2(G, S_EN0, -cp, S_SG, -sg, S_CP)
+    _s2(G, S_EN1, -sp, S_SG, -sg, S_SP)
+    _s1(G, S_EN2, 1.0, S_CG)
+    el0_s = (S_EL0, S_EL1, -1)
+    en0_s = (S_EN0, S_EN1, S_EN2)
+    lat_s = (S_LAT0, S_LAT1, S_LAT2)
+    nrm_s = (S_NRM0, S_NRM1, S_NRM2)
+    id_s = (S_ID0, S_ID1, S_ID2)
+    wg_s = (S_WG0, S_WG1, S_WG2)
+    wgd_s = (S_WGD0, S_WGD1, S_WGD2)
+    vel_s = (S_VEL0, S_VEL1, S_VEL2)
+    for c in range(3):
+        # el0[2] == 0 with zero gradient: use slot S_CM with weight 0 there
+        el_slot = el0_s[c] if c < 2 else S_CM
+        el_w = 1.0 if c < 2 else 0.0
+        _s3(G, lat_s[c], el0[c], S_CM, cm * el_w, el_slot, -en0[c], S_SM)
+        _a3(G, lat_s[c], -sm, en0_s[c], 0.0, S_SM, 0.0, S_SM)
+        _s3(G, nrm_s[c], el0[c], S_SM, sm * el_w, el_slot, en0[c], S_CM)
+        _a3(G, nrm_s[c], cm, en0_s[c], 0.0, S_CM, 0.0, S_CM)
+        _s3(G, wg_s[c], iD[c], S_WU, wu, id_s[c], lat[c], S_WV)
+        _a3(G, wg_s[c], wv, lat_s[c], nrm[c], S_WW, ww, nrm_s[c])
+        _s3(G, wgd_s[c], iD[c], S_WUD, wud, id_s[c], lat[c], S_WVD)
+        _a3(G, wgd_s[c], wvd, lat_s[c], nrm[c], S_WWD, wwd, nrm_s[c])
+        _s3(G, vel_s[c], iD[c], I_V, V, id_s[c], 1.0, wg_s[c])
+    # inner loops
+    _s1(G, S_Q, p[P_RHO] * p[P_S] * V, I_V)
+    if clipped:
+        _s1(G, S_ARG, 0.0, I_V)
+    else:
+        _s2(G, S_ARG, -p[P_KH] / V, I_Z, -arg / V, I_V)
+    _s1(G, S_GAMD, 1.0 / math.sqrt(1.0 - arg * arg), S_ARG)
+    _s2(G, S_CLB, W / q, S_CG, -clb / q, S_Q)
+    _s3(G, S_CL, 1.0, S_CLB, p[P_KCL], S_GAMD, -p[P_KCL], I_GAM)
+    _s2(G, S_L, cl, S_Q, q, S_CL)
+    _s2(G, S_D, p[P_CD0] + p[P_K] * cl * cl, S_Q, 2.0 * q * p[P_K] * cl, S_CL)
+    _s3(G, S_TB, W, S_SG, p[P_CD0] - p[P_K] * W * W * cg * cg / (q * q), S_Q,
+        2.0 * p[P_K] * W * W * cg / q, S_CG)
+    _s3(G, S_TD, 1.0, S_TB, p[P_KT2], I_VD, -p[P_KT2], I_V)
+    _s3(G, S_WDI, iD[0], S_WGD0, iD[1], S_WGD1, iD[2], S_WGD2)
+    _a3(G, S_WDI, wgd[0], S_ID0, wgd[1], S_ID1, wgd[2], S_ID2)
+    _s3(G, S_WDN, en0[0], S_WGD0, en0[1], S_WGD1, en0[2], S_WGD2)
+    _a3(G, S_WDN, wgd[0], S_EN0, wgd[1], S_EN1, wgd[2], S_EN2)
+    _s2(G, S_WDL, el0[0], S_WGD0, el0[1], S_WGD1)
+    _a3(G, S_WDL, wgd[0], S_EL0, wgd[1], S_EL1, 0.0, S_EL1)
+    _s3(G, S_NUMG, cm, S_L, L, S_CM, -W, S_CG)
+    _s3(G, S_NUMP, sm / m, S_L, L / m, S_SM, -1.0, S_WDL)
+    _s2(G, S_DEN, cg, I_V, V, S_CG)
+    # lateral outer loop: r = a_des - k e' - lam (e' + k e)
+    _s2(G, S_R0, -kq - p[P_LAM1], S_VEL0, -p[P_LAM1] * kq, I_X)
+    _s2(G, S_R1, -kq - p[P_LAM2], S_VEL1, -p[P_LAM2] * kq, I_Y)
+    _s1(G, S_CPD, -spd, I_PSID)
+    _s1(G, S_SPD, cpd, I_PSID)
+    _s3(G, S_NV, r0, S_CPD, cpd, S_R0, r1, S_SPD)
+    _a3(G, S_NV, spd, S_R1, 0.0, S_R1, 0.0, S_R1)
+    _s3(G, S_NP, -r0, S_SPD, -spd, S_R0, r1, S_CPD)
+    _a3(G, S_NP, cpd, S_R1, 0.0, S_R1, 0.0, S_R1)
+    _s2(G, S_DEN2, cg, I_VD, Vd, S_CG)
+
+    # rows of [A B]
+    J = np.empty((14, 17))
+    for k in range(17):
+        J[0, k] = G[S_VEL0, k]
+        J[1, k] = G[S_VEL1, k]
+        J[2, k] = G[S_VEL2, k]
+        J[3, k] = (G[I_T, k] - G[S_D, k]) / m - g * G[S_SG, k] - G[S_WDI, k]
+        J[4, k] = G[S_NUMP, k] / den - nump / (den * den) * G[S_DEN, k]
+        J[5, k] = (G[S_NUMG, k] / (m * V) - numg / (m * V * V) * G[I_V, k]
+                   - G[S_WDN, k] / V + wdn / (V * V) * G[I_V, k])
+        J[6, k] = p[P_KT1] * (G[S_TD, k] - G[I_T, k])
+        J[7, k] = G[S_NV, k] / cg - nv / (cg * cg) * G[S_CG, k]
+        J[8, k] = G[S_NP, k] / den2 - npd / (den2 * den2) * G[S_DEN2, k]
+        J[9, k] = G[S_EUD, k]
+        J[10, k] = G[S_EV1D, k]
+        J[11, k] = G[I_EV1, k]
+        J[12, k] = G[S_EW1D, k]
+        J[13, k] = G[I_EW1, k]
+    for i in range(14):
+        for k in range(14):
+            A[i, k] = J[i, k]
+        for k in range(3):
+            B[i, k] = J[i, 14 + k]
