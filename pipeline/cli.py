@@ -1,0 +1,97 @@
+"""The `sutm` command line: run, validate (and, from other modules, view and diff).
+
+Exit codes: 0 success; 1 internal error; 2 bad input (one line naming file and field);
+3 a numerical fault in a stage; 4 the plan is UNSAFE and --fail-on-unsafe was given;
+130 interrupted.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="Uncertainty propagation, collision scan and chance-constrained replanning "
+                       "of small-UAS flight plans.")
+
+
+def _fail(code: int, message: str) -> None:
+    typer.echo(f"sutm: {message}", err=True)
+    raise typer.Exit(code)
+
+
+def _guard(fn):
+    """Turn expected failures into one-line messages and exit codes (SUTM_DEBUG=1 shows tracebacks)."""
+    from .run import StageError
+    from .scenario import ScenarioError
+
+    try:
+        return fn()
+    except typer.Exit:
+        raise
+    except ScenarioError as exc:
+        _fail(2, f"error: {exc}")
+    except StageError as exc:
+        _fail(3, f"numerical fault: {exc}")
+    except KeyboardInterrupt:
+        _fail(130, "interrupted; no output file was written or changed")
+    except Exception as exc:  # noqa: BLE001 - last-resort guard for users
+        if os.environ.get("SUTM_DEBUG"):
+            raise
+        _fail(1, f"internal error: {type(exc).__name__}: {exc} (set SUTM_DEBUG=1 for a traceback)")
+
+
+@app.command()
+def validate(scenario: Path = typer.Argument(..., help="scenario YAML file")) -> None:
+    """Check a scenario file without running it."""
+    from .scenario import load_scenario
+
+    def go():
+        s, _ = load_scenario(scenario)
+        typer.echo(f"{scenario}: OK ({s.vehicle.type}, {len(s.plan.waypoints)} waypoints, "
+                   f"{len(s.obstacles)} obstacles)")
+
+    _guard(go)
+
+
+@app.command()
+def run(
+    scenario: Path = typer.Argument(..., help="scenario YAML file"),
+    out: Optional[Path] = typer.Option(None, "--out", help="output directory (default runs/<name>)"),
+    seed: Optional[int] = typer.Option(None, "--seed", min=0, help="override the scenario's random seed"),
+    mc_runs: Optional[int] = typer.Option(None, "--mc-runs", min=0, help="override monte_carlo.runs"),
+    no_mc: bool = typer.Option(False, "--no-mc", help="skip the Monte Carlo stage"),
+    no_replan: bool = typer.Option(False, "--no-replan", help="skip replanning even if the plan is unsafe"),
+    fail_on_unsafe: bool = typer.Option(False, "--fail-on-unsafe", help="exit 4 if the final plan is UNSAFE"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress or table"),
+) -> None:
+    """Run all stages on a scenario; write DIR/<name>.mcap and DIR/summary.json."""
+    from . import report
+    from .run import RunOptions, prepare
+    from .run import run as run_pipeline
+    from .scenario import load_scenario
+
+    def go():
+        s, text = load_scenario(scenario)
+        prep = prepare(s, text, str(scenario), seed)
+        opts = RunOptions(out_dir=out, seed=seed, mc_runs=mc_runs, no_mc=no_mc, no_replan=no_replan,
+                          progress=not quiet and sys.stderr.isatty())
+        summary = run_pipeline(prep, opts)
+        if not quiet:
+            typer.echo(report.table(summary))
+        if fail_on_unsafe and summary.get("verdict") == "UNSAFE":
+            raise typer.Exit(4)
+
+    _guard(go)
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,135 @@
+"""Foxglove well-known message types as JSON schemas, and builders for their messages.
+
+Foxglove's 3D panel recognises scene data by exact schema name (foxglove.SceneUpdate,
+foxglove.FrameTransform, foxglove.PoseInFrame, foxglove.PosesInFrame) for JSON channels too.
+No package ships these as JSON schemas, so the schemas are generated here from a compact field
+table following Foxglove's published message definitions (field names, types and nesting).
+JSON times are {"sec": int, "nsec": int}.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_TIME = {"type": "object", "title": "time",
+         "properties": {"sec": {"type": "integer", "minimum": 0},
+                        "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}}
+_DURATION = {"type": "object", "title": "duration",
+             "properties": {"sec": {"type": "integer"},
+                            "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}}
+
+
+def _obj(title, **props):
+    return {"title": title, "type": "object", "properties": props}
+
+
+def _num():
+    return {"type": "number"}
+
+
+def _arr(items):
+    return {"type": "array", "items": items}
+
+
+VECTOR3 = _obj("foxglove.Vector3", x=_num(), y=_num(), z=_num())
+POINT3 = _obj("foxglove.Point3", x=_num(), y=_num(), z=_num())
+QUATERNION = _obj("foxglove.Quaternion", x=_num(), y=_num(), z=_num(), w=_num())
+POSE = _obj("foxglove.Pose", position=VECTOR3, orientation=QUATERNION)
+COLOR = _obj("foxglove.Color", r=_num(), g=_num(), b=_num(), a=_num())
+KEY_VALUE = _obj("foxglove.KeyValuePair", key={"type": "string"}, value={"type": "string"})
+
+ARROW = _obj("foxglove.ArrowPrimitive", pose=POSE, shaft_length=_num(), shaft_diameter=_num(),
+             head_length=_num(), head_diameter=_num(), color=COLOR)
+CUBE = _obj("foxglove.CubePrimitive", pose=POSE, size=VECTOR3, color=COLOR)
+SPHERE = _obj("foxglove.SpherePrimitive", pose=POSE, size=VECTOR3, color=COLOR)
+CYLINDER = _obj("foxglove.CylinderPrimitive", pose=POSE, size=VECTOR3, bottom_scale=_num(),
+                top_scale=_num(), color=COLOR)
+LINE_TYPE = {"title": "foxglove.LineType",
+             "oneOf": [{"title": "LINE_STRIP", "const": 0}, {"title": "LINE_LOOP", "const": 1},
+                       {"title": "LINE_LIST", "const": 2}]}
+LINE = _obj("foxglove.LinePrimitive", type=LINE_TYPE, pose=POSE, thickness=_num(),
+            scale_invariant={"type": "boolean"}, points=_arr(POINT3), color=COLOR,
+            colors=_arr(COLOR), indices=_arr({"type": "integer", "minimum": 0}))
+TRIANGLES = _obj("foxglove.TriangleListPrimitive", pose=POSE, points=_arr(POINT3), color=COLOR,
+                 colors=_arr(COLOR), indices=_arr({"type": "integer", "minimum": 0}))
+TEXT = _obj("foxglove.TextPrimitive", pose=POSE, billboard={"type": "boolean"}, font_size=_num(),
+            scale_invariant={"type": "boolean"}, color=COLOR, text={"type": "string"})
+MODEL = _obj("foxglove.ModelPrimitive", pose=POSE, scale=VECTOR3, color=COLOR,
+             override_color={"type": "boolean"}, url={"type": "string"},
+             media_type={"type": "string"}, data={"type": "string", "contentEncoding": "base64"})
+ENTITY = _obj("foxglove.SceneEntity", timestamp=_TIME, frame_id={"type": "string"}, id={"type": "string"},
+              lifetime=_DURATION, frame_locked={"type": "boolean"}, metadata=_arr(KEY_VALUE),
+              arrows=_arr(ARROW), cubes=_arr(CUBE), spheres=_arr(SPHERE), cylinders=_arr(CYLINDER),
+              lines=_arr(LINE), triangles=_arr(TRIANGLES), texts=_arr(TEXT), models=_arr(MODEL))
+DELETION_TYPE = {"title": "foxglove.SceneEntityDeletionType",
+                 "oneOf": [{"title": "MATCHING_ID", "const": 0}, {"title": "ALL", "const": 1}]}
+DELETION = _obj("foxglove.SceneEntityDeletion", timestamp=_TIME, type=DELETION_TYPE, id={"type": "string"})
+
+SCHEMAS = {
+    "foxglove.SceneUpdate": _obj("foxglove.SceneUpdate", deletions=_arr(DELETION), entities=_arr(ENTITY)),
+    "foxglove.FrameTransform": _obj("foxglove.FrameTransform", timestamp=_TIME,
+                                    parent_frame_id={"type": "string"}, child_frame_id={"type": "string"},
+                                    translation=VECTOR3, rotation=QUATERNION),
+    "foxglove.PoseInFrame": _obj("foxglove.PoseInFrame", timestamp=_TIME, frame_id={"type": "string"}, pose=POSE),
+    "foxglove.PosesInFrame": _obj("foxglove.PosesInFrame", timestamp=_TIME, frame_id={"type": "string"},
+                                  poses=_arr(POSE)),
+}
+
+WORLD = "world"
+
+
+def time_msg(t: float) -> dict:
+    ns = int(round(t * 1e9))
+    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+
+
+def vec(v) -> dict:
+    return {"x": float(v[0]), "y": float(v[1]), "z": float(v[2])}
+
+
+def quat_wxyz(q) -> dict:
+    return {"x": float(q[1]), "y": float(q[2]), "z": float(q[3]), "w": float(q[0])}
+
+
+def color(r, g, b, a=1.0) -> dict:
+    return {"r": float(r), "g": float(g), "b": float(b), "a": float(a)}
+
+
+IDENTITY = {"position": vec((0, 0, 0)), "orientation": quat_wxyz((1, 0, 0, 0))}
+
+
+def pose(position, q_wxyz=(1.0, 0.0, 0.0, 0.0)) -> dict:
+    return {"position": vec(position), "orientation": quat_wxyz(q_wxyz)}
+
+
+def entity(t: float, entity_id: str, **primitives) -> dict:
+    """A SceneEntity in the world frame with every primitive list present (empty if unused)."""
+    e = {"timestamp": time_msg(t), "frame_id": WORLD, "id": entity_id, "lifetime": {"sec": 0, "nsec": 0},
+         "frame_locked": False, "metadata": []}
+    for key in ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts", "models"):
+        e[key] = primitives.get(key, [])
+    return e
+
+
+def line(points: np.ndarray, rgba, thickness=2.0, line_type=0, scale_invariant=True) -> dict:
+    """LinePrimitive: type 0 LINE_STRIP, 2 LINE_LIST (2 points per segment)."""
+    return {"type": line_type, "pose": IDENTITY, "thickness": float(thickness), "scale_invariant": scale_invariant,
+            "points": [vec(p) for p in np.asarray(points)], "color": color(*rgba), "colors": [], "indices": []}
+
+
+def prism_triangles(footprint: np.ndarray, z_min: float, z_max: float, rgba) -> dict:
+    """TriangleListPrimitive of a convex extruded polygon (walls, top and bottom)."""
+    k = len(footprint)
+    bottom = [(x, y, z_min) for x, y in footprint]
+    top = [(x, y, z_max) for x, y in footprint]
+    pts = []
+    for i in range(k):
+        j = (i + 1) % k
+        pts += [bottom[i], bottom[j], top[j], bottom[i], top[j], top[i]]
+    for i in range(1, k - 1):
+        pts += [top[0], top[i], top[i + 1], bottom[0], bottom[i + 1], bottom[i]]
+    return {"pose": IDENTITY, "points": [vec(p) for p in pts], "color": color(*rgba), "colors": [], "indices": []}
+
+
+def scene_update(entities: list[dict], deletions: list[dict] | None = None) -> dict:
+    return {"deletions": deletions or [], "entities": entities}
