@@ -95,28 +95,34 @@ def clip_polygon_to_box(vertices: np.ndarray, lo, hi) -> np.ndarray:
 class ObstacleField:
     """Buffered convex polygons: the planner's validity checker.
 
-    footprints: sequence of (K_i,2) convex polygons [m] (or objects with a `.footprint`, e.g.
-    `sutm.stages.geometry.Prism`); buffers: scalar or (N,) [m], each >= 0. `eps` [m] grows every
-    polygon a little more for the planner's conservative (touching = collision) tests.
+    footprints: sequence of (K_i,2) convex polygons [m] in either winding (or objects with a
+    `.footprint`, e.g. `sutm.stages.geometry.Prism`); buffers: scalar or (N,) [m], each >= 0.
+    `eps` [m] grows every polygon a little more for the planner's conservative (touching =
+    collision) tests.
 
     Packed arrays (read by the planner kernels): `normals` (E,2), `base_offsets` (E,) of all
-    edges of all footprints, `edge_start` (N+1,) so obstacle i owns edges edge_start[i]:edge_start[i+1].
+    edges of all footprints, `edge_start` (N+1,) so obstacle i owns edges edge_start[i]:edge_start[i+1];
+    `vertices` (E,2) the CCW footprint vertices, `buffered_vertices` (E,2) the offset polygons.
     """
 
     def __init__(self, footprints, buffers=0.0, eps: float = 1e-9):
-        self.footprints = [_as_footprint(fp) for fp in footprints]
-        self.eps = float(eps)
-        ns, cs, starts = [], [], [0]
-        for fp in self.footprints:
-            n, c = polygon_halfspaces(fp)
-            ns.append(n)
-            cs.append(c)
-            starts.append(starts[-1] + len(c))
-        self.normals = np.ascontiguousarray(np.concatenate(ns)) if ns else np.zeros((0, 2))
-        self.base_offsets = np.concatenate(cs) if cs else np.zeros(0)
+        fps = [np.asarray(getattr(fp, "footprint", fp), dtype=float) for fp in footprints]
+        starts = [0]
+        for v in fps:
+            if v.ndim != 2 or v.shape[1] != 2 or v.shape[0] < 3:
+                raise ValueError("obstacle footprint needs at least 3 vertices [x, y]")
+            starts.append(starts[-1] + v.shape[0])
         self.edge_start = np.asarray(starts, dtype=np.int64)
-        self.edge_owner = np.repeat(np.arange(len(self.footprints)), np.diff(self.edge_start))
-        self.buffers = np.zeros(len(self.footprints))
+        V = np.concatenate(fps) if fps else np.zeros((0, 2))
+        V, codes, self.normals, self.base_offsets = _prepare_nb(np.ascontiguousarray(V), self.edge_start)
+        for i, c in enumerate(codes):
+            if c:
+                # the slow, descriptive check gives the message
+                raise ValueError(f"obstacle footprint {i} {convexity_problem(fps[i]) or _CODES[c]}")
+        self.vertices = V
+        self.footprints = [V[a:b] for a, b in zip(starts[:-1], starts[1:])]
+        self.edge_owner = np.repeat(np.arange(len(fps)), np.diff(self.edge_start))
+        self.eps = float(eps)
         self.set_buffers(buffers)
 
     @property
@@ -125,26 +131,32 @@ class ObstacleField:
 
     def set_buffers(self, buffers) -> None:
         b = np.broadcast_to(np.asarray(buffers, dtype=float), (self.n_obstacles,)).copy()
-        if np.any(~np.isfinite(b)) or np.any(b < 0):
+        if not (np.all(np.isfinite(b)) and np.all(b >= 0)):
             raise ValueError("buffers must be finite and >= 0")
         self.buffers = b
-        self.offsets = np.ascontiguousarray(self.base_offsets + b[self.edge_owner])
-        polys = self.buffered_polygons()
-        self.boxes = np.zeros((self.n_obstacles, 4))  # xmin, xmax, ymin, ymax of the buffered polygons
-        for i, p in enumerate(polys):
-            self.boxes[i] = (p[:, 0].min(), p[:, 0].max(), p[:, 1].min(), p[:, 1].max())
+        self.offsets = self.base_offsets + b[self.edge_owner]
+        # boxes: xmin, xmax, ymin, ymax of the buffered polygons
+        self.buffered_vertices, self.boxes = _offset_nb(self.normals, self.offsets, self.edge_start)
 
     def buffered_polygons(self) -> list[np.ndarray]:
-        return [buffered_polygon(fp, b) for fp, b in zip(self.footprints, self.buffers)]
+        """The buffered obstacles (K_i,2), CCW, vertex k offset from footprint vertex k."""
+        e = self.edge_start
+        return [self.buffered_vertices[e[i]:e[i + 1]].copy() for i in range(self.n_obstacles)]
+
+    def blocked_area(self, lo, hi) -> float:
+        """Sum of the buffered polygons' areas inside [lo, hi] [m^2] (overlaps counted twice)."""
+        return float(_clipped_area_nb(self.buffered_vertices, self.edge_start,
+                                      float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])))
 
     def kernel_arrays(self):
         """(normals, offsets incl. eps, edge_start, boxes incl. eps) for the numba kernels."""
-        return (
-            self.normals,
-            np.ascontiguousarray(self.offsets + self.eps),
-            self.edge_start,
-            np.ascontiguousarray(self.boxes + np.array([-1.0, 1.0, -1.0, 1.0]) * self.eps),
-        )
+        e = self.eps
+        box = self.boxes.copy()
+        box[:, 0] -= e
+        box[:, 2] -= e
+        box[:, 1] += e
+        box[:, 3] += e
+        return self.normals, self.offsets + e, self.edge_start, box
 
     # -- distances --------------------------------------------------------------------------
     def halfspace_distance(self, points) -> np.ndarray:
@@ -217,7 +229,155 @@ class ObstacleField:
         return out
 
 
-# ---- numba kernels (planner inner loop) ---------------------------------------------------
+# ---- numba kernels ------------------------------------------------------------------------
+
+_CODES = {1: "needs at least 3 vertices", 2: "has zero area or non-finite vertices",
+          3: "has repeated vertices", 4: "is not strictly convex", 5: "is self-intersecting"}
+
+
+@numba.njit(cache=True)
+def _prepare_nb(V, est):
+    """CCW-orient each polygon, check strict convexity (codes as in `_CODES`), unit outward
+    normals and offsets. Same tolerances as `sutm.stages.geometry.convexity_problem`."""
+    E = V.shape[0]
+    out = V.copy()
+    nrm = np.zeros((E, 2))
+    off = np.zeros(E)
+    N = est.shape[0] - 1
+    codes = np.zeros(N, dtype=np.int64)
+    for o in range(N):
+        a = est[o]
+        b = est[o + 1]
+        k = b - a
+        if k < 3:
+            codes[o] = 1
+            continue
+        area = 0.0
+        xmin = np.inf
+        xmax = -np.inf
+        ymin = np.inf
+        ymax = -np.inf
+        finite = True
+        for i in range(k):
+            x0 = V[a + i, 0]
+            y0 = V[a + i, 1]
+            x1 = V[a + (i + 1) % k, 0]
+            y1 = V[a + (i + 1) % k, 1]
+            if not (np.isfinite(x0) and np.isfinite(y0)):
+                finite = False
+            area += x0 * y1 - x1 * y0
+            xmin = min(xmin, x0)
+            xmax = max(xmax, x0)
+            ymin = min(ymin, y0)
+            ymax = max(ymax, y0)
+        area *= 0.5
+        scale = max(xmax - xmin, ymax - ymin, 1e-300)
+        if not finite or abs(area) <= 1e-12 * scale * scale:
+            codes[o] = 2
+            continue
+        if area < 0:
+            for i in range(k):
+                out[a + i, 0] = V[b - 1 - i, 0]
+                out[a + i, 1] = V[b - 1 - i, 1]
+        turn = 0.0
+        for i in range(k):
+            ex = out[a + (i + 1) % k, 0] - out[a + i, 0]
+            ey = out[a + (i + 1) % k, 1] - out[a + i, 1]
+            fx = out[a + (i + 2) % k, 0] - out[a + (i + 1) % k, 0]
+            fy = out[a + (i + 2) % k, 1] - out[a + (i + 1) % k, 1]
+            ln = np.hypot(ex, ey)
+            if ln <= 1e-9 * scale:
+                codes[o] = 3
+                break
+            if ex * fy - ey * fx <= 1e-12 * scale * scale:
+                codes[o] = 4
+                break
+            t = np.arctan2(fy, fx) - np.arctan2(ey, ex)
+            turn += t - 2.0 * np.pi * np.floor(t / (2.0 * np.pi))
+            nx = ey / ln
+            ny = -ex / ln
+            nrm[a + i, 0] = nx
+            nrm[a + i, 1] = ny
+            off[a + i] = nx * out[a + i, 0] + ny * out[a + i, 1]
+        if codes[o] == 0 and abs(turn - 2.0 * np.pi) > 1e-6:
+            codes[o] = 5
+    return out, codes, nrm, off
+
+
+@numba.njit(cache=True)
+def _offset_nb(nrm, off, est):
+    """Vertices of the polygons {n_k . z <= off_k} (vertex k = lines k-1 and k) and their boxes."""
+    E = nrm.shape[0]
+    N = est.shape[0] - 1
+    P = np.zeros((E, 2))
+    box = np.zeros((N, 4))
+    for o in range(N):
+        a = est[o]
+        b = est[o + 1]
+        box[o, 0] = np.inf
+        box[o, 1] = -np.inf
+        box[o, 2] = np.inf
+        box[o, 3] = -np.inf
+        for k in range(a, b):
+            j = k - 1 if k > a else b - 1
+            det = nrm[j, 0] * nrm[k, 1] - nrm[j, 1] * nrm[k, 0]
+            x = (off[j] * nrm[k, 1] - nrm[j, 1] * off[k]) / det
+            y = (nrm[j, 0] * off[k] - off[j] * nrm[k, 0]) / det
+            P[k, 0] = x
+            P[k, 1] = y
+            box[o, 0] = min(box[o, 0], x)
+            box[o, 1] = max(box[o, 1], x)
+            box[o, 2] = min(box[o, 2], y)
+            box[o, 3] = max(box[o, 3], y)
+    return P, box
+
+
+@numba.njit(cache=True)
+def _clipped_area_nb(P, est, lox, loy, hix, hiy):
+    """Sum over the convex polygons of the area inside the rectangle (Sutherland-Hodgman)."""
+    total = 0.0
+    maxk = 0
+    for o in range(est.shape[0] - 1):
+        maxk = max(maxk, est[o + 1] - est[o])
+    buf_a = np.zeros((maxk + 8, 2))
+    buf_b = np.zeros((maxk + 8, 2))
+    for o in range(est.shape[0] - 1):
+        m = est[o + 1] - est[o]
+        for i in range(m):
+            buf_a[i, 0] = P[est[o] + i, 0]
+            buf_a[i, 1] = P[est[o] + i, 1]
+        for side in range(4):
+            axis = 0 if side < 2 else 1
+            bound = hix if side == 0 else (lox if side == 1 else (hiy if side == 2 else loy))
+            le = side == 0 or side == 2
+            mm = 0
+            for i in range(m):
+                p0 = buf_a[i, axis]
+                q0 = buf_a[(i + 1) % m, axis]
+                pin = p0 <= bound if le else p0 >= bound
+                qin = q0 <= bound if le else q0 >= bound
+                if pin:
+                    buf_b[mm, 0] = buf_a[i, 0]
+                    buf_b[mm, 1] = buf_a[i, 1]
+                    mm += 1
+                if pin != qin:
+                    t = (bound - p0) / (q0 - p0)
+                    j = (i + 1) % m
+                    buf_b[mm, 0] = buf_a[i, 0] + t * (buf_a[j, 0] - buf_a[i, 0])
+                    buf_b[mm, 1] = buf_a[i, 1] + t * (buf_a[j, 1] - buf_a[i, 1])
+                    mm += 1
+            m = mm
+            for i in range(m):
+                buf_a[i, 0] = buf_b[i, 0]
+                buf_a[i, 1] = buf_b[i, 1]
+            if m == 0:
+                break
+        area = 0.0
+        for i in range(m):
+            j = (i + 1) % m
+            area += buf_a[i, 0] * buf_a[j, 1] - buf_a[j, 0] * buf_a[i, 1]
+        total += 0.5 * abs(area)
+    return total
 
 
 @numba.njit(cache=True, inline="always")
