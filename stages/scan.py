@@ -417,6 +417,22 @@ def _lb_face(g, H, nf, c):
 
 
 @numba.njit(cache=True)
+def _ub_face(g, H, nf, c):
+    """min over faces k of max_j (a_j.z_k - b_j), z_k the point of the c-ellipsoid farthest along a_k."""
+    ub = np.inf
+    for k in range(nf):
+        s = c / np.sqrt(H[k, k])
+        v = -np.inf
+        for j in range(nf):
+            w = g[j] - s * H[j, k]
+            if w > v:
+                v = w
+        if v < ub:
+            ub = v
+    return ub
+
+
+@numba.njit(cache=True)
 def _pairs_c2_kernel(center, cov, o_idx, max_faces, ref, rho, A, b, foff, fsets, fsize, fsoff):
     n = center.shape[0]
     out = np.empty(n)
@@ -494,27 +510,59 @@ def _scan_kernel(
                 tol = _local_center(center[t], ref, o, m)
                 c2star[t, o] = _pair_c2(o, m, S, tol, ref, rho, A, b, foff, fsets, fsize, fsoff, g, SA, H, y0)
                 n_exact += 1
-    # Clearance: d_o = min_t d_o(t). lba <= lbf <= d(t) are lower bounds; evaluate exactly in
-    # increasing lba order and stop once the bound reaches the best exact value.
+    # Clearance: d_o = min_t d_o(t). Lower bounds lba <= f(m) - R <= lbf <= d(t) (cheapest first)
+    # and the upper bound ub(t) >= d(t) (worst face extreme point of the ellipsoid) discard every
+    # time that cannot attain the minimum; the rest get the exact clearance in increasing lbf order.
     dmin = np.empty(N)
     targ = np.empty(N, dtype=np.int64)
+    cand_t = np.empty(M, dtype=np.int64)
+    cand_lb = np.empty(M)
     n_clear = 0
     for o in range(N):
         f0 = foff[o]
         nf = foff[o + 1] - f0
-        order = np.argsort(lba[o])
+        t0 = 0
+        for t in range(1, M):
+            if lba[o, t] < lba[o, t0]:
+                t0 = t
+        U = np.inf
+        nc = 0
+        for q in range(-1, M):
+            t = t0 if q < 0 else q
+            if q == t0 or lba[o, t] >= U:
+                continue
+            mx = center[t, 0] - ref[o, 0]
+            my = center[t, 1] - ref[o, 1]
+            mz = center[t, 2] - ref[o, 2]
+            fm = -np.inf
+            for k in range(nf):
+                v = A[f0 + k, 0] * mx + A[f0 + k, 1] * my + A[f0 + k, 2] * mz - b[f0 + k]
+                if v > fm:
+                    fm = v
+            if fm - radius[t] >= U:
+                continue
+            _local_center(center[t], ref, o, m)
+            _prep(m, Sall[t], A, b, f0, nf, g, SA, H)
+            lbf = _lb_face(g, H, nf, c)
+            if lbf >= U:
+                continue
+            ub = _ub_face(g, H, nf, c)
+            if ub < U:
+                U = ub
+            cand_t[nc] = t
+            cand_lb[nc] = lbf
+            nc += 1
+        order = np.argsort(cand_lb[:nc])
         best = np.inf
         bt = -1
-        for q in range(M):
-            t = order[q]
-            if lba[o, t] >= best:
+        for q in range(nc):
+            t = cand_t[order[q]]
+            lbf = cand_lb[order[q]]
+            if lbf >= best:
                 break
             tol = _local_center(center[t], ref, o, m)
             S = Sall[t]
             _prep(m, S, A, b, f0, nf, g, SA, H)
-            lbf = _lb_face(g, H, nf, c)
-            if lbf >= best:
-                continue
             d = _pair_clearance(o, S, c2, tol, rho, cheb, nf, g, H, fsets, fsize, fsoff, asets, asize, asoff, lbf, y0, y1)
             n_clear += 1
             if d < best:
