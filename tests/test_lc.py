@@ -1,0 +1,121 @@
+"""LC propagation: exact on a linear system, converged at the default step, batched == single."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.linalg
+from scipy.integrate import solve_ivp
+
+from sutm.stages.lc import propagate_covariance, propagate_covariance_batch
+from sutm.stages.models import QUADROTOR_MODEL, quadrotor
+from sutm.stages.nominal import TimeGrid, simulate_nominal, simulate_nominal_batch
+from sutm.stages.trajectory import build_desired_trajectory
+
+
+def exact_lti_covariance(A, Q, P0, t):
+    """P(t) = e^{At} P0 e^{A't} + int_0^t e^{As} Q e^{A's} ds via Van Loan's block exponential."""
+    n = A.shape[0]
+    M = np.zeros((2 * n, 2 * n))
+    M[:n, :n] = -A
+    M[:n, n:] = Q
+    M[n:, n:] = A.T
+    E = scipy.linalg.expm(M * t)
+    Phi = E[n:, n:].T
+    Qd = Phi @ E[:n, n:]
+    return Phi @ P0 @ Phi.T + Qd
+
+
+def test_lc_equals_exact_covariance_on_a_linear_system():
+    """Hovering quadrotor without drag: A and B_n constant (the drag is the only nonlinearity and
+    the gust filter pole is fixed by the airspeed floor). RK4 at a fine step is exact to 1e-9."""
+    p = quadrotor.pack_params(1.5, 1.225, 0.1, 0.0, [1.0, 0.7, 1.3], [0.8, 1.0, 0.5], [1.1, 0.9, 1.0],
+                              [1.5, 1.5, 1.0], [100.0, 100.0, 20.0], [0, 0, 0], 2.0)
+    hover = np.array([[0.0, 0.0, 10.0], [0.0, 0.0, 10.0 + 1e-9]])
+    desired = build_desired_trajectory(hover, [0.0, 1e9], 1.0, True, True)
+    grid = TimeGrid(dt=0.0025, lc_substeps=2, n_out=2000)  # 10 s at lc_dt = 5 ms
+    nominal = simulate_nominal(QUADROTOR_MODEL, p, desired, grid)
+    rng = np.random.default_rng(0)
+    L = rng.normal(0, 0.3, (9, 9))
+    P0 = L @ L.T
+    lc = propagate_covariance(QUADROTOR_MODEL, p, nominal, P0)
+    A, B = QUADROTOR_MODEL.jacobians(nominal.x[0], nominal.ref[0], p)
+    for k in (200, 1000, 2000):
+        exact = exact_lti_covariance(A, B @ B.T, P0, lc.t[k])
+        assert np.max(np.abs(lc.P[k] - exact)) <= 1e-9 * np.max(np.abs(exact))
+
+
+def reference_solve(prep):
+    """Tight-tolerance solve (rtol 1e-10) of the stacked nominal + Lyapunov ODE with the desired
+    trajectory evaluated exactly at every solver time: an independent discretization."""
+    m, p, n = prep.model, prep.params, prep.model.n_state
+    zero = np.zeros(m.n_noise)
+
+    def rhs(t, y):
+        x = y[:n]
+        P = y[n:].reshape(n, n)
+        ref = prep.desired.sample(np.array([t]))[0]
+        A, B = m.jacobians(x, ref, p)
+        return np.concatenate([m.f(x, ref, zero, p), (A @ P + P @ A.T + B @ B.T).ravel()])
+
+    x0 = m.initial_state(prep.desired.sample(np.array([0.0]))[0], p)
+    t_out = prep.grid.t_out
+    sol = solve_ivp(rhs, (0.0, t_out[-1]), np.concatenate([x0, prep.P0.ravel()]), method="DOP853",
+                    rtol=1e-10, atol=1e-13, t_eval=t_out)
+    assert sol.success
+    return sol.y[:n].T, sol.y[n:].T.reshape(-1, n, n)
+
+
+@pytest.mark.parametrize("which", ["quad_prep", "fw_prep"])
+def test_lc_at_default_step_matches_tight_reference(which, request):
+    prep = request.getfixturevalue(which)
+    nominal = simulate_nominal(prep.model, prep.params, prep.desired, prep.grid)
+    lc = propagate_covariance(prep.model, prep.params, nominal, prep.P0)
+    x_ref, P_ref = reference_solve(prep)
+    assert np.max(np.abs(nominal.x - x_ref)) < 1e-6
+    idx = list(prep.model.position_index)
+    mask = lc.t >= 1.0  # position variances start at zero for the quadrotor
+    var = np.diagonal(lc.P[:, idx][:, :, idx], axis1=1, axis2=2)[mask]
+    var_ref = np.diagonal(P_ref[:, idx][:, :, idx], axis1=1, axis2=2)[mask]
+    assert np.max(np.abs(var - var_ref) / var_ref) <= 1e-3
+
+
+def test_batched_lc_equals_plan_by_plan(quad_prep):
+    prep = quad_prep
+    m, grid = prep.model, prep.grid
+    rng = np.random.default_rng(1)
+    refs_half, params, x0s, P0s, singles = [], [], [], [], []
+    t_half = np.arange(2 * grid.n_fine + 1) * 0.5 * grid.dt
+    for b in range(5):
+        wp = prep.desired.waypoints + np.r_[0, rng.normal(0, 5), 0]
+        wp[[0, -1], 2] = 0.0
+        d = build_desired_trajectory(wp, prep.desired.corner_times, 2.0, True, True)
+        p = prep.params.copy()
+        p[quadrotor.P_SIG:quadrotor.P_SIG + 3] *= rng.uniform(0.5, 1.5)
+        rh = d.sample(t_half)
+        x0 = m.initial_state(rh[0], p)
+        P0 = np.diag(rng.uniform(0, 0.1, 9))
+        nom = simulate_nominal(m, p, d, grid, x0)
+        singles.append((nom, propagate_covariance(m, p, nom, P0)))
+        refs_half.append(rh), params.append(p), x0s.append(x0), P0s.append(P0)
+    refs_half = np.array(refs_half)
+    x_fine = simulate_nominal_batch(m, np.array(params), refs_half, grid, np.array(x0s))
+    P_pos = propagate_covariance_batch(m, np.array(params), x_fine, refs_half[:, ::2], np.array(P0s),
+                                       grid.lc_substeps, grid.dt, position_only=True)
+    P_full = propagate_covariance_batch(m, np.array(params), x_fine, refs_half[:, ::2], np.array(P0s),
+                                        grid.lc_substeps, grid.dt, position_only=False)
+    for b, (nom, lc) in enumerate(singles):
+        assert np.array_equal(x_fine[b], nom.x_fine)
+        assert np.array_equal(P_full[b], lc.P)
+        assert np.array_equal(P_pos[b], lc.position_cov)
+
+
+def test_covariance_is_symmetric_and_grows_from_zero(quad_prep):
+    prep = quad_prep
+    nominal = simulate_nominal(prep.model, prep.params, prep.desired, prep.grid)
+    lc = propagate_covariance(prep.model, prep.params, nominal, prep.P0)
+    assert np.array_equal(lc.P, np.transpose(lc.P, (0, 2, 1)))
+    assert np.all(lc.P[0] == 0.0)
+    ev = np.linalg.eigvalsh(lc.position_cov)
+    assert np.all(ev >= -1e-12 * ev.max())
+    assert np.all(np.diagonal(lc.position_cov[-1]) > 1e-4)  # > (1 cm)^2 after 40 s of gusts
