@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import _kernels as K
-from .geometry2d import ObstacleField
+from .geometry2d import ObstacleField, seg_collides_nb
 
 _BIG = 1 << 62
 
@@ -240,10 +240,18 @@ class InformedRRTStar:
         self._X[1] = self.goal
         self._cost[0] = 0.0
         self._istate[K.I_N] = 2
+        if not seg_collides_nb(self.start[0], self.start[1], self.goal[0], self.goal[1], self._nrm,
+                               self._off, self._est, self._box):  # the root is a new node too
+            self._parent[1] = 0
+            self._chead[0] = 1
+            self._elen[1] = float(np.hypot(*(self.goal - self.start)))
+            self._cost[1] = self._elen[1]
         K.grid_rebuild_nb(self._X, self._ghead, self._gnext, self._istate, self._fstate, self._pf, self.step)
         self._hist = np.zeros((256, 3))
         self._ring = np.zeros(1)
         self._elapsed = time.perf_counter() - t0
+        if self.goal_connected:
+            self._record()
 
     # -- setup helpers ----------------------------------------------------------------------
     @staticmethod
