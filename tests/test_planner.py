@@ -339,6 +339,10 @@ def test_no_obstacles_and_bad_inputs():
     p = InformedRRTStar(START, GOAL, BOUNDS, FPS, 10.0)
     with pytest.raises(ValueError, match="inside buffered"):
         p.set_buffers([10.0, 10.0, 100.0])  # would swallow the goal
+    mb = p.max_buffers()
+    np.testing.assert_allclose(mb, [70.0, 180.0, 90.0], atol=1e-5)  # start/goal distances to the boxes
+    p.set_buffers(mb)
+    assert p.ellipse() is None and p.check() == []
     with pytest.raises(ValueError):
         p.run()
 

@@ -75,7 +75,8 @@ Q_MODE = 3  # 0 normal, 1 regrow until no stranded node, 2 regrow until one bran
 Q_NCONV = 4
 Q_KSTART = 5  # iterations already done in this run (convergence ring index)
 Q_MAXCELLS = 6
-Q_SIZE = 7
+Q_RINFORMED = 7  # 1: gamma* from min(free measure, informed ellipse area) once solved; 0: free measure
+Q_SIZE = 8
 
 # return status
 S_ITER = 0
@@ -504,6 +505,7 @@ def grow_nb(
     mode = pi[Q_MODE]
     nconv = pi[Q_NCONV]
     kstart = pi[Q_KSTART]
+    r_informed = pi[Q_RINFORMED] != 0
     dmin = np.hypot(gx - sx, gy - sy)
     bounds_area = (hix - lox) * (hiy - loy)
     # gamma* = 2 (1 + 1/d)^(1/d) (mu / zeta_d)^(1/d), d = 2, zeta_2 = pi
@@ -544,7 +546,7 @@ def grow_nb(
             if informed and cbest < np.inf:
                 bb = cbest * cbest - dmin * dmin
                 ell_area = np.pi * 0.25 * cbest * np.sqrt(bb if bb > 0.0 else 0.0)
-                if ell_area < mu:
+                if r_informed and ell_area < mu:
                     mu = ell_area
                 ell_first = ell_area <= bounds_area
             gamma = gamma_f * gstar_coef * np.sqrt(mu)

@@ -107,9 +107,11 @@ class PlanResult:
     path (P,2) from start to goal ((0,2) if none), cost [m] (inf if none), the tree: nodes (M,2),
     parents (M,) (-1 for the root, for an unconnected goal and -- only between `set_buffers` and
     `regrow` -- for stranded branch roots), costs (M,) cost-to-come [m] (inf when not connected);
-    node 0 is the start, node 1 the goal. iterations: AddNode calls; history (H,3) rows
-    (iteration, time [s] since the planner was created, c_best [m]) written whenever c_best changes;
-    elapsed [s] total planner time.
+    node 0 is the start, node 1 the goal. iterations: AddNode calls; history (H,3)
+    rows (iteration, time [s], c_best [m]) written whenever c_best changes, where time is the
+    planner's own compute time: setup plus the time spent inside run/set_buffers/regrow (for
+    `plan` this is the wall time since the call); elapsed [s] that total. Node indices other than
+    0 and 1 are not stable across calls (pruning and cleanup compact the arrays).
     """
 
     path: np.ndarray
@@ -179,22 +181,26 @@ class InformedRRTStar:
     start, goal: (2,) [m]; bounds: ((xmin, ymin), (xmax, ymax)) [m]; footprints: convex polygons
     (K_i,2) [m] (or objects with `.footprint`); buffers: scalar or (N,) [m] (>= 0).
 
-    Options: seed (numpy Generator seed; or pass rng=), step [m] max steer length (default: 10% of
-    the bounds' shorter side... see `default_step`), goal_bias (probability of sampling the goal
+    Options: seed (numpy Generator seed; or pass rng=), step [m] max steer length (default
+    `default_step`: 1/5 of the bounds' shorter side), goal_bias (probability of sampling the goal
     before a solution exists), goal_connect_radius [m] (every new node within it tries a direct
-    collision-free edge to the goal; inf = always), gamma_factor (gamma = factor * gamma*, must be
-    > 1 for the Karaman-Frazzoli guarantee; gamma* uses the informed measure once a solution
-    exists), informed (sample the ellipse once a solution exists), prune (drop nodes with
-    f_hat > c_best whose subtree has no node with f_hat <= c_best, each time c_best improves by
-    prune_threshold), stranded_bias (during `regrow`, probability of steering toward a stranded
-    node), capacity (initial node capacity; grows by doubling), collision_eps [m] (extra growth of
-    the buffered polygons in the planner's conservative test).
+    collision-free edge to the goal; inf = always), gamma_factor (gamma = factor * gamma*, > 1 for
+    the Karaman-Frazzoli guarantee), radius_measure ("free": gamma* from the free-space measure
+    = bounds area minus the buffered obstacles; "informed": from min(free, ellipse area) once a
+    solution exists), informed (sample only the ellipse once a solution exists, and drop new
+    nodes outside it), prune (each time c_best improves by prune_threshold, drop nodes with
+    f_hat > c_best whose subtree has no node with f_hat <= c_best), stranded_bias (during
+    `regrow`, probability of steering toward a stranded node), capacity (initial node capacity;
+    doubles when full), collision_eps [m] (extra growth of the buffered polygons in the
+    planner's conservative test).
+
+    Rewiring radius r = min(gamma * sqrt(log n / n), step), n = nodes connected to the root.
     """
 
     def __init__(self, start, goal, bounds, footprints, buffers=0.0, *, seed=0, rng=None, step=None,
                  goal_bias=0.05, goal_connect_radius=np.inf, gamma_factor=1.1, informed=True,
-                 prune=True, prune_threshold=0.01, stranded_bias=0.25, capacity=4096,
-                 collision_eps=1e-9):
+                 prune=True, prune_threshold=0.01, stranded_bias=0.25, radius_measure="free",
+                 capacity=4096, collision_eps=1e-9):
         t0 = time.perf_counter()
         self.start = np.asarray(start, dtype=float).reshape(2).copy()
         self.goal = np.asarray(goal, dtype=float).reshape(2).copy()
@@ -227,6 +233,9 @@ class InformedRRTStar:
         self._pi[K.Q_PRUNE] = int(bool(prune))
         self._pi[K.Q_NCONV] = 1
         self._pi[K.Q_MAXCELLS] = K.MAX_CELLS
+        if radius_measure not in ("free", "informed"):
+            raise ValueError("radius_measure must be 'free' or 'informed'")
+        self._pi[K.Q_RINFORMED] = int(radius_measure == "informed")
         self._update_obstacles()
 
         cap = max(int(capacity), 16)
@@ -256,8 +265,8 @@ class InformedRRTStar:
     # -- setup helpers ----------------------------------------------------------------------
     @staticmethod
     def default_step(lo, hi) -> float:
-        """Default steer length: 1/10 of the shorter side of the bounds [m]."""
-        return 0.1 * float(np.min(np.asarray(hi) - np.asarray(lo)))
+        """Default steer length: 1/5 of the shorter side of the bounds [m] (60 m on 500 x 300 m)."""
+        return 0.2 * float(np.min(np.asarray(hi) - np.asarray(lo)))
 
     def _check_endpoints(self, buffers):
         d = self.field.halfspace_distance(np.array([self.start, self.goal]))
@@ -505,6 +514,20 @@ class InformedRRTStar:
 
     def buffered_polygons(self) -> list[np.ndarray]:
         return self.field.buffered_polygons()
+
+    def max_buffers(self, margin: float = 1e-6) -> np.ndarray:
+        """(N,) largest buffers [m] that keep start and goal outside every buffered obstacle
+        (minus margin and the collision eps); `set_buffers` refuses anything larger."""
+        d = self.field.halfspace_distance(np.array([self.start, self.goal]))
+        return np.min(d, axis=0) - margin - self.field.eps if d.size else np.zeros(0)
+
+    def ellipse(self):
+        """The current informed subset (8) as (centre (2,), a, b, angle [rad]), or None if unsolved."""
+        if not self.goal_connected:
+            return None
+        a, b = ellipse_axes(self.start, self.goal, self.c_best)
+        d = self.goal - self.start
+        return 0.5 * (self.start + self.goal), a, b, float(np.arctan2(d[1], d[0]))
 
     def result(self) -> PlanResult:
         X, par, cost = self.tree()
