@@ -37,6 +37,7 @@ rho the prism's bounding radius and ref its bounding-sphere centre.
 
 from __future__ import annotations
 
+import functools
 import io
 import sys
 import weakref
@@ -79,34 +80,41 @@ def regularize_cov(cov: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 
 
-def _face_tables(prism: Prism) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Active sets (local face indices, -1 padded) for c*^2 (true faces) and for clearance (all)."""
-    A, _ = prism.halfspaces()
-    K = len(prism.footprint)
+@functools.lru_cache(maxsize=64)
+def _true_faces(K: int) -> tuple[np.ndarray, np.ndarray]:
+    """Active sets (local face indices, -1 padded) of the faces of a K-gon prism: 6K+2 of them."""
     top, bot = K, K + 1
     faces = [(k, -1, -1) for k in range(K + 2)]
     for k in range(K):
         k1 = (k + 1) % K
         faces += [(k, k1, -1), (k, top, -1), (k, bot, -1), (k, k1, top), (k, k1, bot)]
-    if prism.is_box:
-        allsets = faces  # a shrinking box keeps its face structure
-    else:
-        allsets = [(k, -1, -1) for k in range(K + 2)]
-        for k in range(K):
-            allsets += [(k, top, -1), (k, bot, -1)]
-        n = A[:K, :2]
-        for i in range(K):
-            for j in range(i + 1, K):
-                if abs(n[i, 0] * n[j, 1] - n[i, 1] * n[j, 0]) > 1e-9:
-                    allsets += [(i, j, -1), (i, j, top), (i, j, bot)]
     f = np.array(faces, dtype=np.int64)
+    f.setflags(write=False)
+    z = (f >= 0).sum(1).astype(np.int64)
+    z.setflags(write=False)
+    return f, z
+
+
+def _face_tables(A: np.ndarray, K: int, is_box: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Active sets for c*^2 (true faces) and for clearance (all independent plane intersections)."""
+    f, fz = _true_faces(K)
+    if is_box:
+        return f, fz, f, fz  # a shrinking box keeps its face structure
+    top, bot = K, K + 1
+    allsets = [(k, -1, -1) for k in range(K + 2)]
+    for k in range(K):
+        allsets += [(k, top, -1), (k, bot, -1)]
+    n = A[:K, :2]
+    for i in range(K):
+        for j in range(i + 1, K):
+            if abs(n[i, 0] * n[j, 1] - n[i, 1] * n[j, 0]) > 1e-9:
+                allsets += [(i, j, -1), (i, j, top), (i, j, bot)]
     a = np.array(allsets, dtype=np.int64)
-    return f, (f >= 0).sum(1).astype(np.int64), a, (a >= 0).sum(1).astype(np.int64)
+    return f, fz, a, (a >= 0).sum(1).astype(np.int64)
 
 
-def _kappa(prism: Prism) -> float:
+def _kappa(A: np.ndarray) -> float:
     """min over unit u of max_k a_k.u (> 0): then max_k(a_k.z - b_k) >= kappa*|z - c| - B."""
-    A, _ = prism.halfspaces()
     n = A[:-2, :2]
     cosang = np.clip(np.sum(n * np.roll(n, -1, axis=0), axis=1), -1.0, 1.0)
     k2 = np.cos(0.5 * float(np.max(np.arccos(cosang))))
@@ -140,7 +148,7 @@ class PackedObstacles:
 
 
 def pack_obstacles(obstacles: ObstacleSet | tuple[Prism, ...] | list[Prism]) -> PackedObstacles:
-    """Pack prisms for the scan kernels (about 50 us per prism; `scan_tube` caches it per ObstacleSet)."""
+    """Pack prisms for the scan kernels (tens of us per prism; `scan_tube` caches it per ObstacleSet)."""
     prisms = obstacles.prisms if isinstance(obstacles, ObstacleSet) else tuple(obstacles)
     n = len(prisms)
     refs, rhos, chebs, kappas, bcs = [], [], [], [], []
@@ -150,11 +158,11 @@ def pack_obstacles(obstacles: ObstacleSet | tuple[Prism, ...] | list[Prism]) -> 
         A, b = p.halfspaces()
         c, rho = p.bounding_sphere()
         bl = b - A @ c
-        f, fsz, a, asz = _face_tables(p)
+        f, fsz, a, asz = _face_tables(A, len(p.footprint), p.is_box)
         refs.append(c)
         rhos.append(rho)
         chebs.append(chebyshev_radius(p))
-        kappas.append(_kappa(p))
+        kappas.append(_kappa(A))
         bcs.append(float(np.max(bl)))
         As.append(A)
         bs.append(bl)
@@ -231,36 +239,37 @@ def _prep(m, S, A, b, f0, nf, g, SA, H):
 
 @numba.njit(cache=True)
 def _solve_set(k, i0, i1, i2, H, r0, r1, r2, y):
-    """y = H[S,S]^{-1} r for the active set S = (i0, i1, i2)[:k]; returns False if singular."""
+    """y = H[S,S]^{-1} r for the active set S = (i0, i1, i2)[:k] by Cholesky L; returns r^T y = |L^-1 r|^2,
+    or -1 if H[S,S] is not (numerically) positive definite."""
+    a00 = H[i0, i0]
+    if a00 <= 0.0:
+        return -1.0
+    l00 = np.sqrt(a00)
     if k == 1:
-        h = H[i0, i0]
-        if h <= 0.0:
-            return False
-        y[0] = r0 / h
-        return True
+        y[0] = r0 / a00
+        return r0 * y[0]
+    l10 = H[i1, i0] / l00
+    p11 = H[i1, i1] - l10 * l10
+    if p11 <= 1e-15 * H[i1, i1]:
+        return -1.0
+    l11 = np.sqrt(p11)
+    w0 = r0 / l00
+    w1 = (r1 - l10 * w0) / l11
     if k == 2:
-        a, bb, c = H[i0, i0], H[i0, i1], H[i1, i1]
-        det = a * c - bb * bb
-        if det <= 1e-14 * a * c:
-            return False
-        y[0] = (c * r0 - bb * r1) / det
-        y[1] = (a * r1 - bb * r0) / det
-        return True
-    a00, a01, a02 = H[i0, i0], H[i0, i1], H[i0, i2]
-    a11, a12, a22 = H[i1, i1], H[i1, i2], H[i2, i2]
-    c00 = a11 * a22 - a12 * a12
-    c01 = a02 * a12 - a01 * a22
-    c02 = a01 * a12 - a02 * a11
-    det = a00 * c00 + a01 * c01 + a02 * c02
-    if det <= 1e-14 * a00 * a11 * a22:
-        return False
-    c11 = a00 * a22 - a02 * a02
-    c12 = a01 * a02 - a00 * a12
-    c22 = a00 * a11 - a01 * a01
-    y[0] = (c00 * r0 + c01 * r1 + c02 * r2) / det
-    y[1] = (c01 * r0 + c11 * r1 + c12 * r2) / det
-    y[2] = (c02 * r0 + c12 * r1 + c22 * r2) / det
-    return True
+        y[1] = w1 / l11
+        y[0] = (w0 - l10 * y[1]) / l00
+        return w0 * w0 + w1 * w1
+    l20 = H[i2, i0] / l00
+    l21 = (H[i2, i1] - l20 * l10) / l11
+    p22 = H[i2, i2] - l20 * l20 - l21 * l21
+    if p22 <= 1e-15 * H[i2, i2]:
+        return -1.0
+    l22 = np.sqrt(p22)
+    w2 = (r2 - l20 * w0 - l21 * w1) / l22
+    y[2] = w2 / l22
+    y[1] = (w1 - l21 * y[2]) / l11
+    y[0] = (w0 - l10 * y[1] - l20 * y[2]) / l00
+    return w0 * w0 + w1 * w1 + w2 * w2
 
 
 @numba.njit(cache=True)
@@ -273,14 +282,8 @@ def _c2_sets(g, H, nf, sets, size, s0, s1, d, check_vertices, tol, y):
         r0 = g[i0] - d
         r1 = g[i1] - d if k > 1 else 0.0
         r2 = g[i2] - d if k > 2 else 0.0
-        if not _solve_set(k, i0, i1, i2, H, r0, r1, r2, y):
-            continue
-        val = r0 * y[0]
-        if k > 1:
-            val += r1 * y[1]
-        if k > 2:
-            val += r2 * y[2]
-        if val >= best:
+        val = _solve_set(k, i0, i1, i2, H, r0, r1, r2, y)
+        if val < 0.0 or val >= best:
             continue
         if k == 3 and not check_vertices:
             best = val
@@ -310,20 +313,15 @@ def _clear_sets(g, H, nf, sets, size, s0, s1, c2, tol, y0, y1):
         r0 = g[i0]
         r1 = g[i1] if k > 1 else 0.0
         r2 = g[i2] if k > 2 else 0.0
-        if not _solve_set(k, i0, i1, i2, H, r0, r1, r2, y0):
+        ga = _solve_set(k, i0, i1, i2, H, r0, r1, r2, y0)
+        if ga < 0.0:
             continue
-        _solve_set(k, i0, i1, i2, H, 1.0, 1.0, 1.0, y1)
-        al = y1[0]
+        al = _solve_set(k, i0, i1, i2, H, 1.0, 1.0, 1.0, y1)
         be = y0[0]
-        ga = r0 * y0[0]
         if k > 1:
-            al += y1[1]
             be += y0[1]
-            ga += r1 * y0[1]
         if k > 2:
-            al += y1[2]
             be += y0[2]
-            ga += r2 * y0[2]
         # value(d) = ga - 2 be d + al d^2 = c2
         disc = be * be - al * (ga - c2)
         if disc < 0.0 or al <= 0.0:
