@@ -487,3 +487,45 @@ def test_converges_toward_optimum_many_seeds():
         h = r.history
         assert r.cost <= h[h[:, 0] <= 5000, 2][-1]
     assert np.median(gaps) < 0.002 and max(gaps) < 0.005
+
+
+@pytest.mark.slow
+def test_random_scenes_buffer_schedules_stress():
+    """Random convex scenes (overlaps, obstacles crossing the bounds, either winding), random
+    buffer schedules capped by max_buffers, regrow with random budgets: invariants always hold
+    and the cost never beats the visibility-graph optimum."""
+    rng = np.random.default_rng(0)
+    bounds = ((0.0, 0.0), (300.0, 200.0))
+    done = 0
+    while done < 12:
+        fps = []
+        nob = int(rng.integers(1, 20))
+        while len(fps) < nob:
+            c = rng.uniform(-10, 310, 2) * [1, 200 / 300]
+            ang = np.sort(rng.uniform(0, 2 * np.pi, rng.integers(3, 8)))
+            if np.min(np.diff(np.concatenate([ang, [ang[0] + 2 * np.pi]]))) < 0.25:
+                continue
+            fp = c + rng.uniform(3, 25) * np.stack([np.cos(ang), np.sin(ang)], 1)
+            fps.append(fp[::-1] if rng.random() < 0.5 else fp)
+        bufs = rng.uniform(0, 6, nob)
+        s, g = rng.uniform(bounds[0], bounds[1]), rng.uniform(bounds[0], bounds[1])
+        try:
+            p = InformedRRTStar(s, g, bounds, fps, bufs, seed=done, step=float(rng.uniform(5, 60)))
+        except ValueError:
+            continue
+        done += 1
+        p.run(4000)
+        for m in range(3):
+            _, opt = visibility_graph_shortest_path(s, g, fps, p.buffers, bounds)
+            assert p.c_best >= opt - 1e-9  # (also: connected => a path exists)
+            nb = np.minimum(np.clip(p.buffers + rng.uniform(-3, 8, nob), 0, 30), p.max_buffers())
+            p.set_buffers(nb)
+            assert p.check() == []
+            p.regrow(max_iter=int(rng.integers(1, 3000)), until=str(rng.choice(["all", "any"])))
+            assert p.check() == [] and p.n_stranded == 0
+            assert_costs_consistent(*p.tree())
+            p.run(1500)
+            assert p.check() == []
+        if p.goal_connected:
+            polys = [offset_polygon_independent(ObstacleField([fp]).footprints[0], b) for fp, b in zip(fps, p.buffers)]
+            assert_path_clear(p.best_path(), polys)
