@@ -465,6 +465,17 @@ def test_regrow_many_random_growths_keep_invariants():
     assert_path_clear(p.best_path(), boxes_buffered(b))
 
 
+def test_shrink_frees_straight_line():
+    fp = [box(-5, 5, -1, 1)]
+    p = InformedRRTStar((-20, 3), (20, 3), ((-30, -30), (30, 30)), fp, 2.5, seed=0)
+    p.run(500)
+    assert p.c_best > 40.0
+    p.set_buffers([1.0])
+    assert p.c_best == pytest.approx(40.0) and len(p.best_path()) == 2 and p.check() == []
+    p.run(200)
+    assert p.check() == [] and p.c_best == pytest.approx(40.0)
+
+
 def test_shortcut_path_never_longer_and_clear():
     r = plan(START, GOAL, BOUNDS, FPS, 10.0, max_iter=400, seed=1)
     field = ObstacleField(FPS, 10.0)

@@ -249,12 +249,7 @@ class InformedRRTStar:
         self._X[1] = self.goal
         self._cost[0] = 0.0
         self._istate[K.I_N] = 2
-        if not seg_collides_nb(self.start[0], self.start[1], self.goal[0], self.goal[1], self._nrm,
-                               self._off, self._est, self._box):  # the root is a new node too
-            self._parent[1] = 0
-            self._chead[0] = 1
-            self._elen[1] = float(np.hypot(*(self.goal - self.start)))
-            self._cost[1] = self._elen[1]
+        self._try_root_goal()
         K.grid_rebuild_nb(self._X, self._ghead, self._gnext, self._istate, self._fstate, self._pf, self.step)
         self._hist = np.zeros((256, 3))
         self._ring = np.zeros(1)
@@ -283,6 +278,31 @@ class InformedRRTStar:
         blocked = self.field.blocked_area(self.space.lo, self.space.hi)
         self.free_measure = max(area - blocked, 0.05 * area)
         self._pf[K.P_MUFREE] = self.free_measure
+
+    def _try_root_goal(self):
+        """The root is a node too: give the goal the direct edge start->goal if it is free and better."""
+        d = float(np.hypot(*(self.goal - self.start)))
+        if not d < self._cost[1] - 1e-10 or seg_collides_nb(
+                self.start[0], self.start[1], self.goal[0], self.goal[1], self._nrm, self._off, self._est,
+                self._box):
+            return
+        par, chead, snext, sprev = self._parent, self._chead, self._snext, self._sprev
+        p = par[1]
+        if p >= 0:  # detach the goal from its parent's child list
+            if sprev[1] >= 0:
+                snext[sprev[1]] = snext[1]
+            else:
+                chead[p] = snext[1]
+            if snext[1] >= 0:
+                sprev[snext[1]] = sprev[1]
+        par[1] = 0
+        sprev[1] = -1
+        snext[1] = chead[0]
+        if chead[0] >= 0:
+            sprev[chead[0]] = 1
+        chead[0] = 1
+        self._elen[1] = d
+        self._cost[1] = d
 
     def _alloc(self, cap):
         self._X = np.zeros((cap, 2))
@@ -373,8 +393,8 @@ class InformedRRTStar:
         """Set every obstacle's buffer [m]. Where a buffer grows, CleanupNodes: nodes inside the
         grown buffered obstacle are deleted with their edges, edges crossing it are removed; the
         branches below become *stranded* (kept, cost inf) until `regrow`. Shrinking or unchanged
-        buffers delete nothing. Raises ValueError if start or goal would be inside a buffered
-        obstacle (cap the buffers with `field.halfspace_distance([start, goal])`)."""
+        buffers delete nothing (the tree stays valid). Raises ValueError if start or goal would be
+        inside a buffered obstacle: clamp the buffers to [0, `max_buffers()`]."""
         t = time.perf_counter()
         new = np.broadcast_to(np.asarray(buffers, dtype=float), (self.field.n_obstacles,)).copy()
         if np.any(~np.isfinite(new)) or np.any(new < 0):
@@ -398,6 +418,8 @@ class InformedRRTStar:
                 sub_est, np.ascontiguousarray(self._box[gi]),
             )
             self._fstate[K.F_CPRUNE] = np.inf  # prune again against the (possibly new) c_best
+        else:
+            self._try_root_goal()  # shrinking may have freed the straight line
         self._elapsed += time.perf_counter() - t
         if self.c_best != self._fstate[K.F_CREC]:
             self._record()
