@@ -7,7 +7,8 @@ covariance growing along it (sigma along-track 0 -> 2.4 m, cross-track 0 -> 1.6 
 0 -> 0.8 m, rotated with the heading), beta = 0.999.
 
 Figures (medians in one process): full `scan_tube` (sphere prefilter, exact c*^2 of survivors,
-exact pruned clearance per obstacle), the one-off obstacle packing, the exact face-enumeration
+exact pruned clearance per obstacle) on this tube and on the same path with 3x the uncertainty
+(an unsafe plan with many near pairs), the one-off obstacle packing, the exact face-enumeration
 cost per pair (numba), the numpy box-frame 27-pattern method per pair, and OSQP per QP.
 """
 
@@ -48,10 +49,10 @@ def make_city(seed: int = 7, n_buildings: int = 200) -> ObstacleSet:
     return ObstacleSet(prisms=tuple(prisms))
 
 
-def make_tube(n: int = 800, beta: float = 0.999):
+def make_tube(n: int = 800, beta: float = 0.999, sigma_scale: float = 1.0):
     """A street-following path at 40 m (through street crossings) with growing, heading-aligned covariance."""
     pitch = 90.0
-    s0 = 70.0 + 10.0 + 8.0  # 8.0 m off the street centre line
+    s0 = 70.0 + 10.0 + 6.0  # 6 m off the street centre line
     way = np.array([[s0, -20.0], [s0, s0 + 3 * pitch], [s0 + 5 * pitch, s0 + 3 * pitch],
                     [s0 + 5 * pitch, s0 + 8 * pitch], [s0 + 11 * pitch, s0 + 8 * pitch]])  # fmt: skip
     seg = np.diff(way, axis=0)
@@ -63,7 +64,7 @@ def make_tube(n: int = 800, beta: float = 0.999):
     z = 40.0 + 3.0 * np.sin(s / 150.0)
     mean = np.c_[xy, z]
     frac = s / L[-1]
-    sig = np.c_[2.4 * frac, 1.6 * frac, 0.8 * frac]
+    sig = sigma_scale * np.c_[2.4 * frac, 1.6 * frac, 0.8 * frac]
     c, sn = np.cos(heading), np.sin(heading)
     R = np.zeros((n, 3, 3))
     R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -sn, sn, c, 1.0
@@ -89,6 +90,9 @@ def run(quick: bool = False) -> list[dict]:
 
     t_scan = _median_time(lambda: scan_tube(tube, city), reps)
     res = scan_tube(tube, city)
+    wide = make_tube(sigma_scale=3.0)  # an unsafe plan: 3x the uncertainty, many near pairs
+    t_wide = _median_time(lambda: scan_tube(wide, city), reps)
+    res_w = scan_tube(wide, city)
     t_pack = _median_time(lambda: pack_obstacles(city), 3 if quick else 5)
 
     # per-pair costs of the exact methods on realistic near pairs (tube ellipsoids vs nearby boxes)
@@ -130,6 +134,18 @@ def run(quick: bool = False) -> list[dict]:
             "violations": int(res.violation.sum()),
             "safe": res.safe,
             "min_clearance_m": float(np.min(res.clearance)),
+        },
+        {
+            "name": "scan_tube, same path with 3x sigma (unsafe plan)",
+            "value": t_wide * 1e3,
+            "unit": "ms",
+            "target": "",
+            "pass": None,
+            "exact_c2_pairs": res_w.n_exact,
+            "exact_clearance_evals": res_w.n_clearance,
+            "violations": int(res_w.violation.sum()),
+            "safe": res_w.safe,
+            "min_clearance_m": float(np.min(res_w.clearance)),
         },
         {"name": "pack 200 buildings (once per ObstacleSet, cached)", "value": t_pack * 1e3, "unit": "ms",
          "target": "", "pass": None},

@@ -113,12 +113,14 @@ def _face_tables(A: np.ndarray, K: int, is_box: bool) -> tuple[np.ndarray, np.nd
     return f, fz, a, (a >= 0).sum(1).astype(np.int64)
 
 
-def _kappa(A: np.ndarray) -> float:
-    """min over unit u of max_k a_k.u (> 0): then max_k(a_k.z - b_k) >= kappa*|z - c| - B."""
+def _kappa2(A: np.ndarray) -> float:
+    """min over horizontal unit u of max over side normals n_k.u = cos(largest exterior angle / 2) > 0.
+
+    Then max_k (n_k.x - b_k) >= kappa2 * |x - c| - max_k (b_k - n_k.c) for every x, c in the plane.
+    """
     n = A[:-2, :2]
     cosang = np.clip(np.sum(n * np.roll(n, -1, axis=0), axis=1), -1.0, 1.0)
-    k2 = np.cos(0.5 * float(np.max(np.arccos(cosang))))
-    return float(k2 / np.sqrt(1.0 + k2 * k2))
+    return float(np.cos(0.5 * float(np.max(np.arccos(cosang)))))
 
 
 @dataclass(frozen=True)
@@ -126,15 +128,22 @@ class PackedObstacles:
     """Flattened halfspaces and face tables of an ObstacleSet (built once, reused by the kernels).
 
     Per obstacle o: ref[o] bounding-sphere centre [m], rho[o] its radius [m], b relative to ref,
-    cheb[o] Chebyshev radius [m], kappa[o]/bconst[o] for the cheap clearance bound.
+    cheb[o] Chebyshev radius [m]; for the cheap clearance bound: isbox, box yaw cos/sin, half
+    sizes [m]; for polygons kappa2 (lbk), B_xy (lbb) [m] and z_min, z_max relative to ref [m].
     """
 
     n: int
     ref: np.ndarray
     rho: np.ndarray
     cheb: np.ndarray
-    kappa: np.ndarray
-    bconst: np.ndarray
+    isbox: np.ndarray
+    lbk: np.ndarray
+    lbb: np.ndarray
+    zlo: np.ndarray
+    zhi: np.ndarray
+    cyaw: np.ndarray
+    syaw: np.ndarray
+    half: np.ndarray
     A: np.ndarray
     b: np.ndarray
     foff: np.ndarray
@@ -151,7 +160,7 @@ def pack_obstacles(obstacles: ObstacleSet | tuple[Prism, ...] | list[Prism]) -> 
     """Pack prisms for the scan kernels (tens of us per prism; `scan_tube` caches it per ObstacleSet)."""
     prisms = obstacles.prisms if isinstance(obstacles, ObstacleSet) else tuple(obstacles)
     n = len(prisms)
-    refs, rhos, chebs, kappas, bcs = [], [], [], [], []
+    refs, rhos, chebs, isbox, lbk, lbb, zlo, zhi, cyaw, syaw, half = ([] for _ in range(11))
     As, bs, fs, fz, als, az = [], [], [], [], [], []
     foff, fsoff, asoff = [0], [0], [0]
     for p in prisms:
@@ -162,8 +171,14 @@ def pack_obstacles(obstacles: ObstacleSet | tuple[Prism, ...] | list[Prism]) -> 
         refs.append(c)
         rhos.append(rho)
         chebs.append(chebyshev_radius(p))
-        kappas.append(_kappa(A))
-        bcs.append(float(np.max(bl)))
+        isbox.append(bool(p.is_box))
+        lbk.append(_kappa2(A))
+        lbb.append(float(np.max(bl[:-2])))
+        zlo.append(p.z_min - c[2])
+        zhi.append(p.z_max - c[2])
+        cyaw.append(np.cos(p.box_yaw) if p.is_box else 1.0)
+        syaw.append(np.sin(p.box_yaw) if p.is_box else 0.0)
+        half.append(p.box_half if p.is_box else np.zeros(3))
         As.append(A)
         bs.append(bl)
         fs.append(f)
@@ -182,8 +197,14 @@ def pack_obstacles(obstacles: ObstacleSet | tuple[Prism, ...] | list[Prism]) -> 
         ref=np.array(refs, dtype=float).reshape(n, 3),
         rho=np.array(rhos, dtype=float),
         cheb=np.array(chebs, dtype=float),
-        kappa=np.array(kappas, dtype=float),
-        bconst=np.array(bcs, dtype=float),
+        isbox=np.array(isbox, dtype=np.bool_),
+        lbk=np.array(lbk, dtype=float),
+        lbb=np.array(lbb, dtype=float),
+        zlo=np.array(zlo, dtype=float),
+        zhi=np.array(zhi, dtype=float),
+        cyaw=np.array(cyaw, dtype=float),
+        syaw=np.array(syaw, dtype=float),
+        half=np.array(half, dtype=float).reshape(n, 3),
         A=cat(As, (0, 3)),
         b=cat(bs, (0,)),
         foff=np.array(foff, dtype=np.int64),
@@ -221,20 +242,34 @@ def _packed(obstacles: ObstacleSet) -> PackedObstacles:
 
 
 @numba.njit(cache=True)
-def _prep(m, S, A, b, f0, nf, g, SA, H):
-    """g_k = a_k.m - b_k, SA_k = S a_k, H_jk = a_j^T S a_k for the nf faces starting at row f0."""
+def _prep_diag(m, S, A, b, f0, nf, g, SA, H):
+    """g_k = a_k.m - b_k, SA_k = S a_k and H_kk = a_k^T S a_k for the nf faces starting at row f0."""
     for k in range(nf):
         ax, ay, az = A[f0 + k, 0], A[f0 + k, 1], A[f0 + k, 2]
         g[k] = ax * m[0] + ay * m[1] + az * m[2] - b[f0 + k]
-        SA[k, 0] = S[0, 0] * ax + S[0, 1] * ay + S[0, 2] * az
-        SA[k, 1] = S[1, 0] * ax + S[1, 1] * ay + S[1, 2] * az
-        SA[k, 2] = S[2, 0] * ax + S[2, 1] * ay + S[2, 2] * az
+        s0 = S[0, 0] * ax + S[0, 1] * ay + S[0, 2] * az
+        s1 = S[1, 0] * ax + S[1, 1] * ay + S[1, 2] * az
+        s2 = S[2, 0] * ax + S[2, 1] * ay + S[2, 2] * az
+        SA[k, 0], SA[k, 1], SA[k, 2] = s0, s1, s2
+        H[k, k] = ax * s0 + ay * s1 + az * s2
+
+
+@numba.njit(cache=True)
+def _prep_offdiag(A, f0, nf, SA, H):
+    """H_jk = a_j^T S a_k, j != k (after _prep_diag)."""
     for j in range(nf):
         ax, ay, az = A[f0 + j, 0], A[f0 + j, 1], A[f0 + j, 2]
-        for k in range(j, nf):
+        for k in range(j + 1, nf):
             h = ax * SA[k, 0] + ay * SA[k, 1] + az * SA[k, 2]
             H[j, k] = h
             H[k, j] = h
+
+
+@numba.njit(cache=True)
+def _prep(m, S, A, b, f0, nf, g, SA, H):
+    """g_k = a_k.m - b_k, SA_k = S a_k, H_jk = a_j^T S a_k for the nf faces starting at row f0."""
+    _prep_diag(m, S, A, b, f0, nf, g, SA, H)
+    _prep_offdiag(A, f0, nf, SA, H)
 
 
 @numba.njit(cache=True)
@@ -476,8 +511,9 @@ def _pairs_clearance_kernel(
 
 @numba.njit(cache=True)
 def _scan_kernel(
-    center, cov, radius, c2, max_faces, ref, rho, cheb, kappa, bconst, A, b, foff, fsets, fsize, fsoff, asets, asize, asoff
-):
+    center, cov, radius, c2, max_faces, ref, rho, cheb, isbox, lbk, lbb, zlo, zhi, cyaw, syaw, half,
+    A, b, foff, fsets, fsize, fsoff, asets, asize, asoff,
+):  # fmt: skip
     """c*^2 of sphere-prefilter survivors (+inf elsewhere) and the pruned exact minimum clearance."""
     M = center.shape[0]
     N = ref.shape[0]
@@ -502,13 +538,21 @@ def _scan_kernel(
             dx = cx - ref[o, 0]
             dy = cy - ref[o, 1]
             dz = cz - ref[o, 2]
-            D = np.sqrt(dx * dx + dy * dy + dz * dz)
-            lba[o, t] = kappa[o] * D - bconst[o] - R
+            dxy2 = dx * dx + dy * dy
+            D = np.sqrt(dxy2 + dz * dz)
+            if isbox[o]:  # exact f(m) = max_k (a_k.m - b_k) in the box frame
+                u = abs(cyaw[o] * dx + syaw[o] * dy) - half[o, 0]
+                v = abs(syaw[o] * dx - cyaw[o] * dy) - half[o, 1]
+                w = abs(dz) - half[o, 2]
+                lba[o, t] = max(u, v, w) - R
+            else:  # f(m) >= max(kappa2 |m - ref|_xy - B_xy, top, bottom)
+                lba[o, t] = max(lbk[o] * np.sqrt(dxy2) - lbb[o], dz - zhi[o], zlo[o] - dz) - R
             if D <= R + rho[o] * (1.0 + 1e-12) + 1e-12:
                 tol = _local_center(center[t], ref, o, m)
                 c2star[t, o] = _pair_c2(o, m, S, tol, ref, rho, A, b, foff, fsets, fsize, fsoff, g, SA, H, y0)
                 n_exact += 1
-    # Clearance: d_o = min_t d_o(t). Lower bounds lba <= f(m) - R <= lbf <= d(t) (cheapest first)
+    # Clearance: d_o = min_t d_o(t). Lower bounds lba <= f(m) - R <= lbf <= d(t) (cheapest first;
+    # for boxes lba = f(m) - R)
     # and the upper bound ub(t) >= d(t) (worst face extreme point of the ellipsoid) discard every
     # time that cannot attain the minimum; the rest get the exact clearance in increasing lbf order.
     dmin = np.empty(N)
@@ -529,21 +573,23 @@ def _scan_kernel(
             t = t0 if q < 0 else q
             if q == t0 or lba[o, t] >= U:
                 continue
-            mx = center[t, 0] - ref[o, 0]
-            my = center[t, 1] - ref[o, 1]
-            mz = center[t, 2] - ref[o, 2]
-            fm = -np.inf
-            for k in range(nf):
-                v = A[f0 + k, 0] * mx + A[f0 + k, 1] * my + A[f0 + k, 2] * mz - b[f0 + k]
-                if v > fm:
-                    fm = v
-            if fm - radius[t] >= U:
-                continue
+            if not isbox[o]:
+                mx = center[t, 0] - ref[o, 0]
+                my = center[t, 1] - ref[o, 1]
+                mz = center[t, 2] - ref[o, 2]
+                fm = -np.inf
+                for k in range(nf):
+                    v = A[f0 + k, 0] * mx + A[f0 + k, 1] * my + A[f0 + k, 2] * mz - b[f0 + k]
+                    if v > fm:
+                        fm = v
+                if fm - radius[t] >= U:
+                    continue
             _local_center(center[t], ref, o, m)
-            _prep(m, Sall[t], A, b, f0, nf, g, SA, H)
+            _prep_diag(m, Sall[t], A, b, f0, nf, g, SA, H)
             lbf = _lb_face(g, H, nf, c)
             if lbf >= U:
                 continue
+            _prep_offdiag(A, f0, nf, SA, H)
             ub = _ub_face(g, H, nf, c)
             if ub < U:
                 U = ub
@@ -679,7 +725,7 @@ class OsqpProjector:
                 Ps = 2.0 * s * Q[i]
                 self._solver.update(q=-Ps @ ml[i], Px=Ps[rows, cols])
                 res = self._solver.solve(raise_error=False)
-                if res.info.status_val not in (1, 2) or res.x is None or not np.all(np.isfinite(res.x)):
+                if res.info.status_val != 1 or res.x is None or not np.all(np.isfinite(res.x)):
                     ok[i] = False
                     c2[i] = np.nan
                     continue
@@ -787,8 +833,8 @@ def scan_tube(tube: TubeResult, obstacles: ObstacleSet) -> ScanResult:
         dmin, targ, n_ex, n_cl = np.full(N, np.inf), np.full(N, -1), 0, 0
     else:
         c2star, dmin, targ, n_ex, n_cl = _scan_kernel(
-            center, cov, radius, float(tube.c2), pk.max_faces, pk.ref, pk.rho, pk.cheb, pk.kappa, pk.bconst,
-            pk.A, pk.b, pk.foff, pk.fsets, pk.fsize, pk.fsoff, pk.asets, pk.asize, pk.asoff,
+            center, cov, radius, float(tube.c2), pk.max_faces, pk.ref, pk.rho, pk.cheb,
+            pk.isbox, pk.lbk, pk.lbb, pk.zlo, pk.zhi, pk.cyaw, pk.syaw, pk.half, pk.A, pk.b, pk.foff, pk.fsets, pk.fsize, pk.fsoff, pk.asets, pk.asize, pk.asoff,
         )  # fmt: skip
     viol = c2star < tube.c2
     anyv = viol.any(axis=0)

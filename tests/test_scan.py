@@ -373,6 +373,48 @@ def test_scan_tube_matches_per_pair_functions():
     assert res.names == tuple(obs.names)
 
 
+def random_city(rng, n=60, extent=300.0):
+    prisms = []
+    for k in range(n):
+        c = rng.uniform(0, extent, 2)
+        h = rng.uniform(5, 60)
+        if k % 4 == 0:
+            nv = int(rng.integers(3, 9))
+            ang = np.linspace(0, 2 * np.pi, nv, endpoint=False) + rng.uniform(-0.3, 0.3, nv) + rng.uniform(0, 6)
+            r = rng.uniform(4, 20)
+            prisms.append(Prism.polygon(f"p{k}", c + r * np.c_[np.cos(ang), rng.uniform(0.4, 1) * np.sin(ang)], 0, h))
+        else:
+            yaw = rng.uniform(-np.pi, np.pi) if k % 2 else 0.0
+            prisms.append(Prism.box(f"b{k}", c, rng.uniform(3, 35, 2), rng.uniform(0, 3), h, yaw))
+    return ObstacleSet(prisms=tuple(prisms))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_scan_tube_pruning_is_exact_on_a_random_city(seed):
+    # every pruned decision checked against brute force over all (time, obstacle) pairs
+    rng = np.random.default_rng(seed)
+    city = random_city(rng)
+    n = 300
+    t = np.linspace(0, 60, n)
+    way = rng.uniform(0, 300, (4, 2))
+    s = np.linspace(0, 3, n)
+    xy = np.c_[np.interp(s, np.arange(4), way[:, 0]), np.interp(s, np.arange(4), way[:, 1])]
+    mean = np.c_[xy, 20 + 10 * np.sin(s * 2)]
+    cov = random_covs(rng, n, 0.2, 2.0) * (np.linspace(0, 3, n) ** 2)[:, None, None]
+    tube = compute_tube(t, mean, cov, 0.999)
+    res = scan_tube(tube, city)
+    assert res.n_clearance < 0.2 * n * len(city)  # the pruning does prune
+    for o, p in enumerate(city.prisms):
+        e = mahalanobis_to_prism(tube.center, tube.cov, p)
+        fin = np.isfinite(res.c2star[:, o])
+        np.testing.assert_allclose(res.c2star[fin, o], e[fin], rtol=1e-12)
+        assert np.all(e[~fin] > tube.c2)
+        d = clearance_to_prism(tube.center, tube.cov, p, tube.c2)
+        assert res.clearance[o] == d.min()
+        assert res.clearance_t[o] == tube.t[np.argmin(d)] or d[np.searchsorted(tube.t, res.clearance_t[o])] == d.min()
+    assert not res.safe and res.violation.any()  # this tube does hit something
+
+
 def test_verdict_flips_at_the_threshold():
     # sphere of variance s2 beside the x = 2 face of BOX: c*^2 = dx^2 / s2
     s2 = 0.3
