@@ -21,8 +21,9 @@ Every feasible candidate is an upper bound and the true face gives the optimum, 
 smallest value over the primal-feasible candidates: for a prism with K footprint edges 6K+2 faces
 plus the solid (26 for a box). For P(d) each candidate value is a convex quadratic in d, so d is
 the smallest root (value = c^2) whose candidate is feasible in P(d); shrinking may change the face
-structure of a general polygon prism, so clearance enumerates all intersections of <= 3
-independent planes (a box keeps its structure). Both are batched in numba kernels.
+structure of a general polygon prism, so for a violating pair (d < 0) the clearance enumerates
+all intersections of <= 3 independent planes (a box keeps its structure; growing keeps every
+structure, so d >= 0 needs only the true faces). Both are batched in numba kernels.
 
 The box method (`method="box"`) is the same enumeration written in numpy in the box frame (yaw
 removed): the 27 patterns of each coordinate free / at its lower / at its upper face, using the
@@ -39,7 +40,6 @@ from __future__ import annotations
 
 import functools
 import io
-import sys
 import weakref
 from contextlib import redirect_stdout
 from dataclasses import dataclass
@@ -414,9 +414,15 @@ def _pair_c2(o, m, S, tol, ref, rho, A, b, foff, fsets, fsize, fsoff, g, SA, H, 
 
 
 @numba.njit(cache=True)
-def _pair_clearance(o, S, c2, tol, rho, cheb, nf, g, H, fsets, fsize, fsoff, asets, asize, asoff, lbf, y0, y1):
-    """Exact signed clearance d [m] of one (ellipsoid, obstacle) pair; g, H prepared."""
+def _pair_clearance(o, c2, tol, rho, cheb, nf, g, H, fsets, fsize, fsoff, asets, asize, asoff, lbf, safe0, y0, y1):
+    """Exact signed clearance d [m] of one (ellipsoid, obstacle) pair; g, H prepared.
+
+    safe0: c*^2 of the prism itself >= c2, i.e. d >= 0; growing keeps the face structure, so the
+    true-face table suffices. Otherwise all plane intersections and the Chebyshev case are checked.
+    """
     tol = tol + TOL_REL * rho[o]
+    if safe0 or lbf >= 0.0:
+        return _clear_sets(g, H, nf, fsets, fsize, fsoff[o], fsoff[o + 1], c2, tol, y0, y1)
     r = cheb[o]
     if lbf <= -r + tol:
         # Does the ellipsoid reach the prism's Chebyshev set (deepest points)? Then d = -r.
@@ -505,7 +511,16 @@ def _pairs_clearance_kernel(
         nf = foff[o + 1] - f0
         _prep(m, S, A, b, f0, nf, g, SA, H)
         lbf = _lb_face(g, H, nf, c)
-        out[i] = _pair_clearance(o, S, c2, tol, rho, cheb, nf, g, H, fsets, fsize, fsoff, asets, asize, asoff, lbf, y0, y1)
+        safe0 = False
+        if lbf < 0.0 and fsoff[o + 1] - fsoff[o] != asoff[o + 1] - asoff[o]:  # polygon: prism itself clear?
+            inside = True
+            for k in range(nf):
+                if g[k] > 0.0:
+                    inside = False
+                    break
+            if not inside:
+                safe0 = _c2_sets(g, H, nf, fsets, fsize, fsoff[o], fsoff[o + 1], 0.0, False, tol + TOL_REL * rho[o], y0) >= c2
+        out[i] = _pair_clearance(o, c2, tol, rho, cheb, nf, g, H, fsets, fsize, fsoff, asets, asize, asoff, lbf, safe0, y0, y1)
     return out
 
 
@@ -607,7 +622,8 @@ def _scan_kernel(
             tol = _local_center(center[t], ref, o, m)
             S = Sall[t]
             _prep(m, S, A, b, f0, nf, g, SA, H)
-            d = _pair_clearance(o, S, c2, tol, rho, cheb, nf, g, H, fsets, fsize, fsoff, asets, asize, asoff, lbf, y0, y1)
+            safe0 = c2star[t, o] >= c2  # +inf when the sphere prefilter dropped the pair
+            d = _pair_clearance(o, c2, tol, rho, cheb, nf, g, H, fsets, fsize, fsoff, asets, asize, asoff, lbf, safe0, y0, y1)
             n_clear += 1
             if d < best:
                 best = d

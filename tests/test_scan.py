@@ -293,6 +293,22 @@ def test_clearance_osqp_bisection_spot_check():
         assert lo <= d[i] <= hi
 
 
+def test_many_sided_polygon_clearance_and_c2():
+    # a 24-gon (a round tower): all three methods and the bisection agree, both signs of d
+    ang = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+    tower = Prism.polygon("tower", np.c_[8 * np.cos(ang), 5 * np.sin(ang)], 0.0, 40.0)
+    rng = np.random.default_rng(13)
+    m = centres_near(rng, tower, 12, spread=3.0)
+    S = random_covs(rng, 12, 0.1, 2.0)
+    e = mahalanobis_to_prism(m, S, tower)
+    np.testing.assert_allclose(OsqpProjector(tower).solve(m, S)[0], e, rtol=1e-6, atol=1e-10)
+    d = clearance_to_prism(m, S, tower, C2)
+    assert np.any(d < 0) and np.any(d > 0)
+    for i in range(12):
+        lo, hi = bisect_clearance(m[i], S[i], tower, C2)
+        assert lo - 1e-12 <= d[i] <= hi + 1e-12
+
+
 def test_grown_prism_touches_the_ellipsoid():
     # at the returned d the grown prism has c*^2 = c^2 exactly
     rng = np.random.default_rng(9)
