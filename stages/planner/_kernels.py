@@ -37,7 +37,8 @@ I_NREWIRE = 7  # rewires done
 I_NADOPT = 8  # stranded branches adopted
 I_NREBUILD = 9  # grid rebuilds
 I_NRECON = 10  # stranded nodes re-connected by adoptions
-I_SIZE = 11
+I_NPROP = 11  # descendant cost updates done by rewiring (work of the propagation)
+I_SIZE = 12
 
 # fstate slots
 F_H = 0  # grid cell size [m]
@@ -65,7 +66,8 @@ P_GY = 14
 P_DEADLINE = 15  # perf_counter() value to stop at (inf: none)
 P_TOFF = 16  # history time = perf_counter() + P_TOFF
 P_TOL = 17  # convergence tolerance (< 0: off)
-P_SIZE = 18
+P_GRIDF = 18  # target grid cell side / rewiring radius
+P_SIZE = 19
 
 # int params
 Q_MAXITER = 0
@@ -129,12 +131,13 @@ def _attach(c, p, parent, chead, snext, sprev):
 
 @numba.njit(cache=True)
 def _propagate(v, cost, elen, chead, snext, stack):
-    """cost[c] = cost[parent] + elen[c] over the subtree below v; returns how many of those
-    descendants (goal excluded) had cost inf before (i.e. were stranded)."""
+    """cost[c] = cost[parent] + elen[c] over the subtree below v; returns (how many of those
+    descendants, goal excluded, had cost inf before -- i.e. were stranded --, descendants visited)."""
     top = 0
     stack[top] = v
     top += 1
     newly = 0
+    visited = 0
     while top > 0:
         top -= 1
         p = stack[top]
@@ -146,8 +149,9 @@ def _propagate(v, cost, elen, chead, snext, stack):
             cost[c] = cp + elen[c]
             stack[top] = c
             top += 1
+            visited += 1
             c = snext[c]
-    return newly
+    return newly, visited
 
 
 @numba.njit(cache=True)
@@ -327,7 +331,7 @@ def _compact(keep, X, parent, cost, elen, chead, snext, sprev, ghead, gnext, ist
         if p >= 0:
             _attach(j, p, parent, chead, snext, sprev)
     cost[0] = 0.0
-    _propagate(0, cost, elen, chead, snext, stack)
+    _propagate(0, cost, elen, chead, snext, stack)  # returns (newly, visited); unused here
     nstr = 0
     for j in range(2, m):
         if cost[j] == np.inf:
@@ -499,6 +503,7 @@ def grow_nb(
     deadline = pf[P_DEADLINE]
     toff = pf[P_TOFF]
     tol = pf[P_TOL]
+    gridf = pf[P_GRIDF]
     max_iter = pi[Q_MAXITER]
     informed = pi[Q_INFORMED] != 0
     do_prune = pi[Q_PRUNE] != 0
@@ -663,7 +668,8 @@ def grow_nb(
                         _attach(j, i, parent, chead, snext, sprev)
                         elen[j] = np.hypot(X[j, 0] - xn, X[j, 1] - yn)
                         cost[j] = cmin + elen[j]
-                        newly = _propagate(j, cost, elen, chead, snext, stack)
+                        newly, visited = _propagate(j, cost, elen, chead, snext, stack)
+                        istate[I_NPROP] += visited
                         if cj == np.inf:
                             istate[I_NSTR] -= 1 + newly
                             istate[I_NRECON] += 1 + newly
@@ -677,8 +683,9 @@ def grow_nb(
                         elen[1] = dg
                         cost[1] = cg
                 # keep the grid cell near the rewiring radius
-                if rad < 0.5 * h or rad > 2.0 * h:
-                    _grid_rebuild(istate[I_N], X, ghead, gnext, istate, fstate, pf, rad)
+                hr = h / (gridf * rad)
+                if hr > 1.5 or hr < 0.5:
+                    _grid_rebuild(istate[I_N], X, ghead, gnext, istate, fstate, pf, gridf * rad)
 
         # -- bookkeeping: history, prune, convergence, regrow stop
         cnow = cost[1]

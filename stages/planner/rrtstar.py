@@ -190,7 +190,8 @@ class InformedRRTStar:
     solution exists), informed (sample only the ellipse once a solution exists, and drop new
     nodes outside it), prune (each time c_best improves by prune_threshold, drop nodes with
     f_hat > c_best whose subtree has no node with f_hat <= c_best), stranded_bias (during
-    `regrow`, probability of steering toward a stranded node), capacity (initial node capacity;
+    `regrow`, probability of steering toward a stranded node), grid_factor (spatial-hash cell side
+    as a fraction of the rewiring radius; the grid is rebuilt when it drifts by 1.5x), capacity (initial node capacity;
     doubles when full), collision_eps [m] (extra growth of the buffered polygons in the
     planner's conservative test).
 
@@ -200,7 +201,7 @@ class InformedRRTStar:
     def __init__(self, start, goal, bounds, footprints, buffers=0.0, *, seed=0, rng=None, step=None,
                  goal_bias=0.05, goal_connect_radius=np.inf, gamma_factor=1.1, informed=True,
                  prune=True, prune_threshold=0.01, stranded_bias=0.25, radius_measure="free",
-                 capacity=4096, collision_eps=1e-9):
+                 grid_factor=0.3, capacity=4096, collision_eps=1e-9):
         t0 = time.perf_counter()
         self.start = np.asarray(start, dtype=float).reshape(2).copy()
         self.goal = np.asarray(goal, dtype=float).reshape(2).copy()
@@ -227,6 +228,7 @@ class InformedRRTStar:
         pf[K.P_GAMMAF] = float(gamma_factor)
         pf[K.P_PRUNEFRAC] = float(prune_threshold)
         pf[K.P_STRBIAS] = float(stranded_bias)
+        pf[K.P_GRIDF] = float(grid_factor)
         self._pf = pf
         self._pi = np.zeros(K.Q_SIZE, dtype=np.int64)
         self._pi[K.Q_INFORMED] = int(bool(informed))
@@ -507,7 +509,7 @@ class InformedRRTStar:
         return {"nodes": int(s[K.I_N]), "stranded": int(s[K.I_NSTR]), "iterations": int(s[K.I_ITER]),
                 "prunes": int(s[K.I_NPRUNE]), "rewires": int(s[K.I_NREWIRE]),
                 "adoptions": int(s[K.I_NADOPT]), "grid_rebuilds": int(s[K.I_NREBUILD]),
-                "reconnected": int(s[K.I_NRECON]), "grid_cell": float(self._fstate[K.F_H])}
+                "reconnected": int(s[K.I_NRECON]), "propagated": int(s[K.I_NPROP]), "grid_cell": float(self._fstate[K.F_H])}
 
     def tree(self):
         """(nodes (M,2), parents (M,), costs (M,)) copies; node 0 start, node 1 goal."""
