@@ -115,6 +115,27 @@ class Prism:
         hz = 0.5 * (self.z_max - self.z_min)
         return np.array([c2[0], c2[1], 0.5 * (self.z_max + self.z_min)]), float(np.hypot(r2, hz))
 
+    def grown(self, d: float) -> "Prism":
+        """The prism with every face pushed outward by d [m] (A z <= b + d, paper eq. 11); d < 0 shrinks.
+
+        Footprint edges move d along their unit normals, z_min - d, z_max + d; a box stays a box
+        (half sizes + d, same centre and yaw). Raises ValueError if the result would be empty or flat.
+        """
+        d = float(d)
+        if self.z_max - self.z_min + 2.0 * d <= 0.0:
+            raise ValueError(f"shrinking {self.name!r} by {-d} m leaves no height")
+        if self.is_box:
+            half = np.asarray(self.box_half, dtype=float)
+            if np.any(half[:2] + d <= 0.0):
+                raise ValueError(f"shrinking {self.name!r} by {-d} m leaves no footprint")
+            return Prism.box(
+                self.name, self.box_center[:2], 2.0 * (half[:2] + d), self.z_min - d, self.z_max + d, self.box_yaw
+            )
+        fp = _offset_footprint(self.footprint, d)
+        if fp is None:
+            raise ValueError(f"shrinking {self.name!r} by {-d} m leaves no footprint")
+        return Prism.polygon(self.name, fp, self.z_min - d, self.z_max + d)
+
 
 @dataclass(frozen=True)
 class ObstacleSet:
@@ -164,31 +185,6 @@ def _offset_footprint(vertices: np.ndarray, d: float) -> np.ndarray | None:
     if len(p) < 3 or _polygon_signed_area(p) <= 1e-12 * scale * scale:
         return None
     return p
-
-
-def _prism_grown(self: Prism, d: float) -> Prism:
-    """The prism with every face pushed outward by d [m] (A z <= b + d, paper eq. 11); d < 0 shrinks.
-
-    Footprint edges move d along their unit normals, z_min - d, z_max + d; a box stays a box
-    (half sizes + d, same centre and yaw). Raises ValueError if the result would be empty or flat.
-    """
-    d = float(d)
-    if self.z_max - self.z_min + 2.0 * d <= 0.0:
-        raise ValueError(f"shrinking {self.name!r} by {-d} m leaves no height")
-    if self.is_box:
-        half = np.asarray(self.box_half, dtype=float)
-        if np.any(half[:2] + d <= 0.0):
-            raise ValueError(f"shrinking {self.name!r} by {-d} m leaves no footprint")
-        return Prism.box(
-            self.name, self.box_center[:2], 2.0 * (half[:2] + d), self.z_min - d, self.z_max + d, self.box_yaw
-        )
-    fp = _offset_footprint(self.footprint, d)
-    if fp is None:
-        raise ValueError(f"shrinking {self.name!r} by {-d} m leaves no footprint")
-    return Prism.polygon(self.name, fp, self.z_min - d, self.z_max + d)
-
-
-Prism.grown = _prism_grown  # type: ignore[attr-defined]
 
 
 def chebyshev_radius(prism: Prism) -> float:
