@@ -66,32 +66,6 @@ def buffered_polygon(footprint, buffer: float) -> np.ndarray:
     return np.stack([x, y], axis=1)
 
 
-def polygon_area(vertices: np.ndarray) -> float:
-    x, y = vertices[:, 0], vertices[:, 1]
-    return 0.5 * abs(float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y)))
-
-
-def clip_polygon_to_box(vertices: np.ndarray, lo, hi) -> np.ndarray:
-    """Sutherland-Hodgman clip of a convex polygon to the rectangle [lo, hi]; may return (0,2)."""
-    poly = [tuple(p) for p in np.asarray(vertices, float)]
-    for axis, bound, keep_le in ((0, hi[0], True), (0, lo[0], False), (1, hi[1], True), (1, lo[1], False)):
-        out = []
-        m = len(poly)
-        for i in range(m):
-            p, q = poly[i], poly[(i + 1) % m]
-            pin = p[axis] <= bound if keep_le else p[axis] >= bound
-            qin = q[axis] <= bound if keep_le else q[axis] >= bound
-            if pin:
-                out.append(p)
-            if pin != qin:
-                t = (bound - p[axis]) / (q[axis] - p[axis])
-                out.append((p[0] + t * (q[0] - p[0]), p[1] + t * (q[1] - p[1])))
-        poly = out
-        if not poly:
-            return np.zeros((0, 2))
-    return np.array(poly, dtype=float)
-
-
 class ObstacleField:
     """Buffered convex polygons: the planner's validity checker.
 
