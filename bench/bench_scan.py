@@ -9,7 +9,8 @@ covariance growing along it (sigma along-track 0 -> 2.4 m, cross-track 0 -> 1.6 
 Figures (medians in one process): full `scan_tube` (sphere prefilter, exact c*^2 of survivors,
 exact pruned clearance per obstacle) on this tube and on the same path with 3x the uncertainty
 (an unsafe plan with many near pairs), the one-off obstacle packing, the exact face-enumeration
-cost per pair (numba), the numpy box-frame 27-pattern method per pair, and OSQP per QP.
+cost per pair (numba), the exact clearance per pair, the numpy box-frame 27-pattern method per pair,
+and OSQP per QP.
 """
 
 from __future__ import annotations
@@ -19,7 +20,14 @@ import time
 import numpy as np
 
 from sutm.stages.geometry import ObstacleSet, Prism
-from sutm.stages.scan import OsqpProjector, _box_c2_numpy, mahalanobis_to_prism, pack_obstacles, scan_tube
+from sutm.stages.scan import (
+    OsqpProjector,
+    _box_c2_numpy,
+    clearance_to_prism,
+    mahalanobis_to_prism,
+    pack_obstacles,
+    scan_tube,
+)
 from sutm.stages.tube import compute_tube
 
 
@@ -110,6 +118,7 @@ def run(quick: bool = False) -> list[dict]:
     cen = box0.box_center + off
     cov = tube.cov[ti[sel]]
     t_exact = _median_time(lambda: mahalanobis_to_prism(cen, cov, box0), reps) / n_pair
+    t_clear = _median_time(lambda: clearance_to_prism(cen, cov, box0, tube.c2), reps) / n_pair
     t_boxnp = _median_time(lambda: _box_c2_numpy(cen, cov, box0), max(3, reps // 5)) / n_pair
     n_q = 100 if quick else 400
     proj = OsqpProjector(box0)
@@ -150,6 +159,8 @@ def run(quick: bool = False) -> list[dict]:
         {"name": "pack 200 buildings (once per ObstacleSet, cached)", "value": t_pack * 1e3, "unit": "ms",
          "target": "", "pass": None},
         {"name": "exact c*^2 per pair (numba face enumeration, box)", "value": t_exact * 1e6, "unit": "us",
+         "target": "", "pass": None, "batch": n_pair},
+        {"name": "exact signed clearance per pair (numba, box)", "value": t_clear * 1e6, "unit": "us",
          "target": "", "pass": None, "batch": n_pair},
         {"name": "exact c*^2 per pair (numpy box frame, 27 patterns)", "value": t_boxnp * 1e6, "unit": "us",
          "target": "", "pass": None, "batch": n_pair},

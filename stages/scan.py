@@ -221,13 +221,16 @@ def pack_obstacles(obstacles: ObstacleSet | tuple[Prism, ...] | list[Prism]) -> 
 _PACK_CACHE: dict[int, tuple[weakref.ref, PackedObstacles]] = {}
 
 
-def _packed(obstacles: ObstacleSet) -> PackedObstacles:
-    """pack_obstacles, cached by identity of the (frozen) ObstacleSet."""
+def _packed(obstacles: ObstacleSet | Prism) -> PackedObstacles:
+    """pack_obstacles of an ObstacleSet or a single Prism, cached by object identity.
+
+    Both are frozen; the cache assumes their arrays are not mutated in place afterwards.
+    """
     key = id(obstacles)
     hit = _PACK_CACHE.get(key)
     if hit is not None and hit[0]() is obstacles:
         return hit[1]
-    packed = pack_obstacles(obstacles)
+    packed = pack_obstacles((obstacles,) if isinstance(obstacles, Prism) else obstacles)
     try:
         ref = weakref.ref(obstacles, lambda _r, k=key: _PACK_CACHE.pop(k, None))
     except TypeError:
@@ -773,7 +776,7 @@ def mahalanobis_to_prism(center, cov, prism: Prism, method: str = "exact") -> np
     """
     center, cov = _as_batch(center, cov)
     if method == "exact":
-        pk = pack_obstacles((prism,))
+        pk = _packed(prism)
         return _pairs_c2_kernel(
             center, cov, np.zeros(len(center), dtype=np.int64), pk.max_faces,
             pk.ref, pk.rho, pk.A, pk.b, pk.foff, pk.fsets, pk.fsize, pk.fsoff,
@@ -796,7 +799,7 @@ def clearance_to_prism(center, cov, prism: Prism, c2: float) -> np.ndarray:
     center, cov = _as_batch(center, cov)
     if not c2 > 0.0:
         raise ValueError("c2 must be positive")
-    pk = pack_obstacles((prism,))
+    pk = _packed(prism)
     return _pairs_clearance_kernel(
         center, cov, np.zeros(len(center), dtype=np.int64), float(c2), pk.max_faces,
         pk.ref, pk.rho, pk.cheb, pk.A, pk.b, pk.foff, pk.fsets, pk.fsize, pk.fsoff, pk.asets, pk.asize, pk.asoff,
