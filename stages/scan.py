@@ -853,7 +853,8 @@ def scan_tube(tube: TubeResult, obstacles: ObstacleSet) -> ScanResult:
     else:
         c2star, dmin, targ, n_ex, n_cl = _scan_kernel(
             center, cov, radius, float(tube.c2), pk.max_faces, pk.ref, pk.rho, pk.cheb,
-            pk.isbox, pk.lbk, pk.lbb, pk.zlo, pk.zhi, pk.cyaw, pk.syaw, pk.half, pk.A, pk.b, pk.foff, pk.fsets, pk.fsize, pk.fsoff, pk.asets, pk.asize, pk.asoff,
+            pk.isbox, pk.lbk, pk.lbb, pk.zlo, pk.zhi, pk.cyaw, pk.syaw, pk.half,
+            pk.A, pk.b, pk.foff, pk.fsets, pk.fsize, pk.fsoff, pk.asets, pk.asize, pk.asoff,
         )  # fmt: skip
     viol = c2star < tube.c2
     anyv = viol.any(axis=0)

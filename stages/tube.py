@@ -89,7 +89,8 @@ def compute_tube(
 
     t (N,) [s], position_mean (N,3) [m], position_cov (N,3,3) [m^2]. A zero covariance (t=0 with
     a known initial state) gives semi-axes 0 and the identity rotation. Slightly negative
-    eigenvalues from round-off are clipped to 0.
+    eigenvalues from round-off (above -1e-9*max(trace, 1) m^2) are clipped to 0; more negative ones
+    raise ValueError.
     """
     t = np.asarray(t, dtype=float)
     mean = np.asarray(position_mean, dtype=float)
@@ -113,6 +114,10 @@ def compute_tube(
     S = cov[idx]
     S = 0.5 * (S + np.swapaxes(S, 1, 2))
     w, V = np.linalg.eigh(S)  # ascending eigenvalues, orthonormal eigenvector columns
+    tol = 1e-9 * np.maximum(np.trace(S, axis1=1, axis2=2), 1.0)
+    bad = np.flatnonzero(w[:, 0] < -tol)
+    if len(bad):
+        raise ValueError(f"position_cov[{idx[bad[0]]}] is not positive semidefinite (eigenvalue {w[bad[0], 0]:.3g} m^2)")
     w = np.maximum(w, 0.0)
     V = V.copy()
     flip = np.linalg.det(V) < 0

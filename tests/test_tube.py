@@ -106,6 +106,7 @@ def test_ellipsoid_holds_probability_beta():
         (np.zeros(3), np.zeros((3, 3)), np.zeros((3, 3, 3)), 0.9, 0),
         (np.zeros(3), np.full((3, 3), np.nan), np.zeros((3, 3, 3)), 0.9, 1),
         (np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3, 3)), 0.9, 1),
+        (np.zeros(1), np.zeros((1, 3)), -np.eye(3)[None], 0.9, 1),  # not positive semidefinite
     ],
 )
 def test_bad_inputs_raise(args):
