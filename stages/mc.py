@@ -1,0 +1,647 @@
+"""Stage `mc`: Monte Carlo verification of the linear covariance (paper section 4.1).
+
+The nonlinear stochastic closed loop X' = f(X, X_des(t), n) is integrated by Euler-Maruyama at the
+nominal's fine step dt along the same desired trajectory (`nominal.ref_fine`, evaluated at the
+start of each step): X += dt f(X, ref_i, xi / sqrt(dt)), xi ~ N(0, I) held constant over the
+step. Because f is affine in the unit-intensity white noise n, this is the increment
+dt f(X, ref, 0) + B_n sqrt(dt) xi -- the same noise-intensity convention as LC's B_n B_n^T. The
+physics is `model_eval`, the one compiled f shared with the nominal and LC stages.
+
+Initial state: X(0) = x_nominal(0) + S z, z ~ N(0, I), with S = V diag(sqrt(max(lambda, 0))) from
+the eigendecomposition P0 = V diag(lambda) V^T. S S^T = P0 exactly for any PSD P0, singular ones
+included (zero-variance states stay exactly nominal); a Cholesky factor would need jitter and
+would perturb P0. Tiny negative eigenvalues (round-off of a PSD matrix) are clipped to zero.
+
+Random numbers: every run r has its own xoshiro256++ stream whose 256-bit state is four
+splitmix64 outputs started from a 64-bit key mixed from (seed, r) (Vigna's recommended seeding).
+Runs are grouped in fixed-size chunks of CHUNK_RUNS; a chunk's streams are thus derived from
+(seed, chunk index, run within chunk). Normals come from the 256-layer ziggurat of Marsaglia and
+Tsang (2000) with Doornik's (2005) fix (the uniform that places the point inside a layer uses
+bits disjoint from the layer index and sign) -- the method and tables of numpy's Generator. One
+64-bit draw gives one normal in 99.3 % of the cases (~3 ns), versus a log, a sqrt and a sin/cos
+per pair for Box-Muller, which would cost about as much as the whole dynamics step.
+
+Accumulation (memory independent of the number of runs): at each output time (every
+lc_substeps fine steps) each chunk sums the deviation d = X - x_nominal (a shift by the nominal
+keeps the sums small, so the one-pass covariance formula loses no precision), the upper triangle
+of d d^T, and d_i^3, d_i^4 (for the kurtosis-based standard error of the variances). Chunks run
+in parallel (prange) in batches; their partial sums are added to the totals in chunk order, so a
+result depends only on (seed, runs) -- not on the thread count, the batch size or scheduling.
+Only the first `keep_samples` runs' positions are kept (on the output grid).
+
+Collision check: at every fine step (and at t = 0) each run's position is tested against every
+obstacle it has not yet entered; "inside" means all halfspaces A z <= b hold (closed prism).
+Pruning: l_j(i) = max_k (a_k . p_nom(i) - b_k) is a lower bound of the Euclidean distance of the
+nominal position from obstacle j (unit outward normals), so a run whose position deviation
+|d_pos| < l_j(i) cannot be inside j; with l_min(i) = min_j l_j(i) most steps cost one comparison.
+The fraction of runs that ever entered each obstacle gets a Wilson 95 % score interval.
+
+Runs whose state becomes non-finite are stopped at the first output time where that is seen;
+`n_valid[k]` counts the runs that contribute at output time k (normally all of them).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numba as nb
+import numpy as np
+
+from .geometry import ObstacleSet
+from .lc import LCResult
+from .models import VehicleModel, model_eval
+from .nominal import NominalResult
+
+CHUNK_RUNS = 64  # runs per chunk: fixes the RNG-stream layout and the summation order
+WILSON_Z = 1.959963984540054  # two-sided 95 %
+
+
+# ---------------------------------------------------------------------------------------------
+# Random numbers: splitmix64 seeding, xoshiro256++ streams, 256-layer ziggurat normals
+# ---------------------------------------------------------------------------------------------
+
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_SM_M1 = np.uint64(0xBF58476D1CE4E5B9)
+_SM_M2 = np.uint64(0x94D049BB133111EB)
+_U30 = np.uint64(30)
+_U27 = np.uint64(27)
+_U31 = np.uint64(31)
+_U17 = np.uint64(17)
+_U23 = np.uint64(23)
+_U41 = np.uint64(41)
+_U45 = np.uint64(45)
+_U19 = np.uint64(19)
+_U8 = np.uint64(8)
+_U9 = np.uint64(9)
+_U11 = np.uint64(11)
+_U1 = np.uint64(1)
+_MASK8 = np.uint64(0xFF)
+_MASK52 = np.uint64(0x000FFFFFFFFFFFFF)
+_INV53 = 1.0 / 9007199254740992.0
+ZIG_R = 3.6541528853610087963519472518  # right edge of the base layer
+_ZIG_V = 0.00492867323399  # area of each layer
+
+
+def _ziggurat_tables() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """ki (uint64), wi, fi (float64) for 256 layers and 52-bit magnitudes (Marsaglia-Tsang zigset)."""
+    m1 = 2.0 ** 52
+    dn = tn = ZIG_R
+    q = _ZIG_V / math.exp(-0.5 * dn * dn)
+    ki = np.zeros(256, np.uint64)
+    wi = np.zeros(256)
+    fi = np.zeros(256)
+    ki[0] = np.uint64(int((dn / q) * m1))
+    ki[1] = np.uint64(0)
+    wi[0] = q / m1
+    wi[255] = dn / m1
+    fi[0] = 1.0
+    fi[255] = math.exp(-0.5 * dn * dn)
+    for i in range(254, 0, -1):
+        dn = math.sqrt(-2.0 * math.log(_ZIG_V / dn + math.exp(-0.5 * dn * dn)))
+        ki[i + 1] = np.uint64(int((dn / tn) * m1))
+        tn = dn
+        fi[i] = math.exp(-0.5 * dn * dn)
+        wi[i] = dn / m1
+    return ki, wi, fi
+
+
+ZIG_KI, ZIG_WI, ZIG_FI = _ziggurat_tables()
+
+
+@nb.njit(cache=True, inline="always")
+def _mix64(z):
+    """splitmix64 output function (a bijection of uint64)."""
+    z = (z ^ (z >> _U30)) * _SM_M1
+    z = (z ^ (z >> _U27)) * _SM_M2
+    return z ^ (z >> _U31)
+
+
+@nb.njit(cache=True)
+def stream_key(seed, index):
+    """64-bit key of stream `index` under `seed` (both non-negative integers)."""
+    return _mix64(_mix64(np.uint64(seed) + _GOLDEN) ^ _mix64(np.uint64(index) * _GOLDEN + _SM_M2))
+
+
+@nb.njit(cache=True)
+def seed_state(key, state):
+    """Fill the xoshiro256++ state (4,) uint64 with four splitmix64 outputs started at `key`."""
+    x = key
+    for i in range(4):
+        x = x + _GOLDEN
+        state[i] = _mix64(x)
+    if state[0] == 0 and state[1] == 0 and state[2] == 0 and state[3] == 0:
+        state[0] = _GOLDEN  # the all-zero state is the one fixed point of xoshiro
+
+
+@nb.njit(cache=True, inline="always")
+def _rotl(x, k, k64):
+    return (x << k) | (x >> k64)
+
+
+@nb.njit(cache=True, inline="always")
+def _xoshiro(s0, s1, s2, s3):
+    """One xoshiro256++ step: (output, new state)."""
+    result = _rotl(s0 + s3, _U23, _U41) + s0
+    t = s1 << _U17
+    s2 ^= s0
+    s3 ^= s1
+    s1 ^= s2
+    s0 ^= s3
+    s2 ^= t
+    s3 = _rotl(s3, _U45, _U19)
+    return result, s0, s1, s2, s3
+
+
+@nb.njit(cache=True)
+def fill_uint64(state, out):
+    """out[:] = the next len(out) outputs of the xoshiro256++ stream `state` (updated)."""
+    s0, s1, s2, s3 = state[0], state[1], state[2], state[3]
+    for i in range(out.shape[0]):
+        r, s0, s1, s2, s3 = _xoshiro(s0, s1, s2, s3)
+        out[i] = r
+    state[0], state[1], state[2], state[3] = s0, s1, s2, s3
+
+
+@nb.njit(cache=True)
+def fill_normals(state, out, start, count, ki, wi, fi):
+    """out[start:start+count] = standard normals from the stream `state` (updated), ziggurat."""
+    s0, s1, s2, s3 = state[0], state[1], state[2], state[3]
+    for i in range(start, start + count):
+        while True:
+            r, s0, s1, s2, s3 = _xoshiro(s0, s1, s2, s3)
+            idx = np.intp(r & _MASK8)
+            r = r >> _U8
+            rabs = (r >> _U1) & _MASK52
+            x = float(rabs) * wi[idx]
+            if r & _U1:
+                x = -x
+            if rabs < ki[idx]:
+                out[i] = x  # 99.3 % of the draws end here
+                break
+            if idx == 0:
+                # tail beyond ZIG_R (Marsaglia 1964): exponential proposals
+                while True:
+                    u1, s0, s1, s2, s3 = _xoshiro(s0, s1, s2, s3)
+                    u2, s0, s1, s2, s3 = _xoshiro(s0, s1, s2, s3)
+                    xx = -math.log1p(-float(u1 >> _U11) * _INV53) / ZIG_R
+                    yy = -math.log1p(-float(u2 >> _U11) * _INV53)
+                    if yy + yy > xx * xx:
+                        break
+                out[i] = -(ZIG_R + xx) if (rabs >> _U8) & _U1 else ZIG_R + xx
+                break
+            u, s0, s1, s2, s3 = _xoshiro(s0, s1, s2, s3)
+            if (fi[idx - 1] - fi[idx]) * (float(u >> _U11) * _INV53) + fi[idx] < math.exp(-0.5 * x * x):
+                out[i] = x
+                break
+    state[0], state[1], state[2], state[3] = s0, s1, s2, s3
+
+
+def normals(seed: int, index: int, count: int) -> np.ndarray:
+    """`count` standard normals of stream (seed, index) -- the stream the Monte Carlo run `index` uses."""
+    st = np.empty(4, np.uint64)
+    seed_state(np.uint64(stream_key(np.uint64(seed), np.uint64(index))), st)
+    out = np.empty(count)
+    fill_normals(st, out, 0, count, ZIG_KI, ZIG_WI, ZIG_FI)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# The Monte Carlo kernel
+# ---------------------------------------------------------------------------------------------
+
+@nb.njit(cache=True, inline="always")
+def _check_collisions(px, py, pz, dd, lb_row, face_A, face_b, obs_off, hit, prune):
+    """Mark in `hit` every obstacle that the position (px, py, pz) lies in (|d_pos|^2 = dd)."""
+    for j in range(hit.shape[0]):
+        if hit[j]:
+            continue
+        if prune:
+            l = lb_row[j]
+            if l > 0.0 and dd < l * l:
+                continue
+        inside = True
+        for f in range(obs_off[j], obs_off[j + 1]):
+            if face_A[f, 0] * px + face_A[f, 1] * py + face_A[f, 2] * pz > face_b[f]:
+                inside = False
+                break
+        if inside:
+            hit[j] = True
+
+
+@nb.njit(cache=True, parallel=True)
+def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first_chunk, n_chunks,
+                    chunk_runs, runs_total, pos_idx, ki, wi, fi, face_A, face_b, obs_off, nom_lb,
+                    nom_lb_min, prune, samples, S1, S2, S3, S4, n_valid, coll):
+    """Integrate chunks first_chunk .. first_chunk + n_chunks - 1 (in parallel).
+
+    Per chunk c (local index) writes S1[c] (K+1, n), S2[c] (K+1, n(n+1)/2) upper triangle row by
+    row, S3[c], S4[c] (K+1, n) sums of d, d d^T, d^3, d^4; n_valid[c] (K+1,) contributing runs;
+    coll[c] (N_obs,) runs that entered each obstacle; samples[r] (K+1, 3) for runs r < len(samples).
+    All output arrays must be zero on entry. Within a chunk the time loop is outside the run loop:
+    consecutive model evaluations are then independent, so the CPU overlaps their (long) latency
+    chains instead of waiting for each step of one run.
+    """
+    n = x_fine.shape[1]
+    nw = 3
+    K = (x_fine.shape[0] - 1) // substeps
+    n_obs = obs_off.shape[0] - 1
+    keep = samples.shape[0]
+    inv_sqrt_dt = 1.0 / math.sqrt(dt)
+    i0, i1, i2 = pos_idx[0], pos_idx[1], pos_idx[2]
+    nz = substeps * nw
+    for c in nb.prange(n_chunks):
+        chunk = first_chunk + c
+        r_begin = chunk * chunk_runs
+        nr = min(r_begin + chunk_runs, runs_total) - r_begin
+        X = np.empty((nr, n))
+        Z = np.empty((nr, max(n, nz)))
+        ST = np.empty((nr, 4), np.uint64)
+        hit = np.zeros((nr, max(n_obs, 1)), np.bool_)
+        alive = np.ones(nr, np.bool_)
+        x = np.empty(n)
+        xdot = np.empty(n)
+        d = np.empty(n)
+        nn = np.empty(nw)
+        dummy = np.empty((1, 1))
+        s1 = S1[c]
+        s2 = S2[c]
+        s3 = S3[c]
+        s4 = S4[c]
+        for q in range(nr):
+            seed_state(stream_key(seed, np.uint64(r_begin + q)), ST[q])
+            # initial state x_nom(0) + S0 z
+            fill_normals(ST[q], Z[q], 0, n, ki, wi, fi)
+            for a in range(n):
+                acc = x_fine[0, a]
+                for b in range(n):
+                    acc += S0[a, b] * Z[q, b]
+                X[q, a] = acc
+            if n_obs > 0:
+                dx = X[q, i0] - x_fine[0, i0]
+                dy = X[q, i1] - x_fine[0, i1]
+                dz = X[q, i2] - x_fine[0, i2]
+                _check_collisions(X[q, i0], X[q, i1], X[q, i2], dx * dx + dy * dy + dz * dz, nom_lb[0],
+                                  face_A, face_b, obs_off, hit[q], prune)
+        for k in range(K + 1):
+            if k > 0:
+                for q in range(nr):
+                    if alive[q]:
+                        fill_normals(ST[q], Z[q], 0, nz, ki, wi, fi)
+                base = (k - 1) * substeps
+                for s in range(substeps):
+                    i = base + s
+                    ref = ref_fine[i]
+                    for q in range(nr):
+                        if not alive[q]:
+                            continue
+                        # copy in/out instead of a view X[q]: no per-step array-struct overhead
+                        for a in range(n):
+                            x[a] = X[q, a]
+                        for j in range(nw):
+                            nn[j] = Z[q, s * nw + j] * inv_sqrt_dt
+                        model_eval(model_id, x, ref, nn, p, xdot, False, dummy, dummy)
+                        for a in range(n):
+                            x[a] += dt * xdot[a]
+                            X[q, a] = x[a]
+                        if n_obs > 0:
+                            dx = x[i0] - x_fine[i + 1, i0]
+                            dy = x[i1] - x_fine[i + 1, i1]
+                            dz = x[i2] - x_fine[i + 1, i2]
+                            dd = dx * dx + dy * dy + dz * dz
+                            lm = nom_lb_min[i + 1]
+                            if (not prune) or lm <= 0.0 or dd >= lm * lm:
+                                _check_collisions(x[i0], x[i1], x[i2], dd, nom_lb[i + 1], face_A,
+                                                  face_b, obs_off, hit[q], prune)
+            io = k * substeps
+            for q in range(nr):
+                if not alive[q]:
+                    continue
+                r = r_begin + q
+                finite = True
+                for a in range(n):
+                    d[a] = X[q, a] - x_fine[io, a]
+                    if not math.isfinite(d[a]):
+                        finite = False
+                if not finite:
+                    alive[q] = False
+                    if r < keep:
+                        for kk in range(k, K + 1):
+                            samples[r, kk, 0] = np.nan
+                            samples[r, kk, 1] = np.nan
+                            samples[r, kk, 2] = np.nan
+                    continue
+                n_valid[c, k] += 1
+                t = 0
+                for a in range(n):
+                    da = d[a]
+                    s1[k, a] += da
+                    d2 = da * da
+                    s3[k, a] += d2 * da
+                    s4[k, a] += d2 * d2
+                    for b in range(a, n):
+                        s2[k, t] += da * d[b]
+                        t += 1
+                if r < keep:
+                    samples[r, k, 0] = X[q, i0]
+                    samples[r, k, 1] = X[q, i1]
+                    samples[r, k, 2] = X[q, i2]
+        for q in range(nr):
+            for j in range(n_obs):
+                if hit[q, j]:
+                    coll[c, j] += 1
+
+
+@nb.njit(cache=True)
+def _add_in_order(total, parts, n_parts):
+    """total += parts[0] + parts[1] + ... (sequentially, so the rounding is batch-independent)."""
+    flat_t = total.reshape(-1)
+    for c in range(n_parts):
+        flat_p = parts[c].reshape(-1)
+        for i in range(flat_t.shape[0]):
+            flat_t[i] += flat_p[i]
+
+
+def _obstacle_arrays(obstacles: ObstacleSet, pos_nominal: np.ndarray):
+    """Packed halfspaces (faces (F,3), b (F,), offsets (N+1,)) and the nominal's distance lower
+    bounds l (M+1, N) [m] and their row minimum (M+1,)."""
+    As, bs, off = [], [], [0]
+    for prism in obstacles.prisms:
+        A, b = prism.halfspaces()
+        As.append(A)
+        bs.append(b)
+        off.append(off[-1] + len(b))
+    n_obs = len(obstacles)
+    if n_obs == 0:
+        face_A = np.zeros((0, 3))
+        face_b = np.zeros(0)
+        lb = np.zeros((pos_nominal.shape[0], 0))
+        return face_A, face_b, np.zeros(1, np.int64), lb, np.full(pos_nominal.shape[0], np.inf)
+    face_A = np.ascontiguousarray(np.vstack(As))
+    face_b = np.ascontiguousarray(np.concatenate(bs))
+    lb = np.empty((pos_nominal.shape[0], n_obs))
+    for j in range(n_obs):
+        lb[:, j] = np.max(pos_nominal @ As[j].T - bs[j], axis=1)
+    lb_min = lb.min(axis=1)
+    return face_A, face_b, np.asarray(off, np.int64), np.ascontiguousarray(lb), lb_min
+
+
+def initial_sqrt(P0: np.ndarray) -> np.ndarray:
+    """S with S S^T = P0 for a symmetric PSD (possibly singular) P0: V diag(sqrt(max(lambda, 0)))."""
+    P0 = np.asarray(P0, float)
+    if P0.ndim != 2 or P0.shape[0] != P0.shape[1]:
+        raise ValueError("P0 must be a square matrix")
+    if np.any(np.abs(P0 - P0.T) > 1e-12 * max(float(np.abs(P0).max(initial=0.0)), 1e-300)):
+        raise ValueError("P0 is not symmetric")
+    lam, V = np.linalg.eigh(0.5 * (P0 + P0.T))
+    scale = max(float(np.abs(lam).max(initial=0.0)), 1e-300)
+    if lam.min(initial=0.0) < -1e-9 * scale:
+        raise ValueError(f"P0 is not positive semi-definite (eigenvalue {lam.min():.3e})")
+    return np.ascontiguousarray(V * np.sqrt(np.maximum(lam, 0.0))[None, :])
+
+
+def wilson_interval(count: np.ndarray, n: int, z: float = WILSON_Z) -> tuple[np.ndarray, np.ndarray]:
+    """Wilson score interval of a binomial proportion count/n (two-sided, z = 1.96 for 95 %)."""
+    count = np.asarray(count, float)
+    if n <= 0:
+        return np.zeros_like(count), np.ones_like(count)
+    ph = count / n
+    den = 1.0 + z * z / n
+    centre = (ph + z * z / (2 * n)) / den
+    half = z / den * np.sqrt(ph * (1.0 - ph) / n + z * z / (4.0 * n * n))
+    return np.clip(centre - half, 0.0, 1.0), np.clip(centre + half, 0.0, 1.0)
+
+
+@dataclass(frozen=True)
+class MCResult:
+    """Monte Carlo statistics on the output grid.
+
+    t (K+1,) [s]; mean (K+1, n) sample mean state; cov (K+1, n, n) sample covariance (divisor
+    N-1) in the state's units squared; var_se (K+1, n) standard error of the diagonal of cov
+    (from the sample kurtosis: Var(s^2) ~ (m4 - s^4 (N-3)/(N-1)) / N); kurtosis (K+1, n)
+    m4 / m2^2 (3 for Gaussian); n_valid (K+1,) runs contributing at each time (== runs unless some
+    diverged); runs, seed; samples_position (S, K+1, 3) [m] of runs 0..S-1; collision_count
+    (N_obs,) runs whose position entered each obstacle at some fine step; collision_fraction,
+    wilson_low, wilson_high (N_obs,) its fraction and Wilson 95 % interval; obstacle_names;
+    state_names; position_index; dt [s] the Euler-Maruyama step.
+    """
+
+    t: np.ndarray
+    mean: np.ndarray
+    cov: np.ndarray
+    var_se: np.ndarray
+    kurtosis: np.ndarray
+    n_valid: np.ndarray
+    runs: int
+    seed: int
+    samples_position: np.ndarray
+    collision_count: np.ndarray
+    collision_fraction: np.ndarray
+    wilson_low: np.ndarray
+    wilson_high: np.ndarray
+    obstacle_names: tuple[str, ...]
+    state_names: tuple[str, ...]
+    position_index: tuple[int, int, int]
+    dt: float
+    collision_check: str = "every fine step"
+
+    @property
+    def n_diverged(self) -> int:
+        return int(self.runs - self.n_valid.min()) if len(self.n_valid) else 0
+
+    @property
+    def position_mean(self) -> np.ndarray:
+        return self.mean[:, list(self.position_index)]
+
+    @property
+    def position_cov(self) -> np.ndarray:
+        i = np.asarray(self.position_index)
+        return self.cov[:, i[:, None], i[None, :]]
+
+
+def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalResult, P0: np.ndarray,
+                    obstacles: ObstacleSet, runs: int, seed: int, keep_samples: int,
+                    progress: Callable[[int, int], None] | None = None, *,
+                    prune: bool = True, batch_chunks: int | None = None) -> MCResult:
+    """Monte Carlo of the nonlinear stochastic model along `nominal`'s desired trajectory.
+
+    runs >= 2 runs of Euler-Maruyama at nominal.grid.dt from X(0) ~ N(nominal.x_fine[0], P0);
+    statistics on the output grid; `progress(done, runs)` is called between batches of chunks.
+    prune=False disables the collision-check pruning and batch_chunks sets how many chunks one
+    parallel call integrates (neither changes any result; both for tests and benchmarks).
+    """
+    if runs < 2:
+        raise ValueError("Monte Carlo needs at least 2 runs")
+    if seed < 0:
+        raise ValueError("seed must be non-negative")
+    g = nominal.grid
+    n = model.n_state
+    K = g.n_out
+    x_fine = np.ascontiguousarray(nominal.x_fine, float)
+    ref_fine = np.ascontiguousarray(nominal.ref_fine, float)
+    params = np.ascontiguousarray(params, float)
+    S0 = initial_sqrt(P0)
+    pos_idx = np.asarray(model.position_index, np.int64)
+    face_A, face_b, obs_off, lb, lb_min = _obstacle_arrays(obstacles, x_fine[:, pos_idx])
+    n_obs = len(obstacles)
+    keep = int(min(max(keep_samples, 0), runs))
+    samples = np.zeros((keep, K + 1, 3))
+    ntri = n * (n + 1) // 2
+
+    n_chunks = -(-runs // CHUNK_RUNS)
+    if batch_chunks is None:
+        batch_chunks = max(8, 4 * nb.get_num_threads())
+    batch_chunks = max(1, min(int(batch_chunks), n_chunks))
+    T1 = np.zeros((K + 1, n))
+    T2 = np.zeros((K + 1, ntri))
+    T3 = np.zeros((K + 1, n))
+    T4 = np.zeros((K + 1, n))
+    TV = np.zeros(K + 1, np.int64)
+    TC = np.zeros(n_obs, np.int64)
+    B1 = np.empty((batch_chunks, K + 1, n))
+    B2 = np.empty((batch_chunks, K + 1, ntri))
+    B3 = np.empty((batch_chunks, K + 1, n))
+    B4 = np.empty((batch_chunks, K + 1, n))
+    BV = np.empty((batch_chunks, K + 1), np.int64)
+    BC = np.empty((batch_chunks, n_obs), np.int64)
+    seed_u = np.uint64(seed)
+    for first in range(0, n_chunks, batch_chunks):
+        nc = min(batch_chunks, n_chunks - first)
+        for arr in (B1, B2, B3, B4, BV, BC):
+            arr.fill(0)
+        mc_batch_kernel(model.model_id, params, x_fine, ref_fine, g.lc_substeps, g.dt, S0, seed_u,
+                        first, nc, CHUNK_RUNS, runs, pos_idx, ZIG_KI, ZIG_WI, ZIG_FI, face_A, face_b,
+                        obs_off, lb, lb_min, prune, samples, B1, B2, B3, B4, BV, BC)
+        _add_in_order(T1, B1, nc)
+        _add_in_order(T2, B2, nc)
+        _add_in_order(T3, B3, nc)
+        _add_in_order(T4, B4, nc)
+        TV += BV[:nc].sum(axis=0)
+        TC += BC[:nc].sum(axis=0)
+        if progress is not None:
+            progress(min((first + nc) * CHUNK_RUNS, runs), runs)
+
+    N = TV.astype(float)
+    Nc = np.maximum(N, 2.0)[:, None]
+    m = T1 / Nc  # mean deviation from the nominal
+    iu = np.triu_indices(n)
+    S2 = np.zeros((K + 1, n, n))
+    S2[:, iu[0], iu[1]] = T2
+    S2 = S2 + np.triu(S2, 1).transpose(0, 2, 1)
+    cov = (S2 - Nc[:, :, None] * m[:, :, None] * m[:, None, :]) / (Nc[:, :, None] - 1.0)
+    # central moments (divisor N) for the kurtosis
+    e2 = np.diagonal(S2, axis1=1, axis2=2) / Nc
+    m2 = e2 - m * m
+    m4 = T4 / Nc - 4.0 * m * T3 / Nc + 6.0 * m * m * e2 - 3.0 * m ** 4
+    with np.errstate(invalid="ignore", divide="ignore"):
+        kurt = np.where(m2 > 0, m4 / (m2 * m2), 3.0)
+    var = np.diagonal(cov, axis1=1, axis2=2)
+    var_se = np.sqrt(np.maximum(m4 - var * var * (Nc - 3.0) / (Nc - 1.0), 0.0) / Nc)
+    mean = x_fine[:: g.lc_substeps] + m
+    count = TC
+    frac = count / runs
+    lo, hi = wilson_interval(count, runs)
+    return MCResult(t=nominal.t.copy(), mean=mean, cov=cov, var_se=var_se, kurtosis=kurt, n_valid=TV,
+                    runs=int(runs), seed=int(seed), samples_position=samples, collision_count=count,
+                    collision_fraction=frac, wilson_low=lo, wilson_high=hi,
+                    obstacle_names=tuple(obstacles.names), state_names=tuple(model.state_names),
+                    position_index=tuple(model.position_index), dt=float(g.dt))
+
+
+# ---------------------------------------------------------------------------------------------
+# MC versus LC
+# ---------------------------------------------------------------------------------------------
+
+_COMPARE_NAMES = ("x", "y", "z", "vx", "vy", "vz", "V", "psi", "gamma")
+
+
+@dataclass(frozen=True)
+class MCvsLC:
+    """Per-time, per-channel relative deviation of the MC variance from the LC variance.
+
+    t (K+1,) [s]; channels (C,) state names; indices (C,) state indices; lc_var, mc_var (K+1, C)
+    variances (state units squared); rel_dev (K+1, C) = (mc_var - lc_var) / lc_var (NaN where
+    lc_var is ~0); ci_half (K+1, C) half-width of the 95 % sampling interval of rel_dev
+    (1.96 var_se / lc_var, kurtosis-based; the Gaussian value would be 1.96 sqrt(2/(N-1)) mc/lc);
+    settle_time [s]: only t >= settle_time enters the maxima; max_abs_dev (C,), t_max (C,) [s]
+    where it occurs, ci_at_max (C,) the interval half-width there, inside_ci_at_max (C,) bool;
+    frac_inside_ci (C,) fraction of the compared times where |rel_dev| <= ci_half; mean_offset
+    (K+1, C) (MC mean - LC nominal) / sqrt(lc_var).
+    """
+
+    t: np.ndarray
+    channels: tuple[str, ...]
+    indices: tuple[int, ...]
+    lc_var: np.ndarray
+    mc_var: np.ndarray
+    rel_dev: np.ndarray
+    ci_half: np.ndarray
+    settle_time: float
+    max_abs_dev: np.ndarray
+    t_max: np.ndarray
+    ci_at_max: np.ndarray
+    inside_ci_at_max: np.ndarray
+    frac_inside_ci: np.ndarray
+    mean_offset: np.ndarray
+
+    def table(self) -> list[dict]:
+        """One row per channel: the maxima as plain floats (for summaries and reports)."""
+        return [{"channel": c, "max_abs_rel_dev": float(self.max_abs_dev[i]), "t_s": float(self.t_max[i]),
+                 "ci95_half": float(self.ci_at_max[i]), "inside_ci": bool(self.inside_ci_at_max[i]),
+                 "frac_inside_ci": float(self.frac_inside_ci[i])} for i, c in enumerate(self.channels)]
+
+
+def default_channels(state_names: Sequence[str]) -> tuple[int, ...]:
+    """Position and velocity-like channels present in the model: x, y, z and vx, vy, vz
+    (quadrotor) or V, psi, gamma (fixed-wing)."""
+    return tuple(state_names.index(c) for c in _COMPARE_NAMES if c in state_names)
+
+
+def compare_with_lc(mc: MCResult, lc: LCResult, indices: Sequence[int] | None = None,
+                    settle_time: float = 2.0, nominal_mean: np.ndarray | None = None) -> MCvsLC:
+    """Relative deviation (MC var - LC var) / LC var per output time and channel.
+
+    indices default to `default_channels(mc.state_names)`. Times before `settle_time` [s] and
+    times where the LC variance is below 1e-9 of the channel's maximum (e.g. exactly known initial
+    states) are excluded from the maxima and get NaN deviations. nominal_mean (K+1, n), e.g.
+    nominal.x, gives mean_offset; without it mean_offset is NaN.
+    """
+    if lc.P.shape[0] != mc.t.shape[0]:
+        raise ValueError("MC and LC are on different output grids")
+    idx = tuple(default_channels(mc.state_names) if indices is None else (int(i) for i in indices))
+    ii = np.asarray(idx, int)
+    lc_var = np.diagonal(lc.P, axis1=1, axis2=2)[:, ii]
+    mc_var = np.diagonal(mc.cov, axis1=1, axis2=2)[:, ii]
+    se = mc.var_se[:, ii]
+    floor = 1e-9 * np.maximum(np.abs(lc_var).max(axis=0, initial=0.0), 1e-300)
+    valid = lc_var > floor[None, :]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rel = np.where(valid, (mc_var - lc_var) / np.where(valid, lc_var, 1.0), np.nan)
+        ci = np.where(valid, WILSON_Z * se / np.where(valid, lc_var, 1.0), np.nan)
+    use = valid & (mc.t >= settle_time - 1e-9)[:, None]
+    C = len(idx)
+    max_abs = np.full(C, np.nan)
+    t_max = np.full(C, np.nan)
+    ci_max = np.full(C, np.nan)
+    inside = np.zeros(C, bool)
+    frac = np.full(C, np.nan)
+    for c in range(C):
+        u = np.flatnonzero(use[:, c])
+        if len(u) == 0:
+            continue
+        k = u[np.argmax(np.abs(rel[u, c]))]
+        max_abs[c] = abs(rel[k, c])
+        t_max[c] = mc.t[k]
+        ci_max[c] = ci[k, c]
+        inside[c] = bool(max_abs[c] <= ci_max[c])
+        frac[c] = float(np.mean(np.abs(rel[u, c]) <= ci[u, c]))
+    if nominal_mean is not None:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            off = np.where(valid, (mc.mean[:, ii] - nominal_mean[:, ii]) / np.sqrt(np.where(valid, lc_var, 1.0)),
+                           np.nan)
+    else:
+        off = np.full_like(rel, np.nan)
+    return MCvsLC(t=mc.t, channels=tuple(mc.state_names[i] for i in idx), indices=idx, lc_var=lc_var,
+                  mc_var=mc_var, rel_dev=rel, ci_half=ci, settle_time=float(settle_time), max_abs_dev=max_abs,
+                  t_max=t_max, ci_at_max=ci_max, inside_ci_at_max=inside, frac_inside_ci=frac, mean_offset=off)
