@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 
 
@@ -91,3 +92,51 @@ def corner_times_from_speed(waypoints: np.ndarray, speed) -> np.ndarray:
     lengths = np.linalg.norm(np.diff(np.asarray(waypoints, float), axis=0), axis=1)
     speed = np.broadcast_to(np.asarray(speed, float), lengths.shape)
     return np.concatenate([[0.0], np.cumsum(lengths / speed)])
+
+
+@nb.njit(cache=True)
+def reference_at(start, v_before, corner_times, dv, widths, n_corners, t, out):
+    """Compiled twin of DesiredTrajectory.sample for one time t [s]; writes out (9,).
+
+    Used inside the nominal kernels so that batches of plans never materialize their references.
+    """
+    t0 = 0.0
+    for c in range(3):
+        out[c] = start[c] + v_before[c] * (t - t0)
+        out[3 + c] = v_before[c]
+        out[6 + c] = 0.0
+    for j in range(n_corners):
+        w = widths[j] if widths[j] > 1e-12 else 1e-12
+        s = (t - corner_times[j]) / w + 0.5
+        if s <= 0.0:
+            continue
+        if s >= 1.0:
+            for c in range(3):
+                out[c] += dv[j, c] * (t - corner_times[j])
+                out[3 + c] += dv[j, c]
+        else:
+            sm = s * s * (3.0 - 2.0 * s)
+            ds = 6.0 * s * (1.0 - s) / w
+            ramp = w * (s * s * s - 0.5 * s * s * s * s)
+            for c in range(3):
+                out[c] += dv[j, c] * ramp
+                out[3 + c] += dv[j, c] * sm
+                out[6 + c] += dv[j, c] * ds
+
+
+def pack_trajectories(trajectories: list[DesiredTrajectory]):
+    """Stack trajectories for the batch kernels: (start (B,3), v_before (B,3), corner_times (B,C),
+    dv (B,C,3), widths (B,C), n_corners (B,)), padded to the largest corner count C."""
+    B = len(trajectories)
+    C = max(len(d.corner_times) for d in trajectories)
+    start = np.zeros((B, 3))
+    v_before = np.zeros((B, 3))
+    ct = np.zeros((B, C))
+    dv = np.zeros((B, C, 3))
+    widths = np.zeros((B, C))
+    nc = np.zeros(B, dtype=np.int64)
+    for b, d in enumerate(trajectories):
+        k = len(d.corner_times)
+        start[b], v_before[b] = d.start, d.v_before
+        ct[b, :k], dv[b, :k], widths[b, :k], nc[b] = d.corner_times, d.dv, d.widths, k
+    return start, v_before, ct, dv, widths, nc

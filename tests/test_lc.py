@@ -84,28 +84,27 @@ def test_batched_lc_equals_plan_by_plan(quad_prep):
     prep = quad_prep
     m, grid = prep.model, prep.grid
     rng = np.random.default_rng(1)
-    refs_half, params, x0s, P0s, singles = [], [], [], [], []
-    t_half = np.arange(2 * grid.n_fine + 1) * 0.5 * grid.dt
+    desired, params, x0s, P0s, singles = [], [], [], [], []
     for b in range(5):
         wp = prep.desired.waypoints + np.r_[0, rng.normal(0, 5), 0]
         wp[[0, -1], 2] = 0.0
         d = build_desired_trajectory(wp, prep.desired.corner_times, 2.0, True, True)
         p = prep.params.copy()
         p[quadrotor.P_SIG:quadrotor.P_SIG + 3] *= rng.uniform(0.5, 1.5)
-        rh = d.sample(t_half)
-        x0 = m.initial_state(rh[0], p)
+        x0 = m.initial_state(d.sample(np.array([0.0]))[0], p)
         P0 = np.diag(rng.uniform(0, 0.1, 9))
         nom = simulate_nominal(m, p, d, grid, x0)
         singles.append((nom, propagate_covariance(m, p, nom, P0)))
-        refs_half.append(rh), params.append(p), x0s.append(x0), P0s.append(P0)
-    refs_half = np.array(refs_half)
-    x_fine = simulate_nominal_batch(m, np.array(params), refs_half, grid, np.array(x0s))
-    P_pos = propagate_covariance_batch(m, np.array(params), x_fine, refs_half[:, ::2], np.array(P0s),
-                                       grid.lc_substeps, grid.dt, position_only=True)
-    P_full = propagate_covariance_batch(m, np.array(params), x_fine, refs_half[:, ::2], np.array(P0s),
-                                        grid.lc_substeps, grid.dt, position_only=False)
+        desired.append(d), params.append(p), x0s.append(x0), P0s.append(P0)
+    x_half, ref_half = simulate_nominal_batch(m, np.array(params), desired, grid, np.array(x0s))
+    P_pos = propagate_covariance_batch(m, np.array(params), x_half, ref_half, np.array(P0s), grid.lc_dt,
+                                       position_only=True)
+    P_full = propagate_covariance_batch(m, np.array(params), x_half, ref_half, np.array(P0s), grid.lc_dt,
+                                        position_only=False)
+    half = grid.lc_substeps // 2
     for b, (nom, lc) in enumerate(singles):
-        assert np.array_equal(x_fine[b], nom.x_fine)
+        assert np.array_equal(x_half[b], nom.x_fine[::half])
+        assert np.array_equal(ref_half[b], nom.ref_fine[::half])
         assert np.array_equal(P_full[b], lc.P)
         assert np.array_equal(P_pos[b], lc.position_cov)
 

@@ -50,3 +50,17 @@ def test_flying_start_has_no_start_blend():
     assert np.allclose(ref[:3], WP[1])
     assert np.allclose(np.linalg.norm(ref[3:6]), 18.0)
     assert d.t_start == 0.0 and np.isclose(d.t_end, times[-1])
+
+
+def test_compiled_reference_equals_numpy_sampler():
+    from sutm.stages.trajectory import reference_at
+
+    d = build_desired_trajectory(WP, TIMES, 3.0, True, True)
+    t = np.linspace(-1.0, d.t_end + 2.0, 3001)
+    expect = d.sample(t)
+    out = np.empty(9)
+    got = np.empty_like(expect)
+    for i, ti in enumerate(t):
+        reference_at(d.start, d.v_before, d.corner_times, d.dv, d.widths, len(d.corner_times), ti, out)
+        got[i] = out
+    assert np.allclose(got, expect, rtol=1e-12, atol=1e-10)

@@ -22,13 +22,27 @@ FIXED_WING = 1
 N_REF = 9  # reference vector: r_des (3) [m], r_des' (3) [m/s], r_des'' (3) [m/s^2]
 
 
-@nb.njit(cache=True)
+JAC_WORK_SHAPE = (fixedwing.N_SLOT, 17)  # scratch for model_jac (the fixed-wing's gradient slots)
+
+
+@nb.njit(cache=True, inline="always")
 def model_eval(model_id, x, ref, n, p, xdot, want_jac, A, B):
-    """Dispatch to the model's compiled f (and Jacobians if want_jac)."""
+    """Dispatch to the model's compiled f (and Jacobians if want_jac; then scratch is allocated)."""
     if model_id == QUADROTOR:
-        quadrotor.evaluate(x, ref, n, p, xdot, want_jac, A, B)
+        quadrotor.evaluate(x, ref, n, p, xdot, want_jac, A, B, A)
+    elif want_jac:
+        fixedwing.evaluate(x, ref, n, p, xdot, True, A, B, np.empty(JAC_WORK_SHAPE))
     else:
-        fixedwing.evaluate(x, ref, n, p, xdot, want_jac, A, B)
+        fixedwing.evaluate(x, ref, n, p, xdot, False, A, B, A)
+
+
+@nb.njit(cache=True, inline="always")
+def model_jac(model_id, x, ref, n, p, xdot, A, B, work):
+    """f and its Jacobians with caller-provided scratch `work` (JAC_WORK_SHAPE): allocation-free."""
+    if model_id == QUADROTOR:
+        quadrotor.evaluate(x, ref, n, p, xdot, True, A, B, work)
+    else:
+        fixedwing.evaluate(x, ref, n, p, xdot, True, A, B, work)
 
 
 @dataclass(frozen=True)

@@ -131,8 +131,12 @@ def _a3(G, d, a, i, b, j, c, l):
 
 
 @nb.njit(cache=True)
-def evaluate(x, ref, n, p, xdot, want_jac, A, B):
-    """xdot = f(x, ref, n); if want_jac also A = df/dx and B = df/dn (f is affine in n)."""
+def evaluate(x, ref, n, p, xdot, want_jac, A, B, G):
+    """xdot = f(x, ref, n); if want_jac also A = df/dx and B = df/dn (f is affine in n).
+
+    G is caller-provided scratch of shape (N_SLOT, 17) for the gradients of the intermediates
+    (its first 17 rows are (re)set to the identity here; every other row is written before read).
+    """
     m = p[P_M]
     g = p[P_G]
     W = m * g
@@ -237,9 +241,9 @@ def evaluate(x, ref, n, p, xdot, want_jac, A, B):
     if not want_jac:
         return
 
-    G = np.zeros((N_SLOT, 17))
-    for k in range(17):
-        G[k, k] = 1.0
+    for i in range(17):
+        for k in range(17):
+            G[i, k] = 1.0 if i == k else 0.0
     _s1(G, S_VT, V / vt, I_V)
     _s1(G, S_AU, 1.0 / p[P_LU], S_VT)
     _s1(G, S_CU, cu / (2.0 * au), S_AU)
@@ -336,25 +340,30 @@ def evaluate(x, ref, n, p, xdot, want_jac, A, B):
     _s2(G, S_DEN2, cg, I_VD, Vd, S_CG)
 
     # rows of [A B]
-    J = np.empty((14, 17))
     for k in range(17):
-        J[0, k] = G[S_VEL0, k]
-        J[1, k] = G[S_VEL1, k]
-        J[2, k] = G[S_VEL2, k]
-        J[3, k] = (G[I_T, k] - G[S_D, k]) / m - g * G[S_SG, k] - G[S_WDI, k]
-        J[4, k] = G[S_NUMP, k] / den - nump / (den * den) * G[S_DEN, k]
-        J[5, k] = (G[S_NUMG, k] / (m * V) - numg / (m * V * V) * G[I_V, k]
-                   - G[S_WDN, k] / V + wdn / (V * V) * G[I_V, k])
-        J[6, k] = p[P_KT1] * (G[S_TD, k] - G[I_T, k])
-        J[7, k] = G[S_NV, k] / cg - nv / (cg * cg) * G[S_CG, k]
-        J[8, k] = G[S_NP, k] / den2 - npd / (den2 * den2) * G[S_DEN2, k]
-        J[9, k] = G[S_EUD, k]
-        J[10, k] = G[S_EV1D, k]
-        J[11, k] = G[I_EV1, k]
-        J[12, k] = G[S_EW1D, k]
-        J[13, k] = G[I_EW1, k]
-    for i in range(14):
-        for k in range(14):
-            A[i, k] = J[i, k]
-        for k in range(3):
-            B[i, k] = J[i, 14 + k]
+        r0 = G[S_VEL0, k]
+        r1 = G[S_VEL1, k]
+        r2 = G[S_VEL2, k]
+        r3 = (G[I_T, k] - G[S_D, k]) / m - g * G[S_SG, k] - G[S_WDI, k]
+        r4 = G[S_NUMP, k] / den - nump / (den * den) * G[S_DEN, k]
+        r5 = (G[S_NUMG, k] / (m * V) - numg / (m * V * V) * G[I_V, k]
+              - G[S_WDN, k] / V + wdn / (V * V) * G[I_V, k])
+        r6 = p[P_KT1] * (G[S_TD, k] - G[I_T, k])
+        r7 = G[S_NV, k] / cg - nv / (cg * cg) * G[S_CG, k]
+        r8 = G[S_NP, k] / den2 - npd / (den2 * den2) * G[S_DEN2, k]
+        M = A if k < 14 else B
+        c = k if k < 14 else k - 14
+        M[0, c] = r0
+        M[1, c] = r1
+        M[2, c] = r2
+        M[3, c] = r3
+        M[4, c] = r4
+        M[5, c] = r5
+        M[6, c] = r6
+        M[7, c] = r7
+        M[8, c] = r8
+        M[9, c] = G[S_EUD, k]
+        M[10, c] = G[S_EV1D, k]
+        M[11, c] = G[I_EV1, k]
+        M[12, c] = G[S_EW1D, k]
+        M[13, c] = G[I_EW1, k]

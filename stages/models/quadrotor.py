@@ -65,9 +65,10 @@ def initial_state(ref0: np.ndarray, p: np.ndarray) -> np.ndarray:
     return x0
 
 
-@nb.njit(cache=True)
-def evaluate(x, ref, n, p, xdot, want_jac, A, B):
+@nb.njit(cache=True, inline="always")
+def evaluate(x, ref, n, p, xdot, want_jac, A, B, G):
     """xdot = f(x, ref, n); if want_jac also A = df/dx and B = df/dn (f is affine in n).
+    G (scratch) is unused: the quadrotor Jacobian is closed-form.
 
     Allocation-free (tuples, not arrays) because Monte Carlo calls it ~1e8 times per run.
     """

@@ -1,0 +1,62 @@
+"""End-to-end runs: MCAP content, summary.json, atomic output."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from sutm.pipeline import record
+from sutm.pipeline.run import RunOptions, run
+from sutm.stages.lc import propagate_covariance
+from sutm.stages.nominal import simulate_nominal
+
+
+def read_topics(path):
+    out = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        for schema, channel, message in reader.iter_messages():
+            out.setdefault(channel.topic, []).append((schema.name, message.log_time, json.loads(message.data)))
+    return out
+
+
+def test_run_writes_every_stage_output(quad_prep, tmp_path):
+    summary = run(quad_prep, RunOptions(out_dir=tmp_path, no_mc=True, no_replan=True))
+    mcap_path = tmp_path / "paper_quadrotor.mcap"
+    assert mcap_path.exists() and (tmp_path / "summary.json").exists()
+    assert json.loads((tmp_path / "summary.json").read_text()) == json.loads(json.dumps(summary))
+    topics = read_topics(mcap_path)
+    K = quad_prep.grid.n_out
+    for topic in ("/sutm/nominal", "/sutm/lc", "/tf", "/vehicle/pose"):
+        assert len(topics[topic]) == K + 1, topic
+    assert topics["/tf"][0][0] == "foxglove.FrameTransform"
+    assert topics["/scene/obstacles"][0][0] == "foxglove.SceneUpdate"
+    scn = topics["/sutm/scenario"][0][2]
+    assert scn["yaml"] == quad_prep.yaml_text and scn["seed"] == quad_prep.seed
+    # full numeric data round-trips exactly
+    nominal = simulate_nominal(quad_prep.model, quad_prep.params, quad_prep.desired, quad_prep.grid)
+    lc = propagate_covariance(quad_prep.model, quad_prep.params, nominal, quad_prep.P0)
+    P = np.array([m[2]["P"] for m in topics["/sutm/lc"]]).reshape(lc.P.shape)
+    assert np.array_equal(P, lc.P)
+    x = np.array([m[2]["state"] for m in topics["/sutm/nominal"]])
+    assert np.array_equal(x, nominal.x)
+    times = [m[1] for m in topics["/sutm/lc"]]
+    assert times == sorted(times) and times[-1] == int(round(lc.t[-1] * 1e9))
+    assert summary["figures"]["final_position_sigma_m"]["x"] > 0
+
+
+def test_failed_run_leaves_no_partial_file_and_keeps_earlier_output(quad_prep, tmp_path, monkeypatch):
+    run(quad_prep, RunOptions(out_dir=tmp_path, no_mc=True, no_replan=True))
+    before = (tmp_path / "paper_quadrotor.mcap").read_bytes()
+
+    def boom(*a, **k):
+        raise RuntimeError("simulated failure in the middle of writing")
+
+    monkeypatch.setattr(record, "lc", boom)
+    with pytest.raises(RuntimeError):
+        run(quad_prep, RunOptions(out_dir=tmp_path, no_mc=True, no_replan=True))
+    assert (tmp_path / "paper_quadrotor.mcap").read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["paper_quadrotor.mcap", "summary.json"]

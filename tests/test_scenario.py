@@ -1,0 +1,135 @@
+"""Scenario validation: bad input gives one line naming the file and field, exit code 2."""
+
+from __future__ import annotations
+
+import copy
+import subprocess
+import sys
+
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from sutm.pipeline.cli import app
+from sutm.pipeline.scenario import ScenarioError, load_scenario, parse_scenario
+from tests.conftest import SCENARIOS
+
+runner = CliRunner()
+
+
+def base():
+    return yaml.safe_load((SCENARIOS / "paper_quadrotor.yaml").read_text())
+
+
+def fw_base():
+    return yaml.safe_load((SCENARIOS / "paper_fixedwing.yaml").read_text())
+
+
+def mutate(data, path, value):
+    d = copy.deepcopy(data)
+    node = d
+    keys = path.split(".")
+    for k in keys[:-1]:
+        node = node[int(k)] if isinstance(node, list) else node[k]
+    last = keys[-1]
+    if value is KeyError:
+        del node[last]
+    elif isinstance(node, list):
+        node[int(last)] = value
+    else:
+        node[last] = value
+    return d
+
+
+CASES = [
+    ("negative mass", "vehicle.mass", -1.5, "vehicle.mass", "greater than 0"),
+    ("zero area", "vehicle.reference_area", 0.0, "vehicle.reference_area", "greater than 0"),
+    ("string mass", "vehicle.mass", "heavy", "vehicle.mass", "number"),
+    ("numeric string", "vehicle.mass", "1.5", "vehicle.mass", "number"),
+    ("missing mass", "vehicle.mass", KeyError, "vehicle.mass", "missing"),
+    ("unknown field", "vehicle.colour", "red", "vehicle.colour", "unknown field"),
+    ("unknown top-level", "wheels", 4, "wheels", "unknown field"),
+    ("negative sigma", "wind.gusts.sigma", [1.0, -1.0, 1.0], "wind.gusts.sigma", ">= 0"),
+    ("zero length", "wind.gusts.length", [100.0, 0.0, 20.0], "wind.gusts.length", "> 0"),
+    ("beta one", "beta", 1.0, "beta", "less than 1"),
+    ("beta zero", "beta", 0.0, "beta", "greater than 0"),
+    ("one waypoint", "plan.waypoints", [[0.0, 0.0, 0.0]], "plan.waypoints", "at least two"),
+    ("nan", "vehicle.mass", float("nan"), "vehicle.mass", "finite"),
+    ("inf", "plan.blend_time", float("inf"), "plan.blend_time", "finite"),
+    ("times count", "plan.times", [0.0, 1.0], "plan.times", "one time per waypoint"),
+    ("times order", "plan.times", [0.0, 5.0, 3.0, 9.0], "plan.times", "increasing"),
+    ("lc_dt", "time.lc_dt", 0.015, "time.lc_dt", "even multiple"),
+    ("unknown std state", "initial.std", {"q": 1.0}, "initial.std.q", "unknown state"),
+    ("bad vehicle type", "vehicle.type", "blimp", "vehicle", "quadrotor"),
+    ("bool for number", "vehicle.mass", True, "vehicle.mass", "number"),
+]
+
+
+@pytest.mark.parametrize("label,path,value,field,needle", CASES, ids=[c[0] for c in CASES])
+def test_bad_field_is_named(label, path, value, field, needle):
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(mutate(base(), path, value), "x.yaml")
+    msg = str(exc.value)
+    assert msg.startswith("x.yaml: ")
+    assert exc.value.field == field, msg
+    assert needle.lower() in msg.lower(), msg
+    assert "\n" not in msg
+
+
+def test_obstacle_problems_are_named():
+    d = base()
+    d["obstacles"] = [{"name": "a", "box": {"center": [0, 0], "size": [10, 10]}, "base": 10, "top": 5}]
+    with pytest.raises(ScenarioError, match=r"obstacles\[0\]\.top"):
+        parse_scenario(d, "x.yaml")
+    d["obstacles"] = [{"name": "a", "polygon": [[0, 0], [10, 0], [2, 2], [0, 10]], "top": 5}]
+    with pytest.raises(ScenarioError, match=r"obstacles\[0\]\.polygon.*convex"):
+        parse_scenario(d, "x.yaml")
+    d["obstacles"] = [{"name": "a", "polygon": [[0, 0], [10, 0], [0, 10]], "box": {"center": [0, 0], "size": [1, 1]},
+                       "top": 5}]
+    with pytest.raises(ScenarioError, match=r"obstacles\[0\].*exactly one"):
+        parse_scenario(d, "x.yaml")
+
+
+def test_fixed_wing_plan_needing_zero_airspeed_is_rejected():
+    d = fw_base()
+    d["plan"]["waypoints"][1] = list(d["plan"]["waypoints"][0])
+    with pytest.raises(ScenarioError, match=r"plan\.waypoints\[1\]"):
+        parse_scenario(d, "x.yaml")
+    d = fw_base()
+    d["plan"]["start_at_rest"] = True
+    with pytest.raises(ScenarioError, match=r"V_des = 0"):
+        parse_scenario(d, "x.yaml")
+
+
+def test_bundled_scenarios_validate():
+    for path in sorted(SCENARIOS.glob("*.yaml")):
+        load_scenario(path)
+
+
+def test_cli_validate_exit_codes(tmp_path):
+    good = runner.invoke(app, ["validate", str(SCENARIOS / "paper_quadrotor.yaml")])
+    assert good.exit_code == 0 and "OK" in good.output
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump(mutate(base(), "vehicle.mass", -2.0)))
+    res = runner.invoke(app, ["validate", str(bad)])
+    assert res.exit_code == 2
+    assert "vehicle.mass" in res.output and str(bad) in res.output
+    malformed = tmp_path / "malformed.yaml"
+    malformed.write_text("name: x\nvehicle: [unclosed\n")
+    res = runner.invoke(app, ["validate", str(malformed)])
+    assert res.exit_code == 2 and "malformed YAML at line" in res.output
+    res = runner.invoke(app, ["validate", str(tmp_path / "missing.yaml")])
+    assert res.exit_code == 2 and "file not found" in res.output
+
+
+def test_bad_input_in_a_real_process_prints_one_line_and_no_traceback(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump(mutate(base(), "wind.gusts.length", [1.0, -3.0, 2.0])))
+    out_dir = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "sutm.pipeline.cli", "run", str(bad), "--out", str(out_dir)],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert "wind.gusts.length" in lines[0] and "Traceback" not in proc.stderr
+    assert not out_dir.exists() or not any(out_dir.iterdir())
