@@ -4,10 +4,24 @@ Data topics (JSON, schema names `sutm.*`), one message per output time step unle
   /sutm/scenario      once: name, source path, seed, YAML text, model state names and units
   /sutm/nominal       t [s], state (n), desired (9: r_des [m], r_des' [m/s], r_des'' [m/s^2])
   /sutm/lc            t [s], P (n*n row-major, state units^2), position_sigma (3) [m]
+  /sutm/mc/stats      t [s], mean (n), cov (n*n), position_sigma (3) [m], var_se (n): MC moments
+  /sutm/mc/samples    once: t (K+1,), positions (S, K+1, 3) [m] of the kept sample runs
+  /sutm/mc/summary    once: runs, seed, per-channel deviation from LC with CI, collision fractions
+  /sutm/tube          per checked time: t, center (3) [m], semi_axes (3) [m], quat_wxyz (4),
+                      cov (9) [m^2], violating (bool, against any obstacle)
+  /sutm/scan          once: c2, beta, safe, per obstacle name, min_ratio (c*^2/c^2), clearance [m],
+                      clearance_t, first/last violation time [s] (null if none)
+  /sutm/replan/iteration  per outer iteration m (log time m seconds): buffers [m], path (P,2),
+                      cost [m], tree edges (E,2,2), tube center/semi_axes/quat, clearance [m]
+  /sutm/replan/result once: final waypoints (P,3), length [m], verdict, iterations, stop reason
   /sutm/summary       once at the end: the run summary (also summary.json)
 Scene topics (Foxglove schemas, frame "world", z up):
   /scene/obstacles    foxglove.SceneUpdate: buildings (triangles)
   /scene/paths        foxglove.SceneUpdate: desired and nominal trajectories (line strips)
+  /scene/tube         foxglove.SceneUpdate: beta-ellipsoids (spheres; violating ones red)
+  /scene/mc_samples   foxglove.SceneUpdate: kept Monte Carlo sample trajectories
+  /scene/replan       foxglove.SceneUpdate per outer iteration: RRT tree (line list), best path,
+                      buffered obstacles
   /tf                 foxglove.FrameTransform world -> vehicle along the nominal
   /vehicle/pose       foxglove.PoseInFrame of the nominal vehicle
 """
@@ -89,4 +103,62 @@ def scene_static(w: RunWriter, prep, nom) -> None:
 
 
 def summary(w: RunWriter, summ: dict) -> None:
-    w.write("/sutm/summary", 0.0, summ, "sutm.Summary")
+    w.write("/sutm/summary", float(summ.get("duration_s", 0.0)), summ, "sutm.Summary")
+
+
+_ANY = {"type": "object"}
+TUBE_RGBA = (0.95, 0.65, 0.1, 0.25)
+VIOLATION_RGBA = (0.9, 0.1, 0.1, 0.6)
+SAMPLE_RGBA = (0.6, 0.6, 0.9, 0.5)
+
+
+def mc(w: RunWriter, prep, mcr, comparison) -> None:
+    idx = list(prep.model.position_index)
+    for k, t in enumerate(mcr.t):
+        cov = mcr.cov[k]
+        w.write("/sutm/mc/stats", float(t), {
+            "t": float(t), "mean": mcr.mean[k], "cov": cov.ravel(),
+            "position_sigma": np.sqrt(np.maximum(np.diagonal(cov)[idx], 0.0)), "var_se": mcr.var_se[k]},
+            "sutm.MonteCarloSample", _ANY)
+    w.write("/sutm/mc/samples", 0.0, {"t": mcr.t, "positions": mcr.samples_position}, "sutm.MonteCarloSamples", _ANY)
+    w.write("/sutm/mc/summary", float(mcr.t[-1]), mc_summary(mcr, comparison), "sutm.MonteCarloSummary", _ANY)
+    ents = [fg.entity(0.0, f"mc/sample/{i}", lines=[fg.line(sp, SAMPLE_RGBA, thickness=1.0)])
+            for i, sp in enumerate(mcr.samples_position)]
+    w.write("/scene/mc_samples", 0.0, fg.scene_update(ents), "foxglove.SceneUpdate")
+
+
+def mc_summary(mcr, comparison) -> dict:
+    return {
+        "runs": mcr.runs, "seed": mcr.seed, "dt": mcr.dt, "collision_check": mcr.collision_check,
+        "channels": [{"channel": ch, "max_abs_rel_dev": float(comparison.max_abs_dev[i]),
+                      "t_max": float(comparison.t_max[i]), "ci_half_at_max": float(comparison.ci_at_max[i]),
+                      "inside_ci_at_max": bool(comparison.inside_ci_at_max[i]),
+                      "fraction_of_times_inside_ci": float(comparison.frac_inside_ci[i])}
+                     for i, ch in enumerate(comparison.channels)],
+        "collisions": [{"obstacle": name, "count": int(mcr.collision_count[i]),
+                        "fraction": float(mcr.collision_fraction[i]),
+                        "wilson95": [float(mcr.wilson_low[i]), float(mcr.wilson_high[i])]}
+                       for i, name in enumerate(mcr.obstacle_names)],
+    }
+
+
+def tube_and_scan(w: RunWriter, prep, tube, scan, topic_suffix: str = "") -> None:
+    violating = scan.violation.any(axis=1) if scan.violation.size else np.zeros(len(tube.t), bool)
+    for k, t in enumerate(tube.t):
+        w.write("/sutm/tube" + topic_suffix, float(t), {
+            "t": float(t), "center": tube.center[k], "semi_axes": tube.semi_axes[k], "quat_wxyz": tube.quat_wxyz[k],
+            "cov": tube.cov[k].ravel(), "violating": bool(violating[k])}, "sutm.TubeSample", _ANY)
+    w.write("/sutm/scan" + topic_suffix, float(tube.t[-1]), scan_payload(scan), "sutm.ScanResult", _ANY)
+    spheres = [{"pose": fg.pose(tube.center[k], tube.quat_wxyz[k]),
+                "size": fg.vec(2.0 * tube.semi_axes[k]),
+                "color": fg.color(*(VIOLATION_RGBA if violating[k] else TUBE_RGBA))} for k in range(len(tube.t))]
+    w.write("/scene/tube" + topic_suffix, 0.0, fg.scene_update([fg.entity(0.0, "tube", spheres=spheres)]),
+            "foxglove.SceneUpdate")
+
+
+def scan_payload(scan) -> dict:
+    return {"c2": scan.c2, "safe": bool(scan.safe), "obstacles": [
+        {"name": n, "min_ratio": float(scan.min_ratio[i]), "clearance": float(scan.clearance[i]),
+         "clearance_t": float(scan.clearance_t[i]),
+         "first_violation_t": float(scan.first_violation_t[i]), "last_violation_t": float(scan.last_violation_t[i])}
+        for i, n in enumerate(scan.names)]}

@@ -65,6 +65,10 @@ class RunOutputs:
 
     nominal: NominalResult | None = None
     lc: LCResult | None = None
+    mc: object | None = None
+    mc_comparison: object | None = None
+    tube: object | None = None
+    scan: object | None = None
     extra: dict = field(default_factory=dict)
     stage_seconds: dict = field(default_factory=dict)
 
@@ -145,7 +149,60 @@ def run_stages(prep: PreparedRun, writer: RunWriter, options: RunOptions) -> Run
     out.lc = lc
     record.lc(writer, prep, lc)
     record.scene_static(writer, prep, nominal)
+
+    s = prep.scenario
+    runs = s.monte_carlo.runs if options.mc_runs is None else options.mc_runs
+    if runs >= 2 and not options.no_mc:
+        from sutm.stages.mc import compare_with_lc, run_monte_carlo
+
+        t0 = time.perf_counter()
+        mcr = run_monte_carlo(prep.model, prep.params, nominal, prep.P0, prep.obstacles, runs, prep.seed,
+                              s.monte_carlo.keep_samples, progress=_progress_bar("mc") if options.progress else None)
+        out.stage_seconds["mc"] = time.perf_counter() - t0
+        _check_finite("mc", mcr.t, mcr.cov, "the Monte Carlo covariance")
+        comparison = compare_with_lc(mcr, lc)
+        out.mc, out.mc_comparison = mcr, comparison
+        record.mc(writer, prep, mcr, comparison)
+        out.extra["monte_carlo"] = record.mc_summary(mcr, comparison)
+
+    t0 = time.perf_counter()
+    tube, scan = tube_and_scan(prep, nominal, lc)
+    out.stage_seconds["tube+scan"] = time.perf_counter() - t0
+    out.tube, out.scan = tube, scan
+    record.tube_and_scan(writer, prep, tube, scan)
+    out.extra["scan"] = record.scan_payload(scan)
+    out.extra["verdict"] = "SAFE" if scan.safe else "UNSAFE"
+    out.extra["declared_plan_verdict"] = out.extra["verdict"]
     return out
+
+
+def check_every(prep: PreparedRun) -> int:
+    ci = prep.scenario.scan.check_interval
+    return 1 if ci is None else max(1, int(round(ci / prep.grid.lc_dt)))
+
+
+def tube_and_scan(prep: PreparedRun, nominal: NominalResult, lc: LCResult):
+    """Stages tube and scan on one propagated flight."""
+    from sutm.stages.scan import scan_tube
+    from sutm.stages.tube import compute_tube
+
+    pos = nominal.x[:, list(prep.model.position_index)]
+    tube = compute_tube(lc.t, pos, lc.position_cov, prep.scenario.beta, check_every=check_every(prep))
+    return tube, scan_tube(tube, prep.obstacles)
+
+
+def _progress_bar(label: str):
+    import sys
+
+    def show(done: int, total: int) -> None:
+        frac = done / max(total, 1)
+        bar = "#" * int(30 * frac)
+        sys.stderr.write(f"\r  {label} [{bar:<30}] {done}/{total} runs")
+        if done >= total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+    return show
 
 
 def summarize(prep: PreparedRun, out: RunOutputs, mcap_path: Path) -> dict:
@@ -168,7 +225,36 @@ def summarize(prep: PreparedRun, out: RunOutputs, mcap_path: Path) -> dict:
         summary["figures"]["final_position_sigma_m"] = dict(zip("xyz", map(float, sig[-1])))
         summary["figures"]["max_position_sigma_m"] = dict(zip("xyz", map(float, sig.max(axis=0))))
     summary.update(out.extra)
+    summary["report_lines"] = report_lines(summary)
     return summary
+
+
+def report_lines(summary: dict) -> list[list[str]]:
+    """Rows for the terminal table: MC check, then what the scan found, building by building."""
+    rows = []
+    mc = summary.get("monte_carlo")
+    if mc:
+        worst = max(mc["channels"], key=lambda c: c["max_abs_rel_dev"])
+        rows.append(["MC runs", f"{mc['runs']} (seed {mc['seed']})"])
+        rows.append(["MC vs LC worst variance dev.", f"{100 * worst['max_abs_rel_dev']:.1f} % in {worst['channel']} "
+                     f"at t = {worst['t_max']:.1f} s (95 % CI +-{100 * worst['ci_half_at_max']:.1f} %)"])
+        hit = [c for c in mc["collisions"] if c["count"] > 0]
+        for c in hit:
+            rows.append([f"MC runs entering {c['obstacle']}", f"{100 * c['fraction']:.3f} % "
+                         f"(95 % CI {100 * c['wilson95'][0]:.3f}-{100 * c['wilson95'][1]:.3f} %)"])
+    scan = summary.get("scan")
+    if scan:
+        bad = [o for o in scan["obstacles"] if o["first_violation_t"] is not None]
+        for o in bad:
+            rows.append([f"UNSAFE near {o['name']}", f"tube enters it t = {o['first_violation_t']:.1f}-"
+                         f"{o['last_violation_t']:.1f} s, min c*2/c2 = {o['min_ratio']:.3f}, "
+                         f"needs {-o['clearance']:.2f} m more clearance"])
+        finite = [o for o in scan["obstacles"] if o["clearance"] is not None]
+        if finite and not bad:
+            o = min(finite, key=lambda o: o["clearance"])
+            rows.append(["closest building", f"{o['name']}: tube clears it by {o['clearance']:.2f} m "
+                         f"(t = {o['clearance_t']:.1f} s)"])
+    return rows
 
 
 def default_out_dir(s: ScenarioFile) -> Path:
