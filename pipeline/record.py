@@ -14,6 +14,8 @@ Data topics (JSON, schema names `sutm.*`), one message per output time step unle
   /sutm/replan/iteration  per outer iteration m (log time m seconds): buffers [m], path (P,2),
                       cost [m], tree edges (E,2,2), tube center/semi_axes/quat, clearance [m]
   /sutm/replan/result once: final waypoints (P,3), length [m], verdict, iterations, stop reason
+  /sutm/nominal_final, /sutm/tube_final, /sutm/scan_final: the repaired plan, as above
+  /scene/tube_final, /scene/paths_final: its scene
   /sutm/summary       once at the end: the run summary (also summary.json)
 Scene topics (Foxglove schemas, frame "world", z up):
   /scene/obstacles    foxglove.SceneUpdate: buildings (triangles)
@@ -162,3 +164,51 @@ def scan_payload(scan) -> dict:
          "clearance_t": float(scan.clearance_t[i]),
          "first_violation_t": float(scan.first_violation_t[i]), "last_violation_t": float(scan.last_violation_t[i])}
         for i, n in enumerate(scan.names)]}
+
+
+BUFFER_RGBA = (0.9, 0.3, 0.3, 0.25)
+TREE_RGBA = (0.3, 0.3, 0.3, 0.6)
+REPAIRED_RGBA = (0.95, 0.2, 0.8, 1.0)
+
+
+def replan(w: RunWriter, prep, result) -> None:
+    names = [prep.obstacles.prisms[i].name for i in result.planner_obstacles]
+    for it in result.iterations:
+        msg = {"m": it.m, "altitude": float(prep.scenario.plan.altitude), "obstacle_names": names,
+               "buffers": it.buffers, "buffered_footprints": [np.asarray(f) for f in it.buffered_footprints],
+               "path": it.path, "cost": it.cost, "tree_edges": it.tree_edges, "clearance": it.clearance,
+               "inner_iterations": it.inner_iterations, "inner_reason": it.inner_reason, "seconds": it.seconds}
+        if it.check is not None:
+            tb = it.check.tube
+            viol = it.check.scan.violation.any(axis=1) if it.check.scan.violation.size else np.zeros(len(tb.t), bool)
+            msg["tube"] = {"t": tb.t, "center": tb.center, "semi_axes": tb.semi_axes, "quat_wxyz": tb.quat_wxyz,
+                           "violating": viol}
+            msg["safe"] = bool(it.check.scan.safe)
+        w.write("/sutm/replan/iteration", float(it.m), msg, "sutm.ReplanIteration", _ANY)
+        z = float(prep.scenario.plan.altitude)
+        edges = np.asarray(it.tree_edges).reshape(-1, 2)
+        tree_pts = np.column_stack([edges, np.full(len(edges), z)]) if len(edges) else np.zeros((0, 3))
+        ents = [fg.entity(float(it.m), "replan/tree", lines=[fg.line(tree_pts, TREE_RGBA, 1.0, line_type=2)])]
+        if len(it.path):
+            ents.append(fg.entity(float(it.m), "replan/path", lines=[
+                fg.line(np.column_stack([it.path, np.full(len(it.path), z)]), REPAIRED_RGBA, 3.0)]))
+        for i, fp in enumerate(it.buffered_footprints):
+            pr = prep.obstacles.prisms[result.planner_obstacles[i]]
+            ents.append(fg.entity(float(it.m), f"replan/buffer/{pr.name}", triangles=[
+                fg.prism_triangles(np.asarray(fp), pr.z_min, pr.z_max, BUFFER_RGBA)]))
+        w.write("/scene/replan", float(it.m), fg.scene_update(ents), "foxglove.SceneUpdate")
+    res = {"reason": result.reason, "safe": result.safe, "length": result.length,
+           "iterations": len(result.iterations), "seconds": result.seconds,
+           "planner_obstacles": [prep.obstacles.prisms[i].name for i in result.planner_obstacles]}
+    if result.final is not None:
+        f = result.final
+        res["waypoints"] = f.waypoints
+        res["verdict"] = "SAFE" if result.safe else "UNSAFE"
+        for t, x, ref in zip(f.nominal.t, f.nominal.x, f.nominal.ref):
+            w.write("/sutm/nominal_final", float(t), {"t": float(t), "state": x, "desired": ref},
+                    "sutm.NominalSample", _NOMINAL_SCHEMA)
+        tube_and_scan(w, prep, f.tube, f.scan, topic_suffix="_final")
+        pos = f.nominal.x[:, list(prep.model.position_index)]
+        w.write("/scene/paths_final", 0.0, fg.scene_update(
+            [fg.entity(0.0, "path/repaired", lines=[fg.line(pos, REPAIRED_RGBA, 3.0)])]), "foxglove.SceneUpdate")
+    w.write("/sutm/replan/result", float(len(result.iterations)), res, "sutm.ReplanResult", _ANY)

@@ -18,10 +18,11 @@ from sutm.stages.geometry import ObstacleSet
 from sutm.stages.lc import LCResult, propagate_covariance
 from sutm.stages.models import MODELS, VehicleModel
 from sutm.stages.nominal import NominalResult, TimeGrid, simulate_nominal
+from sutm.stages.replan import replan
 from sutm.stages.trajectory import DesiredTrajectory, build_desired_trajectory
 
 from . import record
-from .mcap_io import RunWriter, write_json_atomic
+from .mcap_io import RunWriter, write_json_atomic, write_text_atomic
 from .scenario import ScenarioFile, corner_times, model_params, obstacle_set, waypoints_3d
 
 
@@ -69,6 +70,7 @@ class RunOutputs:
     mc_comparison: object | None = None
     tube: object | None = None
     scan: object | None = None
+    replan: object | None = None
     extra: dict = field(default_factory=dict)
     stage_seconds: dict = field(default_factory=dict)
 
@@ -173,7 +175,60 @@ def run_stages(prep: PreparedRun, writer: RunWriter, options: RunOptions) -> Run
     out.extra["scan"] = record.scan_payload(scan)
     out.extra["verdict"] = "SAFE" if scan.safe else "UNSAFE"
     out.extra["declared_plan_verdict"] = out.extra["verdict"]
+
+    if not scan.safe and s.planner.enabled and not options.no_replan:
+        t0 = time.perf_counter()
+        problem = replan_problem(prep, tube)
+        result = replan(problem, vertical_half_band=float(tube.semi_axes.max(initial=0.0)))
+        out.stage_seconds["replan"] = time.perf_counter() - t0
+        out.replan = result
+        record.replan(writer, prep, result)
+        out.extra["replan"] = replan_summary(result)
+        if result.final is not None:
+            out.extra["verdict"] = "SAFE" if result.safe else "UNSAFE"
+            out.extra["scan_replanned"] = record.scan_payload(result.final.scan)
+        else:
+            out.extra["verdict"] = "UNSAFE"
     return out
+
+
+def replan_problem(prep: PreparedRun, tube) -> "ReplanProblem":
+    """The replanning inputs from a scenario: declared start/goal and altitude, plan speed."""
+    from sutm.stages.replan import ReplanProblem
+
+    s = prep.scenario
+    if s.plan.altitude is None:
+        raise StageError("replan", "replanning needs a constant-altitude plan ([x, y] waypoints with plan.altitude)")
+    wp = waypoints_3d(s)
+    length = float(np.sum(np.linalg.norm(np.diff(wp, axis=0), axis=1)))
+    duration = float(corner_times(s)[-1] - corner_times(s)[0])
+    speed = s.planner.speed or length / duration
+    if s.planner.bounds is not None:
+        (x0, x1), (y0, y1) = s.planner.bounds
+    else:
+        pts = np.vstack([wp[:, :2]] + [p.footprint for p in prep.obstacles.prisms])
+        lo, hi = pts.min(axis=0) - 50.0, pts.max(axis=0) + 50.0
+        (x0, y0), (x1, y1) = lo, hi
+    desired = prep.desired
+    start_rest = bool(np.allclose(desired.v_before, 0.0))
+    end_rest = bool(np.allclose(desired.v_before + desired.dv.sum(axis=0), 0.0))
+    return ReplanProblem(
+        model=prep.model, params=prep.params, P0=prep.P0, obstacles=prep.obstacles, start=wp[0, :2],
+        goal=wp[-1, :2], altitude=float(s.plan.altitude), speed=float(speed), blend_time=s.plan.blend_time,
+        start_at_rest=start_rest, end_at_rest=end_rest, dt=s.time.dt, lc_substeps=prep.grid.lc_substeps,
+        beta=s.beta, check_every=check_every(prep), bounds=((x0, x1), (y0, y1)),
+        initial_buffer=s.planner.initial_buffer, outer_iterations=s.planner.outer_iterations,
+        n_max=s.planner.n_max, n_conv=s.planner.n_conv, tol=s.planner.tol, step=s.planner.step,
+        seed=prep.seed)
+
+
+def replan_summary(result) -> dict:
+    d = {"safe": result.safe, "reason": result.reason, "outer_iterations": len(result.iterations),
+         "length_m": result.length, "seconds": result.seconds,
+         "buffers_m": [it.buffers.tolist() for it in result.iterations]}
+    if result.final is not None:
+        d["waypoints"] = result.final.waypoints.tolist()
+    return d
 
 
 def check_every(prep: PreparedRun) -> int:
@@ -268,6 +323,28 @@ def run(prep: PreparedRun, options: RunOptions) -> dict:
     with RunWriter(mcap_path) as writer:
         out = run_stages(prep, writer, options)
         summary = summarize(prep, out, mcap_path)
+        if out.replan is not None and out.replan.final is not None:
+            plan_path = out_dir / f"{prep.scenario.name}_replanned.yaml"
+            write_text_atomic(plan_path, replanned_scenario_yaml(prep, out.replan))
+            summary["replanned_scenario"] = str(plan_path)
         record.summary(writer, summary)
     write_json_atomic(out_dir / "summary.json", summary)
     return summary
+
+
+def replanned_scenario_yaml(prep: PreparedRun, result) -> str:
+    """The scenario with its plan replaced by the repaired one: runnable with `sutm run`."""
+    import yaml
+
+    data = yaml.safe_load(prep.yaml_text)
+    wp = result.final.waypoints
+    data["name"] = f"{prep.scenario.name}_replanned"
+    data["plan"] = {k: v for k, v in data["plan"].items() if k in ("blend_time", "start_at_rest", "end_at_rest")}
+    data["plan"]["altitude"] = float(wp[0, 2])
+    data["plan"]["waypoints"] = [[round(float(x), 4), round(float(y), 4)] for x, y in wp[:, :2]]
+    lengths = np.linalg.norm(np.diff(wp, axis=0), axis=1)
+    data["plan"]["speed"] = float(np.sum(lengths) / (result.final.desired.corner_times[-1]
+                                                      - result.final.desired.corner_times[0]))
+    header = (f"# Replanned by sutm from {prep.source}: {result.reason}; verdict "
+              f"{'SAFE' if result.safe else 'UNSAFE'}; length {result.length:.2f} m.\n")
+    return header + yaml.safe_dump(data, sort_keys=False)

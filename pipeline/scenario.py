@@ -193,7 +193,7 @@ class PlannerSettings(_Strict):
     bounds: Annotated[list[Vec2], Field(min_length=2, max_length=2)] | None = Field(
         None, description="[[x_min, x_max], [y_min, y_max]] [m]")
     initial_buffer: NonNegFloat = Field(5.0, description="starting buffer of every obstacle [m]")
-    outer_iterations: Annotated[int, Field(ge=1, le=100)] = Field(8, description="M of Algorithm 3")
+    outer_iterations: Annotated[int, Field(ge=1, le=100)] = Field(12, description="M of Algorithm 3")
     n_max: Annotated[int, Field(ge=10)] = Field(3000, description="N_max inner iterations per outer iteration")
     n_conv: Annotated[int, Field(ge=1)] = Field(300, description="N_conv of Algorithm 3")
     tol: PosFloat = Field(1e-3, description="relative cost-change tolerance of Algorithm 3")

@@ -2,9 +2,10 @@
 
 Compiled kernels are cached by numba on disk. numba keys a cached kernel on its own source
 file only, so a kernel that inlines a model from another file would survive an edit of that
-model. To rule that out, the cache lives in a directory named by a hash of every source file
-under this package (set here, before any kernel is defined): any edit starts a fresh cache.
-Override the location with SUTM_CACHE_DIR.
+model. To rule that out, the cache lives in a directory named by a hash of the source files
+whose compiled functions other files' kernels call (models/, trajectory.py, geometry.py,
+planner/), set here before any kernel is defined: editing one of them starts a fresh cache;
+numba itself invalidates a kernel when its own file changes. Override with SUTM_CACHE_DIR.
 """
 
 from __future__ import annotations
@@ -17,7 +18,9 @@ from pathlib import Path
 def _configure_numba_cache() -> None:
     here = Path(__file__).resolve().parent
     digest = hashlib.sha256()
-    for path in sorted(here.rglob("*.py")):
+    shared = sorted(here.glob("models/*.py")) + sorted(here.glob("planner/*.py")) + [
+        here / "trajectory.py", here / "geometry.py"]
+    for path in shared:
         digest.update(str(path.relative_to(here)).encode())
         digest.update(path.read_bytes())
     root = os.environ.get("SUTM_CACHE_DIR") or os.path.join(
