@@ -284,6 +284,10 @@ def summarize(prep: PreparedRun, out: RunOutputs, mcap_path: Path) -> dict:
     return summary
 
 
+def _finite(v) -> bool:
+    return v is not None and bool(np.isfinite(v))
+
+
 def report_lines(summary: dict) -> list[list[str]]:
     """Rows for the terminal table: MC check, then what the scan found, building by building."""
     rows = []
@@ -299,16 +303,32 @@ def report_lines(summary: dict) -> list[list[str]]:
                          f"(95 % CI {100 * c['wilson95'][0]:.3f}-{100 * c['wilson95'][1]:.3f} %)"])
     scan = summary.get("scan")
     if scan:
-        bad = [o for o in scan["obstacles"] if o["first_violation_t"] is not None]
+        bad = [o for o in scan["obstacles"] if _finite(o["first_violation_t"])]
         for o in bad:
             rows.append([f"UNSAFE near {o['name']}", f"tube enters it t = {o['first_violation_t']:.1f}-"
                          f"{o['last_violation_t']:.1f} s, min c*2/c2 = {o['min_ratio']:.3f}, "
                          f"needs {-o['clearance']:.2f} m more clearance"])
-        finite = [o for o in scan["obstacles"] if o["clearance"] is not None]
+        finite = [o for o in scan["obstacles"] if _finite(o["clearance"])]
         if finite and not bad:
             o = min(finite, key=lambda o: o["clearance"])
             rows.append(["closest building", f"{o['name']}: tube clears it by {o['clearance']:.2f} m "
                          f"(t = {o['clearance_t']:.1f} s)"])
+    rp = summary.get("replan")
+    if rp:
+        rows.append(["replan", f"{rp['outer_iterations']} outer iterations, {rp['seconds']:.2f} s: {rp['reason']}"])
+        rows.append(["replanned length", f"{rp['length_m']:.1f} m ({len(rp.get('waypoints', []))} waypoints)"])
+        fin = summary.get("scan_replanned")
+        if fin:
+            bad = [o for o in fin["obstacles"] if _finite(o["first_violation_t"])]
+            for o in bad:
+                rows.append([f"replanned UNSAFE near {o['name']}", f"t = {o['first_violation_t']:.1f}-"
+                             f"{o['last_violation_t']:.1f} s, needs {-o['clearance']:.2f} m more clearance"])
+            finite = [o for o in fin["obstacles"] if _finite(o["clearance"])]
+            if finite and not bad:
+                o = min(finite, key=lambda o: o["clearance"])
+                rows.append(["replanned closest building", f"{o['name']}: clears it by {o['clearance']:.2f} m"])
+        if "replanned_scenario" in summary:
+            rows.append(["replanned scenario", summary["replanned_scenario"]])
     return rows
 
 
