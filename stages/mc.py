@@ -21,13 +21,19 @@ bits disjoint from the layer index and sign) -- the method and tables of numpy's
 64-bit draw gives one normal in 99.3 % of the cases (~3 ns), versus a log, a sqrt and a sin/cos
 per pair for Box-Muller, which would cost about as much as the whole dynamics step.
 
+Integration order: within a chunk the time loop is outside the run loop, so consecutive model
+evaluations belong to different runs and the CPU overlaps their long sqrt/div latency chains
+(a single run's step-to-step chain is latency-bound).
+
 Accumulation (memory independent of the number of runs): at each output time (every
-lc_substeps fine steps) each chunk sums the deviation d = X - x_nominal (a shift by the nominal
-keeps the sums small, so the one-pass covariance formula loses no precision), the upper triangle
-of d d^T, and d_i^3, d_i^4 (for the kurtosis-based standard error of the variances). Chunks run
-in parallel (prange) in batches; their partial sums are added to the totals in chunk order, so a
-result depends only on (seed, runs) -- not on the thread count, the batch size or scheduling.
-Only the first `keep_samples` runs' positions are kept (on the output grid).
+lc_substeps fine steps) each chunk sums over its runs the deviation d = X - x_nominal (a shift by
+the nominal keeps the sums small, so the one-pass covariance formula loses no precision), the
+upper triangle of d d^T, and d_i^3, d_i^4 (for the kurtosis-based standard error of the
+variances). Chunks run in parallel (prange) in batches of a few chunks; their partial sums are
+added to the running totals in chunk order, so a result depends only on (seed, runs) -- not on
+the thread count, the batch size or scheduling. Memory: O(batch x K x n^2) for the partial sums
+plus O(keep_samples x K), whatever `runs` is. Only the first `keep_samples` runs' positions are
+kept (on the output grid).
 
 Collision check: at every fine step (and at t = 0) each run's position is tested against every
 obstacle it has not yet entered; "inside" means all halfspaces A z <= b hold (closed prism).
@@ -36,8 +42,10 @@ nominal position from obstacle j (unit outward normals), so a run whose position
 |d_pos| < l_j(i) cannot be inside j; with l_min(i) = min_j l_j(i) most steps cost one comparison.
 The fraction of runs that ever entered each obstacle gets a Wilson 95 % score interval.
 
-Runs whose state becomes non-finite are stopped at the first output time where that is seen;
-`n_valid[k]` counts the runs that contribute at output time k (normally all of them).
+Runs whose state becomes non-finite (or deviates by more than DIVERGED = 1e30 from the nominal)
+are stopped at the first output time where that is seen; `n_valid[k]` counts the runs that
+contribute at output time k (normally all of them; fewer means the statistics are conditional
+on not having diverged, which the caller should report).
 """
 
 from __future__ import annotations
@@ -56,6 +64,7 @@ from .nominal import NominalResult
 
 CHUNK_RUNS = 64  # runs per chunk: fixes the RNG-stream layout and the summation order
 WILSON_Z = 1.959963984540054  # two-sided 95 %
+DIVERGED = 1e30  # a run whose deviation from the nominal exceeds this (any unit) has diverged
 
 
 # ---------------------------------------------------------------------------------------------
@@ -230,6 +239,36 @@ def _check_collisions(px, py, pz, dd, lb_row, face_A, face_b, obs_off, hit, prun
             hit[j] = True
 
 
+@nb.njit(cache=True, fastmath={"reassoc", "contract"})
+def _accumulate(DT, cnt, s1, s2, s3, s4):
+    """s1 += sum_q d_q, s2 += upper triangle of sum_q d_q d_q^T (row by row), s3 += sum_q d_q^3,
+    s4 += sum_q d_q^4 over the first cnt columns of DT (n, nr). Reassociation lets LLVM vectorize
+    these sums over runs; the order is fixed by the compiled code, so results stay reproducible."""
+    n = DT.shape[0]
+    t = 0
+    for a in range(n):
+        da = DT[a]
+        acc1 = 0.0
+        acc3 = 0.0
+        acc4 = 0.0
+        for q in range(cnt):
+            v = da[q]
+            v2 = v * v
+            acc1 += v
+            acc3 += v2 * v
+            acc4 += v2 * v2
+        s1[a] += acc1
+        s3[a] += acc3
+        s4[a] += acc4
+        for b in range(a, n):
+            db = DT[b]
+            acc = 0.0
+            for q in range(cnt):
+                acc += da[q] * db[q]
+            s2[t] += acc
+            t += 1
+
+
 @nb.njit(cache=True, parallel=True)
 def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first_chunk, n_chunks,
                     chunk_runs, runs_total, pos_idx, ki, wi, fi, face_A, face_b, obs_off, nom_lb,
@@ -260,15 +299,12 @@ def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first
         ST = np.empty((nr, 4), np.uint64)
         hit = np.zeros((nr, max(n_obs, 1)), np.bool_)
         alive = np.ones(nr, np.bool_)
+        DT = np.empty((n, nr))  # deviations of the chunk's runs at the current output time
         x = np.empty(n)
         xdot = np.empty(n)
         d = np.empty(n)
         nn = np.empty(nw)
         dummy = np.empty((1, 1))
-        s1 = S1[c]
-        s2 = S2[c]
-        s3 = S3[c]
-        s4 = S4[c]
         for q in range(nr):
             seed_state(stream_key(seed, np.uint64(r_begin + q)), ST[q])
             # initial state x_nom(0) + S0 z
@@ -315,6 +351,7 @@ def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first
                                 _check_collisions(x[i0], x[i1], x[i2], dd, nom_lb[i + 1], face_A,
                                                   face_b, obs_off, hit[q], prune)
             io = k * substeps
+            cnt = 0
             for q in range(nr):
                 if not alive[q]:
                     continue
@@ -322,7 +359,7 @@ def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first
                 finite = True
                 for a in range(n):
                     d[a] = X[q, a] - x_fine[io, a]
-                    if not math.isfinite(d[a]):
+                    if not abs(d[a]) <= DIVERGED:  # also catches NaN
                         finite = False
                 if not finite:
                     alive[q] = False
@@ -333,20 +370,14 @@ def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first
                             samples[r, kk, 2] = np.nan
                     continue
                 n_valid[c, k] += 1
-                t = 0
                 for a in range(n):
-                    da = d[a]
-                    s1[k, a] += da
-                    d2 = da * da
-                    s3[k, a] += d2 * da
-                    s4[k, a] += d2 * d2
-                    for b in range(a, n):
-                        s2[k, t] += da * d[b]
-                        t += 1
+                    DT[a, cnt] = d[a]
+                cnt += 1
                 if r < keep:
                     samples[r, k, 0] = X[q, i0]
                     samples[r, k, 1] = X[q, i1]
                     samples[r, k, 2] = X[q, i2]
+            _accumulate(DT, cnt, S1[c, k], S2[c, k], S3[c, k], S4[c, k])
         for q in range(nr):
             for j in range(n_obs):
                 if hit[q, j]:

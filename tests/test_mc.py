@@ -416,6 +416,22 @@ def test_compare_with_lc_channels_and_definitions(short_quad, fw_prep):
     assert np.all(np.isfinite(res_fw.cov)) and np.all(np.isfinite(cmp_fw.max_abs_dev))
 
 
+def test_diverging_runs_are_dropped_and_counted():
+    """Explicit Euler on the quadratic drag is unstable for |v| > 1 / (dt k_D): runs drawn with
+    such speeds blow up; they stop contributing from the first output time where they are
+    non-finite, the statistics of the others stay finite."""
+    p = hover_params(drag=1.0, sigma=(0.0, 0.0, 0.0))
+    nominal = hover_nominal(p, 0.01, 10, 20)
+    P0 = np.zeros((9, 9))
+    P0[3, 3] = 2000.0 ** 2  # 1 / (dt k_D) ~ 2450 m/s
+    res = mc.run_monte_carlo(QUADROTOR_MODEL, p, nominal, P0, NO_OBSTACLES, 2000, seed=1, keep_samples=50)
+    assert res.n_valid[0] == 2000 and 0 < res.n_diverged < 2000
+    assert np.all(np.diff(res.n_valid) <= 0)
+    assert np.all(np.isfinite(res.cov)) and np.all(np.isfinite(res.mean))
+    dead = ~np.isfinite(res.samples_position[:, -1, 0])
+    assert np.all(np.isfinite(res.samples_position[~dead]))
+
+
 def test_rejects_bad_arguments(short_quad):
     prep, nominal = short_quad
     with pytest.raises(ValueError):

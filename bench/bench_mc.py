@@ -1,0 +1,109 @@
+"""Monte Carlo speed and memory on the paper quadrotor (40 s flight, dt = 0.01 s: 4000 steps/run).
+
+Figures: median wall time of 10 000 runs (target <= 1 s) and of 100 000 runs (target <= 10 s),
+the CPU time per run-step, and the peak memory of one run of the stage measured two ways:
+`tracemalloc` (numpy allocations in the calling process: accumulators, batch partial sums,
+samples, results) and the growth of ru_maxrss (all memory, incl. numba's own allocations)
+across the MC call in a fresh child process, for 10 000 and 100 000 runs. The fixed-wing (14
+states, 35 s) is timed as well, without a target. Timings depend on the machine being otherwise
+idle: `load_avg_1min` is recorded with each timing.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+import tracemalloc
+
+import numba
+
+from bench.common import ROOT, prepared, row
+from sutm.stages.geometry import ObstacleSet
+from sutm.stages.mc import run_monte_carlo
+from sutm.stages.nominal import simulate_nominal
+
+_CHILD = r"""
+import json, resource, sys
+sys.path.insert(0, {root!r})
+from bench.common import prepared
+from sutm.stages.mc import run_monte_carlo
+from sutm.stages.nominal import simulate_nominal
+prep = prepared("paper_quadrotor.yaml")
+nom = simulate_nominal(prep.model, prep.params, prep.desired, prep.grid)
+run_monte_carlo(prep.model, prep.params, nom, prep.P0, prep.obstacles, 256, 1, 30)  # load/compile
+before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+run_monte_carlo(prep.model, prep.params, nom, prep.P0, prep.obstacles, {runs}, 1, 30)
+after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+print(json.dumps({{"before_kb": before, "after_kb": after}}))
+"""
+
+
+def _child_rss_growth_mb(runs: int) -> tuple[float, float]:
+    """(ru_maxrss growth across the MC call, peak RSS of the child) [MB] in a fresh process."""
+    code = _CHILD.format(root=str(ROOT), runs=runs)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=str(ROOT), timeout=900)
+    d = json.loads(out.stdout.strip().splitlines()[-1])
+    return (d["after_kb"] - d["before_kb"]) / 1024.0, d["after_kb"] / 1024.0
+
+
+def _timed(fn, repeats: int) -> tuple[float, float]:
+    """(median wall, median CPU) seconds over repeats."""
+    walls, cpus = [], []
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    walls.sort()
+    cpus.sort()
+    return walls[len(walls) // 2], cpus[len(cpus) // 2]
+
+
+def run(quick: bool = False) -> list[dict]:
+    out = []
+    threads = numba.get_num_threads()
+    prep = prepared("paper_quadrotor.yaml")
+    nom = simulate_nominal(prep.model, prep.params, prep.desired, prep.grid)
+    steps = prep.grid.n_fine
+    no_obs = ObstacleSet()
+
+    def mc(runs):
+        return run_monte_carlo(prep.model, prep.params, nom, prep.P0, no_obs, runs, prep.seed, 30)
+
+    mc(256)  # compile / load the cache
+    for runs, target, reps in ((10_000, 1.0, 3 if quick else 7), (100_000, 10.0, 1 if quick else 3)):
+        load = os.getloadavg()[0]
+        wall, cpu = _timed(lambda: mc(runs), reps)
+        tracemalloc.start()
+        mc(runs)
+        peak = tracemalloc.get_traced_memory()[1] / 2**20
+        tracemalloc.stop()
+        out.append(row(f"mc quadrotor {runs} runs x {steps} steps", wall, "s", f"<= {target:g} s", wall <= target,
+                       cpu_s=cpu, ns_per_run_step_cpu=cpu / (runs * steps) * 1e9,
+                       run_steps_per_s=runs * steps / wall, threads=threads, repeats=reps,
+                       load_avg_1min=load, tracemalloc_peak_mb=peak))
+    # the same with the scenario's obstacles (none in the paper scenario) -> identical cost;
+    # fixed-wing for reference
+    fw = prepared("paper_fixedwing.yaml")
+    nom_fw = simulate_nominal(fw.model, fw.params, fw.desired, fw.grid)
+    run_monte_carlo(fw.model, fw.params, nom_fw, fw.P0, no_obs, 256, fw.seed, 30)
+    wall, cpu = _timed(lambda: run_monte_carlo(fw.model, fw.params, nom_fw, fw.P0, no_obs, 10_000, fw.seed, 30),
+                       1 if quick else 3)
+    out.append(row(f"mc fixed-wing 10000 runs x {fw.grid.n_fine} steps", wall, "s", cpu_s=cpu,
+                   ns_per_run_step_cpu=cpu / (10_000 * fw.grid.n_fine) * 1e9, threads=threads,
+                   load_avg_1min=os.getloadavg()[0]))
+    if not quick:
+        for runs in (10_000, 100_000):
+            growth, peak = _child_rss_growth_mb(runs)
+            out.append(row(f"mc quadrotor {runs} runs: ru_maxrss growth (child process)", growth, "MB",
+                           child_peak_rss_mb=peak))
+    return out
+
+
+if __name__ == "__main__":
+    for r in run(quick="--quick" in sys.argv):
+        print(r)
