@@ -109,6 +109,7 @@ class ReplanResult:
     safe: bool
     reason: str
     length: float
+    chosen_iteration: int = 0  # m of the outer iteration whose path is the final plan
     seconds: float = 0.0
     info: dict = field(default_factory=dict)
 
@@ -152,6 +153,7 @@ def replan(p: ReplanProblem, vertical_half_band: float) -> ReplanResult:
     last_check: FlightCheck | None = None
     best_safe: FlightCheck | None = None
     best_safe_len = np.inf
+    best_safe_m = last_m = 0
     for m in range(1, p.outer_iterations + 1):
         t0 = time.perf_counter()
         rep = planner.run(max_iter=p.n_max, tol=p.tol, n_conv=p.n_conv)
@@ -167,9 +169,9 @@ def replan(p: ReplanProblem, vertical_half_band: float) -> ReplanResult:
             reason = "no path around the buffered obstacles"
             break
         check = check_path(np.asarray(path), p, planner_set)
-        last_check = check
+        last_check, last_m = check, m
         if check.scan.safe and planner.c_best < best_safe_len:
-            best_safe, best_safe_len = check, float(planner.c_best)
+            best_safe, best_safe_len, best_safe_m = check, float(planner.c_best), m
         d = np.where(np.isfinite(check.scan.clearance), check.scan.clearance, np.inf)
         iterations.append(OuterIteration(m, buffers.copy(), planner.buffered_polygons(), np.asarray(path),
                                          float(planner.c_best), planner.tree_edges(), rep.iterations, rep.reason,
@@ -191,9 +193,9 @@ def replan(p: ReplanProblem, vertical_half_band: float) -> ReplanResult:
     final = None
     safe = False
     length = float("inf")
-    chosen = last_check
+    chosen, chosen_m = last_check, last_m
     if last_check is not None and not last_check.scan.safe and best_safe is not None:
-        chosen = best_safe  # the last path touched an obstacle: fall back to the shortest clear one
+        chosen, chosen_m = best_safe, best_safe_m  # the last path touched an obstacle: fall back to the shortest clear one
         reason += "; returning the shortest clear plan of an earlier iteration"
     if chosen is not None:
         # the final plan re-verified against every obstacle, whatever the planner saw
@@ -203,4 +205,4 @@ def replan(p: ReplanProblem, vertical_half_band: float) -> ReplanResult:
         if not safe and reason.startswith("converged"):
             reason = "tube touches an obstacle outside the planner's altitude band"
     return ReplanResult(iterations=iterations, planner_obstacles=idx, final=final, safe=safe, reason=reason,
-                        length=length, seconds=time.perf_counter() - t_start)
+                        length=length, chosen_iteration=chosen_m, seconds=time.perf_counter() - t_start)
