@@ -202,7 +202,8 @@ class PlannerSettings(_Strict):
 
 
 class ScenarioFile(_Strict):
-    name: str = Field(min_length=1)
+    name: str = Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$",
+                      description="run name; letters, digits, _ . - (it names the output files, so no paths)")
     description: str = ""
     vehicle: Annotated[Union[QuadrotorVehicle, FixedWingVehicle], Field(discriminator="type")]
     wind: Wind
