@@ -462,3 +462,16 @@ def test_paper_quadrotor_mc_runs_and_is_finite(quad_prep):
     res = mc.run_monte_carlo(prep.model, prep.params, nominal, prep.P0, prep.obstacles, 10000, seed=prep.seed,
                              keep_samples=30)
     assert res.n_diverged == 0 and np.all(np.isfinite(res.cov))
+
+
+def test_plot_mc_vs_lc_writes_a_png(short_quad, tmp_path):
+    from sutm.pipeline.figures import plot_mc_vs_lc
+
+    prep, nominal = short_quad
+    lc = propagate_covariance(prep.model, prep.params, nominal, prep.P0)
+    res = mc.run_monte_carlo(prep.model, prep.params, nominal, prep.P0, NO_OBSTACLES, 300, seed=2, keep_samples=5)
+    cmp = mc.compare_with_lc(res, lc, nominal_mean=nominal.x)
+    out = plot_mc_vs_lc(tmp_path / "sub" / "mc_vs_lc.png", nominal, lc, res, cmp, "test")
+    data = out.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
+    assert not list(out.parent.glob("*.tmp"))
