@@ -24,11 +24,22 @@ def _fail(code: int, message: str) -> None:
     raise typer.Exit(code)
 
 
+class _Terminated(BaseException):
+    """Raised from the SIGTERM handler so that cleanup (discarding partial files) runs."""
+
+
+def _on_sigterm(signum, frame):
+    raise _Terminated()
+
+
 def _guard(fn):
     """Turn expected failures into one-line messages and exit codes (SUTM_DEBUG=1 shows tracebacks)."""
+    import signal
+
     from .run import StageError
     from .scenario import ScenarioError
 
+    signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         return fn()
     except typer.Exit:
@@ -37,7 +48,7 @@ def _guard(fn):
         _fail(2, f"error: {exc}")
     except StageError as exc:
         _fail(3, f"numerical fault: {exc}")
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, _Terminated):
         _fail(130, "interrupted; no output file was written or changed")
     except Exception as exc:  # noqa: BLE001 - last-resort guard for users
         if os.environ.get("SUTM_DEBUG"):

@@ -54,7 +54,7 @@ class RunWriter:
     def __init__(self, final_path: Path):
         self.final_path = Path(final_path)
         self.final_path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{self.final_path.name}.", suffix=".partial",
+        fd, tmp = tempfile.mkstemp(prefix=f".{self.final_path.name}.pid{os.getpid()}.", suffix=".partial",
                                    dir=self.final_path.parent)
         self.tmp_path = Path(tmp)
         _make_readable(self.tmp_path)
@@ -133,7 +133,7 @@ def _make_readable(path: Path) -> None:
 def write_json_atomic(path: Path, obj) -> None:
     """Write a JSON file via a temporary file and rename."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.pid{os.getpid()}.", suffix=".partial", dir=path.parent)
     _make_readable(Path(tmp))
     try:
         with os.fdopen(fd, "w") as f:
@@ -148,7 +148,7 @@ def write_json_atomic(path: Path, obj) -> None:
 def write_text_atomic(path: Path, text: str) -> None:
     """Write a text file via a temporary file and rename."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.pid{os.getpid()}.", suffix=".partial", dir=path.parent)
     _make_readable(Path(tmp))
     try:
         with os.fdopen(fd, "w") as f:

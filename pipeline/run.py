@@ -132,8 +132,8 @@ def _check_psd(t: np.ndarray, P: np.ndarray) -> None:
                                f"(eigenvalue {ev[k].min():.3e})")
 
 
-def run_stages(prep: PreparedRun, writer: RunWriter, options: RunOptions) -> RunOutputs:
-    out = RunOutputs()
+def run_stages(prep: PreparedRun, writer: RunWriter, options: RunOptions, out: RunOutputs) -> RunOutputs:
+    """Run the stages in order, filling `out` as they finish (so a fault keeps what came before)."""
     record.scenario(writer, prep)
 
     t0 = time.perf_counter()
@@ -168,7 +168,10 @@ def run_stages(prep: PreparedRun, writer: RunWriter, options: RunOptions) -> Run
         out.extra["monte_carlo"] = record.mc_summary(mcr, comparison)
 
     t0 = time.perf_counter()
-    tube, scan = tube_and_scan(prep, nominal, lc)
+    try:
+        tube, scan = tube_and_scan(prep, nominal, lc)
+    except ValueError as exc:
+        raise StageError("tube", str(exc)) from None
     out.stage_seconds["tube+scan"] = time.perf_counter() - t0
     out.tube, out.scan = tube, scan
     record.tube_and_scan(writer, prep, tube, scan)
@@ -340,8 +343,21 @@ def run(prep: PreparedRun, options: RunOptions) -> dict:
     """Run all stages, write DIR/<name>.mcap and DIR/summary.json atomically; return the summary."""
     out_dir = Path(options.out_dir) if options.out_dir is not None else default_out_dir(prep.scenario)
     mcap_path = out_dir / f"{prep.scenario.name}.mcap"
+    remove_stale_partials(out_dir)
     with RunWriter(mcap_path) as writer:
-        out = run_stages(prep, writer, options)
+        out = RunOutputs()
+        try:
+            run_stages(prep, writer, options, out)
+        except StageError as exc:
+            # keep what the earlier stages produced: a complete file that records the fault
+            summary = summarize(prep, out, mcap_path)
+            summary["verdict"] = "ERROR"
+            summary["error"] = {"stage": exc.stage, "message": str(exc)}
+            writer.write("/sutm/error", 0.0, summary["error"], "sutm.Error", {"type": "object"})
+            record.summary(writer, summary)
+            writer.close()
+            write_json_atomic(out_dir / "summary.json", summary)
+            raise
         summary = summarize(prep, out, mcap_path)
         if out.replan is not None and out.replan.final is not None:
             plan_path = out_dir / f"{prep.scenario.name}_replanned.yaml"
@@ -350,6 +366,25 @@ def run(prep: PreparedRun, options: RunOptions) -> dict:
         record.summary(writer, summary)
     write_json_atomic(out_dir / "summary.json", summary)
     return summary
+
+
+def remove_stale_partials(out_dir: Path) -> None:
+    """Delete temporary files left by runs that were killed (their process no longer exists)."""
+    import os
+
+    if not out_dir.is_dir():
+        return
+    for path in out_dir.glob(".*.partial"):
+        parts = path.name.split(".")
+        pid = next((int(p[3:]) for p in parts if p.startswith("pid") and p[3:].isdigit()), None)
+        if pid is None:
+            continue
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            path.unlink(missing_ok=True)
+        except PermissionError:
+            pass
 
 
 def replanned_scenario_yaml(prep: PreparedRun, result) -> str:
