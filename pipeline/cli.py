@@ -100,6 +100,29 @@ def run(
     _guard(go)
 
 
+@app.command()
+def view(
+    mcap: Path = typer.Argument(..., help="run file (DIR/<name>.mcap written by `sutm run`)"),
+    host: str = typer.Option("127.0.0.1", "--host", help="address to listen on (default: this machine only)"),
+    port: int = typer.Option(8080, "--port", min=0, max=65535, help="port (the next free one if taken)"),
+) -> None:
+    """Open the web viewer on a run: replays it from its MCAP file alone (Ctrl-C to stop)."""
+    # Not through _guard: that imports the pipeline's stage modules, and the viewer reads MCAP only.
+    from sutm.viewer.app import serve
+    from sutm.viewer.mcap_reader import ViewerError
+
+    try:
+        serve(mcap, host=host, port=port, block=True)
+    except ViewerError as exc:
+        _fail(2, f"error: {exc}")
+    except KeyboardInterrupt:
+        pass
+    except Exception as exc:  # noqa: BLE001
+        if os.environ.get("SUTM_DEBUG"):
+            raise
+        _fail(1, f"internal error: {type(exc).__name__}: {exc} (set SUTM_DEBUG=1 for a traceback)")
+
+
 def main() -> None:
     app()
 

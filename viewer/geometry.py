@@ -1,0 +1,137 @@
+"""Numpy mesh and line helpers for the viewer (no scene-library calls here)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def ccw(footprint: np.ndarray) -> np.ndarray:
+    """The footprint (K, 2) in counter-clockwise order (seen from +z)."""
+    fp = np.asarray(footprint, dtype=float).reshape(-1, 2)
+    x, y = fp[:, 0], fp[:, 1]
+    area2 = np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y)
+    return fp[::-1].copy() if area2 < 0 else fp
+
+
+def extrude(footprint: np.ndarray, z_min: float, z_max: float) -> tuple[np.ndarray, np.ndarray]:
+    """Closed prism over a convex footprint: vertices (2K, 3) float32, faces (4K-4, 3) uint32.
+
+    Faces wind outward (counter-clockwise seen from outside); the caps are fans (convex footprint).
+    """
+    fp = ccw(footprint)
+    k = len(fp)
+    if k < 3:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint32)
+    bottom = np.column_stack([fp, np.full(k, z_min)])
+    top = np.column_stack([fp, np.full(k, z_max)])
+    verts = np.concatenate([bottom, top]).astype(np.float32)
+    i = np.arange(k)
+    j = (i + 1) % k
+    sides = np.concatenate([np.column_stack([i, j, j + k]), np.column_stack([i, j + k, i + k])])
+    fan = np.arange(1, k - 1)
+    top_cap = np.column_stack([np.full(k - 2, k), fan + k, fan + k + 1])
+    bottom_cap = np.column_stack([np.zeros(k - 2, int), fan + 1, fan])
+    faces = np.concatenate([sides, top_cap, bottom_cap]).astype(np.uint32)
+    return verts, faces
+
+
+def merge(meshes: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """Concatenate (vertices, faces) pairs into one mesh."""
+    verts, faces, off = [], [], 0
+    for v, f in meshes:
+        if not len(v):
+            continue
+        verts.append(v)
+        faces.append(f + off)
+        off += len(v)
+    if not verts:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint32)
+    return np.concatenate(verts).astype(np.float32), np.concatenate(faces).astype(np.uint32)
+
+
+def icosphere(subdivisions: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Unit icosphere: subdivision 0 has 12 vertices / 20 faces, 1 has 42 / 80, 2 has 162 / 320."""
+    p = (1.0 + 5 ** 0.5) / 2.0
+    v = [(-1, p, 0), (1, p, 0), (-1, -p, 0), (1, -p, 0), (0, -1, p), (0, 1, p), (0, -1, -p), (0, 1, -p),
+         (p, 0, -1), (p, 0, 1), (-p, 0, -1), (-p, 0, 1)]
+    f = [(0, 11, 5), (0, 5, 1), (0, 1, 7), (0, 7, 10), (0, 10, 11), (1, 5, 9), (5, 11, 4), (11, 10, 2),
+         (10, 7, 6), (7, 1, 8), (3, 9, 4), (3, 4, 2), (3, 2, 6), (3, 6, 8), (3, 8, 9), (4, 9, 5),
+         (2, 4, 11), (6, 2, 10), (8, 6, 7), (9, 8, 1)]
+    verts = [np.array(x, float) / np.linalg.norm(x) for x in v]
+    faces = f
+    for _ in range(subdivisions):
+        cache: dict[tuple[int, int], int] = {}
+
+        def mid(a: int, b: int) -> int:
+            key = (min(a, b), max(a, b))
+            if key not in cache:
+                m = verts[a] + verts[b]
+                verts.append(m / np.linalg.norm(m))
+                cache[key] = len(verts) - 1
+            return cache[key]
+
+        new = []
+        for a, b, c in faces:
+            ab, bc, ca = mid(a, b), mid(b, c), mid(c, a)
+            new += [(a, ab, ca), (b, bc, ab), (c, ca, bc), (ab, bc, ca)]
+        faces = new
+    return np.array(verts, np.float32), np.array(faces, np.uint32)
+
+
+def polyline_segments(points: np.ndarray) -> np.ndarray:
+    """Consecutive segments (N-1, 2, 3) of a polyline (N, 3); rows with NaN are dropped."""
+    p = np.asarray(points, dtype=float).reshape(-1, 3)
+    seg = np.stack([p[:-1], p[1:]], axis=1)
+    return seg[np.all(np.isfinite(seg), axis=(1, 2))].astype(np.float32)
+
+
+def many_polylines(paths: np.ndarray) -> np.ndarray:
+    """Segments (S*(K-1), 2, 3) of S polylines (S, K, 3)."""
+    p = np.asarray(paths, dtype=float)
+    if p.ndim != 3 or p.shape[1] < 2:
+        return np.zeros((0, 2, 3), np.float32)
+    seg = np.stack([p[:, :-1], p[:, 1:]], axis=2).reshape(-1, 2, 3)
+    return seg[np.all(np.isfinite(seg), axis=(1, 2))].astype(np.float32)
+
+
+def lift(xy: np.ndarray, z: float) -> np.ndarray:
+    """(…, 2) horizontal points at height z -> (…, 3)."""
+    xy = np.asarray(xy, dtype=float)
+    return np.concatenate([xy, np.full(xy.shape[:-1] + (1,), z)], axis=-1)
+
+
+def nice_step(span: float, target_cells: int = 12) -> float:
+    """A 1-2-5 grid step giving about target_cells cells over span."""
+    raw = max(span, 1e-9) / target_cells
+    mag = 10 ** np.floor(np.log10(raw))
+    for m in (1, 2, 5, 10):
+        if m * mag >= raw:
+            return float(m * mag)
+    return float(10 * mag)
+
+
+def camera_pose(lo: np.ndarray, hi: np.ndarray, fov: float,
+                direction=(-0.3, -1.0, 0.55), aspect: float = 1.3,
+                margin: float = 1.06) -> tuple[np.ndarray, np.ndarray]:
+    """Camera position and look-at framing the box [lo, hi] seen from `direction`.
+
+    fov is the vertical field of view [rad]; aspect the usable width/height of the view (the
+    control panel covers part of the window). Every box corner is fitted in perspective: a corner
+    at lateral offsets (a, b) and depth c towards the camera needs distance >= max(|a|/tan_h,
+    |b|/tan_v) + c.
+    """
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    center = 0.5 * (lo + hi)
+    d = np.asarray(direction, float)
+    d = d / np.linalg.norm(d)
+    up = np.array([0.0, 0.0, 1.0])
+    right = np.cross(-d, up)
+    right /= np.linalg.norm(right)
+    vup = np.cross(right, -d)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    rel = corners - center
+    tan_v = np.tan(fov / 2) / margin
+    tan_h = tan_v * aspect
+    need = np.maximum(np.abs(rel @ right) / tan_h, np.abs(rel @ vup) / tan_v) + rel @ d
+    dist = max(float(np.max(need)), 5.0)
+    return center + d * dist, center

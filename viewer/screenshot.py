@@ -1,0 +1,80 @@
+"""Save a screenshot of the viewer on a run: `python -m sutm.viewer.screenshot RUN.mcap OUT.png`.
+
+Starts the viewer in-process on a free local port, opens it in headless Chromium (Playwright with
+Debian's /usr/bin/chromium), waits until the scene has streamed in and settled, optionally moves
+the timeline, and saves the whole page (3D view and control panel) as a PNG.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from . import browser
+from .app import serve_app
+from .mcap_reader import RunFileError
+
+
+def screenshot(mcap_path: str | Path, out_png: str | Path, width: int = 1600, height: int = 1000,
+               step_fraction: float = 0.55, timeout: float = 60.0) -> Path:
+    """Render the viewer on `mcap_path` and write the page to `out_png`; returns the path."""
+    from playwright.sync_api import sync_playwright
+
+    out_png = Path(out_png)
+    app = serve_app(mcap_path, host="127.0.0.1", port=0, verbose=False)
+    server = app.server
+    try:
+        # Show the vehicle part-way along the flight so its ellipsoid is visible.
+        n = len(app.plan()[0].t)
+        app.time_slider.value = int(round(step_fraction * (n - 1)))
+        with sync_playwright() as p:
+            b = browser.launch(p)
+            try:
+                page = b.new_page(viewport={"width": width, "height": height}, device_scale_factor=1)
+                page.goto(f"http://127.0.0.1:{server.get_port()}/", wait_until="domcontentloaded")
+                client = browser.wait_for_client(server, timeout=timeout)
+                browser.wait_for_scene(client, width=min(width, 800), height=min(height, 500),
+                                       timeout=timeout)
+                _dismiss_notifications(page)
+                time.sleep(1.0)  # let the GUI panel's plots lay out
+                out_png.parent.mkdir(parents=True, exist_ok=True)
+                page.screenshot(path=str(out_png))
+            finally:
+                b.close()
+    finally:
+        app.close()
+        server.stop()
+    return out_png
+
+
+def _dismiss_notifications(page) -> None:
+    """Hide viser's toasts (e.g. "Software WebGL rendering detected" under SwiftShader)."""
+    page.add_style_tag(content=".mantine-Notification-root, .mantine-Notifications-root "
+                               "{display: none !important;}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m sutm.viewer.screenshot", description=__doc__.splitlines()[0])
+    ap.add_argument("mcap", help="run file (RUN.mcap)")
+    ap.add_argument("out", help="output PNG")
+    ap.add_argument("--width", type=int, default=1600)
+    ap.add_argument("--height", type=int, default=1000)
+    ap.add_argument("--at", type=float, default=0.55, help="timeline position as a fraction of the flight")
+    args = ap.parse_args(argv)
+    try:
+        path = screenshot(args.mcap, args.out, args.width, args.height, args.at)
+    except RunFileError as exc:
+        print(f"sutm screenshot: error: {exc}", file=sys.stderr)
+        return 2
+    except ImportError:
+        print("sutm screenshot: error: playwright is not installed (pip install playwright; "
+              "Chromium from apt)", file=sys.stderr)
+        return 2
+    print(path)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
