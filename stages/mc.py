@@ -522,7 +522,7 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
 
     n_chunks = -(-runs // CHUNK_RUNS)
     if batch_chunks is None:
-        batch_chunks = max(8, 4 * nb.get_num_threads())
+        batch_chunks = max(16, 8 * nb.get_num_threads())
     batch_chunks = max(1, min(int(batch_chunks), n_chunks))
     T1 = np.zeros((K + 1, n))
     T2 = np.zeros((K + 1, ntri))
@@ -541,9 +541,12 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
         nc = min(batch_chunks, n_chunks - first)
         for arr in (B1, B2, B3, B4, BV, BC):
             arr.fill(0)
-        mc_batch_kernel(model.model_id, params, x_fine, ref_fine, g.lc_substeps, g.dt, S0, seed_u,
-                        first, nc, CHUNK_RUNS, runs, pos_idx, ZIG_KI, ZIG_WI, ZIG_FI, face_A, face_b,
-                        obs_off, lb, lb_min, prune, samples, B1, B2, B3, B4, BV, BC)
+        # dynamic scheduling (one chunk at a time) balances threads slowed by other processes;
+        # every chunk writes only its own slots, so the schedule cannot change a result
+        with nb.parallel_chunksize(1):
+            mc_batch_kernel(model.model_id, params, x_fine, ref_fine, g.lc_substeps, g.dt, S0, seed_u,
+                            first, nc, CHUNK_RUNS, runs, pos_idx, ZIG_KI, ZIG_WI, ZIG_FI, face_A, face_b,
+                            obs_off, lb, lb_min, prune, samples, B1, B2, B3, B4, BV, BC)
         _add_in_order(T1, B1, nc)
         _add_in_order(T2, B2, nc)
         _add_in_order(T3, B3, nc)
