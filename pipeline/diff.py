@@ -1,0 +1,561 @@
+"""Compare two runs' MCAP files decoded, topic by topic, with numeric tolerances (`sutm diff A B`).
+
+What is compared (never the file bytes: the MCAP header records library versions):
+  * the set of topics, and per topic the number of messages and each message's log time;
+  * every message's decoded JSON tree, message i of A against message i of B: objects must have
+    the same keys, arrays the same length, strings, booleans and null must be equal exactly (null
+    against a number is a difference), and numbers must satisfy
+
+        |a - b| <= atol + rtol * |b|          (B is the reference)
+
+    with the topic's (rtol, atol) from the table below; `--rtol` / `--atol` override every topic.
+    Log times must agree to 1 ns + rtol * t;
+  * the MCAP metadata records (as `metadata:<name>`) and attachments (as `attachment:<name>`),
+    exactly, less the ignored keys.
+Keys listed as ignored are skipped wherever they occur in that topic's messages: they hold wall
+clock times or file paths, which differ from run to run by nature.
+
+Tolerances per topic (first matching pattern wins; `*` matches any rest of the topic name):
+
+  topic                          rtol   atol   ignored keys           why
+  /sutm/scenario                 1e-9   1e-9   source                 inputs; `source` is a path
+  /sutm/nominal, /sutm/nominal_final
+                                 1e-9   1e-9                          deterministic RK4 [m, m/s, rad]
+  /sutm/lc                       1e-9   1e-12                         deterministic; P [units^2] is small
+  /sutm/tube*, /sutm/scan*       1e-9   1e-9                          closed-form / exact active sets
+  /sutm/mc/*                     1e-9   1e-9                          statistical, but deterministic per
+                                                                      (seed, runs): not thread-count
+                                                                      dependent, so held as tight
+  /sutm/replan/*                 1e-9   1e-9   seconds                seeded planner; wall-clock times
+  /sutm/summary                  1e-9   1e-9   stage_seconds, seconds, wall-clock times, paths, and the
+                                               mcap, source,          terminal rows (their text embeds
+                                               replanned_scenario,    the seconds; the numbers they show
+                                               report_lines           are compared in their own fields)
+  /scene/*, /tf, /vehicle/pose   1e-9   1e-9                          drawn from the data topics
+  metadata:scenario              exact         source
+  anything else                  1e-9   1e-9
+
+Why 1e-9: on one machine every stage is bit-for-bit repeatable (the numba kernels, the MC's
+per-run random streams and its chunk-order summation, the seeded planner), so two runs of the same
+inputs and seed compare with zero difference. On another machine of the same kind, or after a
+library update, the last bits may differ (libm, vectorisation); through the stable closed loop
+such differences stay near 1e-13 relative, far inside 1e-9, while a real model change (1 % of the
+drag coefficient) moves the covariance by ~1e-3 relative -- six orders of magnitude above. The
+atol terms only absorb round-off around values that are zero in exact arithmetic. Comparing two
+different seeds is a statistical question (use e.g. --rtol 0.3 on the MC topics' run files), not
+a regression, and is not what this tool is for. Discrete outcomes (a Monte Carlo sample whose
+ziggurat draw falls the other side of a layer edge, an RRT* branch, a collision flag) can in
+principle flip across machines; then the report names the topic and path.
+
+Report: per differing topic the first difference in file order and the largest one (by its ratio
+to the tolerance), with the JSON path, e.g.
+    /sutm/lc[17].P[40]: 0.0012345 vs 0.0012346 (abs 1e-07, rel 8.1e-05)
+Exit codes of `diff_command`: 0 equal within tolerance, 1 different, 2 a file is unreadable or
+not a sutm run (one line on stderr, no traceback).
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import json
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+PROFILE = "sutm"
+EXIT_EQUAL, EXIT_DIFFERENT, EXIT_UNREADABLE = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class Tolerance:
+    rtol: float
+    atol: float
+    ignore: frozenset = frozenset()
+
+    def override(self, rtol: float | None, atol: float | None) -> "Tolerance":
+        return Tolerance(self.rtol if rtol is None else float(rtol), self.atol if atol is None else float(atol),
+                         self.ignore)
+
+
+_SUMMARY_VOLATILE = frozenset({"stage_seconds", "seconds", "mcap", "source", "replanned_scenario", "report_lines"})
+TIGHT = Tolerance(1e-9, 1e-9)
+
+#: (topic patterns, tolerance) -- first match wins; see the module docstring for the reasons.
+TOLERANCES: tuple[tuple[tuple[str, ...], Tolerance], ...] = (
+    (("/sutm/scenario",), Tolerance(1e-9, 1e-9, frozenset({"source"}))),
+    (("/sutm/nominal", "/sutm/nominal_final"), Tolerance(1e-9, 1e-9)),
+    (("/sutm/lc",), Tolerance(1e-9, 1e-12)),
+    (("/sutm/tube*", "/sutm/scan*"), Tolerance(1e-9, 1e-9)),
+    (("/sutm/mc/*",), Tolerance(1e-9, 1e-9)),
+    (("/sutm/replan/*",), Tolerance(1e-9, 1e-9, frozenset({"seconds"}))),
+    (("/sutm/summary",), Tolerance(1e-9, 1e-9, _SUMMARY_VOLATILE)),
+    (("/scene/*", "/tf", "/vehicle/pose"), Tolerance(1e-9, 1e-9)),
+    (("metadata:scenario",), Tolerance(0.0, 0.0, frozenset({"source"}))),
+    (("metadata:*", "attachment:*"), Tolerance(0.0, 0.0)),
+)
+
+
+def tolerance_for(topic: str, rtol: float | None = None, atol: float | None = None) -> Tolerance:
+    """The topic's tolerance from TOLERANCES (default TIGHT), with optional overrides."""
+    for patterns, tol in TOLERANCES:
+        if any(fnmatch.fnmatchcase(topic, p) for p in patterns):
+            return tol.override(rtol, atol)
+    return TIGHT.override(rtol, atol)
+
+
+class DiffError(Exception):
+    """A file that cannot be compared: unreadable, not MCAP, or not a sutm run."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading
+# ---------------------------------------------------------------------------------------------
+
+@dataclass
+class RunFile:
+    """A run's messages per topic in file order (log time [ns], raw JSON bytes), plus metadata."""
+
+    path: Path
+    topics: dict[str, list[tuple[int, bytes]]]
+    metadata: dict[str, dict]
+    attachments: dict[str, bytes]
+
+
+def read_run(path: str | Path) -> RunFile:
+    """Read a sutm MCAP file; raises DiffError (one-line message) if it cannot be compared."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    path = Path(path)
+    try:
+        f = open(path, "rb")
+    except OSError as exc:
+        raise DiffError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    with f:
+        try:
+            if f.read(8) != b"\x89MCAP0\r\n":
+                raise DiffError(f"{path}: not an MCAP file")
+            f.seek(0)
+            reader = make_reader(f)
+            header = reader.get_header()
+            if header.profile != PROFILE:
+                raise DiffError(f"{path}: not a sutm run (MCAP profile {header.profile!r}, expected {PROFILE!r})")
+            topics: dict[str, list[tuple[int, bytes]]] = {}
+            for _schema, channel, message in reader.iter_messages(log_time_order=False):
+                if channel.message_encoding != "json":
+                    raise DiffError(f"{path}: topic {channel.topic} has message encoding "
+                                    f"{channel.message_encoding!r}, not json: not a sutm run")
+                topics.setdefault(channel.topic, []).append((message.log_time, bytes(message.data)))
+            metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+            attachments = {a.name: bytes(a.data) for a in reader.iter_attachments()}
+        except DiffError:
+            raise
+        except (McapError, EOFError, OSError, ValueError, KeyError, IndexError, TypeError, AssertionError) as exc:
+            raise DiffError(f"{path}: unreadable MCAP file ({type(exc).__name__}: {exc})") from None
+    return RunFile(path, topics, metadata, attachments)
+
+
+def _decode(run: RunFile, topic: str, i: int, data: bytes):
+    try:
+        return json.loads(data)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise DiffError(f"{run.path}: message {i} on {topic} is not valid JSON ({exc})") from None
+
+
+# ---------------------------------------------------------------------------------------------
+# Comparing
+# ---------------------------------------------------------------------------------------------
+
+@dataclass
+class Difference:
+    """One difference; `ratio` is |a-b| / (atol + rtol |b|) for numbers, inf for structural ones."""
+
+    path: str
+    a: object
+    b: object
+    kind: str  # "value" (numbers), "string", "bool", "null", "type", "length", "keys", "count", "log_time", "topic"
+    abs: float = math.inf
+    rel: float = math.inf
+    ratio: float = math.inf
+
+    def describe(self) -> str:
+        if self.kind in ("value", "log_time") and isinstance(self.a, float) and isinstance(self.b, float):
+            digits = 6 if not math.isfinite(self.rel) or self.rel <= 0 else int(min(17, max(6, 2 - math.log10(self.rel))))
+            rel = "inf" if not math.isfinite(self.rel) else f"{self.rel:.2g}"
+            unit = " ns" if self.kind == "log_time" else ""
+            return (f"{self.path}: {self.a:.{digits}g}{unit} vs {self.b:.{digits}g}{unit} "
+                    f"(abs {self.abs:.2g}, rel {rel})")
+        if self.kind == "string":
+            return f"{self.path}: {_string_context(self.a, self.b)} (string)"
+        return f"{self.path}: {_short(self.a)} vs {_short(self.b)} ({self.kind})"
+
+
+def _string_context(a: str, b: str, width: int = 24) -> str:
+    """Two strings around their first difference: `...abc... vs ...abd... at char N`."""
+    if len(a) + len(b) <= 2 * width:
+        return f"{json.dumps(a)} vs {json.dumps(b)}"
+    i = next((k for k, (x, y) in enumerate(zip(a, b)) if x != y), min(len(a), len(b)))
+    lo = max(0, i - width // 2)
+
+    def cut(s):
+        return ("..." if lo else "") + json.dumps(s[lo:lo + width])[1:-1] + ("..." if lo + width < len(s) else "")
+
+    return f'"{cut(a)}" vs "{cut(b)}" at char {i} (lengths {len(a)}, {len(b)})'
+
+
+def _short(v) -> str:
+    s = v if isinstance(v, str) and v.startswith("<") else json.dumps(v)
+    return s if len(s) <= 60 else s[:57] + "..."
+
+
+def _kind(v) -> str:
+    if v is None:
+        return "null"
+    if isinstance(v, bool):
+        return "bool"
+    if isinstance(v, (int, float)):
+        return "number"
+    if isinstance(v, str):
+        return "string"
+    if isinstance(v, list):
+        return "array"
+    return "object"
+
+
+@dataclass
+class TopicDiff:
+    topic: str
+    count_a: int
+    count_b: int
+    tolerance: Tolerance
+    n_differences: int = 0
+    messages_differing: int = 0
+    shown: list[Difference] = field(default_factory=list)  # the first `max_report`
+    largest: Difference | None = None
+
+
+class _Sink:
+    """Collects differences: counts them, keeps the first few and the largest."""
+
+    def __init__(self, td: TopicDiff, max_report: int):
+        self.td, self.max_report = td, max(1, max_report)
+
+    def add(self, d: Difference) -> None:
+        td = self.td
+        td.n_differences += 1
+        if len(td.shown) < self.max_report:
+            td.shown.append(d)
+        if td.largest is None or d.ratio > td.largest.ratio:
+            td.largest = d
+
+
+def _fmt_path(prefix: str, parts: list) -> str:
+    return prefix + "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in parts)
+
+
+def _is_num(v) -> bool:
+    t = type(v)
+    return t is float or t is int
+
+
+def _numbers(a, b, tol: Tolerance, prefix, parts, sink) -> None:
+    x = float(a)
+    y = float(b)
+    d = abs(x - y)
+    bound = tol.atol + tol.rtol * abs(y)
+    if d > bound:
+        sink.add(Difference(_fmt_path(prefix, parts), x, y, "value", d, d / abs(y) if y else math.inf,
+                            d / bound if bound > 0 else math.inf))
+
+
+def _numeric_arrays(a: list, b: list, tol: Tolerance, prefix, parts, sink) -> None:
+    x = np.asarray(a, dtype=float)
+    y = np.asarray(b, dtype=float)
+    d = np.abs(x - y)
+    bound = tol.atol + tol.rtol * np.abs(y)
+    bad = np.flatnonzero(d > bound)
+    for i in bad:
+        i = int(i)
+        parts.append(i)
+        _numbers(a[i], b[i], tol, prefix, parts, sink)
+        parts.pop()
+
+
+_QUAT_KEYS = frozenset("xyzw")
+
+
+def _quat_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) of quaternions (..., 4) [w, x, y, z] (normalised here)."""
+    q = q / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), 1e-300)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
+
+
+def _orientation_ok(qa: np.ndarray, qb: np.ndarray, sa, sb, tol: Tolerance) -> np.ndarray:
+    """Per row (..., 4): is orientation qa the same as qb? q and -q are one rotation; with semi-axes
+    sa, sb (..., 3) given, the orientations of two ellipsoids are the same if their matrices
+    R diag(s^2) R^T agree (within equal semi-axes the axes themselves are arbitrary)."""
+    bound = tol.atol + tol.rtol * np.abs(qb)
+    ok = np.all(np.abs(qa - qb) <= bound, axis=-1) | np.all(np.abs(qa + qb) <= bound, axis=-1)
+    if sa is not None and not np.all(ok):
+        Ra, Rb = _quat_matrix(qa), _quat_matrix(qb)
+        Ea = Ra @ (np.asarray(sa)[..., :, None] ** 2 * np.swapaxes(Ra, -1, -2))
+        Eb = Rb @ (np.asarray(sb)[..., :, None] ** 2 * np.swapaxes(Rb, -1, -2))
+        scale = np.max(np.abs(Eb), axis=(-1, -2))
+        ok |= np.all(np.abs(Ea - Eb) <= (tol.atol + tol.rtol * scale)[..., None, None], axis=(-1, -2))
+    return ok
+
+
+def _num_array(v, shape_tail: tuple) -> np.ndarray | None:
+    """v as a float array whose shape ends in shape_tail, or None if it is not one (nulls, strings...)."""
+    try:
+        x = np.asarray(v, dtype=float)
+    except (TypeError, ValueError):
+        return None
+    if x.ndim < len(shape_tail) or x.shape[x.ndim - len(shape_tail):] != shape_tail or not np.all(np.isfinite(x)):
+        return None
+    if any(isinstance(e, bool) for e in np.asarray(v, dtype=object).ravel()):
+        return None
+    return x
+
+
+def _xyzw(d) -> list | None:
+    if type(d) is dict and d.keys() == _QUAT_KEYS and all(map(_is_num, d.values())):
+        return [d["w"], d["x"], d["y"], d["z"]]
+    return None
+
+
+def _xyz(d) -> list | None:
+    if type(d) is dict and d.keys() == {"x", "y", "z"} and all(map(_is_num, d.values())):
+        return [d["x"], d["y"], d["z"]]
+    return None
+
+
+def _aligned(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
+    """qa with the sign of each row chosen closest to qb (q and -q are one rotation)."""
+    flip = np.max(np.abs(qa + qb), axis=-1) < np.max(np.abs(qa - qb), axis=-1)
+    return np.where(flip[..., None], -qa, qa)
+
+
+def _special_orientation(a: dict, b: dict, tol: Tolerance) -> tuple[str | None, object]:
+    """Orientation keys of a compared as rotations, not as numbers: `quat_wxyz` beside `semi_axes` (a
+    tube sample, as the ellipsoid), or an x/y/z/w `orientation` / `rotation` (up to sign).
+    Returns (key, None) if a's value there is equivalent to b's (skip it), (key, a's value with
+    the signs aligned to b's) if not, or (None, None) if a has no such key."""
+    if "quat_wxyz" in a and "quat_wxyz" in b and "semi_axes" in a and "semi_axes" in b:
+        qa, qb = _num_array(a["quat_wxyz"], (4,)), _num_array(b["quat_wxyz"], (4,))
+        sa, sb = _num_array(a["semi_axes"], (3,)), _num_array(b["semi_axes"], (3,))
+        if (qa is not None and qb is not None and sa is not None and sb is not None
+                and qa.shape == qb.shape and sa.shape == sb.shape and qa.shape[:-1] == sa.shape[:-1]):
+            if np.all(_orientation_ok(qa, qb, sa, sb, tol)):
+                return "quat_wxyz", None
+            return "quat_wxyz", _aligned(qa, qb).tolist()
+        return None, None
+    for key in ("orientation", "rotation"):
+        qa, qb = _xyzw(a.get(key)), _xyzw(b.get(key))
+        if qa is not None and qb is not None:
+            qa, qb = np.array(qa, float), np.array(qb, float)
+            if _orientation_ok(qa, qb, None, None, tol):
+                return key, None
+            w, x, y, z = _aligned(qa, qb).tolist()
+            return key, {"x": x, "y": y, "z": z, "w": w}
+    return None, None
+
+
+def _sphere_orientation_ok(a: dict, b: dict, parts: list, tol: Tolerance) -> bool:
+    """A SpherePrimitive (in a `spheres` list): orientation compared as the ellipsoid it draws."""
+    if len(parts) < 2 or parts[-2] != "spheres" or "pose" not in a or "pose" not in b:
+        return False
+    pa, pb = a["pose"], b["pose"]
+    if type(pa) is not dict or type(pb) is not dict:
+        return False
+    qa, qb = _xyzw(pa.get("orientation")), _xyzw(pb.get("orientation"))
+    sa, sb = _xyz(a.get("size")), _xyz(b.get("size"))
+    if qa is None or qb is None or sa is None or sb is None:
+        return False
+    return bool(_orientation_ok(np.array(qa, float), np.array(qb, float), np.array(sa) / 2, np.array(sb) / 2, tol))
+
+
+def _compare(a, b, tol: Tolerance, prefix: str, parts: list, sink: _Sink) -> None:
+    ta, tb = type(a), type(b)
+    if ta is dict and tb is dict:
+        key, aligned = _special_orientation(a, b, tol)
+        skip = key if aligned is None else None
+        if aligned is not None:
+            a = dict(a, **{key: aligned})
+        if _sphere_orientation_ok(a, b, parts, tol):
+            pa, pb = a["pose"], b["pose"]
+            a = dict(a, pose={k: v for k, v in pa.items() if k != "orientation"})
+            b = dict(b, pose={k: v for k, v in pb.items() if k != "orientation"})
+        for k, va in a.items():
+            if k in tol.ignore or k == skip:
+                continue
+            if k not in b:
+                sink.add(Difference(_fmt_path(prefix, parts + [k]), _short(va), "<missing>", "keys"))
+                continue
+            parts.append(k)
+            _compare(va, b[k], tol, prefix, parts, sink)
+            parts.pop()
+        for k in b:
+            if k not in a and k not in tol.ignore:
+                sink.add(Difference(_fmt_path(prefix, parts + [k]), "<missing>", _short(b[k]), "keys"))
+        return
+    if ta is list and tb is list:
+        if len(a) != len(b):
+            sink.add(Difference(_fmt_path(prefix, parts), f"<{len(a)} items>", f"<{len(b)} items>", "length"))
+            return
+        if a and all(map(_is_num, a)) and all(map(_is_num, b)):
+            _numeric_arrays(a, b, tol, prefix, parts, sink)
+            return
+        for i, (va, vb) in enumerate(zip(a, b)):
+            parts.append(i)
+            _compare(va, vb, tol, prefix, parts, sink)
+            parts.pop()
+        return
+    if _is_num(a) and _is_num(b):
+        _numbers(a, b, tol, prefix, parts, sink)
+        return
+    if ta is tb and ta in (str, bool, type(None)):
+        if a != b:
+            sink.add(Difference(_fmt_path(prefix, parts), a, b, _kind(a)))
+        return
+    sink.add(Difference(_fmt_path(prefix, parts), _short(a) if not isinstance(a, (dict, list)) else f"<{_kind(a)}>",
+                        _short(b) if not isinstance(b, (dict, list)) else f"<{_kind(b)}>", "type"))
+
+
+def compare_topic(topic: str, run_a: RunFile, run_b: RunFile, tol: Tolerance, max_report: int = 1) -> TopicDiff:
+    ma, mb = run_a.topics.get(topic, []), run_b.topics.get(topic, [])
+    td = TopicDiff(topic, len(ma), len(mb), tol)
+    sink = _Sink(td, max_report)
+    if len(ma) != len(mb):
+        sink.add(Difference(f"{topic}", f"<{len(ma)} messages>", f"<{len(mb)} messages>", "count"))
+    for i, ((ta, da), (tb, db)) in enumerate(zip(ma, mb)):
+        before = td.n_differences
+        prefix = f"{topic}[{i}]"
+        dt = abs(ta - tb)
+        bound = 1.0 + tol.rtol * abs(tb)
+        if dt > bound:
+            sink.add(Difference(prefix + " log_time", float(ta), float(tb), "log_time", float(dt),
+                                dt / abs(tb) if tb else math.inf, dt / bound))
+        if da != db:
+            _compare(_decode(run_a, topic, i, da), _decode(run_b, topic, i, db), tol, prefix, [], sink)
+        if td.n_differences > before:
+            td.messages_differing += 1
+    return td
+
+
+def _compare_mapping(name: str, a: dict | None, b: dict | None, tol: Tolerance, max_report: int) -> TopicDiff:
+    td = TopicDiff(name, int(a is not None), int(b is not None), tol)
+    sink = _Sink(td, max_report)
+    if a is None or b is None:
+        sink.add(Difference(name, "<absent>" if a is None else "<present>",
+                            "<absent>" if b is None else "<present>", "topic"))
+    else:
+        _compare(a, b, tol, name, [], sink)
+    td.messages_differing = int(td.n_differences > 0)
+    return td
+
+
+@dataclass
+class DiffResult:
+    path_a: Path
+    path_b: Path
+    topics: dict[str, TopicDiff]  # every topic in either file, plus metadata:/attachment: entries
+    only_a: list[str]
+    only_b: list[str]
+    overridden: bool = False
+
+    @property
+    def different(self) -> dict[str, TopicDiff]:
+        return {t: d for t, d in self.topics.items() if d.n_differences}
+
+    @property
+    def equal(self) -> bool:
+        return not self.only_a and not self.only_b and not self.different
+
+    def report(self) -> str:
+        n_msgs = sum(d.count_b for t, d in self.topics.items() if not t.startswith(("metadata:", "attachment:")))
+        n_topics = sum(1 for t in self.topics if not t.startswith(("metadata:", "attachment:")))
+        lines = [f"a: {self.path_a}", f"b: {self.path_b} (reference: |a-b| <= atol + rtol |b|)"]
+        if self.equal:
+            lines.append(f"EQUAL within tolerance: {n_topics} topics, {n_msgs} messages"
+                         + (" (tolerance overridden)" if self.overridden else ""))
+            return "\n".join(lines)
+        diff = self.different
+        lines.append(f"DIFFERENT: {len(diff)} of {len(self.topics)} topics/records differ"
+                     + (f"; only in a: {', '.join(self.only_a)}" if self.only_a else "")
+                     + (f"; only in b: {', '.join(self.only_b)}" if self.only_b else ""))
+        for topic in sorted(diff):
+            d = diff[topic]
+            tol = d.tolerance
+            lines.append(f"{topic}: {d.n_differences} difference{'s' if d.n_differences != 1 else ''} in "
+                         f"{d.messages_differing} of {max(d.count_a, d.count_b)} messages "
+                         f"(rtol {tol.rtol:g}, atol {tol.atol:g})")
+            for k, x in enumerate(d.shown):
+                lines.append(f"  {'first:  ' if k == 0 else '        '} {x.describe()}")
+            if d.largest is not None and d.largest not in d.shown:
+                lines.append(f"  largest: {d.largest.describe()}")
+            elif d.largest is not None and len(d.shown) == 1:
+                lines.append("  largest: (the first)")
+        return "\n".join(lines)
+
+
+def diff_runs(a: str | Path | RunFile, b: str | Path | RunFile, rtol: float | None = None, atol: float | None = None,
+              max_report: int = 1, topics: list[str] | None = None) -> DiffResult:
+    """Compare run A against reference run B (paths or RunFile); raises DiffError for unreadable files.
+
+    `topics` restricts the comparison to those topics (default: all topics, metadata and attachments).
+    """
+    ra = a if isinstance(a, RunFile) else read_run(a)
+    rb = b if isinstance(b, RunFile) else read_run(b)
+    names = sorted(set(ra.topics) | set(rb.topics)) if topics is None else list(topics)
+    result = DiffResult(ra.path, rb.path, {}, sorted(set(ra.topics) - set(rb.topics)),
+                        sorted(set(rb.topics) - set(ra.topics)), overridden=rtol is not None or atol is not None)
+    if topics is not None:
+        result.only_a = [t for t in result.only_a if t in names]
+        result.only_b = [t for t in result.only_b if t in names]
+    for t in names:
+        result.topics[t] = compare_topic(t, ra, rb, tolerance_for(t, rtol, atol), max_report)
+        if t in result.only_a or t in result.only_b:
+            td = result.topics[t]
+            _Sink(td, max_report).add(Difference(t, f"<{td.count_a} messages>", f"<{td.count_b} messages>",
+                                                 "topic"))
+    if topics is None:
+        for name in sorted(set(ra.metadata) | set(rb.metadata)):
+            key = f"metadata:{name}"
+            result.topics[key] = _compare_mapping(key, ra.metadata.get(name), rb.metadata.get(name),
+                                                  tolerance_for(key), max_report)
+        for name in sorted(set(ra.attachments) | set(rb.attachments)):
+            key = f"attachment:{name}"
+            da, db = ra.attachments.get(name), rb.attachments.get(name)
+            td = TopicDiff(key, int(da is not None), int(db is not None), tolerance_for(key))
+            if da != db:
+                _Sink(td, max_report).add(Difference(
+                    key, "<absent>" if da is None else f"<{len(da)} bytes>",
+                    "<absent>" if db is None else f"<{len(db)} bytes>", "value" if da and db else "topic"))
+                td.messages_differing = 1
+            result.topics[key] = td
+    return result
+
+
+def diff_command(a: Path, b: Path, rtol: float | None, atol: float | None, max_report: int) -> int:
+    """`sutm diff A B`: print the report, return 0 (equal within tolerance), 1 (different) or 2
+    (unreadable / not a sutm run; one line on stderr). B is the reference; `max_report` is how many
+    differences per topic are listed in file order (the largest is always added)."""
+    for name, v in (("--rtol", rtol), ("--atol", atol)):
+        if v is not None and not (math.isfinite(v) and v >= 0):
+            print(f"sutm: error: {name} must be a finite number >= 0 (got {v})", file=sys.stderr)
+            return EXIT_UNREADABLE
+    try:
+        result = diff_runs(a, b, rtol, atol, max_report)
+    except DiffError as exc:
+        print(f"sutm: error: {exc}", file=sys.stderr)
+        return EXIT_UNREADABLE
+    print(result.report())
+    return EXIT_EQUAL if result.equal else EXIT_DIFFERENT
