@@ -1,12 +1,15 @@
 """Monte Carlo speed and memory on the paper quadrotor (40 s flight, dt = 0.01 s: 4000 steps/run).
 
 Figures: median wall time of 10 000 runs (target <= 1 s) and of 100 000 runs (target <= 10 s),
-the CPU time per run-step, and the peak memory of one run of the stage measured two ways:
+the CPU time per run-step, and the peak memory of one call of the stage measured two ways:
 `tracemalloc` (numpy allocations in the calling process: accumulators, batch partial sums,
-samples, results) and the growth of ru_maxrss (all memory, incl. numba's own allocations)
-across the MC call in a fresh child process, for 10 000 and 100 000 runs. The fixed-wing (14
+samples, results) and, in a fresh child process, the peak resident set during the call minus the
+resident set before it (all memory incl. numba's own allocations; Linux VmHWM after resetting it
+through /proc/self/clear_refs, falling back to the ru_maxrss growth), for 10 000 and 100 000 runs. The fixed-wing (14
 states, 35 s) is timed as well, without a target. Timings depend on the machine being otherwise
-idle: `load_avg_1min` is recorded with each timing.
+idle: `load_avg_1min` is recorded with each timing, and `idle_estimate_s` = CPU time / threads is
+what the wall time would be on otherwise idle cores (the stage is embarrassingly parallel: runs
+are independent, the serial combine of partial sums is < 1 % of the work).
 """
 
 from __future__ import annotations
@@ -31,23 +34,44 @@ sys.path.insert(0, {root!r})
 from bench.common import prepared
 from sutm.stages.mc import run_monte_carlo
 from sutm.stages.nominal import simulate_nominal
+
+
+def status(key):
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(key + ":"):
+                return int(line.split()[1])  # kB
+
+
 prep = prepared("paper_quadrotor.yaml")
 nom = simulate_nominal(prep.model, prep.params, prep.desired, prep.grid)
 run_monte_carlo(prep.model, prep.params, nom, prep.P0, prep.obstacles, 256, 1, 30)  # load/compile
-before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+try:  # reset the RSS high-water mark (Linux >= 4.0) so VmHWM is the peak of the MC call alone
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")
+    hwm_reset = True
+except OSError:
+    hwm_reset = False
+before = status("VmRSS")
+maxrss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 run_monte_carlo(prep.model, prep.params, nom, prep.P0, prep.obstacles, {runs}, 1, 30)
-after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-print(json.dumps({{"before_kb": before, "after_kb": after}}))
+print(json.dumps({{"rss_before_kb": before, "hwm_kb": status("VmHWM"), "hwm_reset": hwm_reset,
+                  "maxrss_before_kb": maxrss_before,
+                  "maxrss_after_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}}))
 """
 
 
-def _child_rss_growth_mb(runs: int) -> tuple[float, float]:
-    """(ru_maxrss growth across the MC call, peak RSS of the child) [MB] in a fresh process."""
+def _child_rss_growth_mb(runs: int) -> tuple[float, float, str]:
+    """(peak RSS during the MC call minus RSS before it [MB], peak RSS [MB], method) in a fresh
+    process: VmHWM after resetting it via /proc/self/clear_refs, else the ru_maxrss growth."""
     code = _CHILD.format(root=str(ROOT), runs=runs)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          cwd=str(ROOT), timeout=900)
     d = json.loads(out.stdout.strip().splitlines()[-1])
-    return (d["after_kb"] - d["before_kb"]) / 1024.0, d["after_kb"] / 1024.0
+    if d["hwm_reset"]:
+        return (d["hwm_kb"] - d["rss_before_kb"]) / 1024.0, d["hwm_kb"] / 1024.0, "VmHWM (reset) - VmRSS"
+    return ((d["maxrss_after_kb"] - d["maxrss_before_kb"]) / 1024.0, d["maxrss_after_kb"] / 1024.0,
+            "ru_maxrss growth")
 
 
 def _timed(fn, repeats: int) -> tuple[float, float]:
@@ -84,6 +108,7 @@ def run(quick: bool = False) -> list[dict]:
         tracemalloc.stop()
         out.append(row(f"mc quadrotor {runs} runs x {steps} steps", wall, "s", f"<= {target:g} s", wall <= target,
                        cpu_s=cpu, ns_per_run_step_cpu=cpu / (runs * steps) * 1e9,
+                       idle_estimate_s=cpu / threads,
                        run_steps_per_s=runs * steps / wall, threads=threads, repeats=reps,
                        load_avg_1min=load, tracemalloc_peak_mb=peak))
     # the same with the scenario's obstacles (none in the paper scenario) -> identical cost;
@@ -98,9 +123,9 @@ def run(quick: bool = False) -> list[dict]:
                    load_avg_1min=os.getloadavg()[0]))
     if not quick:
         for runs in (10_000, 100_000):
-            growth, peak = _child_rss_growth_mb(runs)
-            out.append(row(f"mc quadrotor {runs} runs: ru_maxrss growth (child process)", growth, "MB",
-                           child_peak_rss_mb=peak))
+            growth, peak, how = _child_rss_growth_mb(runs)
+            out.append(row(f"mc quadrotor {runs} runs: peak RSS growth (child process)", growth, "MB",
+                           child_peak_rss_mb=peak, method=how))
     return out
 
 
