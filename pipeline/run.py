@@ -359,6 +359,12 @@ def run(prep: PreparedRun, options: RunOptions) -> dict:
             write_json_atomic(out_dir / "summary.json", summary)
             raise
         summary = summarize(prep, out, mcap_path)
+        if out.mc is not None:
+            from .figures import plot_mc_vs_lc
+
+            png = plot_mc_vs_lc(out_dir / f"{prep.scenario.name}_mc_vs_lc.png", out.nominal, out.lc, out.mc,
+                                out.mc_comparison, f"{prep.scenario.name}: LC vs Monte Carlo ({out.mc.runs} runs)")
+            summary["mc_figure"] = str(png)
         if out.replan is not None and out.replan.final is not None:
             plan_path = out_dir / f"{prep.scenario.name}_replanned.yaml"
             write_text_atomic(plan_path, replanned_scenario_yaml(prep, out.replan))

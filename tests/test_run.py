@@ -60,3 +60,13 @@ def test_failed_run_leaves_no_partial_file_and_keeps_earlier_output(quad_prep, t
         run(quad_prep, RunOptions(out_dir=tmp_path, no_mc=True, no_replan=True))
     assert (tmp_path / "paper_quadrotor.mcap").read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["paper_quadrotor.mcap", "summary.json"]
+
+
+def test_monte_carlo_run_writes_figure_and_statistics(fw_prep, tmp_path):
+    summary = run(fw_prep, RunOptions(out_dir=tmp_path, mc_runs=300))
+    png = tmp_path / "paper_fixedwing_mc_vs_lc.png"
+    assert png.exists() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    topics = read_topics(tmp_path / "paper_fixedwing.mcap")
+    assert len(topics["/sutm/mc/stats"]) == fw_prep.grid.n_out + 1
+    mc = summary["monte_carlo"]
+    assert mc["runs"] == 300 and {c["channel"] for c in mc["channels"]} >= {"x", "y", "z"}
