@@ -14,12 +14,14 @@ would perturb P0. Tiny negative eigenvalues (round-off of a PSD matrix) are clip
 
 Random numbers: every run r has its own xoshiro256++ stream whose 256-bit state is four
 splitmix64 outputs started from a 64-bit key mixed from (seed, r) (Vigna's recommended seeding).
-Runs are grouped in fixed-size chunks of CHUNK_RUNS; a chunk's streams are thus derived from
-(seed, chunk index, run within chunk). Normals come from the 256-layer ziggurat of Marsaglia and
-Tsang (2000) with Doornik's (2005) fix (the uniform that places the point inside a layer uses
-bits disjoint from the layer index and sign) -- the method and tables of numpy's Generator. One
-64-bit draw gives one normal in 99.3 % of the cases (~3 ns), versus a log, a sqrt and a sin/cos
-per pair for Box-Muller, which would cost about as much as the whole dynamics step.
+Runs are grouped in fixed-size chunks of CHUNK_RUNS, so a chunk's streams derive from (seed,
+chunk index, run within chunk); a run's trajectory depends only on (seed, r), and a longer
+campaign with the same seed starts with the same runs. Normals come from the 256-layer ziggurat
+of Marsaglia and Tsang (2000) with Doornik's (2005) fix (the magnitude that places the point in
+its layer uses bits disjoint from the layer index and the sign), the method of numpy's Generator
+(tables built here by the Marsaglia-Tsang recursion; they agree with numpy's to ~1e-15). One
+64-bit draw gives one normal in 99.3 % of the cases (~3 ns in the kernel), versus a log, a sqrt
+and a sin/cos per pair for Box-Muller, which would cost about as much as the model evaluation.
 
 Integration order: within a chunk the time loop is outside the run loop, so consecutive model
 evaluations belong to different runs and the CPU overlaps their long sqrt/div latency chains
@@ -29,9 +31,10 @@ Accumulation (memory independent of the number of runs): at each output time (ev
 lc_substeps fine steps) each chunk sums over its runs the deviation d = X - x_nominal (a shift by
 the nominal keeps the sums small, so the one-pass covariance formula loses no precision), the
 upper triangle of d d^T, and d_i^3, d_i^4 (for the kurtosis-based standard error of the
-variances). Chunks run in parallel (prange) in batches of a few chunks; their partial sums are
-added to the running totals in chunk order, so a result depends only on (seed, runs) -- not on
-the thread count, the batch size or scheduling. Memory: O(batch x K x n^2) for the partial sums
+variances). The sums over a chunk's runs are vectorized (reassociated, in an order fixed by the
+compiled code). Chunks run in parallel (prange, dynamic schedule) in batches; their partial sums
+are added to the running totals in chunk order, so a result depends only on (seed, runs) -- not
+on the thread count, the batch size or the scheduling (bit for bit, for one compiled kernel). Memory: O(batch x K x n^2) for the partial sums
 plus O(keep_samples x K), whatever `runs` is. Only the first `keep_samples` runs' positions are
 kept (on the output grid).
 
@@ -62,7 +65,7 @@ from .lc import LCResult
 from .models import VehicleModel, model_eval
 from .nominal import NominalResult
 
-CHUNK_RUNS = 64  # runs per chunk: fixes the RNG-stream layout and the summation order
+CHUNK_RUNS = 64  # runs per chunk: the unit of parallel work; fixes the summation order
 WILSON_Z = 1.959963984540054  # two-sided 95 %
 DIVERGED = 1e30  # a run whose deviation from the nominal exceeds this (any unit) has diverged
 
@@ -90,7 +93,7 @@ _MASK8 = np.uint64(0xFF)
 _MASK52 = np.uint64(0x000FFFFFFFFFFFFF)
 _INV53 = 1.0 / 9007199254740992.0
 ZIG_R = 3.6541528853610087963519472518  # right edge of the base layer
-_ZIG_V = 0.00492867323399  # area of each layer
+_ZIG_V = 0.00492867323397465524494  # area of each layer (so that the top layer closes at x = 0)
 
 
 def _ziggurat_tables() -> tuple[np.ndarray, np.ndarray, np.ndarray]:

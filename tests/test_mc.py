@@ -109,6 +109,10 @@ def test_xoshiro256pp_and_splitmix_seeding_match_reference():
 
 
 def test_ziggurat_normals_moments_distribution_and_tail():
+    # tables: numpy's ziggurat_constants.h values of the base layer
+    assert abs(int(mc.ZIG_KI[0]) - 0x000EF33D8025EF6A) < 8 and mc.ZIG_KI[1] == 0
+    assert mc.ZIG_WI[0] == pytest.approx(8.68362706080130616e-16, rel=1e-14)
+    assert mc.ZIG_FI[0] == 1.0 and mc.ZIG_FI[255] == pytest.approx(math.exp(-0.5 * mc.ZIG_R ** 2))
     N = 2_000_000
     x = mc.normals(seed=11, index=3, count=N)
     assert np.all(np.isfinite(x))
