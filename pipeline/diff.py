@@ -13,7 +13,13 @@ What is compared (never the file bytes: the MCAP header records library versions
   * the MCAP metadata records (as `metadata:<name>`) and attachments (as `attachment:<name>`),
     exactly, less the ignored keys.
 Keys listed as ignored are skipped wherever they occur in that topic's messages: they hold wall
-clock times or file paths, which differ from run to run by nature.
+clock times or file paths, which differ from run to run by nature. In /sutm/summary, any string that
+names a file inside the run's own output directory (the directory of its `mcap` entry) is compared
+as `<run dir>/NAME`, so the location of the run does not matter but the files it wrote do.
+Orientations are compared as rotations: q and -q are one rotation (`orientation`, `rotation`,
+`quat_wxyz`), and the orientation of a tube ellipsoid (`quat_wxyz` beside `semi_axes`, or a sphere
+primitive's pose with its size) is compared through the ellipsoid matrix R diag(s^2) R^T -- within
+(nearly) equal semi-axes the eigenvectors are arbitrary, and round-off may turn them.
 
 Tolerances per topic (first matching pattern wins; `*` matches any rest of the topic name):
 
@@ -27,10 +33,13 @@ Tolerances per topic (first matching pattern wins; `*` matches any rest of the t
                                                                       (seed, runs): not thread-count
                                                                       dependent, so held as tight
   /sutm/replan/*                 1e-9   1e-9   seconds                seeded planner; wall-clock times
-  /sutm/summary                  1e-9   1e-9   stage_seconds, seconds, wall-clock times, paths, and the
-                                               mcap, source,          terminal rows (their text embeds
-                                               replanned_scenario,    the seconds; the numbers they show
-                                               report_lines           are compared in their own fields)
+  /sutm/summary                  1e-9   1e-9   stage_seconds,         wall-clock times, the scenario
+                                               seconds, source,       path, and the terminal rows (their
+                                               report_lines           text embeds the seconds; the numbers
+                                                                      they show have their own fields);
+                                                                      output files (mcap, figures, the
+                                                                      replanned scenario) are compared by
+                                                                      their path inside the run directory
   /scene/*, /tf, /vehicle/pose   1e-9   1e-9                          drawn from the data topics
   metadata:scenario              exact         source
   anything else                  1e-9   1e-9
@@ -74,13 +83,14 @@ class Tolerance:
     rtol: float
     atol: float
     ignore: frozenset = frozenset()
+    run_dir_paths: bool = False  # strings under the run's output directory compared relative to it
 
     def override(self, rtol: float | None, atol: float | None) -> "Tolerance":
         return Tolerance(self.rtol if rtol is None else float(rtol), self.atol if atol is None else float(atol),
-                         self.ignore)
+                         self.ignore, self.run_dir_paths)
 
 
-_SUMMARY_VOLATILE = frozenset({"stage_seconds", "seconds", "mcap", "source", "replanned_scenario", "report_lines"})
+_SUMMARY_VOLATILE = frozenset({"stage_seconds", "seconds", "source", "report_lines"})
 TIGHT = Tolerance(1e-9, 1e-9)
 
 #: (topic patterns, tolerance) -- first match wins; see the module docstring for the reasons.
@@ -91,7 +101,7 @@ TOLERANCES: tuple[tuple[tuple[str, ...], Tolerance], ...] = (
     (("/sutm/tube*", "/sutm/scan*"), Tolerance(1e-9, 1e-9)),
     (("/sutm/mc/*",), Tolerance(1e-9, 1e-9)),
     (("/sutm/replan/*",), Tolerance(1e-9, 1e-9, frozenset({"seconds"}))),
-    (("/sutm/summary",), Tolerance(1e-9, 1e-9, _SUMMARY_VOLATILE)),
+    (("/sutm/summary",), Tolerance(1e-9, 1e-9, _SUMMARY_VOLATILE, run_dir_paths=True)),
     (("/scene/*", "/tf", "/vehicle/pose"), Tolerance(1e-9, 1e-9)),
     (("metadata:scenario",), Tolerance(0.0, 0.0, frozenset({"source"}))),
     (("metadata:*", "attachment:*"), Tolerance(0.0, 0.0)),
@@ -209,6 +219,11 @@ def _string_context(a: str, b: str, width: int = 24) -> str:
 def _short(v) -> str:
     s = v if isinstance(v, str) and v.startswith("<") else json.dumps(v)
     return s if len(s) <= 60 else s[:57] + "..."
+
+
+def _marker(v):
+    """v itself if it is a scalar, else `<array>` / `<object>` (for the report)."""
+    return f"<{_kind(v)}>" if isinstance(v, (dict, list)) else v
 
 
 def _kind(v) -> str:
@@ -397,14 +412,14 @@ def _compare(a, b, tol: Tolerance, prefix: str, parts: list, sink: _Sink) -> Non
             if k in tol.ignore or k == skip:
                 continue
             if k not in b:
-                sink.add(Difference(_fmt_path(prefix, parts + [k]), _short(va), "<missing>", "keys"))
+                sink.add(Difference(_fmt_path(prefix, parts + [k]), _marker(va), "<missing>", "keys"))
                 continue
             parts.append(k)
             _compare(va, b[k], tol, prefix, parts, sink)
             parts.pop()
         for k in b:
             if k not in a and k not in tol.ignore:
-                sink.add(Difference(_fmt_path(prefix, parts + [k]), "<missing>", _short(b[k]), "keys"))
+                sink.add(Difference(_fmt_path(prefix, parts + [k]), "<missing>", _marker(b[k]), "keys"))
         return
     if ta is list and tb is list:
         if len(a) != len(b):
@@ -425,8 +440,25 @@ def _compare(a, b, tol: Tolerance, prefix: str, parts: list, sink: _Sink) -> Non
         if a != b:
             sink.add(Difference(_fmt_path(prefix, parts), a, b, _kind(a)))
         return
-    sink.add(Difference(_fmt_path(prefix, parts), _short(a) if not isinstance(a, (dict, list)) else f"<{_kind(a)}>",
-                        _short(b) if not isinstance(b, (dict, list)) else f"<{_kind(b)}>", "type"))
+    sink.add(Difference(_fmt_path(prefix, parts), _marker(a), _marker(b), "type"))
+
+
+def _relative_to_run_dir(obj):
+    """Strings under the directory of obj["mcap"] rewritten as `<run dir>/...`."""
+    if type(obj) is not dict or not isinstance(obj.get("mcap"), str):
+        return obj
+    root = str(Path(obj["mcap"]).parent).rstrip("/") + "/"
+
+    def walk(v):
+        if isinstance(v, str):
+            return "<run dir>/" + v[len(root):] if v.startswith(root) else v
+        if isinstance(v, list):
+            return [walk(x) for x in v]
+        if isinstance(v, dict):
+            return {k: walk(x) for k, x in v.items()}
+        return v
+
+    return walk(obj)
 
 
 def compare_topic(topic: str, run_a: RunFile, run_b: RunFile, tol: Tolerance, max_report: int = 1) -> TopicDiff:
@@ -444,7 +476,10 @@ def compare_topic(topic: str, run_a: RunFile, run_b: RunFile, tol: Tolerance, ma
             sink.add(Difference(prefix + " log_time", float(ta), float(tb), "log_time", float(dt),
                                 dt / abs(tb) if tb else math.inf, dt / bound))
         if da != db:
-            _compare(_decode(run_a, topic, i, da), _decode(run_b, topic, i, db), tol, prefix, [], sink)
+            va, vb = _decode(run_a, topic, i, da), _decode(run_b, topic, i, db)
+            if tol.run_dir_paths:
+                va, vb = _relative_to_run_dir(va), _relative_to_run_dir(vb)
+            _compare(va, vb, tol, prefix, [], sink)
         if td.n_differences > before:
             td.messages_differing += 1
     return td
@@ -499,10 +534,8 @@ class DiffResult:
                          f"(rtol {tol.rtol:g}, atol {tol.atol:g})")
             for k, x in enumerate(d.shown):
                 lines.append(f"  {'first:  ' if k == 0 else '        '} {x.describe()}")
-            if d.largest is not None and d.largest not in d.shown:
-                lines.append(f"  largest: {d.largest.describe()}")
-            elif d.largest is not None and len(d.shown) == 1:
-                lines.append("  largest: (the first)")
+            if d.largest is not None:
+                lines.append("  largest: " + ("(the first)" if d.largest is d.shown[0] else d.largest.describe()))
         return "\n".join(lines)
 
 
