@@ -1,4 +1,4 @@
-"""The `sutm` command line: run, validate (and, from other modules, view and diff).
+"""The `sutm` command line: run, validate, view, diff.
 
 Exit codes: 0 success; 1 internal error; 2 bad input (one line naming file and field);
 3 a numerical fault in a stage; 4 the plan is UNSAFE and --fail-on-unsafe was given;
@@ -79,6 +79,9 @@ def run(
     no_replan: bool = typer.Option(False, "--no-replan", help="skip replanning even if the plan is unsafe"),
     fail_on_unsafe: bool = typer.Option(False, "--fail-on-unsafe", help="exit 4 if the final plan is UNSAFE"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress or table"),
+    view_after: bool = typer.Option(False, "--view", help="open the web viewer on the run when it ends"),
+    host: str = typer.Option("127.0.0.1", "--host", help="viewer address with --view"),
+    port: int = typer.Option(8080, "--port", min=0, max=65535, help="viewer port with --view"),
 ) -> None:
     """Run all stages on a scenario; write DIR/<name>.mcap and DIR/summary.json."""
     from . import report
@@ -94,10 +97,13 @@ def run(
         summary = run_pipeline(prep, opts)
         if not quiet:
             typer.echo(report.table(summary))
-        if fail_on_unsafe and summary.get("verdict") == "UNSAFE":
-            raise typer.Exit(4)
+        return summary
 
-    _guard(go)
+    summary = _guard(go)
+    if view_after:
+        view(Path(summary["mcap"]), host=host, port=port)
+    if fail_on_unsafe and summary.get("verdict") == "UNSAFE":
+        raise typer.Exit(4)
 
 
 @app.command()
@@ -121,6 +127,20 @@ def view(
         if os.environ.get("SUTM_DEBUG"):
             raise
         _fail(1, f"internal error: {type(exc).__name__}: {exc} (set SUTM_DEBUG=1 for a traceback)")
+
+
+@app.command()
+def diff(
+    a: Path = typer.Argument(..., help="run file A (e.g. the stored reference)"),
+    b: Path = typer.Argument(..., help="run file B"),
+    rtol: Optional[float] = typer.Option(None, "--rtol", min=0.0, help="relative tolerance for every topic"),
+    atol: Optional[float] = typer.Option(None, "--atol", min=0.0, help="absolute tolerance for every topic"),
+    max_report: int = typer.Option(5, "--max-report", min=1, help="differences listed per topic"),
+) -> None:
+    """Compare two runs decoded, value by value (exit 0 same, 1 different, 2 unreadable)."""
+    from .diff import diff_command
+
+    raise typer.Exit(diff_command(a, b, rtol, atol, max_report))
 
 
 def main() -> None:
