@@ -3,7 +3,9 @@
 Foxglove's 3D panel recognises scene data by exact schema name (foxglove.SceneUpdate,
 foxglove.FrameTransform, foxglove.PoseInFrame, foxglove.PosesInFrame) for JSON channels too.
 No package ships these as JSON schemas, so the schemas are generated here from a compact field
-table following Foxglove's published message definitions (field names, types and nesting).
+table following Foxglove's published message definitions (field names, types and nesting);
+tests/test_foxglove.py checks them, and every 3D message of a real run, against its own
+transcription of the official definitions (foxglove/schemas, schemas/jsonschema/*.json).
 JSON times are {"sec": int, "nsec": int}.
 """
 
