@@ -136,7 +136,6 @@ class RunFile:
 
 def read_run(path: str | Path) -> RunFile:
     """Read a sutm MCAP file; raises DiffError (one-line message) if it cannot be compared."""
-    from mcap.exceptions import McapError
     from mcap.reader import make_reader
 
     path = Path(path)
@@ -163,16 +162,21 @@ def read_run(path: str | Path) -> RunFile:
             attachments = {a.name: bytes(a.data) for a in reader.iter_attachments()}
         except DiffError:
             raise
-        except (McapError, EOFError, OSError, ValueError, KeyError, IndexError, TypeError, AssertionError) as exc:
-            raise DiffError(f"{path}: unreadable MCAP file ({type(exc).__name__}: {exc})") from None
+        except Exception as exc:  # noqa: BLE001 - any failure of the reader (McapError, ZstdError, struct...)
+            raise DiffError(f"{path}: unreadable MCAP file ({type(exc).__name__}: {_one_line(exc)})") from None
     return RunFile(path, topics, metadata, attachments)
+
+
+def _one_line(exc: Exception, limit: int = 200) -> str:
+    text = " ".join(str(exc).split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _decode(run: RunFile, topic: str, i: int, data: bytes):
     try:
         return json.loads(data)
     except (ValueError, UnicodeDecodeError) as exc:
-        raise DiffError(f"{run.path}: message {i} on {topic} is not valid JSON ({exc})") from None
+        raise DiffError(f"{run.path}: message {i} on {topic} is not valid JSON ({_one_line(exc)})") from None
 
 
 # ---------------------------------------------------------------------------------------------

@@ -268,9 +268,15 @@ def test_exit_codes_and_one_line_errors(tmp_path, capsys):
         cid = w.register_channel(topic="/x", message_encoding="cdr", schema_id=sid)
         w.add_message(channel_id=cid, log_time=0, publish_time=0, data=b"\0\0\0\0")
         w.finish()
-    for bad in (tmp_path / "missing.mcap", text, truncated, foreign, tmp_path):
+    rng = np.random.default_rng(0)
+    big = _write(tmp_path / "big.mcap", [("/sutm/lc", 0.1 * k, {"P": rng.standard_normal(20)}) for k in range(300)])
+    corrupt = tmp_path / "corrupt.mcap"
+    data = bytearray(big.read_bytes())
+    data[len(data) // 2:len(data) // 2 + 8] = b"\xff" * 8  # inside the zstd chunk
+    corrupt.write_bytes(bytes(data))
+    for bad in (tmp_path / "missing.mcap", text, truncated, foreign, tmp_path, corrupt):
         for args in ((bad, a), (a, bad)):
-            assert diff_command(*args, None, None, 1) == 2, bad
+            assert diff_command(*args, None, None, 1) == 2, (bad, capsys.readouterr())
             cap = capsys.readouterr()
             assert cap.out == ""
             lines = cap.err.strip().splitlines()
