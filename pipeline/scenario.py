@@ -678,6 +678,8 @@ def check_consistency(s: ScenarioFile, label: str) -> None:
     model = MODELS[s.vehicle.type]
     if s.vehicle.mass < 1e-3:  # (> 0 is the schema's message; below a gram the accelerations overflow)
         fail("vehicle.mass", f"expected at least 0.001 kg (got {s.vehicle.mass:g})")
+    if s.monte_carlo.runs == 1:
+        fail("monte_carlo.runs", "expected 0 (no Monte Carlo) or at least 2 runs (got 1)")
     wp = s.plan.waypoints
     if len(wp) < 2:
         fail("plan.waypoints", f"expected at least two waypoints (got {len(wp)})")
@@ -702,7 +704,7 @@ def check_consistency(s: ScenarioFile, label: str) -> None:
         fail(f"plan.waypoints[{i + 1}]", "expected a waypoint different from the previous one (zero-length leg)")
     if s.plan.times is not None:
         if len(s.plan.times) != len(wp):
-            fail("plan.times", f"expected one time per waypoint ({len(wp)}), got {len(s.plan.times)}")
+            fail("plan.times", f"expected one time per waypoint ({len(wp)}) (got {len(s.plan.times)})")
         dt_leg = np.diff(np.asarray(s.plan.times, float))
         if np.any(dt_leg <= 0):
             i = int(np.argmax(dt_leg <= 0))
@@ -732,7 +734,8 @@ def check_consistency(s: ScenarioFile, label: str) -> None:
                                         f"(got {s.scan.check_interval:g} s)")
     for name in s.initial.std:
         if name not in model.state_names:
-            fail(f"initial.std.{name}", f"unknown state; {s.vehicle.type} states are {', '.join(model.state_names)}")
+            fail(_format_path(("initial", "std", name)),
+                 f"unknown state (expected one of the {s.vehicle.type} states: {', '.join(model.state_names)})")
     names: dict[str, int] = {}
     for i, ob in enumerate(s.obstacles):
         where = f"obstacles[{i}]"
