@@ -79,6 +79,7 @@ def run(
     no_replan: bool = typer.Option(False, "--no-replan", help="skip replanning even if the plan is unsafe"),
     fail_on_unsafe: bool = typer.Option(False, "--fail-on-unsafe", help="exit 4 if the final plan is UNSAFE"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress or table"),
+    no_figures: bool = typer.Option(False, "--no-figures", help="skip the MC-vs-LC PNG (~1-2 s)"),
     view_after: bool = typer.Option(False, "--view", help="open the web viewer on the run when it ends"),
     host: str = typer.Option("127.0.0.1", "--host", help="viewer address with --view"),
     port: int = typer.Option(8080, "--port", min=0, max=65535, help="viewer port with --view"),
@@ -93,7 +94,7 @@ def run(
         s, text = load_scenario(scenario)
         prep = prepare(s, text, str(scenario), seed)
         opts = RunOptions(out_dir=out, seed=seed, mc_runs=mc_runs, no_mc=no_mc, no_replan=no_replan,
-                          progress=not quiet and sys.stderr.isatty())
+                          progress=not quiet and sys.stderr.isatty(), figures=not no_figures)
         summary = run_pipeline(prep, opts)
         if not quiet:
             typer.echo(report.table(summary))
@@ -131,8 +132,8 @@ def view(
 
 @app.command()
 def diff(
-    a: Path = typer.Argument(..., help="run file A (e.g. the stored reference)"),
-    b: Path = typer.Argument(..., help="run file B"),
+    a: Path = typer.Argument(..., help="run file A (the new run)"),
+    b: Path = typer.Argument(..., help="run file B (the reference; rtol scales |B|)"),
     rtol: Optional[float] = typer.Option(None, "--rtol", min=0.0, help="relative tolerance for every topic"),
     atol: Optional[float] = typer.Option(None, "--atol", min=0.0, help="absolute tolerance for every topic"),
     max_report: int = typer.Option(5, "--max-report", min=1, help="differences listed per topic"),

@@ -35,7 +35,9 @@ def plot_mc_vs_lc(path_png, nominal: NominalResult, lc: LCResult, mc: MCResult, 
     t = mc.t
     pos = list(mc.position_index)
     axes_names = [mc.state_names[i] for i in pos]
-    fig = Figure(figsize=(14.0, 9.6), dpi=dpi, layout="constrained")
+    # fixed margins: constrained layout measured ~45 % of the figure's cost (1.5 s of ~3 s)
+    fig = Figure(figsize=(14.0, 9.6), dpi=dpi)
+    fig.subplots_adjust(left=0.06, right=0.985, bottom=0.06, top=0.93, wspace=0.25, hspace=0.28)
     FigureCanvasAgg(fig)
     axs = fig.subplots(3, 3, sharex=True)
     n = mc.runs

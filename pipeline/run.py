@@ -42,6 +42,7 @@ class RunOptions:
     no_mc: bool = False
     no_replan: bool = False
     progress: bool = False
+    figures: bool = True
 
 
 @dataclass(frozen=True)
@@ -359,7 +360,7 @@ def run(prep: PreparedRun, options: RunOptions) -> dict:
             write_json_atomic(out_dir / "summary.json", summary)
             raise
         summary = summarize(prep, out, mcap_path)
-        if out.mc is not None:
+        if out.mc is not None and options.figures:
             from .figures import plot_mc_vs_lc
 
             png = plot_mc_vs_lc(out_dir / f"{prep.scenario.name}_mc_vs_lc.png", out.nominal, out.lc, out.mc,
