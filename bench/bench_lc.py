@@ -8,7 +8,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from bench.common import median_seconds, prepared, row
-from sutm.stages.lc import propagate_covariance, propagate_covariance_batch
+from sutm.stages.lc import propagate_covariance, propagate_covariance_batch, stacked_reference_rhs
 from sutm.stages.models import quadrotor
 from sutm.stages.nominal import simulate_nominal, simulate_nominal_batch
 from sutm.stages.trajectory import build_desired_trajectory
@@ -16,16 +16,7 @@ from sutm.stages.trajectory import build_desired_trajectory
 
 def naive_solve_ivp(prep, nominal):
     """What a first implementation does: the stacked [x; vec P] ODE through solve_ivp RK45."""
-    m, p, n = prep.model, prep.params, prep.model.n_state
-    zero = np.zeros(m.n_noise)
-
-    def rhs(t, y):
-        x = y[:n]
-        P = y[n:].reshape(n, n)
-        ref = prep.desired.sample(np.array([t]))[0]
-        A, B = m.jacobians(x, ref, p)
-        return np.concatenate([m.f(x, ref, zero, p), (A @ P + P @ A.T + B @ B.T).ravel()])
-
+    rhs = stacked_reference_rhs(prep.model, prep.params, prep.desired)
     y0 = np.concatenate([nominal.x_fine[0], prep.P0.ravel()])
     return solve_ivp(rhs, (0.0, nominal.t[-1]), y0, method="RK45", rtol=1e-6, t_eval=nominal.t)
 

@@ -19,6 +19,8 @@ import time
 
 import numpy as np
 
+from bench.common import median_seconds
+
 from sutm.stages.geometry import ObstacleSet, Prism
 from sutm.stages.scan import (
     OsqpProjector,
@@ -82,12 +84,7 @@ def make_tube(n: int = 800, beta: float = 0.999, sigma_scale: float = 1.0):
 
 
 def _median_time(fn, repeats: int) -> float:
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
+    return median_seconds(fn, repeats, warmup=0)
 
 
 def run(quick: bool = False) -> list[dict]:

@@ -175,3 +175,21 @@ def propagate_covariance_batch(model: VehicleModel, params: np.ndarray, x_half: 
                     np.ascontiguousarray(params, float), np.ascontiguousarray(P0, float), lc_dt,
                     np.asarray(model.position_index, np.int64), P, not position_only)
     return P
+
+
+def stacked_reference_rhs(model: VehicleModel, params: np.ndarray, desired):
+    """d/dt [X; vec P] of the nominal and the Lyapunov equation together, with the desired
+    trajectory evaluated exactly at any t: the plain formulation an off-the-shelf ODE solver
+    integrates. Used as the independent reference in the tests and as the naive baseline in the
+    benchmark; not for production (one Python call per solver stage)."""
+    n = model.n_state
+    zero = np.zeros(model.n_noise)
+
+    def rhs(t, y):
+        x = y[:n]
+        P = y[n:].reshape(n, n)
+        ref = desired.sample(np.array([t]))[0]
+        A, B = model.jacobians(x, ref, params)
+        return np.concatenate([model.f(x, ref, zero, params), (A @ P + P @ A.T + B @ B.T).ravel()])
+
+    return rhs

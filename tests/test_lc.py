@@ -7,7 +7,7 @@ import pytest
 import scipy.linalg
 from scipy.integrate import solve_ivp
 
-from sutm.stages.lc import propagate_covariance, propagate_covariance_batch
+from sutm.stages.lc import propagate_covariance, propagate_covariance_batch, stacked_reference_rhs
 from sutm.stages.models import QUADROTOR_MODEL, quadrotor
 from sutm.stages.nominal import TimeGrid, simulate_nominal, simulate_nominal_batch
 from sutm.stages.trajectory import build_desired_trajectory
@@ -49,15 +49,7 @@ def reference_solve(prep):
     """Tight-tolerance solve (rtol 1e-10) of the stacked nominal + Lyapunov ODE with the desired
     trajectory evaluated exactly at every solver time: an independent discretization."""
     m, p, n = prep.model, prep.params, prep.model.n_state
-    zero = np.zeros(m.n_noise)
-
-    def rhs(t, y):
-        x = y[:n]
-        P = y[n:].reshape(n, n)
-        ref = prep.desired.sample(np.array([t]))[0]
-        A, B = m.jacobians(x, ref, p)
-        return np.concatenate([m.f(x, ref, zero, p), (A @ P + P @ A.T + B @ B.T).ravel()])
-
+    rhs = stacked_reference_rhs(m, p, prep.desired)
     x0 = m.initial_state(prep.desired.sample(np.array([0.0]))[0], p)
     t_out = prep.grid.t_out
     sol = solve_ivp(rhs, (0.0, t_out[-1]), np.concatenate([x0, prep.P0.ravel()]), method="DOP853",
