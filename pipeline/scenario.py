@@ -763,12 +763,32 @@ def check_consistency(s: ScenarioFile, label: str) -> None:
                 fail(f"{where}.polygon", f"expected a convex footprint; it {problem}")
     if s.obstacles:
         obstacles = obstacle_set(s)
+        lo = np.array([p.footprint.min(axis=0) for p in obstacles.prisms])
+        hi = np.array([p.footprint.max(axis=0) for p in obstacles.prisms])
         for i, which in ((0, "start"), (len(pts) - 1, "goal")):
-            for prism in obstacles.prisms:
+            near = np.flatnonzero(np.all((lo < pts[i, :2]) & (pts[i, :2] < hi), axis=1))
+            for prism in (obstacles.prisms[k] for k in near):
                 if _inside(prism, pts[i]):
                     fail(f"plan.waypoints[{i}]", f"expected the {which} outside every obstacle (got "
                                                  f"{_fmt(pts[i])}, inside {prism.name!r} between z = "
                                                  f"{prism.z_min:g} and {prism.z_max:g} m)")
+        if s.planner.enabled and s.plan.altitude is not None and s.planner.initial_buffer > 0:
+            # the planner grows every obstacle at the flight altitude by initial_buffer; it needs
+            # start and goal outside the grown footprints (halfspace distance > buffer)
+            buf = s.planner.initial_buffer
+            alt = float(s.plan.altitude)
+            for i, which in ((0, "start"), (len(pts) - 1, "goal")):
+                near = np.flatnonzero(np.all((lo - buf - 1.0 < pts[i, :2]) & (pts[i, :2] < hi + buf + 1.0), axis=1))
+                for prism in (obstacles.prisms[k] for k in near):
+                    if not prism.z_min <= alt <= prism.z_max:
+                        continue
+                    A, b = prism.halfspaces()
+                    K = len(prism.footprint)
+                    dist = float(np.max(A[:K, :2] @ pts[i, :2] - b[:K]))
+                    if dist <= buf + 1e-6:
+                        fail("planner.initial_buffer", f"expected less than {dist:.4g} m, the {which}'s distance "
+                                                       f"to {prism.name!r} (got {buf:g} m: the planner's grown "
+                                                       f"obstacle would contain the {which})")
     if s.vehicle.type == "fixed_wing":
         _check_fixed_wing(s, pts, ct, fail)
     if s.planner.bounds is not None:

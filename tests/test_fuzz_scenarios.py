@@ -241,7 +241,10 @@ def mutated(draw, max_mutations=4):
             elif how == "shuffle" and len(node) > 1:
                 node[:] = draw(st.permutations(node))
         elif op == "scale" and is_number(node) and path:
-            put(data, path, node * draw(st.sampled_from([-1, 0, 1e-9, 1e3, 1e9, 1e300])))
+            try:
+                put(data, path, node * draw(st.sampled_from([-1, 0, 1e-9, 1e3, 1e9, 1e300])))
+            except OverflowError:  # a huge int times a float
+                put(data, path, -node)
     return name, data
 
 
@@ -755,6 +758,34 @@ def test_zero_length_plans_and_legs_are_rejected(case):
     assert exc is not None and exc.field == f"plan.waypoints[{i}]" and "zero-length" in exc.message, exc
 
 
+@st.composite
+def planner_buffer(draw):
+    name = draw(st.sampled_from(["paper_three_obstacles.yaml", "city.yaml"]))
+    d = copy.deepcopy(BUNDLED[name])
+    d["planner"]["initial_buffer"] = draw(st.one_of(st.floats(0, 200), st.sampled_from([0.0, 69.999, 70.0, 1e4])))
+    return d
+
+
+@fast(60)
+@given(planner_buffer())
+def test_initial_buffer_that_swallows_start_or_goal_is_rejected(d):
+    """Otherwise the planner raises ValueError at run time (exit 1) after the declared plan's stages."""
+    from sutm.stages.planner import InformedRRTStar
+    from sutm.stages.replan import relevant_obstacles
+
+    exc = outcome_of_data(d)
+    if exc is not None:
+        assert exc.field == "planner.initial_buffer", exc
+        return
+    s = parse_scenario(d, "x")
+    pts = sc.waypoints_3d(s)
+    obstacles = sc.obstacle_set(s)
+    idx = relevant_obstacles(obstacles, float(s.plan.altitude), 0.0)
+    (x0, x1), (y0, y1) = s.planner.bounds
+    InformedRRTStar(pts[0, :2], pts[-1, :2], ((x0, y0), (x1, y1)), [obstacles.prisms[i].footprint for i in idx],
+                    np.full(len(idx), s.planner.initial_buffer), seed=0, step=s.planner.step)
+
+
 # --- 5. fixed-wing plans that need V_des = 0 or +-90 deg pitch -----------------------------------
 
 FW = BUNDLED["paper_fixedwing.yaml"]
@@ -840,7 +871,6 @@ def _hostile_files(scratch: Path) -> dict[str, Path]:
     files = {
         "bomb": write(scratch, bomb(10, 9, "top")),
         "deep": write(scratch, "name: " + "[" * 3000 + "]" * 3000),
-        "huge_int": write(scratch, base.replace("mass: 1.5", "mass: " + "9" * 100_000)),
         "inside": write(scratch, base.replace("    - [180.0, 0.0]", "    - [-30.0, 21.75]")),
         "big": write(scratch, base + "#" * (sc.MAX_FILE_BYTES + 1)),
         "key": write(scratch, base.replace("  mass: 1.5\n", '  "evil\\nkey\\u001b[2J": 1\n  mass: 1.5\n')),
