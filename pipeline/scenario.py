@@ -32,7 +32,7 @@ from sutm.stages.models.dryden import mil_f_8785c_low_altitude
 MAX_FILE_BYTES = 4 * 1024 * 1024   # a 10,000-waypoint, 10,000-building scenario is well below 2 MB
 MAX_DEPTH = 16                     # the schema nests at most 5 levels (obstacles[i].polygon[j][k])
 MAX_NODES = 500_000                # YAML values after alias expansion (10,000 boxes ~ 100,000)
-MAX_ITEMS = 100_000                # entries of any one list or mapping (before the schema's own caps)
+MAX_ITEMS = 20_000                 # entries of any one list or mapping (the schema's caps are lower)
 MAX_INT_DIGITS = 400               # longest integer literal decoded (floats overflow at ~309 digits)
 MAX_WAYPOINTS = 10_000
 MAX_OBSTACLES = 10_000
@@ -455,6 +455,7 @@ def _scan_yaml(text: str, find: tuple[int, int] | None = None):
     open_anchors: set[str] = set()
     sizes: list[int] = []   # expanded node count per open collection
     total = 0
+    aliases = False
     loader = _LOADER_BASE(text)
     try:
         while loader.check_event():
@@ -478,6 +479,8 @@ def _scan_yaml(text: str, find: tuple[int, int] | None = None):
             elif stack[-1][0] == "seq":
                 path = stack[-1][1] + (stack[-1][2],)
                 stack[-1][2] += 1
+                if stack[-1][2] > MAX_ITEMS:
+                    raise _Fail(stack[-1][1], f"expected at most {MAX_ITEMS:,} items (got more)")
             elif stack[-1][2]:  # mapping, expecting a key
                 is_key = True
                 path = stack[-1][1] + ("<key>",)
@@ -487,6 +490,7 @@ def _scan_yaml(text: str, find: tuple[int, int] | None = None):
             if find is not None and mark is not None and (mark.line, mark.column) == find and not is_key:
                 return path
             if isinstance(ev, E.AliasEvent):
+                aliases = True
                 if ev.anchor in open_anchors:
                     raise _Fail(path, f"expected no recursive alias (*{ev.anchor} refers to a node that contains it)")
                 size = anchor_size.get(ev.anchor, 1)
@@ -506,8 +510,8 @@ def _scan_yaml(text: str, find: tuple[int, int] | None = None):
                     raise _Fail(path, f"expected at most {MAX_DEPTH} levels of nesting")
             total += size
             if total > MAX_NODES:
-                raise _Fail(path, f"expected at most {MAX_NODES:,} values in the file once YAML aliases are "
-                                  f"expanded (a YAML bomb?)")
+                raise _Fail(path, f"expected at most {MAX_NODES:,} values in the file" +
+                            (" once YAML aliases are expanded (a YAML bomb?)" if aliases else ""))
             if is_key:
                 frame = stack[-1]
                 key = ev.value if isinstance(ev, E.ScalarEvent) else "?"
@@ -515,6 +519,8 @@ def _scan_yaml(text: str, find: tuple[int, int] | None = None):
                     if key in frame[3]:
                         raise _Fail(frame[1] + (key,), f"expected each key once (duplicate; first at line {frame[3][key]})")
                     frame[3][key] = (mark.line + 1) if mark is not None else "?"
+                    if len(frame[3]) > MAX_ITEMS:
+                        raise _Fail(frame[1], f"expected at most {MAX_ITEMS:,} items (got more)")
                 frame[4] = key
             if isinstance(ev, E.CollectionStartEvent):
                 if ev.anchor is not None:

@@ -548,7 +548,7 @@ def test_huge_lists_are_capped_with_a_clear_message(scratch):
     d["plan"]["waypoints"] = [[0.0, 0.0]] * 10**6            # shared rows: cheap to build, 10^6 long
     t0 = time.perf_counter()
     exc = outcome_of_data(d)
-    assert exc.field == "plan.waypoints" and "100,000" in exc.message, exc
+    assert exc.field == "plan.waypoints" and f"{sc.MAX_ITEMS:,}" in exc.message, exc
     d["plan"]["waypoints"] = [[float(i % 300) - 150.0, 0.0] for i in range(20_000)]
     exc = outcome_of_data(d)
     assert exc.field == "plan.waypoints" and f"at most {sc.MAX_WAYPOINTS}" in exc.message, exc
