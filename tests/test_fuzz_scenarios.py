@@ -586,7 +586,7 @@ def test_huge_lists_are_capped_with_a_clear_message(scratch):
         "waypoints:\n  - - -180.0\n    - 0.0\n  - - 180.0\n    - 0.0\n",
         "waypoints: [" + ",".join(["*w"] * 10**6) + "]\n")
     exc = outcome_of_file(write(scratch, aliased))
-    assert is_prefix("plan.waypoints", exc.field) and "aliases" in exc.message, exc
+    assert exc.field == "plan.waypoints" and f"at most {sc.MAX_ITEMS:,} items" in exc.message, exc
 
 
 # --- 4. geometry: footprints, start/goal inside buildings, bounds --------------------------------
