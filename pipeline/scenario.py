@@ -316,10 +316,7 @@ def _format_path(loc) -> str:
     return "".join(parts) or "(top level)"
 
 
-_format_loc = _format_path
-
-
-def _unwrap_model(annotation, tag=None):
+def _unwrap_model(annotation):
     """The pydantic model inside an annotation (Optional/list/Annotated/Union), or None."""
     import typing
 

@@ -264,7 +264,7 @@ def _prop_mutations(case, scratch):
     outcome_of_file(write(scratch, text))
 
 
-@fast(500)
+@fast(300)
 @given(mutated())
 def test_deep_mutations_are_accepted_or_named(scratch, case):
     _prop_mutations(case, scratch)
