@@ -10,7 +10,7 @@ planner is disabled (the figure of interest is the verification of a long plan, 
 It is written as a YAML file and run as a user would: `load_scenario` (validation included),
 `prepare`, `sutm.pipeline.run.run` into a temporary directory, in a fresh child process. The child
 first runs a small version of the same scenario (numba cache load, first-call costs), then the big
-one. Reported: wall time per stage (summary["stage_seconds"]) and in total, the child's peak
+one. Reported: wall time per stage (summary["stage_seconds"]), outside them (recording), in total, the child's peak
 resident memory (resource.getrusage(RUSAGE_SELF).ru_maxrss read inside the child at the end, so
 it counts every allocation: numpy, numba, the MCAP writer; also its value before the big run) and
 the MCAP size. Target: completes, peak RSS <= 2 GB.
@@ -155,6 +155,8 @@ def run(quick: bool = False) -> list[dict]:
                run_s=d["run_s"], warmup_s=d["warm_s"], verdict=d["verdict"], **common)]
     for name, secs in st.items():
         out.append(row(f"{label}: stage {name}", secs, "s", share_of_run=secs / d["run_s"]))
+    rest = d["run_s"] - sum(st.values())
+    out.append(row(f"{label}: outside the stages (MCAP recording, summary)", rest, "s", share_of_run=rest / d["run_s"]))
     out.append(row(f"{label}: peak RSS of the child (ru_maxrss)", peak_mb, "MB", "<= 2048 MB", peak_mb <= 2048.0,
                    rss_before_big_run_mb=d["rss_before_kb"] / 1024.0,
                    growth_mb=(d["rss_after_kb"] - d["rss_before_kb"]) / 1024.0, **common))
