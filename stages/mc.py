@@ -275,7 +275,7 @@ def _accumulate(DT, cnt, s1, s2, s3, s4):
 @nb.njit(cache=True, parallel=True)
 def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first_chunk, n_chunks,
                     chunk_runs, runs_total, pos_idx, ki, wi, fi, face_A, face_b, obs_off, nom_lb,
-                    nom_lb_min, prune, samples, S1, S2, S3, S4, n_valid, coll):
+                    nom_lb_min, lb_block, prune, samples, S1, S2, S3, S4, n_valid, coll):
     """Integrate chunks first_chunk .. first_chunk + n_chunks - 1 (in parallel).
 
     Per chunk c (local index) writes S1[c] (K+1, n), S2[c] (K+1, n(n+1)/2) upper triangle row by
@@ -349,9 +349,10 @@ def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first
                             dy = x[i1] - x_fine[i + 1, i1]
                             dz = x[i2] - x_fine[i + 1, i2]
                             dd = dx * dx + dy * dy + dz * dz
-                            lm = nom_lb_min[i + 1]
+                            lb_i = (i + 1) // lb_block
+                            lm = nom_lb_min[lb_i]
                             if (not prune) or lm <= 0.0 or dd >= lm * lm:
-                                _check_collisions(x[i0], x[i1], x[i2], dd, nom_lb[i + 1], face_A,
+                                _check_collisions(x[i0], x[i1], x[i2], dd, nom_lb[lb_i], face_A,
                                                   face_b, obs_off, hit[q], prune)
             io = k * substeps
             cnt = 0
@@ -397,9 +398,15 @@ def _add_in_order(total, parts, n_parts):
             flat_t[i] += flat_p[i]
 
 
-def _obstacle_arrays(obstacles: ObstacleSet, pos_nominal: np.ndarray):
-    """Packed halfspaces (faces (F,3), b (F,), offsets (N+1,)) and the nominal's distance lower
-    bounds l (M+1, N) [m] and their row minimum (M+1,)."""
+LB_BLOCK = 50  # fine steps per distance-lower-bound block
+
+
+def _obstacle_arrays(obstacles: ObstacleSet, pos_nominal: np.ndarray, block: int = LB_BLOCK):
+    """Packed halfspaces (faces (F,3), b (F,), offsets (N+1,)) and, per block of `block` fine
+    steps, a lower bound on the nominal's distance to each obstacle l (B, N) [m] and its row
+    minimum (B,). The bound for a block is max_f(a_f . c - b_f) - r, with c, r the block's bounding
+    sphere of nominal positions (a face's signed distance is 1-Lipschitz): valid at every fine
+    step of the block, and O(B N) memory instead of O(steps N)."""
     As, bs, off = [], [], [0]
     for prism in obstacles.prisms:
         A, b = prism.halfspaces()
@@ -407,18 +414,27 @@ def _obstacle_arrays(obstacles: ObstacleSet, pos_nominal: np.ndarray):
         bs.append(b)
         off.append(off[-1] + len(b))
     n_obs = len(obstacles)
+    n_pts = pos_nominal.shape[0]
+    n_blocks = (n_pts + block - 1) // block
     if n_obs == 0:
-        face_A = np.zeros((0, 3))
-        face_b = np.zeros(0)
-        lb = np.zeros((pos_nominal.shape[0], 0))
-        return face_A, face_b, np.zeros(1, np.int64), lb, np.full(pos_nominal.shape[0], np.inf)
+        return (np.zeros((0, 3)), np.zeros(0), np.zeros(1, np.int64), np.zeros((n_blocks, 0)),
+                np.full(n_blocks, np.inf))
     face_A = np.ascontiguousarray(np.vstack(As))
     face_b = np.ascontiguousarray(np.concatenate(bs))
-    lb = np.empty((pos_nominal.shape[0], n_obs))
-    for j in range(n_obs):
-        lb[:, j] = np.max(pos_nominal @ As[j].T - bs[j], axis=1)
-    lb_min = lb.min(axis=1)
-    return face_A, face_b, np.asarray(off, np.int64), np.ascontiguousarray(lb), lb_min
+    offsets = np.asarray(off, np.int64)
+    pad = n_blocks * block - n_pts
+    pts = np.concatenate([pos_nominal, np.repeat(pos_nominal[-1:], pad, axis=0)]).reshape(n_blocks, block, 3)
+    center = pts.mean(axis=1)
+    radius = np.sqrt(((pts - center[:, None, :]) ** 2).sum(axis=2).max(axis=1))
+    lb = np.empty((n_blocks, n_obs))
+    step = max(1, 4096 // max(1, face_A.shape[0] // n_obs))  # obstacles per slice (bounded temporaries)
+    for j0 in range(0, n_obs, step):
+        j1 = min(n_obs, j0 + step)
+        f0, f1 = offsets[j0], offsets[j1]
+        vals = center @ face_A[f0:f1].T - face_b[f0:f1]  # (B, faces of the slice)
+        lb[:, j0:j1] = np.maximum.reduceat(vals, offsets[j0:j1] - f0, axis=1)
+    lb -= radius[:, None]
+    return face_A, face_b, offsets, np.ascontiguousarray(lb), lb.min(axis=1)
 
 
 def initial_sqrt(P0: np.ndarray) -> np.ndarray:
@@ -549,7 +565,7 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
         with nb.parallel_chunksize(1):
             mc_batch_kernel(model.model_id, params, x_fine, ref_fine, g.lc_substeps, g.dt, S0, seed_u,
                             first, nc, CHUNK_RUNS, runs, pos_idx, ZIG_KI, ZIG_WI, ZIG_FI, face_A, face_b,
-                            obs_off, lb, lb_min, prune, samples, B1, B2, B3, B4, BV, BC)
+                            obs_off, lb, lb_min, LB_BLOCK, prune, samples, B1, B2, B3, B4, BV, BC)
         _add_in_order(T1, B1, nc)
         _add_in_order(T2, B2, nc)
         _add_in_order(T3, B3, nc)
