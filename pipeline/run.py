@@ -183,7 +183,10 @@ def run_stages(prep: PreparedRun, writer: RunWriter, options: RunOptions, out: R
     if not scan.safe and s.planner.enabled and not options.no_replan:
         t0 = time.perf_counter()
         problem = replan_problem(prep, tube)
-        result = replan(problem, vertical_half_band=float(tube.semi_axes.max(initial=0.0)))
+        try:
+            result = replan(problem, vertical_half_band=float(tube.semi_axes.max(initial=0.0)))
+        except ValueError as exc:
+            raise StageError("replan", str(exc)) from None
         out.stage_seconds["replan"] = time.perf_counter() - t0
         out.replan = result
         record.replan(writer, prep, result)

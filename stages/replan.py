@@ -120,6 +120,9 @@ def _grid_for(duration: float, p: ReplanProblem) -> TimeGrid:
 
 def check_path(path2d: np.ndarray, p: ReplanProblem, obstacles: ObstacleSet) -> FlightCheck:
     """Turn a 2-D path into a desired trajectory at the plan's altitude and speed; propagate; scan."""
+    path2d = np.asarray(path2d, float)
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(path2d, axis=0), axis=1) > 1e-6])
+    path2d = path2d[keep]  # the tree can hold coincident consecutive nodes: zero-length legs
     wp = np.column_stack([path2d, np.full(len(path2d), p.altitude)])
     desired = build_desired_trajectory(wp, corner_times_from_speed(wp, p.speed), p.blend_time,
                                        p.start_at_rest, p.end_at_rest)
@@ -146,8 +149,10 @@ def replan(p: ReplanProblem, vertical_half_band: float) -> ReplanResult:
     planner_set = ObstacleSet(prisms=prisms)
     (x0, x1), (y0, y1) = p.bounds
     planner = InformedRRTStar(p.start, p.goal, ((x0, y0), (x1, y1)), [pr.footprint for pr in prisms],
-                              np.full(len(prisms), p.initial_buffer), seed=p.seed, step=p.step)
-    buffers = np.full(len(prisms), p.initial_buffer)
+                              np.zeros(len(prisms)), seed=p.seed, step=p.step)
+    # an obstacle near the start or goal cannot take the full initial buffer (it would swallow them)
+    buffers = np.minimum(p.initial_buffer, planner.max_buffers())
+    planner.set_buffers(buffers)
     iterations: list[OuterIteration] = []
     reason = "outer iteration limit"
     last_check: FlightCheck | None = None
