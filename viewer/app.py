@@ -38,15 +38,26 @@ SAMPLES = (130, 140, 185)
 TUBE = (245, 175, 40)
 TUBE_FINAL = (90, 170, 240)
 VIOLATING = (225, 30, 30)
-TREE = (140, 140, 150)
+TREE = (178, 182, 192)
 PLANNER_PATH = (220, 40, 150)
 START = (30, 170, 70)
 GOAL = (215, 60, 40)
 VEHICLE = (25, 25, 35)
 CURRENT = (0, 190, 230)
 
+# "toon3" compiles faster in software WebGL but bands badly on large flat building faces.
+MATERIAL = "standard"
 SPEEDS = ("0.25x", "0.5x", "1x", "2x", "4x", "8x", "16x")
-MAX_TUBE_INSTANCES = 1200
+# Software WebGL (SwiftShader: headless CI, machines without a GPU) falls off a cliff above ~150k
+# triangles (measured: 3 batched meshes of 900 80-face icospheres ~2 fps, 20-face ones ~30 fps), so
+# each tube is strided to MAX_TUBE_INSTANCES (violating ellipsoids kept) and the unit sphere is an
+# icosahedron when the default-visible tubes would exceed TUBE_TRIANGLE_BUDGET.
+MAX_TUBE_INSTANCES = 600
+TUBE_TRIANGLE_BUDGET = 60_000
+# Fat-line segments are the costliest primitive in software WebGL (27k segments: ~2 fps); long
+# polylines are strided to these budgets (endpoints kept).
+MAX_LINE_SEGMENTS = 3000
+MAX_SAMPLE_SEGMENTS = 6000
 
 
 @dataclass
@@ -120,7 +131,8 @@ class ViewerApp:
         self.lo, self.hi = lo, hi
         span = float(np.linalg.norm(hi - lo))
         self.marker_radius = max(0.4, 0.01 * span)
-        self._unit_sphere = geo.icosphere(1)
+        n_inst = sum(min(len(tb), MAX_TUBE_INSTANCES) for tb in (run.tube, run.tube_final) if tb is not None)
+        self._unit_sphere = geo.icosphere(1 if n_inst * 80 <= TUBE_TRIANGLE_BUDGET else 0)
 
         t0 = time.perf_counter()
         server.scene.set_up_direction("+z")
@@ -140,7 +152,9 @@ class ViewerApp:
     def _frame_camera(self) -> None:
         cam = self.server.initial_camera
         fov = float(getattr(cam, "fov", math.radians(50)) or math.radians(50))
-        pos, look = geo.camera_pose(self.lo, self.hi, fov)
+        # Side view for open-field flights; a steeper one over buildings, which would hide the paths.
+        direction = (-0.35, -1.0, 1.05) if self.run.obstacles else (-0.3, -1.0, 0.55)
+        pos, look = geo.camera_pose(self.lo, self.hi, fov, direction=direction)
         self.camera_position, self.camera_look_at = pos, look
         cam.look_at = tuple(look)
         cam.position = tuple(pos)
@@ -182,7 +196,8 @@ class ViewerApp:
                 v, f = geo.merge(meshes)
                 buildings.nodes.append(scene.add_mesh_simple(
                     f"/buildings/{'violated' if is_hit else 'clear'}", v, f,
-                    color=BUILDING_HIT if is_hit else BUILDING, flat_shading=True, side="double"))
+                    color=BUILDING_HIT if is_hit else BUILDING, flat_shading=True, material=MATERIAL, side="double",
+                    cast_shadow=False, receive_shadow=False))
         if run.obstacles:
             labels = self._layer("labels", "Building names", default=len(run.obstacles) <= 12)
             for o in run.obstacles:
@@ -204,7 +219,9 @@ class ViewerApp:
             self._line("repaired", "Repaired plan", wp, REPAIRED, 3.5)
 
         if run.mc_samples is not None and run.mc_samples.size:
-            seg = geo.many_polylines(run.mc_samples)
+            S, K = run.mc_samples.shape[:2]
+            stride = max(1, int(math.ceil(S * (K - 1) / MAX_SAMPLE_SEGMENTS)))
+            seg = geo.many_polylines(run.mc_samples[:, geo.stride_index(K, stride)])
             if len(seg):
                 self._layer("samples", "MC samples").nodes.append(scene.add_line_segments(
                     "/mc_samples", seg, SAMPLES, thickness=1.0, thickness_units="screen"))
@@ -223,21 +240,22 @@ class ViewerApp:
             path = self._layer("planner_path", "Planner path")
             itube = self._layer("iteration_tube", "Iteration tube", default=False)
             obst = {o.name: o for o in run.obstacles}
-            names = [o.name for o in run.obstacles]
             for it in run.replan:
                 meshes = []
                 for i, fp in enumerate(it.buffered_footprints):
-                    if not len(fp):
-                        continue
-                    o = obst.get(names[i]) if i < len(names) else None
+                    b = it.buffers[i] if i < len(it.buffers) else np.nan
+                    if not len(fp) or (np.isfinite(b) and b <= 1e-3):
+                        continue  # no buffer: the footprint itself
+                    o = obst.get(it.obstacle_names[i]) if i < len(it.obstacle_names) else None
+                    # The planner buffers footprints only (2D at its altitude): same heights as the
+                    # building, a hair taller so the tops do not z-fight.
                     z0 = o.z_min if o else 0.0
-                    b = float(it.buffers[i]) if i < len(it.buffers) and np.isfinite(it.buffers[i]) else 0.0
-                    z1 = (o.z_max if o else it.altitude) + max(b, 0.05)
-                    meshes.append(geo.extrude(fp, z0, z1))
+                    z1 = o.z_max if o else 2.0 * it.altitude
+                    meshes.append(geo.extrude(fp, z0 - 0.02, z1 + max(0.05, 0.003 * (z1 - z0))))
                 if meshes:
                     v, f = geo.merge(meshes)
                     buf.per_iteration.setdefault(it.m, []).append(scene.add_mesh_simple(
-                        f"/replan/{it.m}/buffers", v, f, color=BUFFER, opacity=0.28, flat_shading=True,
+                        f"/replan/{it.m}/buffers", v, f, color=BUFFER, opacity=0.22, flat_shading=True, material=MATERIAL,
                         side="double", cast_shadow=False, receive_shadow=False))
                 if len(it.tree_edges):
                     pts = geo.lift(it.tree_edges, it.altitude).astype(np.float32)
@@ -248,9 +266,9 @@ class ViewerApp:
                     path.per_iteration.setdefault(it.m, []).append(scene.add_line_segments(
                         f"/replan/{it.m}/path", seg, PLANNER_PATH, thickness=4.0, thickness_units="screen"))
                 if it.tube is not None and len(it.tube):
-                    node = self._tube_node(f"/replan/{it.m}/tube", it.tube, TUBE_FINAL)
-                    if node is not None:
-                        itube.per_iteration.setdefault(it.m, []).append(node)
+                    nodes = self._tube_nodes(f"/replan/{it.m}/tube", it.tube, TUBE_FINAL)
+                    if nodes:
+                        itube.per_iteration.setdefault(it.m, []).extend(nodes)
 
         # Start and goal of the (original) desired path.
         markers = self._layer("markers", "Start / goal")
@@ -264,42 +282,52 @@ class ViewerApp:
                 goal = wp[-1]
         r = self.marker_radius
         for name, p, color in (("start", des[0], START), ("goal", goal, GOAL)):
-            markers.nodes.append(scene.add_icosphere(f"/markers/{name}", radius=r * 1.3, color=color,
+            markers.nodes.append(scene.add_icosphere(f"/markers/{name}", material=MATERIAL, radius=r * 1.3, color=color,
                                                      subdivisions=2, position=tuple(map(float, p))))
             markers.nodes.append(scene.add_label(f"/markers/{name}_label", name, anchor="bottom-center",
                                                  position=(float(p[0]), float(p[1]), float(p[2]) + 2.2 * r)))
 
         # Vehicle and its current ellipsoid.
         vehicle = self._layer("vehicle", "Vehicle")
-        self.vehicle = scene.add_icosphere("/vehicle/marker", radius=0.35 * r, color=VEHICLE, subdivisions=2)
+        self.vehicle = scene.add_icosphere("/vehicle/marker", material=MATERIAL, radius=0.35 * r, color=VEHICLE, subdivisions=2)
         v, f = geo.icosphere(2)
-        self.current_ellipsoid = scene.add_mesh_simple("/vehicle/ellipsoid", v, f, color=CURRENT, opacity=0.45,
+        self.current_ellipsoid = scene.add_mesh_simple("/vehicle/ellipsoid", v, f, material=MATERIAL, color=CURRENT, opacity=0.45,
                                                        cast_shadow=False, receive_shadow=False)
         vehicle.nodes += [self.vehicle, self.current_ellipsoid]
 
     def _line(self, key, label, points, color, thickness, default=True) -> None:
-        seg = geo.polyline_segments(points)
+        n = len(points)
+        stride = max(1, int(math.ceil((n - 1) / MAX_LINE_SEGMENTS)))
+        seg = geo.polyline_segments(np.asarray(points)[geo.stride_index(n, stride)])
         if len(seg):
             self._layer(key, label, default).nodes.append(self.server.scene.add_line_segments(
                 f"/paths/{key}", seg, color, thickness=thickness, thickness_units="screen"))
 
-    def _tube_node(self, name: str, tube: Tube, color):
+    def _tube_nodes(self, name: str, tube: Tube, color) -> list:
+        """The tube as two batched meshes (clear, violating), one colour and opacity each.
+
+        Per-instance opacities make three.js render batched meshes at well under 1 fps in
+        software WebGL (measured: 900 instances 0.3 fps vs 24 fps with one opacity), so
+        violating ellipsoids go into their own mesh instead.
+        """
         idx, scales, quats = _tube_instances(tube, min_scale=1e-3)
-        if not len(idx):
-            return None
-        colors = np.tile(np.array(color, np.uint8), (len(idx), 1))
-        colors[tube.violating[idx]] = VIOLATING
-        opac = np.where(tube.violating[idx], 0.5, 0.14).astype(np.float32)
         v, f = self._unit_sphere
-        return self.server.scene.add_batched_meshes_simple(
-            name, v, f, batched_wxyzs=quats.astype(np.float32),
-            batched_positions=tube.center[idx].astype(np.float32), batched_scales=scales.astype(np.float32),
-            batched_colors=colors, batched_opacities=opac, lod="off", cast_shadow=False, receive_shadow=False)
+        nodes = []
+        for kind, sel, rgb, opacity in (("clear", ~tube.violating[idx], color, 0.14),
+                                        ("violating", tube.violating[idx], VIOLATING, 0.5)):
+            if not np.any(sel):
+                continue
+            nodes.append(self.server.scene.add_batched_meshes_simple(
+                f"{name}/{kind}", v, f, batched_wxyzs=quats[sel].astype(np.float32),
+                batched_positions=tube.center[idx][sel].astype(np.float32),
+                batched_scales=scales[sel].astype(np.float32), batched_colors=rgb, opacity=opacity, lod="off", material=MATERIAL,
+                cast_shadow=False, receive_shadow=False))
+        return nodes
 
     def _tube(self, key, label, name, tube, color) -> None:
-        node = self._tube_node(name, tube, color)
-        if node is not None:
-            self._layer(key, label).nodes.append(node)
+        nodes = self._tube_nodes(name, tube, color)
+        if nodes:
+            self._layer(key, label).nodes.extend(nodes)
 
     # ---------------------------------------------------------------- plans
     def plan(self) -> tuple[Trajectory, Tube | None]:
@@ -355,10 +383,17 @@ class ViewerApp:
 
     def _verdict_html(self) -> str:
         v = self.run.verdict
-        color = {"SAFE": "#138a3a", "UNSAFE": "#c62020"}.get(v.upper(), "#666")
+        color = {"SAFE": "#138a3a", "UNSAFE": "#c62020", "ERROR": "#b35c00"}.get(v.upper(), "#666")
         name = html.escape(self.run.name)
+        note = ""
+        if self.run.replan_result is not None and self.run.scan is not None and not self.run.scan.get("safe", True):
+            note = " <span style='font-size:0.6em;color:#666;font-weight:400'>after replanning</span>"
+        err = ""
+        if self.run.error:
+            err = (f'<div style="color:#b35c00;font-size:0.85em">{html.escape(str(self.run.error.get("message", "")))}'
+                   f"</div>")
         return (f'<div style="padding:4px 2px"><div style="font-size:0.95em;color:#444">{name}</div>'
-                f'<div style="font-size:1.5em;font-weight:700;color:{color}">{html.escape(v)}</div></div>')
+                f'<div style="font-size:1.5em;font-weight:700;color:{color}">{html.escape(v)}{note}</div>{err}</div>')
 
     def _info_markdown(self) -> str:
         run = self.run

@@ -85,6 +85,14 @@ def polyline_segments(points: np.ndarray) -> np.ndarray:
     return seg[np.all(np.isfinite(seg), axis=(1, 2))].astype(np.float32)
 
 
+def stride_index(n: int, stride: int) -> np.ndarray:
+    """Every stride-th index of range(n), always including the last one."""
+    idx = np.arange(0, n, max(1, int(stride)))
+    if n and idx[-1] != n - 1:
+        idx = np.append(idx, n - 1)
+    return idx
+
+
 def many_polylines(paths: np.ndarray) -> np.ndarray:
     """Segments (S*(K-1), 2, 3) of S polylines (S, K, 3)."""
     p = np.asarray(paths, dtype=float)

@@ -23,7 +23,7 @@ PROFILE = "sutm"
 DATA_TOPICS = (
     "/sutm/scenario", "/sutm/nominal", "/sutm/lc", "/sutm/mc/stats", "/sutm/mc/samples",
     "/sutm/mc/summary", "/sutm/tube", "/sutm/scan", "/sutm/summary", "/sutm/replan/iteration",
-    "/sutm/replan/result", "/sutm/tube_final", "/sutm/nominal_final", "/sutm/scan_final",
+    "/sutm/replan/result", "/sutm/tube_final", "/sutm/nominal_final", "/sutm/scan_final", "/sutm/error",
 )
 
 
@@ -87,6 +87,7 @@ class Sigma:
 class ReplanIteration:
     m: int
     altitude: float
+    obstacle_names: list[str]             # the N obstacles the planner buffers (a subset)
     buffers: np.ndarray                   # (N,)
     buffered_footprints: list[np.ndarray]  # N x (K, 2)
     path: np.ndarray                      # (P, 2)
@@ -94,6 +95,7 @@ class ReplanIteration:
     tree_edges: np.ndarray                # (E, 2, 2)
     tube: Tube | None
     clearance: np.ndarray                 # (N,)
+    safe: bool | None = None
 
 
 @dataclass
@@ -114,6 +116,7 @@ class RunData:
     tube_final: Tube | None = None
     nominal_final: Trajectory | None = None
     scan_final: dict | None = None
+    error: dict | None = None
 
     @property
     def name(self) -> str:
@@ -121,6 +124,8 @@ class RunData:
 
     @property
     def verdict(self) -> str:
+        if self.error is not None:
+            return "ERROR"
         if self.summary and self.summary.get("verdict"):
             return str(self.summary["verdict"])
         if self.replan_result and self.replan_result.get("verdict"):
@@ -237,7 +242,7 @@ def _sigma(msgs: list[dict]) -> Sigma:
     return Sigma(t=t, sigma=farray([m["position_sigma"] for m in msgs], (3,)).reshape(len(t), 3))
 
 
-def _iteration(msg: dict, n_obstacles: int) -> ReplanIteration:
+def _iteration(msg: dict, all_names: list[str]) -> ReplanIteration:
     tube = msg.get("tube")
     tube_obj = None
     if isinstance(tube, dict) and tube.get("t") is not None:
@@ -250,11 +255,13 @@ def _iteration(msg: dict, n_obstacles: int) -> ReplanIteration:
     path = path.reshape(-1, path.shape[-1])[:, :2] if path.size else np.zeros((0, 2))
     buffers = farray(msg.get("buffers"))
     clearance = farray(msg.get("clearance"))
+    names = [str(n) for n in msg.get("obstacle_names") or all_names[:len(fps)]]
+    safe = msg.get("safe")
     return ReplanIteration(
-        m=int(msg.get("m", 0)), altitude=float(msg.get("altitude") or 0.0),
+        m=int(msg.get("m", 0)), altitude=float(msg.get("altitude") or 0.0), obstacle_names=names,
         buffers=buffers, buffered_footprints=fps, path=path,
         cost=float("nan") if msg.get("cost") is None else float(msg["cost"]),
-        tree_edges=edges, tube=tube_obj, clearance=clearance)
+        tree_edges=edges, tube=tube_obj, clearance=clearance, safe=None if safe is None else bool(safe))
 
 
 def load_run(path: str | os.PathLike) -> RunData:
@@ -300,7 +307,7 @@ def _build(path: Path, by_topic: dict[str, list[dict]]) -> RunData:
         run.tube = _tube(by_topic["/sutm/tube"])
     run.scan = once("/sutm/scan")
     run.summary = once("/sutm/summary")
-    run.replan = sorted((_iteration(m, len(obstacles)) for m in by_topic.get("/sutm/replan/iteration", [])),
+    run.replan = sorted((_iteration(m, [o.name for o in obstacles]) for m in by_topic.get("/sutm/replan/iteration", [])),
                         key=lambda it: it.m)
     run.replan_result = once("/sutm/replan/result")
     if by_topic.get("/sutm/tube_final"):
@@ -308,4 +315,5 @@ def _build(path: Path, by_topic: dict[str, list[dict]]) -> RunData:
     if by_topic.get("/sutm/nominal_final"):
         run.nominal_final = _trajectory(by_topic["/sutm/nominal_final"], pidx)
     run.scan_final = once("/sutm/scan_final")
+    run.error = once("/sutm/error")
     return run
