@@ -136,9 +136,9 @@ class ViewerApp:
 
         t0 = time.perf_counter()
         server.scene.set_up_direction("+z")
-        server.gui.configure_theme(control_layout="collapsible", control_width="medium",
-                                   show_logo=False, show_share_button=False,
+        server.gui.configure_theme(control_width="medium", show_logo=False, show_share_button=False,
                                    brand_color=(40, 100, 235))
+        server.gui.main_panel.dock_right()
         self._frame_camera()
         with server.atomic():
             self._build_scene()
@@ -525,15 +525,18 @@ class ViewerApp:
                 traj, _ = self.plan()
                 speed = float(self.speed.value.rstrip("x"))
                 self._play_time += dt * speed
+                at_end = False
                 if self._play_time > traj.t[-1]:
                     if self.loop.value:
                         self._play_time = float(traj.t[0])
                     else:
                         self._play_time = float(traj.t[-1])
-                        self.toggle_play(False)
+                        at_end = True
                 k = int(np.clip(np.searchsorted(traj.t, self._play_time, side="right") - 1, 0, len(traj.t) - 1))
                 if k != self.time_slider.value:
                     self.time_slider.value = k
+                if at_end:
+                    self.toggle_play(False)
             except Exception:  # noqa: BLE001 - keep the loop alive; the server may be stopping
                 if self._stop.is_set():
                     return

@@ -1,0 +1,459 @@
+"""Viewer: MCAP reader on real runs, error cases, scene building on a ViserServer (no browser)."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sutm.pipeline.mcap_io import RunWriter
+from sutm.viewer import geometry as geo
+from sutm.viewer.mcap_reader import RunFileError, ViewerError, load_run
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIOS = ROOT / "scenarios"
+
+
+# ------------------------------------------------------------------ run files
+def run_bundled(name: str, out_dir: Path, **opts) -> tuple[Path, dict]:
+    """Run a bundled scenario through the pipeline into out_dir; (mcap path, summary)."""
+    from sutm.pipeline.run import RunOptions, prepare, run
+    from sutm.pipeline.scenario import load_scenario
+
+    path = SCENARIOS / name
+    s, text = load_scenario(path)
+    prep = prepare(s, text, str(path))
+    summary = run(prep, RunOptions(out_dir=out_dir, **opts))
+    return out_dir / f"{s.name}.mcap", summary
+
+
+@pytest.fixture(scope="session")
+def quad_run(tmp_path_factory):
+    return run_bundled("paper_quadrotor.yaml", tmp_path_factory.mktemp("quad"), mc_runs=200)
+
+
+@pytest.fixture(scope="session")
+def replan_run(tmp_path_factory):
+    return run_bundled("paper_three_obstacles.yaml", tmp_path_factory.mktemp("three"), mc_runs=200)
+
+
+def write_synthetic_run(path: Path, *, replan: bool = True, final: bool = True, nulls: bool = True) -> Path:
+    """A small sutm run written with the pipeline's RunWriter, incl. the replanning topics.
+
+    Exercises what real runs rarely contain: null (non-finite) values, an iteration without a
+    tube, an empty path, a planner buffering only a subset of the obstacles, and log times out of
+    order across topics.
+    """
+    rng = np.random.default_rng(0)
+    t = np.round(np.linspace(0.0, 10.0, 51), 6)
+    pos = np.column_stack([10.0 * t, np.zeros_like(t), np.full_like(t, 20.0)])
+    state = np.hstack([pos, np.zeros((len(t), 6))])
+    sigma = np.column_stack([0.1 + 0.05 * t, 0.1 + 0.03 * t, 0.05 + 0.01 * t])
+    obstacles = [
+        {"name": "tower", "footprint": [[40.0, 2.0], [60.0, 2.0], [60.0, 12.0], [40.0, 12.0]],
+         "z_min": 0.0, "z_max": 30.0, "is_box": True},
+        {"name": "shed", "footprint": [[70.0, -10.0], [78.0, -4.0], [80.0, -10.0]],  # clockwise
+         "z_min": 0.0, "z_max": 8.0, "is_box": False},
+    ]
+    c = 4.0
+    yaw = 0.3
+    quat = [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
+    violating = (t >= 4.0) & (t <= 6.0)
+    with RunWriter(path) as w:
+        w.write("/sutm/summary", 10.0, {"scenario": "synthetic", "verdict": "SAFE" if (replan and final) else "UNSAFE",
+                                        "duration_s": 10.0,
+                                        "stage_seconds": {"nominal": 0.01, "lc": 0.002, "tube+scan": 0.003}})
+        w.write("/sutm/scenario", 0.0, {"name": "synthetic", "vehicle": "quadrotor", "yaml": "name: synthetic\n",
+                                        "state_names": [f"x{i}" for i in range(9)], "position_index": [0, 1, 2],
+                                        "beta": 0.999, "obstacles": obstacles})
+        for k in range(len(t)):
+            desired = np.concatenate([pos[k] + [0.0, 0.2, 0.0], [10.0, 0, 0], [0, 0, 0]])
+            w.write("/sutm/nominal", t[k], {"t": t[k], "state": state[k], "desired": desired})
+            w.write("/sutm/lc", t[k], {"t": t[k], "P": np.zeros(81), "position_sigma": sigma[k]})
+            mc_sig = sigma[k] * 1.1
+            if nulls and k == 3:
+                mc_sig = np.array([np.nan, mc_sig[1], mc_sig[2]])
+            w.write("/sutm/mc/stats", t[k], {"t": t[k], "mean": state[k], "cov": np.zeros(81),
+                                             "position_sigma": mc_sig, "var_se": np.zeros(9)})
+            semi = c * sigma[k]
+            w.write("/sutm/tube", t[k], {"t": t[k], "center": pos[k], "semi_axes": semi, "quat_wxyz": quat,
+                                         "cov": np.zeros(9), "violating": bool(violating[k])})
+        samples = pos[None] + np.cumsum(rng.normal(0, 0.1, (5, len(t), 3)), axis=1)
+        w.write("/sutm/mc/samples", 0.0, {"t": t, "positions": samples})
+        w.write("/sutm/scan", 10.0, {"c2": 16.27, "safe": False, "obstacles": [
+            {"name": "tower", "min_ratio": 0.5, "clearance": -1.2, "clearance_t": 5.0,
+             "first_violation_t": 4.0, "last_violation_t": 6.0},
+            {"name": "shed", "min_ratio": math.inf, "clearance": 9.0, "clearance_t": 8.0,
+             "first_violation_t": math.nan, "last_violation_t": math.nan}]})
+        if replan:
+            tower = np.array(obstacles[0]["footprint"])
+            for m, buf in ((3, 1.5), (1, 6.0), (2, 3.0)):  # written out of order on purpose
+                grown = tower + np.sign(tower - tower.mean(axis=0)) * buf
+                path2 = np.array([[0.0, 0.0], [35.0, -buf - 2.0], [65.0, -buf - 2.0], [100.0, 0.0]])
+                tree = rng.uniform([0, -20], [100, 20], (40, 2, 2))
+                msg = {"m": m, "altitude": 20.0, "obstacle_names": ["tower"], "buffers": [buf],
+                       "buffered_footprints": [grown], "path": path2 if m != 2 or not nulls else np.zeros((0, 2)),
+                       "cost": math.nan if (nulls and m == 1) else 100.0 + buf,
+                       "tree_edges": tree, "clearance": [math.nan if (nulls and m == 1) else buf - 1.0]}
+                if m != 2:
+                    msg["tube"] = {"t": t, "center": np.column_stack([pos[:, 0], np.full(len(t), -buf), pos[:, 2]]),
+                                   "semi_axes": c * sigma, "quat_wxyz": np.tile(quat, (len(t), 1)),
+                                   "violating": np.zeros(len(t), bool)}
+                w.write("/sutm/replan/iteration", float(m), msg)
+            res = {"reason": "converged", "safe": final, "length": 104.0, "iterations": 3,
+                   "planner_obstacles": ["tower"]}
+            if final:
+                res["waypoints"] = [[0.0, 0.0, 20.0], [35.0, -3.5, 20.0], [65.0, -3.5, 20.0], [100.0, 0.0, 20.0]]
+                res["verdict"] = "SAFE"
+                fpos = pos + np.column_stack([np.zeros_like(t), -3.5 * np.sin(np.pi * t / 10.0), np.zeros_like(t)])
+                for k in range(len(t)):
+                    w.write("/sutm/nominal_final", t[k], {"t": t[k], "state": np.concatenate([fpos[k], np.zeros(6)]),
+                                                          "desired": np.concatenate([fpos[k], np.zeros(6)])})
+                    w.write("/sutm/tube_final", t[k], {"t": t[k], "center": fpos[k], "semi_axes": c * sigma[k],
+                                                       "quat_wxyz": quat, "cov": np.zeros(9), "violating": False})
+            w.write("/sutm/replan/result", 3.0, res)
+    return path
+
+
+@pytest.fixture()
+def synthetic(tmp_path):
+    return write_synthetic_run(tmp_path / "synthetic.mcap")
+
+
+# ------------------------------------------------------------------ reader
+def test_reader_on_real_run(quad_run):
+    path, summary = quad_run
+    t0 = time.perf_counter()
+    run = load_run(path)
+    assert time.perf_counter() - t0 < 3.0
+    assert run.name == "paper_quadrotor" and run.verdict == summary["verdict"] == "SAFE"
+    K = len(run.nominal.t)
+    assert run.nominal.position.shape == (K, 3) and run.nominal.desired.shape == (K, 3)
+    assert run.lc.sigma.shape == (K, 3) and run.mc.sigma.shape == (len(run.mc.t), 3)
+    # the desired path starts and ends on the declared waypoints
+    assert np.allclose(run.nominal.desired[0], [0, 0, 0]) and np.allclose(run.nominal.desired[-1], [120, 0, 0])
+    fig = summary["figures"]["max_position_sigma_m"]
+    assert np.allclose(run.lc.sigma.max(axis=0), [fig["x"], fig["y"], fig["z"]], rtol=1e-9)
+    S = run.mc_samples.shape[0]
+    assert run.mc_samples.shape == (S, len(run.mc_samples[0]), 3) and S > 0
+    assert len(run.tube) > 0 and run.tube.quat_wxyz.shape == (len(run.tube), 4)
+    assert np.allclose(np.linalg.norm(run.tube.quat_wxyz, axis=1), 1.0)
+    assert not run.tube.violating.any() and run.obstacles == []
+    assert run.replan == [] and run.tube_final is None and run.nominal_final is None
+    assert set(run.summary["stage_seconds"]) >= {"nominal", "lc"}
+
+
+def test_reader_on_replanned_run(replan_run):
+    path, summary = replan_run
+    run = load_run(path)
+    assert [o.name for o in run.obstacles] == ["west", "middle", "east"]
+    assert run.tube.violating.any()  # the declared plan flies through the buildings
+    assert run.replan and run.replan_result["iterations"] == len(run.replan)
+    assert [it.m for it in run.replan] == sorted(it.m for it in run.replan)
+    for it in run.replan:
+        assert len(it.buffered_footprints) == len(it.obstacle_names) == len(it.buffers)
+        assert it.tree_edges.ndim == 3 and it.tree_edges.shape[1:] == (2, 2)
+        assert it.path.shape[1] == 2 and it.altitude == 30.0
+    assert run.verdict == summary["verdict"]
+    assert run.nominal_final is not None and run.tube_final is not None
+    if run.replan_result.get("safe"):
+        assert not run.tube_final.violating.any()
+    wp = np.array(run.replan_result["waypoints"])
+    assert np.allclose(run.nominal_final.desired[0], wp[0], atol=1e-6)
+
+
+def test_reader_synthetic_nulls_and_partial_iterations(synthetic):
+    run = load_run(synthetic)
+    assert [it.m for it in run.replan] == [1, 2, 3]
+    it1, it2, it3 = run.replan
+    assert math.isnan(it1.cost) and np.isnan(it1.clearance).all()
+    assert it2.tube is None and it2.path.shape == (0, 2)
+    assert it3.tube is not None and len(it3.tube) == 51
+    assert it1.obstacle_names == ["tower"] and it1.buffered_footprints[0].shape == (4, 2)
+    assert np.isnan(run.mc.sigma[3, 0]) and np.isfinite(run.mc.sigma[4]).all()
+    shed = run.scan["obstacles"][1]
+    assert shed["min_ratio"] is None and shed["first_violation_t"] is None  # inf/nan stored as null
+    assert run.verdict == "SAFE" and run.tube_final is not None and len(run.nominal_final.t) == 51
+
+
+def test_reader_handles_absent_optional_topics(tmp_path):
+    path = write_synthetic_run(tmp_path / "plain.mcap", replan=False, nulls=False)
+    run = load_run(path)
+    assert run.replan == [] and run.replan_result is None and run.tube_final is None
+    assert run.verdict == "UNSAFE"
+
+
+# ------------------------------------------------------------------ error cases
+def _mcap_with_profile(path: Path, profile: str) -> Path:
+    from mcap.writer import Writer
+
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile=profile, library="test")
+        sid = w.register_schema(name="x", encoding="jsonschema", data=b"{}")
+        cid = w.register_channel(topic="/chatter", message_encoding="json", schema_id=sid)
+        w.add_message(channel_id=cid, log_time=0, publish_time=0, data=json.dumps({"a": 1}).encode())
+        w.finish()
+    return path
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(RunFileError, match="no such file") as e:
+        load_run(tmp_path / "nope.mcap")
+    assert "\n" not in str(e.value) and "nope.mcap" in str(e.value)
+
+
+@pytest.mark.parametrize("keep", [0.0, 0.5, 0.999])
+def test_truncated_file(quad_run, tmp_path, keep):
+    data = Path(quad_run[0]).read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[:max(9, int(len(data) * keep))])
+    with pytest.raises(RunFileError, match="truncated") as e:
+        load_run(cut)
+    assert "\n" not in str(e.value) and "cut.mcap" in str(e.value)
+
+
+def test_foreign_files(tmp_path):
+    text = tmp_path / "notes.mcap"
+    text.write_text("hello\n")
+    with pytest.raises(RunFileError, match="not an MCAP file"):
+        load_run(text)
+    ros = _mcap_with_profile(tmp_path / "ros.mcap", "ros2")
+    with pytest.raises(RunFileError, match="not an sutm run .*'ros2'"):
+        load_run(ros)
+    # right profile, but no scenario: not a run either
+    with RunWriter(tmp_path / "empty.mcap") as w:
+        w.write("/sutm/summary", 0.0, {"verdict": "SAFE"})
+    with pytest.raises(RunFileError, match="not an sutm run"):
+        load_run(tmp_path / "empty.mcap")
+    with pytest.raises(RunFileError, match="is a directory"):
+        load_run(tmp_path)
+
+
+def _cli(*args, timeout=60):
+    return subprocess.run([sys.executable, "-m", "sutm.pipeline.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_cli_view_errors_are_one_line_exit_2(quad_run, tmp_path):
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(Path(quad_run[0]).read_bytes()[:5000])
+    foreign = _mcap_with_profile(tmp_path / "ros.mcap", "ros2")
+    for path, needle in ((tmp_path / "missing.mcap", "no such file"), (cut, "truncated"),
+                         (foreign, "not an sutm run")):
+        r = _cli("view", str(path), "--port", "0")
+        assert r.returncode == 2, (path, r.stderr)
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and needle in lines[0] and lines[0].startswith("sutm: error: "), r.stderr
+    r = _cli("view", str(quad_run[0]), "--host", "203.0.113.7")  # TEST-NET-3: not a local address
+    assert r.returncode == 2 and "cannot listen" in r.stderr
+
+
+def test_viewer_never_imports_stages(quad_run):
+    code = ("import sys; import sutm.pipeline.cli; from sutm.viewer import app, screenshot, browser;"
+            "from sutm.viewer.mcap_reader import load_run; import viser;"
+            f"r = load_run({str(quad_run[0])!r});"
+            "s = viser.ViserServer(host='127.0.0.1', port=0, verbose=False); a = app.ViewerApp(s, r);"
+            "a.close(); s.stop();"
+            "bad = [m for m in sys.modules if m.startswith('sutm.stages')]; print(bad); sys.exit(1 if bad else 0)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+# ------------------------------------------------------------------ geometry
+def test_extrude_closed_outward_prism():
+    for fp in ([[0, 0], [4, 0], [4, 3], [0, 3]], [[0, 0], [0, 3], [4, 3], [4, 0]], [[0, 0], [2, -1], [3, 1], [1, 2]]):
+        v, f = geo.extrude(np.array(fp, float), 1.0, 6.0)
+        tri = v[f].astype(float)
+        # divergence theorem: signed volume > 0 iff faces wind outward
+        vol = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0
+        x, y = np.array(fp, float).T
+        area = 0.5 * abs(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+        assert vol == pytest.approx(area * 5.0)
+        edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+        _, counts = np.unique(edges, axis=0, return_counts=True)
+        assert np.all(counts == 2)  # watertight
+
+
+def test_icosphere_and_lines():
+    for sub, nv, nf in ((0, 12, 20), (1, 42, 80), (2, 162, 320)):
+        v, f = geo.icosphere(sub)
+        assert v.shape == (nv, 3) and f.shape == (nf, 3)
+        assert np.allclose(np.linalg.norm(v, axis=1), 1.0, atol=1e-6)
+    seg = geo.polyline_segments(np.array([[0, 0, 0], [1, 0, 0], [np.nan, 0, 0], [3, 0, 0], [4, 0, 0]]))
+    assert seg.shape == (1 + 1, 2, 3)
+    assert list(geo.stride_index(10, 4)) == [0, 4, 8, 9] and list(geo.stride_index(9, 4)) == [0, 4, 8]
+
+
+def _in_view(points, cam, look, fov, aspect):
+    d = (look - cam) / np.linalg.norm(look - cam)
+    right = np.cross(d, [0, 0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, d)
+    rel = points - cam
+    depth = rel @ d
+    return np.all(depth > 0) and np.all(np.abs(rel @ up) / depth <= math.tan(fov / 2) + 1e-9) and \
+        np.all(np.abs(rel @ right) / depth <= math.tan(fov / 2) * aspect + 1e-9)
+
+
+def test_camera_frames_the_box():
+    lo, hi = np.array([-200.0, -80, 0]), np.array([200.0, 100, 100])
+    fov = math.radians(75)
+    for direction in ((-0.3, -1, 0.55), (-0.35, -1, 1.05), (1, 0.2, 0.3)):
+        cam, look = geo.camera_pose(lo, hi, fov, direction=direction, aspect=1.3)
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        assert _in_view(corners, cam, look, fov, 1.3)
+        assert not _in_view(corners, look + (cam - look) * 0.7, look, fov, 1.3)  # and not far too distant
+
+
+# ------------------------------------------------------------------ scene on a server (no browser)
+@pytest.fixture()
+def server():
+    import viser
+
+    s = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    yield s
+    s.stop()
+
+
+def _instances(node) -> int:
+    return len(np.asarray(node.batched_positions))
+
+
+def test_scene_of_real_replanned_run(replan_run, server):
+    from sutm.viewer.app import VIOLATING, ViewerApp, _tube_instances
+
+    run = load_run(replan_run[0])
+    t0 = time.perf_counter()
+    app = ViewerApp(server, run)
+    try:
+        assert time.perf_counter() - t0 < 3.0 and app.build_seconds < 3.0
+        for key in ("grid", "buildings", "labels", "desired", "nominal", "repaired", "samples", "tube", "tube_final",
+                    "buffers", "tree", "planner_path", "iteration_tube", "markers", "vehicle"):
+            assert key in app.layers, key
+            assert app.layers[key].checkbox is not None, key
+        # tube: every drawn ellipsoid in one of two batched meshes, the violating ones red
+        tube_nodes = app.layers["tube"].nodes
+        idx, _, _ = _tube_instances(run.tube, 1e-3)
+        assert sum(_instances(n) for n in tube_nodes) == len(idx)
+        red = [n for n in tube_nodes if n.name.endswith("/violating")]
+        assert red and _instances(red[0]) == int(run.tube.violating[idx].sum())
+        assert tuple(np.asarray(red[0].batched_colors).reshape(-1, 3)[0]) == VIOLATING
+        # camera frames everything
+        cam = np.array(server.initial_camera.position)
+        look = np.array(server.initial_camera.look_at)
+        lo, hi = run.bounds()
+        assert np.all(look >= lo) and np.all(look <= hi)
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        assert _in_view(corners, cam, look, server.initial_camera.fov, 1.3)
+        # the vehicle replays the repaired plan by default; the slider drives it
+        assert app.plan_choice is not None and app.plan_choice.value == "repaired"
+        k = len(run.nominal_final.t) // 2
+        app.time_slider.value = k
+        assert app.step == k
+        assert np.allclose(app.vehicle.position, run.nominal_final.position[k])
+        assert f"{run.nominal_final.t[k]:.2f} s" in app.time_text.value
+        j = np.searchsorted(run.tube_final.t, run.nominal_final.t[k] + 1e-9, side="right") - 1
+        assert np.allclose(app.current_ellipsoid.position, run.tube_final.center[j])
+        assert np.allclose(app.current_ellipsoid.scale, np.maximum(run.tube_final.semi_axes[j], 1e-3))
+        app.plan_choice.value = "original"
+        assert np.allclose(app.vehicle.position, run.nominal.position[app.step])
+        # outer-iteration selector: only the chosen iteration's planner state is visible
+        ms = [it.m for it in run.replan]
+        assert app.iteration_slider is not None and app.iteration == ms[-1]
+        app.iteration_slider.value = ms[0]
+        for key in ("tree", "planner_path"):
+            vis = {m: all(n.visible for n in nodes) for m, nodes in app.layers[key].per_iteration.items()}
+            assert vis[ms[0]] and not any(v for m, v in vis.items() if m != ms[0]), key
+        assert f"iteration {ms[0]}" in app.iteration_text.content
+        # layer toggles
+        app.layers["buildings"].checkbox.value = False
+        assert not any(n.visible for n in app.layers["buildings"].nodes)
+        app.layers["tree"].checkbox.value = False
+        assert not any(n.visible for nodes in app.layers["tree"].per_iteration.values() for n in nodes)
+        app.layers["tree"].checkbox.value = True
+        assert all(n.visible for n in app.layers["tree"].per_iteration[ms[0]])
+        assert len(app.plots) == 1
+    finally:
+        app.close()
+
+
+def test_playback_advances_and_loops(synthetic, server):
+    from sutm.viewer.app import ViewerApp
+
+    run = load_run(synthetic)
+    app = ViewerApp(server, run, fps=50.0)
+    try:
+        app.speed.value = "4x"
+        app.toggle_play()
+        assert app.playing and app.play_button.label == "Pause"
+        time.sleep(0.6)
+        # 0.6 s wall at 4x = 2.4 s of flight = ~12 steps of 0.2 s
+        assert 6 <= app.step <= 18, app.step
+        app.toggle_play()
+        k = app.step
+        time.sleep(0.2)
+        assert app.step == k and app.play_button.label == "Play"
+        app.speed.value = "16x"
+        app.loop.value = False
+        app.toggle_play()
+        time.sleep(1.2)  # 10 s flight at 16x: the end is reached and playback stops
+        assert not app.playing and app.step == len(app.plan()[0].t) - 1
+    finally:
+        app.close()
+
+
+def test_scene_of_synthetic_run(synthetic, server):
+    from sutm.viewer.app import ViewerApp
+
+    run = load_run(synthetic)
+    app = ViewerApp(server, run)
+    try:
+        assert set(app.layers["buffers"].per_iteration) == {1, 2, 3}
+        assert set(app.layers["iteration_tube"].per_iteration) == {1, 3}  # iteration 2 has no tube
+        assert set(app.layers["planner_path"].per_iteration) == {1, 3}    # ... and an empty path
+        assert not app.layers["iteration_tube"].on  # off by default
+        # the clockwise shed footprint is reoriented; both buildings drawn, the violated one tinted
+        names = sorted(n.name for n in app.layers["buildings"].nodes)
+        assert names == ["/buildings/clear", "/buildings/violated"]
+        app.iteration_slider.value = 1
+        assert "cost —" in app.iteration_text.content  # null cost shown as a dash
+        app.set_step(10 ** 6)  # clamped
+        assert app.step == len(run.nominal_final.t) - 1
+    finally:
+        app.close()
+
+
+def test_open_field_run_has_no_planner_controls(quad_run, server):
+    from sutm.viewer.app import ViewerApp
+
+    app = ViewerApp(server, load_run(quad_run[0]))
+    try:
+        assert app.iteration_slider is None and app.plan_choice is None
+        assert "buildings" not in app.layers or app.layers["buildings"].checkbox is None
+        assert "tube" in app.layers and "samples" in app.layers
+    finally:
+        app.close()
+
+
+def test_serve_binds_localhost_by_default(quad_run):
+    import inspect
+
+    from sutm.viewer.app import check_address, serve
+
+    assert inspect.signature(serve).parameters["host"].default == "127.0.0.1"
+    s = serve(quad_run[0], port=0, block=False)
+    try:
+        assert s.get_host() == "127.0.0.1" and s.get_port() > 0
+        assert s._sutm_viewer.run.name == "paper_quadrotor"
+    finally:
+        s._sutm_viewer.close()
+        s.stop()
+    with pytest.raises(ViewerError, match="cannot listen"):
+        check_address("203.0.113.7", 8080)
