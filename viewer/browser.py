@@ -75,3 +75,16 @@ def wait_for_scene(client, width: int, height: int, timeout: float = 30.0, settl
         prev = img
         time.sleep(0.3)
     raise TimeoutError("the viewer's scene did not appear / settle in the browser")
+
+
+def render_until(client, predicate, width: int, height: int, timeout: float = 20.0,
+                 what: str = "the expected frame") -> np.ndarray:
+    """Poll renders until predicate(img) holds (updates stream in asynchronously); the last frame."""
+    end = time.monotonic() + timeout
+    while True:
+        img = render(client, width, height, timeout=max(1.0, end - time.monotonic()))
+        if predicate(img):
+            return img
+        if time.monotonic() > end:
+            raise TimeoutError(f"no rendered frame showed {what} within {timeout:.0f} s")
+        time.sleep(0.2)
