@@ -67,9 +67,8 @@ def run(quick: bool = False) -> list[dict]:
     t0 = time.perf_counter()
     xh, rh = simulate_nominal_batch(prep.model, params, desired, g, x0)
     t_nom = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    propagate_covariance_batch(prep.model, params, xh, rh, P0, g.lc_dt)
-    t_lc = time.perf_counter() - t0
+    t_lc = median_seconds(lambda: propagate_covariance_batch(prep.model, params, xh, rh, P0, g.lc_dt),
+                          3 if quick else 5, warmup=0)
     out.append(row("batched lc quadrotor plans", n_plans / t_lc, "plans/s", ">= 2000 plans/s", n_plans / t_lc >= 2000,
                    plans=n_plans, seconds=t_lc))
     out.append(row("batched nominal+lc quadrotor plans", n_plans / (t_lc + t_nom), "plans/s", plans=n_plans))
