@@ -35,7 +35,7 @@ DESIRED = (40, 100, 235)
 NOMINAL = (20, 150, 70)
 REPAIRED = (150, 50, 200)
 SAMPLES = (130, 140, 185)
-TUBE = (245, 175, 40)
+TUBE = (245, 150, 20)
 TUBE_FINAL = (90, 170, 240)
 VIOLATING = (225, 30, 30)
 TREE = (178, 182, 192)
@@ -47,6 +47,7 @@ CURRENT = (0, 190, 230)
 
 # "toon3" compiles faster in software WebGL but bands badly on large flat building faces.
 MATERIAL = "standard"
+CAMERA_FOV = math.radians(50.0)  # vertical; viser's 75 deg default distorts the scene edges
 SPEEDS = ("0.25x", "0.5x", "1x", "2x", "4x", "8x", "16x")
 # Software WebGL (SwiftShader: headless CI, machines without a GPU) falls off a cliff above ~150k
 # triangles (measured: 3 batched meshes of 900 80-face icospheres ~2 fps, 20-face ones ~30 fps), so
@@ -151,9 +152,9 @@ class ViewerApp:
     # ---------------------------------------------------------------- scene
     def _frame_camera(self) -> None:
         cam = self.server.initial_camera
-        fov = float(getattr(cam, "fov", math.radians(50)) or math.radians(50))
+        cam.fov = fov = CAMERA_FOV
         # Side view for open-field flights; a steeper one over buildings, which would hide the paths.
-        direction = (-0.35, -1.0, 1.05) if self.run.obstacles else (-0.3, -1.0, 0.55)
+        direction = (-0.35, -1.0, 1.05) if self.run.obstacles else (-0.8, -1.0, 0.45)
         pos, look = geo.camera_pose(self.lo, self.hi, fov, direction=direction)
         self.camera_position, self.camera_look_at = pos, look
         cam.look_at = tuple(look)
@@ -313,7 +314,7 @@ class ViewerApp:
         idx, scales, quats = _tube_instances(tube, min_scale=1e-3)
         v, f = self._unit_sphere
         nodes = []
-        for kind, sel, rgb, opacity in (("clear", ~tube.violating[idx], color, 0.14),
+        for kind, sel, rgb, opacity in (("clear", ~tube.violating[idx], color, 0.18),
                                         ("violating", tube.violating[idx], VIOLATING, 0.5)):
             if not np.any(sel):
                 continue

@@ -12,14 +12,20 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from . import browser
 from .app import serve_app
 from .mcap_reader import RunFileError
 
 
 def screenshot(mcap_path: str | Path, out_png: str | Path, width: int = 1600, height: int = 1000,
-               step_fraction: float = 0.55, timeout: float = 60.0) -> Path:
-    """Render the viewer on `mcap_path` and write the page to `out_png`; returns the path."""
+               step_fraction: float = 0.55, zoom: float = 1.0, timeout: float = 90.0) -> Path:
+    """Render the viewer on `mcap_path` and write the page to `out_png`; returns the path.
+
+    step_fraction places the vehicle along the flight; zoom < 1 moves the camera towards the
+    vehicle along the initial viewing direction (1: the initial camera, framing the whole run).
+    """
     from playwright.sync_api import sync_playwright
 
     out_png = Path(out_png)
@@ -37,6 +43,15 @@ def screenshot(mcap_path: str | Path, out_png: str | Path, width: int = 1600, he
                 client = browser.wait_for_client(server, timeout=timeout)
                 browser.wait_for_scene(client, width=min(width, 800), height=min(height, 500),
                                        timeout=timeout)
+                if zoom != 1.0:
+                    look = np.asarray(app.vehicle.position, float)
+                    offset = np.asarray(app.camera_position) - np.asarray(app.camera_look_at)
+                    with server.atomic():
+                        client.camera.position = tuple(look + zoom * offset)
+                        client.camera.look_at = tuple(look)
+                    time.sleep(0.5)
+                    browser.wait_for_scene(client, width=min(width, 800), height=min(height, 500),
+                                           timeout=timeout)
                 _dismiss_notifications(page)
                 time.sleep(1.0)  # let the GUI panel's plots lay out
                 out_png.parent.mkdir(parents=True, exist_ok=True)
@@ -62,9 +77,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--width", type=int, default=1600)
     ap.add_argument("--height", type=int, default=1000)
     ap.add_argument("--at", type=float, default=0.55, help="timeline position as a fraction of the flight")
+    ap.add_argument("--zoom", type=float, default=1.0,
+                    help="camera distance factor towards the vehicle (1: frame the whole run)")
     args = ap.parse_args(argv)
     try:
-        path = screenshot(args.mcap, args.out, args.width, args.height, args.at)
+        path = screenshot(args.mcap, args.out, args.width, args.height, args.at, args.zoom)
     except RunFileError as exc:
         print(f"sutm screenshot: error: {exc}", file=sys.stderr)
         return 2
