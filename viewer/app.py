@@ -48,6 +48,7 @@ CURRENT = (0, 190, 230)
 # "toon3" compiles faster in software WebGL but bands badly on large flat building faces.
 MATERIAL = "standard"
 CAMERA_FOV = math.radians(50.0)  # vertical; viser's 75 deg default distorts the scene edges
+TABLE_ROWS = 8  # obstacles listed in the panel, closest first
 SPEEDS = ("0.25x", "0.5x", "1x", "2x", "4x", "8x", "16x")
 # Software WebGL (SwiftShader: headless CI, machines without a GPU) falls off a cliff above ~150k
 # triangles (measured: 3 batched meshes of 900 80-face icospheres ~2 fps, 20-face ones ~30 fps), so
@@ -154,7 +155,7 @@ class ViewerApp:
         cam = self.server.initial_camera
         cam.fov = fov = CAMERA_FOV
         # Side view for open-field flights; a steeper one over buildings, which would hide the paths.
-        direction = (-0.35, -1.0, 1.05) if self.run.obstacles else (-0.8, -1.0, 0.45)
+        direction = (-0.3, -0.8, 1.5) if self.run.obstacles else (-0.8, -1.0, 0.45)
         pos, look = geo.camera_pose(self.lo, self.hi, fov, direction=direction)
         self.camera_position, self.camera_look_at = pos, look
         cam.look_at = tuple(look)
@@ -420,13 +421,13 @@ class ViewerApp:
         if obst:
             ordered = sorted(obst, key=lambda o: (o.get("clearance") is None, o.get("clearance") or 0.0))
             rows = ["", "", "| obstacle | clearance | c\\*²/c² | tube inside |", "|:--|--:|--:|:--|"]
-            for o in ordered[:12]:
+            for o in ordered[:TABLE_ROWS]:
                 fv, lv = o.get("first_violation_t"), o.get("last_violation_t")
                 when = f"{_fmt(fv, '', 1)}–{_fmt(lv, ' s', 1)}" if fv is not None else "never"
                 rows.append(f"| {o['name']} | {_fmt(o.get('clearance'), ' m')} | {_fmt(o.get('min_ratio'))} "
                             f"| {when} |")
-            if len(ordered) > 12:
-                rows.append(f"| … {len(ordered) - 12} more | | | |")
+            if len(ordered) > TABLE_ROWS:
+                rows.append(f"| … {len(ordered) - TABLE_ROWS} more | | | |")
             out += "\n".join(rows)
         elif scan is not None:
             out += "  \nNo obstacles."
@@ -499,12 +500,14 @@ class ViewerApp:
                 layer.apply(m)
         it = next((i for i in self.run.replan if i.m == m), None)
         if it is not None and getattr(self, "iteration_text", None) is not None:
-            buf = ", ".join(_fmt(float(b), "", 1) for b in it.buffers[:8])
-            more = " …" if len(it.buffers) > 8 else ""
+            nonzero = [(n, float(b)) for n, b in zip(it.obstacle_names, it.buffers) if not (b <= 1e-3)]
+            buf = ", ".join(f"{n} {_fmt(b, '', 1)}" for n, b in nonzero[:6]) + (" …" if len(nonzero) > 6 else "")
+            if not nonzero:
+                buf = f"none (all {len(it.buffers)} at 0)"
             cl = np.asarray(it.clearance, float)
             mincl = _fmt(float(np.nanmin(cl)), " m") if cl.size and np.any(np.isfinite(cl)) else "—"
             self.iteration_text.content = (f"iteration {it.m}: cost {_fmt(it.cost, ' m', 1)}, "
-                                           f"min clearance {mincl}  \nbuffers [m]: {buf}{more}")
+                                           f"min clearance {mincl}  \nbuffers [m]: {buf}")
 
     def toggle_play(self, playing: bool | None = None) -> None:
         self.playing = (not self.playing) if playing is None else bool(playing)
