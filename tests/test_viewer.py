@@ -457,3 +457,30 @@ def test_serve_binds_localhost_by_default(quad_run):
         s.stop()
     with pytest.raises(ViewerError, match="cannot listen"):
         check_address("203.0.113.7", 8080)
+
+
+def test_cli_view_serves_and_stops_on_signal(quad_run):
+    import re
+    import signal
+    import urllib.request
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        p = subprocess.Popen([sys.executable, "-m", "sutm.pipeline.cli", "view", str(quad_run[0]), "--port", "0"],
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+        try:
+            port = None
+            for line in p.stdout:
+                m = re.search(r"sutm view: paper_quadrotor \(SAFE\) at http://127\.0\.0\.1:(\d+)", line)
+                if m:
+                    port = int(m.group(1))
+                    break
+            assert port, "no URL line"
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10) as r:
+                assert r.status == 200
+            p.send_signal(sig)
+            assert p.wait(timeout=15) == 0
+        finally:
+            if p.poll() is None:
+                p.kill()
+            p.stdout.close()

@@ -7,14 +7,16 @@ node updates (vehicle marker, its ellipsoid, the time read-out).
 Scene (z up): ground grid, buildings (true footprints, solid; buildings the tube violates are
 tinted), per outer planner iteration the buffered footprints (translucent), the RRT tree and
 the best path; desired, nominal and repaired trajectories; kept Monte Carlo samples; the
-beta-ellipsoid tube (one batched mesh of a low-poly icosphere; violating ellipsoids red); start and
-goal markers; the vehicle with its current ellipsoid.
+beta-ellipsoid tube (batched meshes of a low-poly unit icosphere with per-instance positions,
+quaternions and scales; violating ellipsoids in a red one); start and goal markers; the vehicle
+with its current ellipsoid.
 """
 
 from __future__ import annotations
 
 import html
 import math
+import signal
 import socket
 import threading
 import time
@@ -82,10 +84,6 @@ class Layer:
         for m, nodes in self.per_iteration.items():
             for n in nodes:
                 n.visible = self.on and m == iteration
-
-
-def _rgb(c) -> tuple[int, int, int]:
-    return tuple(int(v) for v in c)
 
 
 def _fmt(x, unit: str = "", digits: int = 2) -> str:
@@ -198,8 +196,8 @@ class ViewerApp:
                 v, f = geo.merge(meshes)
                 buildings.nodes.append(scene.add_mesh_simple(
                     f"/buildings/{'violated' if is_hit else 'clear'}", v, f,
-                    color=BUILDING_HIT if is_hit else BUILDING, flat_shading=True, material=MATERIAL, side="double",
-                    cast_shadow=False, receive_shadow=False))
+                    color=BUILDING_HIT if is_hit else BUILDING, flat_shading=True, material=MATERIAL,
+                    side="double", cast_shadow=False, receive_shadow=False))
         if run.obstacles:
             labels = self._layer("labels", "Building names", default=len(run.obstacles) <= 12)
             for o in run.obstacles:
@@ -257,8 +255,8 @@ class ViewerApp:
                 if meshes:
                     v, f = geo.merge(meshes)
                     buf.per_iteration.setdefault(it.m, []).append(scene.add_mesh_simple(
-                        f"/replan/{it.m}/buffers", v, f, color=BUFFER, opacity=0.22, flat_shading=True, material=MATERIAL,
-                        side="double", cast_shadow=False, receive_shadow=False))
+                        f"/replan/{it.m}/buffers", v, f, color=BUFFER, opacity=0.22, flat_shading=True,
+                        material=MATERIAL, side="double", cast_shadow=False, receive_shadow=False))
                 if len(it.tree_edges):
                     pts = geo.lift(it.tree_edges, it.altitude).astype(np.float32)
                     tree.per_iteration.setdefault(it.m, []).append(scene.add_line_segments(
@@ -284,17 +282,19 @@ class ViewerApp:
                 goal = wp[-1]
         r = self.marker_radius
         for name, p, color in (("start", des[0], START), ("goal", goal, GOAL)):
-            markers.nodes.append(scene.add_icosphere(f"/markers/{name}", material=MATERIAL, radius=r * 1.3, color=color,
-                                                     subdivisions=2, position=tuple(map(float, p))))
+            markers.nodes.append(scene.add_icosphere(f"/markers/{name}", radius=r * 1.3, color=color,
+                                                     subdivisions=2, material=MATERIAL,
+                                                     position=tuple(map(float, p))))
             markers.nodes.append(scene.add_label(f"/markers/{name}_label", name, anchor="bottom-center",
                                                  position=(float(p[0]), float(p[1]), float(p[2]) + 2.2 * r)))
 
         # Vehicle and its current ellipsoid.
         vehicle = self._layer("vehicle", "Vehicle")
-        self.vehicle = scene.add_icosphere("/vehicle/marker", material=MATERIAL, radius=0.35 * r, color=VEHICLE, subdivisions=2)
+        self.vehicle = scene.add_icosphere("/vehicle/marker", radius=0.35 * r, color=VEHICLE, subdivisions=2,
+                                           material=MATERIAL)
         v, f = geo.icosphere(2)
-        self.current_ellipsoid = scene.add_mesh_simple("/vehicle/ellipsoid", v, f, material=MATERIAL, color=CURRENT, opacity=0.45,
-                                                       cast_shadow=False, receive_shadow=False)
+        self.current_ellipsoid = scene.add_mesh_simple("/vehicle/ellipsoid", v, f, color=CURRENT, opacity=0.45,
+                                                       material=MATERIAL, cast_shadow=False, receive_shadow=False)
         vehicle.nodes += [self.vehicle, self.current_ellipsoid]
 
     def _line(self, key, label, points, color, thickness, default=True) -> None:
@@ -322,8 +322,8 @@ class ViewerApp:
             nodes.append(self.server.scene.add_batched_meshes_simple(
                 f"{name}/{kind}", v, f, batched_wxyzs=quats[sel].astype(np.float32),
                 batched_positions=tube.center[idx][sel].astype(np.float32),
-                batched_scales=scales[sel].astype(np.float32), batched_colors=rgb, opacity=opacity, lod="off", material=MATERIAL,
-                cast_shadow=False, receive_shadow=False))
+                batched_scales=scales[sel].astype(np.float32), batched_colors=rgb, opacity=opacity, lod="off",
+                material=MATERIAL, cast_shadow=False, receive_shadow=False))
         return nodes
 
     def _tube(self, key, label, name, tube, color) -> None:
@@ -475,8 +475,8 @@ class ViewerApp:
                         self.current_ellipsoid.wxyz = tuple(map(float, q / np.linalg.norm(q)))
                         self.current_ellipsoid.scale = tuple(float(max(s, 1e-3)) for s in tube.semi_axes[j])
                         self.current_ellipsoid.color = VIOLATING if tube.violating[j] else CURRENT
-                else:
-                    self.current_ellipsoid.visible = False
+                else:  # no tube for this plan: shrink rather than hide (the layer toggle owns visibility)
+                    self.current_ellipsoid.scale = (1e-6, 1e-6, 1e-6)
                 if hasattr(self, "time_text"):
                     self.time_text.value = f"{t:.2f} s of {float(traj.t[-1]):.2f} s (step {k}/{n - 1})"
 
@@ -581,6 +581,10 @@ def serve_app(mcap_path: str | Path, host: str = "127.0.0.1", port: int = 8080,
     return app
 
 
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 def serve(mcap_path: str | Path, host: str = "127.0.0.1", port: int = 8080, block: bool = True):
     """Serve the viewer for one run file; returns the ViserServer (after Ctrl-C if block=True).
 
@@ -594,12 +598,17 @@ def serve(mcap_path: str | Path, host: str = "127.0.0.1", port: int = 8080, bloc
         url_host = host if host not in ("0.0.0.0", "::") else "127.0.0.1"
         print(f"sutm view: {app.run.name} ({app.run.verdict}) at http://{url_host}:{server.get_port()} "
               f"- Ctrl-C to stop", flush=True)
+        previous = None
+        if threading.current_thread() is threading.main_thread():
+            previous = signal.signal(signal.SIGTERM, _raise_interrupt)  # stop cleanly on SIGTERM too
         try:
             while True:
                 time.sleep(3600)
         except KeyboardInterrupt:
             pass
         finally:
+            if previous is not None:
+                signal.signal(signal.SIGTERM, previous)
             app.close()
             server.stop()
     return server

@@ -307,7 +307,8 @@ def _build(path: Path, by_topic: dict[str, list[dict]]) -> RunData:
         run.tube = _tube(by_topic["/sutm/tube"])
     run.scan = once("/sutm/scan")
     run.summary = once("/sutm/summary")
-    run.replan = sorted((_iteration(m, [o.name for o in obstacles]) for m in by_topic.get("/sutm/replan/iteration", [])),
+    names = [o.name for o in obstacles]
+    run.replan = sorted((_iteration(m, names) for m in by_topic.get("/sutm/replan/iteration", [])),
                         key=lambda it: it.m)
     run.replan_result = once("/sutm/replan/result")
     if by_topic.get("/sutm/tube_final"):
