@@ -10,6 +10,16 @@ ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"
 
 
+def load_refgen():
+    """The reference-regeneration script as a module (its settings define the CI-sized runs)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("regenerate_references", ROOT / "scripts" / "regenerate_references.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def prepared(name: str):
     from sutm.pipeline.run import prepare
     from sutm.pipeline.scenario import load_scenario

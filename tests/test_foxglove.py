@@ -79,14 +79,9 @@ def _is_3d(topic: str) -> bool:
     return topic.startswith("/scene/") or topic in TOPIC_SCHEMA
 
 
-def _load_refgen():
-    spec = importlib.util.spec_from_file_location("regenerate_references", ROOT / "scripts" / "regenerate_references.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from tests.conftest import load_refgen  # noqa: E402
 
-
-refgen = _load_refgen()
+refgen = load_refgen()
 
 
 # --- our registered schemas against the official table ---------------------------------------------

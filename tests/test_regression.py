@@ -23,14 +23,9 @@ from sutm.pipeline.mcap_io import RunWriter
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _load_refgen():
-    spec = importlib.util.spec_from_file_location("regenerate_references", ROOT / "scripts" / "regenerate_references.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from tests.conftest import load_refgen  # noqa: E402
 
-
-refgen = _load_refgen()
+refgen = load_refgen()
 REGEN = "python scripts/regenerate_references.py"
 
 
