@@ -12,18 +12,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import scipy.linalg
 
-from sutm.stages.geometry import ObstacleSet
 from sutm.stages.lc import LCResult, propagate_covariance
-from sutm.stages.models import MODELS, VehicleModel
-from sutm.stages.nominal import NominalResult, TimeGrid, simulate_nominal
+from sutm.stages.nominal import NominalResult, simulate_nominal
 from sutm.stages.replan import replan
-from sutm.stages.trajectory import DesiredTrajectory, build_desired_trajectory
 
 from . import record
 from .mcap_io import RunWriter, write_json_atomic, write_text_atomic
-from .scenario import ScenarioFile, corner_times, model_params, obstacle_set, waypoints_3d
+from .scenario import ScenarioFile, corner_times, waypoints_3d
+from .scenario.build import PreparedRun, desired_for, initial_covariance, prepare  # noqa: F401 - moved there
+from .summary import summarize
 
 
 class StageError(Exception):
@@ -45,22 +43,6 @@ class RunOptions:
     figures: bool = True
 
 
-@dataclass(frozen=True)
-class PreparedRun:
-    """Typed inputs of all stages, derived from a validated scenario."""
-
-    scenario: ScenarioFile
-    yaml_text: str
-    source: str
-    model: VehicleModel
-    params: np.ndarray
-    desired: DesiredTrajectory
-    grid: TimeGrid
-    P0: np.ndarray
-    obstacles: ObstacleSet
-    seed: int
-
-
 @dataclass
 class RunOutputs:
     """What a run produced, for the summary and the terminal table."""
@@ -74,42 +56,6 @@ class RunOutputs:
     replan: object | None = None
     extra: dict = field(default_factory=dict)
     stage_seconds: dict = field(default_factory=dict)
-
-
-def desired_for(s: ScenarioFile) -> DesiredTrajectory:
-    start_rest = s.plan.start_at_rest if s.plan.start_at_rest is not None else s.vehicle.type == "quadrotor"
-    end_rest = s.plan.end_at_rest if s.plan.end_at_rest is not None else s.vehicle.type == "quadrotor"
-    return build_desired_trajectory(waypoints_3d(s), corner_times(s), s.plan.blend_time, start_rest, end_rest)
-
-
-def initial_covariance(s: ScenarioFile, model: VehicleModel, params: np.ndarray, x0: np.ndarray,
-                       ref0: np.ndarray) -> np.ndarray:
-    """Diagonal P0 from initial.std; optionally the gust filters' stationary covariance."""
-    P0 = np.zeros((model.n_state, model.n_state))
-    for name, std in s.initial.std.items():
-        i = model.state_names.index(name)
-        P0[i, i] = std * std
-    if s.initial.stationary_gusts:
-        idx = np.array([i for i, n in enumerate(model.state_names) if n.startswith("eta")])
-        A, B = model.jacobians(x0, ref0, params)
-        Ag = A[np.ix_(idx, idx)]
-        Bg = B[idx]
-        P0[np.ix_(idx, idx)] = scipy.linalg.solve_continuous_lyapunov(Ag, -Bg @ Bg.T)
-    return P0
-
-
-def prepare(s: ScenarioFile, yaml_text: str, source: str, seed: int | None = None) -> PreparedRun:
-    model = MODELS[s.vehicle.type]
-    params = model_params(s)
-    desired = desired_for(s)
-    substeps = int(round(s.time.lc_dt / s.time.dt))
-    grid = TimeGrid.covering(desired.t_end - desired.t_start, s.time.dt, substeps)
-    ref0 = desired.sample(np.array([0.0]))[0]
-    x0 = model.initial_state(ref0, params)
-    P0 = initial_covariance(s, model, params, x0, ref0)
-    return PreparedRun(scenario=s, yaml_text=yaml_text, source=source, model=model, params=params,
-                       desired=desired, grid=grid, P0=P0, obstacles=obstacle_set(s),
-                       seed=s.seed if seed is None else seed)
 
 
 def _check_finite(stage: str, t: np.ndarray, values: np.ndarray, what: str) -> None:
@@ -265,78 +211,6 @@ def _progress_bar(label: str):
         sys.stderr.flush()
 
     return show
-
-
-def summarize(prep: PreparedRun, out: RunOutputs, mcap_path: Path) -> dict:
-    s = prep.scenario
-    summary = {
-        "scenario": s.name,
-        "source": prep.source,
-        "vehicle": s.vehicle.type,
-        "seed": prep.seed,
-        "mcap": str(mcap_path),
-        "duration_s": float(prep.grid.t_out[-1]),
-        "stage_seconds": {k: float(v) for k, v in out.stage_seconds.items()},
-        "figures": {},
-    }
-    if out.nominal is not None:
-        err = out.nominal.x[:, :3] - out.nominal.ref[:, :3]
-        summary["figures"]["nominal_max_tracking_error_m"] = float(np.linalg.norm(err, axis=1).max())
-    if out.lc is not None:
-        sig = np.sqrt(np.maximum(np.diagonal(out.lc.position_cov, axis1=1, axis2=2), 0.0))
-        summary["figures"]["final_position_sigma_m"] = dict(zip("xyz", map(float, sig[-1])))
-        summary["figures"]["max_position_sigma_m"] = dict(zip("xyz", map(float, sig.max(axis=0))))
-    summary.update(out.extra)
-    summary["report_lines"] = report_lines(summary)
-    return summary
-
-
-def _finite(v) -> bool:
-    return v is not None and bool(np.isfinite(v))
-
-
-def report_lines(summary: dict) -> list[list[str]]:
-    """Rows for the terminal table: MC check, then what the scan found, building by building."""
-    rows = []
-    mc = summary.get("monte_carlo")
-    if mc:
-        worst = max(mc["channels"], key=lambda c: c["max_abs_rel_dev"])
-        rows.append(["MC runs", f"{mc['runs']} (seed {mc['seed']})"])
-        rows.append(["MC vs LC worst variance dev.", f"{100 * worst['max_abs_rel_dev']:.1f} % in {worst['channel']} "
-                     f"at t = {worst['t_max']:.1f} s (95 % CI +-{100 * worst['ci_half_at_max']:.1f} %)"])
-        hit = [c for c in mc["collisions"] if c["count"] > 0]
-        for c in hit:
-            rows.append([f"MC runs entering {c['obstacle']}", f"{100 * c['fraction']:.3f} % "
-                         f"(95 % CI {100 * c['wilson95'][0]:.3f}-{100 * c['wilson95'][1]:.3f} %)"])
-    scan = summary.get("scan")
-    if scan:
-        bad = [o for o in scan["obstacles"] if _finite(o["first_violation_t"])]
-        for o in bad:
-            rows.append([f"UNSAFE near {o['name']}", f"tube enters it t = {o['first_violation_t']:.1f}-"
-                         f"{o['last_violation_t']:.1f} s, min c*2/c2 = {o['min_ratio']:.3f}, "
-                         f"needs {-o['clearance']:.2f} m more clearance"])
-        finite = [o for o in scan["obstacles"] if _finite(o["clearance"])]
-        if finite and not bad:
-            o = min(finite, key=lambda o: o["clearance"])
-            rows.append(["closest building", f"{o['name']}: tube clears it by {o['clearance']:.2f} m "
-                         f"(t = {o['clearance_t']:.1f} s)"])
-    rp = summary.get("replan")
-    if rp:
-        rows.append(["replan", f"{rp['outer_iterations']} outer iterations, {rp['seconds']:.2f} s: {rp['reason']}"])
-        rows.append(["replanned length", f"{rp['length_m']:.1f} m ({len(rp.get('waypoints', []))} waypoints)"])
-        fin = summary.get("scan_replanned")
-        if fin:
-            bad = [o for o in fin["obstacles"] if _finite(o["first_violation_t"])]
-            for o in bad:
-                rows.append([f"replanned UNSAFE near {o['name']}", f"t = {o['first_violation_t']:.1f}-"
-                             f"{o['last_violation_t']:.1f} s, needs {-o['clearance']:.2f} m more clearance"])
-            finite = [o for o in fin["obstacles"] if _finite(o["clearance"])]
-            if finite and not bad:
-                o = min(finite, key=lambda o: o["clearance"])
-                rows.append(["replanned closest building", f"{o['name']}: clears it by {o['clearance']:.2f} m"])
-        if "replanned_scenario" in summary:
-            rows.append(["replanned scenario", summary["replanned_scenario"]])
-    return rows
 
 
 def default_out_dir(s: ScenarioFile) -> Path:

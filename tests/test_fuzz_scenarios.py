@@ -591,8 +591,18 @@ def test_huge_lists_are_capped_with_a_clear_message(scratch):
 
 # --- 4. geometry: footprints, start/goal inside buildings, bounds --------------------------------
 
+def _no_replan_if_3d(d):
+    """paper_quadrotor climbs and descends: with buildings it is only valid without replanning."""
+    if len(d["plan"]["waypoints"][0]) == 3 and d.get("obstacles"):
+        d.setdefault("planner", {})["enabled"] = False
+    return d
+
+
 def _with_obstacle(name, obstacle):
     d = copy.deepcopy(BUNDLED[name])
+    d.setdefault("planner", {})
+    if len(d["plan"]["waypoints"][0]) == 3:
+        d["planner"]["enabled"] = False
     d.setdefault("obstacles", []).append(obstacle)
     return d, len(d["obstacles"]) - 1
 
@@ -683,7 +693,7 @@ def building_on_endpoint(draw):
         poly = [[center[0] + c * x - sn * y, center[1] + sn * x + c * y] for x, y in corners]
         ob = {"name": "trap", "polygon": poly[::-1] if draw(st.booleans()) else poly, "base": base, "top": top}
     d.setdefault("obstacles", []).append(ob)
-    return which, d
+    return which, _no_replan_if_3d(d)
 
 
 @fast(200)
@@ -697,9 +707,13 @@ def test_start_or_goal_inside_a_building_is_rejected(case):
     assert "outside every obstacle" in exc.message, exc
 
 
-def test_roof_top_start_is_allowed_and_intermediate_waypoints_are_the_scans_job():
+def test_roof_top_start_is_rejected_and_intermediate_waypoints_are_the_scans_job():
+    """A start on a roof touches the building (its tube would too); 1 cm above it is outside."""
     d, _ = _with_obstacle("paper_quadrotor.yaml", {"name": "pad", "box": {"center": [0, 0], "size": [4, 4]},
                                                    "base": -5.0, "top": 0.0})
+    exc = outcome_of_data(d)
+    assert exc.field == "plan.waypoints[0]" and "on the roof of 'pad'" in exc.message, exc
+    d["obstacles"][-1]["top"] = -0.01
     assert outcome_of_data(d) is None
     d, _ = _with_obstacle("paper_quadrotor.yaml", {"name": "mid", "box": {"center": [60, 0], "size": [4, 4]},
                                                    "top": 50.0})
@@ -766,24 +780,32 @@ def planner_buffer(draw):
     return d
 
 
-@fast(60)
+@settings(max_examples=60, **{**_COMMON, "deadline": None})  # the first example loads the planner's kernels
 @given(planner_buffer())
 def test_initial_buffer_that_swallows_start_or_goal_is_rejected(d):
-    """Otherwise the planner raises ValueError at run time (exit 1) after the declared plan's stages."""
+    """Otherwise the planner raises ValueError at run time after the declared plan's stages. The
+    message states the largest accepted buffer, and that buffer is accepted."""
     from sutm.stages.planner import InformedRRTStar
     from sutm.stages.replan import relevant_obstacles
 
     exc = outcome_of_data(d)
     if exc is not None:
         assert exc.field == "planner.initial_buffer", exc
-        return
+        bound = float(exc.message.split("expected at most ")[1].split(" m")[0])
+        assert 0 < bound < d["planner"]["initial_buffer"], exc
+        d = copy.deepcopy(d)
+        d["planner"]["initial_buffer"] = bound
+        assert outcome_of_data(d) is None
     s = parse_scenario(d, "x")
     pts = sc.waypoints_3d(s)
     obstacles = sc.obstacle_set(s)
     idx = relevant_obstacles(obstacles, float(s.plan.altitude), 0.0)
     (x0, x1), (y0, y1) = s.planner.bounds
-    InformedRRTStar(pts[0, :2], pts[-1, :2], ((x0, y0), (x1, y1)), [obstacles.prisms[i].footprint for i in idx],
-                    np.full(len(idx), s.planner.initial_buffer), seed=0, step=s.planner.step)
+    planner = InformedRRTStar(pts[0, :2], pts[-1, :2], ((x0, y0), (x1, y1)),
+                              [obstacles.prisms[i].footprint for i in idx],
+                              np.full(len(idx), s.planner.initial_buffer), seed=0, step=s.planner.step)
+    # the two rules agree: the replanner's clamp never lowers an accepted buffer at the altitude
+    assert np.all(planner.max_buffers() >= s.planner.initial_buffer)
 
 
 # --- 5. fixed-wing plans that need V_des = 0 or +-90 deg pitch -----------------------------------

@@ -9,7 +9,7 @@ from typer.testing import CliRunner
 
 from sutm.pipeline.cli import app
 from sutm.pipeline.run import RunOptions, prepare, replan_problem, run, tube_and_scan
-from sutm.pipeline.scenario import load_scenario, parse_scenario
+from sutm.pipeline.scenario import load_scenario
 from sutm.stages import replan as replan_mod
 from sutm.stages.lc import propagate_covariance
 from sutm.stages.nominal import simulate_nominal
@@ -86,13 +86,3 @@ def test_fail_on_unsafe_exit_code(tmp_path):
     res = runner.invoke(app, ["run", str(SCENARIOS / "paper_three_obstacles.yaml"), "--out", str(tmp_path),
                               "--no-mc", "--fail-on-unsafe", "-q"])
     assert res.exit_code == 0, res.output
-
-
-def test_replanning_needs_a_constant_altitude_plan(tmp_path):
-    data = yaml.safe_load((SCENARIOS / "paper_three_obstacles.yaml").read_text())
-    data["plan"]["waypoints"] = [[-200.0, 0.0, 30.0], [200.0, 0.0, 30.0]]
-    del data["plan"]["altitude"]
-    s = parse_scenario(data, "x.yaml")
-    res_prep = prepare(s, yaml.safe_dump(data), "x.yaml")
-    with pytest.raises(Exception, match="constant-altitude"):
-        run(res_prep, RunOptions(out_dir=tmp_path, mc_runs=0))

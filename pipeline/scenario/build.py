@@ -1,0 +1,132 @@
+"""Conversion of a validated scenario to the typed stage inputs (no I/O).
+
+`prepare(scenario, yaml_text, source, seed)` -> `PreparedRun`: the vehicle model and its parameter
+vector, the desired trajectory, the time grid, P0 and the obstacle set. The helpers are public
+because the checks and the pipeline use them too. SI units, z up.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+
+from sutm.stages.geometry import ObstacleSet, Prism
+from sutm.stages.models import MODELS, VehicleModel
+from sutm.stages.models.dryden import mil_f_8785c_low_altitude
+from sutm.stages.nominal import TimeGrid
+from sutm.stages.trajectory import DesiredTrajectory, build_desired_trajectory, corner_times_from_speed
+
+from .schema import GustsDirect, ScenarioFile
+from .vehicles import VEHICLES
+
+
+def waypoints_3d(s: ScenarioFile) -> np.ndarray:
+    """Plan waypoints as (N+1, 3) [m], z up."""
+    wp = np.asarray(s.plan.waypoints, dtype=float)
+    if wp.shape[1] == 2:
+        wp = np.column_stack([wp, np.full(len(wp), float(s.plan.altitude))])
+    return wp
+
+
+def flight_altitude(s: ScenarioFile) -> float | None:
+    """The plan's constant altitude z [m]: `plan.altitude`, or the common z of [x, y, z] waypoints
+    that are all at one height; None for a plan that climbs or descends."""
+    if s.plan.altitude is not None:
+        return float(s.plan.altitude)
+    z = np.asarray([w[2] for w in s.plan.waypoints], dtype=float)
+    return float(z[0]) if len(z) and np.all(z == z[0]) else None
+
+
+def corner_times(s: ScenarioFile) -> np.ndarray:
+    """Time of each waypoint [s]: `plan.times`, or from `plan.speed` along the legs."""
+    if s.plan.times is not None:
+        return np.asarray(s.plan.times, dtype=float)
+    return corner_times_from_speed(waypoints_3d(s), s.plan.speed)
+
+
+def gust_parameters(s: ScenarioFile) -> tuple[np.ndarray, np.ndarray]:
+    """(sigma (3,) [m/s], length (3,) [m]) per model channel: quadrotor x, y, z; fixed-wing u, v, w."""
+    g = s.wind.gusts
+    if isinstance(g, GustsDirect):
+        return np.asarray(g.sigma), np.asarray(g.length)
+    d = mil_f_8785c_low_altitude(g.mil_f_8785c.altitude, g.mil_f_8785c.w20)
+    return VEHICLES[s.vehicle.type].mil_spec_channels(d)
+
+
+def model_params(s: ScenarioFile) -> np.ndarray:
+    """The vehicle model's flat parameter vector (SI)."""
+    sigma, length = gust_parameters(s)
+    return VEHICLES[s.vehicle.type].params(s.vehicle, sigma, length, s.wind.mean, s.wind.airspeed_floor)
+
+
+def obstacle_set(s: ScenarioFile) -> ObstacleSet:
+    """The scenario's obstacles as convex prisms, in file order."""
+    prisms = []
+    for ob in s.obstacles:
+        if ob.box is not None:
+            prisms.append(Prism.box(ob.name, ob.box.center, ob.box.size, ob.base, ob.top, ob.box.yaw))
+        else:
+            prisms.append(Prism.polygon(ob.name, ob.polygon, ob.base, ob.top))
+    return ObstacleSet(prisms=tuple(prisms))
+
+
+def rest_flags(s: ScenarioFile) -> tuple[bool, bool]:
+    """(start_at_rest, end_at_rest): the plan's, or the vehicle's default."""
+    default = VEHICLES[s.vehicle.type].rest_default
+    return (s.plan.start_at_rest if s.plan.start_at_rest is not None else default,
+            s.plan.end_at_rest if s.plan.end_at_rest is not None else default)
+
+
+def desired_for(s: ScenarioFile) -> DesiredTrajectory:
+    """The declared plan as a blended desired trajectory."""
+    start_rest, end_rest = rest_flags(s)
+    return build_desired_trajectory(waypoints_3d(s), corner_times(s), s.plan.blend_time, start_rest, end_rest)
+
+
+def initial_covariance(s: ScenarioFile, model: VehicleModel, params: np.ndarray, x0: np.ndarray,
+                       ref0: np.ndarray) -> np.ndarray:
+    """Diagonal P0 from initial.std (state units^2); optionally the gust filters' stationary covariance."""
+    P0 = np.zeros((model.n_state, model.n_state))
+    for name, std in s.initial.std.items():
+        i = model.state_names.index(name)
+        P0[i, i] = std * std
+    if s.initial.stationary_gusts:
+        idx = np.array([i for i, n in enumerate(model.state_names) if n.startswith("eta")])
+        A, B = model.jacobians(x0, ref0, params)
+        Ag = A[np.ix_(idx, idx)]
+        Bg = B[idx]
+        P0[np.ix_(idx, idx)] = scipy.linalg.solve_continuous_lyapunov(Ag, -Bg @ Bg.T)
+    return P0
+
+
+@dataclass(frozen=True)
+class PreparedRun:
+    """Typed inputs of all stages, derived from a validated scenario."""
+
+    scenario: ScenarioFile
+    yaml_text: str
+    source: str
+    model: VehicleModel
+    params: np.ndarray
+    desired: DesiredTrajectory
+    grid: TimeGrid
+    P0: np.ndarray
+    obstacles: ObstacleSet
+    seed: int
+
+
+def prepare(s: ScenarioFile, yaml_text: str, source: str, seed: int | None = None) -> PreparedRun:
+    """All stage inputs of a validated scenario; `seed` overrides the scenario's."""
+    model = MODELS[s.vehicle.type]
+    params = model_params(s)
+    desired = desired_for(s)
+    substeps = int(round(s.time.lc_dt / s.time.dt))
+    grid = TimeGrid.covering(desired.t_end - desired.t_start, s.time.dt, substeps)
+    ref0 = desired.sample(np.array([0.0]))[0]
+    x0 = model.initial_state(ref0, params)
+    P0 = initial_covariance(s, model, params, x0, ref0)
+    return PreparedRun(scenario=s, yaml_text=yaml_text, source=source, model=model, params=params,
+                       desired=desired, grid=grid, P0=P0, obstacles=obstacle_set(s),
+                       seed=s.seed if seed is None else seed)

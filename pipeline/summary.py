@@ -1,0 +1,37 @@
+"""The run summary: numbers only (summary.json and the MCAP's /sutm/summary).
+
+`summarize(prep, out, mcap_path)` collects what a run produced -- identity, stage timings,
+tracking error [m], position sigmas [m], and what the stages put in `out.extra` (Monte Carlo
+check, scan per obstacle, replanning, verdict). Formatting for the terminal is `report.py`'s job.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def summarize(prep, out, mcap_path: Path) -> dict:
+    """The summary mapping of a run (JSON-ready; no preformatted text)."""
+    s = prep.scenario
+    summary = {
+        "scenario": s.name,
+        "source": prep.source,
+        "vehicle": s.vehicle.type,
+        "seed": prep.seed,
+        "mcap": str(mcap_path),
+        "duration_s": float(prep.grid.t_out[-1]),
+        "stage_seconds": {k: float(v) for k, v in out.stage_seconds.items()},
+        "figures": {},
+    }
+    pos = list(prep.model.position_index)
+    if out.nominal is not None:
+        err = out.nominal.x[:, pos] - out.nominal.ref[:, :3]
+        summary["figures"]["nominal_max_tracking_error_m"] = float(np.linalg.norm(err, axis=1).max())
+    if out.lc is not None:
+        sig = np.sqrt(np.maximum(np.diagonal(out.lc.position_cov, axis1=1, axis2=2), 0.0))
+        summary["figures"]["final_position_sigma_m"] = dict(zip("xyz", map(float, sig[-1])))
+        summary["figures"]["max_position_sigma_m"] = dict(zip("xyz", map(float, sig.max(axis=0))))
+    summary.update(out.extra)
+    return summary
