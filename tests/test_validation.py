@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import copy
 import math
-from datetime import timedelta
 
 import numpy as np
 import pytest
@@ -22,7 +21,7 @@ from typer.testing import CliRunner
 
 from sutm.pipeline.cli import app
 from sutm.pipeline.scenario import ScenarioError, parse_scenario, waypoints_3d
-from sutm.stages.planner.geometry2d import buffered_polygon
+from sutm.stages.planner.geometry2d import ObstacleField, buffered_polygon
 from tests.conftest import SCENARIOS
 
 runner = CliRunner()
@@ -252,6 +251,12 @@ def _check_trap(d):
                 if base <= alt <= top:   # strictly outside, and outside the planner's grown footprint
                     assert not in_convex(p, V) and seg_dist(p, V) > buf, (name, p, buf)
                     assert not in_convex(p, buffered_polygon(V, buf)), (name, p, buf)
+        # the two rules agree: the replanner's clamp (InformedRRTStar.max_buffers: half-plane distance
+        # - 1e-6 m - eps) never lowers an accepted buffer of a building that meets the altitude
+        meet = [V for _, V, base, top in obs if base <= alt <= top]
+        if meet:
+            field = ObstacleField(meet)
+            assert np.all(field.halfspace_distance(np.array(s_pts)) - 1e-6 - field.eps >= buf)
         return
     text = str(exc)
     assert "\n" not in text and text == f"v.yaml: {exc.field}: {exc.message}", text
@@ -271,7 +276,7 @@ def _check_trap(d):
                    for _, V, base, top in obs), exc
 
 
-_SETTINGS = dict(deadline=timedelta(seconds=5), suppress_health_check=[HealthCheck.too_slow])
+_SETTINGS = dict(deadline=None, suppress_health_check=[HealthCheck.too_slow])  # first example loads kernels
 
 
 @settings(max_examples=400, **_SETTINGS)
