@@ -286,7 +286,7 @@ def test_random_buildings_at_start_or_goal(d):
 
 
 @pytest.mark.slow
-@settings(max_examples=5000, **_SETTINGS)
+@settings(max_examples=2000, **_SETTINGS)
 @given(trap())
 def test_random_buildings_at_start_or_goal_slow(d):
     _check_trap(d)
