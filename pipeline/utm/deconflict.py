@@ -1,0 +1,168 @@
+"""Strategic deconfliction of operational intents, the InterUSS way but with an exact flattening.
+
+Two Volume4Ds conflict when their time windows overlap, then their altitude ranges, then their
+outlines (shapely). Outlines are flattened through the exact WGS84 -> ENU conversion
+(geodesy.LocalFrame) about a reference shared by the pair (the midpoint of their bounding
+boxes, at height 0 for both, so the tangent-plane tilt cannot shift one against the other),
+not InterUSS's equirectangular sphere (13-20 cm off at 1 km). Precision as F3548's
+IntersectionMinimumPrecisionCm = 1: volumes closer than TOLERANCE_M (1 cm, horizontally, in
+altitude and in time as 1 cm / 1 ms) count as overlapping, so an overlap of >= 1 cm is always
+found and a separation of > 1 cm is reported clear. Circle outlines become circumscribed
+64-gons. Many intents: an STRtree over the volumes' lat/lng bounding boxes (padded) finds the
+candidate pairs, then time and altitude are filtered vectorized and only survivors are intersected.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import shapely
+from shapely import STRtree
+
+from .geodesy import LocalFrame
+from .intent import parse_rfc3339, validate_intent
+
+TOLERANCE_M = 0.01
+TIME_TOLERANCE_S = 1e-3
+_BOX_PAD_DEG = 1e-4            # ~11 m: generous padding of the prefilter boxes
+MAX_INTENT_BYTES = 16 * 1024 * 1024
+
+
+@dataclass(frozen=True)
+class Conflict:
+    """Volume a of intent i overlaps volume b of intent j (i < j). Times in seconds since the
+    Unix epoch, altitudes W84 [m], horizontal overlap area [m^2] (0 when they only come within
+    the 1 cm tolerance), separation [m] (0 when they intersect)."""
+
+    intent_a: int
+    intent_b: int
+    volume_a: int
+    volume_b: int
+    time_overlap: tuple[float, float]
+    altitude_overlap: tuple[float, float]
+    overlap_area_m2: float
+    separation_m: float
+
+
+@dataclass(frozen=True)
+class _Vol:
+    intent: int
+    index: int
+    t0: float
+    t1: float
+    z0: float
+    z1: float
+    lat: np.ndarray     # outline vertices [deg]
+    lng: np.ndarray
+
+
+def _outline(vol: dict) -> tuple[np.ndarray, np.ndarray]:
+    poly = vol.get("outline_polygon")
+    if poly is not None:
+        return (np.array([p["lat"] for p in poly["vertices"]], float),
+                np.array([p["lng"] for p in poly["vertices"]], float))
+    circ = vol["outline_circle"]
+    lat0, lng0, r = circ["center"]["lat"], circ["center"]["lng"], circ["radius"]["value"]
+    k = 64
+    ang = 2 * np.pi * np.arange(k) / k
+    xy = r / math.cos(math.pi / k) * np.column_stack([np.cos(ang), np.sin(ang), np.zeros(k)])
+    lat, lng, _ = LocalFrame(lat0, lng0, 0.0).to_geodetic(xy)
+    return lat, lng
+
+
+def _volumes(intents: list[dict]) -> list[_Vol]:
+    out = []
+    for i, doc in enumerate(intents):
+        for j, v in enumerate(doc.get("volumes") or []):
+            lat, lng = _outline(v["volume"])
+            out.append(_Vol(i, j, parse_rfc3339(v["time_start"]["value"]).timestamp(),
+                            parse_rfc3339(v["time_end"]["value"]).timestamp(),
+                            float(v["volume"]["altitude_lower"]["value"]),
+                            float(v["volume"]["altitude_upper"]["value"]), lat, lng))
+    return out
+
+
+def _pair(a: _Vol, b: _Vol) -> tuple[float, float]:
+    """(overlap area, separation) of two outlines flattened about a shared ENU reference."""
+    lat = np.concatenate([a.lat, b.lat])
+    lng = np.concatenate([a.lng, b.lng])
+    frame = LocalFrame(0.5 * (lat.min() + lat.max()), 0.5 * (lng.min() + lng.max()), 0.0)
+    pa = shapely.Polygon(frame.to_enu(a.lat, a.lng, np.zeros(len(a.lat)))[:, :2])
+    pb = shapely.Polygon(frame.to_enu(b.lat, b.lng, np.zeros(len(b.lat)))[:, :2])
+    if not pa.is_valid:
+        pa = pa.buffer(0)
+    if not pb.is_valid:
+        pb = pb.buffer(0)
+    if pa.intersects(pb):
+        return float(pa.intersection(pb).area), 0.0
+    return 0.0, float(pa.distance(pb))
+
+
+def find_conflicts(intents: list[dict]) -> list[Conflict]:
+    """Every conflicting (volume, volume) pair between different intents (validated dicts)."""
+    vols = _volumes(intents)
+    if len(vols) < 2:
+        return []
+    boxes = shapely.box([v.lng.min() - _BOX_PAD_DEG for v in vols], [v.lat.min() - _BOX_PAD_DEG for v in vols],
+                        [v.lng.max() + _BOX_PAD_DEG for v in vols], [v.lat.max() + _BOX_PAD_DEG for v in vols])
+    tree = STRtree(boxes)
+    ia, ib = tree.query(boxes, predicate="intersects")
+    owner = np.array([v.intent for v in vols])
+    keep = (ia < ib) & (owner[ia] != owner[ib])
+    ia, ib = ia[keep], ib[keep]
+    t0 = np.array([v.t0 for v in vols])
+    t1 = np.array([v.t1 for v in vols])
+    z0 = np.array([v.z0 for v in vols])
+    z1 = np.array([v.z1 for v in vols])
+    ok = ((t0[ia] <= t1[ib] + TIME_TOLERANCE_S) & (t0[ib] <= t1[ia] + TIME_TOLERANCE_S)
+          & (z0[ia] <= z1[ib] + TOLERANCE_M) & (z0[ib] <= z1[ia] + TOLERANCE_M))
+    out = []
+    for a, b in zip(ia[ok], ib[ok]):
+        va, vb = vols[a], vols[b]
+        area, sep = _pair(va, vb)
+        if sep > TOLERANCE_M:
+            continue
+        if va.intent > vb.intent:
+            va, vb = vb, va
+        out.append(Conflict(va.intent, vb.intent, va.index, vb.index,
+                            (max(va.t0, vb.t0), min(va.t1, vb.t1)), (max(va.z0, vb.z0), min(va.z1, vb.z1)),
+                            area, sep))
+    out.sort(key=lambda c: (c.intent_a, c.intent_b, c.volume_a, c.volume_b))
+    return out
+
+
+class IntentFileError(ValueError):
+    """One-line `FILE: FIELD: message`."""
+
+
+def load_intent(path: str | Path) -> dict:
+    """Read and validate an intent JSON file (bounded); IntentFileError with one line otherwise."""
+    label = str(path)
+    try:
+        with open(path, "rb") as fh:
+            raw = fh.read(MAX_INTENT_BYTES + 1)
+    except FileNotFoundError:
+        raise IntentFileError(f"{label}: (file): file not found") from None
+    except IsADirectoryError:
+        raise IntentFileError(f"{label}: (file): expected a file (got a directory)") from None
+    except OSError as exc:
+        raise IntentFileError(f"{label}: (file): cannot read: {exc.strerror or exc}") from None
+    if len(raw) > MAX_INTENT_BYTES:
+        raise IntentFileError(f"{label}: (file): expected at most {MAX_INTENT_BYTES // 2**20} MB (got more)")
+
+    def reject(name):
+        raise ValueError(f"non-finite number {name}")
+
+    try:
+        doc = json.loads(raw.decode("utf-8"), parse_constant=reject)
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+        msg = str(exc).splitlines()[0][:120] if str(exc) else type(exc).__name__
+        raise IntentFileError(f"{label}: (json): expected valid UTF-8 JSON without NaN ({msg})") from None
+    problem = validate_intent(doc)
+    if problem:
+        raise IntentFileError(f"{label}: {problem}")
+    return doc
