@@ -373,6 +373,11 @@ def run(prep: PreparedRun, options: RunOptions) -> dict:
             plan_path = out_dir / f"{prep.scenario.name}_replanned.yaml"
             write_text_atomic(plan_path, replanned_scenario_yaml(prep, out.replan))
             summary["replanned_scenario"] = str(plan_path)
+        from .utm.record_intent import export_intent  # issue 16: F3548 intent for runs with an origin
+
+        intent_path = export_intent(writer, prep, out, out_dir)
+        if intent_path is not None:
+            summary["intent"] = intent_path
         record.summary(writer, summary)
     write_json_atomic(out_dir / "summary.json", summary)
     return summary
@@ -404,7 +409,10 @@ def replanned_scenario_yaml(prep: PreparedRun, result) -> str:
     data = yaml.safe_load(prep.yaml_text)
     wp = result.final.waypoints
     data["name"] = f"{prep.scenario.name}_replanned"
-    data["plan"] = {k: v for k, v in data["plan"].items() if k in ("blend_time", "start_at_rest", "end_at_rest")}
+    data["plan"] = {k: v for k, v in data["plan"].items()
+                    if k in ("blend_time", "start_at_rest", "end_at_rest", "start_time")}
+    if isinstance(data.get("buildings"), dict):  # issue 16: the GeoJSON path was relative to the source
+        data["buildings"]["geojson"] = str((Path(prep.source).parent / data["buildings"]["geojson"]).resolve())
     data["plan"]["altitude"] = float(wp[0, 2])
     data["plan"]["waypoints"] = [[round(float(x), 4), round(float(y), 4)] for x, y in wp[:, :2]]
     lengths = np.linalg.norm(np.diff(wp, axis=0), axis=1)

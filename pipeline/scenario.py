@@ -27,6 +27,7 @@ from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, Validatio
 from sutm.stages.geometry import ObstacleSet, Prism, convexity_problem
 from sutm.stages.models import MODELS
 from sutm.stages.models.dryden import mil_f_8785c_low_altitude
+from sutm.pipeline.utm.schema import Buildings, Origin, UtmInputError, check_start_time, expand_geodetic  # issue 16
 
 # --- size limits (hostile or broken files must fail fast with a clear message) -------------------
 MAX_FILE_BYTES = 4 * 1024 * 1024   # a 10,000-waypoint, 10,000-building scenario is well below 2 MB
@@ -220,6 +221,13 @@ class Plan(_Strict):
     blend_time: _num(ge=1e-3, le=3600.0) = Field(2.0, description="corner blend window [s]")
     start_at_rest: bool | None = Field(None, description="default: true for quadrotor, false for fixed-wing")
     end_at_rest: bool | None = Field(None, description="default: true for quadrotor, false for fixed-wing")
+    start_time: Annotated[str, Field(max_length=64)] | None = Field(
+        None, description="RFC 3339 UTC time of t = 0 (the operational intent's clock)")  # issue 16
+
+    @field_validator("start_time")
+    @classmethod
+    def _start_time(cls, v):
+        return check_start_time(v)
 
 
 class BoxFootprint(_Strict):
@@ -284,6 +292,8 @@ class ScenarioFile(_Strict):
     scan: ScanSettings = ScanSettings()
     planner: PlannerSettings = PlannerSettings()
     seed: Annotated[int, Field(ge=0, lt=2**63)] = 0
+    origin: Origin | None = None          # issue 16: WGS84 origin of the local ENU frame
+    buildings: Buildings | None = None    # issue 16: GeoJSON buildings (already expanded into obstacles)
 
 
 # --- error formatting ----------------------------------------------------------------------------
@@ -616,6 +626,10 @@ def parse_scenario(data: dict, label: str = "<scenario>") -> ScenarioFile:
     if not isinstance(data, dict):
         raise ScenarioError(label, "(top level)", f"expected a mapping of fields (got a {type(data).__name__})")
     _check_tree(data, label)
+    try:  # issue 16: geodetic waypoints and GeoJSON buildings -> local waypoints and obstacles
+        data = expand_geodetic(data, label)
+    except UtmInputError as exc:
+        raise ScenarioError(exc.file, exc.field, exc.message) from None
     try:
         scn = ScenarioFile.model_validate(data)
     except ValidationError as exc:
