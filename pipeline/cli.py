@@ -1,4 +1,4 @@
-"""The `sutm` command line: run, validate, view, diff.
+"""The `sutm` command line: run, validate, view, diff, deconflict.
 
 Exit codes: 0 success; 1 internal error; 2 bad input (one line naming file and field);
 3 a numerical fault in a stage; 4 the plan is UNSAFE and --fail-on-unsafe was given;
@@ -142,6 +142,15 @@ def diff(
     from .diff import diff_command
 
     raise typer.Exit(diff_command(a, b, rtol, atol, max_report))
+
+
+@app.command()
+def deconflict(intents: list[Path] = typer.Argument(..., help="operational-intent JSON files (DIR/<name>_intent.json)")
+               ) -> None:
+    """Check every pair of F3548 operational intents (exit 0 none, 1 conflicts, 2 bad input). Issue 16."""
+    from .utm.deconflict import deconflict_command
+
+    raise typer.Exit(deconflict_command(list(intents), typer.echo, lambda m: typer.echo(m, err=True)))
 
 
 def main() -> None:

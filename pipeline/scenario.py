@@ -27,7 +27,8 @@ from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, Validatio
 from sutm.stages.geometry import ObstacleSet, Prism, convexity_problem
 from sutm.stages.models import MODELS
 from sutm.stages.models.dryden import mil_f_8785c_low_altitude
-from sutm.pipeline.utm.schema import Buildings, Origin, UtmInputError, check_start_time, expand_geodetic  # issue 16
+from sutm.pipeline.utm.schema import (Buildings, Origin, UtmInputError, add_geojson_buildings,  # issue 16
+                                     check_start_time, expand_geodetic)
 
 # --- size limits (hostile or broken files must fail fast with a clear message) -------------------
 MAX_FILE_BYTES = 4 * 1024 * 1024   # a 10,000-waypoint, 10,000-building scenario is well below 2 MB
@@ -293,7 +294,7 @@ class ScenarioFile(_Strict):
     planner: PlannerSettings = PlannerSettings()
     seed: Annotated[int, Field(ge=0, lt=2**63)] = 0
     origin: Origin | None = None          # issue 16: WGS84 origin of the local ENU frame
-    buildings: Buildings | None = None    # issue 16: GeoJSON buildings (already expanded into obstacles)
+    buildings: Buildings | None = None    # issue 16: GeoJSON buildings (appended to obstacles after parsing)
 
 
 # --- error formatting ----------------------------------------------------------------------------
@@ -636,6 +637,10 @@ def parse_scenario(data: dict, label: str = "<scenario>") -> ScenarioFile:
         err = exc.errors(include_url=False)[0]
         field, message = _explain(err)
         raise ScenarioError(label, field or _format_path(err["loc"]), message) from None
+    try:  # issue 16: GeoJSON buildings -> convex obstacles
+        scn = add_geojson_buildings(scn, label, Obstacle)
+    except UtmInputError as exc:
+        raise ScenarioError(exc.file, exc.field, exc.message) from None
     check_consistency(scn, label)
     return scn
 

@@ -126,3 +126,51 @@ def test_many_intents_match_brute_force():
         if find_conflicts([intents[i], intents[j]]):
             brute.add((i, j))
     assert got == brute and len(got) > 0
+
+
+# --- `sutm deconflict` ------------------------------------------------------------------------
+
+import json  # noqa: E402
+
+from typer.testing import CliRunner  # noqa: E402
+
+from sutm.pipeline.cli import app  # noqa: E402
+
+runner = CliRunner()
+
+
+def _files(tmp_path, *docs):
+    out = []
+    for i, d in enumerate(docs):
+        p = tmp_path / f"i{i}_intent.json"
+        p.write_text(d if isinstance(d, str) else json.dumps(d))
+        out.append(str(p))
+    return out
+
+
+def test_cli_exit_codes(tmp_path):
+    f = FRAMES[0]
+    a = _tube_intent(f, T0, (1, 0))
+    b = _tube_intent(f, T0, (0, 1))
+    late = _tube_intent(f, T0 + dt.timedelta(hours=1), (0, 1))
+    res = runner.invoke(app, ["deconflict", *_files(tmp_path, a, b)])
+    assert res.exit_code == 1 and "CONFLICT" in res.output and "W84" in res.output and "m^2" in res.output
+    res = runner.invoke(app, ["deconflict", *_files(tmp_path, a, late)])
+    assert res.exit_code == 0 and "no conflicts" in res.output
+
+
+@pytest.mark.parametrize("text", [
+    "not json", '{"volumes": [NaN]}', '{"volumes": 3}', "[1, 2]", '{"volumes": []}',
+    '{"volumes": [{"volume": {"outline_polygon": {"vertices": [{"lat": 1e9, "lng": 0}, {"lat": 0, "lng": 1}, '
+    '{"lat": 1, "lng": 1}]}, "altitude_lower": {"value": 0, "reference": "W84", "units": "M"}, '
+    '"altitude_upper": {"value": 10, "reference": "W84", "units": "M"}}, '
+    '"time_start": {"value": "2026-06-01T14:00:00Z", "format": "RFC3339"}, '
+    '"time_end": {"value": "2026-06-01T15:00:00Z", "format": "RFC3339"}}]}',
+    "[" * 50_000,
+])
+def test_cli_bad_intent_is_one_line_exit_2(tmp_path, text):
+    good = box_intent(FRAMES[0], 0, 10, 0, 10)
+    res = runner.invoke(app, ["deconflict", *_files(tmp_path, good, text)])
+    assert res.exit_code == 2, res.output
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "i1_intent.json" in lines[0], res.output

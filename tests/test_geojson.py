@@ -163,3 +163,73 @@ def test_nan_coordinates_in_arrays_rejected(tmp_path):
                          '"geometry":{"type":"Polygon","coordinates":[[[NaN,1],[1,1],[1,2],[NaN,1]]]}}]}')
     with pytest.raises(GeoJSONError, match="NaN"):
         load_buildings(p, FRAME, 10.0)
+
+
+# --- the scenario fields (origin, buildings, plan.start_time, geodetic waypoints) -----------------
+
+import yaml  # noqa: E402
+from typer.testing import CliRunner  # noqa: E402
+
+from sutm.pipeline.cli import app  # noqa: E402
+from sutm.pipeline.scenario import ScenarioError, load_scenario, waypoints_3d  # noqa: E402
+
+SCN = ROOT / "scenarios" / "geodetic_city.yaml"
+runner = CliRunner()
+
+
+def _scenario(tmp_path, mutate, geojson=None):
+    data = yaml.safe_load(SCN.read_text())
+    data["buildings"]["geojson"] = str(EXTRACT) if geojson is None else geojson
+    mutate(data)
+    p = tmp_path / "s.yaml"
+    p.write_text(yaml.safe_dump(data))
+    return p
+
+
+def test_bundled_geodetic_scenario_is_local_after_loading():
+    s, _ = load_scenario(SCN)
+    wp = waypoints_3d(s)
+    np.testing.assert_allclose(wp[:, :2], [[-180, -10], [70, -10], [70, 170]], atol=0.01)
+    assert np.all(wp[:, 2] == 30.0)
+    names = [o.name for o in s.obstacles]
+    assert len(names) == len(load_buildings(EXTRACT, FRAME, 20.0)) and len(set(names)) == len(names)
+
+
+@pytest.mark.parametrize("mutate,field", [
+    (lambda d: d.pop("origin"), "plan.waypoints[0]"),
+    (lambda d: (d.pop("origin"), d["plan"].update(waypoints=[[0, 0], [10, 0]])), "buildings"),
+    (lambda d: d["plan"].pop("start_time"), "plan.start_time"),
+    (lambda d: d["plan"].update(start_time="yesterday"), "plan.start_time"),
+    (lambda d: d["plan"].update(start_time="2026-06-01T14:00:00+02:00"), "plan.start_time"),
+    (lambda d: d["origin"].update(lat=95.0), "origin.lat"),
+    (lambda d: d["origin"].update(lat=float("nan")), "origin.lat"),
+    (lambda d: d["origin"].update(height=3), "origin.height"),
+    (lambda d: d["plan"]["waypoints"][1].update(lat="north"), "plan.waypoints[1].lat"),
+    (lambda d: d["plan"]["waypoints"][1].update(lat=48.6), "plan.waypoints[1]"),
+    (lambda d: d["plan"]["waypoints"][1].update(foo=1), "plan.waypoints[1].foo"),
+    (lambda d: d["buildings"].update(default_height=-1), "buildings.default_height"),
+    (lambda d: d["buildings"].update(geojson="nope.geojson"), "buildings.geojson[")
+])
+def test_bad_geodetic_fields_are_one_line_exit_2(tmp_path, mutate, field):
+    p = _scenario(tmp_path, mutate)
+    with pytest.raises(ScenarioError) as ei:
+        load_scenario(p)
+    assert str(ei.value).startswith(f"{p}: {field}"), str(ei.value)
+    res = runner.invoke(app, ["validate", str(p)])
+    assert res.exit_code == 2 and len(res.output.strip().splitlines()) == 1, res.output
+
+
+@pytest.mark.parametrize("doc", [
+    '{"type": "FeatureCollection", "features": [NaN]}',
+    json.dumps(_fc([_feat([SQ[:-1]])])),
+    json.dumps(_fc([_feat([[[1e300, 47.0]] + SQ[1:-1] + [[1e300, 47.0]]])])),
+    json.dumps(_fc([{"type": "Feature", "geometry": {"type": "LineString", "coordinates": SQ}}])),
+])
+def test_hostile_geojson_through_the_cli_is_one_line_exit_2(tmp_path, doc):
+    g = tmp_path / "bad.geojson"
+    g.write_text(doc)
+    p = _scenario(tmp_path, lambda d: None, geojson="bad.geojson")
+    res = runner.invoke(app, ["validate", str(p)])
+    assert res.exit_code == 2, res.output
+    lines = res.output.strip().splitlines()
+    assert len(lines) == 1 and "buildings.geojson[" in lines[0] and "bad.geojson" in lines[0], res.output

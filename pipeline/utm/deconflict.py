@@ -166,3 +166,38 @@ def load_intent(path: str | Path) -> dict:
     if problem:
         raise IntentFileError(f"{label}: {problem}")
     return doc
+
+
+def _utc(ts: float) -> str:
+    import datetime as _dt
+
+    return _dt.datetime.fromtimestamp(ts, _dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z"
+
+
+def deconflict_command(paths: list[Path], echo=print, err=None) -> int:
+    """`sutm deconflict A_intent.json B_intent.json ...`: 0 no conflicts, 1 conflicts, 2 bad input."""
+    import sys
+
+    err = err or (lambda m: print(m, file=sys.stderr))
+    if len(paths) < 2:
+        err("sutm: error: deconflict: expected at least two intent files")
+        return 2
+    intents = []
+    try:
+        for p in paths:
+            intents.append(load_intent(p))
+    except IntentFileError as exc:
+        err(f"sutm: error: {exc}")
+        return 2
+    conflicts = find_conflicts(intents)
+    for c in conflicts:
+        how = (f"overlap {c.overlap_area_m2:.3f} m^2" if c.separation_m == 0.0
+               else f"within {c.separation_m * 100:.2f} cm (IntersectionMinimumPrecisionCm = 1)")
+        echo(f"CONFLICT {paths[c.intent_a]} volumes[{c.volume_a}] x {paths[c.intent_b]} volumes[{c.volume_b}]: "
+             f"time {_utc(c.time_overlap[0])} .. {_utc(c.time_overlap[1])}, altitude {c.altitude_overlap[0]:.2f} .. "
+             f"{c.altitude_overlap[1]:.2f} m W84, {how}")
+    pairs = len({(c.intent_a, c.intent_b) for c in conflicts})
+    n = len(paths)
+    echo(f"{len(conflicts)} conflicting volume pair(s) in {pairs} of {n * (n - 1) // 2} intent pair(s)"
+         if conflicts else f"no conflicts among {n} intents")
+    return 1 if conflicts else 0

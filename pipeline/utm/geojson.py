@@ -98,7 +98,10 @@ def _number(v, label, field, lo, hi, lo_open=False):
     """A finite number (or a numeric string, optionally ending in ' m') within [lo, hi]."""
     x = None
     if isinstance(v, (int, float)) and not isinstance(v, bool):
-        x = float(v)
+        try:
+            x = float(v)
+        except OverflowError:
+            x = None
     elif isinstance(v, str):
         m = _NUM.match(v)
         if m:
@@ -122,7 +125,10 @@ def _ring(ring, label: str, field: str) -> np.ndarray:
                 or not all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in p)):
             raise GeoJSONError(label, f"{field}[{j}]", f"expected a position [lon, lat] or [lon, lat, alt] "
                                                        f"of numbers (got {_shown(p)})")
-        lon, lat = float(p[0]), float(p[1])
+        try:
+            lon, lat = float(p[0]), float(p[1])
+        except OverflowError:
+            lon = lat = math.inf
         if not (math.isfinite(lon) and math.isfinite(lat)) or abs(lon) > 180 or abs(lat) > 90:
             raise GeoJSONError(label, f"{field}[{j}]", f"expected lon in [-180, 180] and lat in [-90, 90] "
                                                        f"degrees (got {_shown(p)})")

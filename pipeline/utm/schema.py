@@ -81,12 +81,23 @@ def start_datetime(value: str) -> _dt.datetime:
     return parse_rfc3339(value).astimezone(_dt.timezone.utc)
 
 
+def _shown(v) -> str:
+    s = repr(v)
+    return s if len(s) <= 40 else s[:37] + "..."
+
+
 def _fail(label, field, msg):
     raise UtmInputError(label, field, msg)
 
 
 def _finite(x) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+    """A real number (not bool) that converts to a finite float (huge ints do not)."""
+    if not isinstance(x, (int, float)) or isinstance(x, bool):
+        return False
+    try:
+        return math.isfinite(float(x))
+    except OverflowError:
+        return False
 
 
 def _origin(data: dict, label: str) -> Origin:
@@ -100,12 +111,12 @@ def _origin(data: dict, label: str) -> Origin:
         if key not in o:
             _fail(label, f"origin.{key}", "field required")
         if not _finite(o[key]) or not lo <= o[key] <= hi:
-            _fail(label, f"origin.{key}", f"expected a finite number in [{lo:g}, {hi:g}] (got {o[key]!r})"[:200])
+            _fail(label, f"origin.{key}", f"expected a finite number in [{lo:g}, {hi:g}] (got {_shown(o[key])})")
     return Origin(lat=float(o["lat"]), lon=float(o["lon"]), alt=float(o["alt"]))
 
 
 def expand_geodetic(data: dict, label: str) -> dict:
-    """Decoded scenario with geodetic waypoints and GeoJSON buildings made local (a new dict).
+    """Decoded scenario with geodetic waypoints made local (a new dict).
     Raises UtmInputError (one line) on bad geodetic input; data without these fields is returned as is."""
     plan = data.get("plan")
     wps = plan.get("waypoints") if isinstance(plan, dict) else None
@@ -137,28 +148,29 @@ def expand_geodetic(data: dict, label: str) -> dict:
                 if key not in w:
                     _fail(label, f"{f}.{key}", "field required")
                 if not _finite(w[key]) or not lo <= w[key] <= hi:
-                    _fail(label, f"{f}.{key}", f"expected a finite number in [{lo:g}, {hi:g}] (got {w[key]!r})"[:200])
+                    _fail(label, f"{f}.{key}", f"expected a finite number in [{lo:g}, {hi:g}] (got {_shown(w[key])})")
             p = frame.to_enu(float(w["lat"]), float(w["lon"]), float(w.get("alt", origin.alt)))
             if math.hypot(p[0], p[1]) > MAX_DISTANCE:
                 _fail(label, f, f"expected within {MAX_DISTANCE / 1000:g} km of the origin "
                                 f"(got {math.hypot(p[0], p[1]) / 1000:.4g} km)")
             new[i] = [float(p[0]), float(p[1]), float(p[2])] if "alt" in w else [float(p[0]), float(p[1])]
         out["plan"] = {**plan, "waypoints": new}
-    b = data.get("buildings")
-    if b is not None:
-        if not isinstance(b, dict) or set(b) - {"geojson", "default_height"}:
-            _fail(label, "buildings", "expected a mapping {geojson: FILE, default_height: H}")
-        if not isinstance(b.get("geojson"), str) or not b["geojson"] or len(b["geojson"]) > 4096:
-            _fail(label, "buildings.geojson", f"expected a file name (got {b.get('geojson')!r})"[:200])
-        h = b.get("default_height")
-        if not _finite(h) or not 0 < h <= 1000:
-            _fail(label, "buildings.default_height", f"expected a number in (0, 1000] m (got {h!r})"[:200])
-        path = Path(b["geojson"])
-        if not path.is_absolute():
-            path = Path(label).parent / path
-        pieces = load_buildings(path, frame, float(h), label=str(path))
-        obs = data.get("obstacles") or []
-        if not isinstance(obs, list):
-            return out   # the scenario schema reports it
-        out["obstacles"] = list(obs) + as_obstacles(pieces)
     return out
+
+
+def add_geojson_buildings(scn, label: str, obstacle_cls):
+    """The validated scenario with its GeoJSON buildings' convex pieces appended to `obstacles`
+    (instances of obstacle_cls, the scenario's Obstacle model). Runs after the schema, so field
+    errors are reported first and the external file is read only for an otherwise valid scenario."""
+    b = getattr(scn, "buildings", None)
+    if b is None:
+        return scn
+    path = Path(b.geojson)
+    if not path.is_absolute():
+        path = Path(label).parent / path
+    try:
+        pieces = load_buildings(path, scn.origin.frame, float(b.default_height), label=str(path))
+    except GeoJSONError as exc:  # name the scenario (the file loaded) and the GeoJSON file in the field
+        _fail(label, f"buildings.geojson[{exc.file}].{exc.field}".replace(".(", " ("), exc.message)
+    extra = [obstacle_cls.model_validate(d) for d in as_obstacles(pieces)]
+    return scn.model_copy(update={"obstacles": list(scn.obstacles) + extra})
