@@ -17,6 +17,7 @@ line, no traceback).
 from __future__ import annotations
 
 import copy
+import re
 import math
 import os
 import subprocess
@@ -40,6 +41,10 @@ from sutm.stages.geometry import convexity_problem
 from tests.conftest import ROOT, SCENARIOS
 
 BUNDLED_TEXT = {p.name: p.read_text() for p in sorted(SCENARIOS.glob("*.yaml"))}
+# the fuzzed copies are parsed as fuzz.yaml elsewhere: make files they reference (GeoJSON
+# buildings, issue 16) absolute, as they are relative to the bundled scenario's folder
+BUNDLED_TEXT = {n: re.sub(r"(geojson:\s*)([^,}\s]+)", lambda m: m.group(1) + str(SCENARIOS / m.group(2)), t)
+                for n, t in BUNDLED_TEXT.items()}
 BUNDLED = {name: yaml.safe_load(text) for name, text in BUNDLED_TEXT.items()}
 NAMES = sorted(BUNDLED)
 

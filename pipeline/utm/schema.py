@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import math
+import re
 from pathlib import Path
 from typing import Annotated
 
@@ -86,6 +87,14 @@ def _shown(v) -> str:
     return s if len(s) <= 40 else s[:37] + "..."
 
 
+def _key(parent: str, k) -> str:
+    """parent.k, or parent['k'] for odd keys (the scenario loader's convention)."""
+    if isinstance(k, str) and re.match(r"^[A-Za-z_][A-Za-z0-9_]*$", k) and len(k) <= 60:
+        return f"{parent}.{k}"
+    shown = repr(k)
+    return f"{parent}[{shown[:40] + '...' if len(shown) > 40 else shown}]"
+
+
 def _fail(label, field, msg):
     raise UtmInputError(label, field, msg)
 
@@ -106,7 +115,7 @@ def _origin(data: dict, label: str) -> Origin:
         _fail(label, "origin", f"expected a mapping {{lat, lon, alt}} (got {type(o).__name__})")
     extra = set(o) - {"lat", "lon", "alt"}
     if extra:
-        _fail(label, f"origin.{sorted(map(str, extra))[0]}", "unknown field (expected lat, lon, alt)")
+        _fail(label, _key("origin", sorted(extra, key=str)[0]), "unknown field (expected lat, lon, alt)")
     for key, lo, hi in (("lat", -89.0, 89.0), ("lon", -180.0, 180.0), ("alt", -500.0, 9000.0)):
         if key not in o:
             _fail(label, f"origin.{key}", "field required")
@@ -141,7 +150,7 @@ def expand_geodetic(data: dict, label: str) -> dict:
             f = f"plan.waypoints[{i}]"
             extra = set(w) - {"lat", "lon", "alt"}
             if extra:
-                _fail(label, f"{f}.{sorted(map(str, extra))[0]}", "unknown field (expected lat, lon and optional alt)")
+                _fail(label, _key(f, sorted(extra, key=str)[0]), "unknown field (expected lat, lon and optional alt)")
             for key, lo, hi in (("lat", -90.0, 90.0), ("lon", -180.0, 180.0), ("alt", -1000.0, 20000.0)):
                 if key == "alt" and key not in w:
                     continue
