@@ -178,3 +178,40 @@ def test_bad_inputs_raise():
         build_intent(t, np.zeros((3, 3)), np.full((3, 3, 3), np.nan), 0.9, LocalFrame(0, 0, 0), T0)
     with pytest.raises(ValueError):
         build_intent(t, np.zeros((3, 3)), np.zeros((3, 3, 3)), 0.9, LocalFrame(0, 0, 0), T0.replace(tzinfo=None))
+
+
+@pytest.mark.slow
+def test_run_writes_the_intent_and_its_topics(tmp_path):
+    """`sutm run` on the geodetic scenario: DIR/<name>_intent.json validates, the MCAP carries
+    /scene/intent, /map/intent (foxglove.GeoJSON) and /vehicle/fix (foxglove.LocationFix)."""
+    import json
+
+    from mcap.reader import make_reader
+    from typer.testing import CliRunner
+
+    from sutm.pipeline.cli import app
+
+    res = CliRunner().invoke(app, ["run", str(SCENARIO), "--out", str(tmp_path), "--mc-runs", "50", "-q"])
+    assert res.exit_code == 0, res.output
+    intent_path = tmp_path / "geodetic_city_intent.json"
+    intent = json.loads(intent_path.read_text())
+    assert validate_intent(intent) is None
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["intent"] == str(intent_path)
+    assert intent["sutm"]["verdict"] == summary["verdict"] and intent["sutm"]["provenance"]["plan"] == "declared"
+    seen = {}
+    with open(tmp_path / "geodetic_city.mcap", "rb") as fh:
+        for schema, channel, message in make_reader(fh).iter_messages(
+                topics=["/scene/intent", "/map/intent", "/vehicle/fix"]):
+            seen.setdefault(channel.topic, (schema.name, []))[1].append(json.loads(message.data))
+    assert seen["/scene/intent"][0] == "foxglove.SceneUpdate"
+    assert len(seen["/scene/intent"][1][0]["entities"]) == len(intent["volumes"]) + len(intent["off_nominal_volumes"])
+    assert seen["/map/intent"][0] == "foxglove.GeoJSON"
+    gj = json.loads(seen["/map/intent"][1][0]["geojson"])
+    assert gj["type"] == "FeatureCollection" and gj["features"][-1]["geometry"]["type"] == "LineString"
+    name, fixes = seen["/vehicle/fix"]
+    assert name == "foxglove.LocationFix" and len(fixes) > 100
+    assert abs(fixes[0]["latitude"] - 47.6096) < 1e-3 and len(fixes[0]["position_covariance"]) == 9
+    # the same intent twice conflicts with itself; `sutm deconflict` says so
+    res = CliRunner().invoke(app, ["deconflict", str(intent_path), str(intent_path)])
+    assert res.exit_code == 1 and "CONFLICT" in res.output
