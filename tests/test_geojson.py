@@ -233,3 +233,22 @@ def test_hostile_geojson_through_the_cli_is_one_line_exit_2(tmp_path, doc):
     assert res.exit_code == 2, res.output
     lines = res.output.strip().splitlines()
     assert len(lines) == 1 and "buildings.geojson[" in lines[0] and "bad.geojson" in lines[0], res.output
+
+
+def test_replanned_scenario_of_a_geodetic_run_loads_from_elsewhere(tmp_path):
+    """The repaired plan's YAML keeps origin, start_time and a GeoJSON path that still resolves."""
+    from types import SimpleNamespace
+
+    from sutm.pipeline.run import prepare, replanned_scenario_yaml
+
+    s, text = load_scenario(SCN)
+    prep = prepare(s, text, str(SCN))
+    wp = np.array([[-180.0, -10.0, 30.0], [-10.0, -10.0, 30.0], [70.0, 10.0, 30.0], [70.0, 170.0, 30.0]])
+    final = SimpleNamespace(waypoints=wp, desired=SimpleNamespace(corner_times=np.array([0.0, 20.0, 32.0, 52.0])))
+    result = SimpleNamespace(final=final, reason="test", safe=True, length=1.0)
+    out = tmp_path / "elsewhere" / "r.yaml"
+    out.parent.mkdir()
+    out.write_text(replanned_scenario_yaml(prep, result))
+    s2, _ = load_scenario(out)
+    assert s2.plan.start_time == s.plan.start_time and s2.origin == s.origin
+    assert len(s2.obstacles) == len(s.obstacles)

@@ -193,6 +193,15 @@ def validate_intent(doc) -> str | None:
     unknown = set(doc) - {"volumes", "off_nominal_volumes", "priority", "sutm"}
     if unknown:
         return f"{sorted(unknown)[0]}: unknown field (expected volumes, off_nominal_volumes, priority, sutm)"
+    count = 0   # cheap bound before the typed parse (a hostile file may hold ~10^6 vertices)
+    for key in ("volumes", "off_nominal_volumes"):
+        for v in doc.get(key) or [] if isinstance(doc.get(key) or [], list) else []:
+            try:
+                count += len(v["volume"]["outline_polygon"]["vertices"])
+            except (KeyError, TypeError):
+                pass
+    if count > OI_MAX_VERTICES:
+        return f"(volumes): expected at most {OI_MAX_VERTICES:,} vertices in all (got {count:,})"
     try:
         ImplicitDict.parse(core, OperationalIntentDetails)
     except Exception as exc:  # noqa: BLE001 - the library raises ValueError/TypeError/KeyError

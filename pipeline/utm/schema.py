@@ -20,7 +20,7 @@ from typing import Annotated
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from .geodesy import LocalFrame
-from .geojson import MAX_DISTANCE, GeoJSONError, as_obstacles, load_buildings
+from .geojson import MAX_DISTANCE, MAX_PIECES, GeoJSONError, as_obstacles, load_buildings
 from .intent import parse_rfc3339
 
 UtmInputError = GeoJSONError      # FILE: FIELD: message
@@ -181,5 +181,8 @@ def add_geojson_buildings(scn, label: str, obstacle_cls):
         pieces = load_buildings(path, scn.origin.frame, float(b.default_height), label=str(path))
     except GeoJSONError as exc:  # name the scenario (the file loaded) and the GeoJSON file in the field
         _fail(label, f"buildings.geojson[{exc.file}].{exc.field}".replace(".(", " ("), exc.message)
+    if len(scn.obstacles) + len(pieces) > MAX_PIECES:
+        _fail(label, f"buildings.geojson[{path}]", f"expected at most {MAX_PIECES:,} obstacles with the "
+                                                   f"scenario's own (got {len(scn.obstacles) + len(pieces):,})")
     extra = [obstacle_cls.model_validate(d) for d in as_obstacles(pieces)]
     return scn.model_copy(update={"obstacles": list(scn.obstacles) + extra})
