@@ -143,8 +143,8 @@ def test_altitudes_are_w84_and_times_widen_with_along_track_uncertainty():
     big = build_intent(t, pos, np.tile(np.diag([25.0, 0.01, 0.04]), (len(t), 1, 1)), 0.999, frame, T0)
     v = small["volumes"][0]["volume"]
     c = math.sqrt(small["sutm"]["c"] ** 2)
-    assert v["altitude_lower"]["value"] == pytest.approx(123.0 + 50.0 - c * 0.2 - 1.0, abs=0.01)
-    assert v["altitude_upper"]["value"] == pytest.approx(123.0 + 50.0 + c * 0.2 + 1.0, abs=0.01)
+    assert v["altitude_lower"]["value"] == pytest.approx(123.0 + 50.0 - c * 0.2 - 1.0 - 0.01, abs=0.005)
+    assert v["altitude_upper"]["value"] == pytest.approx(123.0 + 50.0 + c * 0.2 + 1.0 + 0.01, abs=0.005)
     s0 = parse_rfc3339(small["volumes"][0]["time_start"]["value"])
     b0 = parse_rfc3339(big["volumes"][0]["time_start"]["value"])
     # along-track sigma 5 m at 4 m/s -> c * 1.25 s earlier
@@ -215,3 +215,27 @@ def test_run_writes_the_intent_and_its_topics(tmp_path):
     # the same intent twice conflicts with itself; `sutm deconflict` says so
     res = CliRunner().invoke(app, ["deconflict", str(intent_path), str(intent_path)])
     assert res.exit_code == 1 and "CONFLICT" in res.output
+
+
+def test_altitude_bounds_hold_over_the_whole_outline_far_from_the_origin():
+    """20 km out, the Earth's curvature changes the ellipsoidal height across a volume by metres:
+    every point of the outline (dense sampling) at the local z bounds stays within the W84 bounds."""
+    frame = LocalFrame(52.0, 4.0, 0.0)
+    t = np.arange(0.0, 200.0, 1.0)
+    pos = np.column_stack([20000.0 - 100.0 * t, 0 * t, 80.0 + 0 * t])   # passes over the origin's vertical
+    cov = np.tile(np.diag([1e4, 1e4, 1.0]), (len(t), 1, 1))
+    intent = build_intent(t, pos, cov, 0.999, frame, T0, IntentConfig(margin_m=0.0))
+    c = intent["sutm"]["c"]
+    for k, v in enumerate(intent["volumes"]):
+        vol = v["volume"]
+        lat = np.array([p["lat"] for p in vol["outline_polygon"]["vertices"]])
+        lng = np.array([p["lng"] for p in vol["outline_polygon"]["vertices"]])
+        xy = frame.to_enu(lat, lng, np.zeros(len(lat)))[:, :2]
+        poly = shapely.Polygon(xy)
+        rng = np.random.default_rng(k)
+        lo, hi = xy.min(axis=0), xy.max(axis=0)
+        pts = rng.uniform(lo, hi, (3000, 2))
+        pts = pts[shapely.contains_xy(poly, pts[:, 0], pts[:, 1])]
+        for z in (80.0 - c * 1.0, 80.0 + c * 1.0):
+            _, _, h = frame.to_geodetic(np.column_stack([pts, np.full(len(pts), z)]))
+            assert vol["altitude_lower"]["value"] <= h.min() and h.max() <= vol["altitude_upper"]["value"]

@@ -15,8 +15,10 @@ Construction (all conservative):
   (vehicle half-size + geodesy: ENU chord vs geodesic edge and polygon rounding), densified to
   edges <= max_edge_m (F3548 edges are geodesics; chord and geodesic differ by < 1 cm at 500 m);
 * altitudes: min/max over the segment of the ellipsoidal height of z -/+ c*sqrt(S_zz) -/+ margin
-  at the outline's vertices (the origin's ellipsoidal altitude and the Earth's curvature come in
-  through the exact ENU -> WGS84 conversion);
+  over the outline (the origin's ellipsoidal altitude and the Earth's curvature come in through
+  the exact ENU -> WGS84 conversion; the height at fixed z grows with the distance from the
+  origin, so the maximum is at a vertex and the minimum at the outline's point nearest the origin,
+  up to the anisotropy of the curvature, covered by 1 cm more);
 * times: the segment's instants widened by the along-track uncertainty over the ground speed,
   c*sigma_along/max(|v|, v_min), capped at max_time_pad_s, plus clock_margin_s; start rounded
   down and end up to the millisecond;
@@ -32,12 +34,14 @@ from dataclasses import dataclass
 
 import numpy as np
 import shapely
+import shapely.ops
 from scipy.stats import chi2
 from shapely.geometry import MultiPoint
 
 from .geodesy import LocalFrame
 
 OI_MAX_VERTICES = 10_000          # uas_standards.astm.f3548.v21.constants.OiMaxVertices
+ALT_SLACK_M = 0.01                # the curvature is not exactly radial (N-S and E-W radii differ)
 
 
 @dataclass(frozen=True)
@@ -114,7 +118,12 @@ def _volumes(t, centre, cov, c, frame: LocalFrame, t0: _dt.datetime, cfg: Intent
         z_lo = float(np.min(centre[a:b + 1, 2] - vhalf[a:b + 1])) - margin
         z_hi = float(np.max(centre[a:b + 1, 2] + vhalf[a:b + 1])) + margin
         m = len(xy)
-        enu = np.concatenate([np.column_stack([xy, np.full(m, z_lo)]), np.column_stack([xy, np.full(m, z_hi)])])
+        # ellipsoidal height at fixed ENU z grows with the distance from the origin's vertical:
+        # its maximum over the convex outline is at a vertex, its minimum at the point nearest
+        # the origin (the origin itself when inside)
+        near = np.asarray(shapely.get_coordinates(shapely.ops.nearest_points(hull, shapely.Point(0.0, 0.0))[0]))[0]
+        enu = np.concatenate([np.column_stack([xy, np.full(m, z_lo)]), np.column_stack([xy, np.full(m, z_hi)]),
+                              [[near[0], near[1], z_lo]]])
         lat, lon, h = frame.to_geodetic(enu)
         p = float(np.max(pad[a:b + 1])) + cfg.clock_margin_s
         ts = t0 + _dt.timedelta(seconds=float(t[a]) - p)
@@ -123,9 +132,9 @@ def _volumes(t, centre, cov, c, frame: LocalFrame, t0: _dt.datetime, cfg: Intent
             "volume": {
                 "outline_polygon": {"vertices": [{"lat": float(la), "lng": float(lo)}
                                                  for la, lo in zip(lat[:m], lon[:m])]},
-                "altitude_lower": {"value": math.floor(float(h[:m].min()) * 1000) / 1000,
+                "altitude_lower": {"value": math.floor(float(min(h[:m].min(), h[2 * m]) - ALT_SLACK_M) * 1000) / 1000,
                                    "reference": "W84", "units": "M"},
-                "altitude_upper": {"value": math.ceil(float(h[m:].max()) * 1000) / 1000,
+                "altitude_upper": {"value": math.ceil(float(h[m:2 * m].max() + ALT_SLACK_M) * 1000) / 1000,
                                    "reference": "W84", "units": "M"},
             },
             "time_start": {"value": rfc3339(ts), "format": "RFC3339"},
