@@ -45,12 +45,22 @@ def parse_scenario(data: dict, label: str = "<scenario>") -> ScenarioFile:
     if not isinstance(data, dict):
         raise ScenarioError(label, "(top level)", f"expected a mapping of fields (got a {type(data).__name__})")
     check_tree(data, label)
+    from sutm.pipeline.utm.schema import UtmInputError, add_geojson_buildings, expand_geodetic
+
+    try:  # geodetic waypoints -> local waypoints (needs the origin)
+        data = expand_geodetic(data, label)
+    except UtmInputError as exc:
+        raise ScenarioError(exc.file, exc.field, exc.message) from None
     try:
         scn = ScenarioFile.model_validate(data)
     except ValidationError as exc:
         err = exc.errors(include_url=False)[0]
         field, message = explain(err)
         raise ScenarioError(label, field or format_path(err["loc"]), message) from None
+    try:  # GeoJSON buildings -> convex obstacles, after the schema so field errors come first
+        scn = add_geojson_buildings(scn, label, Obstacle)
+    except UtmInputError as exc:
+        raise ScenarioError(exc.file, exc.field, exc.message) from None
     check_consistency(scn, label)
     return _one_altitude_form(scn)
 

@@ -14,6 +14,7 @@ from pydantic import Discriminator, Field, Tag, field_validator
 from .fields import (MAX_DURATION, MAX_OBSTACLES, MAX_POLYGON_VERTICES, MAX_TIME, MAX_WAYPOINTS,
                      Coord, Length, Speed, Strict, Vec2, WindComponent, num, vec3)
 from .vehicles import VEHICLES, FixedWingVehicle, QuadrotorVehicle  # noqa: F401 - re-exported
+from sutm.pipeline.utm.schema import Buildings, Origin, check_start_time
 
 VehicleUnion = Annotated[Union[tuple(v.model for v in VEHICLES.values())], Field(discriminator="type")]
 
@@ -85,6 +86,13 @@ class Plan(Strict):
     blend_time: num(ge=1e-3, le=3600.0) = Field(2.0, description="corner blend window [s]")
     start_at_rest: bool | None = Field(None, description="default: true for quadrotor, false for fixed-wing")
     end_at_rest: bool | None = Field(None, description="default: true for quadrotor, false for fixed-wing")
+    start_time: Annotated[str, Field(max_length=64)] | None = Field(
+        None, description="RFC 3339 UTC time of t = 0 (the operational intent's clock)")
+
+    @field_validator("start_time")
+    @classmethod
+    def _start_time(cls, v):
+        return check_start_time(v)
 
 
 class BoxFootprint(Strict):
@@ -149,6 +157,8 @@ class ScenarioFile(Strict):
     scan: ScanSettings = ScanSettings()
     planner: PlannerSettings = PlannerSettings()
     seed: Annotated[int, Field(ge=0, lt=2**63)] = 0
+    origin: Origin | None = None          # WGS84 origin of the local ENU frame (x east, y north, z up)
+    buildings: Buildings | None = None    # GeoJSON buildings (appended to obstacles after parsing)
 
 
 # union tags pydantic puts into error locations, by the field that carries the union
