@@ -14,11 +14,13 @@ from pathlib import Path
 import numpy as np
 import scipy.linalg
 
+from sutm.stages.checks import NumericalFault, check_finite
+from sutm.stages.evaluate import PlanEvaluator
 from sutm.stages.geometry import ObstacleSet
-from sutm.stages.lc import LCResult, propagate_covariance
+from sutm.stages.lc import LCResult
 from sutm.stages.models import MODELS, VehicleModel
-from sutm.stages.nominal import NominalResult, TimeGrid, simulate_nominal
-from sutm.stages.replan import replan
+from sutm.stages.nominal import NominalResult, TimeGrid
+from sutm.stages.replan import LevelTrajectoryBuilder, ReplanProblem, ReplanSettings, replan
 from sutm.stages.trajectory import DesiredTrajectory, build_desired_trajectory
 
 from . import record
@@ -27,7 +29,8 @@ from .scenario import ScenarioFile, corner_times, model_params, obstacle_set, wa
 
 
 class StageError(Exception):
-    """A numerical fault inside a stage: names the stage, the time and the cause."""
+    """A fault inside a stage (exit code 3): names the stage and, in the message, the time and cause.
+    Stages raise `sutm.stages.checks.NumericalFault`; `run_stages` turns it into this."""
 
     def __init__(self, stage: str, message: str):
         self.stage = stage
@@ -112,43 +115,42 @@ def prepare(s: ScenarioFile, yaml_text: str, source: str, seed: int | None = Non
                        seed=s.seed if seed is None else seed)
 
 
+def plan_evaluator(prep: PreparedRun) -> PlanEvaluator:
+    """The run's plan evaluator: its vehicle, P0, time grid, beta and check interval."""
+    return PlanEvaluator(model=prep.model, params=prep.params, P0=prep.P0, dt=prep.grid.dt,
+                         lc_substeps=prep.grid.lc_substeps, beta=prep.scenario.beta, check_every=check_every(prep))
+
+
 def _check_finite(stage: str, t: np.ndarray, values: np.ndarray, what: str) -> None:
-    bad = ~np.all(np.isfinite(values.reshape(len(t), -1)), axis=1)
-    if np.any(bad):
-        k = int(np.argmax(bad))
-        raise StageError(stage, f"{what} became NaN/inf at t = {t[k]:.3f} s")
-
-
-def _check_psd(t: np.ndarray, P: np.ndarray) -> None:
-    """P is symmetric by construction. RK4 is not positivity-preserving: directions that P0 and
-    B_n B_n^T leave (nearly) empty can show negative eigenvalues at the level of the truncation
-    error (measured: 2e-4 of the largest eigenvalue in the fixed-wing's first step), so only a
-    negative eigenvalue beyond 1e-3 of the largest counts as lost definiteness."""
-    ev = np.linalg.eigvalsh(P)
-    scale = np.maximum(np.abs(ev).max(axis=1), 1e-300)
-    bad = ev.min(axis=1) < -1e-3 * scale
-    if np.any(bad):
-        k = int(np.argmax(bad))
-        raise StageError("lc", f"covariance lost positive semi-definiteness at t = {t[k]:.3f} s "
-                               f"(eigenvalue {ev[k].min():.3e})")
+    """`checks.check_finite` with the pipeline's StageError (for stages outside the evaluator)."""
+    try:
+        check_finite(stage, t, values, what)
+    except NumericalFault as exc:
+        raise StageError(exc.stage, exc.message) from None
 
 
 def run_stages(prep: PreparedRun, writer: RunWriter, options: RunOptions, out: RunOutputs) -> RunOutputs:
-    """Run the stages in order, filling `out` as they finish (so a fault keeps what came before)."""
+    """Run the stages in order, filling `out` as they finish (so a fault keeps what came before).
+    A `NumericalFault` of any stage (the replanner's candidates included) becomes a StageError."""
+    try:
+        return _run_stages(prep, writer, options, out)
+    except NumericalFault as exc:
+        raise StageError(exc.stage, exc.message) from None
+
+
+def _run_stages(prep: PreparedRun, writer: RunWriter, options: RunOptions, out: RunOutputs) -> RunOutputs:
     record.scenario(writer, prep)
+    ev = plan_evaluator(prep)
 
     t0 = time.perf_counter()
-    nominal = simulate_nominal(prep.model, prep.params, prep.desired, prep.grid)
+    nominal = ev.simulate(prep.desired, prep.grid)
     out.stage_seconds["nominal"] = time.perf_counter() - t0
-    _check_finite("nominal", nominal.t_fine, nominal.x_fine, "the nominal state")
     out.nominal = nominal
     record.nominal(writer, prep, nominal)
 
     t0 = time.perf_counter()
-    lc = propagate_covariance(prep.model, prep.params, nominal, prep.P0)
+    lc = ev.propagate(nominal)
     out.stage_seconds["lc"] = time.perf_counter() - t0
-    _check_finite("lc", lc.t, lc.P, "the covariance")
-    _check_psd(lc.t, lc.P)
     out.lc = lc
     record.lc(writer, prep, lc)
     record.scene_static(writer, prep, nominal)
@@ -169,10 +171,8 @@ def run_stages(prep: PreparedRun, writer: RunWriter, options: RunOptions, out: R
         out.extra["monte_carlo"] = record.mc_summary(mcr, comparison)
 
     t0 = time.perf_counter()
-    try:
-        tube, scan = tube_and_scan(prep, nominal, lc)
-    except ValueError as exc:
-        raise StageError("tube", str(exc)) from None
+    tube = ev.tube(nominal, lc)
+    scan = ev.scan(tube, prep.obstacles)
     out.stage_seconds["tube+scan"] = time.perf_counter() - t0
     out.tube, out.scan = tube, scan
     record.tube_and_scan(writer, prep, tube, scan)
@@ -184,7 +184,8 @@ def run_stages(prep: PreparedRun, writer: RunWriter, options: RunOptions, out: R
         t0 = time.perf_counter()
         problem = replan_problem(prep, tube)
         try:
-            result = replan(problem, vertical_half_band=float(tube.semi_axes.max(initial=0.0)))
+            result = replan(problem, ev, trajectory_builder(prep), prep.obstacles,
+                            vertical_half_band=float(tube.semi_axes.max(initial=0.0)))
         except ValueError as exc:
             raise StageError("replan", str(exc)) from None
         out.stage_seconds["replan"] = time.perf_counter() - t0
@@ -199,10 +200,35 @@ def run_stages(prep: PreparedRun, writer: RunWriter, options: RunOptions, out: R
     return out
 
 
-def replan_problem(prep: PreparedRun, tube) -> "ReplanProblem":
-    """The replanning inputs from a scenario: declared start/goal and altitude, plan speed."""
-    from sutm.stages.replan import ReplanProblem
+def replan_problem(prep: PreparedRun, tube=None) -> ReplanProblem:
+    """The replanning inputs from a scenario: declared start/goal and altitude, bounds, settings.
+    (`tube` is unused; kept so existing callers keep working.)"""
+    s = prep.scenario
+    if s.plan.altitude is None:
+        raise StageError("replan", "replanning needs a constant-altitude plan ([x, y] waypoints with plan.altitude)")
+    wp = waypoints_3d(s)
+    if s.planner.bounds is not None:
+        (x0, x1), (y0, y1) = s.planner.bounds
+    else:
+        pts = np.vstack([wp[:, :2]] + [p.footprint for p in prep.obstacles.prisms])
+        lo, hi = pts.min(axis=0) - 50.0, pts.max(axis=0) + 50.0
+        (x0, y0), (x1, y1) = lo, hi
+    return ReplanProblem(start=wp[0, :2], goal=wp[-1, :2], altitude=float(s.plan.altitude),
+                         bounds=((float(x0), float(x1)), (float(y0), float(y1))),
+                         settings=replan_settings(s), seed=prep.seed)
 
+
+def replan_settings(s: ScenarioFile) -> ReplanSettings:
+    """The scenario's planner.* fields over the ReplanSettings defaults (the buffer policy is not a
+    scenario field)."""
+    p = s.planner
+    return ReplanSettings(algorithm=p.algorithm, initial_buffer=p.initial_buffer,
+                          outer_iterations=p.outer_iterations, n_max=p.n_max, n_conv=p.n_conv, tol=p.tol, step=p.step)
+
+
+def trajectory_builder(prep: PreparedRun) -> LevelTrajectoryBuilder:
+    """2-D path -> desired trajectory at the declared altitude, at planner.speed (default: the
+    declared plan's mean ground speed), with the declared blend and rest conditions."""
     s = prep.scenario
     if s.plan.altitude is None:
         raise StageError("replan", "replanning needs a constant-altitude plan ([x, y] waypoints with plan.altitude)")
@@ -210,23 +236,11 @@ def replan_problem(prep: PreparedRun, tube) -> "ReplanProblem":
     length = float(np.sum(np.linalg.norm(np.diff(wp, axis=0), axis=1)))
     duration = float(corner_times(s)[-1] - corner_times(s)[0])
     speed = s.planner.speed or length / duration
-    if s.planner.bounds is not None:
-        (x0, x1), (y0, y1) = s.planner.bounds
-    else:
-        pts = np.vstack([wp[:, :2]] + [p.footprint for p in prep.obstacles.prisms])
-        lo, hi = pts.min(axis=0) - 50.0, pts.max(axis=0) + 50.0
-        (x0, y0), (x1, y1) = lo, hi
     desired = prep.desired
     start_rest = bool(np.allclose(desired.v_before, 0.0))
     end_rest = bool(np.allclose(desired.v_before + desired.dv.sum(axis=0), 0.0))
-    return ReplanProblem(
-        model=prep.model, params=prep.params, P0=prep.P0, obstacles=prep.obstacles, start=wp[0, :2],
-        goal=wp[-1, :2], altitude=float(s.plan.altitude), speed=float(speed), blend_time=s.plan.blend_time,
-        start_at_rest=start_rest, end_at_rest=end_rest, dt=s.time.dt, lc_substeps=prep.grid.lc_substeps,
-        beta=s.beta, check_every=check_every(prep), bounds=((x0, x1), (y0, y1)),
-        initial_buffer=s.planner.initial_buffer, outer_iterations=s.planner.outer_iterations,
-        n_max=s.planner.n_max, n_conv=s.planner.n_conv, tol=s.planner.tol, step=s.planner.step,
-        seed=prep.seed)
+    return LevelTrajectoryBuilder(altitude=float(s.plan.altitude), speed=float(speed), blend_time=s.plan.blend_time,
+                                  start_at_rest=start_rest, end_at_rest=end_rest)
 
 
 def replan_summary(result) -> dict:
@@ -239,18 +253,16 @@ def replan_summary(result) -> dict:
 
 
 def check_every(prep: PreparedRun) -> int:
+    """The tube check interval in LC steps (scan.check_interval / lc_dt, at least 1)."""
     ci = prep.scenario.scan.check_interval
     return 1 if ci is None else max(1, int(round(ci / prep.grid.lc_dt)))
 
 
 def tube_and_scan(prep: PreparedRun, nominal: NominalResult, lc: LCResult):
-    """Stages tube and scan on one propagated flight."""
-    from sutm.stages.scan import scan_tube
-    from sutm.stages.tube import compute_tube
-
-    pos = nominal.x[:, list(prep.model.position_index)]
-    tube = compute_tube(lc.t, pos, lc.position_cov, prep.scenario.beta, check_every=check_every(prep))
-    return tube, scan_tube(tube, prep.obstacles)
+    """Stages tube and scan on one propagated flight (the run's evaluator)."""
+    ev = plan_evaluator(prep)
+    tube = ev.tube(nominal, lc)
+    return tube, ev.scan(tube, prep.obstacles)
 
 
 def _progress_bar(label: str):

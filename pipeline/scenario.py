@@ -27,6 +27,8 @@ from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, Validatio
 from sutm.stages.geometry import ObstacleSet, Prism, convexity_problem
 from sutm.stages.models import MODELS
 from sutm.stages.models.dryden import mil_f_8785c_low_altitude
+from sutm.stages.planner import PLANNER_NAMES
+from sutm.stages.replan import DEFAULTS as _RP
 
 # --- size limits (hostile or broken files must fail fast with a clear message) -------------------
 MAX_FILE_BYTES = 4 * 1024 * 1024   # a 10,000-waypoint, 10,000-building scenario is well below 2 MB
@@ -257,15 +259,18 @@ class ScanSettings(_Strict):
 
 
 class PlannerSettings(_Strict):
+    # every default comes from sutm.stages.replan.ReplanSettings (one place)
     enabled: bool = True
+    algorithm: Literal[PLANNER_NAMES] = Field(_RP.algorithm, description="rrt_star (the paper's informed RRT*) or "
+                                              "visibility_graph (exact, convex buffered footprints)")
     bounds: Annotated[list[Vec2], Field(min_length=2, max_length=2)] | None = Field(
         None, description="[[x_min, x_max], [y_min, y_max]] [m]")
-    initial_buffer: _num(ge=0, le=1e4) = Field(5.0, description="starting buffer of every obstacle [m]")
-    outer_iterations: Annotated[int, Field(ge=1, le=100)] = Field(12, description="M of Algorithm 3")
-    n_max: Annotated[int, Field(ge=10, le=1_000_000)] = Field(3000, description="N_max inner iterations per outer iteration")
-    n_conv: Annotated[int, Field(ge=1, le=1_000_000)] = Field(300, description="N_conv of Algorithm 3")
-    tol: _num(gt=0, le=1.0) = Field(1e-3, description="relative cost-change tolerance of Algorithm 3")
-    step: Length = Field(25.0, description="RRT steer distance [m]")
+    initial_buffer: _num(ge=0, le=1e4) = Field(_RP.initial_buffer, description="starting buffer of every obstacle [m]")
+    outer_iterations: Annotated[int, Field(ge=1, le=100)] = Field(_RP.outer_iterations, description="M of Algorithm 3")
+    n_max: Annotated[int, Field(ge=10, le=1_000_000)] = Field(_RP.n_max, description="N_max inner iterations per outer iteration")
+    n_conv: Annotated[int, Field(ge=1, le=1_000_000)] = Field(_RP.n_conv, description="N_conv of Algorithm 3")
+    tol: _num(gt=0, le=1.0) = Field(_RP.tol, description="relative cost-change tolerance of Algorithm 3")
+    step: Length = Field(_RP.step, description="RRT steer distance [m]")
     speed: Speed | None = Field(None, description="ground speed of the replanned path [m/s]")
 
 

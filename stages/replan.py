@@ -1,7 +1,7 @@
 """Stage `replan`: chance-constrained replanning, the paper's Algorithm 3 (section 3.3).
 
-Informed RRT* plans a 2-D path at the flight altitude around the obstacles grown by per-obstacle
-buffers b_i [m]. Between outer iterations the best path becomes a smooth desired trajectory at
+A planner (informed RRT* by default) plans a 2-D path at the flight altitude around the
+obstacles grown by per-obstacle buffers b_i [m]. Between outer iterations the best path becomes a smooth desired trajectory at
 the plan's speed and altitude; nominal simulation, LC, the tube and the scan give the signed
 clearance d_i of every obstacle (how far it may grow before the beta-tube touches it), and each
 buffer is updated b_i <- b_i - d_i + margin when it must grow (d_i < margin), and relaxed by only
@@ -10,8 +10,12 @@ tree, a corner cut differently by the blend), and a damped shrink stops the buff
 oscillating around the touching size. A buffer that grows deletes the tree nodes and edges
 it swallows (CleanupNodes) and the tree regrows until the stranded branches reconnect or are
 pruned (Regrow). The loop stops when the tube is clear of every true obstacle and no buffer moved
-by more than `buffer_tol`, or after M outer iterations. The final plan is re-verified by the same
-scan, against every obstacle in 3-D, and reported UNSAFE if it is not clear: never otherwise.
+by more than `buffer_tol`, or after M outer iterations. The final plan's tube is re-scanned
+against every obstacle in 3-D, and reported UNSAFE if it is not clear: never otherwise.
+
+Seams: the planner is any `planner.Planner` (`settings.algorithm`: informed RRT* or the exact
+visibility graph); candidate plans are propagated and scanned by an `Evaluator`
+(`evaluate.PlanEvaluator` in a run), so this module never imports nominal, LC, tube or scan.
 
 Only obstacles whose vertical extent meets the altitude band widened by the tube's vertical
 semi-axis enter the 2-D planner; the verification scans all of them.
@@ -21,41 +25,35 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Callable, Protocol
 
 import numpy as np
 
 from .geometry import ObstacleSet, Prism
-from .lc import LCResult, propagate_covariance
-from .models import VehicleModel
-from .nominal import NominalResult, TimeGrid, simulate_nominal
-from .planner import InformedRRTStar
-from .scan import ScanResult, scan_tube
+from .planner import PLANNER_NAMES, Termination, make_planner, path_length
 from .trajectory import DesiredTrajectory, build_desired_trajectory, corner_times_from_speed
-from .tube import TubeResult, compute_tube
+
+if TYPE_CHECKING:  # types only: replan reaches nominal/LC/tube/scan solely through the evaluator
+    from .evaluate import FlightCheck
 
 
 @dataclass(frozen=True)
-class ReplanProblem:
-    """Everything the replanner needs. Positions [m], speed [m/s], times [s]; z up."""
+class ReplanSettings:
+    """Every replanning default, in ONE place (the scenario schema's planner.* defaults read these).
 
-    model: VehicleModel
-    params: np.ndarray
-    P0: np.ndarray
-    obstacles: ObstacleSet
-    start: np.ndarray  # (2,)
-    goal: np.ndarray  # (2,)
-    altitude: float
-    speed: float
-    blend_time: float
-    start_at_rest: bool
-    end_at_rest: bool
-    dt: float
-    lc_substeps: int
-    beta: float
-    check_every: int
-    bounds: tuple[tuple[float, float], tuple[float, float]]  # ((x_min, y_min), (x_max, y_max))
+    algorithm: planner name (`planner.PLANNER_NAMES`); initial_buffer [m] every obstacle's first
+    buffer; outer_iterations M of Algorithm 3; n_max inner iterations per outer iteration; n_conv
+    and tol the inner convergence rule (relative cost change over n_conv iterations); step [m]
+    RRT* steer length. Buffer policy: buffer_margin [m] clearance the update aims at, buffer_tol [m]
+    the largest buffer move still counted as settled, shrink_factor the damping of a shrink.
+    outer_iterations = 12 is the value the scenario schema always had (every stored reference was
+    recorded through the schema); the 8 that ReplanProblem and the README carried was never used by
+    a run.
+    """
+
+    algorithm: str = "rrt_star"
     initial_buffer: float = 5.0
-    outer_iterations: int = 8
+    outer_iterations: int = 12
     n_max: int = 3000
     n_conv: int = 300
     tol: float = 1e-3
@@ -63,19 +61,60 @@ class ReplanProblem:
     buffer_margin: float = 0.1
     buffer_tol: float = 0.1
     shrink_factor: float = 0.5
-    seed: int = 0
+
+    def __post_init__(self):
+        if self.algorithm not in PLANNER_NAMES:
+            raise ValueError(f"algorithm must be one of {', '.join(PLANNER_NAMES)} (got {self.algorithm!r})")
+        if not (self.outer_iterations >= 1 and self.n_max >= 1 and self.n_conv >= 1):
+            raise ValueError("outer_iterations, n_max and n_conv must be >= 1")
+        if not (self.initial_buffer >= 0 and self.tol > 0 and self.step > 0 and self.buffer_tol >= 0
+                and 0 < self.shrink_factor <= 1):
+            raise ValueError("initial_buffer >= 0, tol > 0, step > 0, buffer_tol >= 0, 0 < shrink_factor <= 1")
+
+
+DEFAULTS = ReplanSettings()
 
 
 @dataclass(frozen=True)
-class FlightCheck:
-    """One propagated and scanned candidate plan."""
+class ReplanProblem:
+    """Where to plan: start, goal (2,) [m], flight altitude z [m], bounds ((x_min, x_max), (y_min, y_max))
+    [m] (the scenario's layout), settings, and the planner's seed."""
 
-    waypoints: np.ndarray  # (P, 3)
-    desired: DesiredTrajectory
-    nominal: NominalResult
-    lc: LCResult
-    tube: TubeResult
-    scan: ScanResult  # against the planner's obstacles (index map below)
+    start: np.ndarray
+    goal: np.ndarray
+    altitude: float
+    bounds: tuple[tuple[float, float], tuple[float, float]]
+    settings: ReplanSettings = DEFAULTS
+    seed: int = 0
+
+
+class Evaluator(Protocol):
+    """What replan needs from `evaluate.PlanEvaluator` (a test may pass a fake)."""
+
+    def evaluate(self, desired: DesiredTrajectory, obstacles: ObstacleSet) -> "FlightCheck": ...
+
+    def rescan(self, check: "FlightCheck", obstacles: ObstacleSet) -> "FlightCheck": ...
+
+
+@dataclass(frozen=True)
+class LevelTrajectoryBuilder:
+    """2-D path (P,2) [m] -> desired trajectory at constant altitude [m] and ground speed [m/s], blended
+    over blend_time [s], starting/ending at rest as declared. Coincident consecutive points (the
+    RRT* tree can hold them) are dropped: they would be zero-length legs."""
+
+    altitude: float
+    speed: float
+    blend_time: float
+    start_at_rest: bool
+    end_at_rest: bool
+
+    def __call__(self, path2d) -> DesiredTrajectory:
+        path2d = np.asarray(path2d, float)
+        keep = np.concatenate([[True], np.linalg.norm(np.diff(path2d, axis=0), axis=1) > 1e-6])
+        path2d = path2d[keep]
+        wp = np.column_stack([path2d, np.full(len(path2d), self.altitude)])
+        return build_desired_trajectory(wp, corner_times_from_speed(wp, self.speed), self.blend_time,
+                                        self.start_at_rest, self.end_at_rest)
 
 
 @dataclass(frozen=True)
@@ -90,7 +129,7 @@ class OuterIteration:
     tree_edges: np.ndarray  # (E, 2, 2)
     inner_iterations: int
     inner_reason: str
-    check: FlightCheck | None
+    check: "FlightCheck | None"
     clearance: np.ndarray  # (N_planner,) [m]
     seconds: float
 
@@ -105,7 +144,7 @@ class ReplanResult:
 
     iterations: list[OuterIteration]
     planner_obstacles: np.ndarray
-    final: FlightCheck | None
+    final: "FlightCheck | None"
     safe: bool
     reason: str
     length: float
@@ -114,58 +153,43 @@ class ReplanResult:
     info: dict = field(default_factory=dict)
 
 
-def _grid_for(duration: float, p: ReplanProblem) -> TimeGrid:
-    return TimeGrid.covering(duration, p.dt, p.lc_substeps)
-
-
-def check_path(path2d: np.ndarray, p: ReplanProblem, obstacles: ObstacleSet) -> FlightCheck:
-    """Turn a 2-D path into a desired trajectory at the plan's altitude and speed; propagate; scan."""
-    path2d = np.asarray(path2d, float)
-    keep = np.concatenate([[True], np.linalg.norm(np.diff(path2d, axis=0), axis=1) > 1e-6])
-    path2d = path2d[keep]  # the tree can hold coincident consecutive nodes: zero-length legs
-    wp = np.column_stack([path2d, np.full(len(path2d), p.altitude)])
-    desired = build_desired_trajectory(wp, corner_times_from_speed(wp, p.speed), p.blend_time,
-                                       p.start_at_rest, p.end_at_rest)
-    grid = _grid_for(desired.t_end - desired.t_start, p)
-    nominal = simulate_nominal(p.model, p.params, desired, grid)
-    lc = propagate_covariance(p.model, p.params, nominal, p.P0)
-    pos = nominal.x[:, list(p.model.position_index)]
-    tube = compute_tube(lc.t, pos, lc.position_cov, p.beta, check_every=p.check_every)
-    return FlightCheck(wp, desired, nominal, lc, tube, scan_tube(tube, obstacles))
-
-
 def relevant_obstacles(obstacles: ObstacleSet, altitude: float, half_band: float) -> np.ndarray:
     """Indices of obstacles whose [z_min, z_max] meets [altitude - half_band, altitude + half_band]."""
     return np.array([i for i, pr in enumerate(obstacles.prisms)
                      if pr.z_max >= altitude - half_band and pr.z_min <= altitude + half_band], dtype=int)
 
 
-def replan(p: ReplanProblem, vertical_half_band: float) -> ReplanResult:
-    """Algorithm 3. `vertical_half_band` [m]: the tube's vertical semi-axis (from the declared
-    plan's tube), used to decide which obstacles exist at the flight altitude."""
+def replan(p: ReplanProblem, evaluator: Evaluator, build: Callable[[np.ndarray], DesiredTrajectory],
+           obstacles: ObstacleSet, vertical_half_band: float) -> ReplanResult:
+    """Algorithm 3. `evaluator` propagates and scans a desired trajectory (`evaluate.PlanEvaluator`),
+    `build` turns a 2-D path into one (`LevelTrajectoryBuilder`), `obstacles` are ALL the scenario's
+    obstacles, `vertical_half_band` [m] the tube's vertical semi-axis (from the declared plan's
+    tube), used to decide which obstacles exist at the flight altitude."""
     t_start = time.perf_counter()
-    idx = relevant_obstacles(p.obstacles, p.altitude, vertical_half_band)
-    prisms: tuple[Prism, ...] = tuple(p.obstacles.prisms[i] for i in idx)
+    cfg = p.settings
+    idx = relevant_obstacles(obstacles, p.altitude, vertical_half_band)
+    prisms: tuple[Prism, ...] = tuple(obstacles.prisms[i] for i in idx)
     planner_set = ObstacleSet(prisms=prisms)
     (x0, x1), (y0, y1) = p.bounds
-    planner = InformedRRTStar(p.start, p.goal, ((x0, y0), (x1, y1)), [pr.footprint for pr in prisms],
-                              np.zeros(len(prisms)), seed=p.seed, step=p.step)
+    planner = make_planner(cfg.algorithm, p.start, p.goal, ((x0, y0), (x1, y1)), [pr.footprint for pr in prisms],
+                           np.zeros(len(prisms)), seed=p.seed, step=cfg.step)
     # an obstacle near the start or goal cannot take the full initial buffer (it would swallow them)
-    buffers = np.minimum(p.initial_buffer, planner.max_buffers())
+    buffers = np.minimum(cfg.initial_buffer, planner.max_buffers())
     planner.set_buffers(buffers)
+    inner = Termination(max_iter=cfg.n_max, tol=cfg.tol, n_conv=cfg.n_conv)
     iterations: list[OuterIteration] = []
     reason = "outer iteration limit"
     last_check: FlightCheck | None = None
     best_safe: FlightCheck | None = None
     best_safe_len = np.inf
     best_safe_m = last_m = 0
-    for m in range(1, p.outer_iterations + 1):
+    for m in range(1, cfg.outer_iterations + 1):
         t0 = time.perf_counter()
-        rep = planner.run(max_iter=p.n_max, tol=p.tol, n_conv=p.n_conv)
+        rep = planner.solve(inner)
         path = planner.best_path()
         if path is None:
             # no path yet around the current buffers: keep searching (up to 4x the budget)
-            rep = planner.run(max_iter=3 * p.n_max)
+            rep = planner.solve(Termination(max_iter=3 * cfg.n_max))
             path = planner.best_path()
         if path is None:
             iterations.append(OuterIteration(m, buffers.copy(), planner.buffered_polygons(), np.zeros((0, 2)),
@@ -173,26 +197,26 @@ def replan(p: ReplanProblem, vertical_half_band: float) -> ReplanResult:
                                              None, np.full(len(prisms), np.nan), time.perf_counter() - t0))
             reason = "no path around the buffered obstacles"
             break
-        check = check_path(np.asarray(path), p, planner_set)
+        check = evaluator.evaluate(build(np.asarray(path)), planner_set)
         last_check, last_m = check, m
-        if check.scan.safe and planner.c_best < best_safe_len:
-            best_safe, best_safe_len, best_safe_m = check, float(planner.c_best), m
+        if check.scan.safe and planner.cost < best_safe_len:
+            best_safe, best_safe_len, best_safe_m = check, float(planner.cost), m
         d = np.where(np.isfinite(check.scan.clearance), check.scan.clearance, np.inf)
         iterations.append(OuterIteration(m, buffers.copy(), planner.buffered_polygons(), np.asarray(path),
-                                         float(planner.c_best), planner.tree_edges(), rep.iterations, rep.reason,
+                                         float(planner.cost), planner.tree_edges(), rep.iterations, rep.reason,
                                          check, d, time.perf_counter() - t0))
-        step = p.buffer_margin - d
-        step = np.where(step < 0.0, p.shrink_factor * step, step)
+        step = cfg.buffer_margin - d
+        step = np.where(step < 0.0, cfg.shrink_factor * step, step)
         new_buffers = np.clip(buffers + step, 0.0, planner.max_buffers())
         moved = np.abs(new_buffers - buffers)
-        if check.scan.safe and np.all(moved <= p.buffer_tol):
+        if check.scan.safe and np.all(moved <= cfg.buffer_tol):
             reason = "converged: tube clear and buffers settled"
             break
-        if m == p.outer_iterations:
+        if m == cfg.outer_iterations:
             break
         planner.set_buffers(new_buffers)
         if np.any(new_buffers > buffers):
-            planner.regrow()
+            planner.repair()
         buffers = new_buffers
 
     final = None
@@ -203,10 +227,10 @@ def replan(p: ReplanProblem, vertical_half_band: float) -> ReplanResult:
         chosen, chosen_m = best_safe, best_safe_m  # the last path touched an obstacle: fall back to the shortest clear one
         reason += "; returning the shortest clear plan of an earlier iteration"
     if chosen is not None:
-        # the final plan re-verified against every obstacle, whatever the planner saw
-        final = check_path(chosen.waypoints[:, :2], p, p.obstacles)
+        # the chosen plan's tube re-scanned against every obstacle, whatever the planner saw
+        final = evaluator.rescan(chosen, obstacles)
         safe = bool(final.scan.safe)
-        length = float(np.sum(np.linalg.norm(np.diff(final.waypoints[:, :2], axis=0), axis=1)))
+        length = path_length(final.waypoints[:, :2])
         if not safe and reason.startswith("converged"):
             reason = "tube touches an obstacle outside the planner's altitude band"
     return ReplanResult(iterations=iterations, planner_obstacles=idx, final=final, safe=safe, reason=reason,

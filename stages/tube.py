@@ -13,6 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.stats import chi2
 
+from .checks import PSD_REL_TOL, psd_violation
+
 
 def beta_c2(beta: float, dof: int = 3) -> float:
     """c^2 such that a chi-square(dof) variable is <= c^2 with probability beta (16.2662 for 0.999, 3)."""
@@ -28,8 +30,8 @@ def beta_c2(beta: float, dof: int = 3) -> float:
 class TubeResult:
     """The checked ellipsoids of a trajectory, M of them.
 
-    t (M,) [s]; center (M,3) [m]; cov (M,3,3) [m^2] symmetrised position covariance;
-    semi_axes (M,3) [m] = c*sqrt(eigenvalues), ascending; rotation (M,3,3) eigenvector columns
+    t (M,) [s]; center (M,3) [m]; cov (M,3,3) [m^2] symmetrised position covariance (PSD: see
+    compute_tube); semi_axes (M,3) [m] = c*sqrt(eigenvalues), ascending; rotation (M,3,3) eigenvector columns
     (det +1), so the ellipsoid is center + rotation @ diag(semi_axes) @ unit ball; quat_wxyz (M,4)
     the same rotation as a unit quaternion (w >= 0); c2 = c^2; beta; index (M,) the sample
     indices of the input trajectory that were kept.
@@ -88,9 +90,10 @@ def compute_tube(
     """beta-ellipsoids at every `check_every`-th sample (the last sample always included).
 
     t (N,) [s], position_mean (N,3) [m], position_cov (N,3,3) [m^2]. A zero covariance (t=0 with
-    a known initial state) gives semi-axes 0 and the identity rotation. Slightly negative
-    eigenvalues from round-off (above -1e-9*max(trace, 1) m^2) are clipped to 0; more negative ones
-    raise ValueError.
+    a known initial state) gives semi-axes 0 and the identity rotation. Rounding-level negative
+    eigenvalues (>= -PSD_REL_TOL * largest |eigenvalue|, `checks.psd_violation`) are clipped to 0,
+    in the semi-axes and in the stored `cov` (rebuilt from the clipped eigenvalues, so the scan sees
+    a PSD matrix); more negative ones raise ValueError.
     """
     t = np.asarray(t, dtype=float)
     mean = np.asarray(position_mean, dtype=float)
@@ -114,11 +117,15 @@ def compute_tube(
     S = cov[idx]
     S = 0.5 * (S + np.swapaxes(S, 1, 2))
     w, V = np.linalg.eigh(S)  # ascending eigenvalues, orthonormal eigenvector columns
-    tol = 1e-9 * np.maximum(np.trace(S, axis1=1, axis2=2), 1.0)
-    bad = np.flatnonzero(w[:, 0] < -tol)
+    bad = np.flatnonzero(psd_violation(w, PSD_REL_TOL))
     if len(bad):
-        raise ValueError(f"position_cov[{idx[bad[0]]}] is not positive semidefinite (eigenvalue {w[bad[0], 0]:.3g} m^2)")
+        raise ValueError(f"position_cov[{idx[bad[0]]}] is not positive semidefinite (eigenvalue {w[bad[0], 0]:.3g} m^2, "
+                         f"largest {np.abs(w[bad[0]]).max():.3g} m^2)")
+    neg = np.flatnonzero(w[:, 0] < 0.0)
     w = np.maximum(w, 0.0)
+    if len(neg):  # rounding-level negatives: store the clipped (exactly PSD) matrix the scan will use
+        S[neg] = np.einsum("nij,nj,nkj->nik", V[neg], w[neg], V[neg])
+        S[neg] = 0.5 * (S[neg] + np.swapaxes(S[neg], 1, 2))
     V = V.copy()
     flip = np.linalg.det(V) < 0
     V[flip, :, 2] *= -1.0

@@ -14,7 +14,7 @@ import pytest
 from mcap.reader import make_reader
 from typer.testing import CliRunner
 
-from sutm.pipeline import run as run_mod
+from sutm.stages import evaluate as eval_mod
 from sutm.pipeline.cli import app
 from sutm.pipeline.run import RunOptions, StageError, run
 from sutm.stages.lc import LCResult
@@ -29,7 +29,7 @@ def topics_of(path):
 
 
 def test_covariance_losing_definiteness_is_a_stage_fault_that_keeps_earlier_outputs(quad_prep, tmp_path, monkeypatch):
-    real = run_mod.propagate_covariance
+    real = eval_mod.propagate_covariance
 
     def broken(*args, **kwargs):
         lc = real(*args, **kwargs)
@@ -37,7 +37,7 @@ def test_covariance_losing_definiteness_is_a_stage_fault_that_keeps_earlier_outp
         P[200:, 0, 0] = -1.0  # variance of x negative from t = 20 s on
         return LCResult(t=lc.t, P=P, position_index=lc.position_index)
 
-    monkeypatch.setattr(run_mod, "propagate_covariance", broken)
+    monkeypatch.setattr(eval_mod, "propagate_covariance", broken)
     with pytest.raises(StageError) as exc:
         run(quad_prep, RunOptions(out_dir=tmp_path, no_mc=True))
     assert exc.value.stage == "lc" and "t = 20.000 s" in str(exc.value)
@@ -49,14 +49,14 @@ def test_covariance_losing_definiteness_is_a_stage_fault_that_keeps_earlier_outp
 
 
 def test_nan_state_names_stage_time_and_cause_on_the_command_line(tmp_path, monkeypatch):
-    real = run_mod.simulate_nominal
+    real = eval_mod.simulate_nominal
 
     def nan_after_ten_seconds(*args, **kwargs):
         nom = real(*args, **kwargs)
         nom.x_fine[1000:, 4] = np.nan
         return nom
 
-    monkeypatch.setattr(run_mod, "simulate_nominal", nan_after_ten_seconds)
+    monkeypatch.setattr(eval_mod, "simulate_nominal", nan_after_ten_seconds)
     res = runner.invoke(app, ["run", str(SCENARIOS / "paper_quadrotor.yaml"), "--out", str(tmp_path), "--no-mc"])
     assert res.exit_code == 3
     assert "stage nominal" in res.output and "NaN/inf at t = 10.000 s" in res.output

@@ -1,9 +1,12 @@
 """2D path planning core (paper sec. 3.3): informed RRT* with buffered convex obstacles.
 
 Public API:
+    Planner, Termination, SolveReport        the interface Algorithm 3 drives (`interface`)
+    make_planner(algorithm, ...)             build "rrt_star" or "visibility_graph" (PLANNER_NAMES)
     plan(...) -> PlanResult                  one-shot informed RRT*
-    InformedRRTStar                          stateful planner for Algorithm 3 (run / set_buffers /
-                                             regrow / best_path / tree_edges)
+    InformedRRTStar                          stateful sampling planner for Algorithm 3 (solve/run,
+                                             set_buffers, repair/regrow, best_path, tree_edges)
+    VisibilityGraphPlanner                   exact planner for convex buffered footprints
     visibility_graph_shortest_path(...)      exact 2D optimum (reference)
     ObstacleField, buffered_polygon          the validity checker (buffered convex polygons)
     sample_informed(...)                     the planner's informed (ellipse) sampler
@@ -12,10 +15,10 @@ Public API:
 """
 
 from .geometry2d import ObstacleField, buffered_polygon, polygon_halfspaces
+from .interface import PLANNER_NAMES, Planner, SolveReport, Termination, make_planner, path_length
 from .rrtstar import (
     CleanupReport,
     InformedRRTStar,
-    PathLengthObjective,
     PlanResult,
     RegrowReport,
     RunReport,
@@ -25,7 +28,7 @@ from .rrtstar import (
     sample_informed,
 )
 from .shortcut import shortcut_path
-from .visgraph import visibility_graph_shortest_path
+from .visgraph import VisibilityGraphPlanner, visibility_graph_shortest_path
 
 
 def warmup() -> None:
@@ -40,7 +43,8 @@ def warmup() -> None:
 
 
 __all__ = [
-    "CleanupReport", "InformedRRTStar", "ObstacleField", "PathLengthObjective", "PlanResult",
+    "CleanupReport", "InformedRRTStar", "ObstacleField", "PLANNER_NAMES", "PlanResult", "Planner",
+    "SolveReport", "Termination", "VisibilityGraphPlanner", "make_planner", "path_length",
     "RegrowReport", "RunReport", "SamplingSpace", "buffered_polygon", "ellipse_axes", "plan",
     "polygon_halfspaces", "sample_informed", "shortcut_path", "visibility_graph_shortest_path",
     "warmup",

@@ -6,14 +6,15 @@ Layout, OMPL-style:
   direct uniform sampling of the prolate ellipse (8) {q : |q-start| + |q-goal| <= c_best}
   intersected with the bounds (`sample_informed`).
 * validity checker -- `geometry2d.ObstacleField`: buffered convex polygons, exact segment test.
-* objective -- path length (`PathLengthObjective`), with the admissible heuristic
-  f_hat(q) = |start-q| + |q-goal| used for informed sampling and pruning.
+* objective -- path length (`interface.path_length`), with the admissible heuristic
+  f_hat(q) = |start-q| + |q-goal| used for informed sampling and pruning (in the kernels).
 
 The hot loop (sample, nearest, steer, collision, choose parent, rewire, goal connection, prune)
 runs in one numba kernel over preallocated arrays (see `_kernels`).
 
-`InformedRRTStar` is stateful so Algorithm 3 can drive it: `run` (lines 5-12, with the N_conv/tol
-stopping rule), `set_buffers` (CleanupNodes on growth), `regrow` (Regrow), `best_path`.
+`InformedRRTStar` is stateful so Algorithm 3 can drive it through the `interface.Planner` protocol:
+`solve` (= `run`, lines 5-12, with the N_conv/tol stopping rule), `set_buffers` (CleanupNodes on
+growth), `repair` (= `regrow`, Regrow), `best_path`, `cost`, `tree_edges`, `max_buffers`.
 `plan` is the one-shot wrapper returning a `PlanResult`.
 """
 
@@ -26,22 +27,9 @@ import numpy as np
 
 from . import _kernels as K
 from .geometry2d import ObstacleField, seg_collides_nb
+from .interface import SolveReport, Termination
 
 _BIG = 1 << 62
-
-
-class PathLengthObjective:
-    """Cost of a path = its Euclidean length [m]; f_hat(q) is a lower bound on any start-q-goal path."""
-
-    @staticmethod
-    def path_cost(path) -> float:
-        p = np.asarray(path, dtype=float)
-        return float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1))) if len(p) > 1 else 0.0
-
-    @staticmethod
-    def heuristic(points, start, goal) -> np.ndarray:
-        q = np.atleast_2d(np.asarray(points, dtype=float))
-        return np.linalg.norm(q - start, axis=1) + np.linalg.norm(q - goal, axis=1)
 
 
 def _param_floats(start, goal, lo, hi) -> np.ndarray:
@@ -140,12 +128,9 @@ class PlanResult:
         return float(h[ok[0], 0]) if len(ok) else float("inf")
 
 
-@dataclass
-class RunReport:
-    iterations: int  # AddNode calls in this run
-    reason: str  # "max_iter", "time", "converged"
-    c_best: float
-    delta: float  # last |cost_k - cost_{k-N_conv}| / cost_{k-N_conv} (nan if not evaluated)
+# run(): iterations = AddNode calls in this run; reason "max_iter", "time" or "converged";
+# delta = last |cost_k - cost_{k-N_conv}| / cost_{k-N_conv} (nan if not evaluated)
+RunReport = SolveReport
 
 
 @dataclass
@@ -213,7 +198,6 @@ class InformedRRTStar:
             raise ValueError("start and goal must lie inside the bounds")
         self.field = ObstacleField(footprints, buffers, eps=collision_eps)
         self._check_endpoints(self.field.buffers)
-        self.objective = PathLengthObjective()
         self.rng = np.random.default_rng(seed) if rng is None else rng
         self.step = float(step) if step is not None else self.default_step(lo, hi)
         if not self.step > 0:
@@ -391,6 +375,14 @@ class InformedRRTStar:
         delta = float(self._fstate[K.F_DELTA]) if tol is not None else float("nan")
         return RunReport(done, _STATUS.get(status, str(status)), self.c_best, delta)
 
+    def solve(self, stop: Termination) -> SolveReport:
+        """`Planner.solve`: `run` with the termination condition's limits."""
+        return self.run(stop.max_iter, time_budget=stop.time_budget, tol=stop.tol, n_conv=stop.n_conv)
+
+    def repair(self) -> RegrowReport:
+        """`Planner.repair` after `set_buffers`: `regrow` with its defaults."""
+        return self.regrow()
+
     def set_buffers(self, buffers) -> CleanupReport:
         """Set every obstacle's buffer [m]. Where a buffer grows, CleanupNodes: nodes inside the
         grown buffered obstacle are deleted with their edges, edges crossing it are removed; the
@@ -474,6 +466,11 @@ class InformedRRTStar:
     @property
     def c_best(self) -> float:
         return float(self._cost[1])
+
+    @property
+    def cost(self) -> float:
+        """`Planner.cost`: length of the best path [m] (inf if none)."""
+        return self.c_best
 
     @property
     def goal_connected(self) -> bool:

@@ -1,0 +1,78 @@
+"""Numerical-fault checks shared by every stage: finiteness and positive semi-definiteness.
+
+A stage output that is NaN/inf, or a covariance that is genuinely indefinite, makes every later
+number meaningless, so it must stop the run with the stage and the time it happened
+(`NumericalFault`; the pipeline maps it to exit code 3). Rounding-level negative eigenvalues of
+a covariance are not faults: a matrix counts as positive semi-definite when its smallest
+eigenvalue is >= -PSD_REL_TOL * (largest |eigenvalue|), ONE tolerance used by the evaluator and by
+the tube (which clips what passes to exactly PSD, so the scan always sees a PSD matrix plus its
+tiny regularisation).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+PSD_REL_TOL = 1e-9  # smallest eigenvalue may be >= -PSD_REL_TOL * max |eigenvalue| (rounding level)
+
+# TEMPORARY (until the positivity-preserving LC is merged): classical RK4 on the Lyapunov equation
+# leaves truncation-level negative eigenvalues in the FULL state covariance where P0 and B_n B_n^T
+# leave directions empty (measured on main: -1.8e-4 of the largest eigenvalue in the fixed-wing's
+# first 0.1 s step, -6e-11 on the quadrotor; the position block is PSD to rounding on every bundled
+# scenario). Once LC is PSD by construction this becomes PSD_REL_TOL.
+LC_FULL_REL_TOL = 1e-3
+
+
+class NumericalFault(Exception):
+    """A numerical fault in stage `stage` at simulation time `t` [s] (nan if unknown): `what` happened."""
+
+    def __init__(self, stage: str, t: float, what: str):
+        self.stage = str(stage)
+        self.t = float(t)
+        self.what = str(what)
+        super().__init__(self.message)
+
+    @property
+    def message(self) -> str:
+        """`what` with the time, e.g. 'the covariance became NaN/inf at t = 3.100 s'."""
+        return f"{self.what} at t = {self.t:.3f} s" if np.isfinite(self.t) else self.what
+
+
+def first_nonfinite(values: np.ndarray) -> int:
+    """Index of the first row (leading axis) holding a NaN/inf, or -1."""
+    v = np.asarray(values)
+    bad = ~np.all(np.isfinite(v.reshape(v.shape[0], -1)), axis=1) if v.shape[0] else np.zeros(0, bool)
+    return int(np.argmax(bad)) if bad.any() else -1
+
+
+def check_finite(stage: str, t: np.ndarray, values: np.ndarray, what: str) -> None:
+    """Raise NumericalFault(stage, t[k], f"{what} became NaN/inf") at the first non-finite row k."""
+    k = first_nonfinite(values)
+    if k >= 0:
+        raise NumericalFault(stage, float(np.asarray(t)[k]), f"{what} became NaN/inf")
+
+
+def psd_violation(eigenvalues: np.ndarray, rel_tol: float = PSD_REL_TOL) -> np.ndarray:
+    """(N,) bool: matrices whose ascending eigenvalues (N, n) have min < -rel_tol * max |eigenvalue|.
+
+    Relative to the matrix's own largest eigenvalue, so it is scale-free (m^2 or mm^2 alike) and a
+    zero matrix passes; an all-negative matrix (e.g. -I) fails."""
+    w = np.asarray(eigenvalues, dtype=float)
+    scale = np.abs(w).max(axis=-1) if w.shape[-1] else np.zeros(w.shape[:-1])
+    return w[..., 0] < -rel_tol * scale
+
+
+def check_psd(stage: str, t: np.ndarray, P: np.ndarray, what: str = "the covariance",
+              rel_tol: float = PSD_REL_TOL) -> None:
+    """Raise NumericalFault at the first time whose symmetric matrix P[k] (N, n, n) is indefinite
+    beyond `rel_tol` (see `psd_violation`). P must be finite (check that first)."""
+    P = np.asarray(P, dtype=float)
+    if P.shape[0] == 0:
+        return
+    w = np.linalg.eigvalsh(0.5 * (P + np.swapaxes(P, -1, -2)))
+    bad = psd_violation(w, rel_tol)
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise NumericalFault(stage, float(np.asarray(t)[k]),
+                             f"{what} lost positive semi-definiteness (eigenvalue {w[k, 0]:.3e}, "
+                             f"largest {np.abs(w[k]).max():.3e})")
