@@ -8,11 +8,9 @@ import yaml
 from typer.testing import CliRunner
 
 from sutm.pipeline.cli import app
-from sutm.pipeline.run import RunOptions, prepare, replan_problem, run, tube_and_scan
+from sutm.pipeline.run import RunOptions, plan_evaluator, prepare, replan_problem, run, trajectory_builder
 from sutm.pipeline.scenario import load_scenario, parse_scenario
 from sutm.stages import replan as replan_mod
-from sutm.stages.lc import propagate_covariance
-from sutm.stages.nominal import simulate_nominal
 from sutm.stages.planner import ObstacleField
 from tests.conftest import SCENARIOS, prepared
 
@@ -22,10 +20,13 @@ runner = CliRunner()
 @pytest.fixture(scope="module")
 def three():
     prep = prepared("paper_three_obstacles.yaml")
-    nominal = simulate_nominal(prep.model, prep.params, prep.desired, prep.grid)
-    lc = propagate_covariance(prep.model, prep.params, nominal, prep.P0)
-    tube, scan = tube_and_scan(prep, nominal, lc)
-    return prep, tube, scan
+    check = plan_evaluator(prep).evaluate(prep.desired, prep.obstacles)
+    return prep, check.tube, check.scan
+
+
+def replan_run(prep, tube):
+    return replan_mod.replan(replan_problem(prep), plan_evaluator(prep), trajectory_builder(prep), prep.obstacles,
+                             float(tube.semi_axes.max()))
 
 
 def test_declared_straight_plan_is_unsafe(three):
@@ -36,8 +37,7 @@ def test_declared_straight_plan_is_unsafe(three):
 
 def test_replan_returns_a_clear_plan_that_avoids_the_buffered_footprints(three):
     prep, tube, _ = three
-    problem = replan_problem(prep, tube)
-    result = replan_mod.replan(problem, float(tube.semi_axes.max()))
+    result = replan_run(prep, tube)
     assert result.safe and result.final.scan.safe
     assert np.all(result.final.scan.clearance > 0)
     # it went around: longer than the straight line, and the planner's last buffers hold
@@ -48,6 +48,10 @@ def test_replan_returns_a_clear_plan_that_avoids_the_buffered_footprints(three):
     assert not np.any(field.segments_collide(path[:-1], path[1:]))
     # buffers were resized from the initial 10 m by the covariance tube
     assert not np.allclose(result.iterations[-1].buffers, 10.0)
+    # the final verdict is the chosen iteration's own tube, re-scanned against every obstacle
+    chosen = result.iterations[result.chosen_iteration - 1].check
+    assert result.final.tube is chosen.tube and result.final.nominal is chosen.nominal
+    np.testing.assert_array_equal(result.final.scan.c2star, chosen.scan.c2star)  # all 3 were the planner's
 
 
 def test_final_verdict_is_honest_when_the_planner_missed_an_obstacle(three, monkeypatch):
@@ -60,7 +64,7 @@ def test_final_verdict_is_honest_when_the_planner_missed_an_obstacle(three, monk
         return idx[[obstacles.prisms[i].name != "middle" for i in idx]]
 
     monkeypatch.setattr(replan_mod, "relevant_obstacles", without_middle)
-    result = replan_mod.replan(replan_problem(prep, tube), float(tube.semi_axes.max()))
+    result = replan_run(prep, tube)
     assert not result.safe
     assert not result.final.scan.safe
     names = list(result.final.scan.names)
@@ -96,3 +100,219 @@ def test_replanning_needs_a_constant_altitude_plan(tmp_path):
     res_prep = prepare(s, yaml.safe_dump(data), "x.yaml")
     with pytest.raises(Exception, match="constant-altitude"):
         run(res_prep, RunOptions(out_dir=tmp_path, mc_runs=0))
+
+
+def test_replan_imports_none_of_the_propagation_stages():
+    """replan reaches nominal, LC, tube and scan only through the evaluator it is given: importing it
+    (in a fresh interpreter) loads none of them, not even transitively."""
+    import subprocess
+    import sys
+
+    code = ("import sys, sutm.stages.replan; "
+            "print(sorted(m for m in sys.modules if m.split('.')[-1] in "
+            "('nominal', 'lc', 'tube', 'scan', 'evaluate', 'mc') and m.startswith('sutm.')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]", out
+
+
+def test_visibility_graph_planner_ends_safe_at_the_exact_optimum_of_its_final_buffers(tmp_path):
+    """`planner.algorithm: visibility_graph` on paper_three_obstacles: SAFE, and the replanned length
+    equals the visibility-graph optimum around the chosen iteration's buffers (1e-6 relative)."""
+    from sutm.stages.planner import visibility_graph_shortest_path
+
+    data = yaml.safe_load((SCENARIOS / "paper_three_obstacles.yaml").read_text())
+    data["planner"]["algorithm"] = "visibility_graph"
+    path = tmp_path / "vg.yaml"
+    path.write_text(yaml.safe_dump(data))
+    res = runner.invoke(app, ["run", str(path), "--out", str(tmp_path / "out"), "--no-mc", "-q"])
+    assert res.exit_code == 0, res.output
+    summary = __import__("json").loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["declared_plan_verdict"] == "UNSAFE" and summary["verdict"] == "SAFE"
+    rp = summary["replan"]
+    assert rp["reason"].startswith("converged")
+    s, _ = load_scenario(path)
+    prep = prepare(s, path.read_text(), str(path))
+    (x0, x1), (y0, y1) = s.planner.bounds
+    chosen_buffers = rp["buffers_m"][-1]  # converged: the last iteration is the chosen one
+    fps = [p.footprint for p in prep.obstacles.prisms]  # all three are at the flight altitude
+    _, opt = visibility_graph_shortest_path((-200.0, 0.0), (200.0, 0.0), fps, chosen_buffers, ((x0, y0), (x1, y1)))
+    assert rp["length_m"] == pytest.approx(opt, rel=1e-6)
+    assert opt > 400.0 * 1.02  # it went around, well above the straight line
+    # the recorded plan's waypoints are the optimum's vertices
+    wp = np.asarray(rp["waypoints"])[:, :2]
+    assert np.sum(np.linalg.norm(np.diff(wp, axis=0), axis=1)) == pytest.approx(opt, rel=1e-6)
+
+
+def test_unknown_planner_algorithm_is_a_one_line_error(tmp_path):
+    data = yaml.safe_load((SCENARIOS / "paper_three_obstacles.yaml").read_text())
+    data["planner"]["algorithm"] = "a_star"
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(data))
+    res = runner.invoke(app, ["validate", str(path)])
+    assert res.exit_code == 2, res.output
+    line = res.output.strip()
+    assert "\n" not in line and "planner.algorithm" in line and "rrt_star" in line, line
+
+
+def test_schema_defaults_are_the_replan_settings_defaults():
+    """One place for every planner default: the schema reads ReplanSettings."""
+    from sutm.pipeline.scenario import PlannerSettings
+    from sutm.stages.replan import DEFAULTS, ReplanSettings
+
+    schema = PlannerSettings()
+    for name in ("algorithm", "initial_buffer", "outer_iterations", "n_max", "n_conv", "tol", "step"):
+        assert getattr(schema, name) == getattr(DEFAULTS, name), name
+    assert DEFAULTS == ReplanSettings() and DEFAULTS.outer_iterations == 12
+    assert replan_mod.ReplanProblem(np.zeros(2), np.ones(2), 0.0, ((0, 1), (0, 1))).settings == DEFAULTS
+
+
+# --- Algorithm 3 driven by a FAKE evaluator: the loop's logic without any propagation -----------
+
+from dataclasses import dataclass as _dataclass  # noqa: E402
+
+from sutm.stages.geometry import ObstacleSet, Prism  # noqa: E402
+from sutm.stages.replan import LevelTrajectoryBuilder, ReplanProblem, ReplanSettings  # noqa: E402
+
+FAKE_BOXES = [("west", (-110.0, -10.0), (40.0, 100.0)), ("middle", (0.0, 20.0), (40.0, 120.0)),
+              ("east", (90.0, -25.0), (40.0, 110.0))]
+FAKE_BUILD = LevelTrajectoryBuilder(altitude=30.0, speed=5.0, blend_time=2.0, start_at_rest=True, end_at_rest=True)
+
+
+@_dataclass(frozen=True)
+class FakeScan:
+    names: tuple
+    clearance: np.ndarray
+
+    @property
+    def safe(self) -> bool:
+        return bool(np.all(self.clearance >= 0.0))
+
+
+@_dataclass(frozen=True)
+class FakeCheck:
+    desired: object
+    scan: FakeScan
+
+    @property
+    def waypoints(self):
+        return self.desired.waypoints
+
+
+class FakeEvaluator:
+    """Synthetic clearances: d_i = (min half-space distance of the densely sampled 2-D path to
+    footprint i) - radius, i.e. a tube of constant radius; `script(call, d)` may override them;
+    obstacles named in `hidden_violations` are always violated (seen only by the final rescan)."""
+
+    def __init__(self, radius=3.0, script=None, hidden_violations=()):
+        self.radius, self.script, self.hidden = radius, script, set(hidden_violations)
+        self.calls, self.rescans = 0, 0
+
+    def _clearance(self, desired, obstacles):
+        wp = desired.waypoints[:, :2]
+        pts = np.vstack([np.linspace(a, b, max(2, int(np.linalg.norm(b - a) / 0.25)))
+                         for a, b in zip(wp[:-1], wp[1:])])
+        if not len(obstacles):
+            return np.zeros(0)
+        d = ObstacleField([p.footprint for p in obstacles.prisms]).halfspace_distance(pts).min(axis=0) - self.radius
+        return np.array([-1.0 if p.name in self.hidden else di for p, di in zip(obstacles.prisms, d)])
+
+    def evaluate(self, desired, obstacles):
+        self.calls += 1
+        d = self._clearance(desired, obstacles)
+        if self.script is not None:
+            d = self.script(self.calls, d)
+        return FakeCheck(desired, FakeScan(tuple(obstacles.names), d))
+
+    def rescan(self, check, obstacles):
+        self.rescans += 1
+        planner_d = dict(zip(check.scan.names, check.scan.clearance))  # keep the check's own verdicts
+        d = self._clearance(check.desired, obstacles)
+        d = np.array([planner_d.get(n, di) for n, di in zip(obstacles.names, d)])
+        return FakeCheck(check.desired, FakeScan(tuple(obstacles.names), d))
+
+
+def fake_obstacles(extra=()):
+    prisms = [Prism.box(n, c, s, 0.0, 100.0) for n, c, s in FAKE_BOXES] + list(extra)
+    return ObstacleSet(prisms=tuple(prisms))
+
+
+def fake_replan(evaluator, algorithm="visibility_graph", obstacles=None, **settings):
+    cfg = ReplanSettings(algorithm=algorithm, initial_buffer=10.0, step=60.0, **settings)
+    p = ReplanProblem(start=np.array([-200.0, 0.0]), goal=np.array([200.0, 0.0]), altitude=30.0,
+                      bounds=((-250.0, 250.0), (-150.0, 150.0)), settings=cfg, seed=3)
+    return replan_mod.replan(p, evaluator, FAKE_BUILD, obstacles or fake_obstacles(), vertical_half_band=2.0)
+
+
+def expected_next(buffers, d, cfg):
+    step = cfg.buffer_margin - d
+    return buffers + np.where(step < 0.0, cfg.shrink_factor * step, step)
+
+
+@pytest.mark.parametrize("algorithm", ["visibility_graph", "rrt_star"])
+def test_fake_evaluator_buffer_updates_and_convergence(algorithm):
+    ev = FakeEvaluator(radius=3.0)
+    res = fake_replan(ev, algorithm)
+    cfg = ReplanSettings()
+    assert res.safe and res.reason.startswith("converged"), res.reason
+    assert ev.calls == len(res.iterations) and ev.rescans == 1
+    for a, b in zip(res.iterations[:-1], res.iterations[1:]):
+        want = np.clip(expected_next(a.buffers, a.clearance, cfg), 0.0, None)
+        np.testing.assert_allclose(b.buffers, want, atol=1e-9)
+    last = res.iterations[-1]
+    assert np.all(last.clearance >= 0.0)
+    assert np.all(np.abs(np.clip(expected_next(last.buffers, last.clearance, cfg), 0, None) - last.buffers)
+                  <= cfg.buffer_tol)
+    assert np.any(last.buffers > 0) and np.any(last.clearance < 1.0)  # it had to go around something
+    if algorithm == "visibility_graph":
+        # the exact path hugs its buffered footprints: those buffers settle at radius + margin
+        hugged = last.clearance < 1.0
+        assert np.all(np.abs(last.buffers[hugged] - (3.0 + cfg.buffer_margin)) <= 2 * cfg.buffer_tol + 0.05)
+        from sutm.stages.planner import visibility_graph_shortest_path
+
+        _, opt = visibility_graph_shortest_path((-200, 0), (200, 0), [p.footprint for p in fake_obstacles().prisms],
+                                                last.buffers, ((-250, -150), (250, 150)))
+        assert res.length == pytest.approx(opt, rel=1e-9)
+
+
+def test_fake_evaluator_falls_back_to_the_shortest_clear_plan():
+    """Clear for the first two candidates (clearance 5 m: the buffers shrink, the path shortens),
+    violated ever after: the result is the shorter clear one, and it is SAFE after the rescan."""
+    ev = FakeEvaluator(script=lambda call, d: np.full_like(d, 5.0) if call <= 2 else np.full_like(d, -0.5))
+    res = fake_replan(ev, outer_iterations=5)
+    assert len(res.iterations) == 5 and "shortest clear plan" in res.reason
+    lengths = {it.m: it.cost for it in res.iterations if it.check is not None and it.check.scan.safe}
+    assert set(lengths) == {1, 2}
+    assert lengths[2] < lengths[1]
+    assert res.chosen_iteration == 2 and res.safe
+    np.testing.assert_array_equal(res.final.waypoints, res.iterations[1].check.waypoints)
+    assert res.length == pytest.approx(lengths[2], rel=1e-12)
+
+
+def test_fake_evaluator_never_clear_is_honestly_unsafe():
+    ev = FakeEvaluator(script=lambda call, d: np.full_like(d, -0.5))
+    res = fake_replan(ev, outer_iterations=4)
+    assert not res.safe and res.final is not None and not res.final.scan.safe
+    assert res.chosen_iteration == 4 and res.reason == "outer iteration limit"
+    # every iteration grew every buffer by margin - d = 0.6 m (clipped at the start/goal limit)
+    for a, b in zip(res.iterations[:-1], res.iterations[1:]):
+        assert np.all(b.buffers <= a.buffers + 0.6 + 1e-9) and np.all(b.buffers >= a.buffers)
+
+
+def test_fake_evaluator_obstacle_outside_the_band_makes_it_unsafe():
+    """An obstacle above the flight band is not given to the planner; the final rescan of ALL obstacles
+    finds it violated: UNSAFE, never a false SAFE."""
+    high = Prism.box("high", (0.0, -60.0), (30.0, 30.0), 80.0, 120.0)
+    ev = FakeEvaluator(hidden_violations=("high",))
+    res = fake_replan(ev, obstacles=fake_obstacles([high]))
+    assert list(res.planner_obstacles) == [0, 1, 2]
+    assert all(len(it.clearance) == 3 for it in res.iterations)
+    assert not res.safe and res.reason == "tube touches an obstacle outside the planner's altitude band"
+    assert res.final.scan.names[3] == "high" and res.final.scan.clearance[3] < 0
+
+
+def test_fake_evaluator_no_path_is_unsafe_without_a_plan():
+    wall = Prism.box("wall", (0.0, 0.0), (20.0, 1000.0), 0.0, 100.0)  # spans the bounds: no way around
+    ev = FakeEvaluator()
+    res = fake_replan(ev, obstacles=ObstacleSet(prisms=(wall,)))
+    assert res.final is None and not res.safe and res.reason == "no path around the buffered obstacles"
+    assert ev.calls == 0
