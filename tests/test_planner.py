@@ -540,3 +540,78 @@ def test_random_scenes_buffer_schedules_stress():
         if p.goal_connected:
             polys = [offset_polygon_independent(ObstacleField([fp]).footprints[0], b) for fp, b in zip(fps, p.buffers)]
             assert_path_clear(p.best_path(), polys)
+
+
+# ---- the planner interface (OMPL-style) ------------------------------------------------------
+
+
+def test_both_planners_implement_the_interface_and_agree_with_the_optimum():
+    from sutm.stages.planner import PLANNER_NAMES, Planner, Termination, VisibilityGraphPlanner, make_planner
+
+    assert PLANNER_NAMES == ("rrt_star", "visibility_graph")
+    _, opt = visibility_graph_shortest_path(START, GOAL, FPS, 10.0, BOUNDS)
+    for name in PLANNER_NAMES:
+        p = make_planner(name, START, GOAL, BOUNDS, FPS, 10.0, seed=1, step=60.0)
+        assert isinstance(p, Planner), name
+        rep = p.solve(Termination(max_iter=4000))
+        path = p.best_path()
+        assert rep.c_best == p.cost and np.isfinite(p.cost)
+        assert p.cost == pytest.approx(float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1))), rel=1e-12)
+        assert opt - 1e-9 <= p.cost <= 1.05 * opt
+        np.testing.assert_allclose(path[0], START)
+        np.testing.assert_allclose(path[-1], GOAL)
+        assert_path_clear(path, [offset_polygon_independent(fp, 10.0) for fp in FPS])
+        edges = p.tree_edges()
+        assert edges.ndim == 3 and edges.shape[1:] == (2, 2) and len(edges) >= len(path) - 1
+        np.testing.assert_allclose(p.max_buffers(), [70.0, 180.0, 90.0], atol=1e-5)
+        assert len(p.buffered_polygons()) == 3
+    vg = VisibilityGraphPlanner(START, GOAL, BOUNDS, FPS, 10.0)
+    vg.solve()
+    assert vg.cost == pytest.approx(opt, rel=1e-12) and vg.solve().reason == "exact"
+    with pytest.raises(ValueError, match="unknown planner"):
+        make_planner("a_star", START, GOAL, BOUNDS, FPS)
+
+
+def test_rrt_solve_is_run_and_repair_is_regrow():
+    from sutm.stages.planner import Termination
+
+    a = InformedRRTStar(START, GOAL, BOUNDS, FPS, 10.0, seed=5, step=60.0)
+    b = InformedRRTStar(START, GOAL, BOUNDS, FPS, 10.0, seed=5, step=60.0)
+    ra = a.solve(Termination(max_iter=3000, tol=1e-3, n_conv=300))
+    rb = b.run(3000, tol=1e-3, n_conv=300)
+    assert (ra.iterations, ra.reason, ra.c_best) == (rb.iterations, rb.reason, rb.c_best)
+    np.testing.assert_array_equal(a.best_path(), b.best_path())
+    for p in (a, b):
+        p.set_buffers([10.0, 25.0, 10.0])
+    ga, gb = a.repair(), b.regrow()
+    assert (ga.reason, ga.adopted, ga.pruned, ga.c_best) == (gb.reason, gb.adopted, gb.pruned, gb.c_best)
+    assert a.check() == [] and a.n_stranded == 0
+
+
+def test_visibility_graph_planner_buffers_tree_and_no_path():
+    from sutm.stages.planner import VisibilityGraphPlanner
+
+    p = VisibilityGraphPlanner(START, GOAL, BOUNDS, FPS, 10.0)
+    p.solve()
+    first = p.cost
+    p.set_buffers([10.0, 25.0, 10.0])
+    assert p.best_path() is None and not np.isfinite(p.cost)  # a buffer change invalidates the solution
+    assert p.repair() is None
+    p.solve()
+    _, want = visibility_graph_shortest_path(START, GOAL, FPS, [10.0, 25.0, 10.0], BOUNDS)
+    assert p.cost == pytest.approx(want, rel=1e-12) and p.cost > first
+    # the tree is Dijkstra's: every edge ends at a distinct vertex, and the path's edges are in it
+    ends = {tuple(e[1]) for e in p.tree_edges()}
+    assert len(ends) == len(p.tree_edges())
+    path = p.best_path()
+    assert all(tuple(q) in ends for q in path[1:])
+    with pytest.raises(ValueError, match="inside buffered"):
+        p.set_buffers([10.0, 10.0, 100.0])
+    with pytest.raises(ValueError, match="finite"):
+        p.set_buffers([np.nan, 0.0, 0.0])
+    with pytest.raises(ValueError, match="bounds"):
+        VisibilityGraphPlanner((-300, 0), GOAL, BOUNDS, FPS)
+    wall = [box(-5, 5, -200, 200)]
+    q = VisibilityGraphPlanner(START, GOAL, BOUNDS, wall, 1.0)
+    rep = q.solve()
+    assert rep.reason == "no path" and q.best_path() is None and not np.isfinite(q.cost)
