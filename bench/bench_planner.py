@@ -72,6 +72,19 @@ def run(quick: bool = False) -> list[dict]:
                     float(np.median(v["t1"])) * 1e3, "ms", "", None,
                     median_iterations=float(np.median(v["i1"])),
                     time_to_5pct_ms=float(np.median(v["t5"])) * 1e3, **common))
+    # the exact planner (planner.algorithm: visibility_graph): one solve around the same buffers
+    import time
+
+    from sutm.stages.planner import VisibilityGraphPlanner
+
+    vg = VisibilityGraphPlanner(START, GOAL, BOUNDS, fps, 10.0)
+    vts = []
+    for _ in range(5 if quick else 20):
+        t0 = time.perf_counter()
+        vg.solve()
+        vts.append(time.perf_counter() - t0)
+    rows.append(row("planner: visibility-graph planner, exact solve", float(np.median(vts)) * 1e3, "ms", "", None,
+                    cost_m=vg.cost, rel_gap=vg.cost / opt - 1.0, **common))
     return rows
 
 

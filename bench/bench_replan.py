@@ -11,27 +11,29 @@ import time
 import numpy as np
 
 from bench.common import ROOT, prepared, row
-from sutm.pipeline.run import replan_problem, tube_and_scan
-from sutm.stages.lc import propagate_covariance
-from sutm.stages.nominal import simulate_nominal
+from sutm.pipeline.run import plan_evaluator, replan_problem, trajectory_builder
 from sutm.stages.planner import visibility_graph_shortest_path
 from sutm.stages.replan import replan
 
 
 def run(quick: bool = False) -> list[dict]:
     prep = prepared("paper_three_obstacles.yaml")
-    nominal = simulate_nominal(prep.model, prep.params, prep.desired, prep.grid)
-    lc = propagate_covariance(prep.model, prep.params, nominal, prep.P0)
-    tube, _ = tube_and_scan(prep, nominal, lc)
-    base = replan_problem(prep, tube)
+    ev = plan_evaluator(prep)
+    build = trajectory_builder(prep)
+    tube = ev.evaluate(prep.desired, prep.obstacles).tube
+    base = replan_problem(prep)
     band = float(tube.semi_axes.max())
-    replan(base, band)  # warm
+
+    def solve(problem):
+        return replan(problem, ev, build, prep.obstacles, band)
+
+    solve(base)  # warm
     seeds = range(3 if quick else 10)
     times, gaps, safe = [], [], []
     for seed in seeds:
         problem = dataclasses.replace(base, seed=seed)
         t0 = time.perf_counter()
-        res = replan(problem, band)
+        res = solve(problem)
         times.append(time.perf_counter() - t0)
         it = res.iterations[res.chosen_iteration - 1]
         fps = [prep.obstacles.prisms[i].footprint for i in res.planner_obstacles]
@@ -46,6 +48,21 @@ def run(quick: bool = False) -> list[dict]:
                bool(np.all(safe))),
            row("replan: length above vis-graph optimum (final buffers), worst seed", 100.0 * max(gaps), "%",
                "<= 2 %", max(gaps) <= 0.02, median_gap_percent=100.0 * float(np.median(gaps)))]
+    # the exact planner (planner.algorithm: visibility_graph) in the same loop: deterministic
+    vg = dataclasses.replace(base, settings=dataclasses.replace(base.settings, algorithm="visibility_graph"))
+    solve(vg)  # warm
+    vt = []
+    for _ in range(3 if quick else 5):
+        t0 = time.perf_counter()
+        res_vg = solve(vg)
+        vt.append(time.perf_counter() - t0)
+    it = res_vg.iterations[res_vg.chosen_iteration - 1]
+    fps = [prep.obstacles.prisms[i].footprint for i in res_vg.planner_obstacles]
+    (x0, x1), (y0, y1) = base.bounds
+    _, opt_vg = visibility_graph_shortest_path(base.start, base.goal, fps, it.buffers, ((x0, y0), (x1, y1)))
+    out.append(row("replan with the visibility-graph planner (Algorithm 3)", float(np.median(vt)), "s", "<= 1 s",
+                   float(np.median(vt)) <= 1.0 and res_vg.safe, safe=res_vg.safe, length_m=res_vg.length,
+                   rel_gap_to_optimum=res_vg.length / opt_vg - 1.0, outer_iterations=len(res_vg.iterations)))
     # the whole user-facing command, warm compile cache, in a fresh process
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [sys.executable, "-m", "sutm.pipeline.cli", "run", str(ROOT / "scenarios" / "city.yaml"),
