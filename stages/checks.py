@@ -69,10 +69,32 @@ def check_psd(stage: str, t: np.ndarray, P: np.ndarray, what: str = "the covaria
     P = np.asarray(P, dtype=float)
     if P.shape[0] == 0:
         return
-    w = np.linalg.eigvalsh(0.5 * (P + np.swapaxes(P, -1, -2)))
+    S = 0.5 * (P + np.swapaxes(P, -1, -2))
+    if _psd_fast_pass(S, rel_tol):
+        return
+    w = np.linalg.eigvalsh(S)
     bad = psd_violation(w, rel_tol)
     if bad.any():
         k = int(np.argmax(bad))
         raise NumericalFault(stage, float(np.asarray(t)[k]),
                              f"{what} lost positive semi-definiteness (eigenvalue {w[k, 0]:.3e}, "
                              f"largest {np.abs(w[k]).max():.3e})")
+
+
+def _psd_fast_pass(S: np.ndarray, rel_tol: float) -> bool:
+    """True if every symmetric S[k] certainly passes `psd_violation` (about 7x cheaper than eigvalsh
+    on 9x9 batches). Sound: diag(S) <= lambda_max, so a Cholesky factor of S + rel_tol*max(diag)*I
+    proves lambda_min > -rel_tol*max(diag) >= -rel_tol*max|eigenvalue|; a symmetric matrix with a
+    zero diagonal is PSD only if it is zero. False means: decide exactly with eigvalsh."""
+    d = np.diagonal(S, axis1=-2, axis2=-1).max(axis=-1)
+    zero = d <= 0.0
+    if np.any(zero) and (np.any(d < 0.0) or np.any(S[zero] != 0.0)):
+        return False
+    rest = S[~zero]
+    if not len(rest):
+        return True
+    try:
+        np.linalg.cholesky(rest + (rel_tol * d[~zero])[:, None, None] * np.eye(S.shape[-1]))
+    except np.linalg.LinAlgError:
+        return False
+    return True

@@ -154,3 +154,28 @@ def test_scan_of_a_clipped_tube_is_well_defined():
     s1, s2 = scan_tube(t1, box), scan_tube(t2, box)
     assert np.isfinite(s1.c2star).all() and s1.safe
     np.testing.assert_allclose(s1.c2star, s2.c2star, rtol=1e-9)
+
+
+def test_check_psd_fast_path_agrees_with_eigenvalues():
+    """check_psd's Cholesky shortcut never passes what the eigenvalue criterion rejects (random
+    matrices around the tolerance, zero and zero-diagonal ones included)."""
+    rng = np.random.default_rng(7)
+    for trial in range(300):
+        n = int(rng.integers(2, 10))
+        V, _ = np.linalg.qr(rng.normal(size=(n, n)))
+        w = np.sort(rng.uniform(0.0, 1.0, n)) * 10.0 ** rng.uniform(-6, 6)
+        w[0] = -w[-1] * 10.0 ** rng.uniform(-12, -6) * rng.choice([1.0, -1.0, 0.0])
+        P = (V * w) @ V.T
+        want = bool(psd_violation(np.linalg.eigvalsh(P)[None])[0])
+        try:
+            check_psd("lc", np.zeros(1), P[None])
+            got = False
+        except NumericalFault:
+            got = True
+        assert got == want, (trial, w[0] / w[-1])
+    zero = np.zeros((1, 3, 3))
+    check_psd("lc", np.zeros(1), zero)
+    odd = zero.copy()
+    odd[0, 0, 1] = odd[0, 1, 0] = 1e-3  # zero diagonal, nonzero off-diagonal: indefinite
+    with pytest.raises(NumericalFault):
+        check_psd("lc", np.zeros(1), odd)
