@@ -1,0 +1,459 @@
+"""Stage `sigma_point`: statistically linearized (sigma-point) propagation of mean and covariance.
+
+Why: LC linearizes f at the nominal. For the quadrotor the gusts act through quadratic drag, so
+where the airspeed is small against the gusts LC is optimistic (README, "LC versus Monte Carlo").
+Here the mean m(t) and covariance P(t) of X are propagated together under a Gaussian closure,
+
+    m' = E[f(X, r_des(t), 0)],   P' = E[df/dX] P + P E[df/dX]^T + E[B_n B_n^T],   X ~ N(m, P),
+
+the controller's reference r_des(t) (the nominal's `ref`) being the input. For a Gaussian X,
+E[f(X)(X - m)^T] = E[df/dX] P (Stein's lemma), so this is the exact moment equation of the
+Gaussian closure; only the expectations are approximated, by a sigma-point rule over the 2n + 1
+points m, m +- s S_j of N(m, P) (S S^T = P). This reuses the analytic Jacobians of the models
+(statistical linearization) rather than the unscented transform of the flow, whose regression
+of the propagated points needs P^-1 for the noise term and is undefined where P is singular.
+
+Rule: spread s = alpha sqrt(n + kappa), weights w_0 = 1 - n / s^2 on m and 1 / (2 s^2) on the
+others (alpha^2 (n + kappa) >= n keeps every weight >= 0). The default alpha = 1, kappa = 0 is the
+third-degree spherical-radial cubature rule (w_0 = 0, 2n points at +- sqrt(n) S_j, weights 1/2n):
+exact for polynomials of degree 3 in X, positive weights for every n. The standard alpha = 1e-3
+would put a weight of about -1e6 on the centre point at n = 9 or 14, so an expectation of a
+non-polynomial f (|v| v drag, asin) can come out with the wrong sign. beta of the unscented
+transform does not enter: it only weights the centre when a covariance is rebuilt from
+propagated points, which this method never does.
+
+Square root: pivoted Cholesky of the diagonally scaled (correlation) matrix, stopping at pivots
+below rank_tol: unit-free, allocation-free, and a singular P (P0 = 0, gust filters started at
+rest, directions B_n B_n^T never reaches) gives zero columns, i.e. points collapsing on the mean,
+which is the correct zero spread. Tiny negative pivots from round-off are dropped the same way.
+
+Time stepping: classical RK4 on (m, P) at the output step h = lc_dt with r_des at t, t + h/2,
+t + h (the nominal's half steps); the four stage moments give A_1..A_4, Q_1..Q_4. The mean takes
+the RK4 combination. The covariance update is written in a positivity-preserving form,
+
+    P+ = Phi P Phi^T + h/6 (Phi Q_1 Phi^T + 4 Psi Q_m Psi^T + Q_4),
+
+Phi the RK4 transition matrix over the step of Phi' = A(t) Phi with the stage matrices, Psi that
+from t + h/2 to t + h (Heun), Q_m = (Q_2 + Q_3)/2: Simpson's rule on the convolution integral, a
+sum of congruences of PSD matrices with positive weights, so P stays PSD up to round-off (tested:
+min eig >= -1e-12 lambda_max on every step), unlike RK4 on the Lyapunov equation. Both are
+fourth order in the homogeneous part. Units: m in state units, P in state units squared.
+
+The tube built on this result must be centred on the propagated mean `x`, not on the nominal: for
+the quadrotor in gusts the mean drag differs from the drag of the mean and the two separate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+
+from .models import JAC_WORK_SHAPE, VehicleModel, model_jac
+from .nominal import NominalResult
+
+SCALAR_CUBIC = -1  # built-in 1-state test model x' = -a x - b x^3 + c n (the Gaussian-closure oracle)
+
+
+@dataclass(frozen=True)
+class SigmaPointSettings:
+    """Sigma-point rule: spread alpha sqrt(n + kappa), centre weight 1 - n / (alpha^2 (n + kappa)).
+
+    Defaults alpha = 1, kappa = 0: the cubature rule (2n points at +- sqrt(n) columns of sqrt(P),
+    equal weights 1/2n), positive weights for both vehicles. rank_tol: pivots of the scaled
+    (correlation) matrix below it end the square root (directions treated as exactly known).
+    """
+
+    alpha: float = 1.0
+    kappa: float = 0.0
+    rank_tol: float = 1e-12
+
+    def weights(self, n: int) -> tuple[float, float, float]:
+        """(spread s, centre weight w0, point weight wi) for n states; raises on a negative weight."""
+        if not (np.isfinite(self.alpha) and np.isfinite(self.kappa) and self.alpha > 0):
+            raise ValueError(f"sigma-point alpha must be finite and > 0 (got {self.alpha}), kappa finite")
+        s2 = self.alpha ** 2 * (n + self.kappa)
+        if s2 < n * (1.0 - 1e-12):
+            raise ValueError(f"sigma-point weights must be >= 0: need alpha^2 (n + kappa) >= n = {n} "
+                             f"(got {s2:.6g})")
+        if not (0.0 < self.rank_tol < 1e-3):
+            raise ValueError(f"sigma-point rank_tol must be in (0, 1e-3) (got {self.rank_tol})")
+        return float(np.sqrt(s2)), float(max(1.0 - n / s2, 0.0)), float(0.5 / s2)
+
+
+@dataclass(frozen=True)
+class SigmaPointResult:
+    """Propagated mean and covariance on the LC output grid.
+
+    t (K+1,) [s]; x (K+1, n) propagated mean E[X] (centre the tube here, not on the nominal);
+    P (K+1, n, n) covariance [state units^2]; position_index: where position lives in X.
+    Field-compatible with LCResult (t, P, position_cov), so compare_with_lc accepts it.
+    """
+
+    t: np.ndarray
+    x: np.ndarray
+    P: np.ndarray
+    position_index: tuple[int, int, int]
+
+    @property
+    def position_cov(self) -> np.ndarray:
+        """(K+1, 3, 3) position covariance [m^2]."""
+        i = np.asarray(self.position_index)
+        return self.P[:, i[:, None], i[None, :]]
+
+    @property
+    def position_mean(self) -> np.ndarray:
+        """(K+1, 3) propagated mean position [m]."""
+        return self.x[:, list(self.position_index)]
+
+
+# ---------------------------------------------------------------------------------------------
+# compiled kernels
+# ---------------------------------------------------------------------------------------------
+
+
+@nb.njit(cache=True, inline="always")
+def _eval_jac(model_id, x, ref, zero_n, p, xdot, A, B, work):
+    """f, df/dX, df/dn of the vehicle model, or of the built-in scalar test model."""
+    if model_id == SCALAR_CUBIC:
+        xdot[0] = -p[0] * x[0] - p[1] * x[0] ** 3
+        A[0, 0] = -p[0] - 3.0 * p[1] * x[0] * x[0]
+        for q in range(B.shape[1]):
+            B[0, q] = 0.0
+        B[0, 0] = p[2]
+    else:
+        model_jac(model_id, x, ref, zero_n, p, xdot, A, B, work)
+
+
+@nb.njit(cache=True)
+def psd_sqrt(P, tol, S, d, perm):
+    """S (n, n) with S S^T = P for a symmetric PSD P: pivoted Cholesky of D^-1/2 P D^-1/2 (D the
+    diagonal), stopped at the first pivot <= tol; unused columns are zero. d, perm: scratch (n,).
+    Never fails on a singular or slightly indefinite P (round-off negatives are clipped)."""
+    n = P.shape[0]
+    for i in range(n):
+        perm[i] = i
+        for j in range(n):
+            S[i, j] = 0.0
+    # scaled Schur-complement diagonal; S holds L of the scaled matrix in permuted rows first
+    for i in range(n):
+        d[i] = 1.0 if P[i, i] > 0.0 else 0.0
+    for c in range(n):
+        best = c
+        for i in range(c + 1, n):
+            if d[perm[i]] > d[perm[best]]:
+                best = i
+        if d[perm[best]] <= tol:
+            break
+        tmp = perm[c]
+        perm[c] = perm[best]
+        perm[best] = tmp
+        pc = perm[c]
+        piv = np.sqrt(d[pc])
+        sc = np.sqrt(P[pc, pc])
+        S[pc, c] = piv
+        for r in range(c + 1, n):
+            pr = perm[r]
+            if P[pr, pr] <= 0.0:
+                continue
+            acc = P[pr, pc] / (np.sqrt(P[pr, pr]) * sc)
+            for q in range(c):
+                acc -= S[pr, q] * S[pc, q]
+            v = acc / piv
+            S[pr, c] = v
+            d[pr] -= v * v
+    # undo the scaling: rows of S times sqrt(P_ii)
+    for i in range(n):
+        s = np.sqrt(P[i, i]) if P[i, i] > 0.0 else 0.0
+        for j in range(n):
+            S[i, j] *= s
+
+
+@nb.njit(cache=True)
+def _moments(model_id, m, P, ref, p, s, w0, wi, tol, fbar, Abar, Qbar, S, d, perm, X, xdot, A, Bn,
+             zero_n, work):
+    """E[f], E[df/dX], E[B_n B_n^T] over the sigma points of N(m, P), into fbar, Abar, Qbar."""
+    n = m.shape[0]
+    nq = Bn.shape[1]
+    psd_sqrt(P, tol, S, d, perm)
+    for i in range(n):
+        fbar[i] = 0.0
+        for j in range(n):
+            Abar[i, j] = 0.0
+            Qbar[i, j] = 0.0
+    # rank of S: trailing zero columns give points on the mean (their weight goes to the centre)
+    rank = 0
+    for c in range(n):
+        nz = False
+        for i in range(n):
+            if S[i, c] != 0.0:
+                nz = True
+                break
+        if nz:
+            rank = c + 1
+    wc = w0 + 2.0 * wi * (n - rank)
+    n_pts = 2 * rank + 1
+    for q in range(n_pts):
+        if q == 0:
+            w = wc
+            if w == 0.0:
+                continue
+            for i in range(n):
+                X[i] = m[i]
+        else:
+            w = wi
+            c = (q - 1) // 2
+            sg = s if (q - 1) % 2 == 0 else -s
+            for i in range(n):
+                X[i] = m[i] + sg * S[i, c]
+        _eval_jac(model_id, X, ref, zero_n, p, xdot, A, Bn, work)
+        for i in range(n):
+            fbar[i] += w * xdot[i]
+            for j in range(n):
+                Abar[i, j] += w * A[i, j]
+            for j in range(i, n):
+                acc = 0.0
+                for k in range(nq):
+                    acc += Bn[i, k] * Bn[j, k]
+                Qbar[i, j] += w * acc
+    for i in range(n):
+        for j in range(i + 1, n):
+            Qbar[j, i] = Qbar[i, j]
+
+
+@nb.njit(cache=True, inline="always")
+def _matmul(A, B, out):
+    n = A.shape[0]
+    for i in range(n):
+        for j in range(n):
+            out[i, j] = 0.0
+        for k in range(n):
+            a = A[i, k]
+            if a != 0.0:
+                for j in range(n):
+                    out[i, j] += a * B[k, j]
+
+
+@nb.njit(cache=True, inline="always")
+def _congruence(F, M, tmp, out, scale, accumulate):
+    """out (+)= scale F M F^T, exactly symmetric (upper triangle mirrored)."""
+    n = F.shape[0]
+    _matmul(F, M, tmp)
+    for i in range(n):
+        for j in range(i, n):
+            acc = 0.0
+            for k in range(n):
+                acc += tmp[i, k] * F[j, k]
+            if accumulate:
+                out[i, j] += scale * acc
+            else:
+                out[i, j] = scale * acc
+            out[j, i] = out[i, j]
+
+
+@nb.njit(cache=True, inline="always")
+def _lyap_stage(A, Q, P, P_in, c, h, out):
+    """out = P_in + c h (A P + P A^T + Q)."""
+    n = P.shape[0]
+    for i in range(n):
+        for j in range(i, n):
+            acc = Q[i, j]
+            for k in range(n):
+                acc += A[i, k] * P[k, j] + P[i, k] * A[j, k]
+            v = P_in[i, j] + c * h * acc
+            out[i, j] = v
+            out[j, i] = v
+
+
+@nb.njit(cache=True)
+def sp_plan_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, tol, pos_idx, m_out, P_out, full):
+    """Sigma-point propagation of one plan from (m0, P0) with r_des at the half steps (2K+1, 9);
+    m_out (K+1, n), P_out (K+1, n, n) if full else (K+1, 3, 3). Allocation-free inside the loop."""
+    n = m0.shape[0]
+    K = (ref_half.shape[0] - 1) // 2
+    nq = 3
+    m = m0.copy()
+    P = P0.copy()
+    for i in range(n):
+        for j in range(i + 1, n):
+            v = 0.5 * (P[i, j] + P[j, i])
+            P[i, j] = v
+            P[j, i] = v
+    ms = np.empty(n)
+    Ps = np.empty((n, n))
+    f1 = np.empty(n)
+    f2 = np.empty(n)
+    f3 = np.empty(n)
+    f4 = np.empty(n)
+    A1 = np.empty((n, n))
+    A2 = np.empty((n, n))
+    A3 = np.empty((n, n))
+    A4 = np.empty((n, n))
+    Q1 = np.empty((n, n))
+    Q2 = np.empty((n, n))
+    Q3 = np.empty((n, n))
+    Q4 = np.empty((n, n))
+    S = np.empty((n, n))
+    d = np.empty(n)
+    perm = np.empty(n, np.int64)
+    X = np.empty(n)
+    xdot = np.empty(n)
+    A = np.empty((n, n))
+    Bn = np.empty((n, nq))
+    zero_n = np.zeros(nq)
+    work = np.empty(JAC_WORK_SHAPE)
+    K2 = np.empty((n, n))
+    K3 = np.empty((n, n))
+    T = np.empty((n, n))
+    Phi = np.empty((n, n))
+    Psi = np.empty((n, n))
+    M = np.empty((n, n))
+    Pn = np.empty((n, n))
+    for k in range(K + 1):
+        for i in range(n):
+            m_out[k, i] = m[i]
+        if full:
+            P_out[k, :, :] = P
+        else:
+            for a in range(3):
+                for b in range(3):
+                    P_out[k, a, b] = P[pos_idx[a], pos_idx[b]]
+        if k == K:
+            break
+        r0 = ref_half[2 * k]
+        r1 = ref_half[2 * k + 1]
+        r2 = ref_half[2 * k + 2]
+        # RK4 stages of the joint (m, P) system
+        _moments(model_id, m, P, r0, p, s, w0, wi, tol, f1, A1, Q1, S, d, perm, X, xdot, A, Bn, zero_n, work)
+        for i in range(n):
+            ms[i] = m[i] + 0.5 * h * f1[i]
+        _lyap_stage(A1, Q1, P, P, 0.5, h, Ps)
+        _moments(model_id, ms, Ps, r1, p, s, w0, wi, tol, f2, A2, Q2, S, d, perm, X, xdot, A, Bn, zero_n, work)
+        for i in range(n):
+            ms[i] = m[i] + 0.5 * h * f2[i]
+        _lyap_stage(A2, Q2, Ps, P, 0.5, h, Pn)
+        _moments(model_id, ms, Pn, r1, p, s, w0, wi, tol, f3, A3, Q3, S, d, perm, X, xdot, A, Bn, zero_n, work)
+        for i in range(n):
+            ms[i] = m[i] + h * f3[i]
+        _lyap_stage(A3, Q3, Pn, P, 1.0, h, Ps)
+        _moments(model_id, ms, Ps, r2, p, s, w0, wi, tol, f4, A4, Q4, S, d, perm, X, xdot, A, Bn, zero_n, work)
+        for i in range(n):
+            m[i] += h / 6.0 * (f1[i] + 2.0 * f2[i] + 2.0 * f3[i] + f4[i])
+        # RK4 transition matrix of Phi' = A(t) Phi: K1 = A1, K2 = A2 (I + h/2 K1), ...
+        _matmul(A2, A1, T)
+        for i in range(n):
+            for j in range(n):
+                K2[i, j] = A2[i, j] + 0.5 * h * T[i, j]
+        _matmul(A3, K2, T)
+        for i in range(n):
+            for j in range(n):
+                K3[i, j] = A3[i, j] + 0.5 * h * T[i, j]
+        _matmul(A4, K3, T)
+        for i in range(n):
+            for j in range(n):
+                K4 = A4[i, j] + h * T[i, j]
+                Phi[i, j] = (1.0 if i == j else 0.0) + h / 6.0 * (A1[i, j] + 2.0 * K2[i, j] + 2.0 * K3[i, j] + K4)
+                M[i, j] = 0.5 * (A2[i, j] + A3[i, j])  # A at the midpoint
+        # Heun transition from t + h/2 to t + h: I + h/4 (Am + A4 (I + h/2 Am))
+        _matmul(A4, M, T)
+        for i in range(n):
+            for j in range(n):
+                Psi[i, j] = (1.0 if i == j else 0.0) + 0.25 * h * (M[i, j] + A4[i, j] + 0.5 * h * T[i, j])
+        # P+ = Phi (P + h/6 Q1) Phi^T + 4 h/6 Psi Qm Psi^T + h/6 Q4
+        for i in range(n):
+            for j in range(n):
+                M[i, j] = P[i, j] + h / 6.0 * Q1[i, j]
+        _congruence(Phi, M, T, Pn, 1.0, False)
+        for i in range(n):
+            for j in range(n):
+                M[i, j] = 0.5 * (Q2[i, j] + Q3[i, j])
+        _congruence(Psi, M, T, Pn, 4.0 * h / 6.0, True)
+        for i in range(n):
+            for j in range(n):
+                P[i, j] = Pn[i, j] + h / 6.0 * Q4[i, j]
+
+
+@nb.njit(cache=True, parallel=True)
+def sp_batch_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, tol, pos_idx, m_out, P_out, full):
+    for b in nb.prange(m0.shape[0]):
+        sp_plan_kernel(model_id, m0[b], ref_half[b], p[b], P0[b], h, s, w0, wi, tol, pos_idx, m_out[b],
+                       P_out[b], full)
+
+
+# ---------------------------------------------------------------------------------------------
+# public API
+# ---------------------------------------------------------------------------------------------
+
+
+def _check_P0(P0: np.ndarray, n: int) -> np.ndarray:
+    P0 = np.ascontiguousarray(P0, float)
+    if P0.shape[-2:] != (n, n) or not np.all(np.isfinite(P0)):
+        raise ValueError(f"P0 must be a finite ({n}, {n}) covariance (got shape {P0.shape})")
+    return P0
+
+
+def propagate_sigma_point(model: VehicleModel, params: np.ndarray, nominal: NominalResult, P0: np.ndarray,
+                          settings: SigmaPointSettings = SigmaPointSettings()) -> SigmaPointResult:
+    """Mean and covariance of X along the nominal's reference, from X(0) ~ N(nominal.x[0], P0).
+
+    Output on the LC grid (nominal.t, step lc_dt). The returned mean `x` is where the tube must be
+    centred (it differs from nominal.x wherever f is nonlinear on the scale of P).
+    """
+    g = nominal.grid
+    n = model.n_state
+    P0 = _check_P0(P0, n)
+    s, w0, wi = settings.weights(n)
+    half = g.lc_substeps // 2
+    ref_half = np.ascontiguousarray(nominal.ref_fine[::half], float)
+    m = np.empty((g.n_out + 1, n))
+    P = np.empty((g.n_out + 1, n, n))
+    sp_plan_kernel(model.model_id, np.ascontiguousarray(nominal.x_fine[0], float), ref_half,
+                   np.ascontiguousarray(params, float), P0, g.lc_dt, s, w0, wi, settings.rank_tol,
+                   np.asarray(model.position_index, np.int64), m, P, True)
+    return SigmaPointResult(t=nominal.t, x=m, P=P, position_index=model.position_index)
+
+
+def propagate_sigma_point_batch(model: VehicleModel, params: np.ndarray, x0: np.ndarray, ref_half: np.ndarray,
+                                P0: np.ndarray, lc_dt: float, settings: SigmaPointSettings = SigmaPointSettings(),
+                                position_only: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Sigma-point propagation of many plans at once (parallel over plans).
+
+    params (B, n_param), x0 (B, n) initial means, ref_half (B, 2K+1, 9) the reference at the LC
+    half steps (`simulate_nominal_batch`'s second output), P0 (B, n, n) -> (mean (B, K+1, n),
+    P (B, K+1, 3, 3) position covariance [m^2] if position_only else (B, K+1, n, n)).
+    """
+    ref_half = np.ascontiguousarray(ref_half, float)
+    B, mh, _ = ref_half.shape
+    K = (mh - 1) // 2
+    n = model.n_state
+    P0 = _check_P0(P0, n)
+    s, w0, wi = settings.weights(n)
+    m = np.empty((B, K + 1, n))
+    P = np.empty((B, K + 1, 3, 3) if position_only else (B, K + 1, n, n))
+    sp_batch_kernel(model.model_id, np.ascontiguousarray(x0, float), ref_half, np.ascontiguousarray(params, float),
+                    P0, lc_dt, s, w0, wi, settings.rank_tol, np.asarray(model.position_index, np.int64), m, P,
+                    not position_only)
+    return m, P
+
+
+def compare_methods(mc, lc, sp: SigmaPointResult, nominal_mean: np.ndarray | None = None,
+                    settle_time: float = 2.0) -> dict:
+    """LC and sigma-point against the same Monte Carlo, side by side.
+
+    Returns {"linear": MCvsLC, "sigma_point": MCvsLC, "table": rows}; one row per channel
+    (position and velocity-like, `default_channels`) with max |rel dev| [-] of each method over
+    t >= settle_time, the time [s] and the MC's 95 % half-width there.
+    """
+    from .mc import compare_with_lc
+
+    c_lc = compare_with_lc(mc, lc, settle_time=settle_time, nominal_mean=nominal_mean)
+    c_sp = compare_with_lc(mc, sp, settle_time=settle_time, nominal_mean=sp.x)
+    rows = []
+    for i, ch in enumerate(c_lc.channels):
+        rows.append({"channel": ch,
+                     "linear_max_abs_rel_dev": float(c_lc.max_abs_dev[i]), "linear_t_s": float(c_lc.t_max[i]),
+                     "linear_ci95_half": float(c_lc.ci_at_max[i]),
+                     "sigma_point_max_abs_rel_dev": float(c_sp.max_abs_dev[i]),
+                     "sigma_point_t_s": float(c_sp.t_max[i]), "sigma_point_ci95_half": float(c_sp.ci_at_max[i])})
+    return {"linear": c_lc, "sigma_point": c_sp, "table": rows}
