@@ -27,17 +27,20 @@ below rank_tol: unit-free, allocation-free, and a singular P (P0 = 0, gust filte
 rest, directions B_n B_n^T never reaches) gives zero columns, i.e. points collapsing on the mean,
 which is the correct zero spread. Tiny negative pivots from round-off are dropped the same way.
 
-Time stepping: classical RK4 on (m, P) at the output step h = lc_dt with r_des at t, t + h/2,
-t + h (the nominal's half steps); the four stage moments give A_1..A_4, Q_1..Q_4. The mean takes
-the RK4 combination. The covariance update is written in a positivity-preserving form,
+Time stepping: at the output step h = lc_dt with r_des at t, t + h/2, t + h (the nominal's half
+steps), Kutta's third-order stages of the joint (m, P) system give three sets of moments
+(A_1, Q_1 at t; A_2, Q_2 at t + h/2; A_3, Q_3 at t + h); the mean takes Kutta's combination
+m+ = m + h/6 (f_1 + 4 f_2 + f_3). Three stages, not RK4's four, because the sigma-point moments
+(2n Jacobians) are the whole cost. The covariance update is written in a positivity-preserving form,
 
-    P+ = Phi P Phi^T + h/6 (Phi Q_1 Phi^T + 4 Psi Q_m Psi^T + Q_4),
+    P+ = Phi P Phi^T + h/6 (Phi Q_1 Phi^T + 4 Psi Q_2 Psi^T + Q_3),
 
-Phi the RK4 transition matrix over the step of Phi' = A(t) Phi with the stage matrices, Psi that
-from t + h/2 to t + h (Heun), Q_m = (Q_2 + Q_3)/2: Simpson's rule on the convolution integral, a
-sum of congruences of PSD matrices with positive weights, so P stays PSD up to round-off (tested:
-min eig >= -1e-12 lambda_max on every step), unlike RK4 on the Lyapunov equation. Both are
-fourth order in the homogeneous part. Units: m in state units, P in state units squared.
+Phi the RK4 transition matrix over the step of Phi' = A(t) Phi with A sampled at t, t + h/2,
+t + h (what LC's RK4 does), Psi that from t + h/2 to t + h (Heun): Simpson's rule on the
+convolution integral, a sum of congruences of PSD matrices with positive weights, so P stays PSD
+up to round-off (tested: min eig >= -1e-12 lambda_max on every step), unlike RK4 on the Lyapunov
+equation. Phi is fourth order for a given A(t), the mean third order. Units: m in state units,
+P in state units squared.
 
 The tube built on this result must be centred on the propagated mean `x`, not on the nominal: for
 the quadrotor in gusts the mean drag differs from the drag of the mean and the two separate.
@@ -285,15 +288,12 @@ def sp_plan_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, tol, pos_idx, m_
     f1 = np.empty(n)
     f2 = np.empty(n)
     f3 = np.empty(n)
-    f4 = np.empty(n)
     A1 = np.empty((n, n))
     A2 = np.empty((n, n))
     A3 = np.empty((n, n))
-    A4 = np.empty((n, n))
     Q1 = np.empty((n, n))
     Q2 = np.empty((n, n))
     Q3 = np.empty((n, n))
-    Q4 = np.empty((n, n))
     S = np.empty((n, n))
     d = np.empty(n)
     perm = np.empty(n, np.int64)
@@ -324,54 +324,48 @@ def sp_plan_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, tol, pos_idx, m_
         r0 = ref_half[2 * k]
         r1 = ref_half[2 * k + 1]
         r2 = ref_half[2 * k + 2]
-        # RK4 stages of the joint (m, P) system
+        # Kutta's third-order stages of the joint (m, P) system at t, t + h/2, t + h
         _moments(model_id, m, P, r0, p, s, w0, wi, tol, f1, A1, Q1, S, d, perm, X, xdot, A, Bn, zero_n, work)
         for i in range(n):
             ms[i] = m[i] + 0.5 * h * f1[i]
         _lyap_stage(A1, Q1, P, P, 0.5, h, Ps)
         _moments(model_id, ms, Ps, r1, p, s, w0, wi, tol, f2, A2, Q2, S, d, perm, X, xdot, A, Bn, zero_n, work)
         for i in range(n):
-            ms[i] = m[i] + 0.5 * h * f2[i]
-        _lyap_stage(A2, Q2, Ps, P, 0.5, h, Pn)
-        _moments(model_id, ms, Pn, r1, p, s, w0, wi, tol, f3, A3, Q3, S, d, perm, X, xdot, A, Bn, zero_n, work)
+            ms[i] = m[i] - h * f1[i] + 2.0 * h * f2[i]
+        _lyap_stage(A1, Q1, P, P, -1.0, h, Pn)
+        _lyap_stage(A2, Q2, Ps, Pn, 2.0, h, M)
+        _moments(model_id, ms, M, r2, p, s, w0, wi, tol, f3, A3, Q3, S, d, perm, X, xdot, A, Bn, zero_n, work)
         for i in range(n):
-            ms[i] = m[i] + h * f3[i]
-        _lyap_stage(A3, Q3, Pn, P, 1.0, h, Ps)
-        _moments(model_id, ms, Ps, r2, p, s, w0, wi, tol, f4, A4, Q4, S, d, perm, X, xdot, A, Bn, zero_n, work)
-        for i in range(n):
-            m[i] += h / 6.0 * (f1[i] + 2.0 * f2[i] + 2.0 * f3[i] + f4[i])
-        # RK4 transition matrix of Phi' = A(t) Phi: K1 = A1, K2 = A2 (I + h/2 K1), ...
+            m[i] += h / 6.0 * (f1[i] + 4.0 * f2[i] + f3[i])
+        # RK4 transition matrix of Phi' = A(t) Phi with A sampled at t, t + h/2, t + h (as LC):
+        # K1 = A1, K2 = A2 (I + h/2 K1), K3 = A2 (I + h/2 K2), K4 = A3 (I + h K3)
         _matmul(A2, A1, T)
         for i in range(n):
             for j in range(n):
                 K2[i, j] = A2[i, j] + 0.5 * h * T[i, j]
-        _matmul(A3, K2, T)
+        _matmul(A2, K2, T)
         for i in range(n):
             for j in range(n):
-                K3[i, j] = A3[i, j] + 0.5 * h * T[i, j]
-        _matmul(A4, K3, T)
+                K3[i, j] = A2[i, j] + 0.5 * h * T[i, j]
+        _matmul(A3, K3, T)
         for i in range(n):
             for j in range(n):
-                K4 = A4[i, j] + h * T[i, j]
+                K4 = A3[i, j] + h * T[i, j]
                 Phi[i, j] = (1.0 if i == j else 0.0) + h / 6.0 * (A1[i, j] + 2.0 * K2[i, j] + 2.0 * K3[i, j] + K4)
-                M[i, j] = 0.5 * (A2[i, j] + A3[i, j])  # A at the midpoint
-        # Heun transition from t + h/2 to t + h: I + h/4 (Am + A4 (I + h/2 Am))
-        _matmul(A4, M, T)
+        # Heun transition from t + h/2 to t + h: I + h/4 (A2 + A3 (I + h/2 A2))
+        _matmul(A3, A2, T)
         for i in range(n):
             for j in range(n):
-                Psi[i, j] = (1.0 if i == j else 0.0) + 0.25 * h * (M[i, j] + A4[i, j] + 0.5 * h * T[i, j])
-        # P+ = Phi (P + h/6 Q1) Phi^T + 4 h/6 Psi Qm Psi^T + h/6 Q4
+                Psi[i, j] = (1.0 if i == j else 0.0) + 0.25 * h * (A2[i, j] + A3[i, j] + 0.5 * h * T[i, j])
+        # P+ = Phi (P + h/6 Q1) Phi^T + 4 h/6 Psi Q2 Psi^T + h/6 Q3
         for i in range(n):
             for j in range(n):
                 M[i, j] = P[i, j] + h / 6.0 * Q1[i, j]
         _congruence(Phi, M, T, Pn, 1.0, False)
+        _congruence(Psi, Q2, T, Pn, 4.0 * h / 6.0, True)
         for i in range(n):
             for j in range(n):
-                M[i, j] = 0.5 * (Q2[i, j] + Q3[i, j])
-        _congruence(Psi, M, T, Pn, 4.0 * h / 6.0, True)
-        for i in range(n):
-            for j in range(n):
-                P[i, j] = Pn[i, j] + h / 6.0 * Q4[i, j]
+                P[i, j] = Pn[i, j] + h / 6.0 * Q3[i, j]
 
 
 @nb.njit(cache=True, parallel=True)

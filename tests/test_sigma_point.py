@@ -1,0 +1,280 @@
+"""Sigma-point (statistically linearized) propagation: square root on singular matrices, weights,
+the linear limit against LC, a scalar nonlinear ODE against solve_ivp of its Gaussian-closure
+moment equations, positivity on every step, batch = single, and MC agreement (slow)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from sutm.pipeline.run import prepare
+from sutm.pipeline.scenario import load_scenario
+from sutm.stages import sigma_point as spm
+from sutm.stages.geometry import ObstacleSet
+from sutm.stages.lc import propagate_covariance
+from sutm.stages.models import QUADROTOR_MODEL, fixedwing, quadrotor
+from sutm.stages.nominal import TimeGrid, simulate_nominal, simulate_nominal_batch
+from sutm.stages.sigma_point import (SigmaPointSettings, compare_methods, propagate_sigma_point,
+                                     propagate_sigma_point_batch, psd_sqrt)
+from sutm.stages.trajectory import build_desired_trajectory
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def prepared(name):
+    path = ROOT / "scenarios" / name
+    s, text = load_scenario(path)
+    return prepare(s, text, str(path))
+
+
+def _sqrt(P, tol=1e-12):
+    n = P.shape[0]
+    S = np.empty((n, n))
+    psd_sqrt(np.ascontiguousarray(P), tol, S, np.empty(n), np.empty(n, np.int64))
+    return S
+
+
+# ------------------------------------------------------------------------------------------
+# square root and weights
+# ------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("rank", [0, 1, 3, 7, 9])
+def test_psd_sqrt_reproduces_singular_and_badly_scaled_matrices(rank):
+    rng = np.random.default_rng(rank)
+    n = 9
+    G = rng.standard_normal((n, rank))
+    scale = 10.0 ** rng.uniform(-4, 3, n)  # mixed units (rad^2 next to N^2)
+    P = (scale[:, None] * G) @ (scale[:, None] * G).T
+    S = _sqrt(P)
+    err = np.abs(S @ S.T - P).max()
+    assert np.all(np.isfinite(S))
+    assert err <= 1e-10 * max(np.abs(P).max(), 1e-300) + 1e-300
+    # at most `rank` nonzero columns: a singular P collapses its sigma points onto the mean
+    assert np.count_nonzero(np.abs(S).max(axis=0) > 0) <= rank
+
+
+def test_psd_sqrt_survives_round_off_negatives():
+    rng = np.random.default_rng(5)
+    G = rng.standard_normal((6, 3))
+    P = G @ G.T
+    w, V = np.linalg.eigh(P)
+    w[:3] = -1e-15 * w.max()  # indefinite at the round-off level
+    P = (V * w) @ V.T
+    S = _sqrt(P)
+    assert np.all(np.isfinite(S))
+    assert np.abs(S @ S.T - np.clip(P, None, None)).max() <= 1e-9 * np.abs(P).max()
+
+
+def test_weights_default_cubature_and_rejection_of_negative_weights():
+    for n in (9, 14):
+        s, w0, wi = SigmaPointSettings().weights(n)
+        assert s == pytest.approx(np.sqrt(n)) and w0 == 0.0 and wi == pytest.approx(1 / (2 * n))
+        s, w0, wi = SigmaPointSettings(kappa=2.0).weights(n)
+        assert w0 > 0 and w0 + 2 * n * wi == pytest.approx(1.0)
+        with pytest.raises(ValueError, match="weights must be >= 0"):
+            SigmaPointSettings(alpha=1e-3).weights(n)
+    with pytest.raises(ValueError):
+        SigmaPointSettings(alpha=float("nan")).weights(9)
+    with pytest.raises(ValueError):
+        SigmaPointSettings(rank_tol=0.0).weights(9)
+
+
+# ------------------------------------------------------------------------------------------
+# independent oracles
+# ------------------------------------------------------------------------------------------
+
+def _run_scalar(a, b, c, m0, P0, h, K):
+    ref = np.zeros((2 * K + 1, 9))
+    mo = np.empty((K + 1, 1))
+    Po = np.empty((K + 1, 1, 1))
+    s, w0, wi = SigmaPointSettings().weights(1)
+    spm.sp_plan_kernel(spm.SCALAR_CUBIC, np.array([m0]), ref, np.array([a, b, c]), np.array([[P0]]), h,
+                       s, w0, wi, 1e-12, np.zeros(3, np.int64), mo, Po, True)
+    return mo[:, 0], Po[:, 0, 0]
+
+
+@pytest.mark.parametrize("a,b,c,m0,P0", [(0.5, 1.0, 0.8, 1.5, 0.2), (-0.3, 2.0, 1.0, 0.0, 0.0),
+                                         (1.0, 0.5, 0.0, -2.0, 0.5)])
+def test_scalar_cubic_matches_gaussian_closure_moment_odes(a, b, c, m0, P0):
+    """x' = -a x - b x^3 + c n: for X ~ N(m, P), E[x^3] = m^3 + 3 m P and E[f'] = -a - 3 b (m^2 + P),
+    so the closure is m' = -a m - b (m^3 + 3 m P), P' = 2 (-a - 3 b (m^2 + P)) P + c^2, solved here
+    by DOP853 at rtol 1e-11 (the degree-3 cubature rule is exact on these moments)."""
+    h, K = 0.01, 500
+
+    def rhs(t, y):
+        m, P = y
+        return [-a * m - b * (m ** 3 + 3 * m * P), 2 * (-a - 3 * b * (m * m + P)) * P + c * c]
+
+    t = np.arange(K + 1) * h
+    ref = solve_ivp(rhs, (0, t[-1]), [m0, P0], method="DOP853", rtol=1e-11, atol=1e-13, t_eval=t)
+    m, P = _run_scalar(a, b, c, m0, P0, h, K)
+    assert np.abs(m - ref.y[0]).max() <= 5e-5 * max(1.0, np.abs(ref.y[0]).max())
+    assert np.abs(P - ref.y[1]).max() <= 5e-5 * max(ref.y[1].max(), 1e-3)
+    # convergence: halving the step cuts the error by >= 6 (third order: Kutta's stages)
+    m2, P2 = _run_scalar(a, b, c, m0, P0, h / 2, 2 * K)
+    e1 = np.abs(P - ref.y[1]).max() + np.abs(m - ref.y[0]).max()
+    e2 = np.abs(P2[::2] - ref.y[1]).max() + np.abs(m2[::2] - ref.y[0]).max()
+    assert e2 <= e1 / 6 + 1e-13
+
+
+def test_linear_quadrotor_equals_lc_and_mean_stays_nominal():
+    """Without drag and with a frozen gust field (L huge) the quadrotor is linear: the sigma-point
+    result must be LC's, whatever the spread of the points."""
+    p = quadrotor.pack_params(1.5, 1.225, 0.1, 0.0, [1.0] * 3, [1.0] * 3, [1.0] * 3, [1.5, 1.5, 1.0],
+                              [1e9] * 3, [0.0, 0.0, 0.0], 1.0)
+    wp = np.array([[0, 0, 0], [10, 0, 20], [110, 0, 20.0]])
+    desired = build_desired_trajectory(wp, [1.0, 10.0, 30.0], 2.0, True, True)
+    grid = TimeGrid.covering(desired.t_end - desired.t_start, 0.01, 10)
+    nom = simulate_nominal(QUADROTOR_MODEL, p, desired, grid)
+    P0 = np.diag([0.5, 0.5, 0.2, 0.1, 0.1, 0.1, 1.0, 0.0, 2.0]) ** 2
+    lc = propagate_covariance(QUADROTOR_MODEL, p, nom, P0)
+    for settings in (SigmaPointSettings(), SigmaPointSettings(kappa=3.0)):
+        sp = propagate_sigma_point(QUADROTOR_MODEL, p, nom, P0, settings)
+        vs, vl = np.diagonal(sp.P, axis1=1, axis2=2), np.diagonal(lc.P, axis1=1, axis2=2)
+        assert np.abs(vs - vl).max(axis=0)[:6] == pytest.approx(0, abs=1e-4 * vl.max())
+        assert np.abs(sp.P - lc.P).max() <= 2e-4 * np.abs(lc.P).max()
+        assert np.abs(sp.x - nom.x).max() <= 1e-3
+
+
+@pytest.mark.parametrize("name,sig", [("paper_quadrotor.yaml", slice(quadrotor.P_SIG, quadrotor.P_SIG + 3)),
+                                      ("paper_fixedwing.yaml", slice(fixedwing.P_SU, fixedwing.P_SW + 1))])
+def test_small_gusts_recover_lc(name, sig):
+    """Gusts scaled by 1e-3: the nonlinearity is invisible on the scale of P, so sigma-point = LC
+    (to the two integrators' truncation levels) and the mean = the nominal."""
+    prep = prepared(name)
+    p = prep.params.copy()
+    p[sig] *= 1e-3
+    nom = simulate_nominal(prep.model, p, prep.desired, prep.grid)
+    P0 = prep.P0 * 1e-6
+    sp = propagate_sigma_point(prep.model, p, nom, P0)
+    lc = propagate_covariance(prep.model, p, nom, P0)
+    k = nom.t >= 2.0
+    vs = np.diagonal(sp.position_cov, axis1=1, axis2=2)[k]
+    vl = np.diagonal(lc.position_cov, axis1=1, axis2=2)[k]
+    assert np.abs(vs / vl - 1).max() <= 1e-3
+    assert np.abs(sp.x[:, :3] - nom.x[:, :3]).max() <= 2e-3
+
+
+# ------------------------------------------------------------------------------------------
+# positivity, batch, inputs
+# ------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name,stationary", [("paper_quadrotor.yaml", False), ("paper_fixedwing.yaml", False),
+                                             ("paper_fixedwing.yaml", True)])
+def test_positive_semidefinite_on_every_step(name, stationary):
+    prep = prepared(name)
+    nom = simulate_nominal(prep.model, prep.params, prep.desired, prep.grid)
+    P0 = prep.P0.copy()
+    if stationary:
+        idx = [i for i, s in enumerate(prep.model.state_names) if s.startswith("eta")]
+        P0[np.ix_(idx, idx)] = np.eye(len(idx)) * 0.5
+    else:
+        P0[:] = 0.0  # everything exactly known at t = 0: all points on the mean
+    sp = propagate_sigma_point(prep.model, prep.params, nom, P0)
+    assert np.all(np.isfinite(sp.P)) and np.all(np.isfinite(sp.x))
+    assert np.array_equal(sp.P, sp.P.transpose(0, 2, 1))
+    ev = np.linalg.eigvalsh(sp.P)
+    assert np.all(ev.min(axis=1) >= -1e-12 * np.maximum(ev.max(axis=1), 0.0))
+    assert np.array_equal(sp.t, nom.t) and sp.P.shape == (len(nom.t), prep.model.n_state, prep.model.n_state)
+    assert sp.position_cov.shape == (len(nom.t), 3, 3)
+
+
+def test_batch_equals_single_plans():
+    prep = prepared("paper_quadrotor.yaml")
+    g = prep.grid
+    desired, params = [], []
+    for b, dy in enumerate((0.0, 7.0, -12.0)):
+        wp = prep.desired.waypoints.copy()
+        wp[1:-1, 1] += dy
+        desired.append(build_desired_trajectory(wp, prep.desired.corner_times, 2.0, True, True))
+        p = prep.params.copy()
+        p[quadrotor.P_SIG:quadrotor.P_SIG + 3] *= 0.6 + 0.4 * b
+        params.append(p)
+    params = np.array(params)
+    x0 = np.array([prep.model.initial_state(d.sample(np.array([0.0]))[0], params[b])
+                   for b, d in enumerate(desired)])
+    P0 = np.repeat((np.eye(9) * 0.01)[None], 3, axis=0)
+    _, rh = simulate_nominal_batch(prep.model, params, desired, g, x0)
+    mb, Pb = propagate_sigma_point_batch(prep.model, params, x0, rh, P0, g.lc_dt)
+    mf, Pf = propagate_sigma_point_batch(prep.model, params, x0, rh, P0, g.lc_dt, position_only=False)
+    for b in range(3):
+        nom = simulate_nominal(prep.model, params[b], desired[b], g)
+        sp = propagate_sigma_point(prep.model, params[b], nom, P0[b])
+        assert np.array_equal(mb[b], sp.x) and np.array_equal(Pb[b], sp.position_cov)
+        assert np.array_equal(Pf[b], sp.P)
+    assert not np.allclose(Pb[0], Pb[2])
+
+
+def test_rejects_bad_P0():
+    prep = prepared("paper_quadrotor.yaml")
+    nom = simulate_nominal(prep.model, prep.params, prep.desired, prep.grid)
+    with pytest.raises(ValueError, match="P0"):
+        propagate_sigma_point(prep.model, prep.params, nom, np.eye(4))
+    bad = np.eye(9)
+    bad[0, 0] = np.nan
+    with pytest.raises(ValueError, match="P0"):
+        propagate_sigma_point(prep.model, prep.params, nom, bad)
+
+
+# ------------------------------------------------------------------------------------------
+# against the Monte Carlo (10,000 runs)
+# ------------------------------------------------------------------------------------------
+
+def _compare(name, runs=10_000):
+    from sutm.stages.mc import run_monte_carlo
+
+    prep = prepared(name)
+    nom = simulate_nominal(prep.model, prep.params, prep.desired, prep.grid)
+    lc = propagate_covariance(prep.model, prep.params, nom, prep.P0)
+    sp = propagate_sigma_point(prep.model, prep.params, nom, prep.P0)
+    mc = run_monte_carlo(prep.model, prep.params, nom, prep.P0, ObstacleSet(), runs, prep.seed, 0)
+    return compare_methods(mc, lc, sp, nom.x)
+
+
+def _excess(c):
+    """|rel dev| minus the MC's 95 % half-width, position channels, t >= 2 s (NaN where LC var ~ 0)."""
+    use = c.t >= 2.0 - 1e-9
+    return c.t[use], (np.abs(c.rel_dev) - c.ci_half)[use][:, :3]
+
+
+@pytest.mark.slow
+def test_city_sigma_point_within_8_percent_of_mc_where_lc_is_not():
+    r = _compare("city.yaml")
+    t, ex = _excess(r["sigma_point"])
+    assert np.nanmax(ex) <= 0.08, np.nanmax(ex, axis=0)
+    _, ex_lc = _excess(r["linear"])
+    assert np.nanmax(ex_lc[:, 1]) > 0.15  # LC's y: 24 % (so the comparison can fail)
+
+
+@pytest.mark.slow
+def test_paper_quadrotor_sigma_point_against_mc():
+    """Measured (10k runs, seed 1): x within 8 % (after the CI) everywhere; y and z within 8 %
+    until 20 s. Beyond, y stays 10-15 % below the MC in cruise and 20 % at the final hover (z 12 %
+    in the last 0.2 s): the limit of a Gaussian closure, not of the sigma-point rule (E[df/dX] from
+    the cubature matches a 20,000-sample average over N(m, P) to ~2 %). The gust gain |V_q| of the
+    drag fluctuates with the slow x-gust (L = 100 m), so v_y is a Gaussian scale mixture and its
+    variance carries E[|V_q|^2] where a Gaussian closure keeps only (E|V_q|)^2. LC: 25-160 %."""
+    r = _compare("paper_quadrotor.yaml")
+    t, ex = _excess(r["sigma_point"])
+    _, ex_lc = _excess(r["linear"])
+    assert np.nanmax(ex[:, 0]) <= 0.08
+    early = t < 20.0
+    assert np.nanmax(ex[early]) <= 0.08
+    assert np.nanmax(ex) <= 0.16
+    sp_max = r["sigma_point"].max_abs_dev[:3]
+    lc_max = r["linear"].max_abs_dev[:3]
+    assert np.all(sp_max <= 0.4 * lc_max), (sp_max, lc_max)
+
+
+@pytest.mark.slow
+def test_paper_fixedwing_sigma_point_within_5_percent_of_mc():
+    """The fixed-wing is nearly linear on the scale of its gusts: LC and sigma-point both agree with
+    the MC within its CI + 5 % (measured excess: LC <= 2.5 %, sigma-point <= 4.1 %, on x near the
+    18.7 s turn, where the points at +-sqrt(14) sigma feel the bank and lift nonlinearities)."""
+    r = _compare("paper_fixedwing.yaml")
+    _, ex = _excess(r["sigma_point"])
+    assert np.nanmax(ex) <= 0.05
+    assert np.nanmax(r["sigma_point"].max_abs_dev[:3]) <= 0.08
