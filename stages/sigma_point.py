@@ -175,7 +175,7 @@ def psd_sqrt(P, tol, S, d, perm):
 
 @nb.njit(cache=True)
 def _moments(model_id, m, P, ref, p, s, w0, wi, tol, fbar, Abar, Qbar, S, d, perm, X, xdot, A, Bn,
-             zero_n, work):
+             zero_n, work, rows):
     """E[f], E[df/dX], E[B_n B_n^T] over the sigma points of N(m, P), into fbar, Abar, Qbar."""
     n = m.shape[0]
     nq = Bn.shape[1]
@@ -211,11 +211,20 @@ def _moments(model_id, m, P, ref, p, s, w0, wi, tol, fbar, Abar, Qbar, S, d, per
             for i in range(n):
                 X[i] = m[i] + sg * S[i, c]
         _eval_jac(model_id, X, ref, zero_n, p, xdot, A, Bn, work)
+        nr = 0  # rows of B_n that the noise reaches (3 of 9 for the quadrotor)
         for i in range(n):
             fbar[i] += w * xdot[i]
             for j in range(n):
                 Abar[i, j] += w * A[i, j]
-            for j in range(i, n):
+            for k in range(nq):
+                if Bn[i, k] != 0.0:
+                    rows[nr] = i
+                    nr += 1
+                    break
+        for a in range(nr):
+            i = rows[a]
+            for b in range(a, nr):
+                j = rows[b]
                 acc = 0.0
                 for k in range(nq):
                     acc += Bn[i, k] * Bn[j, k]
@@ -297,6 +306,7 @@ def sp_plan_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, tol, pos_idx, m_
     S = np.empty((n, n))
     d = np.empty(n)
     perm = np.empty(n, np.int64)
+    rows = np.empty(n, np.int64)
     X = np.empty(n)
     xdot = np.empty(n)
     A = np.empty((n, n))
@@ -325,16 +335,16 @@ def sp_plan_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, tol, pos_idx, m_
         r1 = ref_half[2 * k + 1]
         r2 = ref_half[2 * k + 2]
         # Kutta's third-order stages of the joint (m, P) system at t, t + h/2, t + h
-        _moments(model_id, m, P, r0, p, s, w0, wi, tol, f1, A1, Q1, S, d, perm, X, xdot, A, Bn, zero_n, work)
+        _moments(model_id, m, P, r0, p, s, w0, wi, tol, f1, A1, Q1, S, d, perm, X, xdot, A, Bn, zero_n, work, rows)
         for i in range(n):
             ms[i] = m[i] + 0.5 * h * f1[i]
         _lyap_stage(A1, Q1, P, P, 0.5, h, Ps)
-        _moments(model_id, ms, Ps, r1, p, s, w0, wi, tol, f2, A2, Q2, S, d, perm, X, xdot, A, Bn, zero_n, work)
+        _moments(model_id, ms, Ps, r1, p, s, w0, wi, tol, f2, A2, Q2, S, d, perm, X, xdot, A, Bn, zero_n, work, rows)
         for i in range(n):
             ms[i] = m[i] - h * f1[i] + 2.0 * h * f2[i]
         _lyap_stage(A1, Q1, P, P, -1.0, h, Pn)
         _lyap_stage(A2, Q2, Ps, Pn, 2.0, h, M)
-        _moments(model_id, ms, M, r2, p, s, w0, wi, tol, f3, A3, Q3, S, d, perm, X, xdot, A, Bn, zero_n, work)
+        _moments(model_id, ms, M, r2, p, s, w0, wi, tol, f3, A3, Q3, S, d, perm, X, xdot, A, Bn, zero_n, work, rows)
         for i in range(n):
             m[i] += h / 6.0 * (f1[i] + 4.0 * f2[i] + f3[i])
         # RK4 transition matrix of Phi' = A(t) Phi with A sampled at t, t + h/2, t + h (as LC):
