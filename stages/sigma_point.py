@@ -10,8 +10,12 @@ the controller's reference r_des(t) (the nominal's `ref`) being the input. For a
 E[f(X)(X - m)^T] = E[df/dX] P (Stein's lemma), so this is the exact moment equation of the
 Gaussian closure; only the expectations are approximated, by a sigma-point rule over the 2n + 1
 points m, m +- s S_j of N(m, P) (S S^T = P). This reuses the analytic Jacobians of the models
-(statistical linearization) rather than the unscented transform of the flow, whose regression
-of the propagated points needs P^-1 for the noise term and is undefined where P is singular.
+(statistical linearization). Not the regression form E[f (X - m)^T] over the same points (f only,
+5-20x cheaper per point): a degree-3 rule is exact for E[df/dX] when f has degree <= 4 but for
+E[f (X - m)^T] only when f has degree <= 2 (on x' = -b x^3 the regression form's P' is off by
+2 b P^2). Not the unscented transform of the flow either: its regression of the propagated
+points needs P^-1 and is undefined where P is singular. Cost: 2n Jacobians per stage, three
+stages per step (the fixed-wing's Jacobian, ~2-3 us, is the whole cost of that vehicle).
 
 Rule: spread s = alpha sqrt(n + kappa), weights w_0 = 1 - n / s^2 on m and 1 / (2 s^2) on the
 others (alpha^2 (n + kappa) >= n keeps every weight >= 0). The default alpha = 1, kappa = 0 is the

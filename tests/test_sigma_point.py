@@ -240,6 +240,18 @@ def _excess(c):
     return c.t[use], (np.abs(c.rel_dev) - c.ci_half)[use][:, :3]
 
 
+
+def test_compare_methods_side_by_side_table():
+    r = _compare("paper_quadrotor.yaml", runs=200)
+    rows = r["table"]
+    assert [row["channel"] for row in rows] == ["x", "y", "z", "vx", "vy", "vz"]
+    for i, row in enumerate(rows):
+        assert row["linear_max_abs_rel_dev"] == float(r["linear"].max_abs_dev[i])
+        assert row["sigma_point_max_abs_rel_dev"] == float(r["sigma_point"].max_abs_dev[i])
+        assert row["sigma_point_t_s"] >= 2.0 and row["sigma_point_ci95_half"] > 0
+    # the sigma-point comparison measures the MC mean against the propagated mean, not the nominal
+    assert not np.allclose(r["sigma_point"].mean_offset[50:], r["linear"].mean_offset[50:], equal_nan=True)
+
 @pytest.mark.slow
 def test_city_sigma_point_within_8_percent_of_mc_where_lc_is_not():
     r = _compare("city.yaml")
