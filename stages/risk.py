@@ -1,0 +1,228 @@
+"""Risk arithmetic: exact binomial bounds for Monte Carlo counts, and a fast Gaussian risk figure
+from linear covariance alone.
+
+Clopper-Pearson. For k events in n independent runs the one-sided 95 % upper bound U solves
+P(X <= k; n, U) = 0.05, i.e. U = Beta.ppf(0.95, k + 1, n - k) (U = 1 for k = n), and the lower bound
+L solves P(X >= k; n, L) = 0.05, L = Beta.ppf(0.05, k, n - k + 1) (L = 0 for k = 0). Each one-sided
+statement holds with >= 95 % confidence whatever the true p (exact, conservative). With k = 0,
+U = 1 - 0.05^(1/n) ~ 3/n: certifying p <= 1e-3 needs n >= ln(0.05)/ln(1 - 1e-3) = 2,995.7 -> 2,996.
+`clopper_pearson_interval` is the two-sided interval (alpha/2 on each side, statsmodels'
+proportion_confint(method="beta")).
+
+LC risk figure. For a Gaussian position z ~ N(m, Sigma) and a convex prism {A z <= b} (unit-normal
+rows a_k), inside implies a_k^T z <= b_k for every face, so
+    P(inside) <= min_k P(a_k^T z <= b_k) = Phi(min_k (b_k - a_k^T m) / sqrt(a_k^T Sigma a_k))
+(Phi is monotone, so one Phi per instant and obstacle). It is a valid upper bound per instant
+*if* the position is Gaussian with LC's covariance; LC is optimistic for a slow quadrotor in strong
+gusts (README, "LC versus Monte Carlo"), so it screens, it does not verify. Whole flight: the event
+"enters at some time" is bounded rigorously on the checked grid by the union bound over instants
+(`union_instants`, very conservative because neighbouring instants are almost the same event), and
+estimated by the sum over decorrelated windows of the largest per-instant probability in each
+window (`windowed`). See `decorrelation_window` for the window rule. Units: metres, seconds, m^2.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import ndtr
+from scipy.stats import beta as beta_dist
+
+CONFIDENCE = 0.95
+
+
+def _counts(k, n) -> tuple[np.ndarray, np.ndarray]:
+    k = np.asarray(k)
+    n = np.asarray(n)
+    kf, nf = np.broadcast_arrays(k.astype(float), n.astype(float))
+    if np.any(~np.isfinite(kf)) or np.any(~np.isfinite(nf)):
+        raise ValueError("counts must be finite")
+    if np.any(kf != np.round(kf)) or np.any(nf != np.round(nf)):
+        raise ValueError("counts must be integers")
+    if np.any(nf < 1) or np.any(kf < 0) or np.any(kf > nf):
+        raise ValueError("need 0 <= k <= n and n >= 1")
+    return kf, nf
+
+
+def _conf(confidence: float) -> float:
+    c = float(confidence)
+    if not 0.0 < c < 1.0:
+        raise ValueError(f"confidence must lie in (0, 1), got {confidence}")
+    return c
+
+
+def cp_upper(k, n, confidence: float = CONFIDENCE):
+    """One-sided Clopper-Pearson upper bound of p for k events in n runs (vectorized; float or array)."""
+    kf, nf = _counts(k, n)
+    c = _conf(confidence)
+    with np.errstate(invalid="ignore"):
+        u = beta_dist.ppf(c, kf + 1.0, np.maximum(nf - kf, 1e-300))
+    u = np.where(kf >= nf, 1.0, u)
+    return float(u) if u.ndim == 0 else u
+
+
+def cp_lower(k, n, confidence: float = CONFIDENCE):
+    """One-sided Clopper-Pearson lower bound of p for k events in n runs (vectorized)."""
+    kf, nf = _counts(k, n)
+    c = _conf(confidence)
+    with np.errstate(invalid="ignore"):
+        lo = beta_dist.ppf(1.0 - c, np.maximum(kf, 1e-300), nf - kf + 1.0)
+    lo = np.where(kf <= 0, 0.0, lo)
+    return float(lo) if lo.ndim == 0 else lo
+
+
+def clopper_pearson_interval(k, n, confidence: float = CONFIDENCE):
+    """Two-sided exact interval (lower, upper), (1 - confidence)/2 in each tail."""
+    c = 1.0 - 0.5 * (1.0 - _conf(confidence))
+    return cp_lower(k, n, c), cp_upper(k, n, c)
+
+
+def runs_needed(p_budget: float, k: int = 0, confidence: float = CONFIDENCE) -> int:
+    """Smallest n with cp_upper(k, n) <= p_budget: the runs needed to certify the budget when k
+    events are seen (k = 0: ceil(ln(1 - confidence) / ln(1 - p_budget)))."""
+    p = float(p_budget)
+    if not 0.0 < p < 1.0:
+        raise ValueError(f"p_budget must lie in (0, 1), got {p_budget}")
+    c = _conf(confidence)
+    k = int(k)
+    if k < 0:
+        raise ValueError("k must be >= 0")
+    if k == 0:
+        n = max(1, math.ceil(math.log(1.0 - c) / math.log1p(-p)))
+        while n > 1 and cp_upper(0, n - 1, c) <= p:  # guard against round-off in the closed form
+            n -= 1
+        while cp_upper(0, n, c) > p:
+            n += 1
+        return n
+    lo = k + 1
+    hi = max(lo, int(2 * (k + 3) / p))
+    while cp_upper(k, hi, c) > p:
+        hi *= 2
+    while lo < hi:  # cp_upper(k, n) decreases in n
+        mid = (lo + hi) // 2
+        if cp_upper(k, mid, c) <= p:
+            hi = mid
+        else:
+            lo = mid + 1
+    return lo
+
+
+# ---------------------------------------------------------------------------------------------
+# Gaussian risk from LC
+# ---------------------------------------------------------------------------------------------
+
+
+def obstacle_halfspaces(prisms) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(A (K,3), b (K,)) of each geometry.Prism (through Prism.halfspaces; rows unit normals)."""
+    return [p.halfspaces() for p in prisms]
+
+
+def instant_probability(center: np.ndarray, cov: np.ndarray, halfspaces, block: int = 2048) -> np.ndarray:
+    """Upper bound of P(position inside obstacle) per instant and obstacle, (M, O).
+
+    center (M,3) [m], cov (M,3,3) [m^2], halfspaces: list of (A (K,3) unit-normal rows, b (K,)).
+    A face with zero variance along its normal counts as certain (Phi(+-inf)); a point exactly on
+    such a face counts as inside (conservative). Memory is bounded by processing `block` instants
+    at a time.
+    """
+    m = np.asarray(center, float)
+    S = np.asarray(cov, float)
+    M = m.shape[0]
+    if m.shape != (M, 3) or S.shape != (M, 3, 3):
+        raise ValueError(f"center must be (M,3) and cov (M,3,3), got {m.shape} and {S.shape}")
+    if not (np.all(np.isfinite(m)) and np.all(np.isfinite(S))):
+        raise ValueError("tube inputs must be finite")
+    O = len(halfspaces)
+    out = np.zeros((M, O))
+    if O == 0 or M == 0:
+        return out
+    A = np.concatenate([np.asarray(a, float).reshape(-1, 3) for a, _ in halfspaces])
+    b = np.concatenate([np.asarray(bb, float).reshape(-1) for _, bb in halfspaces])
+    sizes = np.array([np.asarray(bb).size for _, bb in halfspaces])
+    if len(A) != len(b) or np.any(sizes < 1):
+        raise ValueError("every obstacle needs A (K,3) and b (K,) with K >= 1")
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    S = 0.5 * (S + np.swapaxes(S, 1, 2))
+    for i0 in range(0, M, block):
+        i1 = min(M, i0 + block)
+        gap = b[None, :] - m[i0:i1] @ A.T  # (B, F) [m], >= 0 when the mean satisfies the face
+        var = np.einsum("fi,mij,fj->mf", A, S[i0:i1], A)
+        sd = np.sqrt(np.maximum(var, 0.0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = np.where(sd > 0.0, gap / np.where(sd > 0.0, sd, 1.0), np.where(gap >= 0.0, np.inf, -np.inf))
+        zmin = np.minimum.reduceat(z, starts, axis=1)  # (B, O)
+        out[i0:i1] = ndtr(zmin)
+    return out
+
+
+def decorrelation_window(gust_length, speed: float, floor: float = 1.0) -> float:
+    """Window [s] after which the position errors are treated as decorrelated: the longest gust
+    correlation time L/V over the channels (Dryden: the gust autocorrelation decays as exp(-V tau/L)),
+    V the airspeed [m/s] (floored at `floor` m/s, as the Dryden filter's own floor does)."""
+    L = np.asarray(gust_length, float)
+    if L.size == 0 or np.any(~np.isfinite(L)) or np.any(L <= 0.0):
+        raise ValueError("gust lengths must be positive and finite")
+    V = math.hypot(float(speed), float(floor))
+    return float(L.max() / V)
+
+
+@dataclass(frozen=True)
+class LCRisk:
+    """LC-only risk figures of one flight.
+
+    t (M,) [s]; per_instant (M, O) per-instant upper bound per obstacle; any_instant (M,) union over
+    obstacles (clipped to 1); window_s [s]; union_instants (O,) sum over instants (rigorous on the
+    checked grid for a Gaussian position); windowed (O,) sum over windows of the per-window maximum
+    (the estimate); any_union_instants, any_windowed the same for any building; obstacle_names.
+    """
+
+    t: np.ndarray
+    per_instant: np.ndarray
+    any_instant: np.ndarray
+    window_s: float
+    union_instants: np.ndarray
+    windowed: np.ndarray
+    any_union_instants: float
+    any_windowed: float
+    obstacle_names: tuple[str, ...]
+
+    def table(self) -> list[dict]:
+        """One row per obstacle with a non-zero figure (plain floats)."""
+        return [{"obstacle": n, "max_instant": float(self.per_instant[:, i].max(initial=0.0)),
+                 "windowed": float(self.windowed[i]), "union_instants": float(self.union_instants[i])}
+                for i, n in enumerate(self.obstacle_names) if self.windowed[i] > 0.0]
+
+
+def _window_sum(t: np.ndarray, p: np.ndarray, window_s: float) -> np.ndarray:
+    """Sum over windows [t0 + j w, t0 + (j+1) w) of max p in the window; p (M, O) -> (O,)."""
+    if len(t) == 0:
+        return np.zeros(p.shape[1])
+    j = np.floor((t - t[0]) / window_s + 1e-9).astype(np.int64)
+    starts = np.flatnonzero(np.r_[True, j[1:] != j[:-1]])
+    return np.maximum.reduceat(p, starts, axis=0).sum(axis=0)
+
+
+def lc_risk(t: np.ndarray, center: np.ndarray, cov: np.ndarray, halfspaces, window_s: float,
+            obstacle_names=None) -> LCRisk:
+    """Per-instant and whole-flight Gaussian risk figures from the tube arrays (t sorted, [s])."""
+    t = np.asarray(t, float)
+    if t.ndim != 1 or np.any(~np.isfinite(t)) or np.any(np.diff(t) < 0):
+        raise ValueError("t must be a finite, non-decreasing 1-D array")
+    w = float(window_s)
+    if not (math.isfinite(w) and w > 0.0):
+        raise ValueError(f"window_s must be positive and finite, got {window_s}")
+    p = instant_probability(center, cov, halfspaces)
+    if p.shape[0] != len(t):
+        raise ValueError("t and center have different lengths")
+    names = tuple(obstacle_names) if obstacle_names is not None else tuple(f"obstacle{i}" for i in range(p.shape[1]))
+    if len(names) != p.shape[1]:
+        raise ValueError("one name per obstacle")
+    p_any = np.minimum(p.sum(axis=1), 1.0)
+    return LCRisk(t=t, per_instant=p, any_instant=p_any, window_s=w,
+                  union_instants=np.minimum(p.sum(axis=0), 1.0),
+                  windowed=np.minimum(_window_sum(t, p, w), 1.0),
+                  any_union_instants=float(min(p_any.sum(), 1.0)),
+                  any_windowed=float(min(_window_sum(t, p_any[:, None], w)[0], 1.0)),
+                  obstacle_names=names)
