@@ -140,3 +140,214 @@ def pack_trajectories(trajectories: list[DesiredTrajectory]):
         start[b], v_before[b] = d.start, d.v_before
         ct[b, :k], dv[b, :k], widths[b, :k], nc[b] = d.corner_times, d.dv, d.widths, k
     return start, v_before, ct, dv, widths, nc
+
+
+# ---------------------------------------------------------------------------------------------
+# Flyable plans: corner feasibility, acceleration-limited blends, turn-radius fillets
+# ---------------------------------------------------------------------------------------------
+#
+# Peak acceleration of a blended corner: v(t) = v_before + dv S(u), u = (t - t_j)/w + 1/2, so
+# a(t) = dv S'(u)/w with S'(u) = 6u(1 - u), largest at u = 1/2: |a|_max = 1.5 |dv| / w. A
+# coordinated turn makes a horizontal acceleration a_h with bank tan(mu) = a_h / g.
+
+BLEND_PEAK = 1.5  # max of S'(u) = 6u(1-u)
+
+
+def corner_peak_acceleration(traj: DesiredTrajectory) -> tuple[np.ndarray, np.ndarray]:
+    """(total, horizontal) peak acceleration [m/s^2] of each corner's blend, (N+1,) each:
+    1.5 |dv_j| / w_j (0 where the velocity does not change)."""
+    w = np.asarray(traj.widths, float)
+    dv = np.asarray(traj.dv, float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tot = np.where(w > 0, BLEND_PEAK * np.linalg.norm(dv, axis=1) / np.where(w > 0, w, 1.0), 0.0)
+        hor = np.where(w > 0, BLEND_PEAK * np.linalg.norm(dv[:, :2], axis=1) / np.where(w > 0, w, 1.0), 0.0)
+    return tot, hor
+
+
+@dataclass(frozen=True)
+class CornerProblem:
+    """A corner the vehicle cannot fly: waypoint index, heading change [rad], bank needed and
+    allowed [rad], peak horizontal acceleration [m/s^2], and a one-line reason."""
+
+    index: int
+    turn_angle: float
+    bank_needed: float
+    bank_max: float
+    acceleration: float
+    reason: str
+
+
+def corner_feasibility(traj: DesiredTrajectory, max_bank: float, gravity: float = 9.80665) -> list[CornerProblem]:
+    """Corners of a blended plan whose peak horizontal acceleration needs a bank beyond max_bank [rad]
+    (tan(mu) = 1.5 |dv_h| / (w g)); empty when every corner can be flown. Conservative: dv_h includes
+    any change of horizontal speed, not only the turn."""
+    if not 0.0 < max_bank < 0.5 * np.pi:
+        raise ValueError(f"max_bank must lie in (0, pi/2), got {max_bank}")
+    _, a_h = corner_peak_acceleration(traj)
+    need = np.arctan(a_h / gravity)
+    v_seq = traj.v_before + np.concatenate([np.zeros((1, 3)), np.cumsum(traj.dv, axis=0)])
+    out = []
+    for j in np.flatnonzero(need > max_bank * (1.0 + 1e-12)):
+        a, b = v_seq[j, :2], v_seq[j + 1, :2]
+        na, nb_ = np.linalg.norm(a), np.linalg.norm(b)
+        ang = float(np.arccos(np.clip(a @ b / (na * nb_), -1.0, 1.0))) if na > 0 and nb_ > 0 else 0.0
+        out.append(CornerProblem(
+            index=int(j), turn_angle=ang, bank_needed=float(need[j]), bank_max=float(max_bank),
+            acceleration=float(a_h[j]),
+            reason=(f"corner at waypoint {j} turns {np.degrees(ang):.0f} deg in a {traj.widths[j]:.2f} s blend: "
+                    f"peak acceleration {a_h[j]:.2f} m/s^2 needs a bank of {np.degrees(need[j]):.0f} deg "
+                    f"(max_bank {np.degrees(max_bank):.0f} deg)")))
+    return out
+
+
+def acceleration_limited_widths(waypoints, corner_times, blend_time: float, start_at_rest: bool,
+                                end_at_rest: bool, max_acceleration: float) -> np.ndarray:
+    """Blend windows [s] w_j = max(blend_time, 1.5 |dv_j| / a_max) so that every corner's commanded
+    acceleration stays <= max_acceleration [m/s^2]; raises ValueError naming the first corner whose
+    window does not fit in half of its adjacent legs (slow the plan down or lengthen the legs)."""
+    a_max = float(max_acceleration)
+    if not (np.isfinite(a_max) and a_max > 0):
+        raise ValueError(f"max_acceleration must be positive, got {max_acceleration}")
+    base = build_desired_trajectory(waypoints, corner_times, blend_time, start_at_rest, end_at_rest)
+    need = BLEND_PEAK * np.linalg.norm(base.dv, axis=1) / a_max
+    durations = np.diff(np.asarray(corner_times, float))
+    room = np.minimum(np.concatenate([[np.inf], durations]), np.concatenate([durations, [np.inf]]))
+    bad = np.flatnonzero(need > room * (1.0 + 1e-12))
+    if len(bad):
+        j = int(bad[0])
+        raise ValueError(f"corner at waypoint {j} needs a {need[j]:.2f} s blend window to keep the acceleration "
+                         f"<= {a_max:g} m/s^2 but its legs leave {room[j]:.2f} s")
+    return np.maximum(blend_time, need)
+
+
+def build_acceleration_limited_trajectory(waypoints, corner_times, blend_time: float, start_at_rest: bool,
+                                          end_at_rest: bool, max_acceleration: float) -> DesiredTrajectory:
+    """The blended trajectory with per-corner windows from `acceleration_limited_widths` (quadrotor:
+    |r_des''| <= max_acceleration [m/s^2] everywhere, since the windows do not overlap)."""
+    w = acceleration_limited_widths(waypoints, corner_times, blend_time, start_at_rest, end_at_rest,
+                                    max_acceleration)
+    base = build_desired_trajectory(waypoints, corner_times, float(np.max(w)), start_at_rest, end_at_rest)
+    p = np.asarray(waypoints, float)
+    tc = np.asarray(corner_times, float)
+    widths = np.where(np.linalg.norm(base.dv, axis=1) > 0, w, 0.0)
+    shift = tc[0] - 0.5 * widths[0]
+    tc0 = tc - shift
+    return DesiredTrajectory(start=p[0] - base.v_before * tc0[0], v_before=base.v_before, corner_times=tc0,
+                             dv=base.dv, widths=widths, t_start=0.0, t_end=float(tc0[-1] + 0.5 * widths[-1]),
+                             waypoints=p)
+
+
+def turn_radius(speed: float, max_bank: float, gravity: float = 9.80665) -> float:
+    """Minimum turn radius R = V^2 / (g tan(mu_max)) [m] of a coordinated turn at speed V [m/s]."""
+    if not 0.0 < max_bank < 0.5 * np.pi:
+        raise ValueError(f"max_bank must lie in (0, pi/2), got {max_bank}")
+    return float(speed) ** 2 / (gravity * np.tan(max_bank))
+
+
+@dataclass(frozen=True)
+class FilletedPlan:
+    """A turn-radius-respecting trajectory and how it departs from the declared polyline.
+
+    trajectory: a DesiredTrajectory (the existing evaluator and kernels fly it unchanged);
+    kept (K,) indices of the original waypoints kept as corners (others merged away); arc_radius
+    [m] of the circles the arcs follow; turn_angles (K,) [rad] heading change at each kept corner;
+    deviation_bound [m] = max over kept corners of R_arc (1/cos(theta/2) - 1), the largest distance
+    of the arc from its corner vertex (a bound on the distance to the kept polyline); max_deviation
+    [m] the sampled distance of the path from the ORIGINAL polyline (includes merged corners):
+    buffers protecting the polyline must be grown by it.
+    """
+
+    trajectory: DesiredTrajectory
+    kept: np.ndarray
+    arc_radius: float
+    turn_angles: np.ndarray
+    deviation_bound: float
+    max_deviation: float
+
+
+MAX_SUB_TURN = np.radians(10.0)  # heading change per sub-chord of an arc
+
+
+def _turns(p: np.ndarray) -> np.ndarray:
+    """Heading change [rad] at each interior vertex of polyline p (M,3); 0 at the ends."""
+    u = np.diff(p, axis=0)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    c = np.clip(np.sum(u[:-1] * u[1:], axis=1), -1.0, 1.0)
+    return np.concatenate([[0.0], np.arccos(c), [0.0]])
+
+
+def distance_to_polyline(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """Distance [m] of each point (M,3) to the polyline poly (N,3), vectorized over segments."""
+    a, b = poly[:-1], poly[1:]
+    ab = b - a
+    L2 = np.maximum(np.sum(ab * ab, axis=1), 1e-300)
+    s = np.clip(np.einsum("msk,sk->ms", points[:, None, :] - a[None], ab) / L2, 0.0, 1.0)
+    q = a[None] + s[..., None] * ab[None]
+    return np.min(np.linalg.norm(points[:, None, :] - q, axis=2), axis=1)
+
+
+def build_filleted_trajectory(waypoints, speed: float, radius: float) -> FilletedPlan:
+    """Fixed-wing trajectory at constant speed [m/s] whose curvature never exceeds 1/radius [1/m].
+
+    Each corner becomes a circular arc tangent to both legs (in the legs' plane), flown as sub-chords
+    of at most 10 deg whose smoothstep blends abut; a blend of chord duration s turning by dtheta has
+    peak acceleration 1.5 V^2 / R_arc at speed V cos(dtheta/2), so R_arc = 1.5 radius / cos^2(5 deg)
+    keeps the peak curvature <= 1/radius, and r, r', r'' stay continuous. A leg too short for the
+    tangent lengths R_arc tan(theta/2) of its two corners plus one sub-chord loses its interior
+    vertex with the smaller turn (repeated until every leg fits). Starts and ends at speed (no rest).
+    """
+    p0 = np.asarray(waypoints, float)
+    V = float(speed)
+    if p0.ndim != 2 or p0.shape[1] != 3 or len(p0) < 2:
+        raise ValueError("waypoints must be (N+1, 3) with N >= 1")
+    if not (np.isfinite(V) and V > 0 and np.isfinite(radius) and radius > 0):
+        raise ValueError("speed and radius must be positive")
+    if np.any(np.linalg.norm(np.diff(p0, axis=0), axis=1) <= 0):
+        raise ValueError("zero-length leg")
+    R = 1.5 * float(radius) / np.cos(0.5 * MAX_SUB_TURN) ** 2
+    keep = np.arange(len(p0))
+    while True:
+        p = p0[keep]
+        th = _turns(p)
+        th = np.where(th < 1e-9, 0.0, th)
+        tan_len = R * np.tan(0.5 * np.minimum(th, np.pi - 1e-6))
+        m_sub = np.maximum(np.ceil(th / MAX_SUB_TURN), 1)
+        chord = 2.0 * R * np.sin(0.5 * th / m_sub)
+        legs = np.linalg.norm(np.diff(p, axis=0), axis=1)
+        need = tan_len[:-1] + tan_len[1:] + np.maximum(chord[:-1], chord[1:])
+        bad = np.flatnonzero((legs < need) & ((th[:-1] > 0) | (th[1:] > 0)))
+        if len(bad) == 0:
+            break
+        i = int(bad[np.argmax(need[bad] - legs[bad])])
+        cand = [j for j in (i, i + 1) if 0 < j < len(p) - 1]
+        drop = min(cand, key=lambda j: th[j])
+        keep = np.delete(keep, drop)
+    pts = [p[0]]
+    for j in range(1, len(p) - 1):
+        if th[j] == 0.0:
+            continue
+        u1 = (p[j] - p[j - 1]) / np.linalg.norm(p[j] - p[j - 1])
+        u2 = (p[j + 1] - p[j]) / np.linalg.norm(p[j + 1] - p[j])
+        t1, t2 = p[j] - tan_len[j] * u1, p[j] + tan_len[j] * u2
+        bis = u2 - u1
+        c = p[j] + (R / np.cos(0.5 * th[j])) * bis / np.linalg.norm(bis)
+        a, b = t1 - c, t2 - c
+        s = np.linspace(0.0, 1.0, int(m_sub[j]) + 1)[:, None]
+        arc = (np.sin((1 - s) * th[j]) * a + np.sin(s * th[j]) * b) / np.sin(th[j]) + c
+        pts.extend(arc)
+    pts.append(p[-1])
+    pts = np.array(pts)
+    keep_pt = np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-9 * max(R, 1.0)])
+    pts = pts[keep_pt]
+    times = corner_times_from_speed(pts, V)
+    blend = float(np.min(np.diff(times)))
+    arc_chords = chord[th > 0]
+    if len(arc_chords):
+        blend = float(np.max(arc_chords) / V)
+    traj = build_desired_trajectory(pts, times, blend, False, False)
+    tt = np.linspace(traj.t_start, traj.t_end, max(2000, int(20 * (traj.t_end - traj.t_start))))
+    dev = float(distance_to_polyline(traj.sample(tt)[:, :3], p0).max())
+    kept_th = th[1:-1]
+    bound = float(np.max(R * (1.0 / np.cos(0.5 * kept_th) - 1.0), initial=0.0))
+    return FilletedPlan(trajectory=traj, kept=keep, arc_radius=R, turn_angles=th, deviation_bound=bound,
+                        max_deviation=dev)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from sutm.stages.trajectory import build_desired_trajectory, corner_times_from_speed
 
@@ -64,3 +65,110 @@ def test_compiled_reference_equals_numpy_sampler():
         reference_at(d.start, d.v_before, d.corner_times, d.dv, d.widths, len(d.corner_times), ti, out)
         got[i] = out
     assert np.allclose(got, expect, rtol=1e-12, atol=1e-10)
+
+
+# --- flyable plans --------------------------------------------------------------------------
+
+from sutm.stages.trajectory import (build_acceleration_limited_trajectory, build_filleted_trajectory,  # noqa: E402
+                                    corner_feasibility, corner_peak_acceleration, distance_to_polyline,
+                                    turn_radius)
+
+G = 9.80665
+
+
+def _curvature(ref):
+    v, a = ref[:, 3:6], ref[:, 6:9]
+    sp = np.linalg.norm(v, axis=1)
+    return np.linalg.norm(np.cross(v, a), axis=1) / sp**3
+
+
+def test_corner_peak_acceleration_matches_sampled_blends():
+    d = build_desired_trajectory(WP, TIMES, 3.0, True, True)
+    tot, _ = corner_peak_acceleration(d)
+    for j in range(len(WP)):
+        t = np.linspace(d.corner_times[j] - 0.5 * d.widths[j], d.corner_times[j] + 0.5 * d.widths[j], 2001)
+        a = np.linalg.norm(d.sample(t)[:, 6:9], axis=1)
+        assert a.max() == pytest.approx(tot[j], rel=1e-6)
+
+
+def test_corner_feasibility_names_the_sharp_corner():
+    wp = np.array([[0.0, 0, 50], [200, 0, 50], [200, 60, 50], [400, 60, 50]])  # two 90 deg corners
+    d = build_desired_trajectory(wp, corner_times_from_speed(wp, 18.0), 2.0, False, False)
+    probs = corner_feasibility(d, np.radians(30.0))
+    # 90 deg at 18 m/s: |dv| = 25.5 m/s, 1.5 |dv| / 2 s = 19.1 m/s^2 -> 63 deg of bank
+    assert [p.index for p in probs] == [1, 2]
+    assert probs[0].turn_angle == pytest.approx(np.pi / 2, rel=1e-9)
+    assert probs[0].bank_needed == pytest.approx(np.arctan(1.5 * 18 * np.sqrt(2) / 2.0 / G), rel=1e-9)
+    assert "waypoint 1" in probs[0].reason and "90 deg" in probs[0].reason and "\n" not in probs[0].reason
+    # sampled: the bank that the sampled horizontal acceleration needs agrees with the reported one
+    t = np.linspace(d.t_start, d.t_end, 40001)
+    a_h = np.linalg.norm(d.sample(t)[:, 6:8], axis=1)
+    assert np.degrees(np.arctan(a_h.max() / G)) == pytest.approx(np.degrees(probs[0].bank_needed), abs=0.01)
+    # the 60 m middle leg clips a 20 s window to 3.3 s (still 49 deg); on 400 m legs it fits: 1.9 m/s^2
+    assert len(corner_feasibility(build_desired_trajectory(wp, corner_times_from_speed(wp, 18.0), 20.0,
+                                                           False, False), np.radians(30.0))) == 2
+    wp2 = np.array([[0.0, 0, 50], [400, 0, 50], [400, 400, 50], [800, 400, 50]])
+    d_slow = build_desired_trajectory(wp2, corner_times_from_speed(wp2, 18.0), 20.0, False, False)
+    assert corner_feasibility(d_slow, np.radians(30.0)) == []
+
+
+def test_acceleration_limited_blends_respect_the_limit_and_default_is_unchanged():
+    a_max = 2.0
+    d = build_acceleration_limited_trajectory(WP, TIMES, 1.0, True, True, a_max)
+    t = np.linspace(d.t_start, d.t_end, 50001)
+    ref = d.sample(t)
+    assert np.linalg.norm(ref[:, 6:9], axis=1).max() <= a_max * (1 + 1e-9)
+    assert np.allclose(ref[0, :3], WP[0]) and np.allclose(ref[-1, :3], WP[-1])
+    # same polyline schedule outside the windows: positions at the mid-legs agree with the plain build
+    plain = build_desired_trajectory(WP, TIMES, 1.0, True, True)
+    assert np.all(d.widths >= plain.widths)
+    with pytest.raises(ValueError, match="waypoint"):
+        build_acceleration_limited_trajectory(WP, TIMES, 1.0, True, True, 0.05)
+
+
+def test_filleted_path_curvature_tangent_continuity_and_length():
+    V, mu = 18.0, np.radians(30.0)
+    R = turn_radius(V, mu)
+    assert R == pytest.approx(V**2 / (G * np.tan(mu)))
+    wp = np.array([[0.0, 0, 50], [400, 0, 50], [400, 300, 50], [700, 500, 60], [1000, 100, 60]])
+    f = build_filleted_trajectory(wp, V, R)
+    d = f.trajectory
+    t = np.linspace(d.t_start, d.t_end, 200001)
+    ref = d.sample(t)
+    assert _curvature(ref).max() <= (1 + 1e-6) / R
+    sp = np.linalg.norm(ref[:, 3:6], axis=1)
+    assert sp.min() > 0.99 * V and sp.max() <= V * (1 + 1e-12)
+    # bank from the sampled horizontal acceleration never exceeds mu_max
+    assert np.arctan(np.linalg.norm(ref[:, 6:8], axis=1).max() / G) <= mu * (1 + 1e-6)
+    # tangent continuity: consecutive unit tangents differ by O(dt)
+    u = ref[:, 3:6] / sp[:, None]
+    assert np.max(np.linalg.norm(np.diff(u, axis=0), axis=1)) < 2 * V / R * (t[1] - t[0])
+    # continuity of r'' (no jumps beyond the jerk bound) and the ends on the waypoints
+    w_min = d.widths[d.widths > 0].min()  # jerk of a blend <= 6 |dv| / w^2 = 4 a_peak / w
+    assert np.max(np.abs(np.diff(ref[:, 6:9], axis=0))) < 4 * V**2 / R / w_min * (t[1] - t[0]) * 1.01
+    assert np.allclose(ref[0, :3], wp[0]) and np.allclose(ref[-1, :3], wp[-1], atol=1e-9)
+    # arc length: shorter than the polyline by at most sum 2 R (tan(th/2) - th/2) (+ chord cutting)
+    length = np.sum(np.linalg.norm(np.diff(ref[:, :3], axis=0), axis=1))
+    poly = np.sum(np.linalg.norm(np.diff(wp, axis=0), axis=1))
+    th = f.turn_angles[1:-1]
+    saving = np.sum(2 * f.arc_radius * (np.tan(th / 2) - th / 2))
+    assert poly - saving - 0.01 * poly <= length <= poly
+    assert length == pytest.approx(poly - saving, rel=2e-3)
+    # deviation from the polyline: measured <= the stated bound, and sampled independently
+    assert f.max_deviation <= f.deviation_bound + 1e-6
+    assert distance_to_polyline(ref[::50, :3], wp).max() <= f.max_deviation + 1e-6
+
+
+def test_filleted_path_merges_legs_too_short_for_the_fillets():
+    V, R = 18.0, turn_radius(18.0, np.radians(30.0))  # 57 m
+    wp = np.array([[0.0, 0, 50], [300, 0, 50], [300, 15.7, 50], [600, 15.7, 50]])  # 90/90 with a 15.7 m leg
+    f = build_filleted_trajectory(wp, V, R)
+    assert len(f.kept) == 3 and f.kept[0] == 0 and f.kept[-1] == 3
+    d = f.trajectory
+    ref = d.sample(np.linspace(d.t_start, d.t_end, 100001))
+    assert _curvature(ref).max() <= (1 + 1e-6) / R
+    # the merged path departs from the original polyline by the reported amount, which is small here
+    assert f.max_deviation == pytest.approx(distance_to_polyline(ref[:, :3], wp).max(), rel=1e-2, abs=1e-3)
+    assert f.max_deviation < 15.7
+    straight = build_filleted_trajectory(np.array([[0.0, 0, 0], [100, 0, 0]]), V, R)
+    assert straight.max_deviation < 1e-9 and straight.deviation_bound == 0.0

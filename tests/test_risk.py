@@ -1,0 +1,131 @@
+"""Clopper-Pearson bounds, runs needed, and the LC Gaussian risk figure."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import binom
+
+from sutm.stages.geometry import Prism
+from sutm.stages.risk import (clopper_pearson_interval, cp_lower, cp_upper, decorrelation_window,
+                              instant_probability, lc_risk, obstacle_halfspaces, runs_needed)
+
+# (k, n, one-sided 95 % upper, one-sided 95 % lower, two-sided 95 % lower, two-sided 95 % upper),
+# computed independently by 200-step bisection on scipy.stats.binom's CDF / survival function
+# (the two-sided pair is what statsmodels' proportion_confint(method="beta") returns).
+KNOWN = [
+    (0, 3000, 0.000998079011996587, 0.0, 0.0, 0.0012288708038255118),
+    (0, 10, 0.25886555089305224, 0.0, 0.0, 0.3084971078187608),
+    (3, 100, 0.07571079374983009, 0.008225829107652686, 0.006229971538306393, 0.08517605297428005),
+    (612, 10000, 0.06528823876063487, 0.05730228635246287, 0.056580357270024785, 0.06607717627225432),
+    (95, 100000, 0.0011265443745495363, 0.0007956200290361056, 0.0007686726174969853, 0.0011612030076373387),
+    (10, 10, 1.0, 0.7411344491069478, 0.6915028921812392, 1.0),
+]
+
+
+@pytest.mark.parametrize("k,n,up,lo,lo2,up2", KNOWN)
+def test_clopper_pearson_known_values(k, n, up, lo, lo2, up2):
+    assert cp_upper(k, n) == pytest.approx(up, rel=1e-9, abs=1e-15)
+    assert cp_lower(k, n) == pytest.approx(lo, rel=1e-9, abs=1e-15)
+    l2, u2 = clopper_pearson_interval(k, n)
+    assert l2 == pytest.approx(lo2, rel=1e-9, abs=1e-15) and u2 == pytest.approx(up2, rel=1e-9, abs=1e-15)
+
+
+def test_clopper_pearson_vectorized_and_defining_equation():
+    k = np.array([0, 1, 5, 50, 199])
+    n = np.array([200, 200, 200, 200, 200])
+    u, lo = cp_upper(k, n), cp_lower(k, n)
+    assert u.shape == (5,) and np.all(lo < k / n + 1e-15) and np.all(u > k / n)
+    # the defining tail equations of the exact bounds
+    assert np.allclose(binom.cdf(k, n, u), 0.05, rtol=1e-8)
+    assert np.allclose(binom.sf(k[1:] - 1, n[1:], lo[1:]), 0.05, rtol=1e-8)
+    assert cp_upper(0, 3000) == pytest.approx(1 - 0.05 ** (1 / 3000), rel=1e-12)
+
+
+@pytest.mark.parametrize("k,n", [(-1, 10), (11, 10), (0, 0), (1.5, 10), (np.nan, 10)])
+def test_clopper_pearson_rejects_bad_counts(k, n):
+    with pytest.raises(ValueError):
+        cp_upper(k, n)
+
+
+def test_runs_needed_zero_and_k_events():
+    # n >= ln(0.05)/ln(1 - p): 2994.2 -> 2995 for 1e-3 (the rounded 3/p rule says ~2,996)
+    assert runs_needed(1e-3) == math.ceil(math.log(0.05) / math.log1p(-1e-3)) == 2995
+    assert runs_needed(1e-4) == 29956
+    for p, k in [(1e-3, 0), (1e-3, 3), (0.01, 10), (0.2, 1)]:
+        n = runs_needed(p, k)
+        assert cp_upper(k, n) <= p < cp_upper(k, n - 1)
+    with pytest.raises(ValueError):
+        runs_needed(0.0)
+
+
+def _box(cx=0.0, cy=0.0, lx=10.0, ly=10.0, z0=0.0, z1=10.0):
+    return Prism.box("b", (cx, cy), (lx, ly), z0, z1)
+
+
+def test_instant_probability_single_face_is_exact_and_bounds_sampled_truth():
+    # a huge box whose only relevant face is x >= 5: P(inside) = P(x >= 5) exactly
+    big = Prism.box("big", (5.0 + 5e3, 0.0), (1e4, 1e4), -1e4, 1e4)
+    m = np.array([[2.0, 0.0, 0.0], [5.0, 0.0, 0.0], [8.0, 0.0, 0.0]])
+    S = np.broadcast_to(np.diag([4.0, 1.0, 1.0]), (3, 3, 3)).copy()
+    p = instant_probability(m, S, obstacle_halfspaces([big]))[:, 0]
+    from scipy.stats import norm
+    assert np.allclose(p, norm.sf((5.0 - m[:, 0]) / 2.0), rtol=1e-12)
+    # a small rotated box near a correlated Gaussian: the bound is >= the sampled probability
+    rng = np.random.default_rng(3)
+    pr = Prism.box("r", (2.0, 1.0), (3.0, 2.0), 0.0, 2.0, yaw=0.4)
+    L = np.array([[1.0, 0, 0], [0.6, 0.8, 0], [0.1, -0.2, 0.7]])
+    cov = L @ L.T
+    mean = np.array([0.0, 0.0, 1.0])
+    z = rng.multivariate_normal(mean, cov, 400_000)
+    A, b = pr.halfspaces()
+    truth = np.mean(np.all(z @ A.T <= b, axis=1))
+    bound = instant_probability(mean[None], cov[None], [(A, b)])[0, 0]
+    assert truth > 1e-3 and bound >= truth - 3 * math.sqrt(truth / 4e5)
+
+
+def test_instant_probability_zero_covariance_and_shapes():
+    pr = _box()
+    m = np.array([[0.0, 0.0, 5.0], [20.0, 0.0, 5.0], [5.0, 0.0, 5.0]])  # inside, outside, on a face
+    p = instant_probability(m, np.zeros((3, 3, 3)), obstacle_halfspaces([pr, _box(cx=100.0)]))
+    assert p.shape == (3, 2)
+    assert p[0, 0] == 1.0 and p[1, 0] == 0.0 and p[2, 0] == 1.0 and np.all(p[:, 1] == 0.0)
+    with pytest.raises(ValueError):
+        instant_probability(m[:, :2], np.zeros((3, 3, 3)), obstacle_halfspaces([pr]))
+    with pytest.raises(ValueError):
+        instant_probability(m * np.nan, np.zeros((3, 3, 3)), obstacle_halfspaces([pr]))
+
+
+def test_instant_probability_blocks_do_not_change_results():
+    rng = np.random.default_rng(0)
+    M = 301
+    m = rng.normal(0, 8, (M, 3))
+    G = rng.normal(0, 1, (M, 3, 3))
+    S = G @ np.swapaxes(G, 1, 2)
+    hs = obstacle_halfspaces([_box(), _box(cx=12.0, lx=4.0), Prism.polygon("p", [[0, 20], [6, 22], [3, 27]], 0, 9)])
+    assert np.array_equal(instant_probability(m, S, hs, block=7), instant_probability(m, S, hs))
+
+
+def test_lc_risk_windows_and_union():
+    t = np.arange(0.0, 10.0 + 1e-9, 0.5)  # 21 instants
+    M = len(t)
+    m = np.zeros((M, 3))
+    m[:, 0] = 3.0  # 2 m outside the face x = 5 of a wide box
+    S = np.broadcast_to(np.eye(3), (M, 3, 3)).copy()
+    big = Prism.box("big", (5.0 + 5e3, 0.0), (1e4, 1e4), -1e4, 1e4)
+    r = lc_risk(t, m, S, obstacle_halfspaces([big]), window_s=2.0, obstacle_names=["big"])
+    p1 = r.per_instant[0, 0]
+    assert r.windowed[0] == pytest.approx(6 * p1)  # windows [0,2),[2,4),...,[10,12): 6 windows
+    assert r.union_instants[0] == pytest.approx(M * p1)
+    assert r.any_windowed == pytest.approx(6 * p1) and r.table()[0]["obstacle"] == "big"
+    with pytest.raises(ValueError):
+        lc_risk(t, m, S, obstacle_halfspaces([big]), window_s=0.0)
+
+
+def test_decorrelation_window():
+    assert decorrelation_window([200.0, 200.0, 50.0], 10.0, floor=0.0) == pytest.approx(20.0)
+    assert decorrelation_window([100.0], 0.0) == pytest.approx(100.0)  # floor 1 m/s
+    with pytest.raises(ValueError):
+        decorrelation_window([0.0], 5.0)
