@@ -226,3 +226,125 @@ def lc_risk(t: np.ndarray, center: np.ndarray, cov: np.ndarray, halfspaces, wind
                   any_union_instants=float(min(p_any.sum(), 1.0)),
                   any_windowed=float(min(_window_sum(t, p_any[:, None], w)[0], 1.0)),
                   obstacle_names=names)
+
+
+# ---------------------------------------------------------------------------------------------
+# Whole-flight bound by the Rice formula (expected number of entries)
+# ---------------------------------------------------------------------------------------------
+#
+# A run that is ever inside a prism during [t_0, t_end] is inside at t_0 or enters it through some
+# face k: h_k = a_k^T z - b_k crosses 0 downwards while the other faces hold. Hence
+#   P(ever inside) <= P(inside at t_0) + sum_k E[N_k],
+#   E[N_k] = int E[(-hdot_k)^+ 1{a_j^T z <= b_j, j != k} | h_k = 0] p_{h_k}(0) dt       (Rice)
+#          <= int min(E[(-hdot_k)^+ | .], sqrt(E[((-hdot_k)^+)^2 | .] min_j P(a_j^T z <= b_j | .))) p dt
+# (1_A <= 1, and Cauchy-Schwarz), all Gaussian conditionals of (z, zdot) with LC's joint position-velocity moments.
+# Rigorous for a Gaussian process with a differentiable position, up to the time quadrature
+# (trapezoid on the output grid); as optimistic as LC's covariance is.
+
+
+FLUX_FLOOR = 1e-200  # [1/s] crossing densities below this are dropped (their integral is < 1e-190)
+
+
+def velocity_moments(P: np.ndarray, J: np.ndarray, position_index=(0, 1, 2)) -> tuple[np.ndarray, np.ndarray]:
+    """(cov_pv (M,3,3) = Cov(dr, dr'), cov_vv (M,3,3) = Cov(dr')) for dr' = J dx: P (M,n,n) the LC
+    covariance, J (M,3,n) the position rows of the state Jacobian A (for the quadrotor the selector of
+    vx, vy, vz). [m^2/s], [m^2/s^2]."""
+    P = np.asarray(P, float)
+    J = np.asarray(J, float)
+    i = np.asarray(position_index)
+    PJ = P @ np.swapaxes(J, 1, 2)  # (M, n, 3)
+    return PJ[:, i, :], J @ PJ
+
+
+def _neg_part_moments(mu: np.ndarray, sd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(E[X^-], E[(X^-)^2]) for X ~ N(mu, sd^2), X^- = max(-X, 0) (sd = 0 allowed):
+    sd phi(r) - mu Phi(-r) and (mu^2 + sd^2) Phi(-r) - mu sd phi(r), r = mu/sd."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.where(sd > 0, mu / np.where(sd > 0, sd, 1.0), np.where(mu < 0, -np.inf, np.inf))
+        phi = np.where(np.isfinite(r), np.exp(-0.5 * r * r) / math.sqrt(2 * math.pi), 0.0)
+        cdf = ndtr(-r)
+        e1 = sd * phi - mu * cdf
+        e2 = (mu * mu + sd * sd) * cdf - mu * sd * phi
+    return np.maximum(e1, 0.0), np.maximum(e2, 0.0)
+
+
+@dataclass(frozen=True)
+class EntryBound:
+    """Rice-formula upper bound of P(ever inside) over the flight: per_obstacle (O,), any (union over
+    obstacles, clipped to 1), initial (O,) the per-instant bound at t_0, rate (M, O) the entry-rate
+    integrand [1/s], obstacle_names."""
+
+    per_obstacle: np.ndarray
+    any: float
+    initial: np.ndarray
+    rate: np.ndarray
+    obstacle_names: tuple[str, ...]
+
+
+def rice_entry_bound(t, center, cov, vel_mean, cov_pv, cov_vv, halfspaces, obstacle_names=None) -> EntryBound:
+    """Whole-flight Gaussian bound of P(ever inside) per obstacle (see the section comment).
+
+    t (M,) [s]; center (M,3) [m]; cov (M,3,3) [m^2]; vel_mean (M,3) [m/s] mean velocity; cov_pv
+    (M,3,3) Cov(position, velocity); cov_vv (M,3,3) velocity covariance. Faces with zero position
+    variance along their normal contribute no crossing density (a deterministic coordinate crosses
+    only if the mean does, which the initial term and the mean's own clearance show).
+    """
+    t = np.asarray(t, float)
+    m = np.asarray(center, float)
+    S = np.asarray(cov, float)
+    v = np.asarray(vel_mean, float)
+    C = np.asarray(cov_pv, float)
+    W = np.asarray(cov_vv, float)
+    M = len(t)
+    for name, arr, shp in (("center", m, (M, 3)), ("cov", S, (M, 3, 3)), ("vel_mean", v, (M, 3)),
+                           ("cov_pv", C, (M, 3, 3)), ("cov_vv", W, (M, 3, 3))):
+        if arr.shape != shp:
+            raise ValueError(f"{name} must have shape {shp}, got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"{name} must be finite")
+    if t.ndim != 1 or np.any(np.diff(t) < 0) or not np.all(np.isfinite(t)):
+        raise ValueError("t must be a finite, non-decreasing 1-D array")
+    O = len(halfspaces)
+    names = tuple(obstacle_names) if obstacle_names is not None else tuple(f"obstacle{i}" for i in range(O))
+    S = 0.5 * (S + np.swapaxes(S, 1, 2))
+    W = 0.5 * (W + np.swapaxes(W, 1, 2))
+    rate = np.zeros((M, O))
+    p0 = instant_probability(m[:1], S[:1], halfspaces)[0] if M else np.zeros(O)
+    groups: dict[int, list[int]] = {}
+    for o, (_, b) in enumerate(halfspaces):
+        groups.setdefault(np.asarray(b).size, []).append(o)
+    for F, members in groups.items():  # obstacles with the same face count, batched (axis g)
+        A = np.stack([np.asarray(halfspaces[o][0], float).reshape(F, 3) for o in members])  # (G,F,3)
+        b = np.stack([np.asarray(halfspaces[o][1], float).reshape(F) for o in members])  # (G,F)
+        gap = b[None] - np.einsum("mi,gfi->mgf", m, A)  # (M,G,F): b - a^T m
+        SA = np.einsum("mij,gfj->mgfi", S, A)  # Sigma a_f
+        var = np.einsum("mgfi,gfi->mgf", SA, A)
+        cross = np.einsum("gfi,mij,gfj->mgf", A, C, A)  # Cov(a^T z, a^T zdot)
+        vv = np.einsum("gfi,mij,gfj->mgf", A, W, A)
+        ok = var > 1e-300
+        vs = np.where(ok, var, 1.0)
+        mu_c = np.einsum("mi,gfi->mgf", v, A) + cross / vs * gap  # E[hdot_k | h_k = 0]
+        sd_c = np.sqrt(np.maximum(vv - cross * cross / vs, 0.0))
+        e1, e2 = _neg_part_moments(mu_c, sd_c)
+        dens = np.where(ok, np.exp(-0.5 * gap * gap / vs) / np.sqrt(2 * math.pi * vs), 0.0)
+        flux = e1 * dens  # the Rice crossing density of the face's plane, without the other faces
+        rows = np.nonzero(flux.max(axis=2) > FLUX_FLOOR)  # (instant, obstacle) pairs that matter
+        mi, gi = rows
+        # other faces j given a_k^T z = b_k: mean a_j^T m + (a_j^T S a_k / a_k^T S a_k) gap_k
+        SAr, gr, vr, varr = SA[mi, gi], gap[mi, gi], vs[mi, gi], var[mi, gi]  # (R,F,3), (R,F) ...
+        cjk = np.einsum("rki,rji->rkj", SAr, A[gi])
+        gap_j = gr[:, None, :] - cjk / vr[..., None] * gr[..., None]  # b_j - E[a_j^T z | h_k = 0]
+        sd_j = np.sqrt(np.maximum(varr[:, None, :] - cjk * cjk / vr[..., None], 0.0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            zj = np.where(sd_j > 0, gap_j / np.where(sd_j > 0, sd_j, 1.0), np.where(gap_j >= 0, np.inf, -np.inf))
+        zj[:, np.arange(F), np.arange(F)] = np.inf  # exclude j = k
+        pA = np.ones_like(flux)
+        pA[mi, gi] = ndtr(zj.min(axis=2))
+        # E[hdot^- 1_A | h = 0] <= min(E[hdot^-], sqrt(E[(hdot^-)^2] P(A | h = 0)))
+        flux = np.minimum(flux, np.sqrt(e2 * pA) * dens)
+        rate[:, members] = np.sum(flux, axis=2)
+    dt = np.diff(t)[:, None]
+    integral = np.sum(0.5 * dt * (rate[1:] + rate[:-1]), axis=0) if M > 1 else np.zeros(O)
+    per = np.minimum(p0 + integral, 1.0)
+    return EntryBound(per_obstacle=per, any=float(min(per.sum(), 1.0)), initial=p0, rate=rate,
+                      obstacle_names=names)

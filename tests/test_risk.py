@@ -129,3 +129,63 @@ def test_decorrelation_window():
     assert decorrelation_window([100.0], 0.0) == pytest.approx(100.0)  # floor 1 m/s
     with pytest.raises(ValueError):
         decorrelation_window([0.0], 5.0)
+
+
+# --- whole-flight Rice bound ---------------------------------------------------------------
+
+from sutm.stages.risk import rice_entry_bound, velocity_moments  # noqa: E402
+
+
+def _harmonic_process(n_paths, t, sig, om, rng, m0):
+    """z(t) = m0 + sum_c sig_c (xi_c cos(om_c t) + zeta_c sin(om_c t)): stationary Gaussian, smooth,
+    Var z_c = sig_c^2, Cov(z_c, zdot_c) = 0, Var zdot_c = (sig_c om_c)^2."""
+    xi = rng.standard_normal((n_paths, 1, 3))
+    ze = rng.standard_normal((n_paths, 1, 3))
+    ph = om[None, None, :] * t[None, :, None]
+    return m0 + sig * (xi * np.cos(ph) + ze * np.sin(ph))
+
+
+def _moments(t, sig, om, m0):
+    M = len(t)
+    S = np.broadcast_to(np.diag(sig**2), (M, 3, 3)).copy()
+    W = np.broadcast_to(np.diag((sig * om) ** 2), (M, 3, 3)).copy()
+    return np.broadcast_to(m0, (M, 3)).copy(), S, np.zeros((M, 3)), np.zeros((M, 3, 3)), W
+
+
+@pytest.mark.parametrize("c", [1.5, 2.5, 3.5])
+def test_rice_bound_half_space_matches_the_rice_formula_and_bounds_simulation(c):
+    rng = np.random.default_rng(11)
+    sig, om, m0 = np.array([1.0, 1.0, 1.0]), np.array([0.7, 0.3, 0.5]), np.zeros(3)
+    t = np.linspace(0.0, 20.0, 2001)
+    big = Prism.box("big", (c + 5e3, 0.0), (1e4, 1e4), -1e4, 1e4)  # {x >= c}
+    eb = rice_entry_bound(t, *_moments(t, sig, om, m0), obstacle_halfspaces([big]))
+    from scipy.stats import norm
+    rice = norm.sf(c) + 20.0 * om[0] / (2 * np.pi) * np.exp(-0.5 * c * c)
+    assert eb.per_obstacle[0] == pytest.approx(min(rice, 1.0), rel=1e-3)
+    z = _harmonic_process(20000, t[::4], sig, om, rng, m0)
+    ever = np.mean(np.any(z[:, :, 0] >= c, axis=1))
+    assert eb.per_obstacle[0] >= ever
+
+
+def test_rice_bound_small_prism_bounds_simulation():
+    rng = np.random.default_rng(5)
+    sig, om = np.array([1.5, 1.0, 0.5]), np.array([0.6, 0.9, 0.4])
+    m0 = np.array([0.0, 0.0, 10.0])
+    t = np.linspace(0.0, 30.0, 1501)
+    pr = Prism.box("b", (3.0, 1.0), (2.0, 4.0), 0.0, 12.0, yaw=0.3)
+    eb = rice_entry_bound(t, *_moments(t, sig, om, m0), obstacle_halfspaces([pr]), ["b"])
+    z = _harmonic_process(20000, t[::3], sig, om, rng, m0)
+    A, b = pr.halfspaces()
+    ever = np.mean(np.any(np.all(z @ A.T <= b, axis=-1), axis=1))
+    assert 0.005 < ever <= eb.per_obstacle[0] <= 5 * ever
+    assert eb.any == pytest.approx(eb.per_obstacle[0]) and eb.rate.shape == (len(t), 1)
+
+
+def test_velocity_moments_selects_the_velocity_block():
+    rng = np.random.default_rng(1)
+    G = rng.normal(size=(4, 6, 6))
+    P = G @ np.swapaxes(G, 1, 2)
+    J = np.zeros((4, 3, 6))
+    J[:, :, 3:] = np.eye(3)
+    cpv, cvv = velocity_moments(P, J)
+    assert np.allclose(cpv, P[:, :3, 3:]) and np.allclose(cvv, P[:, 3:, 3:])
