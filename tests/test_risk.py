@@ -189,3 +189,46 @@ def test_velocity_moments_selects_the_velocity_block():
     J[:, :, 3:] = np.eye(3)
     cpv, cvv = velocity_moments(P, J)
     assert np.allclose(cpv, P[:, :3, 3:]) and np.allclose(cvv, P[:, 3:, 3:])
+
+
+@pytest.mark.slow
+def test_city_declared_plan_lc_bounds_against_monte_carlo():
+    """city.yaml's declared plan (~6 % of runs enter b23): the Rice bound from LC is >= the Monte
+    Carlo's 95 % Clopper-Pearson lower bound (measured 0.166 vs 0.061 at 10k runs), while the
+    windowed per-instant estimate is not conservative here (0.023: LC's lateral variance is
+    optimistic for this quadrotor, see the README)."""
+    from pathlib import Path
+
+    from sutm.pipeline.run import prepare, tube_and_scan
+    from sutm.pipeline.scenario import gust_parameters, load_scenario
+    from sutm.stages.lc import propagate_covariance
+    from sutm.stages.mc import run_monte_carlo
+    from sutm.stages.nominal import simulate_nominal
+
+    path = Path(__file__).resolve().parents[1] / "scenarios" / "city.yaml"
+    s, text = load_scenario(path)
+    prep = prepare(s, text, str(path))
+    nom = simulate_nominal(prep.model, prep.params, prep.desired, prep.grid)
+    lc = propagate_covariance(prep.model, prep.params, nom, prep.P0)
+    tube, _ = tube_and_scan(prep, nom, lc)
+    idx = tube.index
+    J = np.array([prep.model.jacobians(nom.x[i], nom.ref[i], prep.params)[0][:3] for i in idx])
+    vel = np.gradient(nom.x[:, :3], nom.t, axis=0)[idx]
+    cpv, cvv = velocity_moments(lc.P[idx], J, prep.model.position_index)
+    hs = obstacle_halfspaces(prep.obstacles.prisms)
+    names = prep.obstacles.names
+    rice = rice_entry_bound(tube.t, tube.center, tube.cov, vel, cpv, cvv, hs, names)
+    runs = 4000
+    mc = run_monte_carlo(prep.model, prep.params, nom, prep.P0, prep.obstacles, runs, prep.seed, 0)
+    b23 = names.index("b23")
+    k = int(mc.collision_count[b23])
+    assert k > 100  # a measurable rate
+    assert rice.per_obstacle[b23] >= cp_lower(k, runs)
+    assert rice.per_obstacle[b23] <= 10 * cp_upper(k, runs)  # conservative, not vacuous
+    # every other building: MC saw (almost) nothing and the bound says so too
+    others = np.delete(np.arange(len(names)), b23)
+    assert np.all(rice.per_obstacle[others] < 1e-6) and mc.collision_count[others].sum() == 0
+    _, L = gust_parameters(s)
+    V = float(np.linalg.norm(nom.x[:, 3:6] - np.asarray(s.wind.mean), axis=1).mean())
+    win = lc_risk(tube.t, tube.center, tube.cov, hs, decorrelation_window(L, V), names)
+    assert win.windowed[b23] < k / runs < rice.per_obstacle[b23]
