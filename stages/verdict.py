@@ -196,3 +196,38 @@ def _runs_at_rate(rate: float, budget: float) -> int:
         else:
             lo = mid + 1
     return lo
+
+
+# ---------------------------------------------------------------------------------------------
+# Adapters from the stage outputs (plain arrays in, so the verdict does not depend on their types)
+# ---------------------------------------------------------------------------------------------
+
+
+def tube_violations(names, first_t, last_t) -> tuple[TubeViolation, ...]:
+    """TubeViolation per obstacle with a finite first violation time, e.g. from ScanResult's
+    names, first_violation_t, last_violation_t [s] (NaN = no violation)."""
+    first = np.asarray(first_t, float)
+    last = np.asarray(last_t, float)
+    return tuple(TubeViolation(str(n), float(a), float(b)) for n, a, b in zip(names, first, last)
+                 if np.isfinite(a))
+
+
+def variance_ratio(channels, rel_dev, ci_half, t=None, settle_time: float = 0.0,
+                   wanted=("x", "y", "z")) -> dict:
+    """{channel: (ratio, upper95)} of the MC/LC variance ratio per position channel, e.g. from
+    MCvsLC's channels, rel_dev (K+1, C) = MC/LC - 1 and ci_half (K+1, C): the largest upper limit
+    1 + rel_dev + ci_half over times >= settle_time (NaNs ignored) and the ratio at that time;
+    channels never compared are left out."""
+    rel = np.asarray(rel_dev, float)
+    ci = np.asarray(ci_half, float)
+    use = np.ones(rel.shape[0], bool) if t is None else np.asarray(t, float) >= settle_time - 1e-9
+    out = {}
+    for c, name in enumerate(channels):
+        if name not in wanted:
+            continue
+        up = np.where(use & np.isfinite(rel[:, c]) & np.isfinite(ci[:, c]), 1.0 + rel[:, c] + ci[:, c], -np.inf)
+        if not np.isfinite(up.max(initial=-np.inf)):
+            continue
+        k = int(np.argmax(up))
+        out[str(name)] = (float(1.0 + rel[k, c]), float(up[k]))
+    return out

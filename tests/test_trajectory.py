@@ -172,3 +172,36 @@ def test_filleted_path_merges_legs_too_short_for_the_fillets():
     assert f.max_deviation < 15.7
     straight = build_filleted_trajectory(np.array([[0.0, 0, 0], [100, 0, 0]]), V, R)
     assert straight.max_deviation < 1e-9 and straight.deviation_bound == 0.0
+
+
+def test_fixed_wing_nominal_flies_the_filleted_plan_within_the_bank_limit():
+    """The fixed-wing nominal (paper_fixedwing's vehicle) on a sharp-cornered plan at 18 m/s: the
+    blended plan commands far beyond 30 deg of bank, the filleted one stays within it (29.3 deg
+    measured) and tracks its desired path within a few metres."""
+    from pathlib import Path
+
+    from sutm.pipeline.run import prepare
+    from sutm.pipeline.scenario import load_scenario
+    from sutm.stages.nominal import TimeGrid, simulate_nominal
+
+    path = Path(__file__).resolve().parents[1] / "scenarios" / "paper_fixedwing.yaml"
+    s, text = load_scenario(path)
+    prep = prepare(s, text, str(path))
+    names = prep.model.state_names
+    V, mu = 18.0, np.radians(30.0)
+    wp = np.array([[0, 0, 50], [400, 0, 50], [400, 15.7, 50], [700, 200, 50], [900, -100, 50]], float)
+
+    def fly(d):
+        nom = simulate_nominal(prep.model, prep.params, d, TimeGrid.covering(d.t_end - d.t_start, 0.01, 10))
+        bank = s.vehicle.gains.kappa_mu * (nom.x[:, names.index("psi_des")] - nom.x[:, names.index("psi")])
+        return (np.degrees(np.abs(bank).max()), np.linalg.norm(nom.x[:, :3] - nom.ref[:, :3], axis=1).max(),
+                nom.x[:, names.index("V")])
+
+    blended = build_desired_trajectory(wp, corner_times_from_speed(wp, V), 2.0, False, False)
+    assert len(corner_feasibility(blended, mu)) == 3
+    bank_b, _, _ = fly(blended)
+    f = build_filleted_trajectory(wp, V, turn_radius(V, mu))
+    assert corner_feasibility(f.trajectory, mu) == []
+    bank_f, err_f, v_f = fly(f.trajectory)
+    assert bank_b > 60.0 and bank_f <= 31.0
+    assert err_f < 6.0 and 0.9 * V < v_f.min() and v_f.max() < 1.1 * V

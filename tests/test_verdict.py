@@ -120,3 +120,20 @@ def test_never_a_false_safe(e):
         assert v.verdict == "UNSAFE"
     if e.tube_clear and e.mc_ran and v.verdict == "UNSAFE":
         assert "mc_lower_bound_exceeds_budget" in v.codes
+
+
+def test_adapters_from_stage_arrays():
+    import numpy as np
+
+    from sutm.stages.verdict import tube_violations, variance_ratio
+
+    v = tube_violations(("a", "b23", "c"), [np.nan, 23.0, np.nan], [np.nan, 31.0, np.nan])
+    assert v == (TubeViolation("b23", 23.0, 31.0),)
+    t = np.array([0.0, 1.0, 2.0, 3.0])
+    rel = np.array([[np.nan, 5.0, 0.0], [0.1, 0.3, 0.0], [0.05, 0.4, 0.0], [0.0, 0.2, 0.01]])
+    ci = np.full((4, 3), 0.03)
+    r = variance_ratio(("x", "y", "vx"), rel, ci, t=t, settle_time=1.0)
+    assert set(r) == {"x", "y"}
+    assert r["y"] == pytest.approx((1.4, 1.43)) and r["x"] == pytest.approx((1.1, 1.13))
+    d = decide_verdict(ev(True, 10000, variance_ratio=r))
+    assert d.verdict == "SAFE" and d.codes.count("lc_optimistic") == 2
