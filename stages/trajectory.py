@@ -202,7 +202,7 @@ def corner_feasibility(traj: DesiredTrajectory, max_bank: float, gravity: float 
 
 def acceleration_limited_widths(waypoints, corner_times, blend_time: float, start_at_rest: bool,
                                 end_at_rest: bool, max_acceleration: float) -> np.ndarray:
-    """Blend windows [s] w_j = max(blend_time, 1.5 |dv_j| / a_max) so that every corner's commanded
+    """Blend windows [s] w_j = max(min(blend_time, room_j), 1.5 |dv_j| / a_max) so that every corner's commanded
     acceleration stays <= max_acceleration [m/s^2]; raises ValueError naming the first corner whose
     window does not fit in half of its adjacent legs (slow the plan down or lengthen the legs)."""
     a_max = float(max_acceleration)
@@ -217,7 +217,7 @@ def acceleration_limited_widths(waypoints, corner_times, blend_time: float, star
         j = int(bad[0])
         raise ValueError(f"corner at waypoint {j} needs a {need[j]:.2f} s blend window to keep the acceleration "
                          f"<= {a_max:g} m/s^2 but its legs leave {room[j]:.2f} s")
-    return np.maximum(blend_time, need)
+    return np.maximum(np.minimum(blend_time, room), need)
 
 
 def build_acceleration_limited_trajectory(waypoints, corner_times, blend_time: float, start_at_rest: bool,
@@ -276,14 +276,21 @@ def _turns(p: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.arccos(c), [0.0]])
 
 
-def distance_to_polyline(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
-    """Distance [m] of each point (M,3) to the polyline poly (N,3), vectorized over segments."""
+def distance_to_polyline(points: np.ndarray, poly: np.ndarray, block: int = 1 << 20) -> np.ndarray:
+    """Distance [m] of each point (M,3) to the polyline poly (N,3), vectorized over segments
+    (points processed in blocks so that block ~ points x segments stays bounded)."""
+    points = np.asarray(points, float)
     a, b = poly[:-1], poly[1:]
     ab = b - a
     L2 = np.maximum(np.sum(ab * ab, axis=1), 1e-300)
-    s = np.clip(np.einsum("msk,sk->ms", points[:, None, :] - a[None], ab) / L2, 0.0, 1.0)
-    q = a[None] + s[..., None] * ab[None]
-    return np.min(np.linalg.norm(points[:, None, :] - q, axis=2), axis=1)
+    out = np.empty(len(points))
+    step = max(1, block // max(len(a), 1))
+    for i in range(0, len(points), step):
+        p = points[i:i + step]
+        s = np.clip(np.einsum("msk,sk->ms", p[:, None, :] - a[None], ab) / L2, 0.0, 1.0)
+        q = a[None] + s[..., None] * ab[None]
+        out[i:i + step] = np.min(np.linalg.norm(p[:, None, :] - q, axis=2), axis=1)
+    return out
 
 
 def build_filleted_trajectory(waypoints, speed: float, radius: float) -> FilletedPlan:
@@ -298,8 +305,8 @@ def build_filleted_trajectory(waypoints, speed: float, radius: float) -> Fillete
     """
     p0 = np.asarray(waypoints, float)
     V = float(speed)
-    if p0.ndim != 2 or p0.shape[1] != 3 or len(p0) < 2:
-        raise ValueError("waypoints must be (N+1, 3) with N >= 1")
+    if p0.ndim != 2 or p0.shape[1] != 3 or len(p0) < 2 or not np.all(np.isfinite(p0)):
+        raise ValueError("waypoints must be finite, (N+1, 3) with N >= 1")
     if not (np.isfinite(V) and V > 0 and np.isfinite(radius) and radius > 0):
         raise ValueError("speed and radius must be positive")
     if np.any(np.linalg.norm(np.diff(p0, axis=0), axis=1) <= 0):
@@ -321,6 +328,9 @@ def build_filleted_trajectory(waypoints, speed: float, radius: float) -> Fillete
         i = int(bad[np.argmax(need[bad] - legs[bad])])
         cand = [j for j in (i, i + 1) if 0 < j < len(p) - 1]
         drop = min(cand, key=lambda j: th[j])
+        if np.linalg.norm(p[drop + 1] - p[drop - 1]) <= 1e-9 * max(R, 1.0):
+            raise ValueError(f"waypoint {int(keep[drop])} cannot be merged away (its neighbours coincide): "
+                             f"the plan turns back within the turn radius {radius:.1f} m")
         keep = np.delete(keep, drop)
     pts = [p[0]]
     for j in range(1, len(p) - 1):

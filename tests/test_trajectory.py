@@ -205,3 +205,33 @@ def test_fixed_wing_nominal_flies_the_filleted_plan_within_the_bank_limit():
     bank_f, err_f, v_f = fly(f.trajectory)
     assert bank_b > 60.0 and bank_f <= 31.0
     assert err_f < 6.0 and 0.9 * V < v_f.min() and v_f.max() < 1.1 * V
+
+
+def test_acceleration_limit_that_does_not_bind_changes_nothing():
+    loose = build_acceleration_limited_trajectory(WP, TIMES, 30.0, True, True, 1e6)
+    plain = build_desired_trajectory(WP, TIMES, 30.0, True, True)
+    assert np.array_equal(loose.widths, plain.widths) and np.allclose(loose.corner_times, plain.corner_times)
+    t = np.linspace(0.0, plain.t_end, 997)
+    assert np.allclose(loose.sample(t), plain.sample(t), atol=1e-9)
+
+
+@pytest.mark.parametrize("wp", [
+    np.array([[0.0, 0, 0], [100, 0, 0], [0, 1, 0]]),  # a U-turn
+    np.array([[0.0, 0, 0], [100, 0, 0], [100, 1, 0], [200, 1, 0], [200, 2, 0]]),  # zig-zag of 1 m legs
+    np.array([[0.0, 0, 0], [10, 0, 0], [10, 10, 0], [0, 10, 0], [0, 0.5, 0]]),  # a tight square
+])
+def test_filleted_path_survives_hostile_polylines(wp):
+    V, R = 18.0, turn_radius(18.0, np.radians(30.0))
+    f = build_filleted_trajectory(wp, V, R)
+    d = f.trajectory
+    ref = d.sample(np.linspace(d.t_start, d.t_end, 20001))
+    assert np.all(np.isfinite(ref)) and _curvature(ref).max() <= (1 + 1e-6) / R
+    assert np.allclose(ref[0, :3], wp[0]) and np.allclose(ref[-1, :3], wp[-1], atol=1e-9)
+    assert f.max_deviation == pytest.approx(distance_to_polyline(ref[:, :3], wp).max(), abs=1e-2 * R)
+    with pytest.raises(ValueError):
+        build_filleted_trajectory(wp * np.nan, V, R)
+
+
+def test_filleted_path_rejects_a_turn_back_onto_the_start():
+    with pytest.raises(ValueError, match="waypoint 1 cannot be merged"):
+        build_filleted_trajectory(np.array([[0.0, 0, 0], [100, 0, 0], [0, 0, 0]]), 18.0, 57.0)
