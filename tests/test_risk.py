@@ -1,0 +1,234 @@
+"""Clopper-Pearson bounds, runs needed, and the LC Gaussian risk figure."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import binom
+
+from sutm.stages.geometry import Prism
+from sutm.stages.risk import (clopper_pearson_interval, cp_lower, cp_upper, decorrelation_window,
+                              instant_probability, lc_risk, obstacle_halfspaces, runs_needed)
+
+# (k, n, one-sided 95 % upper, one-sided 95 % lower, two-sided 95 % lower, two-sided 95 % upper),
+# computed independently by 200-step bisection on scipy.stats.binom's CDF / survival function
+# (the two-sided pair is what statsmodels' proportion_confint(method="beta") returns).
+KNOWN = [
+    (0, 3000, 0.000998079011996587, 0.0, 0.0, 0.0012288708038255118),
+    (0, 10, 0.25886555089305224, 0.0, 0.0, 0.3084971078187608),
+    (3, 100, 0.07571079374983009, 0.008225829107652686, 0.006229971538306393, 0.08517605297428005),
+    (612, 10000, 0.06528823876063487, 0.05730228635246287, 0.056580357270024785, 0.06607717627225432),
+    (95, 100000, 0.0011265443745495363, 0.0007956200290361056, 0.0007686726174969853, 0.0011612030076373387),
+    (10, 10, 1.0, 0.7411344491069478, 0.6915028921812392, 1.0),
+]
+
+
+@pytest.mark.parametrize("k,n,up,lo,lo2,up2", KNOWN)
+def test_clopper_pearson_known_values(k, n, up, lo, lo2, up2):
+    assert cp_upper(k, n) == pytest.approx(up, rel=1e-9, abs=1e-15)
+    assert cp_lower(k, n) == pytest.approx(lo, rel=1e-9, abs=1e-15)
+    l2, u2 = clopper_pearson_interval(k, n)
+    assert l2 == pytest.approx(lo2, rel=1e-9, abs=1e-15) and u2 == pytest.approx(up2, rel=1e-9, abs=1e-15)
+
+
+def test_clopper_pearson_vectorized_and_defining_equation():
+    k = np.array([0, 1, 5, 50, 199])
+    n = np.array([200, 200, 200, 200, 200])
+    u, lo = cp_upper(k, n), cp_lower(k, n)
+    assert u.shape == (5,) and np.all(lo < k / n + 1e-15) and np.all(u > k / n)
+    # the defining tail equations of the exact bounds
+    assert np.allclose(binom.cdf(k, n, u), 0.05, rtol=1e-8)
+    assert np.allclose(binom.sf(k[1:] - 1, n[1:], lo[1:]), 0.05, rtol=1e-8)
+    assert cp_upper(0, 3000) == pytest.approx(1 - 0.05 ** (1 / 3000), rel=1e-12)
+
+
+@pytest.mark.parametrize("k,n", [(-1, 10), (11, 10), (0, 0), (1.5, 10), (np.nan, 10)])
+def test_clopper_pearson_rejects_bad_counts(k, n):
+    with pytest.raises(ValueError):
+        cp_upper(k, n)
+
+
+def test_runs_needed_zero_and_k_events():
+    # n >= ln(0.05)/ln(1 - p): 2994.2 -> 2995 for 1e-3 (the rounded 3/p rule says ~2,996)
+    assert runs_needed(1e-3) == math.ceil(math.log(0.05) / math.log1p(-1e-3)) == 2995
+    assert runs_needed(1e-4) == 29956
+    for p, k in [(1e-3, 0), (1e-3, 3), (0.01, 10), (0.2, 1)]:
+        n = runs_needed(p, k)
+        assert cp_upper(k, n) <= p < cp_upper(k, n - 1)
+    with pytest.raises(ValueError):
+        runs_needed(0.0)
+
+
+def _box(cx=0.0, cy=0.0, lx=10.0, ly=10.0, z0=0.0, z1=10.0):
+    return Prism.box("b", (cx, cy), (lx, ly), z0, z1)
+
+
+def test_instant_probability_single_face_is_exact_and_bounds_sampled_truth():
+    # a huge box whose only relevant face is x >= 5: P(inside) = P(x >= 5) exactly
+    big = Prism.box("big", (5.0 + 5e3, 0.0), (1e4, 1e4), -1e4, 1e4)
+    m = np.array([[2.0, 0.0, 0.0], [5.0, 0.0, 0.0], [8.0, 0.0, 0.0]])
+    S = np.broadcast_to(np.diag([4.0, 1.0, 1.0]), (3, 3, 3)).copy()
+    p = instant_probability(m, S, obstacle_halfspaces([big]))[:, 0]
+    from scipy.stats import norm
+    assert np.allclose(p, norm.sf((5.0 - m[:, 0]) / 2.0), rtol=1e-12)
+    # a small rotated box near a correlated Gaussian: the bound is >= the sampled probability
+    rng = np.random.default_rng(3)
+    pr = Prism.box("r", (2.0, 1.0), (3.0, 2.0), 0.0, 2.0, yaw=0.4)
+    L = np.array([[1.0, 0, 0], [0.6, 0.8, 0], [0.1, -0.2, 0.7]])
+    cov = L @ L.T
+    mean = np.array([0.0, 0.0, 1.0])
+    z = rng.multivariate_normal(mean, cov, 400_000)
+    A, b = pr.halfspaces()
+    truth = np.mean(np.all(z @ A.T <= b, axis=1))
+    bound = instant_probability(mean[None], cov[None], [(A, b)])[0, 0]
+    assert truth > 1e-3 and bound >= truth - 3 * math.sqrt(truth / 4e5)
+
+
+def test_instant_probability_zero_covariance_and_shapes():
+    pr = _box()
+    m = np.array([[0.0, 0.0, 5.0], [20.0, 0.0, 5.0], [5.0, 0.0, 5.0]])  # inside, outside, on a face
+    p = instant_probability(m, np.zeros((3, 3, 3)), obstacle_halfspaces([pr, _box(cx=100.0)]))
+    assert p.shape == (3, 2)
+    assert p[0, 0] == 1.0 and p[1, 0] == 0.0 and p[2, 0] == 1.0 and np.all(p[:, 1] == 0.0)
+    with pytest.raises(ValueError):
+        instant_probability(m[:, :2], np.zeros((3, 3, 3)), obstacle_halfspaces([pr]))
+    with pytest.raises(ValueError):
+        instant_probability(m * np.nan, np.zeros((3, 3, 3)), obstacle_halfspaces([pr]))
+
+
+def test_instant_probability_blocks_do_not_change_results():
+    rng = np.random.default_rng(0)
+    M = 301
+    m = rng.normal(0, 8, (M, 3))
+    G = rng.normal(0, 1, (M, 3, 3))
+    S = G @ np.swapaxes(G, 1, 2)
+    hs = obstacle_halfspaces([_box(), _box(cx=12.0, lx=4.0), Prism.polygon("p", [[0, 20], [6, 22], [3, 27]], 0, 9)])
+    assert np.array_equal(instant_probability(m, S, hs, block=7), instant_probability(m, S, hs))
+
+
+def test_lc_risk_windows_and_union():
+    t = np.arange(0.0, 10.0 + 1e-9, 0.5)  # 21 instants
+    M = len(t)
+    m = np.zeros((M, 3))
+    m[:, 0] = 3.0  # 2 m outside the face x = 5 of a wide box
+    S = np.broadcast_to(np.eye(3), (M, 3, 3)).copy()
+    big = Prism.box("big", (5.0 + 5e3, 0.0), (1e4, 1e4), -1e4, 1e4)
+    r = lc_risk(t, m, S, obstacle_halfspaces([big]), window_s=2.0, obstacle_names=["big"])
+    p1 = r.per_instant[0, 0]
+    assert r.windowed[0] == pytest.approx(6 * p1)  # windows [0,2),[2,4),...,[10,12): 6 windows
+    assert r.union_instants[0] == pytest.approx(M * p1)
+    assert r.any_windowed == pytest.approx(6 * p1) and r.table()[0]["obstacle"] == "big"
+    with pytest.raises(ValueError):
+        lc_risk(t, m, S, obstacle_halfspaces([big]), window_s=0.0)
+
+
+def test_decorrelation_window():
+    assert decorrelation_window([200.0, 200.0, 50.0], 10.0, floor=0.0) == pytest.approx(20.0)
+    assert decorrelation_window([100.0], 0.0) == pytest.approx(100.0)  # floor 1 m/s
+    with pytest.raises(ValueError):
+        decorrelation_window([0.0], 5.0)
+
+
+# --- whole-flight Rice bound ---------------------------------------------------------------
+
+from sutm.stages.risk import rice_entry_bound, velocity_moments  # noqa: E402
+
+
+def _harmonic_process(n_paths, t, sig, om, rng, m0):
+    """z(t) = m0 + sum_c sig_c (xi_c cos(om_c t) + zeta_c sin(om_c t)): stationary Gaussian, smooth,
+    Var z_c = sig_c^2, Cov(z_c, zdot_c) = 0, Var zdot_c = (sig_c om_c)^2."""
+    xi = rng.standard_normal((n_paths, 1, 3))
+    ze = rng.standard_normal((n_paths, 1, 3))
+    ph = om[None, None, :] * t[None, :, None]
+    return m0 + sig * (xi * np.cos(ph) + ze * np.sin(ph))
+
+
+def _moments(t, sig, om, m0):
+    M = len(t)
+    S = np.broadcast_to(np.diag(sig**2), (M, 3, 3)).copy()
+    W = np.broadcast_to(np.diag((sig * om) ** 2), (M, 3, 3)).copy()
+    return np.broadcast_to(m0, (M, 3)).copy(), S, np.zeros((M, 3)), np.zeros((M, 3, 3)), W
+
+
+@pytest.mark.parametrize("c", [1.5, 2.5, 3.5])
+def test_rice_bound_half_space_matches_the_rice_formula_and_bounds_simulation(c):
+    rng = np.random.default_rng(11)
+    sig, om, m0 = np.array([1.0, 1.0, 1.0]), np.array([0.7, 0.3, 0.5]), np.zeros(3)
+    t = np.linspace(0.0, 20.0, 2001)
+    big = Prism.box("big", (c + 5e3, 0.0), (1e4, 1e4), -1e4, 1e4)  # {x >= c}
+    eb = rice_entry_bound(t, *_moments(t, sig, om, m0), obstacle_halfspaces([big]))
+    from scipy.stats import norm
+    rice = norm.sf(c) + 20.0 * om[0] / (2 * np.pi) * np.exp(-0.5 * c * c)
+    assert eb.per_obstacle[0] == pytest.approx(min(rice, 1.0), rel=1e-3)
+    z = _harmonic_process(20000, t[::4], sig, om, rng, m0)
+    ever = np.mean(np.any(z[:, :, 0] >= c, axis=1))
+    assert eb.per_obstacle[0] >= ever
+
+
+def test_rice_bound_small_prism_bounds_simulation():
+    rng = np.random.default_rng(5)
+    sig, om = np.array([1.5, 1.0, 0.5]), np.array([0.6, 0.9, 0.4])
+    m0 = np.array([0.0, 0.0, 10.0])
+    t = np.linspace(0.0, 30.0, 1501)
+    pr = Prism.box("b", (3.0, 1.0), (2.0, 4.0), 0.0, 12.0, yaw=0.3)
+    eb = rice_entry_bound(t, *_moments(t, sig, om, m0), obstacle_halfspaces([pr]), ["b"])
+    z = _harmonic_process(20000, t[::3], sig, om, rng, m0)
+    A, b = pr.halfspaces()
+    ever = np.mean(np.any(np.all(z @ A.T <= b, axis=-1), axis=1))
+    assert 0.005 < ever <= eb.per_obstacle[0] <= 5 * ever
+    assert eb.any == pytest.approx(eb.per_obstacle[0]) and eb.rate.shape == (len(t), 1)
+
+
+def test_velocity_moments_selects_the_velocity_block():
+    rng = np.random.default_rng(1)
+    G = rng.normal(size=(4, 6, 6))
+    P = G @ np.swapaxes(G, 1, 2)
+    J = np.zeros((4, 3, 6))
+    J[:, :, 3:] = np.eye(3)
+    cpv, cvv = velocity_moments(P, J)
+    assert np.allclose(cpv, P[:, :3, 3:]) and np.allclose(cvv, P[:, 3:, 3:])
+
+
+@pytest.mark.slow
+def test_city_declared_plan_lc_bounds_against_monte_carlo():
+    """city.yaml's declared plan (~6 % of runs enter b23): the Rice bound from LC is >= the Monte
+    Carlo's 95 % Clopper-Pearson lower bound (measured 0.166 vs 0.061 at 10k runs), while the
+    windowed per-instant estimate is not conservative here (0.023: LC's lateral variance is
+    optimistic for this quadrotor, see the README)."""
+    from pathlib import Path
+
+    from sutm.pipeline.run import prepare, tube_and_scan
+    from sutm.pipeline.scenario import gust_parameters, load_scenario
+    from sutm.stages.lc import propagate_covariance
+    from sutm.stages.mc import run_monte_carlo
+    from sutm.stages.nominal import simulate_nominal
+
+    path = Path(__file__).resolve().parents[1] / "scenarios" / "city.yaml"
+    s, text = load_scenario(path)
+    prep = prepare(s, text, str(path))
+    nom = simulate_nominal(prep.model, prep.params, prep.desired, prep.grid)
+    lc = propagate_covariance(prep.model, prep.params, nom, prep.P0)
+    tube, _ = tube_and_scan(prep, nom, lc)
+    idx = tube.index
+    J = np.array([prep.model.jacobians(nom.x[i], nom.ref[i], prep.params)[0][:3] for i in idx])
+    vel = np.gradient(nom.x[:, :3], nom.t, axis=0)[idx]
+    cpv, cvv = velocity_moments(lc.P[idx], J, prep.model.position_index)
+    hs = obstacle_halfspaces(prep.obstacles.prisms)
+    names = prep.obstacles.names
+    rice = rice_entry_bound(tube.t, tube.center, tube.cov, vel, cpv, cvv, hs, names)
+    runs = 4000
+    mc = run_monte_carlo(prep.model, prep.params, nom, prep.P0, prep.obstacles, runs, prep.seed, 0)
+    b23 = names.index("b23")
+    k = int(mc.collision_count[b23])
+    assert k > 100  # a measurable rate
+    assert rice.per_obstacle[b23] >= cp_lower(k, runs)
+    assert rice.per_obstacle[b23] <= 10 * cp_upper(k, runs)  # conservative, not vacuous
+    # every other building: MC saw (almost) nothing and the bound says so too
+    others = np.delete(np.arange(len(names)), b23)
+    assert np.all(rice.per_obstacle[others] < 1e-6) and mc.collision_count[others].sum() == 0
+    _, L = gust_parameters(s)
+    V = float(np.linalg.norm(nom.x[:, 3:6] - np.asarray(s.wind.mean), axis=1).mean())
+    win = lc_risk(tube.t, tube.center, tube.cov, hs, decorrelation_window(L, V), names)
+    assert win.windowed[b23] < k / runs < rice.per_obstacle[b23]
