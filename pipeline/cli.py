@@ -8,11 +8,16 @@ Exit codes: 0 success; 1 internal error; 2 bad input (one line naming file and f
 from __future__ import annotations
 
 import os
+import re
 import sys
 from pathlib import Path
 from typing import Optional
 
 import typer
+
+from .runfile import one_line
+
+_INT = re.compile(r"^[+-]?[0-9]{1,400}$")
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Uncertainty propagation, collision scan and chance-constrained replanning "
@@ -24,47 +29,76 @@ def _fail(code: int, message: str) -> None:
     raise typer.Exit(code)
 
 
-class _Terminated(BaseException):
-    """Raised from the SIGTERM handler so that cleanup (discarding partial files) runs."""
-
-
-def _on_sigterm(signum, frame):
-    raise _Terminated()
-
-
 def _guard(fn):
     """Turn expected failures into one-line messages and exit codes (SUTM_DEBUG=1 shows tracebacks)."""
-    import signal
-
+    from .entry import INTERRUPTED, Terminated
+    from .output_set import OutputDirError, OutputWriteError
     from .run import StageError
+    from .runfile import RunFileError
     from .scenario import ScenarioError
 
-    signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         return fn()
     except typer.Exit:
         raise
-    except ScenarioError as exc:
+    except (ScenarioError, OutputDirError, RunFileError) as exc:
         _fail(2, f"error: {exc}")
     except StageError as exc:
-        _fail(3, f"numerical fault: {exc}")
-    except (KeyboardInterrupt, _Terminated):
-        _fail(130, "interrupted; no output file was written or changed")
+        kept = getattr(exc, "failed_mcap", None)
+        where = f"; the partial run is in {one_line(kept, 300)}, the earlier output is unchanged" if kept else ""
+        _fail(3, f"numerical fault: {exc}{where}")
+    except OutputWriteError as exc:
+        _fail(1, f"error: {exc}")
+    except (KeyboardInterrupt, Terminated):
+        _fail(130, INTERRUPTED[len("sutm: "):])
     except Exception as exc:  # noqa: BLE001 - last-resort guard for users
         if os.environ.get("SUTM_DEBUG"):
             raise
-        _fail(1, f"internal error: {type(exc).__name__}: {exc} (set SUTM_DEBUG=1 for a traceback)")
+        _fail(1, f"internal error: {type(exc).__name__}: {one_line(exc)} (set SUTM_DEBUG=1 for a traceback)")
+
+
+def _overrides(seed: Optional[str], mc_runs: Optional[str]) -> dict[str, tuple[str, int]]:
+    """CLI overrides as {scenario field: (option, value)}; the values are checked by the file's rules."""
+    from .scenario import ScenarioError
+
+    out = {}
+    for option, field, text in (("--seed", "seed", seed), ("--mc-runs", "monte_carlo.runs", mc_runs)):
+        if text is None:
+            continue
+        t = text.strip()
+        if not _INT.match(t):
+            raise ScenarioError("command line", option, f"expected an integer (got {text!r})")
+        out[field] = (option, int(t))
+    return out
+
+
+def _load(scenario: Path, overrides: dict | None = None):
+    """Scenario and YAML text, with the overrides applied to the file's mapping and validated by
+    the same rules (a bad value is `FILE: --option (field): ...`); then the work budget."""
+    from . import budget
+    from .runfile import check_regular_file
+    from .scenario import ScenarioError, load_scenario
+
+    check_regular_file(scenario, "scenario file", cap=64 << 20)  # a FIFO or device would hang the reader
+    overrides = overrides or {}
+    try:
+        s, text = load_scenario(scenario, {f: v for f, (_o, v) in overrides.items()})
+    except ScenarioError as exc:
+        opt = next((o for f, (o, _v) in overrides.items() if exc.field == f), None)
+        if opt is None:
+            raise
+        raise ScenarioError(exc.file, f"{opt} ({exc.field})", exc.message) from None
+    return s, text, budget.check(s, str(scenario))
 
 
 @app.command()
 def validate(scenario: Path = typer.Argument(..., help="scenario YAML file")) -> None:
-    """Check a scenario file without running it."""
-    from .scenario import load_scenario
+    """Check a scenario file (fields, cross-checks, work budget) without running it."""
 
     def go():
-        s, _ = load_scenario(scenario)
-        typer.echo(f"{scenario}: OK ({s.vehicle.type}, {len(s.plan.waypoints)} waypoints, "
-                   f"{len(s.obstacles)} obstacles)")
+        s, _, work = _load(scenario)
+        typer.echo(f"{one_line(scenario, 300)}: OK ({s.vehicle.type}, {len(s.plan.waypoints)} waypoints, "
+                   f"{len(s.obstacles)} obstacles; {work.describe()})")
 
     _guard(go)
 
@@ -73,8 +107,8 @@ def validate(scenario: Path = typer.Argument(..., help="scenario YAML file")) ->
 def run(
     scenario: Path = typer.Argument(..., help="scenario YAML file"),
     out: Optional[Path] = typer.Option(None, "--out", help="output directory (default runs/<name>)"),
-    seed: Optional[int] = typer.Option(None, "--seed", min=0, help="override the scenario's random seed"),
-    mc_runs: Optional[int] = typer.Option(None, "--mc-runs", min=0, help="override monte_carlo.runs"),
+    seed: Optional[str] = typer.Option(None, "--seed", help="override the scenario's random seed (0 <= N < 2^63)"),
+    mc_runs: Optional[str] = typer.Option(None, "--mc-runs", help="override monte_carlo.runs (0, or 2 to 10^7)"),
     no_mc: bool = typer.Option(False, "--no-mc", help="skip the Monte Carlo stage"),
     no_replan: bool = typer.Option(False, "--no-replan", help="skip replanning even if the plan is unsafe"),
     fail_on_unsafe: bool = typer.Option(False, "--fail-on-unsafe", help="exit 4 if the final plan is UNSAFE"),
@@ -82,19 +116,21 @@ def run(
     no_figures: bool = typer.Option(False, "--no-figures", help="skip the MC-vs-LC PNG (~1-2 s)"),
     view_after: bool = typer.Option(False, "--view", help="open the web viewer on the run when it ends"),
     host: str = typer.Option("127.0.0.1", "--host", help="viewer address with --view"),
-    port: int = typer.Option(8080, "--port", min=0, max=65535, help="viewer port with --view"),
+    port: int = typer.Option(8080, "--port", min=0, max=65535, help="viewer port with --view (0: any free one)"),
 ) -> None:
-    """Run all stages on a scenario; write DIR/<name>.mcap and DIR/summary.json."""
+    """Run all stages on a scenario; commit DIR/<name>.mcap, summary.json and figures as one set."""
     from . import report
     from .run import RunOptions, prepare
     from .run import run as run_pipeline
-    from .scenario import load_scenario
 
     def go():
-        s, text = load_scenario(scenario)
-        prep = prepare(s, text, str(scenario), seed)
-        opts = RunOptions(out_dir=out, seed=seed, mc_runs=mc_runs, no_mc=no_mc, no_replan=no_replan,
-                          progress=not quiet and sys.stderr.isatty(), figures=not no_figures)
+        s, text, work = _load(scenario, _overrides(seed, mc_runs))
+        if not quiet and work.worth_a_note(no_mc=no_mc):
+            typer.echo(f"sutm: note: {work.describe(no_mc=no_mc)}", err=True)
+        prep = prepare(s, text, str(scenario), s.seed if seed is not None else None)
+        opts = RunOptions(out_dir=out, seed=prep.seed if seed is not None else None,
+                          mc_runs=s.monte_carlo.runs if mc_runs is not None else None, no_mc=no_mc,
+                          no_replan=no_replan, progress=not quiet and sys.stderr.isatty(), figures=not no_figures)
         summary = run_pipeline(prep, opts)
         if not quiet:
             typer.echo(report.table(summary))
@@ -144,9 +180,31 @@ def diff(
     raise typer.Exit(diff_command(a, b, rtol, atol, max_report))
 
 
-def main() -> None:
-    app()
+def _click_exception():
+    try:
+        from typer._click.exceptions import ClickException
+    except ImportError:  # typer < 0.20 uses click itself
+        from click.exceptions import ClickException
+    return ClickException
+
+
+def main(argv=None) -> int:
+    """Run the CLI; bad option values are one line (`sutm: error: ...`, exit 2), not typer's box."""
+    ClickException = _click_exception()
+    try:
+        rv = app(args=argv, prog_name="sutm", standalone_mode=False)
+    except ClickException as exc:
+        if type(exc).__name__ == "NoArgsIsHelpError":  # typer has printed the help already
+            return 2
+        typer.echo(f"sutm: error: {one_line(exc.format_message(), 300)} (see sutm --help)", err=True)
+        return exc.exit_code
+    except typer.Abort:
+        typer.echo("sutm: interrupted", err=True)
+        return 130
+    return rv if isinstance(rv, int) else 0
 
 
 if __name__ == "__main__":
-    main()
+    from .entry import main as entry_main
+
+    entry_main()

@@ -74,7 +74,9 @@ from pathlib import Path
 
 import numpy as np
 
-PROFILE = "sutm"
+from . import runfile
+from .runfile import PROFILE, RunFileError, one_line  # noqa: F401 - PROFILE re-exported
+
 EXIT_EQUAL, EXIT_DIFFERENT, EXIT_UNREADABLE = 0, 1, 2
 
 
@@ -116,8 +118,7 @@ def tolerance_for(topic: str, rtol: float | None = None, atol: float | None = No
     return TIGHT.override(rtol, atol)
 
 
-class DiffError(Exception):
-    """A file that cannot be compared: unreadable, not MCAP, or not a sutm run."""
+DiffError = RunFileError  # a file that cannot be compared: unreadable, corrupt, or not a sutm run
 
 
 # ---------------------------------------------------------------------------------------------
@@ -135,41 +136,13 @@ class RunFile:
 
 
 def read_run(path: str | Path) -> RunFile:
-    """Read a sutm MCAP file; raises DiffError (one-line message) if it cannot be compared."""
-    from mcap.reader import make_reader
-
-    path = Path(path)
-    try:
-        f = open(path, "rb")
-    except OSError as exc:
-        raise DiffError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    with f:
-        try:
-            if f.read(8) != b"\x89MCAP0\r\n":
-                raise DiffError(f"{path}: not an MCAP file")
-            f.seek(0)
-            reader = make_reader(f)
-            header = reader.get_header()
-            if header.profile != PROFILE:
-                raise DiffError(f"{path}: not a sutm run (MCAP profile {header.profile!r}, expected {PROFILE!r})")
-            topics: dict[str, list[tuple[int, bytes]]] = {}
-            for _schema, channel, message in reader.iter_messages(log_time_order=False):
-                if channel.message_encoding != "json":
-                    raise DiffError(f"{path}: topic {channel.topic} has message encoding "
-                                    f"{channel.message_encoding!r}, not json: not a sutm run")
-                topics.setdefault(channel.topic, []).append((message.log_time, bytes(message.data)))
-            metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-            attachments = {a.name: bytes(a.data) for a in reader.iter_attachments()}
-        except DiffError:
-            raise
-        except Exception as exc:  # noqa: BLE001 - any failure of the reader (McapError, ZstdError, struct...)
-            raise DiffError(f"{path}: unreadable MCAP file ({type(exc).__name__}: {_one_line(exc)})") from None
-    return RunFile(path, topics, metadata, attachments)
+    """Read a sutm MCAP file through the run-file contract (`runfile.read_run`: regular file, size
+    cap, magics, every CRC, profile, known format version); raises DiffError (one line)."""
+    c = runfile.read_run(path)
+    return RunFile(c.path, c.topics, c.metadata, c.attachments)
 
 
-def _one_line(exc: Exception, limit: int = 200) -> str:
-    text = " ".join(str(exc).split())
-    return text if len(text) <= limit else text[: limit - 3] + "..."
+_one_line = one_line
 
 
 def _decode(run: RunFile, topic: str, i: int, data: bytes):
@@ -587,7 +560,7 @@ def diff_command(a: Path, b: Path, rtol: float | None, atol: float | None, max_r
     differences per topic are listed in file order (the largest is always added)."""
     for name, v in (("--rtol", rtol), ("--atol", atol)):
         if v is not None and not (math.isfinite(v) and v >= 0):
-            print(f"sutm: error: {name} must be a finite number >= 0 (got {v})", file=sys.stderr)
+            print(f"sutm: error: {name}: expected a finite number >= 0 (got {v})", file=sys.stderr)
             return EXIT_UNREADABLE
     try:
         result = diff_runs(a, b, rtol, atol, max_report)

@@ -7,7 +7,6 @@ sampling band) and the relative variance deviation (MC - LC) / LC with its 95 % 
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +17,8 @@ from sutm.stages.lc import LCResult
 from sutm.stages.mc import WILSON_Z, MCResult, MCvsLC
 from sutm.stages.nominal import NominalResult
 
+from .mcap_io import create_exclusive
+
 LC_COLOR = "#1f4e9c"
 MC_COLOR = "#d0481b"
 SAMPLE_COLOR = "#9a9a9a"
@@ -25,7 +26,7 @@ SAMPLE_COLOR = "#9a9a9a"
 
 def plot_mc_vs_lc(path_png, nominal: NominalResult, lc: LCResult, mc: MCResult, comparison: MCvsLC,
                   title: str, dpi: int = 110, show_samples: int = 10) -> Path:
-    """Write the MC-vs-LC figure to `path_png` (atomically) and return its path.
+    """Write the MC-vs-LC figure to the new file `path_png` (O_EXCL, no symlinks) and return its path.
 
     Rows: mean position [m] (with up to `show_samples` MC sample runs in grey), variance [m^2],
     relative variance deviation [%]. Columns: x, y, z. Times before comparison.settle_time are
@@ -101,7 +102,11 @@ def plot_mc_vs_lc(path_png, nominal: NominalResult, lc: LCResult, mc: MCResult, 
         axs[r, 0].legend(fontsize=8, loc="best", framealpha=0.85)
     fig.suptitle(title, fontsize=13)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    fig.savefig(tmp, format="png")
-    os.replace(tmp, path)
+    f = create_exclusive(path)  # a new name in the run's private staging directory
+    try:
+        with f:
+            fig.savefig(f, format="png")
+    except BaseException:
+        path.unlink(missing_ok=True)
+        raise
     return path

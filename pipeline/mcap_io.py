@@ -1,10 +1,12 @@
-"""MCAP output of a run: JSON-encoded channels with JSON schemas, written atomically.
+"""MCAP output of a run: JSON-encoded channels with JSON schemas, created exclusively.
 
 Each stage output goes to its own topic (`/sutm/<stage>/...`) with full numeric data; the 3D
-scene goes to `/scene/...` topics with Foxglove's well-known schemas. The file is written to a
-temporary name in the output directory and renamed into place only after `finish()`, so a failed
-or interrupted run never leaves a half-written file under the final name. Messages are streamed
-(chunked, zstd) so memory does not grow with the flight length.
+scene goes to `/scene/...` topics with Foxglove's well-known schemas. Topic names, the `/sutm/*`
+schemas, the profile and the format version are the run-file contract (`pipeline/runfile.py`).
+A run writes its files into a private staging directory (`pipeline/output_set.py`), so
+`RunWriter(path, staged=True)` creates `path` itself (O_EXCL, O_NOFOLLOW); without `staged` the
+file goes to a unique temporary name beside `path`, renamed into place by `close()`. Messages are
+streamed (chunked, zstd, chunk and data-section CRCs) so memory does not grow with the flight.
 """
 
 from __future__ import annotations
@@ -12,17 +14,14 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
+import secrets
 from pathlib import Path
 
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from . import foxglove
-
-PROFILE = "sutm"
-FORMAT_VERSION = "1"
-
+from .runfile import FORMAT_RECORD, FORMAT_VERSION, LIBRARY, PROFILE, SCHEMAS
 
 def _clean(obj):
     """JSON-safe copy: numpy to lists, non-finite floats to None."""
@@ -48,22 +47,38 @@ def encode(obj) -> bytes:
     return json.dumps(_clean(obj), separators=(",", ":"), allow_nan=False).encode()
 
 
-class RunWriter:
-    """Streams one run's MCAP file; use as a context manager (rename on success, delete on error)."""
+def create_exclusive(path: Path, mode: int = 0o666):
+    """A new file opened for binary writing: O_CREAT|O_EXCL|O_NOFOLLOW (never an existing name or a
+    symlink), mode from the umask."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+    fd = os.open(path, flags, mode)
+    return os.fdopen(fd, "wb")
 
-    def __init__(self, final_path: Path):
+
+def _temp_beside(path: Path) -> Path:
+    return path.with_name(f".{path.name}.pid{os.getpid()}.{secrets.token_hex(6)}.partial")
+
+
+class RunWriter:
+    """Streams one run's MCAP file; use as a context manager (finish on success, delete on error)."""
+
+    def __init__(self, final_path: Path, staged: bool = False):
         self.final_path = Path(final_path)
-        self.final_path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{self.final_path.name}.pid{os.getpid()}.", suffix=".partial",
-                                   dir=self.final_path.parent)
-        self.tmp_path = Path(tmp)
-        _make_readable(self.tmp_path)
-        self._file = os.fdopen(fd, "wb")
-        self._writer = Writer(self._file, compression=CompressionType.ZSTD)
-        self._writer.start(profile=PROFILE, library="sutm")
+        if not staged:
+            self.final_path.parent.mkdir(parents=True, exist_ok=True)
+        self.tmp_path = self.final_path if staged else _temp_beside(self.final_path)
+        self._staged = staged
+        self._file = create_exclusive(self.tmp_path)
+        self._done = False
+        try:
+            self._writer = Writer(self._file, compression=CompressionType.ZSTD, enable_data_crcs=True)
+            self._writer.start(profile=PROFILE, library=LIBRARY)
+            self._writer.add_metadata(name=FORMAT_RECORD, data={"format_version": FORMAT_VERSION})
+        except BaseException:
+            self.abort()
+            raise
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
-        self._done = False
 
     def __enter__(self) -> "RunWriter":
         return self
@@ -77,7 +92,7 @@ class RunWriter:
     def _schema_id(self, name: str, schema: dict | None) -> int:
         if name not in self._schemas:
             if schema is None:
-                schema = foxglove.SCHEMAS.get(name) or {"title": name, "type": "object"}
+                schema = foxglove.SCHEMAS.get(name) or SCHEMAS.get(name) or {"title": name, "type": "object"}
             self._schemas[name] = self._writer.register_schema(
                 name=name, encoding="jsonschema", data=json.dumps(schema).encode())
         return self._schemas[name]
@@ -103,57 +118,47 @@ class RunWriter:
         self._writer.add_attachment(create_time=0, log_time=0, name=name, media_type=media_type, data=data)
 
     def close(self) -> Path:
-        """Finish the file and move it into place."""
+        """Finish the file (fsync) and, unless staged, move it into place; on any error delete it."""
         if not self._done:
-            self._writer.finish()
-            self._file.flush()
-            os.fsync(self._file.fileno())
-            self._file.close()
-            os.replace(self.tmp_path, self.final_path)
+            try:
+                self._writer.finish()
+                self._file.flush()
+                os.fsync(self._file.fileno())
+                self._file.close()
+                if not self._staged:
+                    os.replace(self.tmp_path, self.final_path)
+            except BaseException:
+                self.abort()
+                raise
             self._done = True
         return self.final_path
 
     def abort(self) -> None:
-        """Discard the partial file."""
+        """Discard the partial file (closing it may fail on a full disk: the file goes anyway)."""
         if not self._done:
+            self._done = True
             try:
                 self._file.close()
+            except OSError:
+                pass
             finally:
                 self.tmp_path.unlink(missing_ok=True)
-                self._done = True
 
 
-def _make_readable(path: Path) -> None:
-    """mkstemp creates 0600 files; give the output the usual umask-derived mode."""
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(path, 0o666 & ~umask)
-
-
-def write_json_atomic(path: Path, obj) -> None:
-    """Write a JSON file via a temporary file and rename."""
+def write_bytes_new(path: Path, data: bytes) -> None:
+    """Write a new file (exclusive, no symlink following) and fsync it; delete it on any error."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.pid{os.getpid()}.", suffix=".partial", dir=path.parent)
-    _make_readable(Path(tmp))
+    f = create_exclusive(path)
     try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(_clean(obj), f, indent=2, allow_nan=False)
-            f.write("\n")
-        os.replace(tmp, path)
+        with f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        path.unlink(missing_ok=True)
         raise
 
 
-def write_text_atomic(path: Path, text: str) -> None:
-    """Write a text file via a temporary file and rename."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.pid{os.getpid()}.", suffix=".partial", dir=path.parent)
-    _make_readable(Path(tmp))
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+def json_bytes(obj) -> bytes:
+    """summary.json's text: indented, non-finite floats as null."""
+    return (json.dumps(_clean(obj), indent=2, allow_nan=False) + "\n").encode()

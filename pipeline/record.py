@@ -1,4 +1,5 @@
-"""What each stage writes into the run's MCAP file (topics, schemas, Foxglove scene).
+"""What each stage writes into the run's MCAP file (topics, Foxglove scene); the topic names and the
+`/sutm/*` JSON schemas are the contract in `pipeline/runfile.py`.
 
 Data topics (JSON, schema names `sutm.*`), one message per output time step unless noted:
   /sutm/scenario      once: name, source path, seed, YAML text, model state names and units
@@ -35,20 +36,7 @@ import numpy as np
 from . import foxglove as fg
 from .mcap_io import RunWriter
 
-_SCENARIO_SCHEMA = {
-    "title": "sutm.Scenario", "type": "object",
-    "properties": {"name": {"type": "string"}, "source": {"type": "string"}, "seed": {"type": "integer"},
-                   "vehicle": {"type": "string"}, "yaml": {"type": "string"},
-                   "state_names": {"type": "array", "items": {"type": "string"}},
-                   "state_units": {"type": "array", "items": {"type": "string"}},
-                   "position_index": {"type": "array", "items": {"type": "integer"}},
-                   "obstacles": {"type": "array"}, "beta": {"type": "number"}},
-}
-_NUM_ARRAY = {"type": "array", "items": {"type": "number"}}
-_NOMINAL_SCHEMA = {"title": "sutm.NominalSample", "type": "object",
-                   "properties": {"t": {"type": "number"}, "state": _NUM_ARRAY, "desired": _NUM_ARRAY}}
-_LC_SCHEMA = {"title": "sutm.CovarianceSample", "type": "object",
-              "properties": {"t": {"type": "number"}, "P": _NUM_ARRAY, "position_sigma": _NUM_ARRAY}}
+# schemas of the sutm.* names come from the run-file contract (runfile.SCHEMAS) via RunWriter
 
 BUILDING_RGBA = (0.55, 0.58, 0.63, 1.0)
 DESIRED_RGBA = (0.2, 0.4, 1.0, 1.0)
@@ -67,7 +55,7 @@ def scenario(w: RunWriter, prep) -> None:
         "yaml": prep.yaml_text, "state_names": list(prep.model.state_names),
         "state_units": list(prep.model.state_units), "position_index": list(prep.model.position_index),
         "obstacles": obstacles_payload(prep), "beta": s.beta,
-    }, "sutm.Scenario", _SCENARIO_SCHEMA)
+    }, "sutm.Scenario")
     w.metadata("scenario", {"name": s.name, "source": prep.source, "seed": prep.seed,
                             "vehicle": s.vehicle.type})
     w.attachment("scenario.yaml", "application/yaml", prep.yaml_text.encode())
@@ -76,7 +64,7 @@ def scenario(w: RunWriter, prep) -> None:
 def nominal(w: RunWriter, prep, nom) -> None:
     for t, x, ref in zip(nom.t, nom.x, nom.ref):
         w.write("/sutm/nominal", float(t), {"t": float(t), "state": x, "desired": ref},
-                "sutm.NominalSample", _NOMINAL_SCHEMA)
+                "sutm.NominalSample")
     pos = nom.x[:, list(prep.model.position_index)]
     for t, p in zip(nom.t, pos):
         tr = {"timestamp": fg.time_msg(t), "parent_frame_id": fg.WORLD, "child_frame_id": "vehicle",
@@ -90,7 +78,7 @@ def lc(w: RunWriter, prep, lcr) -> None:
     sig = np.sqrt(np.maximum(np.diagonal(lcr.position_cov, axis1=1, axis2=2), 0.0))
     for t, P, s in zip(lcr.t, lcr.P, sig):
         w.write("/sutm/lc", float(t), {"t": float(t), "P": P.ravel(), "position_sigma": s},
-                "sutm.CovarianceSample", _LC_SCHEMA)
+                "sutm.CovarianceSample")
 
 
 def scene_static(w: RunWriter, prep, nom) -> None:
@@ -108,7 +96,6 @@ def summary(w: RunWriter, summ: dict) -> None:
     w.write("/sutm/summary", float(summ.get("duration_s", 0.0)), summ, "sutm.Summary")
 
 
-_ANY = {"type": "object"}
 TUBE_RGBA = (0.95, 0.65, 0.1, 0.25)
 VIOLATION_RGBA = (0.9, 0.1, 0.1, 0.6)
 SAMPLE_RGBA = (0.6, 0.6, 0.9, 0.5)
@@ -121,9 +108,9 @@ def mc(w: RunWriter, prep, mcr, comparison) -> None:
         w.write("/sutm/mc/stats", float(t), {
             "t": float(t), "mean": mcr.mean[k], "cov": cov.ravel(),
             "position_sigma": np.sqrt(np.maximum(np.diagonal(cov)[idx], 0.0)), "var_se": mcr.var_se[k]},
-            "sutm.MonteCarloSample", _ANY)
-    w.write("/sutm/mc/samples", 0.0, {"t": mcr.t, "positions": mcr.samples_position}, "sutm.MonteCarloSamples", _ANY)
-    w.write("/sutm/mc/summary", float(mcr.t[-1]), mc_summary(mcr, comparison), "sutm.MonteCarloSummary", _ANY)
+            "sutm.MonteCarloSample")
+    w.write("/sutm/mc/samples", 0.0, {"t": mcr.t, "positions": mcr.samples_position}, "sutm.MonteCarloSamples")
+    w.write("/sutm/mc/summary", float(mcr.t[-1]), mc_summary(mcr, comparison), "sutm.MonteCarloSummary")
     ents = [fg.entity(0.0, f"mc/sample/{i}", lines=[fg.line(sp, SAMPLE_RGBA, thickness=1.0)])
             for i, sp in enumerate(mcr.samples_position)]
     w.write("/scene/mc_samples", 0.0, fg.scene_update(ents), "foxglove.SceneUpdate")
@@ -149,8 +136,8 @@ def tube_and_scan(w: RunWriter, prep, tube, scan, topic_suffix: str = "") -> Non
     for k, t in enumerate(tube.t):
         w.write("/sutm/tube" + topic_suffix, float(t), {
             "t": float(t), "center": tube.center[k], "semi_axes": tube.semi_axes[k], "quat_wxyz": tube.quat_wxyz[k],
-            "cov": tube.cov[k].ravel(), "violating": bool(violating[k])}, "sutm.TubeSample", _ANY)
-    w.write("/sutm/scan" + topic_suffix, float(tube.t[-1]), scan_payload(scan), "sutm.ScanResult", _ANY)
+            "cov": tube.cov[k].ravel(), "violating": bool(violating[k])}, "sutm.TubeSample")
+    w.write("/sutm/scan" + topic_suffix, float(tube.t[-1]), scan_payload(scan), "sutm.ScanResult")
     spheres = [{"pose": fg.pose(tube.center[k], tube.quat_wxyz[k]),
                 "size": fg.vec(2.0 * tube.semi_axes[k]),
                 "color": fg.color(*(VIOLATION_RGBA if violating[k] else TUBE_RGBA))} for k in range(len(tube.t))]
@@ -184,7 +171,7 @@ def replan(w: RunWriter, prep, result) -> None:
             msg["tube"] = {"t": tb.t, "center": tb.center, "semi_axes": tb.semi_axes, "quat_wxyz": tb.quat_wxyz,
                            "violating": viol}
             msg["safe"] = bool(it.check.scan.safe)
-        w.write("/sutm/replan/iteration", float(it.m), msg, "sutm.ReplanIteration", _ANY)
+        w.write("/sutm/replan/iteration", float(it.m), msg, "sutm.ReplanIteration")
         z = float(prep.scenario.plan.altitude)
         edges = np.asarray(it.tree_edges).reshape(-1, 2)
         tree_pts = np.column_stack([edges, np.full(len(edges), z)]) if len(edges) else np.zeros((0, 3))
@@ -206,9 +193,9 @@ def replan(w: RunWriter, prep, result) -> None:
         res["verdict"] = "SAFE" if result.safe else "UNSAFE"
         for t, x, ref in zip(f.nominal.t, f.nominal.x, f.nominal.ref):
             w.write("/sutm/nominal_final", float(t), {"t": float(t), "state": x, "desired": ref},
-                    "sutm.NominalSample", _NOMINAL_SCHEMA)
+                    "sutm.NominalSample")
         tube_and_scan(w, prep, f.tube, f.scan, topic_suffix="_final")
         pos = f.nominal.x[:, list(prep.model.position_index)]
         w.write("/scene/paths_final", 0.0, fg.scene_update(
             [fg.entity(0.0, "path/repaired", lines=[fg.line(pos, REPAIRED_RGBA, 3.0)])]), "foxglove.SceneUpdate")
-    w.write("/sutm/replan/result", float(len(result.iterations)), res, "sutm.ReplanResult", _ANY)
+    w.write("/sutm/replan/result", float(len(result.iterations)), res, "sutm.ReplanResult")

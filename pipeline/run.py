@@ -22,7 +22,8 @@ from sutm.stages.replan import replan
 from sutm.stages.trajectory import DesiredTrajectory, build_desired_trajectory
 
 from . import record
-from .mcap_io import RunWriter, write_json_atomic, write_text_atomic
+from .mcap_io import RunWriter, json_bytes, write_bytes_new
+from .runfile import one_line
 from .scenario import ScenarioFile, corner_times, model_params, obstacle_set, waypoints_3d
 
 
@@ -344,56 +345,70 @@ def default_out_dir(s: ScenarioFile) -> Path:
 
 
 def run(prep: PreparedRun, options: RunOptions) -> dict:
-    """Run all stages, write DIR/<name>.mcap and DIR/summary.json atomically; return the summary."""
+    """Run all stages and commit DIR's files as one set (`pipeline/output_set.py`); return the summary.
+
+    The set: `<name>.mcap`, `summary.json`, `<name>_mc_vs_lc.png` (with Monte Carlo and figures),
+    `<name>_replanned.yaml` (when a repaired plan exists). Until every file is complete and
+    fsynced the earlier set stays current. A StageError keeps the partial MCAP as
+    `DIR/<name>.failed.mcap` (exc.failed_mcap) and leaves the current set alone. OS errors while
+    writing (disk full...) raise OutputWriteError: nothing is committed and no partial file stays.
+    """
+    from .output_set import OutputSet, OutputWriteError
+
     out_dir = Path(options.out_dir) if options.out_dir is not None else default_out_dir(prep.scenario)
-    mcap_path = out_dir / f"{prep.scenario.name}.mcap"
-    remove_stale_partials(out_dir)
-    with RunWriter(mcap_path) as writer:
+    name = prep.scenario.name
+    try:
+        with OutputSet(out_dir) as outset:
+            return _run_into(prep, options, outset, name)
+    except OSError as exc:
+        where = f" ({one_line(exc.filename, 200)})" if getattr(exc, "filename", None) else ""
+        raise OutputWriteError(f"{one_line(out_dir, 300)}: cannot write the run's output: "
+                               f"{one_line(exc.strerror or exc)}{where}; no output file was changed") from None
+
+
+def _run_into(prep: PreparedRun, options: RunOptions, outset, name: str) -> dict:
+    mcap_path = outset.final(f"{name}.mcap")
+    with RunWriter(outset.staged(f"{name}.mcap"), staged=True) as writer:
         out = RunOutputs()
         try:
             run_stages(prep, writer, options, out)
         except StageError as exc:
-            # keep what the earlier stages produced: a complete file that records the fault
-            summary = summarize(prep, out, mcap_path)
+            # keep what the earlier stages produced: a complete file that records the fault,
+            # under a name that cannot be taken for the current run's
+            summary = summarize(prep, out, outset.final(f"{name}.failed.mcap"))
             summary["verdict"] = "ERROR"
             summary["error"] = {"stage": exc.stage, "message": str(exc)}
-            writer.write("/sutm/error", 0.0, summary["error"], "sutm.Error", {"type": "object"})
+            writer.write("/sutm/error", 0.0, summary["error"], "sutm.Error")
             record.summary(writer, summary)
             writer.close()
-            write_json_atomic(out_dir / "summary.json", summary)
+            exc.failed_mcap = outset.keep_failed(f"{name}.mcap", f"{name}.failed.mcap")
             raise
         summary = summarize(prep, out, mcap_path)
         if out.mc is not None and options.figures:
             from .figures import plot_mc_vs_lc
 
-            png = plot_mc_vs_lc(out_dir / f"{prep.scenario.name}_mc_vs_lc.png", out.nominal, out.lc, out.mc,
-                                out.mc_comparison, f"{prep.scenario.name}: LC vs Monte Carlo ({out.mc.runs} runs)")
-            summary["mc_figure"] = str(png)
+            png = f"{name}_mc_vs_lc.png"
+            plot_mc_vs_lc(outset.staged(png), out.nominal, out.lc, out.mc, out.mc_comparison,
+                          f"{name}: LC vs Monte Carlo ({out.mc.runs} runs)")
+            summary["mc_figure"] = str(outset.final(png))
         if out.replan is not None and out.replan.final is not None:
-            plan_path = out_dir / f"{prep.scenario.name}_replanned.yaml"
-            write_text_atomic(plan_path, replanned_scenario_yaml(prep, out.replan))
-            summary["replanned_scenario"] = str(plan_path)
+            plan = f"{name}_replanned.yaml"
+            write_bytes_new(outset.staged(plan), replanned_scenario_yaml(prep, out.replan).encode())
+            summary["replanned_scenario"] = str(outset.final(plan))
         record.summary(writer, summary)
-    write_json_atomic(out_dir / "summary.json", summary)
+    write_bytes_new(outset.staged("summary.json"), json_bytes(summary))
+    outset.commit()
     return summary
 
 
 def remove_stale_partials(out_dir: Path) -> None:
-    """Delete temporary files left by runs that were killed (their process no longer exists)."""
-    import os
+    """Delete what dead runs left for `out_dir` (staging siblings, old-version temporaries).
 
-    if not out_dir.is_dir():
-        return
-    for path in out_dir.glob(".*.partial"):
-        parts = path.name.split(".")
-        pid = next((int(p[3:]) for p in parts if p.startswith("pid") and p[3:].isdigit()), None)
-        if pid is None:
-            continue
-        try:
-            os.kill(pid, 0)
-        except ProcessLookupError:
-            path.unlink(missing_ok=True)
-        except PermissionError:
+    Only safe under the directory's lock: `OutputSet` calls the same cleanup after locking."""
+    from .output_set import OutputSet
+
+    if Path(out_dir).is_dir():
+        with OutputSet(out_dir):
             pass
 
 

@@ -228,7 +228,8 @@ class BoxFootprint(_Strict):
     yaw: _num(ge=-2 * math.pi, le=2 * math.pi) = Field(0.0, description="rotation about +z [rad]")
 
 
-OBSTACLE_NAME_PATTERN = r"^[^/\x00-\x1f\x7f]+$"
+# no "/", no C0/C1 controls, no line/paragraph separators, no bidi overrides or isolates
+OBSTACLE_NAME_PATTERN = r"^[^/\x00-\x1f\x7f-\x9f\u2028\u2029\u202a-\u202e\u2066-\u2069]+$"
 
 
 class Obstacle(_Strict):
@@ -391,7 +392,7 @@ def _explain(err: dict) -> tuple[str | None, str]:
         if loc and loc[-1] == "name" and len(loc) == 1:
             return None, "expected letters, digits, _ . - only, starting with a letter or digit" + got
         if ctx.get("pattern") == OBSTACLE_NAME_PATTERN:
-            return None, "expected printable characters without '/'" + got
+            return None, "expected printable characters without '/', control, separator or bidi characters" + got
         return None, f"expected text matching {ctx.get('pattern')}" + got
     bound = {"greater_than": ("gt", "greater than"), "greater_than_equal": ("ge", "greater than or equal to"),
              "less_than": ("lt", "less than"), "less_than_equal": ("le", "less than or equal to")}.get(typ)
@@ -626,10 +627,21 @@ def parse_scenario(data: dict, label: str = "<scenario>") -> ScenarioFile:
     return scn
 
 
-def load_scenario(path: str | Path) -> tuple[ScenarioFile, str]:
-    """Read, validate and cross-check a scenario file; returns (scenario, yaml text)."""
+def load_scenario(path: str | Path, overrides: dict | None = None) -> tuple[ScenarioFile, str]:
+    """Read, validate and cross-check a scenario file; returns (scenario, yaml text).
+
+    `overrides` ({"seed": 5, "monte_carlo.runs": 100}: dotted field -> value, the CLI's options) are
+    set in the decoded mapping before validation, so they obey exactly the file's rules."""
     p = Path(path)
     data, text = _read_yaml(p)
+    for dotted, value in (overrides or {}).items():
+        node = data if isinstance(data, dict) else {}
+        *parents, leaf = dotted.split(".")
+        for key in parents:
+            if not isinstance(node.get(key), dict):
+                node[key] = {}
+            node = node[key]
+        node[leaf] = value
     return parse_scenario(data, str(p)), text
 
 

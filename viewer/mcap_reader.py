@@ -4,8 +4,9 @@ The run is read once, topic by topic, into numpy arrays (`RunData`); the viewer 
 `sutm.stages`. Non-finite floats are stored as JSON null and come back as NaN. Optional topics
 (Monte Carlo, tube and scan, replanning, the final plan) are None or empty when absent.
 
-`load_run` raises `RunFileError` with a one-line message for a missing, unreadable, truncated or
-foreign file (not an MCAP file, or an MCAP file that is not an sutm run).
+`load_run` raises `RunFileError` with a one-line message for a missing, unreadable, truncated,
+corrupt (CRC) or foreign file, a non-regular file (FIFO, device, directory) or one above the
+size cap (`runfile.read_run` does every check; the viewer never imports `sutm.stages`).
 """
 
 from __future__ import annotations
@@ -17,14 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-MCAP_MAGIC = b"\x89MCAP0\r\n"
-PROFILE = "sutm"
-
-DATA_TOPICS = (
-    "/sutm/scenario", "/sutm/nominal", "/sutm/lc", "/sutm/mc/stats", "/sutm/mc/samples",
-    "/sutm/mc/summary", "/sutm/tube", "/sutm/scan", "/sutm/summary", "/sutm/replan/iteration",
-    "/sutm/replan/result", "/sutm/tube_final", "/sutm/nominal_final", "/sutm/scan_final", "/sutm/error",
-)
+from sutm.pipeline import runfile  # the run-file contract; imports neither stages nor the pipeline
+from sutm.pipeline.runfile import DATA_TOPICS, MCAP_MAGIC, PROFILE  # noqa: F401 - re-exported
 
 
 class ViewerError(Exception):
@@ -158,56 +153,26 @@ class RunData:
         return allp.min(axis=0), allp.max(axis=0)
 
 
-def _check_file(path: Path) -> None:
-    if not path.exists():
-        raise RunFileError(f"{path}: no such file")
-    if path.is_dir():
-        raise RunFileError(f"{path}: is a directory, not a run file")
-    size = path.stat().st_size
-    try:
-        with open(path, "rb") as f:
-            head = f.read(len(MCAP_MAGIC))
-            if head != MCAP_MAGIC:
-                raise RunFileError(f"{path}: not an MCAP file (no MCAP magic at the start)")
-            if size < 2 * len(MCAP_MAGIC) + 1:
-                raise RunFileError(f"{path}: truncated MCAP file ({size} bytes)")
-            f.seek(size - len(MCAP_MAGIC))
-            tail = f.read(len(MCAP_MAGIC))
-    except OSError as exc:
-        raise RunFileError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    if tail != MCAP_MAGIC:
-        raise RunFileError(f"{path}: truncated MCAP file (no end magic: the file was cut or the "
-                           f"run was interrupted)")
-
-
 def read_messages(path: Path) -> tuple[dict[str, list[dict]], str]:
-    """All sutm data messages by topic (decoded JSON, in log-time order) and the header profile."""
-    from mcap.reader import make_reader
-
+    """All sutm data messages by topic (decoded JSON, in log-time order) and the format version,
+    read and verified through the run-file contract (`sutm.pipeline.runfile.read_run`)."""
+    try:
+        contents = runfile.read_run(path)
+    except runfile.RunFileError as exc:
+        raise RunFileError(str(exc)) from None
     by_topic: dict[str, list[dict]] = {}
     try:
-        with open(path, "rb") as f:
-            reader = make_reader(f)
-            profile = reader.get_header().profile
-            if profile != PROFILE:
-                raise RunFileError(f"{path}: not an sutm run (MCAP profile {profile!r}, expected "
-                                   f"{PROFILE!r})")
-            for _schema, channel, message in reader.iter_messages(topics=list(DATA_TOPICS),
-                                                                  log_time_order=True):
-                by_topic.setdefault(channel.topic, []).append(json.loads(message.data))
-    except RunFileError:
-        raise
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise RunFileError(f"{path}: corrupt sutm run (a message is not valid JSON: {exc})") from None
-    except Exception as exc:  # noqa: BLE001 - the mcap reader raises many kinds on bad bytes
-        raise RunFileError(f"{path}: corrupt or truncated MCAP file ({type(exc).__name__}: "
+        for topic in DATA_TOPICS:
+            msgs = contents.topics.get(topic)
+            if msgs:
+                by_topic[topic] = [json.loads(data) for _t, data in sorted(msgs, key=lambda m: m[0])]
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise RunFileError(f"{_one_line(path)}: corrupt sutm run (a message is not valid JSON: "
                            f"{_one_line(exc)})") from None
-    return by_topic, profile
+    return by_topic, contents.format_version
 
 
-def _one_line(exc: Exception) -> str:
-    text = str(exc).strip().splitlines()
-    return text[0][:200] if text else ""
+_one_line = runfile.one_line
 
 
 def _trajectory(msgs: list[dict], position_index: list[int]) -> Trajectory:
@@ -267,16 +232,13 @@ def _iteration(msg: dict, all_names: list[str]) -> ReplanIteration:
 def load_run(path: str | os.PathLike) -> RunData:
     """Read a run's MCAP file once; raise RunFileError (one line) if it cannot be used."""
     path = Path(path)
-    _check_file(path)
     by_topic, _ = read_messages(path)
-    if "/sutm/scenario" not in by_topic:
-        raise RunFileError(f"{path}: not an sutm run (no /sutm/scenario message)")
     if not by_topic.get("/sutm/nominal"):
-        raise RunFileError(f"{path}: incomplete sutm run (no /sutm/nominal messages)")
+        raise RunFileError(f"{_one_line(path)}: incomplete sutm run (no /sutm/nominal messages)")
     try:
         return _build(path, by_topic)
     except (KeyError, TypeError, ValueError, IndexError) as exc:
-        raise RunFileError(f"{path}: malformed sutm run ({type(exc).__name__}: {_one_line(exc)})") from None
+        raise RunFileError(f"{_one_line(path)}: malformed sutm run ({type(exc).__name__}: {_one_line(exc)})") from None
 
 
 def _build(path: Path, by_topic: dict[str, list[dict]]) -> RunData:

@@ -1,0 +1,36 @@
+"""The `sutm` console entry point: signal handlers first, then the (slow) imports.
+
+SIGTERM raises `Terminated` and SIGINT KeyboardInterrupt from the first instruction on, so a
+signal during the ~1 s of importing numba/scipy exits 130 with one line like one during a run.
+"""
+
+import signal
+import sys
+
+
+class Terminated(BaseException):
+    """Raised from the SIGTERM handler so that cleanup (discarding staged files) runs."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
+INTERRUPTED = "sutm: interrupted; no output file was written or changed"
+
+
+def main(argv=None) -> None:
+    signal.signal(signal.SIGTERM, _on_sigterm)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        from .cli import main as cli_main
+
+        code = cli_main(argv)
+    except (KeyboardInterrupt, Terminated):
+        sys.stderr.write(INTERRUPTED + "\n")
+        code = 130
+    sys.exit(code)
+
+
+if __name__ == "__main__":
+    main()
