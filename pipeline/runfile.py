@@ -183,7 +183,7 @@ def check_regular_file(path: Path, what: str = "file", cap: int = MAX_RUN_BYTES)
     try:
         st = os.stat(path)
     except FileNotFoundError:
-        raise RunFileError(f"{label}: no such {what}") from None
+        raise RunFileError(f"{label}: no such file ({what})") from None
     except OSError as exc:
         raise RunFileError(f"{label}: cannot read: {one_line(exc.strerror or exc)}") from None
     if stat.S_ISDIR(st.st_mode):
@@ -319,6 +319,4 @@ def read_run(path: str | os.PathLike) -> RunContents:
             raise RunFileError(f"{label}: topic {one_line(topic)} has message encoding {one_line(repr(enc))}, "
                                f"not json: not a sutm run")
         schema_names[topic] = schemas.get(sid, "")
-    if TOPIC_SCENARIO not in topics:
-        raise RunFileError(f"{label}: not a sutm run (no {TOPIC_SCENARIO} message)")
     return RunContents(path, version, topics, schema_names, metadata, attachments)

@@ -37,15 +37,23 @@ def test_covariance_losing_definiteness_is_a_stage_fault_that_keeps_earlier_outp
         P[200:, 0, 0] = -1.0  # variance of x negative from t = 20 s on
         return LCResult(t=lc.t, P=P, position_index=lc.position_index)
 
+    run(quad_prep, RunOptions(out_dir=tmp_path, no_mc=True))  # an earlier, good run
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
     monkeypatch.setattr(run_mod, "propagate_covariance", broken)
     with pytest.raises(StageError) as exc:
         run(quad_prep, RunOptions(out_dir=tmp_path, no_mc=True))
     assert exc.value.stage == "lc" and "t = 20.000 s" in str(exc.value)
-    topics = topics_of(tmp_path / "paper_quadrotor.mcap")
+    failed = tmp_path / "paper_quadrotor.failed.mcap"
+    assert exc.value.failed_mcap == failed
+    topics = topics_of(failed)
     assert {"/sutm/scenario", "/sutm/nominal", "/sutm/error", "/sutm/summary"} <= topics
     assert "/sutm/lc" not in topics
-    summary = json.loads((tmp_path / "summary.json").read_text())
+    with open(failed, "rb") as f:
+        summary = [json.loads(m.data) for _, ch, m in make_reader(f).iter_messages(topics=["/sutm/summary"])][0]
     assert summary["verdict"] == "ERROR" and summary["error"]["stage"] == "lc"
+    # the earlier run's set is untouched: same files, same bytes, plus the failed MCAP
+    after = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    assert after.pop(failed.name) and after == before
 
 
 def test_nan_state_names_stage_time_and_cause_on_the_command_line(tmp_path, monkeypatch):
@@ -60,17 +68,19 @@ def test_nan_state_names_stage_time_and_cause_on_the_command_line(tmp_path, monk
     res = runner.invoke(app, ["run", str(SCENARIOS / "paper_quadrotor.yaml"), "--out", str(tmp_path), "--no-mc"])
     assert res.exit_code == 3
     assert "stage nominal" in res.output and "NaN/inf at t = 10.000 s" in res.output
+    assert "paper_quadrotor.failed.mcap" in res.output and "earlier output is unchanged" in res.output
     assert "Traceback" not in res.output
 
 
 def _partials(d):
-    return sorted(p.name for p in d.glob(".*.partial"))
+    """What a live or dead run leaves: its private staging directory beside DIR."""
+    return sorted(p.name for p in d.parent.glob(f".{d.name}.sutm-stage.*"))
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_interrupted_run_leaves_no_partial_file_and_keeps_the_earlier_run(tmp_path, sig):
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "sutm.pipeline.cli", "run", str(SCENARIOS / "city.yaml"), "--out", str(out), "-q"]
+    cmd = [sys.executable, "-m", "sutm.pipeline.entry", "run", str(SCENARIOS / "city.yaml"), "--out", str(out), "-q"]
     subprocess.run(cmd + ["--mc-runs", "100"], check=True, capture_output=True)
     before = {p.name: p.read_bytes() for p in out.iterdir()}
     proc = subprocess.Popen(cmd + ["--mc-runs", "400000"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
@@ -89,7 +99,7 @@ def test_interrupted_run_leaves_no_partial_file_and_keeps_the_earlier_run(tmp_pa
 
 def test_killed_run_never_corrupts_the_final_file_and_the_next_run_cleans_up(tmp_path):
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "sutm.pipeline.cli", "run", str(SCENARIOS / "city.yaml"), "--out", str(out), "-q"]
+    cmd = [sys.executable, "-m", "sutm.pipeline.entry", "run", str(SCENARIOS / "city.yaml"), "--out", str(out), "-q"]
     subprocess.run(cmd + ["--mc-runs", "100"], check=True, capture_output=True)
     before = (out / "city.mcap").read_bytes()
     proc = subprocess.Popen(cmd + ["--mc-runs", "400000"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
@@ -99,7 +109,7 @@ def test_killed_run_never_corrupts_the_final_file_and_the_next_run_cleans_up(tmp
     time.sleep(0.5)
     os.kill(proc.pid, signal.SIGKILL)
     proc.communicate(timeout=60)
-    assert (out / "city.mcap").read_bytes() == before  # untouched: the partial had another name
+    assert (out / "city.mcap").read_bytes() == before  # untouched: the new set was staged elsewhere
     assert _partials(out)  # SIGKILL cannot be caught ...
     subprocess.run(cmd + ["--mc-runs", "100"], check=True, capture_output=True)
     assert _partials(out) == []  # ... the next run removes what the dead process left

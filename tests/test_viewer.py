@@ -225,12 +225,12 @@ def test_foreign_files(tmp_path):
     with pytest.raises(RunFileError, match="not an MCAP file"):
         load_run(text)
     ros = _mcap_with_profile(tmp_path / "ros.mcap", "ros2")
-    with pytest.raises(RunFileError, match="not an sutm run .*'ros2'"):
+    with pytest.raises(RunFileError, match="not an? sutm run .*'ros2'"):
         load_run(ros)
     # right profile, but no scenario: not a run either
     with RunWriter(tmp_path / "empty.mcap") as w:
         w.write("/sutm/summary", 0.0, {"verdict": "SAFE"})
-    with pytest.raises(RunFileError, match="not an sutm run"):
+    with pytest.raises(RunFileError, match="not an? sutm run"):
         load_run(tmp_path / "empty.mcap")
     with pytest.raises(RunFileError, match="is a directory"):
         load_run(tmp_path)
@@ -246,7 +246,7 @@ def test_cli_view_errors_are_one_line_exit_2(quad_run, tmp_path):
     cut.write_bytes(Path(quad_run[0]).read_bytes()[:5000])
     foreign = _mcap_with_profile(tmp_path / "ros.mcap", "ros2")
     for path, needle in ((tmp_path / "missing.mcap", "no such file"), (cut, "truncated"),
-                         (foreign, "not an sutm run")):
+                         (foreign, "not a sutm run")):
         r = _cli("view", str(path), "--port", "0")
         assert r.returncode == 2, (path, r.stderr)
         lines = r.stderr.strip().splitlines()

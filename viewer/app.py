@@ -14,10 +14,13 @@ with its current ellipsoid.
 
 from __future__ import annotations
 
+import errno
 import html
+import ipaddress
 import math
 import signal
 import socket
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -27,7 +30,7 @@ import numpy as np
 import viser
 
 from . import geometry as geo
-from .mcap_reader import RunData, Trajectory, Tube, ViewerError, load_run
+from .mcap_reader import RunData, Trajectory, Tube, ViewerError, _one_line, load_run
 
 # Colours (RGB 0-255).
 BUILDING = (148, 156, 170)
@@ -550,27 +553,46 @@ class ViewerApp:
         self._thread.join(timeout=2.0)
 
 
-def check_address(host: str, port: int) -> None:
-    """Raise ViewerError if nothing can listen on host (viser would retry forever)."""
+def check_address(host: str, port: int) -> tuple[str, int]:
+    """The (address, port) the viewer will listen on; ViewerError (one line) if it cannot.
+
+    A taken port is an error (viser would silently move to the next one); port 0 picks a free one."""
     if not 0 <= int(port) <= 65535:
         raise ViewerError(f"port {port} is outside 0..65535")
     try:
         infos = socket.getaddrinfo(host, None, type=socket.SOCK_STREAM)
-    except socket.gaierror as exc:
-        raise ViewerError(f"cannot resolve host {host!r}: {exc.strerror or exc}") from None
+    except (socket.gaierror, UnicodeError) as exc:
+        raise ViewerError(f"cannot resolve host {_one_line(repr(host))}: {_one_line(getattr(exc, 'strerror', None) or exc)}") from None
     family, _, _, _, addr = infos[0]
     with socket.socket(family, socket.SOCK_STREAM) as s:
         try:
-            s.bind((addr[0], 0))
+            s.bind((addr[0], int(port)))
         except OSError as exc:
-            raise ViewerError(f"cannot listen on {host!r}: {exc.strerror or exc}") from None
+            if port and exc.errno == errno.EADDRINUSE:
+                raise ViewerError(f"port {port} on {_one_line(host)} is taken (--port 0 picks a free one)") from None
+            raise ViewerError(f"cannot listen on {_one_line(repr(host))}: {_one_line(exc.strerror or exc)}") from None
+        return addr[0], s.getsockname()[1]
+
+
+def is_loopback(address: str) -> bool:
+    try:
+        return ipaddress.ip_address(address.split("%")[0]).is_loopback
+    except ValueError:
+        return False
+
+
+def listen_url(address: str, port: int) -> str:
+    return f"http://[{address}]:{port}" if ":" in address else f"http://{address}:{port}"
 
 
 def serve_app(mcap_path: str | Path, host: str = "127.0.0.1", port: int = 8080,
               verbose: bool = True) -> ViewerApp:
     """Load the run, start a ViserServer and build the viewer on it (non-blocking)."""
     run = load_run(mcap_path)
-    check_address(host, port)
+    address, port = check_address(host, port)
+    if not is_loopback(address):
+        sys.stderr.write(f"sutm view: warning: listening on {address} ({_one_line(host)}), beyond this "
+                         f"machine: anyone who can reach port {port} can see the run\n")
     server = viser.ViserServer(host=host, port=port, label=f"sutm · {run.name}", verbose=verbose)
     try:
         app = ViewerApp(server, run)
@@ -590,14 +612,14 @@ def serve(mcap_path: str | Path, host: str = "127.0.0.1", port: int = 8080, bloc
 
     Raises mcap_reader.RunFileError (a ViewerError; one-line message) for a missing, truncated or
     foreign file, ViewerError for an address nothing can listen on. If the port is taken, viser
-    takes the next free one (server.get_port()).
+    is an error; port 0 takes a free one. Prints the address it really listens on.
     """
     app = serve_app(mcap_path, host, port)
     server = app.server
     if block:
-        url_host = host if host not in ("0.0.0.0", "::") else "127.0.0.1"
-        print(f"sutm view: {app.run.name} ({app.run.verdict}) at http://{url_host}:{server.get_port()} "
-              f"- Ctrl-C to stop", flush=True)
+        address, _ = check_address(host, 0)
+        print(f"sutm view: {_one_line(app.run.name)} ({app.run.verdict}) at "
+              f"{listen_url(address, server.get_port())} - Ctrl-C to stop", flush=True)
         previous = None
         if threading.current_thread() is threading.main_thread():
             previous = signal.signal(signal.SIGTERM, _raise_interrupt)  # stop cleanly on SIGTERM too

@@ -233,6 +233,8 @@ def load_run(path: str | os.PathLike) -> RunData:
     """Read a run's MCAP file once; raise RunFileError (one line) if it cannot be used."""
     path = Path(path)
     by_topic, _ = read_messages(path)
+    if "/sutm/scenario" not in by_topic:
+        raise RunFileError(f"{_one_line(path)}: not a sutm run (no /sutm/scenario message)")
     if not by_topic.get("/sutm/nominal"):
         raise RunFileError(f"{_one_line(path)}: incomplete sutm run (no /sutm/nominal messages)")
     try:
