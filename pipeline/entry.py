@@ -32,5 +32,7 @@ def main(argv=None) -> None:
     sys.exit(code)
 
 
-if __name__ == "__main__":
-    main()
+if __name__ == "__main__":  # python -m sutm.pipeline.entry: one module object for Terminated
+    from sutm.pipeline.entry import main as _main
+
+    _main()

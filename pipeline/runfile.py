@@ -195,7 +195,8 @@ def check_regular_file(path: Path, what: str = "file", cap: int = MAX_RUN_BYTES)
     return st.st_size
 
 
-def read_bytes_checked(path: Path, what: str = "file", cap: int = MAX_RUN_BYTES) -> bytes:
+def read_bytes_checked(path: Path, what: str = "file", cap: int = MAX_RUN_BYTES,
+                       magic: bytes | None = None) -> bytes:
     """The whole file, opened O_NONBLOCK after `check_regular_file` and re-checked on the descriptor."""
     label = one_line(path, 500)
     check_regular_file(path, what, cap)
@@ -208,6 +209,13 @@ def read_bytes_checked(path: Path, what: str = "file", cap: int = MAX_RUN_BYTES)
         if not stat.S_ISREG(st.st_mode) or st.st_size > cap:
             raise RunFileError(f"{label}: changed while opening (not a regular file below {cap:,} bytes)")
         try:
+            if magic is not None:  # cheap checks first: a large foreign file is refused at once
+                if f.read(len(magic)) != magic:
+                    raise RunFileError(f"{label}: not an MCAP file (no MCAP magic at the start)")
+                if st.st_size < 2 * len(magic) + 29 or (f.seek(-len(magic), os.SEEK_END), f.read())[1] != magic:
+                    raise RunFileError(f"{label}: truncated MCAP file (no end magic: the file was cut or "
+                                       f"the run was interrupted)")
+                f.seek(0)
             data = f.read(cap + 1)
         except OSError as exc:
             raise RunFileError(f"{label}: cannot read: {one_line(exc.strerror or exc)}") from None
@@ -237,7 +245,7 @@ def read_run(path: str | os.PathLike) -> RunContents:
 
     path = Path(path)
     label = one_line(path, 500)
-    data = read_bytes_checked(path, "run file")
+    data = read_bytes_checked(path, "run file", magic=MCAP_MAGIC)
     if data[:len(MCAP_MAGIC)] != MCAP_MAGIC:
         raise RunFileError(f"{label}: not an MCAP file (no MCAP magic at the start)")
     if len(data) < 2 * len(MCAP_MAGIC) + 29 or data[-len(MCAP_MAGIC):] != MCAP_MAGIC:
