@@ -24,8 +24,12 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
                        "of small-UAS flight plans.")
 
 
+_reported: list[int] = []  # exit codes whose one-line message has been printed
+
+
 def _fail(code: int, message: str) -> None:
     typer.echo(f"sutm: {message}", err=True)
+    _reported.append(code)
     raise typer.Exit(code)
 
 
@@ -199,8 +203,11 @@ def main(argv=None) -> int:
         typer.echo(f"sutm: error: {one_line(exc.format_message(), 300)} (see sutm --help)", err=True)
         return exc.exit_code
     except typer.Abort:
-        typer.echo("sutm: interrupted", err=True)
-        return 130
+        rv = 130
+    if rv == 130 and 130 not in _reported:  # typer turned a Ctrl-C outside _guard into a silent 130
+        from .entry import INTERRUPTED
+
+        typer.echo(INTERRUPTED, err=True)
     return rv if isinstance(rv, int) else 0
 
 
