@@ -23,7 +23,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
-import shutil
+import secrets
 import sys
 import tempfile
 from pathlib import Path
@@ -127,6 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--check", action="store_true", help="only compare fresh runs with the stored references")
     args = ap.parse_args(argv)
     from sutm.pipeline.diff import diff_runs
+    from sutm.pipeline.mcap_io import write_bytes_new
 
     names = [_resolve(n) for n in args.names] or scenario_names()
     REFERENCE_DIR.mkdir(parents=True, exist_ok=True)
@@ -147,9 +148,14 @@ def main(argv: list[str] | None = None) -> int:
                     status = 1
                 continue
             verdict = "new" if not ref.is_file() else ("unchanged" if diff_runs(fresh, ref).equal else "changed")
-            part = ref.with_name(f".{ref.name}.partial")
-            shutil.copyfile(fresh, part)
-            os.replace(part, ref)
+            # a unique name created exclusively (no symlink following), then one rename
+            part = ref.with_name(f".{ref.name}.{secrets.token_hex(6)}.partial")
+            write_bytes_new(part, fresh.read_bytes())
+            try:
+                os.replace(part, ref)
+            except BaseException:
+                part.unlink(missing_ok=True)
+                raise
             print(f"{name}: {ref.relative_to(ROOT)} ({ref.stat().st_size / 1e6:.2f} MB, {verdict})")
     stale = sorted(p.name for p in REFERENCE_DIR.glob("*.mcap") if p.stem not in scenario_names())
     if stale:
