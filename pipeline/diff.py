@@ -59,8 +59,11 @@ principle flip across machines; then the report names the topic and path.
 Report: per differing topic the first difference in file order and the largest one (by its ratio
 to the tolerance), with the JSON path, e.g.
     /sutm/lc[17].P[40]: 0.0012345 vs 0.0012346 (abs 1e-07, rel 8.1e-05)
-Exit codes of `diff_command`: 0 equal within tolerance, 1 different, 2 a file is unreadable or
-not a sutm run (one line on stderr, no traceback).
+Exit codes of `diff_command`: 0 equal within tolerance, 1 different, 2 a file is unreadable,
+corrupt (a chunk, data-section or summary CRC), not a regular file, above the size cap, or not a
+sutm run of a known format version (one line on stderr, no traceback). Files are read through the
+run-file contract, `runfile.read_run`. Schema records are not compared (values are), nor is the
+format-version metadata record.
 """
 
 from __future__ import annotations
