@@ -83,7 +83,8 @@ def _load(scenario: Path, overrides: dict | None = None):
     from .runfile import check_regular_file
     from .scenario import ScenarioError, load_scenario
 
-    check_regular_file(scenario, "scenario file", cap=64 << 20)  # a FIFO or device would hang the reader
+    if os.path.lexists(scenario):  # (a missing file is the scenario reader's own message)
+        check_regular_file(scenario, "scenario file", cap=64 << 20)  # a FIFO or device would hang it
     overrides = overrides or {}
     try:
         s, text = load_scenario(scenario, {f: v for f, (_o, v) in overrides.items()})

@@ -85,12 +85,14 @@ def test_kill_at_random_moments_leaves_the_old_or_the_new_set(tmp_path, pngs):
         sig = sigs[trial % 3]
         proc.send_signal(sig)
         _, err = proc.communicate(timeout=300)
+        now = _snapshot(out)
         if proc.returncode == -sig and sig != signal.SIGKILL:
-            assert wait < 0.1, "a handled signal killed the process after the interpreter had started"
+            # only before the entry point's first line, or during interpreter shutdown after the
+            # set was committed (Python restores the default handlers when it finalizes)
+            assert wait < 0.1 or now != old, "a handled signal killed the process in the middle of the run"
         elif sig != signal.SIGKILL and proc.returncode != 0:
             assert proc.returncode == 130, err
             assert err.decode().strip().count("\n") == 0 and b"interrupted" in err
-        now = _snapshot(out)
         if now == old:
             outcomes.append("old")
         else:
