@@ -25,6 +25,7 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
 
 
 _reported: list[int] = []  # exit codes whose one-line message has been printed
+_committed: list[str] = []  # output directories of runs that completed in this process
 
 
 def _fail(code: int, message: str) -> None:
@@ -54,6 +55,8 @@ def _guard(fn):
     except OutputWriteError as exc:
         _fail(1, f"error: {exc}")
     except (KeyboardInterrupt, Terminated):
+        if _committed:
+            _fail(130, f"interrupted after the run's output was committed to {one_line(_committed[-1], 300)}")
         _fail(130, INTERRUPTED[len("sutm: "):])
     except Exception as exc:  # noqa: BLE001 - last-resort guard for users
         if os.environ.get("SUTM_DEBUG"):
@@ -137,6 +140,7 @@ def run(
                           mc_runs=s.monte_carlo.runs if mc_runs is not None else None, no_mc=no_mc,
                           no_replan=no_replan, progress=not quiet and sys.stderr.isatty(), figures=not no_figures)
         summary = run_pipeline(prep, opts)
+        _committed.append(str(Path(summary["mcap"]).parent))
         if not quiet:
             typer.echo(report.table(summary))
         return summary
