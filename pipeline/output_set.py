@@ -14,7 +14,9 @@ earlier set or exactly the new one):
 Under the lock, every `.<DIR name>.sutm-stage.*` sibling is left by a dead run and is removed, as
 are temporaries of earlier sutm versions inside DIR (`.*.partial`, `*.png.tmp`); nothing else.
 DIR may hold only a sutm run's outputs (OUTPUT_PATTERNS): the swap replaces the whole directory,
-so `--out` at a directory holding anything else is refused (exit 2) rather than emptied.
+so `--out` at a directory holding anything else is refused (exit 2) rather than emptied, and so
+is the current directory (or one containing it). A shell sitting in DIR keeps seeing the earlier,
+deleted directory after a commit (`cd` into it again).
 """
 
 from __future__ import annotations
@@ -121,6 +123,10 @@ class OutputSet:
         self.dir = Path(os.path.realpath(shown))
         if self.dir.parent == self.dir:
             raise OutputDirError(f"{self.label}: --out: expected a directory below the root")
+        cwd = os.path.realpath(os.getcwd())
+        if cwd == str(self.dir) or cwd.startswith(str(self.dir) + os.sep):
+            raise OutputDirError(f"{self.label}: --out: expected a directory other than the current one or one "
+                                 f"containing it (the commit replaces DIR as a whole)")
         try:
             fd = os.open(self.dir, os.O_RDONLY | os.O_DIRECTORY | getattr(os, "O_CLOEXEC", 0))
         except OSError as exc:

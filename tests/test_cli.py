@@ -82,6 +82,12 @@ def test_out_holding_foreign_files_is_refused_and_left_alone(capsys, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["thesis.tex"]
 
 
+def test_out_at_the_current_directory_is_refused(capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    for out in (".", str(tmp_path.parent)):
+        _one_line_error(capsys, ["run", str(CITY), "--out", out, "--no-mc", "-q"], needle="other than the current one")
+
+
 def _variant(tmp_path, name="v", **changes) -> Path:
     data = yaml.safe_load(CITY.read_text())
     for dotted, value in changes.items():
