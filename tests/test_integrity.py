@@ -285,11 +285,14 @@ def test_sutm_schemas_name_their_fields(good_run):
 
     with open(good_run, "rb") as f:
         reader = make_reader(f)
+        assert {c.topic for c in reader.get_summary().channels.values()} <= \
+            set(runfile.DATA_TOPICS) | set(runfile.SCENE_TOPICS)
         seen = set()
         for schema, channel, message in reader.iter_messages():
             if not channel.topic.startswith("/sutm/") or channel.topic in seen:
                 continue
             seen.add(channel.topic)
+            assert channel.topic in runfile.DATA_TOPICS, channel.topic  # the contract names every topic
             s = json.loads(schema.data)
             assert s == runfile.SCHEMAS[schema.name]
             props = s.get("properties") or {}
