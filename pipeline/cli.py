@@ -156,7 +156,7 @@ def run(
 def view(
     mcap: Path = typer.Argument(..., help="run file (DIR/<name>.mcap written by `sutm run`)"),
     host: str = typer.Option("127.0.0.1", "--host", help="address to listen on (default: this machine only)"),
-    port: int = typer.Option(8080, "--port", min=0, max=65535, help="port (the next free one if taken)"),
+    port: int = typer.Option(8080, "--port", min=0, max=65535, help="port (a taken one is an error; 0: any free one)"),
 ) -> None:
     """Open the web viewer on a run: replays it from its MCAP file alone (Ctrl-C to stop)."""
     # Not through _guard: that imports the pipeline's stage modules, and the viewer reads MCAP only.
@@ -172,7 +172,7 @@ def view(
     except Exception as exc:  # noqa: BLE001
         if os.environ.get("SUTM_DEBUG"):
             raise
-        _fail(1, f"internal error: {type(exc).__name__}: {exc} (set SUTM_DEBUG=1 for a traceback)")
+        _fail(1, f"internal error: {type(exc).__name__}: {one_line(exc)} (set SUTM_DEBUG=1 for a traceback)")
 
 
 @app.command()
