@@ -65,8 +65,19 @@ def parse_scenario(data: dict, label: str = "<scenario>") -> ScenarioFile:
     return _one_altitude_form(scn)
 
 
-def load_scenario(path: str | Path) -> tuple[ScenarioFile, str]:
-    """Read, validate and cross-check a scenario file; returns (scenario, yaml text)."""
+def load_scenario(path: str | Path, overrides: dict | None = None) -> tuple[ScenarioFile, str]:
+    """Read, validate and cross-check a scenario file; returns (scenario, yaml text).
+
+    `overrides` ({"seed": 5, "monte_carlo.runs": 100}: dotted field -> value, the CLI's options) are
+    set in the decoded mapping before validation, so they obey exactly the file's rules."""
     p = Path(path)
     data, text = read_yaml(p)
+    for dotted, value in (overrides or {}).items():
+        node = data if isinstance(data, dict) else {}
+        *parents, leaf = dotted.split(".")
+        for key in parents:
+            if not isinstance(node.get(key), dict):
+                node[key] = {}
+            node = node[key]
+        node[leaf] = value
     return parse_scenario(data, str(p)), text

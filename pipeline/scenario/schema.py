@@ -103,7 +103,8 @@ class BoxFootprint(Strict):
     yaw: num(ge=-2 * math.pi, le=2 * math.pi) = Field(0.0, description="rotation about +z [rad]")
 
 
-OBSTACLE_NAME_PATTERN = r"^[^/\x00-\x1f\x7f]+$"
+# no "/", no C0/C1 controls, no line/paragraph separators, no bidi overrides or isolates
+OBSTACLE_NAME_PATTERN = r"^[^/\x00-\x1f\x7f-\x9f\u2028\u2029\u202a-\u202e\u2066-\u2069]+$"
 
 
 class Obstacle(Strict):

@@ -115,9 +115,11 @@ def location_fixes(frame, tube):
                                  "position_covariance_type": 3}
 
 
-def export_intent(writer, prep, out, out_dir: Path) -> str | None:
-    """Write DIR/<name>_intent.json and the MCAP topics for a run with an origin; returns the path."""
-    from sutm.pipeline.mcap_io import write_json_atomic
+def export_intent(writer, prep, out, outset) -> str | None:
+    """Stage DIR/<name>_intent.json in the run's output set (`pipeline.output_set.OutputSet`, so it
+    commits with the other files) and record the MCAP topics, for a run with an origin; returns the
+    path the file will have once the set is committed."""
+    from sutm.pipeline.mcap_io import json_bytes, write_bytes_new
 
     intent = intent_for_run(prep, out)
     if intent is None:
@@ -129,6 +131,6 @@ def export_intent(writer, prep, out, out_dir: Path) -> str | None:
     writer.write("/map/intent", 0.0, geojson_payload(frame, intent, tube.center), "foxglove.GeoJSON", GEOJSON_SCHEMA)
     for t, msg in location_fixes(frame, tube):
         writer.write("/vehicle/fix", max(t, 0.0), msg, "foxglove.LocationFix", LOCATION_FIX_SCHEMA)
-    path = Path(out_dir) / f"{prep.scenario.name}_intent.json"
-    write_json_atomic(path, intent)
-    return str(path)
+    name = f"{prep.scenario.name}_intent.json"
+    write_bytes_new(outset.staged(name), json_bytes(intent))
+    return str(outset.final(name))
