@@ -77,8 +77,9 @@ class RunOutputs:
 
 
 def desired_for(s: ScenarioFile) -> DesiredTrajectory:
-    start_rest = s.plan.start_at_rest if s.plan.start_at_rest is not None else s.vehicle.type == "quadrotor"
-    end_rest = s.plan.end_at_rest if s.plan.end_at_rest is not None else s.vehicle.type == "quadrotor"
+    rest = MODELS[s.vehicle.type].rest_default
+    start_rest = s.plan.start_at_rest if s.plan.start_at_rest is not None else rest
+    end_rest = s.plan.end_at_rest if s.plan.end_at_rest is not None else rest
     return build_desired_trajectory(waypoints_3d(s), corner_times(s), s.plan.blend_time, start_rest, end_rest)
 
 
@@ -90,7 +91,7 @@ def initial_covariance(s: ScenarioFile, model: VehicleModel, params: np.ndarray,
         i = model.state_names.index(name)
         P0[i, i] = std * std
     if s.initial.stationary_gusts:
-        idx = np.array([i for i, n in enumerate(model.state_names) if n.startswith("eta")])
+        idx = np.array(model.gust_index)
         A, B = model.jacobians(x0, ref0, params)
         Ag = A[np.ix_(idx, idx)]
         Bg = B[idx]

@@ -150,6 +150,9 @@ class FixedWingVehicle(_Strict):
     cd0: _num(ge=0, le=10.0) = Field(description="zero-lift drag coefficient C_D0 [-]")
     k_induced: _num(ge=0, le=10.0) = Field(description="drag-polar factor K in C_D = C_D0 + K C_L^2 [-]")
     gravity: _num(gt=0, le=100.0) = Field(9.80665, description="gravitational acceleration [m/s^2]")
+    max_bank: _num(ge=math.radians(5.0), le=math.radians(75.0)) = Field(
+        math.radians(30.0), description="bank limit mu_max [rad], 5-75 deg (0.0873-1.309 rad); the bank "
+        "command kappa_mu (psi_des - psi) is smoothly saturated at +-mu_max")
     gains: FixedWingGains = FixedWingGains()
 
 
@@ -894,7 +897,7 @@ def model_params(s: ScenarioFile) -> np.ndarray:
     g = v.gains
     return fixedwing.pack_params(v.mass, v.air_density, v.wing_area, v.cd0, v.k_induced, g.kappa_mu,
                                  g.kappa_cl, g.kappa_t1, g.kappa_t2, g.kappa_h, g.kappa_eta, g.lambda_f,
-                                 sigma, length, s.wind.mean, s.wind.airspeed_floor, v.gravity)
+                                 sigma, length, s.wind.mean, s.wind.airspeed_floor, v.gravity, v.max_bank)
 
 
 def obstacle_set(s: ScenarioFile) -> ObstacleSet:

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
-from .models import JAC_WORK_SHAPE, VehicleModel, model_jac
+from .models import VehicleModel, model_eval
 from .nominal import NominalResult
 
 
@@ -37,29 +37,10 @@ class LCResult:
 
 
 @nb.njit(cache=True, inline="always")
-def _lyap_rhs(A, Q, P, out, nz_cols, nz_count):
-    """out = A P + P A^T + Q using the nonzero columns of each row of A."""
-    n = P.shape[0]
-    for i in range(n):
-        for j in range(n):
-            out[i, j] = 0.0
-        for q in range(nz_count[i]):
-            k = nz_cols[i, q]
-            a = A[i, k]
-            for j in range(n):
-                out[i, j] += a * P[k, j]
-    for i in range(n):
-        for j in range(i, n):
-            s = out[i, j] + out[j, i] + Q[i, j]
-            out[i, j] = s
-            out[j, i] = s
-
-
-@nb.njit(cache=True, inline="always")
-def _linearize_at(model_id, x, ref, p, A, Q, nz_cols, nz_count, xdot, zero_n, Bn, work):
-    """A = df/dX, Q = B_n B_n^T and the nonzero columns of each row of A, into caller buffers."""
+def _linearize_at(model_id, x, ref, p, A, Bn, nz_cols, nz_count, xdot, zero_n, work):
+    """A = df/dX, B_n = df/dn and the nonzero columns of each row of A, into caller buffers."""
     n = A.shape[0]
-    model_jac(model_id, x, ref, zero_n, p, xdot, A, Bn, work)
+    model_eval(model_id, x, ref, zero_n, p, xdot, True, A, Bn, work)
     for r in range(n):
         c = 0
         for k in range(n):
@@ -67,44 +48,151 @@ def _linearize_at(model_id, x, ref, p, A, Q, nz_cols, nz_count, xdot, zero_n, Bn
                 nz_cols[r, c] = k
                 c += 1
         nz_count[r] = c
-        for j in range(r, n):
+
+
+@nb.njit(cache=True, inline="always")
+def _sp_mul(A, nz_cols, nz_count, X, out):
+    """out = A X (X (n, m)) using the nonzero columns of each row of A."""
+    m = X.shape[1]
+    for i in range(A.shape[0]):
+        for j in range(m):
+            out[i, j] = 0.0
+        for q in range(nz_count[i]):
+            k = nz_cols[i, q]
+            a = A[i, k]
+            for j in range(m):
+                out[i, j] += a * X[k, j]
+
+
+@nb.njit(cache=True, inline="always")
+def _nz_pattern(A, cols, count):
+    """cols[r, :count[r]] = the nonzero columns of row r of A."""
+    for r in range(A.shape[0]):
+        c = 0
+        for k in range(A.shape[1]):
+            if A[r, k] != 0.0:
+                cols[r, c] = k
+                c += 1
+        count[r] = c
+
+
+@nb.njit(cache=True, inline="always")
+def _rk4_transition(Aa, ca, na, Am, cm, nm, Ab, cb, nbb, dt, Phi, K, T):
+    """Phi = classical RK4 of X' = A X, X(0) = I, over dt with A = Aa, Am, Ab at the start, the
+    middle and the end: I + dt/6 (K1 + 2 K2 + 2 K3 + K4), K1 = Aa, K2 = Am (I + dt/2 K1),
+    K3 = Am (I + dt/2 K2), K4 = Ab (I + dt K3)."""
+    n = Phi.shape[0]
+    _sp_mul(Am, cm, nm, Aa, T)
+    for i in range(n):
+        for j in range(n):
+            K[i, j] = Am[i, j] + 0.5 * dt * T[i, j]
+            Phi[i, j] = Aa[i, j] + 2.0 * K[i, j]
+    _sp_mul(Am, cm, nm, K, T)
+    for i in range(n):
+        for j in range(n):
+            K[i, j] = Am[i, j] + 0.5 * dt * T[i, j]
+            Phi[i, j] += 2.0 * K[i, j]
+    _sp_mul(Ab, cb, nbb, K, T)
+    for i in range(n):
+        for j in range(n):
+            Phi[i, j] = (1.0 if i == j else 0.0) + dt / 6.0 * (Phi[i, j] + Ab[i, j] + dt * T[i, j])
+
+
+@nb.njit(cache=True, inline="always")
+def _interp(A0, A1, A2, l0, l1, l2, out):
+    """out = l0 A0 + l1 A1 + l2 A2 (Lagrange interpolation weights)."""
+    for i in range(out.shape[0]):
+        for j in range(out.shape[1]):
+            out[i, j] = l0 * A0[i, j] + l1 * A1[i, j] + l2 * A2[i, j]
+
+
+@nb.njit(cache=True, inline="always")
+def _lc_step(A0, c0, n0, B0, A1, c1, n1, B1, A2, c2, n2, B2, P, h, Phi, Phi1, Phi2, K, T, M, Aq, cq, nq,
+             G0, G1):
+    """P <- Phi P Phi^T + Q_d over one step h (in place); see the module docstring.
+
+    Phi = Phi(t+h, t+h/2) Phi(t+h/2, t), each half by classical RK4 of X' = A X with A at t,
+    t + h/4, t + h/2 (resp. t + h/2, t + 3h/4, t + h); A at the quarter points is the quadratic
+    interpolant of A0, A1, A2. Q_d = int Phi(t+h, s) B B^T Phi(t+h, s)^T ds with G(s) =
+    Phi(t+h, s) B(s) replaced by its quadratic interpolant through G(t) = Phi B0,
+    G(t+h/2) = Phi(t+h, t+h/2) B1, G(t+h) = B2: Q_d = h/30 sum_ab W_ab G_a G_b^T, W = [[4, 2, -1],
+    [2, 16, 2], [-1, 2, 4]] the (positive definite) Gram matrix of the quadratic Lagrange basis.
+    Phi P Phi^T is a congruence and Q_d a Gram matrix, so P stays symmetric positive
+    semidefinite up to rounding.
+    """
+    n = P.shape[0]
+    m = B0.shape[1]
+    _interp(A0, A1, A2, 0.375, 0.75, -0.125, Aq)  # A(t + h/4)
+    _nz_pattern(Aq, cq, nq)
+    _rk4_transition(A0, c0, n0, Aq, cq, nq, A1, c1, n1, 0.5 * h, Phi1, K, T)
+    _interp(A0, A1, A2, -0.125, 0.75, 0.375, Aq)  # A(t + 3h/4)
+    _nz_pattern(Aq, cq, nq)
+    _rk4_transition(A1, c1, n1, Aq, cq, nq, A2, c2, n2, 0.5 * h, Phi2, K, T)
+    _nz_pattern(Phi2, cq, nq)
+    _sp_mul(Phi2, cq, nq, Phi1, Phi)
+    _sp_mul(Phi2, cq, nq, B1, G1)
+    _nz_pattern(Phi, cq, nq)
+    _sp_mul(Phi, cq, nq, B0, G0)
+    _sp_mul(Phi, cq, nq, P, M)  # M = Phi P; then P = M Phi^T (upper triangle, mirrored) + Q_d
+    w = h / 30.0
+    for i in range(n):
+        for j in range(i, n):
             acc = 0.0
-            for q in range(Bn.shape[1]):
-                acc += Bn[r, q] * Bn[j, q]
-            Q[r, j] = acc
-            Q[j, r] = acc
+            for q in range(nq[j]):
+                k = cq[j, q]
+                acc += M[i, k] * Phi[j, k]
+            qd = 0.0
+            for r in range(m):
+                g0i = G0[i, r]
+                g1i = G1[i, r]
+                g2i = B2[i, r]
+                g0j = G0[j, r]
+                g1j = G1[j, r]
+                g2j = B2[j, r]
+                qd += (4.0 * (g0i * g0j + g2i * g2j) + 16.0 * g1i * g1j
+                       + 2.0 * (g0i * g1j + g1i * g0j + g1i * g2j + g2i * g1j) - (g0i * g2j + g2i * g0j))
+            v = acc + w * qd
+            P[i, j] = v
+            P[j, i] = v
 
 
 @nb.njit(cache=True)
-def lc_plan_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, P_out, full):
-    """RK4 of P' = A P + P A^T + Q for one plan, with A, Q linearized at the half-step samples
-    (2K+1) as the recursion reaches them (t, t + h/2, t + h; the end one is the next start), into
-    preallocated buffers: allocation-free inside the loop, nothing grows with the flight length."""
+def lc_plan_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, n_noise, work_rows, work_cols, P_out, full):
+    """P+ = Phi P Phi^T + Q_d per output step h for one plan (`_lc_step`), with A, B_n linearized
+    at the half-step samples (2K+1) as the recursion reaches them (t, t + h/2, t + h; the end one
+    is the next start), into preallocated buffers: allocation-free inside the loop, nothing grows
+    with the flight length. n_noise and the Jacobian scratch shape come from the model."""
     n = P0.shape[0]
+    m = n_noise
     K = (x_half.shape[0] - 1) // 2
-    k1 = np.empty((n, n))
-    k2 = np.empty((n, n))
-    k3 = np.empty((n, n))
-    k4 = np.empty((n, n))
-    Ps = np.empty((n, n))
     P = P0.copy()
     xdot = np.empty(n)
-    zero_n = np.zeros(3)
-    Bn = np.empty((n, 3))
-    work = np.empty(JAC_WORK_SHAPE)
+    zero_n = np.zeros(m)
+    work = np.empty((work_rows, work_cols))
     A0 = np.empty((n, n))
     A1 = np.empty((n, n))
     A2 = np.empty((n, n))
-    Q0 = np.empty((n, n))
-    Q1 = np.empty((n, n))
-    Q2 = np.empty((n, n))
+    B0 = np.empty((n, m))
+    B1 = np.empty((n, m))
+    B2 = np.empty((n, m))
     c0 = np.empty((n, n), dtype=np.int32)
     c1 = np.empty((n, n), dtype=np.int32)
     c2 = np.empty((n, n), dtype=np.int32)
     n0 = np.empty(n, dtype=np.int32)
     n1 = np.empty(n, dtype=np.int32)
     n2 = np.empty(n, dtype=np.int32)
-    _linearize_at(model_id, x_half[0], ref_half[0], p, A0, Q0, c0, n0, xdot, zero_n, Bn, work)
+    Phi = np.empty((n, n))
+    Phi1 = np.empty((n, n))
+    Phi2 = np.empty((n, n))
+    Kb = np.empty((n, n))
+    T = np.empty((n, n))
+    M = np.empty((n, n))
+    Aq = np.empty((n, n))
+    cq = np.empty((n, n), dtype=np.int32)
+    nq = np.empty(n, dtype=np.int32)
+    G0 = np.empty((n, m))
+    G1 = np.empty((n, m))
+    _linearize_at(model_id, x_half[0], ref_half[0], p, A0, B0, c0, n0, xdot, zero_n, work)
     for k in range(K + 1):
         if full:
             P_out[k, :, :] = P
@@ -115,34 +203,21 @@ def lc_plan_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, P_out, full):
         if k == K:
             break
         i0 = 2 * k
-        _linearize_at(model_id, x_half[i0 + 1], ref_half[i0 + 1], p, A1, Q1, c1, n1, xdot, zero_n, Bn, work)
-        _linearize_at(model_id, x_half[i0 + 2], ref_half[i0 + 2], p, A2, Q2, c2, n2, xdot, zero_n, Bn, work)
-        _lyap_rhs(A0, Q0, P, k1, c0, n0)
-        for a in range(n):
-            for b in range(n):
-                Ps[a, b] = P[a, b] + 0.5 * h * k1[a, b]
-        _lyap_rhs(A1, Q1, Ps, k2, c1, n1)
-        for a in range(n):
-            for b in range(n):
-                Ps[a, b] = P[a, b] + 0.5 * h * k2[a, b]
-        _lyap_rhs(A1, Q1, Ps, k3, c1, n1)
-        for a in range(n):
-            for b in range(n):
-                Ps[a, b] = P[a, b] + h * k3[a, b]
-        _lyap_rhs(A2, Q2, Ps, k4, c2, n2)
-        for a in range(n):
-            for b in range(n):
-                P[a, b] += h / 6.0 * (k1[a, b] + 2.0 * k2[a, b] + 2.0 * k3[a, b] + k4[a, b])
+        _linearize_at(model_id, x_half[i0 + 1], ref_half[i0 + 1], p, A1, B1, c1, n1, xdot, zero_n, work)
+        _linearize_at(model_id, x_half[i0 + 2], ref_half[i0 + 2], p, A2, B2, c2, n2, xdot, zero_n, work)
+        _lc_step(A0, c0, n0, B0, A1, c1, n1, B1, A2, c2, n2, B2, P, h, Phi, Phi1, Phi2, Kb, T, M, Aq, cq, nq,
+                 G0, G1)
         A0, A2 = A2, A0
-        Q0, Q2 = Q2, Q0
+        B0, B2 = B2, B0
         c0, c2 = c2, c0
         n0, n2 = n2, n0
 
 
 @nb.njit(cache=True, parallel=True)
-def lc_batch_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, P_out, full):
+def lc_batch_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, n_noise, work_rows, work_cols, P_out, full):
     for b in nb.prange(x_half.shape[0]):
-        lc_plan_kernel(model_id, x_half[b], ref_half[b], p[b], P0[b], h, pos_idx, P_out[b], full)
+        lc_plan_kernel(model_id, x_half[b], ref_half[b], p[b], P0[b], h, pos_idx, n_noise, work_rows,
+                       work_cols, P_out[b], full)
 
 
 def propagate_covariance(model: VehicleModel, params: np.ndarray, nominal: NominalResult,
@@ -154,8 +229,9 @@ def propagate_covariance(model: VehicleModel, params: np.ndarray, nominal: Nomin
     x_half = np.ascontiguousarray(nominal.x_fine[::half])
     ref_half = np.ascontiguousarray(nominal.ref_fine[::half])
     P = np.empty((g.n_out + 1, n, n))
-    lc_plan_kernel(model.model_id, x_half, ref_half, params, np.asarray(P0, float), g.lc_dt,
-                   np.asarray(model.position_index, np.int64), P, True)
+    lc_plan_kernel(model.model_id, x_half, ref_half, np.ascontiguousarray(params, float),
+                   np.ascontiguousarray(P0, float), g.lc_dt, np.asarray(model.position_index, np.int64),
+                   model.n_noise, *model.jac_work_shape, P, True)
     return LCResult(t=nominal.t, P=P, position_index=model.position_index)
 
 
@@ -164,7 +240,7 @@ def propagate_covariance_batch(model: VehicleModel, params: np.ndarray, x_half: 
                                position_only: bool = True) -> np.ndarray:
     """LC for many plans at once (parallel over plans), from `simulate_nominal_batch` output.
 
-    params (B, n_param), x_half (B, 2K+1, n) and ref_half (B, 2K+1, 9) at the LC half steps,
+    params (B, n_param), x_half (B, 2K+1, n) and ref_half (B, 2K+1, n_ref) at the LC half steps,
     P0 (B, n, n) -> P (B, K+1, 3, 3) position covariances [m^2] if position_only else (B, K+1, n, n).
     """
     B, m, n = x_half.shape
@@ -173,7 +249,8 @@ def propagate_covariance_batch(model: VehicleModel, params: np.ndarray, x_half: 
     P = np.empty(shape)
     lc_batch_kernel(model.model_id, np.ascontiguousarray(x_half), np.ascontiguousarray(ref_half),
                     np.ascontiguousarray(params, float), np.ascontiguousarray(P0, float), lc_dt,
-                    np.asarray(model.position_index, np.int64), P, not position_only)
+                    np.asarray(model.position_index, np.int64), model.n_noise, *model.jac_work_shape, P,
+                    not position_only)
     return P
 
 

@@ -12,16 +12,11 @@ the eigendecomposition P0 = V diag(lambda) V^T. S S^T = P0 exactly for any PSD P
 included (zero-variance states stay exactly nominal); a Cholesky factor would need jitter and
 would perturb P0. Tiny negative eigenvalues (round-off of a PSD matrix) are clipped to zero.
 
-Random numbers: every run r has its own xoshiro256++ stream whose 256-bit state is four
-splitmix64 outputs started from a 64-bit key mixed from (seed, r) (Vigna's recommended seeding).
-Runs are grouped in fixed-size chunks of CHUNK_RUNS, so a chunk's streams derive from (seed,
-chunk index, run within chunk); a run's trajectory depends only on (seed, r), and a longer
-campaign with the same seed starts with the same runs. Normals come from the 256-layer ziggurat
-of Marsaglia and Tsang (2000) with Doornik's (2005) fix (the magnitude that places the point in
-its layer uses bits disjoint from the layer index and the sign), the method of numpy's Generator
-(tables built here by the Marsaglia-Tsang recursion; they agree with numpy's to ~1e-15). One
-64-bit draw gives one normal in 99.3 % of the cases (~3 ns in the kernel), versus a log, a sqrt
-and a sin/cos per pair for Box-Muller, which would cost about as much as the model evaluation.
+Random numbers (`stages/rng.py`): every run r has its own xoshiro256++ stream keyed by (seed, r);
+ziggurat normals (one 64-bit draw per normal in 99.3 % of the cases, versus a log, a sqrt and a
+sin/cos per pair for Box-Muller, which would cost about as much as the model evaluation). Runs
+are grouped in fixed-size chunks of CHUNK_RUNS; a run's trajectory depends only on (seed, r), and
+a longer campaign with the same seed starts with the same runs.
 
 Integration order: within a chunk the time loop is outside the run loop, so consecutive model
 evaluations belong to different runs and the CPU overlaps their long sqrt/div latency chains
@@ -64,159 +59,11 @@ from .geometry import ObstacleSet
 from .lc import LCResult
 from .models import VehicleModel, model_eval
 from .nominal import NominalResult
+from .rng import ZIG_FI, ZIG_KI, ZIG_WI, fill_normals, seed_state, stream_key
 
 CHUNK_RUNS = 64  # runs per chunk: the unit of parallel work; fixes the summation order
 WILSON_Z = 1.959963984540054  # two-sided 95 %
 DIVERGED = 1e30  # a run whose deviation from the nominal exceeds this (any unit) has diverged
-
-
-# ---------------------------------------------------------------------------------------------
-# Random numbers: splitmix64 seeding, xoshiro256++ streams, 256-layer ziggurat normals
-# ---------------------------------------------------------------------------------------------
-
-_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
-_SM_M1 = np.uint64(0xBF58476D1CE4E5B9)
-_SM_M2 = np.uint64(0x94D049BB133111EB)
-_U30 = np.uint64(30)
-_U27 = np.uint64(27)
-_U31 = np.uint64(31)
-_U17 = np.uint64(17)
-_U23 = np.uint64(23)
-_U41 = np.uint64(41)
-_U45 = np.uint64(45)
-_U19 = np.uint64(19)
-_U8 = np.uint64(8)
-_U9 = np.uint64(9)
-_U11 = np.uint64(11)
-_U1 = np.uint64(1)
-_MASK8 = np.uint64(0xFF)
-_MASK52 = np.uint64(0x000FFFFFFFFFFFFF)
-_INV53 = 1.0 / 9007199254740992.0
-ZIG_R = 3.6541528853610087963519472518  # right edge of the base layer
-_ZIG_V = 0.00492867323397465524494  # area of each layer (so that the top layer closes at x = 0)
-
-
-def _ziggurat_tables() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """ki (uint64), wi, fi (float64) for 256 layers and 52-bit magnitudes (Marsaglia-Tsang zigset)."""
-    m1 = 2.0 ** 52
-    dn = tn = ZIG_R
-    q = _ZIG_V / math.exp(-0.5 * dn * dn)
-    ki = np.zeros(256, np.uint64)
-    wi = np.zeros(256)
-    fi = np.zeros(256)
-    ki[0] = np.uint64(int((dn / q) * m1))
-    ki[1] = np.uint64(0)
-    wi[0] = q / m1
-    wi[255] = dn / m1
-    fi[0] = 1.0
-    fi[255] = math.exp(-0.5 * dn * dn)
-    for i in range(254, 0, -1):
-        dn = math.sqrt(-2.0 * math.log(_ZIG_V / dn + math.exp(-0.5 * dn * dn)))
-        ki[i + 1] = np.uint64(int((dn / tn) * m1))
-        tn = dn
-        fi[i] = math.exp(-0.5 * dn * dn)
-        wi[i] = dn / m1
-    return ki, wi, fi
-
-
-ZIG_KI, ZIG_WI, ZIG_FI = _ziggurat_tables()
-
-
-@nb.njit(cache=True, inline="always")
-def _mix64(z):
-    """splitmix64 output function (a bijection of uint64)."""
-    z = (z ^ (z >> _U30)) * _SM_M1
-    z = (z ^ (z >> _U27)) * _SM_M2
-    return z ^ (z >> _U31)
-
-
-@nb.njit(cache=True)
-def stream_key(seed, index):
-    """64-bit key of stream `index` under `seed` (both non-negative integers)."""
-    return _mix64(_mix64(np.uint64(seed) + _GOLDEN) ^ _mix64(np.uint64(index) * _GOLDEN + _SM_M2))
-
-
-@nb.njit(cache=True)
-def seed_state(key, state):
-    """Fill the xoshiro256++ state (4,) uint64 with four splitmix64 outputs started at `key`."""
-    x = key
-    for i in range(4):
-        x = x + _GOLDEN
-        state[i] = _mix64(x)
-    if state[0] == 0 and state[1] == 0 and state[2] == 0 and state[3] == 0:
-        state[0] = _GOLDEN  # the all-zero state is the one fixed point of xoshiro
-
-
-@nb.njit(cache=True, inline="always")
-def _rotl(x, k, k64):
-    return (x << k) | (x >> k64)
-
-
-@nb.njit(cache=True, inline="always")
-def _xoshiro(s0, s1, s2, s3):
-    """One xoshiro256++ step: (output, new state)."""
-    result = _rotl(s0 + s3, _U23, _U41) + s0
-    t = s1 << _U17
-    s2 ^= s0
-    s3 ^= s1
-    s1 ^= s2
-    s0 ^= s3
-    s2 ^= t
-    s3 = _rotl(s3, _U45, _U19)
-    return result, s0, s1, s2, s3
-
-
-@nb.njit(cache=True)
-def fill_uint64(state, out):
-    """out[:] = the next len(out) outputs of the xoshiro256++ stream `state` (updated)."""
-    s0, s1, s2, s3 = state[0], state[1], state[2], state[3]
-    for i in range(out.shape[0]):
-        r, s0, s1, s2, s3 = _xoshiro(s0, s1, s2, s3)
-        out[i] = r
-    state[0], state[1], state[2], state[3] = s0, s1, s2, s3
-
-
-@nb.njit(cache=True)
-def fill_normals(state, out, start, count, ki, wi, fi):
-    """out[start:start+count] = standard normals from the stream `state` (updated), ziggurat."""
-    s0, s1, s2, s3 = state[0], state[1], state[2], state[3]
-    for i in range(start, start + count):
-        while True:
-            r, s0, s1, s2, s3 = _xoshiro(s0, s1, s2, s3)
-            idx = np.intp(r & _MASK8)
-            r = r >> _U8
-            rabs = (r >> _U1) & _MASK52
-            x = float(rabs) * wi[idx]
-            if r & _U1:
-                x = -x
-            if rabs < ki[idx]:
-                out[i] = x  # 99.3 % of the draws end here
-                break
-            if idx == 0:
-                # tail beyond ZIG_R (Marsaglia 1964): exponential proposals
-                while True:
-                    u1, s0, s1, s2, s3 = _xoshiro(s0, s1, s2, s3)
-                    u2, s0, s1, s2, s3 = _xoshiro(s0, s1, s2, s3)
-                    xx = -math.log1p(-float(u1 >> _U11) * _INV53) / ZIG_R
-                    yy = -math.log1p(-float(u2 >> _U11) * _INV53)
-                    if yy + yy > xx * xx:
-                        break
-                out[i] = -(ZIG_R + xx) if (rabs >> _U8) & _U1 else ZIG_R + xx
-                break
-            u, s0, s1, s2, s3 = _xoshiro(s0, s1, s2, s3)
-            if (fi[idx - 1] - fi[idx]) * (float(u >> _U11) * _INV53) + fi[idx] < math.exp(-0.5 * x * x):
-                out[i] = x
-                break
-    state[0], state[1], state[2], state[3] = s0, s1, s2, s3
-
-
-def normals(seed: int, index: int, count: int) -> np.ndarray:
-    """`count` standard normals of stream (seed, index) -- the stream the Monte Carlo run `index` uses."""
-    st = np.empty(4, np.uint64)
-    seed_state(np.uint64(stream_key(np.uint64(seed), np.uint64(index))), st)
-    out = np.empty(count)
-    fill_normals(st, out, 0, count, ZIG_KI, ZIG_WI, ZIG_FI)
-    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -274,7 +121,7 @@ def _accumulate(DT, cnt, s1, s2, s3, s4):
 
 @nb.njit(cache=True, parallel=True)
 def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first_chunk, n_chunks,
-                    chunk_runs, runs_total, pos_idx, ki, wi, fi, face_A, face_b, obs_off, nom_lb,
+                    chunk_runs, runs_total, pos_idx, n_noise, ki, wi, fi, face_A, face_b, obs_off, nom_lb,
                     nom_lb_min, lb_block, prune, samples, S1, S2, S3, S4, n_valid, coll):
     """Integrate chunks first_chunk .. first_chunk + n_chunks - 1 (in parallel).
 
@@ -286,7 +133,7 @@ def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first
     chains instead of waiting for each step of one run.
     """
     n = x_fine.shape[1]
-    nw = 3
+    nw = n_noise
     K = (x_fine.shape[0] - 1) // substeps
     n_obs = obs_off.shape[0] - 1
     keep = samples.shape[0]
@@ -340,7 +187,7 @@ def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first
                             x[a] = X[q, a]
                         for j in range(nw):
                             nn[j] = Z[q, s * nw + j] * inv_sqrt_dt
-                        model_eval(model_id, x, ref, nn, p, xdot, False, dummy, dummy)
+                        model_eval(model_id, x, ref, nn, p, xdot, False, dummy, dummy, dummy)
                         for a in range(n):
                             x[a] += dt * xdot[a]
                             X[q, a] = x[a]
@@ -474,7 +321,8 @@ class MCResult:
     diverged); runs, seed; samples_position (S, K+1, 3) [m] of runs 0..S-1; collision_count
     (N_obs,) runs whose position entered each obstacle at some fine step; collision_fraction,
     wilson_low, wilson_high (N_obs,) its fraction and Wilson 95 % interval; obstacle_names;
-    state_names; position_index; dt [s] the Euler-Maruyama step.
+    state_names; position_index; dt [s] the Euler-Maruyama step; compare_channels: the model's
+    state names compared with LC (`VehicleModel.compare_channels`).
     """
 
     t: np.ndarray
@@ -495,6 +343,7 @@ class MCResult:
     position_index: tuple[int, int, int]
     dt: float
     collision_check: str = "every fine step"
+    compare_channels: tuple[str, ...] = ()
 
     @property
     def n_diverged(self) -> int:
@@ -564,7 +413,7 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
         # every chunk writes only its own slots, so the schedule cannot change a result
         with nb.parallel_chunksize(1):
             mc_batch_kernel(model.model_id, params, x_fine, ref_fine, g.lc_substeps, g.dt, S0, seed_u,
-                            first, nc, CHUNK_RUNS, runs, pos_idx, ZIG_KI, ZIG_WI, ZIG_FI, face_A, face_b,
+                            first, nc, CHUNK_RUNS, runs, pos_idx, model.n_noise, ZIG_KI, ZIG_WI, ZIG_FI, face_A, face_b,
                             obs_off, lb, lb_min, LB_BLOCK, prune, samples, B1, B2, B3, B4, BV, BC)
         _add_in_order(T1, B1, nc)
         _add_in_order(T2, B2, nc)
@@ -599,15 +448,13 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
                     runs=int(runs), seed=int(seed), samples_position=samples, collision_count=count,
                     collision_fraction=frac, wilson_low=lo, wilson_high=hi,
                     obstacle_names=tuple(obstacles.names), state_names=tuple(model.state_names),
-                    position_index=tuple(model.position_index), dt=float(g.dt))
+                    position_index=tuple(model.position_index), dt=float(g.dt),
+                    compare_channels=tuple(model.compare_channels))
 
 
 # ---------------------------------------------------------------------------------------------
 # MC versus LC
 # ---------------------------------------------------------------------------------------------
-
-_COMPARE_NAMES = ("x", "y", "z", "vx", "vy", "vz", "V", "psi", "gamma")
-
 
 @dataclass(frozen=True)
 class MCvsLC:
@@ -645,24 +492,24 @@ class MCvsLC:
                  "frac_inside_ci": float(self.frac_inside_ci[i])} for i, c in enumerate(self.channels)]
 
 
-def default_channels(state_names: Sequence[str]) -> tuple[int, ...]:
-    """Position and velocity-like channels present in the model: x, y, z and vx, vy, vz
-    (quadrotor) or V, psi, gamma (fixed-wing)."""
-    return tuple(state_names.index(c) for c in _COMPARE_NAMES if c in state_names)
+def default_channels(mc: MCResult) -> tuple[int, ...]:
+    """State indices of the channels the vehicle model compares between MC and LC (position and
+    velocity-like states: x, y, z and vx, vy, vz for the quadrotor, V, psi, gamma for the fixed-wing)."""
+    return tuple(mc.state_names.index(c) for c in mc.compare_channels)
 
 
 def compare_with_lc(mc: MCResult, lc: LCResult, indices: Sequence[int] | None = None,
                     settle_time: float = 2.0, nominal_mean: np.ndarray | None = None) -> MCvsLC:
     """Relative deviation (MC var - LC var) / LC var per output time and channel.
 
-    indices default to `default_channels(mc.state_names)`. Times before `settle_time` [s] and
+    indices default to `default_channels(mc)`. Times before `settle_time` [s] and
     times where the LC variance is below 1e-9 of the channel's maximum (e.g. exactly known initial
     states) are excluded from the maxima and get NaN deviations. nominal_mean (K+1, n), e.g.
     nominal.x, gives mean_offset; without it mean_offset is NaN.
     """
     if lc.P.shape[0] != mc.t.shape[0]:
         raise ValueError("MC and LC are on different output grids")
-    idx = tuple(default_channels(mc.state_names) if indices is None else (int(i) for i in indices))
+    idx = tuple(default_channels(mc) if indices is None else (int(i) for i in indices))
     ii = np.asarray(idx, int)
     lc_var = np.diagonal(lc.P, axis1=1, axis2=2)[:, ii]
     mc_var = np.diagonal(mc.cov, axis1=1, axis2=2)[:, ii]

@@ -49,7 +49,7 @@ class TimeGrid:
 
 @dataclass(frozen=True)
 class NominalResult:
-    """Nominal trajectory: fine grid t_fine (M+1,) [s], x_fine (M+1, n_state), ref_fine (M+1, 9);
+    """Nominal trajectory: fine grid t_fine (M+1,) [s], x_fine (M+1, n_state), ref_fine (M+1, n_ref);
     the output grid is every `grid.lc_substeps`-th fine sample (properties t, x, ref)."""
 
     grid: TimeGrid
@@ -72,21 +72,22 @@ class NominalResult:
 
 @nb.njit(cache=True)
 def rk4_nominal_kernel(model_id, x0, traj_start, traj_vb, traj_ct, traj_dv, traj_w, traj_n, dt, p,
-                       keep_every, x_out, ref_out):
+                       keep_every, n_noise, x_out, ref_out):
     """RK4 of xdot = f(x, ref(t), 0) from t = 0 with the desired trajectory evaluated at every stage
-    time; every `keep_every`-th fine sample goes to x_out (K'+1, nx) and ref_out (K'+1, 9)."""
+    time; every `keep_every`-th fine sample goes to x_out (K'+1, nx) and ref_out (K'+1, n_ref)."""
     nx = x0.shape[0]
+    nref = ref_out.shape[1]
     m = (x_out.shape[0] - 1) * keep_every
-    zero_n = np.zeros(3)
+    zero_n = np.zeros(n_noise)
     dummy = np.empty((1, 1))
     k1 = np.empty(nx)
     k2 = np.empty(nx)
     k3 = np.empty(nx)
     k4 = np.empty(nx)
     xs = np.empty(nx)
-    r0 = np.empty(9)
-    r1 = np.empty(9)
-    r2 = np.empty(9)
+    r0 = np.empty(nref)
+    r1 = np.empty(nref)
+    r2 = np.empty(nref)
     x = x0.copy()
     reference_at(traj_start, traj_vb, traj_ct, traj_dv, traj_w, traj_n, 0.0, r0)
     x_out[0, :] = x
@@ -95,34 +96,35 @@ def rk4_nominal_kernel(model_id, x0, traj_start, traj_vb, traj_ct, traj_dv, traj
         t = i * dt
         reference_at(traj_start, traj_vb, traj_ct, traj_dv, traj_w, traj_n, t + 0.5 * dt, r1)
         reference_at(traj_start, traj_vb, traj_ct, traj_dv, traj_w, traj_n, t + dt, r2)
-        model_eval(model_id, x, r0, zero_n, p, k1, False, dummy, dummy)
+        model_eval(model_id, x, r0, zero_n, p, k1, False, dummy, dummy, dummy)
         for j in range(nx):
             xs[j] = x[j] + 0.5 * dt * k1[j]
-        model_eval(model_id, xs, r1, zero_n, p, k2, False, dummy, dummy)
+        model_eval(model_id, xs, r1, zero_n, p, k2, False, dummy, dummy, dummy)
         for j in range(nx):
             xs[j] = x[j] + 0.5 * dt * k2[j]
-        model_eval(model_id, xs, r1, zero_n, p, k3, False, dummy, dummy)
+        model_eval(model_id, xs, r1, zero_n, p, k3, False, dummy, dummy, dummy)
         for j in range(nx):
             xs[j] = x[j] + dt * k3[j]
-        model_eval(model_id, xs, r2, zero_n, p, k4, False, dummy, dummy)
+        model_eval(model_id, xs, r2, zero_n, p, k4, False, dummy, dummy, dummy)
         for j in range(nx):
             x[j] += dt / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
-        for j in range(9):
+        for j in range(nref):
             r0[j] = r2[j]
         if (i + 1) % keep_every == 0:
             q = (i + 1) // keep_every
             for j in range(nx):
                 x_out[q, j] = x[j]
-            for j in range(9):
+            for j in range(nref):
                 ref_out[q, j] = r2[j]
 
 
 @nb.njit(cache=True, parallel=True)
-def rk4_nominal_batch_kernel(model_id, x0, ts, tvb, tct, tdv, tw, tn, dt, p, keep_every, x_out, ref_out):
+def rk4_nominal_batch_kernel(model_id, x0, ts, tvb, tct, tdv, tw, tn, dt, p, keep_every, n_noise, x_out,
+                             ref_out):
     """Batched rk4_nominal_kernel over a leading plan axis (parallel over plans)."""
     for b in nb.prange(x0.shape[0]):
         rk4_nominal_kernel(model_id, x0[b], ts[b], tvb[b], tct[b], tdv[b], tw[b], tn[b], dt, p[b],
-                           keep_every, x_out[b], ref_out[b])
+                           keep_every, n_noise, x_out[b], ref_out[b])
 
 
 def _traj_args(d: DesiredTrajectory):
@@ -136,9 +138,9 @@ def simulate_nominal(model: VehicleModel, params: np.ndarray, desired: DesiredTr
     if x0 is None:
         x0 = model.initial_state(desired.sample(np.array([0.0]))[0], params)
     x_fine = np.empty((grid.n_fine + 1, model.n_state))
-    ref_fine = np.empty((grid.n_fine + 1, 9))
-    rk4_nominal_kernel(model.model_id, np.asarray(x0, float), *_traj_args(desired), grid.dt, params, 1,
-                       x_fine, ref_fine)
+    ref_fine = np.empty((grid.n_fine + 1, model.n_ref))
+    rk4_nominal_kernel(model.model_id, np.asarray(x0, float), *_traj_args(desired), grid.dt,
+                       np.ascontiguousarray(params, float), 1, model.n_noise, x_fine, ref_fine)
     return NominalResult(grid=grid, t_fine=grid.t_fine, x_fine=x_fine, ref_fine=ref_fine)
 
 
@@ -146,7 +148,7 @@ def simulate_nominal_batch(model: VehicleModel, params: np.ndarray, desired: lis
                            grid: TimeGrid, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Batched nominal for B plans on one grid: params (B, n_param), x0 (B, n_state).
 
-    Returns (x, ref) sampled at the LC half steps only, (B, 2K+1, n_state) and (B, 2K+1, 9): what
+    Returns (x, ref) sampled at the LC half steps only, (B, 2K+1, n_state) and (B, 2K+1, n_ref): what
     `propagate_covariance_batch` needs, without materializing B fine-grid trajectories.
     """
     from .trajectory import pack_trajectories
@@ -154,7 +156,8 @@ def simulate_nominal_batch(model: VehicleModel, params: np.ndarray, desired: lis
     B = len(desired)
     half = grid.lc_substeps // 2
     x_half = np.empty((B, 2 * grid.n_out + 1, model.n_state))
-    ref_half = np.empty((B, 2 * grid.n_out + 1, 9))
+    ref_half = np.empty((B, 2 * grid.n_out + 1, model.n_ref))
     rk4_nominal_batch_kernel(model.model_id, np.ascontiguousarray(x0, float), *pack_trajectories(desired),
-                             grid.dt, np.ascontiguousarray(params, float), half, x_half, ref_half)
+                             grid.dt, np.ascontiguousarray(params, float), half, model.n_noise, x_half,
+                             ref_half)
     return x_half, ref_half

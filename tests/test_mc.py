@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from sutm.stages import mc
+from sutm.stages import mc, rng
 from sutm.stages.geometry import ObstacleSet, Prism
 from sutm.stages.lc import propagate_covariance
 from sutm.stages.models import QUADROTOR_MODEL, quadrotor
@@ -95,14 +95,14 @@ def _ref_xoshiro(s):
 def test_xoshiro256pp_and_splitmix_seeding_match_reference():
     key = 0x0123456789ABCDEF
     st = np.empty(4, np.uint64)
-    mc.seed_state(np.uint64(key), st)
+    rng.seed_state(np.uint64(key), st)
     x, ref_state = key, []
     for _ in range(4):
         x, z = _ref_splitmix(x)
         ref_state.append(z)
     assert [int(v) for v in st] == ref_state
     out = np.empty(50, np.uint64)
-    mc.fill_uint64(st, out)
+    rng.fill_uint64(st, out)
     s = list(ref_state)
     assert [int(v) for v in out] == [_ref_xoshiro(s) for _ in range(50)]
     assert [int(v) for v in st] == s
@@ -110,11 +110,11 @@ def test_xoshiro256pp_and_splitmix_seeding_match_reference():
 
 def test_ziggurat_normals_moments_distribution_and_tail():
     # tables: numpy's ziggurat_constants.h values of the base layer
-    assert abs(int(mc.ZIG_KI[0]) - 0x000EF33D8025EF6A) < 8 and mc.ZIG_KI[1] == 0
-    assert mc.ZIG_WI[0] == pytest.approx(8.68362706080130616e-16, rel=1e-14)
-    assert mc.ZIG_FI[0] == 1.0 and mc.ZIG_FI[255] == pytest.approx(math.exp(-0.5 * mc.ZIG_R ** 2))
+    assert abs(int(rng.ZIG_KI[0]) - 0x000EF33D8025EF6A) < 8 and rng.ZIG_KI[1] == 0
+    assert rng.ZIG_WI[0] == pytest.approx(8.68362706080130616e-16, rel=1e-14)
+    assert rng.ZIG_FI[0] == 1.0 and rng.ZIG_FI[255] == pytest.approx(math.exp(-0.5 * rng.ZIG_R ** 2))
     N = 2_000_000
-    x = mc.normals(seed=11, index=3, count=N)
+    x = rng.normals(seed=11, index=3, count=N)
     assert np.all(np.isfinite(x))
     z = bonferroni_z(6)
     assert abs(x.mean()) < z / math.sqrt(N)
@@ -126,8 +126,8 @@ def test_ziggurat_normals_moments_distribution_and_tail():
     counts = np.histogram(x, edges)[0]
     assert stats.chisquare(counts).pvalue > 1e-4
     # the tail beyond the base layer (exponential-rejection branch)
-    p_tail = 2 * stats.norm.sf(mc.ZIG_R)
-    k = np.sum(np.abs(x) > mc.ZIG_R)
+    p_tail = 2 * stats.norm.sf(rng.ZIG_R)
+    k = np.sum(np.abs(x) > rng.ZIG_R)
     assert abs(k - N * p_tail) < z * math.sqrt(N * p_tail)
     assert np.sum(x > 4.5) > 0 and np.sum(x < -4.5) > 0
     # the sign is independent of the magnitude
@@ -136,10 +136,10 @@ def test_ziggurat_normals_moments_distribution_and_tail():
 
 def test_streams_are_reproducible_and_uncorrelated():
     N = 200_000
-    a = mc.normals(5, 0, N)
-    assert np.array_equal(a, mc.normals(5, 0, N))
+    a = rng.normals(5, 0, N)
+    assert np.array_equal(a, rng.normals(5, 0, N))
     z = bonferroni_z(4)
-    for other in (mc.normals(5, 1, N), mc.normals(6, 0, N)):
+    for other in (rng.normals(5, 1, N), rng.normals(6, 0, N)):
         assert abs(np.corrcoef(a, other)[0, 1]) < z / math.sqrt(N)
     assert abs(np.corrcoef(a[:-1], a[1:])[0, 1]) < z / math.sqrt(N)  # serial correlation
     assert abs(np.corrcoef(a[:-1] ** 2, a[1:] ** 2)[0, 1]) < z / math.sqrt(N)

@@ -1,87 +1,68 @@
-"""Vehicle models behind one interface shared by the nominal simulation, LC and Monte Carlo.
+"""Vehicle model registry: the models behind one interface shared by nominal, LC and Monte Carlo.
 
-Each model module provides `evaluate(x, ref, n, p, xdot, want_jac, A, B)` (compiled): the state
-derivative f(X, X_des(t), n, theta) and, on request, its analytic Jacobians A = df/dX and
-B = df/dn. f is affine in the noise n, so Euler-Maruyama with n = xi / sqrt(dt) uses the very same
-function. `model_eval` dispatches on an integer model id, because numba cannot cache kernels that
-take functions as arguments; every compiled kernel in sutm calls `model_eval`.
+Each model module provides `MODEL` (a `VehicleModel`: sizes, names, indices, defaults) and the
+compiled `evaluate(x, ref, n, p, xdot, want_jac, A, B, work)`: the state derivative
+f(X, X_des(t), n, theta) and, on request, its analytic Jacobians A = df/dX and B = df/dn (work:
+caller-provided scratch of MODEL.jac_work_shape). f is affine in the noise n, so Euler-Maruyama
+with n = xi / sqrt(dt) uses the very same function.
+
+Adding a vehicle (docs/adding-a-vehicle.md): a module here, its `MODEL` in `_REGISTERED`, and its
+branch in `model_eval`. numba cannot cache kernels that take functions as arguments, so the
+compiled kernels dispatch on the integer model id, and `model_eval` is the one place that lists
+the models' `evaluate` functions (the contract test checks that every registered model reaches
+its own).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Callable
-
 import numba as nb
-import numpy as np
 
 from . import fixedwing, quadrotor
+from .base import N_REF, VehicleModel
 
-QUADROTOR = 0
-FIXED_WING = 1
-N_REF = 9  # reference vector: r_des (3) [m], r_des' (3) [m/s], r_des'' (3) [m/s^2]
-
-
-JAC_WORK_SHAPE = (fixedwing.N_SLOT, 17)  # scratch for model_jac (the fixed-wing's gradient slots)
+_REGISTERED = (quadrotor.MODEL, fixedwing.MODEL)
 
 
 @nb.njit(cache=True, inline="always")
-def model_eval(model_id, x, ref, n, p, xdot, want_jac, A, B):
-    """Dispatch to the model's compiled f (and Jacobians if want_jac; then scratch is allocated)."""
-    if model_id == QUADROTOR:
-        quadrotor.evaluate(x, ref, n, p, xdot, want_jac, A, B, A)
-    elif want_jac:
-        fixedwing.evaluate(x, ref, n, p, xdot, True, A, B, np.empty(JAC_WORK_SHAPE))
-    else:
-        fixedwing.evaluate(x, ref, n, p, xdot, False, A, B, A)
+def model_eval(model_id, x, ref, n, p, xdot, want_jac, A, B, work):
+    """Dispatch to the model's compiled f (and A, B if want_jac, using scratch `work`)."""
+    if model_id == quadrotor.MODEL_ID:
+        quadrotor.evaluate(x, ref, n, p, xdot, want_jac, A, B, work)
+    elif model_id == fixedwing.MODEL_ID:
+        fixedwing.evaluate(x, ref, n, p, xdot, want_jac, A, B, work)
 
 
-@nb.njit(cache=True, inline="always")
-def model_jac(model_id, x, ref, n, p, xdot, A, B, work):
-    """f and its Jacobians with caller-provided scratch `work` (JAC_WORK_SHAPE): allocation-free."""
-    if model_id == QUADROTOR:
-        quadrotor.evaluate(x, ref, n, p, xdot, True, A, B, work)
-    else:
-        fixedwing.evaluate(x, ref, n, p, xdot, True, A, B, work)
+def _registry(models) -> dict[str, VehicleModel]:
+    """name -> model, checking that names and ids are unique and the metadata is self-consistent."""
+    out: dict[str, VehicleModel] = {}
+    ids = set()
+    for m in models:
+        if m.name in out or m.model_id in ids:
+            raise ValueError(f"vehicle model {m.name!r} (id {m.model_id}) registered twice")
+        n = m.n_state
+        if len(m.state_names) != n or len(m.state_units) != n or len(set(m.state_names)) != n:
+            raise ValueError(f"{m.name}: state names/units do not match n_state = {n}")
+        if len(m.noise_names) != m.n_noise:
+            raise ValueError(f"{m.name}: noise names do not match n_noise = {m.n_noise}")
+        for what, idx in (("position", m.position_index), ("velocity", m.velocity_index or ()),
+                          ("gust", m.gust_index)):
+            if any(not 0 <= i < n for i in idx) or len(set(idx)) != len(idx):
+                raise ValueError(f"{m.name}: {what} indices {idx} are not distinct states")
+        if len(m.position_index) != 3 or (m.velocity_index is not None and len(m.velocity_index) != 3):
+            raise ValueError(f"{m.name}: position/velocity need 3 indices")
+        if any(c not in m.state_names for c in m.compare_channels):
+            raise ValueError(f"{m.name}: compare channels {m.compare_channels} are not all states")
+        out[m.name] = m
+        ids.add(m.model_id)
+    return out
 
 
-@dataclass(frozen=True)
-class VehicleModel:
-    """Static description of a model: sizes, names, units and where position lives in X."""
+MODELS: dict[str, VehicleModel] = _registry(_REGISTERED)
 
-    model_id: int
-    name: str
-    n_state: int
-    n_noise: int
-    state_names: tuple[str, ...]
-    state_units: tuple[str, ...]
-    noise_names: tuple[str, ...]
-    position_index: tuple[int, int, int]
-    initial_state: Callable[[np.ndarray, np.ndarray], np.ndarray]
+# backward-compatible names
+QUADROTOR_MODEL = quadrotor.MODEL
+FIXED_WING_MODEL = fixedwing.MODEL
+QUADROTOR = quadrotor.MODEL_ID
+FIXED_WING = fixedwing.MODEL_ID
 
-    def f(self, x, ref, n, p) -> np.ndarray:
-        """f(X, ref, n) for one state (convenience, not for hot loops)."""
-        xdot = np.empty(self.n_state)
-        dummy = np.empty((1, 1))
-        model_eval(self.model_id, np.ascontiguousarray(x, float), np.ascontiguousarray(ref, float),
-                   np.ascontiguousarray(n, float), p, xdot, False, dummy, dummy)
-        return xdot
-
-    def jacobians(self, x, ref, p, n=None) -> tuple[np.ndarray, np.ndarray]:
-        """Analytic (df/dX, df/dn) at (x, ref, n); n defaults to zero noise."""
-        xdot = np.empty(self.n_state)
-        A = np.empty((self.n_state, self.n_state))
-        B = np.empty((self.n_state, self.n_noise))
-        nn = np.zeros(self.n_noise) if n is None else np.ascontiguousarray(n, float)
-        model_eval(self.model_id, np.ascontiguousarray(x, float), np.ascontiguousarray(ref, float),
-                   nn, p, xdot, True, A, B)
-        return A, B
-
-
-QUADROTOR_MODEL = VehicleModel(
-    QUADROTOR, "quadrotor", quadrotor.N_STATE, quadrotor.N_NOISE, quadrotor.STATE_NAMES,
-    quadrotor.STATE_UNITS, quadrotor.NOISE_NAMES, quadrotor.POSITION, quadrotor.initial_state)
-FIXED_WING_MODEL = VehicleModel(
-    FIXED_WING, "fixed_wing", fixedwing.N_STATE, fixedwing.N_NOISE, fixedwing.STATE_NAMES,
-    fixedwing.STATE_UNITS, fixedwing.NOISE_NAMES, fixedwing.POSITION, fixedwing.initial_state)
-MODELS = {"quadrotor": QUADROTOR_MODEL, "fixed_wing": FIXED_WING_MODEL}
+__all__ = ["MODELS", "N_REF", "VehicleModel", "model_eval", "QUADROTOR_MODEL", "FIXED_WING_MODEL"]

@@ -23,7 +23,7 @@ w_g' = w_u' i_D + w_v' e_lat + w_w' e_nrm.
     V'     = (T - D)/m - g sg - w_g'.i_D
     gamma' = (L cm - m g cg)/(m V) - w_g'.e_n0 / V
     psi'   = L sm/(m V cg) - w_g'.e_l0/(V cg)
-    mu = k_mu (psi_des - psi);  gamma_des = asin((z_des' - k_h (z - z_des)) / V)  (argument clipped to +-0.95)
+    mu = sat(k_mu (psi_des - psi)), a smooth saturation at +-max_bank (`bank_saturation`);  gamma_des = asin((z_des' - k_h (z - z_des)) / V)  (argument clipped to +-0.95)
     C_L = m g cg / q + k_CL (gamma_des - gamma),  q = rho S V^2 / 2,  L = q C_L,  D = q (C_D0 + K C_L^2)
     T' = k_T1 (T_bar + k_T2 (V_des - V) - T),  T_bar = m g sg + q C_D0 + K (m g cg)^2 / q
     e = (x, y) - (x, y)_des, e' = (x', y') - (x', y')_des (ground velocity incl. wind), S = e' + k_eta e
@@ -40,6 +40,9 @@ import math
 import numba as nb
 import numpy as np
 
+from .base import VehicleModel
+
+MODEL_ID = 1  # the branch of models.model_eval
 N_STATE = 14
 N_NOISE = 3
 STATE_NAMES = ("x", "y", "z", "V", "psi", "gamma", "T", "V_des", "psi_des",
@@ -49,12 +52,14 @@ STATE_UNITS = ("m", "m", "m", "m/s", "rad", "rad", "N", "m/s", "rad",
 NOISE_NAMES = ("n_u", "n_v", "n_w")
 POSITION = (0, 1, 2)
 VELOCITY = None  # ground velocity is not a state; derived from V, psi, gamma and wind
+GUSTS = (9, 10, 11, 12, 13)
 GAMMA_ARG_LIMIT = 0.95
 
 # parameter vector layout
 (P_M, P_G, P_RHO, P_S, P_CD0, P_K, P_KMU, P_KCL, P_KT1, P_KT2, P_KH, P_KETA, P_LAM1, P_LAM2,
- P_SU, P_SV, P_SW, P_LU, P_LV, P_LW, P_WMX, P_WMY, P_WMZ, P_VFLOOR) = range(24)
-N_PARAM = 24
+ P_SU, P_SV, P_SW, P_LU, P_LV, P_LW, P_WMX, P_WMY, P_WMZ, P_VFLOOR, P_MUMAX) = range(25)
+N_PARAM = 25
+DEFAULT_MAX_BANK = math.radians(30.0)  # [rad]
 
 # gradient slots: 0..16 are the inputs (14 states, 3 noises); intermediates follow
 (I_X, I_Y, I_Z, I_V, I_PSI, I_GAM, I_T, I_VD, I_PSID, I_EU, I_EV1, I_EV2, I_EW1, I_EW2,
@@ -70,8 +75,10 @@ N_SLOT = 17 + 70
 
 def pack_params(mass, air_density, wing_area, cd0, k_induced, kappa_mu, kappa_cl, kappa_t1,
                 kappa_t2, kappa_h, kappa_eta, lambda_f, sigma_uvw, length_uvw, mean_wind,
-                airspeed_floor, gravity=9.80665) -> np.ndarray:
-    """Flat float64 parameter vector for the compiled kernels (SI units)."""
+                airspeed_floor, gravity=9.80665, max_bank=DEFAULT_MAX_BANK) -> np.ndarray:
+    """Flat float64 parameter vector for the compiled kernels (SI units; max_bank [rad])."""
+    if not 0.0 < max_bank < 0.5 * math.pi:
+        raise ValueError(f"max_bank must be in (0, pi/2) rad (got {max_bank})")
     p = np.zeros(N_PARAM)
     p[[P_M, P_G, P_RHO, P_S, P_CD0, P_K]] = [mass, gravity, air_density, wing_area, cd0, k_induced]
     p[[P_KMU, P_KCL, P_KT1, P_KT2, P_KH, P_KETA]] = [kappa_mu, kappa_cl, kappa_t1, kappa_t2, kappa_h, kappa_eta]
@@ -80,7 +87,33 @@ def pack_params(mass, air_density, wing_area, cd0, k_induced, kappa_mu, kappa_cl
     p[P_LU:P_LW + 1] = length_uvw
     p[P_WMX:P_WMZ + 1] = mean_wind
     p[P_VFLOOR] = airspeed_floor
+    p[P_MUMAX] = max_bank
     return p
+
+
+@nb.njit(cache=True, inline="always")
+def bank_saturation(mu_cmd, mu_max):
+    """(mu, dmu/dmu_cmd): the bank command through a smooth (C2) saturation at +-mu_max [rad].
+
+    Identity for |mu_cmd| <= mu_max/2 (the small-signal loop keeps its designed gain kappa_mu),
+    then mu = sign(mu_cmd) (k + k tanh((|mu_cmd| - k)/k)), k = mu_max/2: value, slope and curvature
+    continuous at the knee, |mu| < mu_max always.
+    """
+    knee = 0.5 * mu_max
+    amc = abs(mu_cmd)
+    if amc <= knee:
+        return mu_cmd, 1.0
+    th = math.tanh((amc - knee) / knee)
+    return math.copysign(knee * (1.0 + th), mu_cmd), 1.0 - th * th
+
+
+def bank_angle(x: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Bank angle mu [rad] of states x (..., N_STATE) (vectorized; for reports and tests)."""
+    x = np.asarray(x, float)
+    cmd = p[P_KMU] * (x[..., I_PSID] - x[..., I_PSI])
+    k = 0.5 * p[P_MUMAX]
+    a = np.abs(cmd)
+    return np.where(a <= k, cmd, np.sign(cmd) * k * (1.0 + np.tanh((a - k) / k)))
 
 
 def trim_thrust(V: float, gamma: float, p: np.ndarray) -> float:
@@ -171,7 +204,7 @@ def evaluate(x, ref, n, p, xdot, want_jac, A, B, G):
     ww = cw1 * x[12] + cw2 * x[13]
     wwd = cw1 * ew1d + cw2 * x[12]
     # frames
-    mu = p[P_KMU] * (psid - psi)
+    mu, dmu = bank_saturation(p[P_KMU] * (psid - psi), p[P_MUMAX])
     cm = math.cos(mu)
     sm = math.sin(mu)
     iD = (cg * cp, cg * sp, sg)
@@ -269,7 +302,7 @@ def evaluate(x, ref, n, p, xdot, want_jac, A, B, G):
     _s2(G, S_WWD, ew1d, S_CW1, cw1, S_EW1D)
     _a3(G, S_WWD, x[12], S_CW2, cw2, I_EW1, 0.0, I_EW1)
     # trig and frames
-    _s2(G, S_MU, p[P_KMU], I_PSID, -p[P_KMU], I_PSI)
+    _s2(G, S_MU, p[P_KMU] * dmu, I_PSID, -p[P_KMU] * dmu, I_PSI)
     _s1(G, S_CM, -sm, S_MU)
     _s1(G, S_SM, cm, S_MU)
     _s1(G, S_CG, -sg, I_GAM)
@@ -367,3 +400,10 @@ def evaluate(x, ref, n, p, xdot, want_jac, A, B, G):
         M[11, c] = G[I_EV1, k]
         M[12, c] = G[S_EW1D, k]
         M[13, c] = G[I_EW1, k]
+
+
+MODEL = VehicleModel(
+    model_id=MODEL_ID, name="fixed_wing", n_state=N_STATE, n_noise=N_NOISE, n_param=N_PARAM,
+    state_names=STATE_NAMES, state_units=STATE_UNITS, noise_names=NOISE_NAMES, position_index=POSITION,
+    velocity_index=VELOCITY, gust_index=GUSTS, compare_channels=("x", "y", "z", "V", "psi", "gamma"),
+    rest_default=False, jac_work_shape=(N_SLOT, 17), initial_state=initial_state)

@@ -22,6 +22,9 @@ import math
 import numba as nb
 import numpy as np
 
+from .base import VehicleModel
+
+MODEL_ID = 0  # the branch of models.model_eval
 N_STATE = 9
 N_NOISE = 3
 STATE_NAMES = ("x", "y", "z", "vx", "vy", "vz", "eta_x", "eta_y", "eta_z")
@@ -29,6 +32,7 @@ STATE_UNITS = ("m", "m", "m", "m/s", "m/s", "m/s", "s^0.5", "s^0.5", "s^0.5")
 NOISE_NAMES = ("n_x", "n_y", "n_z")
 POSITION = (0, 1, 2)
 VELOCITY = (3, 4, 5)
+GUSTS = (6, 7, 8)
 
 # parameter vector layout
 P_KD = 0  # drag factor rho S C_D / (2 m) [1/m]
@@ -68,7 +72,7 @@ def initial_state(ref0: np.ndarray, p: np.ndarray) -> np.ndarray:
 @nb.njit(cache=True, inline="always")
 def evaluate(x, ref, n, p, xdot, want_jac, A, B, G):
     """xdot = f(x, ref, n); if want_jac also A = df/dx and B = df/dn (f is affine in n).
-    G (scratch) is unused: the quadrotor Jacobian is closed-form.
+    G (scratch, any shape) is unused: the quadrotor Jacobian is closed-form.
 
     Allocation-free (tuples, not arrays) because Monte Carlo calls it ~1e8 times per run.
     """
@@ -115,3 +119,10 @@ def evaluate(x, ref, n, p, xdot, want_jac, A, B, G):
         A[3 + i, 3 + i] += -p[P_KA + i] - p[P_LAM + i]
         A[6 + i, 6 + i] = -vt / p[P_LEN + i]
         B[6 + i, i] = 1.0
+
+
+MODEL = VehicleModel(
+    model_id=MODEL_ID, name="quadrotor", n_state=N_STATE, n_noise=N_NOISE, n_param=N_PARAM,
+    state_names=STATE_NAMES, state_units=STATE_UNITS, noise_names=NOISE_NAMES, position_index=POSITION,
+    velocity_index=VELOCITY, gust_index=GUSTS, compare_channels=("x", "y", "z", "vx", "vy", "vz"),
+    rest_default=True, jac_work_shape=(1, 1), initial_state=initial_state)

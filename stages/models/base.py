@@ -1,0 +1,79 @@
+"""`VehicleModel`: the static description of a vehicle model that the rest of sutm reads instead of
+guessing (sizes, names, units, where position/velocity/gust states live, LC-vs-MC channels, rest
+defaults, the Jacobian's scratch shape). One instance per model module (`MODEL`), registered in
+`stages/models/__init__.py`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+N_REF = 9  # reference vector of every model: r_des (3) [m], r_des' (3) [m/s], r_des'' (3) [m/s^2]
+
+
+@dataclass(frozen=True)
+class VehicleModel:
+    """Everything about a model that is not its compiled f.
+
+    model_id: the integer the compiled dispatch `model_eval` branches on; name: the scenario's
+    `vehicle.type`; n_state, n_noise, n_param: sizes of X, n and the packed parameter vector;
+    n_ref: length of the reference vector (N_REF); state_names/units, noise_names;
+    position_index (3 state indices, world x, y, z [m]); velocity_index (3 state indices of the
+    inertial velocity [m/s], or None when it is not a state); gust_index: the Dryden filter states
+    (their stationary covariance is the `initial.stationary_gusts` option); compare_channels: the
+    state names whose LC and MC variances are compared; rest_default: whether a plan starts and
+    ends at rest unless the scenario says otherwise (a fixed-wing cannot); jac_work_shape: the
+    scratch the Jacobian needs (caller-allocated in the kernels); initial_state(ref0, p): the
+    nominal X(0) for a reference at t = 0.
+    """
+
+    model_id: int
+    name: str
+    n_state: int
+    n_noise: int
+    n_param: int
+    state_names: tuple[str, ...]
+    state_units: tuple[str, ...]
+    noise_names: tuple[str, ...]
+    position_index: tuple[int, int, int]
+    velocity_index: tuple[int, int, int] | None
+    gust_index: tuple[int, ...]
+    compare_channels: tuple[str, ...]
+    rest_default: bool
+    jac_work_shape: tuple[int, int]
+    initial_state: Callable[[np.ndarray, np.ndarray], np.ndarray]
+    n_ref: int = N_REF
+
+    def compare_indices(self) -> tuple[int, ...]:
+        """State indices of `compare_channels`."""
+        return tuple(self.state_names.index(c) for c in self.compare_channels)
+
+    def work(self) -> np.ndarray:
+        """Fresh Jacobian scratch of `jac_work_shape`."""
+        return np.empty(self.jac_work_shape)
+
+    def f(self, x, ref, n, p) -> np.ndarray:
+        """f(X, ref, n) for one state (convenience, not for hot loops)."""
+        from . import model_eval
+
+        xdot = np.empty(self.n_state)
+        dummy = np.empty((1, 1))
+        model_eval(self.model_id, np.ascontiguousarray(x, float), np.ascontiguousarray(ref, float),
+                   np.ascontiguousarray(n, float), np.ascontiguousarray(p, float), xdot, False,
+                   dummy, dummy, dummy)
+        return xdot
+
+    def jacobians(self, x, ref, p, n=None) -> tuple[np.ndarray, np.ndarray]:
+        """Analytic (df/dX, df/dn) at (x, ref, n); n defaults to zero noise."""
+        from . import model_eval
+
+        xdot = np.empty(self.n_state)
+        A = np.empty((self.n_state, self.n_state))
+        B = np.empty((self.n_state, self.n_noise))
+        nn = np.zeros(self.n_noise) if n is None else np.ascontiguousarray(n, float)
+        model_eval(self.model_id, np.ascontiguousarray(x, float), np.ascontiguousarray(ref, float),
+                   nn, np.ascontiguousarray(p, float), xdot, True, A, B, self.work())
+        return A, B
