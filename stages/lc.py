@@ -14,11 +14,23 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import numba as nb
 import numpy as np
 
 from .models import VehicleModel, model_eval
 from .nominal import NominalResult
+
+# Cholesky factor L (lower) of the Gram matrix W = [[4, 2, -1], [2, 16, 2], [-1, 2, 4]] / 30 of the
+# quadratic Lagrange basis on nodes 0, 1/2, 1 (W_ab = int_0^1 l_a l_b du): W = L L^T, L[a, k] = _W_Lak
+_W_L00 = math.sqrt(4.0 / 30.0)
+_W_L10 = (2.0 / 30.0) / _W_L00
+_W_L20 = (-1.0 / 30.0) / _W_L00
+_W_L11 = math.sqrt(16.0 / 30.0 - _W_L10 ** 2)
+_W_L21 = (2.0 / 30.0 - _W_L20 * _W_L10) / _W_L11
+_W_L22 = math.sqrt(4.0 / 30.0 - _W_L20 ** 2 - _W_L21 ** 2)
+SPLIT_RATE = 0.5  # h * rate above which the step's transition is two RK4 half steps
 
 
 @dataclass(frozen=True)
@@ -38,16 +50,25 @@ class LCResult:
 
 @nb.njit(cache=True, inline="always")
 def _linearize_at(model_id, x, ref, p, A, Bn, nz_cols, nz_count, xdot, zero_n, work):
-    """A = df/dX, B_n = df/dn and the nonzero columns of each row of A, into caller buffers."""
+    """A = df/dX, B_n = df/dn and the nonzero columns of each row of A, into caller buffers.
+
+    Returns a rate indicator [1/s]: max_i (|a_ii| + sum_j sqrt|a_ij a_ji|), a Gershgorin-type
+    bound on the fast modes that does not depend on the states' units (diagonal scaling)."""
     n = A.shape[0]
     model_eval(model_id, x, ref, zero_n, p, xdot, True, A, Bn, work)
+    rate = 0.0
     for r in range(n):
         c = 0
+        row = 0.0
         for k in range(n):
-            if A[r, k] != 0.0:
+            a = A[r, k]
+            if a != 0.0:
                 nz_cols[r, c] = k
                 c += 1
+                row += abs(a) if k == r else math.sqrt(abs(a * A[k, r]))
         nz_count[r] = c
+        rate = max(rate, row)
+    return rate
 
 
 @nb.njit(cache=True, inline="always")
@@ -59,6 +80,19 @@ def _sp_mul(A, nz_cols, nz_count, X, out):
             out[i, j] = 0.0
         for q in range(nz_count[i]):
             k = nz_cols[i, q]
+            a = A[i, k]
+            for j in range(m):
+                out[i, j] += a * X[k, j]
+
+
+@nb.njit(cache=True, inline="always")
+def _mul(A, X, out):
+    """out = A X, dense (A (n, n), X (n, m))."""
+    m = X.shape[1]
+    for i in range(A.shape[0]):
+        for j in range(m):
+            out[i, j] = 0.0
+        for k in range(A.shape[1]):
             a = A[i, k]
             for j in range(m):
                 out[i, j] += a * X[k, j]
@@ -107,51 +141,76 @@ def _interp(A0, A1, A2, l0, l1, l2, out):
 
 
 @nb.njit(cache=True, inline="always")
-def _lc_step(A0, c0, n0, B0, A1, c1, n1, B1, A2, c2, n2, B2, P, h, Phi, Phi1, Phi2, K, T, M, Aq, cq, nq,
-             G0, G1):
+def _lc_step(A0, c0, n0, B0, A1, c1, n1, B1, A2, c2, n2, B2, P, h, split, Phi, Phi1, Phi2, K, T, M, Aq, cq,
+             nq, G0, G1, F, Z, L1):
     """P <- Phi P Phi^T + Q_d over one step h (in place); see the module docstring.
 
-    Phi = Phi(t+h, t+h/2) Phi(t+h/2, t), each half by classical RK4 of X' = A X with A at t,
-    t + h/4, t + h/2 (resp. t + h/2, t + 3h/4, t + h); A at the quarter points is the quadratic
-    interpolant of A0, A1, A2. Q_d = int Phi(t+h, s) B B^T Phi(t+h, s)^T ds with G(s) =
+    Phi: classical RK4 of X' = A X over the step with A at t, t + h/2, t + h (A0, A1, A2); if
+    `split` (fast modes, h * rate > SPLIT_RATE), the product of two RK4 half steps with A at t,
+    t + h/4, t + h/2 and t + h/2, t + 3h/4, t + h, A at the quarter points being the quadratic
+    interpolant of A0, A1, A2 (RK4's error in a mode e^{lambda h} is (lambda h)^5/120: 6e-4 at
+    lambda h = 0.6, which would bias the variance balance of a fast, noise-driven state by 1e-3). Q_d = int Phi(t+h, s) B B^T Phi(t+h, s)^T ds with G(s) =
     Phi(t+h, s) B(s) replaced by its quadratic interpolant through G(t) = Phi B0,
-    G(t+h/2) = Phi(t+h, t+h/2) B1, G(t+h) = B2: Q_d = h/30 sum_ab W_ab G_a G_b^T, W = [[4, 2, -1],
-    [2, 16, 2], [-1, 2, 4]] the (positive definite) Gram matrix of the quadratic Lagrange basis.
-    Phi P Phi^T is a congruence and Q_d a Gram matrix, so P stays symmetric positive
+    G(t+h/2) = Phi(t+h, t+h/2) B1, G(t+h) = B2: Q_d = h sum_ab W_ab G_a G_b^T, W the (positive
+    definite) Gram matrix of the quadratic Lagrange basis, evaluated as h F F^T with F = G (L x I),
+    W = L L^T. Phi P Phi^T is a congruence and Q_d a Gram matrix, so P stays symmetric positive
     semidefinite up to rounding.
     """
     n = P.shape[0]
     m = B0.shape[1]
-    _interp(A0, A1, A2, 0.375, 0.75, -0.125, Aq)  # A(t + h/4)
-    _nz_pattern(Aq, cq, nq)
-    _rk4_transition(A0, c0, n0, Aq, cq, nq, A1, c1, n1, 0.5 * h, Phi1, K, T)
-    _interp(A0, A1, A2, -0.125, 0.75, 0.375, Aq)  # A(t + 3h/4)
-    _nz_pattern(Aq, cq, nq)
-    _rk4_transition(A1, c1, n1, Aq, cq, nq, A2, c2, n2, 0.5 * h, Phi2, K, T)
-    _nz_pattern(Phi2, cq, nq)
-    _sp_mul(Phi2, cq, nq, Phi1, Phi)
-    _sp_mul(Phi2, cq, nq, B1, G1)
-    _nz_pattern(Phi, cq, nq)
-    _sp_mul(Phi, cq, nq, B0, G0)
-    _sp_mul(Phi, cq, nq, P, M)  # M = Phi P; then P = M Phi^T (upper triangle, mirrored) + Q_d
-    w = h / 30.0
+    if split:
+        _interp(A0, A1, A2, 0.375, 0.75, -0.125, Aq)  # A(t + h/4)
+        _nz_pattern(Aq, cq, nq)
+        _rk4_transition(A0, c0, n0, Aq, cq, nq, A1, c1, n1, 0.5 * h, Phi1, K, T)
+        _interp(A0, A1, A2, -0.125, 0.75, 0.375, Aq)  # A(t + 3h/4)
+        _nz_pattern(Aq, cq, nq)
+        _rk4_transition(A1, c1, n1, Aq, cq, nq, A2, c2, n2, 0.5 * h, Phi2, K, T)
+        _mul(Phi2, Phi1, Phi)
+        _mul(Phi2, B1, G1)
+    else:
+        _rk4_transition(A0, c0, n0, A1, c1, n1, A2, c2, n2, h, Phi, K, T)
+        # G1 = Phi(t+h, t+h/2) B1: RK4 of Y' = A Y with step h/2 (A(t + 3h/4) interpolated)
+        _interp(A0, A1, A2, -0.125, 0.75, 0.375, Aq)
+        _nz_pattern(Aq, cq, nq)
+        _sp_mul(A1, c1, n1, B1, L1)
+        for i in range(n):
+            for r in range(m):
+                G1[i, r] = B1[i, r] + h / 12.0 * L1[i, r]
+                Z[i, r] = B1[i, r] + 0.25 * h * L1[i, r]
+        _sp_mul(Aq, cq, nq, Z, L1)
+        for i in range(n):
+            for r in range(m):
+                G1[i, r] += h / 6.0 * L1[i, r]
+                Z[i, r] = B1[i, r] + 0.25 * h * L1[i, r]
+        _sp_mul(Aq, cq, nq, Z, L1)
+        for i in range(n):
+            for r in range(m):
+                G1[i, r] += h / 6.0 * L1[i, r]
+                Z[i, r] = B1[i, r] + 0.5 * h * L1[i, r]
+        _sp_mul(A2, c2, n2, Z, L1)
+        for i in range(n):
+            for r in range(m):
+                G1[i, r] += h / 12.0 * L1[i, r]
+    _mul(Phi, B0, G0)
+    # Q_d = h F F^T with F = [G0 G1 B2] (L x I), W = L L^T (Cholesky): a Gram matrix
+    for i in range(n):
+        for r in range(m):
+            g0 = G0[i, r]
+            g1 = G1[i, r]
+            g2 = B2[i, r]
+            F[i, r] = _W_L00 * g0 + _W_L10 * g1 + _W_L20 * g2
+            F[i, m + r] = _W_L11 * g1 + _W_L21 * g2
+            F[i, 2 * m + r] = _W_L22 * g2
+    _mul(Phi, P, M)  # M = Phi P; then P = M Phi^T (upper triangle, mirrored) + Q_d
     for i in range(n):
         for j in range(i, n):
             acc = 0.0
-            for q in range(nq[j]):
-                k = cq[j, q]
+            for k in range(n):
                 acc += M[i, k] * Phi[j, k]
             qd = 0.0
-            for r in range(m):
-                g0i = G0[i, r]
-                g1i = G1[i, r]
-                g2i = B2[i, r]
-                g0j = G0[j, r]
-                g1j = G1[j, r]
-                g2j = B2[j, r]
-                qd += (4.0 * (g0i * g0j + g2i * g2j) + 16.0 * g1i * g1j
-                       + 2.0 * (g0i * g1j + g1i * g0j + g1i * g2j + g2i * g1j) - (g0i * g2j + g2i * g0j))
-            v = acc + w * qd
+            for c in range(3 * m):
+                qd += F[i, c] * F[j, c]
+            v = acc + h * qd
             P[i, j] = v
             P[j, i] = v
 
@@ -192,7 +251,10 @@ def lc_plan_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, n_noise, work_
     nq = np.empty(n, dtype=np.int32)
     G0 = np.empty((n, m))
     G1 = np.empty((n, m))
-    _linearize_at(model_id, x_half[0], ref_half[0], p, A0, B0, c0, n0, xdot, zero_n, work)
+    F = np.empty((n, 3 * m))
+    Z = np.empty((n, m))
+    L1 = np.empty((n, m))
+    r0 = _linearize_at(model_id, x_half[0], ref_half[0], p, A0, B0, c0, n0, xdot, zero_n, work)
     for k in range(K + 1):
         if full:
             P_out[k, :, :] = P
@@ -203,10 +265,12 @@ def lc_plan_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, n_noise, work_
         if k == K:
             break
         i0 = 2 * k
-        _linearize_at(model_id, x_half[i0 + 1], ref_half[i0 + 1], p, A1, B1, c1, n1, xdot, zero_n, work)
-        _linearize_at(model_id, x_half[i0 + 2], ref_half[i0 + 2], p, A2, B2, c2, n2, xdot, zero_n, work)
-        _lc_step(A0, c0, n0, B0, A1, c1, n1, B1, A2, c2, n2, B2, P, h, Phi, Phi1, Phi2, Kb, T, M, Aq, cq, nq,
-                 G0, G1)
+        r1 = _linearize_at(model_id, x_half[i0 + 1], ref_half[i0 + 1], p, A1, B1, c1, n1, xdot, zero_n, work)
+        r2 = _linearize_at(model_id, x_half[i0 + 2], ref_half[i0 + 2], p, A2, B2, c2, n2, xdot, zero_n, work)
+        split = h * max(r0, r1, r2) > SPLIT_RATE
+        _lc_step(A0, c0, n0, B0, A1, c1, n1, B1, A2, c2, n2, B2, P, h, split, Phi, Phi1, Phi2, Kb, T, M, Aq,
+                 cq, nq, G0, G1, F, Z, L1)
+        r0 = r2
         A0, A2 = A2, A0
         B0, B2 = B2, B0
         c0, c2 = c2, c0

@@ -65,11 +65,14 @@ def test_lc_at_default_step_matches_tight_reference(which, request):
     lc = propagate_covariance(prep.model, prep.params, nominal, prep.P0)
     x_ref, P_ref = reference_solve(prep)
     assert np.max(np.abs(nominal.x - x_ref)) < 1e-6
-    idx = list(prep.model.position_index)
+    m = prep.model
     mask = lc.t >= 1.0  # position variances start at zero for the quadrotor
-    var = np.diagonal(lc.P[:, idx][:, :, idx], axis1=1, axis2=2)[mask]
-    var_ref = np.diagonal(P_ref[:, idx][:, :, idx], axis1=1, axis2=2)[mask]
+    # position and velocity(-like) variances: x y z and vx vy vz (quadrotor) or V psi gamma
+    idx = [m.state_names.index(c) for c in m.compare_channels]
+    var = np.diagonal(lc.P, axis1=1, axis2=2)[mask][:, idx]
+    var_ref = np.diagonal(P_ref, axis1=1, axis2=2)[mask][:, idx]
     assert np.max(np.abs(var - var_ref) / var_ref) <= 1e-3
+    assert min_eig_ratio(lc.P[1:]) >= -1e-12
 
 
 def test_batched_lc_equals_plan_by_plan(quad_prep):
@@ -110,3 +113,64 @@ def test_covariance_is_symmetric_and_grows_from_zero(quad_prep):
     ev = np.linalg.eigvalsh(lc.position_cov)
     assert np.all(ev >= -1e-12 * ev.max())
     assert np.all(np.diagonal(lc.position_cov[-1]) > 1e-4)  # > (1 cm)^2 after 40 s of gusts
+
+
+def rk4_lyapunov(model, params, nominal, P0):
+    """Classical RK4 on P' = A P + P A^T + B B^T at the LC step (the scheme sutm used before the
+    discrete form): the comparison that shows a test plan is one where positivity is at stake."""
+    half = nominal.grid.lc_substeps // 2
+    xh, rh = nominal.x_fine[::half], nominal.ref_fine[::half]
+    h = nominal.grid.lc_dt
+    J = [model.jacobians(xh[i], rh[i], params) for i in range(len(xh))]
+
+    def F(i, P):
+        A, B = J[i]
+        return A @ P + P @ A.T + B @ B.T
+
+    P, out = P0.copy(), [P0.copy()]
+    for k in range((len(xh) - 1) // 2):
+        i = 2 * k
+        k1 = F(i, P)
+        k2 = F(i + 1, P + h / 2 * k1)
+        k3 = F(i + 1, P + h / 2 * k2)
+        k4 = F(i + 2, P + h * k3)
+        P = P + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        out.append(P)
+    return np.array(out)
+
+
+def min_eig_ratio(P):
+    ev = np.linalg.eigvalsh(P)
+    top = np.maximum(ev.max(axis=1), 1e-300)
+    return (ev.min(axis=1) / top)[ev.max(axis=1) > 0].min()
+
+
+@pytest.mark.parametrize("pos_std", [0.0, 0.5])
+def test_lc_stays_positive_semidefinite_on_a_sharp_fixed_wing_corner(fw_prep, pos_std):
+    """18 m/s through a 45 degree corner flown at the 30 degree bank limit, P0 = 0 or std 0.5 m on
+    the position only: every P has min eigenvalue >= -1e-12 lambda_max, where RK4 on the Lyapunov
+    equation goes negative."""
+    m, p = fw_prep.model, fw_prep.params
+    wp = np.array([[0.0, 0.0, 60.0], [270.0, 0.0, 60.0], [270.0 + 180.0 / 2 ** 0.5, 180.0 / 2 ** 0.5, 60.0]])
+    desired = build_desired_trajectory(wp, [0.0, 15.0, 25.0], 4.0, False, False)
+    grid = TimeGrid.covering(desired.t_end - desired.t_start, 0.01, 10)
+    nominal = simulate_nominal(m, p, desired, grid)
+    P0 = np.zeros((m.n_state, m.n_state))
+    for i in m.position_index:
+        P0[i, i] = pos_std ** 2
+    lc = propagate_covariance(m, p, nominal, P0)
+    assert np.array_equal(lc.P, np.transpose(lc.P, (0, 2, 1)))
+    assert min_eig_ratio(lc.P[1:]) >= -1e-12
+    assert min_eig_ratio(rk4_lyapunov(m, p, nominal, P0)[1:]) < -1e-6  # the plan is a hard one
+    # and the two agree where both are meaningful: position variances
+    old = rk4_lyapunov(m, p, nominal, P0)
+    idx = list(m.position_index)
+    var = np.diagonal(lc.P[:, idx][:, :, idx], axis1=1, axis2=2)[lc.t >= 1.0]
+    var_old = np.diagonal(old[:, idx][:, :, idx], axis1=1, axis2=2)[lc.t >= 1.0]
+    assert np.max(np.abs(var - var_old) / var_old) <= 1e-3
+
+
+def test_lc_from_zero_covariance_is_positive_semidefinite(quad_prep):
+    nominal = simulate_nominal(quad_prep.model, quad_prep.params, quad_prep.desired, quad_prep.grid)
+    lc = propagate_covariance(quad_prep.model, quad_prep.params, nominal, np.zeros((9, 9)))
+    assert min_eig_ratio(lc.P[1:]) >= -1e-12

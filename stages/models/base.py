@@ -27,7 +27,11 @@ class VehicleModel:
     state names whose LC and MC variances are compared; rest_default: whether a plan starts and
     ends at rest unless the scenario says otherwise (a fixed-wing cannot); jac_work_shape: the
     scratch the Jacobian needs (caller-allocated in the kernels); initial_state(ref0, p): the
-    nominal X(0) for a reference at t = 0.
+    nominal X(0) for a reference at t = 0; gust_output(x, p) -> (C, sigma): the gust velocities
+    [m/s] as C @ X[gust_index] at state x and each channel's Dryden RMS sigma [m/s] (the contract
+    test checks the stationary variance of every channel is sigma^2); example(rng) -> (x, ref, p):
+    a random operating point inside the model's envelope (for the contract test); typical_speed:
+    a representative cruise speed [m/s] (the contract test's straight leg).
     """
 
     model_id: int
@@ -45,6 +49,9 @@ class VehicleModel:
     rest_default: bool
     jac_work_shape: tuple[int, int]
     initial_state: Callable[[np.ndarray, np.ndarray], np.ndarray]
+    gust_output: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+    example: Callable[[np.random.Generator], tuple[np.ndarray, np.ndarray, np.ndarray]]
+    typical_speed: float
     n_ref: int = N_REF
 
     def compare_indices(self) -> tuple[int, ...]:

@@ -402,8 +402,42 @@ def evaluate(x, ref, n, p, xdot, want_jac, A, B, G):
         M[13, c] = G[I_EW1, k]
 
 
+def gust_output(x: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(C, sigma): the u, v, w gust velocities [m/s] as C @ X[GUSTS] at state x, and their RMS."""
+    vt = math.sqrt(x[I_V] ** 2 + p[P_VFLOOR] ** 2)
+    C = np.zeros((3, 5))
+    a = vt / p[P_LU]
+    C[0, 0] = p[P_SU] * math.sqrt(2.0 * a)
+    for row, (ps, pl) in ((1, (P_SV, P_LV)), (2, (P_SW, P_LW))):
+        a = vt / p[pl]
+        c = 1 + 2 * (row - 1)
+        C[row, c] = p[ps] * math.sqrt(3.0 * a)
+        C[row, c + 1] = p[ps] * a ** 1.5
+    return C, p[P_SU:P_SW + 1].copy()
+
+
+def example(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A random (x, ref, p) in the envelope: a 1-3 kg airframe at 12-25 m/s, gusts and wind,
+    bank limit 15-60 deg (commands up to about twice the limit, so the saturation is exercised)."""
+    p = pack_params(rng.uniform(1.0, 3.0), 1.225, rng.uniform(0.3, 0.8), rng.uniform(0.02, 0.05),
+                    rng.uniform(0.03, 0.08), rng.uniform(1.0, 3.0), rng.uniform(1.0, 3.0), 5.0,
+                    rng.uniform(1.0, 3.0), rng.uniform(0.2, 0.6), rng.uniform(0.2, 0.5),
+                    rng.uniform(0.4, 0.9, 2), rng.uniform(0.5, 2.0, 3), rng.uniform(50.0, 250.0, 3),
+                    rng.normal(0, 2, 3) * [1, 1, 0.1], 1.0, max_bank=math.radians(rng.uniform(15, 60)))
+    V = rng.uniform(12, 25)
+    psi = rng.uniform(-3, 3)
+    x = np.concatenate([rng.normal(0, 50, 3), [V, psi, rng.uniform(-0.3, 0.3), rng.uniform(1, 6),
+                                              V + rng.normal(0, 1), psi + rng.normal(0, 0.3)],
+                        rng.normal(0, 0.3, 5)])
+    ref = rng.normal(0, 1, 9)
+    ref[0:3] = x[0:3] + rng.normal(0, 3, 3)
+    ref[3:5] = V * np.array([math.cos(psi), math.sin(psi)]) + rng.normal(0, 1, 2)
+    return x, ref, p
+
+
 MODEL = VehicleModel(
     model_id=MODEL_ID, name="fixed_wing", n_state=N_STATE, n_noise=N_NOISE, n_param=N_PARAM,
     state_names=STATE_NAMES, state_units=STATE_UNITS, noise_names=NOISE_NAMES, position_index=POSITION,
     velocity_index=VELOCITY, gust_index=GUSTS, compare_channels=("x", "y", "z", "V", "psi", "gamma"),
-    rest_default=False, jac_work_shape=(N_SLOT, 17), initial_state=initial_state)
+    rest_default=False, jac_work_shape=(N_SLOT, 17), initial_state=initial_state, gust_output=gust_output,
+    example=example, typical_speed=18.0)

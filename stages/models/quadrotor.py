@@ -121,8 +121,27 @@ def evaluate(x, ref, n, p, xdot, want_jac, A, B, G):
         B[6 + i, i] = 1.0
 
 
+def gust_output(x: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(C, sigma): gust velocity w_i = C_ii eta_i [m/s] at state x, and the channels' RMS [m/s]."""
+    va = x[3:6] - p[P_WM:P_WM + 3]
+    vt = math.sqrt(float(va @ va) + p[P_VFLOOR] ** 2)
+    sig = p[P_SIG:P_SIG + 3]
+    return np.diag(sig * np.sqrt(2.0 * vt / p[P_LEN:P_LEN + 3])), sig.copy()
+
+
+def example(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A random (x, ref, p) in the envelope: gains 0.5-1.5 /s, drag, gusts and wind of a small drone."""
+    p = pack_params(rng.uniform(0.5, 3.0), 1.225, rng.uniform(0.03, 0.2), rng.uniform(0.5, 1.5),
+                    rng.uniform(0.5, 1.5, 3), rng.uniform(0.5, 1.5, 3), rng.uniform(0.5, 1.5, 3),
+                    rng.uniform(0.3, 2.0, 3), rng.uniform(20.0, 200.0, 3), rng.normal(0, 2, 3), 1.0)
+    x = np.concatenate([rng.normal(0, 20, 3), rng.normal(0, 4, 3), rng.normal(0, 0.5, 3)])
+    ref = rng.normal(0, 3, 9)
+    return x, ref, p
+
+
 MODEL = VehicleModel(
     model_id=MODEL_ID, name="quadrotor", n_state=N_STATE, n_noise=N_NOISE, n_param=N_PARAM,
     state_names=STATE_NAMES, state_units=STATE_UNITS, noise_names=NOISE_NAMES, position_index=POSITION,
     velocity_index=VELOCITY, gust_index=GUSTS, compare_channels=("x", "y", "z", "vx", "vy", "vz"),
-    rest_default=True, jac_work_shape=(1, 1), initial_state=initial_state)
+    rest_default=True, jac_work_shape=(1, 1), initial_state=initial_state, gust_output=gust_output,
+    example=example, typical_speed=5.0)
