@@ -15,12 +15,9 @@ import numpy as np
 
 PSD_REL_TOL = 1e-9  # smallest eigenvalue may be >= -PSD_REL_TOL * max |eigenvalue| (rounding level)
 
-# TEMPORARY (until the positivity-preserving LC is merged): classical RK4 on the Lyapunov equation
-# leaves truncation-level negative eigenvalues in the FULL state covariance where P0 and B_n B_n^T
-# leave directions empty (measured on main: -1.8e-4 of the largest eigenvalue in the fixed-wing's
-# first 0.1 s step, -6e-11 on the quadrotor; the position block is PSD to rounding on every bundled
-# scenario). Once LC is PSD by construction this becomes PSD_REL_TOL.
-LC_FULL_REL_TOL = 1e-3
+# The full LC covariance is PSD by construction (discrete P+ = Phi P Phi^T + Q_d, stages/lc.py):
+# the same relative tolerance as the position block applies to it.
+LC_FULL_REL_TOL = PSD_REL_TOL
 
 
 class NumericalFault(Exception):

@@ -74,7 +74,7 @@ def obstacle_set(s: ScenarioFile) -> ObstacleSet:
 
 def rest_flags(s: ScenarioFile) -> tuple[bool, bool]:
     """(start_at_rest, end_at_rest): the plan's, or the vehicle's default."""
-    default = VEHICLES[s.vehicle.type].rest_default
+    default = MODELS[s.vehicle.type].rest_default
     return (s.plan.start_at_rest if s.plan.start_at_rest is not None else default,
             s.plan.end_at_rest if s.plan.end_at_rest is not None else default)
 
@@ -93,7 +93,7 @@ def initial_covariance(s: ScenarioFile, model: VehicleModel, params: np.ndarray,
         i = model.state_names.index(name)
         P0[i, i] = std * std
     if s.initial.stationary_gusts:
-        idx = np.array([i for i, n in enumerate(model.state_names) if n.startswith("eta")])
+        idx = np.array(model.gust_index)
         A, B = model.jacobians(x0, ref0, params)
         Ag = A[np.ix_(idx, idx)]
         Bg = B[idx]
