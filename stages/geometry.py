@@ -1,16 +1,56 @@
-"""Obstacle geometry: convex vertical prisms in the world frame.
+"""Obstacle geometry: the obstacle protocol, convex vertical prisms, and the one packing.
 
-Frame: ENU-like world frame, metres; x and y horizontal, z up. Every obstacle sutm knows is a
-convex polygon footprint (counter-clockwise vertices in the x-y plane) extruded between a base
-height and a top height. Axis-aligned cuboids and cuboids rotated about the vertical are prisms
-with four footprint vertices; `is_box` marks them so the scan can use an exact box method.
+Frame: ENU-like world frame, metres; x and y horizontal, z up. Every obstacle implements
+`Obstacle` (kind tag, halfspaces, bounding sphere, vectorized containment, growth by d, Chebyshev
+radius, footprint at an altitude with a buffer, face tables for the scan's enumeration). sutm's
+one type is `Prism`: a convex polygon footprint (counter-clockwise in the x-y plane) extruded
+between a base and a top height; axis-aligned or rotated cuboids are prisms with four vertices
+and kind "box". `pack_halfspaces` is the one flattening of the half-spaces of an obstacle set that
+the scan, the Monte Carlo containment test and the planner all read. `offset_polygon` is the one
+polygon offset and `convexity_problem` the one convexity validator. See
+docs/adding-an-obstacle-type.md.
 """
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
 
 import numpy as np
+
+
+@runtime_checkable
+class Obstacle(Protocol):
+    """What every obstacle type provides (SI, world frame, z up). The solid is {z : A z <= b}."""
+
+    name: str
+
+    @property
+    def kind(self) -> str:
+        """Type tag ("box", "polygon", ...), recorded in the MCAP and used by the scan's bounds."""
+
+    def halfspaces(self) -> tuple[np.ndarray, np.ndarray]:
+        """(A (F,3) unit outward normals, b (F,) [m]): the solid is {z : A z <= b}."""
+
+    def bounding_sphere(self) -> tuple[np.ndarray, float]:
+        """Centre (3,) [m] and radius [m] of a sphere containing the solid."""
+
+    def contains(self, points) -> np.ndarray:
+        """(M,) bool: points (M,3) [m] in the closed solid."""
+
+    def grown(self, d: float) -> "Obstacle":
+        """The solid {A z <= b + d} (CompObsDist, Algorithm 3); d < 0 shrinks; ValueError if empty."""
+
+    def chebyshev_radius(self) -> float:
+        """Radius [m] of the largest inscribed ball (the most the solid can shrink)."""
+
+    def footprint_at(self, z: float, buffer: float = 0.0) -> np.ndarray | None:
+        """CCW polygon (K,2) [m] of the solid grown by buffer cut at altitude z, None if it misses z."""
+
+    def face_tables(self) -> tuple[np.ndarray, np.ndarray]:
+        """Active sets (S,3), -1 padded, rows of `halfspaces`: the true faces, and every plane
+        intersection of <= 3 rows that a shrunk solid can have as a face (scan enumeration)."""
 
 
 def _polygon_signed_area(vertices: np.ndarray) -> float:
@@ -83,6 +123,30 @@ class Prism:
             box_yaw=float(yaw),
         )
 
+    @property
+    def kind(self) -> str:
+        return "box" if self.is_box else "polygon"
+
+    def contains(self, points) -> np.ndarray:
+        """(M,) bool: points (M,3) [m] in the closed prism (A z <= b, no tolerance)."""
+        A, b = self.halfspaces()
+        p = np.atleast_2d(np.asarray(points, dtype=float))
+        return np.all(p @ A.T <= b, axis=1)
+
+    def chebyshev_radius(self) -> float:
+        return chebyshev_radius(self)
+
+    def footprint_at(self, z: float, buffer: float = 0.0) -> np.ndarray | None:
+        """Footprint (K,2) [m] offset by buffer >= 0 (mitred) if z_min - buffer <= z <= z_max + buffer."""
+        if buffer < 0:
+            raise ValueError("buffer must be >= 0")
+        if not self.z_min - buffer <= z <= self.z_max + buffer:
+            return None
+        return offset_polygon(self.footprint, buffer) if buffer > 0 else self.footprint.copy()
+
+    def face_tables(self) -> tuple[np.ndarray, np.ndarray]:
+        return _prism_face_tables(len(self.footprint), self.is_box, self.halfspaces()[0])
+
     @staticmethod
     def polygon(name: str, vertices, z_min: float, z_max: float) -> "Prism":
         """An extruded convex polygon; vertices (K,2) [m] in either winding order."""
@@ -131,7 +195,7 @@ class Prism:
             return Prism.box(
                 self.name, self.box_center[:2], 2.0 * (half[:2] + d), self.z_min - d, self.z_max + d, self.box_yaw
             )
-        fp = _offset_footprint(self.footprint, d)
+        fp = offset_polygon(self.footprint, d)
         if fp is None:
             raise ValueError(f"shrinking {self.name!r} by {-d} m leaves no footprint")
         return Prism.polygon(self.name, fp, self.z_min - d, self.z_max + d)
@@ -151,8 +215,8 @@ class ObstacleSet:
         return [p.name for p in self.prisms]
 
 
-def _offset_footprint(vertices: np.ndarray, d: float) -> np.ndarray | None:
-    """The convex polygon {x : n_k . x <= b_k + d} for the edges of CCW `vertices`, or None if empty/degenerate.
+def offset_polygon(vertices: np.ndarray, d: float) -> np.ndarray | None:
+    """The one polygon offset of sutm: the convex polygon {x : n_k . x <= b_k + d} for the edges of CCW `vertices`, or None if empty/degenerate.
 
     d >= 0 keeps the combinatorics (adjacent offset lines meet); d < 0 may drop edges, so then the
     vertices are the feasible pairwise intersections of the offset lines, ordered by angle.
@@ -210,3 +274,90 @@ def chebyshev_radius(prism: Prism) -> float:
     feas = np.all(sol[:, :2] @ n.T + sol[:, 2:3] <= b + 1e-9 * scale, axis=1)
     r2 = float(np.max(sol[feas, 2]))
     return float(min(hz, r2))
+
+
+OBSTACLE_TYPES: tuple[type, ...] = (Prism,)  # registry: every class implementing `Obstacle`
+
+
+@functools.lru_cache(maxsize=64)
+def _true_faces(K: int) -> tuple[np.ndarray, np.ndarray]:
+    """Active sets (local face indices, -1 padded) of the faces of a K-gon prism: 6K+2 of them."""
+    top, bot = K, K + 1
+    faces = [(k, -1, -1) for k in range(K + 2)]
+    for k in range(K):
+        k1 = (k + 1) % K
+        faces += [(k, k1, -1), (k, top, -1), (k, bot, -1), (k, k1, top), (k, k1, bot)]
+    f = np.array(faces, dtype=np.int64)
+    f.setflags(write=False)
+    return f, None
+
+
+def _prism_face_tables(K: int, is_box: bool, A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """True faces, and all independent plane intersections (a shrinking box keeps its faces)."""
+    f, _ = _true_faces(K)
+    if is_box:
+        return f, f
+    top, bot = K, K + 1
+    allsets = [(k, -1, -1) for k in range(K + 2)]
+    for k in range(K):
+        allsets += [(k, top, -1), (k, bot, -1)]
+    n = A[:K, :2]
+    for i in range(K):
+        for j in range(i + 1, K):
+            if abs(n[i, 0] * n[j, 1] - n[i, 1] * n[j, 0]) > 1e-9:
+                allsets += [(i, j, -1), (i, j, top), (i, j, bot)]
+    return f, np.array(allsets, dtype=np.int64)
+
+
+@dataclass(frozen=True)
+class PackedHalfspaces:
+    """The one flattening of an obstacle set's half-spaces (world frame).
+
+    A (F,3) unit outward normals, b (F,) [m]; obstacle i owns rows offsets[i]:offsets[i+1];
+    center (N,3) [m], radius (N,) [m] its bounding sphere; kinds (N,) type tags; obstacles the
+    objects themselves (for the per-type extras the scan and the planner add).
+    """
+
+    A: np.ndarray
+    b: np.ndarray
+    offsets: np.ndarray
+    center: np.ndarray
+    radius: np.ndarray
+    kinds: tuple[str, ...]
+    obstacles: tuple
+
+    @property
+    def n(self) -> int:
+        return len(self.kinds)
+
+    def contains(self, points) -> np.ndarray:
+        """(M,N) bool: points (M,3) [m] in the closed obstacle i (max over its rows of A p - b <= 0)."""
+        p = np.atleast_2d(np.asarray(points, dtype=float))
+        if self.n == 0:
+            return np.zeros((len(p), 0), dtype=bool)
+        vals = p @ self.A.T - self.b
+        return np.maximum.reduceat(vals, self.offsets[:-1], axis=1) <= 0.0
+
+
+def pack_halfspaces(obstacles) -> PackedHalfspaces:
+    """Pack an ObstacleSet (or a sequence of `Obstacle`s): one call per obstacle of each protocol method."""
+    obs = tuple(obstacles.prisms if isinstance(obstacles, ObstacleSet) else obstacles)
+    As, bs, off, cs, rs = [], [], [0], [], []
+    for o in obs:
+        A, b = o.halfspaces()
+        c, r = o.bounding_sphere()
+        As.append(np.asarray(A, dtype=float))
+        bs.append(np.asarray(b, dtype=float))
+        off.append(off[-1] + len(b))
+        cs.append(np.asarray(c, dtype=float))
+        rs.append(float(r))
+    n = len(obs)
+    return PackedHalfspaces(
+        A=np.ascontiguousarray(np.vstack(As)) if n else np.zeros((0, 3)),
+        b=np.ascontiguousarray(np.concatenate(bs)) if n else np.zeros(0),
+        offsets=np.asarray(off, dtype=np.int64),
+        center=np.array(cs, dtype=float).reshape(n, 3),
+        radius=np.array(rs, dtype=float),
+        kinds=tuple(o.kind for o in obs),
+        obstacles=obs,
+    )

@@ -16,6 +16,7 @@ from sutm.stages.geometry import ObstacleSet, Prism, chebyshev_radius
 from sutm.stages.scan import (
     OsqpProjector,
     clearance_to_prism,
+    mahalanobis_bounds,
     mahalanobis_to_prism,
     pack_obstacles,
     regularize_cov,
@@ -369,13 +370,16 @@ def test_scan_tube_matches_per_pair_functions():
     assert res.c2star.shape == (len(tube), len(obs))
     for o, p in enumerate(obs.prisms):
         e = mahalanobis_to_prism(tube.center, tube.cov, p)
+        lo = mahalanobis_bounds(tube.center, tube.cov, p)[0]
+        # min_ratio is the exact minimum over every checked time, prefiltered ones included
+        assert res.min_ratio[o] * tube.c2 == pytest.approx(lo.min(), rel=1e-12)
         fin = np.isfinite(res.c2star[:, o])
         np.testing.assert_allclose(res.c2star[fin, o], e[fin], rtol=1e-12)
         assert np.all(e[~fin] > tube.c2)  # the prefilter only drops safe pairs
         d = clearance_to_prism(tube.center, tube.cov, p, tube.c2)
         assert res.clearance[o] == pytest.approx(d.min(), abs=1e-12)
         assert res.clearance_t[o] == tube.t[np.argmin(d)]
-        v = e < tube.c2
+        v = lo < tube.c2
         assert np.array_equal(res.violation[:, o], v)
         if v.any():
             assert res.first_violation_t[o] == tube.t[np.flatnonzero(v)[0]]
@@ -384,7 +388,7 @@ def test_scan_tube_matches_per_pair_functions():
         else:
             assert np.isnan(res.first_violation_t[o]) and np.isnan(res.last_violation_t[o])
             assert res.clearance[o] >= 0
-    assert not np.isfinite(res.c2star[:, -1]).any() and res.min_ratio[-1] == np.inf
+    assert not np.isfinite(res.c2star[:, -1]).any() and np.isfinite(res.min_ratio[-1]) and res.min_ratio[-1] > 1
     assert res.safe == (not res.violation.any())
     assert res.names == tuple(obs.names)
 
@@ -422,6 +426,9 @@ def test_scan_tube_pruning_is_exact_on_a_random_city(seed):
     assert res.n_clearance < 0.2 * n * len(city)  # the pruning does prune
     for o, p in enumerate(city.prisms):
         e = mahalanobis_to_prism(tube.center, tube.cov, p)
+        lo = mahalanobis_bounds(tube.center, tube.cov, p)[0]
+        # min_ratio is the exact minimum over every checked time, prefiltered ones included
+        assert res.min_ratio[o] * tube.c2 == pytest.approx(lo.min(), rel=1e-12)
         fin = np.isfinite(res.c2star[:, o])
         np.testing.assert_allclose(res.c2star[fin, o], e[fin], rtol=1e-12)
         assert np.all(e[~fin] > tube.c2)
