@@ -25,6 +25,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, ValidationError, field_validator
 
 from sutm.stages.geometry import ObstacleSet, Prism, convexity_problem
+from sutm.stages.geometry import self_intersection as _self_intersection  # noqa: F401 (tests use it)
 from sutm.stages.models import MODELS
 from sutm.stages.models.dryden import mil_f_8785c_low_altitude
 
@@ -633,35 +634,6 @@ def load_scenario(path: str | Path) -> tuple[ScenarioFile, str]:
     return parse_scenario(data, str(p)), text
 
 
-def _self_intersection(v: np.ndarray) -> tuple[int, int] | None:
-    """Indices (i, j) of two non-adjacent footprint edges that touch or cross, or None."""
-    K = len(v)
-    if K < 4:
-        return None
-    a, b = v, np.roll(v, -1, axis=0)
-    ii, jj = np.triu_indices(K, 2)
-    keep = ~((ii == 0) & (jj == K - 1))  # the first and last edges are adjacent
-    ii, jj = ii[keep], jj[keep]
-
-    def orient(p, q, r):
-        return (q[:, 0] - p[:, 0]) * (r[:, 1] - p[:, 1]) - (q[:, 1] - p[:, 1]) * (r[:, 0] - p[:, 0])
-
-    o1 = orient(a[ii], b[ii], a[jj])
-    o2 = orient(a[ii], b[ii], b[jj])
-    o3 = orient(a[jj], b[jj], a[ii])
-    o4 = orient(a[jj], b[jj], b[ii])
-    hit = (o1 * o2 <= 0) & (o3 * o4 <= 0)
-    # collinear pairs pass the sign test even when disjoint: require overlapping extents too
-    lo = np.minimum(a, b)
-    hi = np.maximum(a, b)
-    overlap = np.all((lo[ii] <= hi[jj]) & (lo[jj] <= hi[ii]), axis=1)
-    hit &= overlap
-    if np.any(hit):
-        k = int(np.argmax(hit))
-        return int(ii[k]), int(jj[k])
-    return None
-
-
 def _inside(prism: Prism, p: np.ndarray) -> bool:
     """p (3,) strictly inside the footprint and base <= z < top (a roof-top start is outside)."""
     A, b = prism.halfspaces()
@@ -757,11 +729,7 @@ def check_consistency(s: ScenarioFile, label: str) -> None:
             if np.any(e == 0):
                 k = int(np.argmax(e == 0))
                 fail(f"{where}.polygon", f"expected a convex footprint; vertices {k} and {(k + 1) % len(v)} are equal")
-            cross = _self_intersection(v)
-            if cross is not None:
-                fail(f"{where}.polygon", f"expected a convex footprint; it is self-intersecting "
-                                         f"(edges {cross[0]} and {cross[1]} meet)")
-            problem = convexity_problem(v)
+            problem = convexity_problem(v)  # the one validator (names crossing edges)
             if problem:
                 fail(f"{where}.polygon", f"expected a convex footprint; it {problem}")
     if s.obstacles:

@@ -58,6 +58,50 @@ def _polygon_signed_area(vertices: np.ndarray) -> float:
     return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
 
 
+def polygon_halfplanes(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(unit outward normals (K,2), offsets (K,) [m]) of a CCW convex polygon: {z : n_k . z <= c_k}."""
+    v = np.asarray(vertices, dtype=float)
+    e = np.roll(v, -1, axis=0) - v
+    ln = np.hypot(e[:, 0], e[:, 1])
+    n = np.stack([e[:, 1] / ln, -e[:, 0] / ln], axis=1)
+    return n, n[:, 0] * v[:, 0] + n[:, 1] * v[:, 1]
+
+
+def orient_ccw(vertices: np.ndarray) -> np.ndarray:
+    """The vertices (K,2) in counter-clockwise order (reversed if the signed area is negative)."""
+    v = np.asarray(vertices, dtype=float)
+    return v[::-1].copy() if _polygon_signed_area(v) < 0 else v
+
+
+def self_intersection(v: np.ndarray) -> tuple[int, int] | None:
+    """Indices (i, j) of two non-adjacent footprint edges that touch or cross, or None."""
+    K = len(v)
+    if K < 4:
+        return None
+    a, b = v, np.roll(v, -1, axis=0)
+    ii, jj = np.triu_indices(K, 2)
+    keep = ~((ii == 0) & (jj == K - 1))  # the first and last edges are adjacent
+    ii, jj = ii[keep], jj[keep]
+
+    def orient(p, q, r):
+        return (q[:, 0] - p[:, 0]) * (r[:, 1] - p[:, 1]) - (q[:, 1] - p[:, 1]) * (r[:, 0] - p[:, 0])
+
+    o1 = orient(a[ii], b[ii], a[jj])
+    o2 = orient(a[ii], b[ii], b[jj])
+    o3 = orient(a[jj], b[jj], a[ii])
+    o4 = orient(a[jj], b[jj], b[ii])
+    hit = (o1 * o2 <= 0) & (o3 * o4 <= 0)
+    # collinear pairs pass the sign test even when disjoint: require overlapping extents too
+    lo = np.minimum(a, b)
+    hi = np.maximum(a, b)
+    overlap = np.all((lo[ii] <= hi[jj]) & (lo[jj] <= hi[ii]), axis=1)
+    hit &= overlap
+    if np.any(hit):
+        k = int(np.argmax(hit))
+        return int(ii[k]), int(jj[k])
+    return None
+
+
 def convexity_problem(vertices: np.ndarray) -> str | None:
     """Why `vertices` (K,2) is not a strictly convex simple polygon, or None if it is."""
     v = np.asarray(vertices, dtype=float)
@@ -75,6 +119,9 @@ def convexity_problem(vertices: np.ndarray) -> str | None:
     lengths = np.hypot(e[:, 0], e[:, 1])
     if np.any(lengths <= 1e-9 * scale):
         return "has repeated vertices"
+    hit = self_intersection(v)
+    if hit is not None:
+        return f"is self-intersecting (edges {hit[0]} and {hit[1]} meet)"
     cross = e[:, 0] * np.roll(e[:, 1], -1) - e[:, 1] * np.roll(e[:, 0], -1)
     if np.any(cross <= 1e-12 * scale * scale):
         return "is not strictly convex (vertices must turn the same way, no collinear points)"
@@ -161,10 +208,7 @@ class Prism:
     def halfspaces(self) -> tuple[np.ndarray, np.ndarray]:
         """(A, b) with the prism = {z in R^3 : A z <= b}; rows are unit outward normals."""
         v = self.footprint
-        e = np.roll(v, -1, axis=0) - v
-        n = np.stack([e[:, 1], -e[:, 0]], axis=1)  # outward for CCW
-        n /= np.linalg.norm(n, axis=1, keepdims=True)
-        b_side = np.sum(n * v, axis=1)
+        n, b_side = polygon_halfplanes(v)  # outward for CCW
         A = np.zeros((len(v) + 2, 3))
         A[: len(v), :2] = n
         A[len(v), 2] = 1.0
@@ -222,17 +266,24 @@ def offset_polygon(vertices: np.ndarray, d: float) -> np.ndarray | None:
     vertices are the feasible pairwise intersections of the offset lines, ordered by angle.
     """
     v = np.asarray(vertices, dtype=float)
-    e = np.roll(v, -1, axis=0) - v
-    n = np.stack([e[:, 1], -e[:, 0]], axis=1)
-    n /= np.linalg.norm(n, axis=1, keepdims=True)
-    b = np.sum(n * v, axis=1) + d
-    K = len(v)
-    scale = max(float(np.ptp(v[:, 0])), float(np.ptp(v[:, 1])), 1.0)
-    if d >= 0.0:
-        i_prev = np.roll(np.arange(K), 1)
-        M = np.stack([n[i_prev], n], axis=1)  # (K,2,2): vertex k joins edge k-1 and edge k
-        rhs = np.stack([b[i_prev], b], axis=1)
-        return np.linalg.solve(M, rhs[..., None])[..., 0]
+    n, b = polygon_halfplanes(v)
+    return offset_halfplanes(n, b + d, d >= 0.0, scale=max(float(np.ptp(v[:, 0])), float(np.ptp(v[:, 1])), 1.0))
+
+
+def offset_halfplanes(n: np.ndarray, b: np.ndarray, keep_edges: bool, scale: float = 1.0) -> np.ndarray | None:
+    """Vertices of the convex polygon {z : n_k . z <= b_k} (unit normals (K,2) in CCW edge order).
+
+    keep_edges (an outward offset of a convex polygon): vertex k is the intersection of lines k-1
+    and k (Cramer's rule). Otherwise edges may vanish: the feasible pairwise intersections,
+    ordered by angle, or None if empty/degenerate. `scale` [m] sets the feasibility tolerance.
+    """
+    K = len(n)
+    if keep_edges:
+        j = np.roll(np.arange(K), 1)
+        det = n[j, 0] * n[:, 1] - n[j, 1] * n[:, 0]
+        x = (b[j] * n[:, 1] - n[j, 1] * b) / det
+        y = (n[j, 0] * b - b[j] * n[:, 0]) / det
+        return np.stack([x, y], axis=1)
     ii, jj = np.triu_indices(K, 1)
     M = np.stack([n[ii], n[jj]], axis=1)
     det = M[:, 0, 0] * M[:, 1, 1] - M[:, 0, 1] * M[:, 1, 0]
@@ -260,10 +311,7 @@ def chebyshev_radius(prism: Prism) -> float:
     if prism.is_box:
         return float(min(hz, prism.box_half[0], prism.box_half[1]))
     v = prism.footprint
-    e = np.roll(v, -1, axis=0) - v
-    n = np.stack([e[:, 1], -e[:, 0]], axis=1)
-    n /= np.linalg.norm(n, axis=1, keepdims=True)
-    b = np.sum(n * v, axis=1)
+    n, b = polygon_halfplanes(v)
     K = len(v)
     # LP max r s.t. n_k . p + r <= b_k: the optimum is a vertex, fixed by 3 independent constraints.
     tri = np.array([(i, j, k) for i in range(K) for j in range(i + 1, K) for k in range(j + 1, K)])

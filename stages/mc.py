@@ -60,7 +60,7 @@ from typing import Callable, Sequence
 import numba as nb
 import numpy as np
 
-from .geometry import ObstacleSet
+from .geometry import ObstacleSet, pack_halfspaces
 from .lc import LCResult
 from .models import VehicleModel, model_eval
 from .nominal import NominalResult
@@ -407,21 +407,14 @@ def _obstacle_arrays(obstacles: ObstacleSet, pos_nominal: np.ndarray, block: int
     minimum (B,). The bound for a block is max_f(a_f . c - b_f) - r, with c, r the block's bounding
     sphere of nominal positions (a face's signed distance is 1-Lipschitz): valid at every fine
     step of the block, and O(B N) memory instead of O(steps N)."""
-    As, bs, off = [], [], [0]
-    for prism in obstacles.prisms:
-        A, b = prism.halfspaces()
-        As.append(A)
-        bs.append(b)
-        off.append(off[-1] + len(b))
-    n_obs = len(obstacles)
+    hs = pack_halfspaces(obstacles)  # the one packing (shared with the scan and the planner)
+    n_obs = hs.n
     n_pts = pos_nominal.shape[0]
     n_blocks = (n_pts + block - 1) // block
     if n_obs == 0:
         return (np.zeros((0, 3)), np.zeros(0), np.zeros(1, np.int64), np.zeros((n_blocks, 0)),
                 np.full(n_blocks, np.inf))
-    face_A = np.ascontiguousarray(np.vstack(As))
-    face_b = np.ascontiguousarray(np.concatenate(bs))
-    offsets = np.asarray(off, np.int64)
+    face_A, face_b, offsets = hs.A, hs.b, hs.offsets
     pad = n_blocks * block - n_pts
     pts = np.concatenate([pos_nominal, np.repeat(pos_nominal[-1:], pad, axis=0)]).reshape(n_blocks, block, 3)
     center = pts.mean(axis=1)

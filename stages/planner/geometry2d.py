@@ -24,28 +24,23 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from ..geometry import convexity_problem
+from ..geometry import convexity_problem, offset_halfplanes, orient_ccw, polygon_halfplanes
 
 
-def _as_footprint(fp) -> np.ndarray:
-    """A footprint as a float (K,2) counter-clockwise array; accepts arrays or objects with .footprint."""
+def _as_footprint(fp, what: str = "obstacle footprint") -> np.ndarray:
+    """A footprint as a float (K,2) counter-clockwise array; accepts arrays or objects with .footprint.
+
+    Validated by the one convexity validator, `sutm.stages.geometry.convexity_problem`."""
     v = np.asarray(getattr(fp, "footprint", fp), dtype=float)
     problem = convexity_problem(v)
     if problem is not None:
-        raise ValueError(f"obstacle footprint {problem}")
-    x, y = v[:, 0], v[:, 1]
-    if np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y) < 0:
-        v = v[::-1]
-    return np.ascontiguousarray(v)
+        raise ValueError(f"{what} {problem}")
+    return np.ascontiguousarray(orient_ccw(v))
 
 
 def polygon_halfspaces(footprint) -> tuple[np.ndarray, np.ndarray]:
     """(normals (K,2), offsets (K,)): the footprint is {z : normals @ z <= offsets}, unit normals."""
-    v = _as_footprint(footprint)
-    e = np.roll(v, -1, axis=0) - v
-    n = np.stack([e[:, 1], -e[:, 0]], axis=1)
-    n /= np.linalg.norm(n, axis=1, keepdims=True)
-    return n, np.sum(n * v, axis=1)
+    return polygon_halfplanes(_as_footprint(footprint))
 
 
 def buffered_polygon(footprint, buffer: float) -> np.ndarray:
@@ -53,17 +48,12 @@ def buffered_polygon(footprint, buffer: float) -> np.ndarray:
 
     Vertex k is the intersection of the offset lines of edges k-1 and k, so vertex k of the result
     corresponds to vertex k of the footprint. Requires buffer >= 0 (an outward offset of a convex
-    polygon keeps all its edges).
+    polygon keeps all its edges). The one polygon offset, `sutm.stages.geometry.offset_halfplanes`.
     """
     if buffer < 0:
         raise ValueError("buffer must be >= 0")
     n, c = polygon_halfspaces(footprint)
-    cb = c + float(buffer)
-    n_prev, c_prev = np.roll(n, 1, axis=0), np.roll(cb, 1)
-    det = n_prev[:, 0] * n[:, 1] - n_prev[:, 1] * n[:, 0]
-    x = (c_prev * n[:, 1] - n_prev[:, 1] * cb) / det
-    y = (n_prev[:, 0] * cb - c_prev * n[:, 0]) / det
-    return np.stack([x, y], axis=1)
+    return offset_halfplanes(n, c + float(buffer), True)
 
 
 class ObstacleField:
@@ -80,19 +70,15 @@ class ObstacleField:
     """
 
     def __init__(self, footprints, buffers=0.0, eps: float = 1e-9):
-        fps = [np.asarray(getattr(fp, "footprint", fp), dtype=float) for fp in footprints]
+        fps = [_as_footprint(fp, f"obstacle footprint {i}") for i, fp in enumerate(footprints)]
         starts = [0]
         for v in fps:
-            if v.ndim != 2 or v.shape[1] != 2 or v.shape[0] < 3:
-                raise ValueError("obstacle footprint needs at least 3 vertices [x, y]")
             starts.append(starts[-1] + v.shape[0])
         self.edge_start = np.asarray(starts, dtype=np.int64)
-        V = np.concatenate(fps) if fps else np.zeros((0, 2))
-        V, codes, self.normals, self.base_offsets = _prepare_nb(np.ascontiguousarray(V), self.edge_start)
-        for i, c in enumerate(codes):
-            if c:
-                # the slow, descriptive check gives the message
-                raise ValueError(f"obstacle footprint {i} {convexity_problem(fps[i]) or _CODES[c]}")
+        V = np.ascontiguousarray(np.concatenate(fps)) if fps else np.zeros((0, 2))
+        planes = [polygon_halfplanes(v) for v in fps]
+        self.normals = np.ascontiguousarray(np.concatenate([n for n, _ in planes])) if fps else np.zeros((0, 2))
+        self.base_offsets = np.ascontiguousarray(np.concatenate([c for _, c in planes])) if fps else np.zeros(0)
         self.vertices = V
         self.footprints = [V[a:b] for a, b in zip(starts[:-1], starts[1:])]
         self.edge_owner = np.repeat(np.arange(len(fps)), np.diff(self.edge_start))
@@ -110,7 +96,11 @@ class ObstacleField:
         self.buffers = b
         self.offsets = self.base_offsets + b[self.edge_owner]
         # boxes: xmin, xmax, ymin, ymax of the buffered polygons
-        self.buffered_vertices, self.boxes = _offset_nb(self.normals, self.offsets, self.edge_start)
+        e = self.edge_start
+        parts = [offset_halfplanes(self.normals[e[i]:e[i + 1]], self.offsets[e[i]:e[i + 1]], True)
+                 for i in range(self.n_obstacles)]
+        self.buffered_vertices = np.ascontiguousarray(np.concatenate(parts)) if parts else np.zeros((0, 2))
+        self.boxes = np.array([[p[:, 0].min(), p[:, 0].max(), p[:, 1].min(), p[:, 1].max()] for p in parts]).reshape(-1, 4)
 
     def buffered_polygons(self) -> list[np.ndarray]:
         """The buffered obstacles (K_i,2), CCW, vertex k offset from footprint vertex k."""
@@ -204,107 +194,6 @@ class ObstacleField:
 
 
 # ---- numba kernels ------------------------------------------------------------------------
-
-_CODES = {1: "needs at least 3 vertices", 2: "has zero area or non-finite vertices",
-          3: "has repeated vertices", 4: "is not strictly convex", 5: "is self-intersecting"}
-
-
-@numba.njit(cache=True)
-def _prepare_nb(V, est):
-    """CCW-orient each polygon, check strict convexity (codes as in `_CODES`), unit outward
-    normals and offsets. Same tolerances as `sutm.stages.geometry.convexity_problem`."""
-    E = V.shape[0]
-    out = V.copy()
-    nrm = np.zeros((E, 2))
-    off = np.zeros(E)
-    N = est.shape[0] - 1
-    codes = np.zeros(N, dtype=np.int64)
-    for o in range(N):
-        a = est[o]
-        b = est[o + 1]
-        k = b - a
-        if k < 3:
-            codes[o] = 1
-            continue
-        area = 0.0
-        xmin = np.inf
-        xmax = -np.inf
-        ymin = np.inf
-        ymax = -np.inf
-        finite = True
-        for i in range(k):
-            x0 = V[a + i, 0]
-            y0 = V[a + i, 1]
-            x1 = V[a + (i + 1) % k, 0]
-            y1 = V[a + (i + 1) % k, 1]
-            if not (np.isfinite(x0) and np.isfinite(y0)):
-                finite = False
-            area += x0 * y1 - x1 * y0
-            xmin = min(xmin, x0)
-            xmax = max(xmax, x0)
-            ymin = min(ymin, y0)
-            ymax = max(ymax, y0)
-        area *= 0.5
-        scale = max(xmax - xmin, ymax - ymin, 1e-300)
-        if not finite or abs(area) <= 1e-12 * scale * scale:
-            codes[o] = 2
-            continue
-        if area < 0:
-            for i in range(k):
-                out[a + i, 0] = V[b - 1 - i, 0]
-                out[a + i, 1] = V[b - 1 - i, 1]
-        turn = 0.0
-        for i in range(k):
-            ex = out[a + (i + 1) % k, 0] - out[a + i, 0]
-            ey = out[a + (i + 1) % k, 1] - out[a + i, 1]
-            fx = out[a + (i + 2) % k, 0] - out[a + (i + 1) % k, 0]
-            fy = out[a + (i + 2) % k, 1] - out[a + (i + 1) % k, 1]
-            ln = np.hypot(ex, ey)
-            if ln <= 1e-9 * scale:
-                codes[o] = 3
-                break
-            if ex * fy - ey * fx <= 1e-12 * scale * scale:
-                codes[o] = 4
-                break
-            t = np.arctan2(fy, fx) - np.arctan2(ey, ex)
-            turn += t - 2.0 * np.pi * np.floor(t / (2.0 * np.pi))
-            nx = ey / ln
-            ny = -ex / ln
-            nrm[a + i, 0] = nx
-            nrm[a + i, 1] = ny
-            off[a + i] = nx * out[a + i, 0] + ny * out[a + i, 1]
-        if codes[o] == 0 and abs(turn - 2.0 * np.pi) > 1e-6:
-            codes[o] = 5
-    return out, codes, nrm, off
-
-
-@numba.njit(cache=True)
-def _offset_nb(nrm, off, est):
-    """Vertices of the polygons {n_k . z <= off_k} (vertex k = lines k-1 and k) and their boxes."""
-    E = nrm.shape[0]
-    N = est.shape[0] - 1
-    P = np.zeros((E, 2))
-    box = np.zeros((N, 4))
-    for o in range(N):
-        a = est[o]
-        b = est[o + 1]
-        box[o, 0] = np.inf
-        box[o, 1] = -np.inf
-        box[o, 2] = np.inf
-        box[o, 3] = -np.inf
-        for k in range(a, b):
-            j = k - 1 if k > a else b - 1
-            det = nrm[j, 0] * nrm[k, 1] - nrm[j, 1] * nrm[k, 0]
-            x = (off[j] * nrm[k, 1] - nrm[j, 1] * off[k]) / det
-            y = (nrm[j, 0] * off[k] - off[j] * nrm[k, 0]) / det
-            P[k, 0] = x
-            P[k, 1] = y
-            box[o, 0] = min(box[o, 0], x)
-            box[o, 1] = max(box[o, 1], x)
-            box[o, 2] = min(box[o, 2], y)
-            box[o, 3] = max(box[o, 3], y)
-    return P, box
-
 
 @numba.njit(cache=True)
 def _clipped_area_nb(P, est, lox, loy, hix, hiy):

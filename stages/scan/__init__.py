@@ -144,8 +144,9 @@ class ScanResult:
     where the prefilter proved them apart; c2star_lower (M,N) the certified lower bound (weak
     duality, rounding margin subtracted); violation (M,N) = c2star_lower < c2: the verdict uses
     the lower bound; first_violation_t, last_violation_t (N,) [s], NaN if none; min_ratio (N,) the exact
-    min over all checked times of c*^2/c2 (lower bound; prefiltered times included, inf only
-    without times); clearance (N,) [m] min over t of the certified signed clearance d;
+    min over all checked times of c*^2/c2 (certified lower bound), prefiltered times included,
+    for every obstacle whose bounding sphere the tube meets at least once; inf for an obstacle
+    the prefilter proves apart at every time (then c*^2 > c2 throughout; the min is not computed); clearance (N,) [m] min over t of the certified signed clearance d;
     clearance_t (N,) [s] the time attaining it; safe = no violation anywhere;
     n_exact, n_clearance: exact c*^2 / clearance evaluations done; n_fallback: c*^2 certificates
     not closed by the enumeration (dual-ascent fallback run); n_uncertified: of those, gaps still

@@ -491,6 +491,44 @@ def _clearance_certified(
 
 
 @numba.njit(cache=True)
+def _top3_bound(g, H, SA, A, f0, nf, X, Sabs, y):
+    """Cheap rigorous lower bound of c*^2 (after _prep_diag): the weak-duality bounds of the active
+    sets formed by the (up to) three faces of largest g_k / sqrt(H_kk) -- exact when the minimiser
+    lies on one of those faces, edges or their vertex."""
+    i0 = i1 = i2 = -1
+    v0 = v1 = v2 = 0.0
+    for k in range(nf):
+        if g[k] > 0.0 and H[k, k] > 0.0:
+            v = g[k] * g[k] / H[k, k]
+            if v > v0:
+                i2, v2, i1, v1, i0, v0 = i1, v1, i0, v0, k, v
+            elif v > v1:
+                i2, v2, i1, v1 = i1, v1, k, v
+            elif v > v2:
+                i2, v2 = k, v
+    if i0 < 0:
+        return 0.0
+    y[0] = g[i0] / H[i0, i0]
+    best = _dual_set(1, i0, 0, 0, y, g, 0.0, H, X, Sabs)[1]
+    idx = (i0, i1, i2)
+    for k in (2, 3):
+        if idx[k - 1] < 0:
+            break
+        for a in range(k):  # off-diagonal entries of the chosen faces
+            for c in range(a + 1, k):
+                ia, ic = idx[a], idx[c]
+                h = A[f0 + ia, 0] * SA[ic, 0] + A[f0 + ia, 1] * SA[ic, 1] + A[f0 + ia, 2] * SA[ic, 2]
+                H[ia, ic] = h
+                H[ic, ia] = h
+        r2 = g[i2] if k > 2 else 0.0
+        if _solve_set(k, i0, i1, i2, H, g[i0], g[i1], r2, y) >= 0.0:
+            v = _dual_set(k, i0, i1, i2, y, g, 0.0, H, X, Sabs)[1]
+            if v > best:
+                best = v
+    return best
+
+
+@numba.njit(cache=True)
 def _pair_c2(o, m, S, tol, X, Sabs, rho, A, b, foff, fsets, fsize, fsoff, g, SA, H, y, yb, lam, hl):
     """Certified (lb, ub, status) of c*^2 for one pair (centre m local to obstacle o)."""
     f0 = foff[o]
@@ -621,10 +659,14 @@ def _scan_kernel(
                     n_fb += 1
                 if st_ > 1:
                     n_unc += 1
-            else:  # dist(m, P) >= D - rho and Sigma <= (R/c)^2 I: c*^2 >= c2 ((D - rho) / R)^2
-                e = (D - rho[o] * (1.0 + 1e-12) - 1e-12) / R
-                lbs[o, t] = c2 * e * e * (1.0 - 1e-12)
-    # min over t of c*^2 per obstacle, prefiltered times included: exact where their bound could win
+            else:  # f(m) >= lba + R and Sigma <= (R/c)^2 I: c*^2 >= max_k g_k^2 / H_kk >= c2 ((lba + R) / R)^2
+                e = max(lba[o, t] + R, D - rho[o]) * (1.0 - 1e-12) - 1e-12
+                if e > 0.0:
+                    lbs[o, t] = c2 * (e / R) ** 2 * (1.0 - 1e-12)
+                else:
+                    lbs[o, t] = 0.0
+    # min over t of c*^2 per obstacle the spheres meet at least once, prefiltered times included:
+    # exact wherever a time's cheap bound (sphere, then the three worst faces) could beat the minimum
     c2min = np.empty(N)
     cand_t = np.empty(M, dtype=np.int64)
     cand_lb = np.empty(M)
@@ -633,6 +675,9 @@ def _scan_kernel(
         for t in range(M):
             if c2low[t, o] < best:
                 best = c2low[t, o]
+        if best == np.inf:  # spheres apart at every time: c*^2 > c2 throughout, min not computed
+            c2min[o] = np.inf
+            continue
         nc = 0
         for t in range(M):
             if lbs[o, t] < best:
@@ -640,12 +685,17 @@ def _scan_kernel(
                 cand_lb[nc] = lbs[o, t]
                 nc += 1
         order = np.argsort(cand_lb[:nc])
+        f0 = foff[o]
+        nf = foff[o + 1] - f0
         for q in range(nc):
             if cand_lb[order[q]] >= best:
                 break
             t = cand_t[order[q]]
             tol = _local_center(center[t], ref, o, m)
+            _prep_diag(m, Sall[t], A, b, f0, nf, g, SA, H)
             X, Sabs = _pair_scales(center[t], ref, o, rho, Sall[t])
+            if _top3_bound(g, H, SA, A, f0, nf, X, Sabs, y0) >= best:
+                continue
             lo_, up_, st_ = _pair_c2(o, m, Sall[t], tol, X, Sabs, rho, A, b, foff, fsets, fsize, fsoff, g, SA, H, y0, yb, lam, hl)
             n_exact += 1
             if st_ > 0:
