@@ -371,8 +371,12 @@ def test_scan_tube_matches_per_pair_functions():
     for o, p in enumerate(obs.prisms):
         e = mahalanobis_to_prism(tube.center, tube.cov, p)
         lo = mahalanobis_bounds(tube.center, tube.cov, p)[0]
-        # min_ratio is the exact minimum over every checked time, prefiltered ones included
-        assert res.min_ratio[o] * tube.c2 == pytest.approx(lo.min(), rel=1e-12)
+        # min_ratio is the exact minimum over every checked time, prefiltered ones included, for
+        # every obstacle the tube's spheres meet at least once (inf if they never do)
+        if np.isfinite(res.c2star[:, o]).any():
+            assert res.min_ratio[o] * tube.c2 == pytest.approx(lo.min(), rel=1e-12)
+        else:
+            assert res.min_ratio[o] == np.inf and lo.min() > tube.c2
         fin = np.isfinite(res.c2star[:, o])
         np.testing.assert_allclose(res.c2star[fin, o], e[fin], rtol=1e-12)
         assert np.all(e[~fin] > tube.c2)  # the prefilter only drops safe pairs
@@ -388,7 +392,7 @@ def test_scan_tube_matches_per_pair_functions():
         else:
             assert np.isnan(res.first_violation_t[o]) and np.isnan(res.last_violation_t[o])
             assert res.clearance[o] >= 0
-    assert not np.isfinite(res.c2star[:, -1]).any() and np.isfinite(res.min_ratio[-1]) and res.min_ratio[-1] > 1
+    assert not np.isfinite(res.c2star[:, -1]).any() and res.min_ratio[-1] == np.inf
     assert res.safe == (not res.violation.any())
     assert res.names == tuple(obs.names)
 
@@ -427,8 +431,12 @@ def test_scan_tube_pruning_is_exact_on_a_random_city(seed):
     for o, p in enumerate(city.prisms):
         e = mahalanobis_to_prism(tube.center, tube.cov, p)
         lo = mahalanobis_bounds(tube.center, tube.cov, p)[0]
-        # min_ratio is the exact minimum over every checked time, prefiltered ones included
-        assert res.min_ratio[o] * tube.c2 == pytest.approx(lo.min(), rel=1e-12)
+        # min_ratio is the exact minimum over every checked time, prefiltered ones included, for
+        # every obstacle the tube's spheres meet at least once (inf if they never do)
+        if np.isfinite(res.c2star[:, o]).any():
+            assert res.min_ratio[o] * tube.c2 == pytest.approx(lo.min(), rel=1e-12)
+        else:
+            assert res.min_ratio[o] == np.inf and lo.min() > tube.c2
         fin = np.isfinite(res.c2star[:, o])
         np.testing.assert_allclose(res.c2star[fin, o], e[fin], rtol=1e-12)
         assert np.all(e[~fin] > tube.c2)
