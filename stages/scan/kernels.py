@@ -142,9 +142,10 @@ def _c2_sets(g, H, nf, sets, size, s0, s1, d, check_vertices, tol, y):
 
 
 @numba.njit(cache=True)
-def _clear_sets(g, H, nf, sets, size, s0, s1, c2, tol, y0, y1):
-    """Smallest d whose candidate on set S has value c2 and lies in P(d), over sets s0..s1."""
+def _clear_sets(g, H, nf, sets, size, s0, s1, c2, tol, y0, y1, sel):
+    """Smallest d whose candidate on set S has value c2 and lies in P(d), over sets s0..s1 (its set in sel[0])."""
     best = np.inf
+    sel[0] = -1
     for s in range(s0, s1):
         k = size[s]
         i0, i1, i2 = sets[s, 0], sets[s, 1], sets[s, 2]
@@ -189,6 +190,7 @@ def _clear_sets(g, H, nf, sets, size, s0, s1, c2, tol, y0, y1):
                     break
             if ok:
                 best = dd
+                sel[0] = s
                 break
     return best
 
@@ -202,22 +204,25 @@ def _local_center(center, ref, o, m):
 
 
 @numba.njit(cache=True)
-def _pair_clearance(o, c2, tol, rho, cheb, nf, g, H, fsets, fsize, fsoff, asets, asize, asoff, lbf, safe0, y0, y1):
+def _pair_clearance(o, c2, tol, rho, cheb, nf, g, H, fsets, fsize, fsoff, asets, asize, asoff, lbf, safe0, y0, y1, sel):
     """Exact signed clearance d [m] of one (ellipsoid, obstacle) pair; g, H prepared.
 
     safe0: c*^2 of the prism itself >= c2, i.e. d >= 0; growing keeps the face structure, so the
     true-face table suffices. Otherwise all plane intersections and the Chebyshev case are checked.
     """
     tol = tol + TOL_REL * rho[o]
+    sel[0] = -1
+    sel[1] = 0
     if safe0 or lbf >= 0.0:
-        return _clear_sets(g, H, nf, fsets, fsize, fsoff[o], fsoff[o + 1], c2, tol, y0, y1)
+        return _clear_sets(g, H, nf, fsets, fsize, fsoff[o], fsoff[o + 1], c2, tol, y0, y1, sel)
     r = cheb[o]
     if lbf <= -r + tol:
         # Does the ellipsoid reach the prism's Chebyshev set (deepest points)? Then d = -r.
         v = _c2_sets(g, H, nf, asets, asize, asoff[o], asoff[o + 1], -r + tol, True, tol, y0)
         if v <= c2:
             return -r
-    d = _clear_sets(g, H, nf, asets, asize, asoff[o], asoff[o + 1], c2, tol, y0, y1)
+    sel[1] = 1
+    d = _clear_sets(g, H, nf, asets, asize, asoff[o], asoff[o + 1], c2, tol, y0, y1, sel)
     if not d > -r:  # also catches inf: no feasible root means the Chebyshev case
         d = -r
     return d
@@ -332,7 +337,8 @@ def _c2_bounds(g, H, nf, sets, size, s0, s1, d, check_vertices, tol, X, Sabs, y,
         val = _solve_set(k, i0, i1, i2, H, r0, r1, r2, y)
         if val < 0.0:
             continue
-        raw, rig = _dual_set(k, i0, i1, i2, y, g, d, H, X, Sabs)
+        # the set's dual bound never exceeds its own value (weak duality on its affine hull)
+        raw, rig = _dual_set(k, i0, i1, i2, y, g, d, H, X, Sabs) if val > lb else (0.0, 0.0)
         if rig > lb:
             lb = rig
             lbr = raw
@@ -462,10 +468,22 @@ def _clearance_certified(
     The closed-form root (`_pair_clearance`) is accepted only if the certified c*^2 of P(d) is >= c2
     (to D_REL); otherwise bisection on d in [lo, d] with that certified test as the predicate, lo
     a certified point (-r, the Chebyshev floor, is one by definition; 0 if P itself is certified clear)."""
-    d = _pair_clearance(o, c2, tol, rho, cheb, nf, g, H, fsets, fsize, fsoff, asets, asize, asoff, lbf, safe0, y0, y1)
+    sel = np.empty(2, dtype=np.int64)
+    d = _pair_clearance(o, c2, tol, rho, cheb, nf, g, H, fsets, fsize, fsoff, asets, asize, asoff, lbf, safe0, y0, y1, sel)
     r = cheb[o]
     if d <= -r:
         return -r, 0
+    if sel[0] >= 0 and np.isfinite(d):  # cheap certificate: the root's own multipliers at P(d)
+        tb = fsets if sel[1] == 0 else asets
+        tz = fsize if sel[1] == 0 else asize
+        k = tz[sel[0]]
+        i0, i1, i2 = tb[sel[0], 0], tb[sel[0], 1], tb[sel[0], 2]
+        if _solve_set(k, i0, i1, i2, H, g[i0], g[i1] if k > 1 else 0.0, g[i2] if k > 2 else 0.0, y0) >= 0.0 and \
+                _solve_set(k, i0, i1, i2, H, 1.0, 1.0, 1.0, y1) >= 0.0:
+            for i in range(k):
+                y0[i] -= d * y1[i]
+            if _dual_set(k, i0, i1, i2, y0, g, d, H, X, Sabs)[1] >= c2 * (1.0 - D_REL):
+                return d, 0
     tol2 = tol + TOL_REL * rho[o]
     fs0, fs1, as0, as1 = fsoff[o], fsoff[o + 1], asoff[o], asoff[o + 1]
     if np.isfinite(d) and _d_ok(d, c2, tol2, X, Sabs, nf, g, H, fsets, fsize, fs0, fs1, asets, asize, as0, as1, y0, yb, lam, hl):
