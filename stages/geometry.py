@@ -111,17 +111,17 @@ def convexity_problem(vertices: np.ndarray) -> str | None:
         return "vertices must be finite numbers"
     area = _polygon_signed_area(v)
     scale = max(float(np.ptp(v[:, 0])), float(np.ptp(v[:, 1])), 1e-300)
+    e = np.roll(v, -1, axis=0) - v
+    if scale > 1e-300 and np.any(np.hypot(e[:, 0], e[:, 1]) <= 1e-9 * scale):
+        return "has repeated vertices"
+    hit = self_intersection(v)  # input order: the edge indices refer to the vertices as given
+    if hit is not None:
+        return f"is self-intersecting (edges {hit[0]} and {hit[1]} meet)"
     if abs(area) <= 1e-12 * scale * scale:
         return "has zero area"
     if area < 0:
         v = v[::-1]
     e = np.roll(v, -1, axis=0) - v
-    lengths = np.hypot(e[:, 0], e[:, 1])
-    if np.any(lengths <= 1e-9 * scale):
-        return "has repeated vertices"
-    hit = self_intersection(v)
-    if hit is not None:
-        return f"is self-intersecting (edges {hit[0]} and {hit[1]} meet)"
     cross = e[:, 0] * np.roll(e[:, 1], -1) - e[:, 1] * np.roll(e[:, 0], -1)
     if np.any(cross <= 1e-12 * scale * scale):
         return "is not strictly convex (vertices must turn the same way, no collinear points)"
