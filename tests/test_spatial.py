@@ -1,0 +1,193 @@
+"""The grid spatial index (stages/spatial.py) against brute force on random cities.
+
+Every query must return exactly the brute-force set of its exact test over all obstacles (the
+index is only allowed to skip work, never a candidate): boxes and polygons of mixed sizes, very
+large buildings spanning many cells (and the `big` list), boxes and queries placed exactly on cell
+boundaries, zero-size queries, empty results, and a geometric check that the padded boxes are a
+superset of the true footprints.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sutm.stages.geometry import ObstacleSet, Prism
+from sutm.stages.spatial import GridIndex, index_obstacles, obstacle_boxes, segment_box_distance, segment_meets_box
+
+
+def random_city(rng, n: int, span: float = 2000.0, on_grid: float | None = None) -> ObstacleSet:
+    prisms = []
+    for i in range(n):
+        c = rng.uniform(-span / 2, span / 2, 2)
+        if on_grid is not None:   # centres and sizes on multiples of the cell: faces on cell boundaries
+            c = np.round(c / on_grid) * on_grid
+        big = rng.random() < 0.03
+        size = rng.uniform(200.0, 900.0, 2) if big else rng.uniform(2.0, 40.0, 2)
+        if on_grid is not None:
+            size = np.maximum(np.round(size / on_grid), 1) * on_grid
+        base = float(rng.choice([0.0, 0.0, rng.uniform(0, 50)]))
+        top = base + float(rng.uniform(5, 150))
+        kind = rng.integers(3)
+        if kind == 0 or on_grid is not None:
+            prisms.append(Prism.box(f"o{i}", c, size, base, top))
+        elif kind == 1:
+            prisms.append(Prism.box(f"o{i}", c, size, base, top, float(rng.uniform(-3, 3))))
+        else:
+            k = int(rng.integers(3, 9))
+            r = 0.5 * float(size.max())
+            ang = np.sort(rng.uniform(0, 2 * math.pi, k))
+            ang = np.linspace(0, 2 * math.pi, k, endpoint=False) + ang[0]
+            prisms.append(Prism.polygon(f"o{i}", np.stack([c[0] + r * np.cos(ang), c[1] + r * np.sin(ang)], 1),
+                                        base, top))
+    return ObstacleSet(prisms=tuple(prisms))
+
+
+def brute_spheres(ix: GridIndex, c, r):
+    c = np.asarray(c, float).reshape(-1, 3)
+    r = np.broadcast_to(np.asarray(r, float), (len(c),))
+    out = []
+    for i in range(len(c)):
+        d = np.maximum(np.maximum(ix.lo - c[i], c[i] - ix.hi), 0.0)
+        hit = np.flatnonzero(np.einsum("ij,ij->i", d, d) <= r[i] * r[i])
+        out.extend((i, j) for j in hit)
+    return np.array(out, dtype=np.int64).reshape(-1, 2)
+
+
+def brute_segments(ix: GridIndex, a, b, r):
+    out = []
+    for s in range(len(a)):
+        qlo = np.minimum(a[s], b[s]) - r
+        qhi = np.maximum(a[s], b[s]) + r
+        hit = np.flatnonzero(np.all((ix.lo[:, :2] <= qhi) & (qlo <= ix.hi[:, :2]), axis=1))
+        out.extend((s, j) for j in hit)
+    return np.array(out, dtype=np.int64).reshape(-1, 2)
+
+
+def brute_corridor(ix: GridIndex, poly, w, z0, z1):
+    poly = np.asarray(poly, float)
+    a, b = (poly[:-1], poly[1:]) if len(poly) > 1 else (poly, poly)
+    hits = set()
+    for j in range(ix.n):
+        if not (ix.lo[j, 2] <= z1 and z0 <= ix.hi[j, 2]):
+            continue
+        d = segment_box_distance(a, b, np.repeat(ix.lo[j:j + 1, :2], len(a), 0), np.repeat(ix.hi[j:j + 1, :2], len(a), 0))
+        if np.min(d) <= w:
+            hits.add(j)
+    return np.array(sorted(hits), dtype=np.int64)
+
+
+def _queries(rng, M, span):
+    c = np.column_stack([rng.uniform(-span / 2 - 100, span / 2 + 100, (M, 2)), rng.uniform(-20, 200, M)])
+    r = rng.choice([0.0, 0.5, 3.0, 20.0, 150.0], M) * rng.uniform(0.5, 1.5, M)
+    return c, r
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_spheres_and_points_equal_brute_force(seed):
+    rng = np.random.default_rng(seed)
+    obs = random_city(rng, int(rng.integers(1, 400)))
+    ix = index_obstacles(obs, cell=[None, 7.0, 50.0, 333.0, None, 1.0][seed])
+    c, r = _queries(rng, 300, 2000.0)
+    got = ix.spheres(c, r)
+    assert np.array_equal(got, brute_spheres(ix, c, r))
+    assert np.all(np.diff(got[:, 0] * ix.n + got[:, 1]) > 0)   # sorted by query then obstacle, unique
+    assert np.array_equal(ix.near_points(c, 7.5), brute_spheres(ix, c, 7.5))
+    assert np.array_equal(ix.near_points_any(c, 7.5), np.unique(brute_spheres(ix, c, 7.5)[:, 1]))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_cell_boundary_placements(seed):
+    """Faces, sphere centres and radii exactly on cell boundaries (touching counts as meeting)."""
+    rng = np.random.default_rng(100 + seed)
+    cell = 10.0
+    obs = random_city(rng, 150, span=400.0, on_grid=cell)
+    ix = index_obstacles(obs, cell=cell, pad=0.0)
+    lo, hi = obstacle_boxes(obs)
+    # spheres centred on cell corners / faces with radius reaching exactly to a face
+    c = np.column_stack([np.round(rng.uniform(-220, 220, (400, 2)) / cell) * cell, rng.uniform(0, 100, 400)])
+    r = rng.choice([0.0, cell, 2 * cell, 0.5 * cell], 400)
+    assert np.array_equal(ix.spheres(c, r), brute_spheres(ix, c, r))
+    # a point exactly on a box face meets it (distance 0)
+    k = int(rng.integers(len(obs)))
+    p = np.array([[hi[k, 0], 0.5 * (lo[k, 1] + hi[k, 1]), 0.5 * (lo[k, 2] + hi[k, 2])]])
+    assert k in ix.spheres(p, 0.0)[:, 1]
+    a = np.round(rng.uniform(-220, 220, (200, 2)) / cell) * cell
+    b = a + np.round(rng.uniform(-30, 30, (200, 2)) / cell) * cell
+    assert np.array_equal(ix.segments_2d(a, b, 0.0), brute_segments(ix, a, b, 0.0))
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_segments_and_corridor_equal_brute_force(seed):
+    rng = np.random.default_rng(200 + seed)
+    obs = random_city(rng, int(rng.integers(20, 300)))
+    ix = index_obstacles(obs, cell=[None, 13.0, 120.0, 2.0, None][seed])
+    a = rng.uniform(-1100, 1100, (150, 2))
+    b = a + rng.normal(0, [5.0, 40.0, 300.0][seed % 3], (150, 2))
+    r = rng.uniform(0, 30)
+    assert np.array_equal(ix.segments_2d(a, b, r), brute_segments(ix, a, b, r))
+    poly = np.cumsum(rng.normal(0, 200, (int(rng.integers(1, 8)), 2)), axis=0)
+    w = float(rng.uniform(0, 60))
+    z0 = float(rng.uniform(0, 60))
+    z1 = z0 + float(rng.uniform(0, 40))
+    assert np.array_equal(ix.corridor(poly, w, z0, z1), brute_corridor(ix, poly, w, z0, z1))
+    assert np.array_equal(ix.corridor(poly, w), brute_corridor(ix, poly, w, -np.inf, np.inf))
+
+
+def test_boxes_contain_the_footprints_and_big_buildings():
+    rng = np.random.default_rng(7)
+    obs = random_city(rng, 200)
+    big = Prism.box("huge", [0.0, 0.0], [5000.0, 3000.0], 0.0, 300.0)
+    obs = ObstacleSet(prisms=obs.prisms + (big,))
+    ix = index_obstacles(obs, cell=20.0)
+    assert len(obs) - 1 in ix.big               # spans far more than max_cells cells
+    assert len(ix.items) < 200 * 16             # ... and is not registered cell by cell
+    for k, pr in enumerate(obs.prisms):
+        assert np.all(pr.footprint >= ix.lo[k, :2]) and np.all(pr.footprint <= ix.hi[k, :2])
+        assert ix.lo[k, 2] <= pr.z_min and pr.z_max <= ix.hi[k, 2]
+    c, r = _queries(rng, 200, 6000.0)
+    assert np.array_equal(ix.spheres(c, r), brute_spheres(ix, c, r))
+    a = rng.uniform(-3000, 3000, (50, 2))
+    assert np.array_equal(ix.segments_2d(a, a + 10.0, 2.0), brute_segments(ix, a, a + 10.0, 2.0))
+    # a query far wider than the grid takes every obstacle as a candidate, still exact
+    assert np.array_equal(ix.spheres([[0.0, 0.0, 50.0]], 1e6), brute_spheres(ix, [[0.0, 0.0, 50.0]], 1e6))
+
+
+def test_true_intersections_are_never_missed():
+    """A sphere touching a footprint vertex (not just the box) is found: the AABB contains it."""
+    rng = np.random.default_rng(3)
+    obs = random_city(rng, 100)
+    ix = index_obstacles(obs)
+    for k, pr in enumerate(obs.prisms):
+        v = pr.footprint[int(rng.integers(len(pr.footprint)))]
+        c = np.array([[v[0] + 2.0, v[1], 0.5 * (pr.z_min + pr.z_max)]])
+        assert k in ix.spheres(c, 2.0)[:, 1]
+        assert k in ix.corridor(np.array([v + [0.0, 3.0], v + [0.0, 9.0]]), 3.0, pr.z_max, pr.z_max + 5.0)
+
+
+def test_empty_and_degenerate_inputs():
+    ix = GridIndex.build(np.zeros((0, 3)), np.zeros((0, 3)))
+    assert ix.spheres([[0, 0, 0]], 5.0).shape == (0, 2)
+    assert ix.corridor([[0, 0], [1, 1]], 1.0).shape == (0,)
+    one = GridIndex.build([[0, 0, 0]], [[1, 1, 1]])
+    assert one.spheres(np.zeros((0, 3)), 1.0).shape == (0, 2)
+    assert np.array_equal(one.spheres([[0.5, 0.5, 0.5], [5, 5, 5]], 0.0), [[0, 0]])
+    assert np.array_equal(one.corridor([[3.0, 0.5]], 2.0), [0])          # a single point
+    assert one.corridor([[3.0, 0.5]], 1.9).shape == (0,)
+    with pytest.raises(ValueError):
+        one.spheres([[0, 0, np.nan]], 1.0)
+    with pytest.raises(ValueError):
+        GridIndex.build([[0, 0, 0]], [[-1, 1, 1]])
+
+
+def test_segment_geometry_helpers():
+    lo, hi = np.array([[0.0, 0.0]]), np.array([[2.0, 1.0]])
+    assert segment_meets_box([[-1, 0.5]], [[3, 0.5]], lo, hi)[0]
+    assert not segment_meets_box([[-1, 2.0]], [[3, 2.5]], lo, hi)[0]
+    assert segment_box_distance([[-1, 2.0]], [[3, 2.0]], lo, hi)[0] == pytest.approx(1.0)
+    assert segment_box_distance([[3, 3]], [[4, 4]], lo, hi)[0] == pytest.approx(math.hypot(1, 2))
+    # the closest point is a box corner against the segment's interior
+    assert segment_box_distance([[3, 0]], [[0, 3]], lo, hi)[0] == pytest.approx(0.0)
+    assert segment_box_distance([[4, 0]], [[0, 4]], lo, hi)[0] == pytest.approx(1 / math.sqrt(2))
