@@ -19,6 +19,7 @@ from sutm.stages.nominal import TimeGrid
 from sutm.stages.trajectory import DesiredTrajectory, build_desired_trajectory, corner_times_from_speed
 
 from .schema import GustsDirect, ScenarioFile
+from .table import ObstacleTable, box_footprints, counter_clockwise, polygon_groups
 from .vehicles import VEHICLES
 
 
@@ -62,13 +63,32 @@ def model_params(s: ScenarioFile) -> np.ndarray:
 
 
 def obstacle_set(s: ScenarioFile) -> ObstacleSet:
-    """The scenario's obstacles as convex prisms, in file order."""
-    prisms = []
-    for ob in s.obstacles:
-        if ob.box is not None:
-            prisms.append(Prism.box(ob.name, ob.box.center, ob.box.size, ob.base, ob.top, ob.box.yaw))
-        else:
-            prisms.append(Prism.polygon(ob.name, ob.polygon, ob.base, ob.top))
+    """The scenario's obstacles as convex prisms, in file order (validated obstacles).
+
+    Built in bulk from the obstacle columns (`table.ObstacleTable`): box footprints by one stacked
+    matmul, bit-identical to `Prism.box`; polygons oriented counter-clockwise as `Prism.polygon`
+    does (their convexity was checked by `checks`). Footprints are views of shared arrays."""
+    tab = ObstacleTable.from_models(s.obstacles)
+    n = len(tab)
+    if n == 0:
+        return ObstacleSet(prisms=())
+    prisms: list = [None] * n
+    base, top = tab.base.tolist(), tab.top.tolist()
+    boxes = np.flatnonzero(tab.has_box)
+    if len(boxes):
+        fp = box_footprints(tab.center[boxes], tab.size[boxes], tab.yaw[boxes])
+        zb, zt = tab.base[boxes], tab.top[boxes]
+        ctr = np.column_stack([tab.center[boxes], 0.5 * (zb + zt)])
+        half = np.column_stack([0.5 * tab.size[boxes], 0.5 * (zt - zb)])
+        yaw = tab.yaw[boxes].tolist()
+        for q, i in enumerate(boxes.tolist()):
+            prisms[i] = Prism(name=tab.names[i], footprint=fp[q], z_min=base[i], z_max=top[i], is_box=True,
+                              box_center=ctr[q], box_half=half[q], box_yaw=yaw[q])
+    polys = np.flatnonzero(~tab.has_box)
+    for _, idx, V in polygon_groups(tab, polys):
+        W = counter_clockwise(V)
+        for q, i in enumerate(idx.tolist()):
+            prisms[i] = Prism(name=tab.names[i], footprint=W[q], z_min=base[i], z_max=top[i])
     return ObstacleSet(prisms=tuple(prisms))
 
 

@@ -28,6 +28,7 @@ from .build import corner_times, flight_altitude, obstacle_set, waypoints_3d
 from .errors import ScenarioError, format_path
 from .fields import MAX_COORD, MAX_DURATION, MAX_SPEED, MAX_STEPS
 from .schema import ScenarioFile
+from .table import ObstacleTable, clearly_convex, polygon_groups
 from .vehicles import VEHICLES
 
 # start/goal closer than this to a building face count as touching it [m]; also the slack kept
@@ -147,6 +148,53 @@ def _self_intersection(v: np.ndarray) -> tuple[int, int] | None:
     return None
 
 
+def _check_one_obstacle(tab: ObstacleTable, i: int, first: dict, fail) -> None:
+    """Every rule for obstacle i, in order (the first broken one fails): exactly one footprint,
+    top > base, a unique name, a simple convex polygon of >= 3 distinct vertices."""
+    where = f"obstacles[{i}]"
+    if tab.has_box[i] == tab.has_poly[i]:
+        fail(where, "expected exactly one of 'box' or 'polygon'")
+    base, top = float(tab.base[i]), float(tab.top[i])
+    if not top > base:
+        fail(f"{where}.top", f"expected top > base ({base:g} m) (got {top:g} m)")
+    name = tab.names[i]
+    if first[name] != i:
+        fail(f"{where}.name", f"expected a unique name ({name!r} is also obstacles[{first[name]}])")
+    if tab.has_poly[i]:
+        v = np.asarray(tab.polygon(i), float)
+        if len(v) < 3:
+            fail(f"{where}.polygon", f"expected a convex footprint of at least 3 vertices (got {len(v)})")
+        e = np.linalg.norm(np.roll(v, -1, axis=0) - v, axis=1)
+        if np.any(e == 0):
+            k = int(np.argmax(e == 0))
+            fail(f"{where}.polygon", f"expected a convex footprint; vertices {k} and {(k + 1) % len(v)} are equal")
+        cross = _self_intersection(v)
+        if cross is not None:
+            fail(f"{where}.polygon", f"expected a convex footprint; it is self-intersecting "
+                                     f"(edges {cross[0]} and {cross[1]} meet)")
+        problem = convexity_problem(v)
+        if problem:
+            fail(f"{where}.polygon", f"expected a convex footprint; it {problem}")
+
+
+def check_obstacles(tab: ObstacleTable, fail) -> None:
+    """The per-obstacle rules of `_check_one_obstacle` for all obstacles, reporting the first broken
+    rule of the first obstacle that breaks one (file order). Vectorized: an obstacle that clearly
+    passes (one footprint, top > base, first use of its name, polygon `clearly_convex`) is not
+    looked at again; every other one runs the one-by-one checks, which decide and word the error."""
+    first: dict[str, int] = {}
+    for i, name in enumerate(tab.names):
+        first.setdefault(name, i)
+    n = len(tab)
+    suspect = (tab.has_box == tab.has_poly) | ~(tab.top > tab.base)
+    suspect |= np.fromiter((first[nm] != i for i, nm in enumerate(tab.names)), dtype=bool, count=n)
+    polys = np.flatnonzero(tab.has_poly & ~suspect)
+    for _, idx, V in polygon_groups(tab, polys):
+        suspect[idx[~clearly_convex(V)]] = True
+    for i in np.flatnonzero(suspect).tolist():
+        _check_one_obstacle(tab, i, first, fail)
+
+
 def check_consistency(s: ScenarioFile, label: str) -> None:
     """Cross-field checks that the per-field schema cannot express."""
     def fail(field, msg):
@@ -213,31 +261,8 @@ def check_consistency(s: ScenarioFile, label: str) -> None:
         if name not in model.state_names:
             fail(format_path(("initial", "std", name)),
                  f"unknown state (expected one of the {s.vehicle.type} states: {', '.join(model.state_names)})")
-    names: dict[str, int] = {}
-    for i, ob in enumerate(s.obstacles):
-        where = f"obstacles[{i}]"
-        if (ob.box is None) == (ob.polygon is None):
-            fail(where, "expected exactly one of 'box' or 'polygon'")
-        if not ob.top > ob.base:
-            fail(f"{where}.top", f"expected top > base ({ob.base:g} m) (got {ob.top:g} m)")
-        if ob.name in names:
-            fail(f"{where}.name", f"expected a unique name ({ob.name!r} is also obstacles[{names[ob.name]}])")
-        names[ob.name] = i
-        if ob.polygon is not None:
-            v = np.asarray(ob.polygon, float)
-            if len(v) < 3:
-                fail(f"{where}.polygon", f"expected a convex footprint of at least 3 vertices (got {len(v)})")
-            e = np.linalg.norm(np.roll(v, -1, axis=0) - v, axis=1)
-            if np.any(e == 0):
-                k = int(np.argmax(e == 0))
-                fail(f"{where}.polygon", f"expected a convex footprint; vertices {k} and {(k + 1) % len(v)} are equal")
-            cross = _self_intersection(v)
-            if cross is not None:
-                fail(f"{where}.polygon", f"expected a convex footprint; it is self-intersecting "
-                                         f"(edges {cross[0]} and {cross[1]} meet)")
-            problem = convexity_problem(v)
-            if problem:
-                fail(f"{where}.polygon", f"expected a convex footprint; it {problem}")
+    if len(s.obstacles):
+        check_obstacles(ObstacleTable.from_models(s.obstacles), fail)
     if s.obstacles:
         obstacles = obstacle_set(s)
         check_one_altitude(s, pts, fail)
