@@ -553,7 +553,7 @@ def test_huge_lists_are_capped_with_a_clear_message(scratch):
     exc = outcome_of_data(d)
     assert exc.field == "plan.waypoints" and f"at most {sc.MAX_WAYPOINTS}" in exc.message, exc
     d = copy.deepcopy(base)
-    d["obstacles"] = d["obstacles"] * 400
+    d["obstacles"] = d["obstacles"] * (sc.MAX_OBSTACLES // len(d["obstacles"]) + 1)
     exc = outcome_of_data(d)
     assert exc.field == "obstacles" and f"at most {sc.MAX_OBSTACLES}" in exc.message, exc
     d = copy.deepcopy(base)

@@ -23,7 +23,9 @@ from .errors import ScenarioError, _explain, _format_path, explain, format_path 
 from .fields import (MAX_COORD, MAX_DEPTH, MAX_DURATION, MAX_FILE_BYTES, MAX_INT_DIGITS,  # noqa: F401
                      MAX_ITEMS, MAX_NODES, MAX_OBSTACLES, MAX_POLYGON_VERTICES, MAX_SPEED, MAX_STEPS,
                      MAX_TIME, MAX_WAYPOINTS)
-from .safe_yaml import check_tree, read_yaml
+from . import fast
+from .safe_yaml import _scan_yaml, check_tree, decode, read_text, read_yaml  # noqa: F401
+from .table import ObstacleTable  # noqa: F401
 from .schema import (OBSTACLE_NAME_PATTERN, BoxFootprint, FixedWingVehicle, GustsDirect,  # noqa: F401
                      GustsMilSpec, Obstacle, Plan, PlannerSettings, QuadrotorVehicle, ScenarioFile)
 from .vehicles import VEHICLES  # noqa: F401
@@ -40,23 +42,56 @@ def _one_altitude_form(s: ScenarioFile) -> ScenarioFile:
     return s.model_copy(update={"plan": plan})
 
 
+def _validate(data: dict, label: str) -> ScenarioFile:
+    try:
+        return ScenarioFile.model_validate(data)
+    except ValidationError as exc:
+        err = exc.errors(include_url=False)[0]
+        field, message = explain(err)
+        raise ScenarioError(label, field or format_path(err["loc"]), message) from None
+
+
 def parse_scenario(data: dict, label: str = "<scenario>") -> ScenarioFile:
     """Validate a decoded YAML mapping; raises ScenarioError (first problem only)."""
     if not isinstance(data, dict):
         raise ScenarioError(label, "(top level)", f"expected a mapping of fields (got a {type(data).__name__})")
     check_tree(data, label)
+    scn = _validate(data, label)
+    check_consistency(scn, label)
+    return _one_altitude_form(scn)
+
+
+def _parse_fast(text: str, label: str) -> ScenarioFile | None:
+    """The scenario through `fast.split` (the obstacle block as columns), or None when the fast
+    path declines (then the general reader decides). Exact: the obstacles it accepts pass every
+    per-field rule, so the schema's first error, if any, is the rest's first error."""
+    got = fast.split(text)
+    if got is None:
+        return None
+    rest, table, nodes, placeholder = got
     try:
-        scn = ScenarioFile.model_validate(data)
-    except ValidationError as exc:
-        err = exc.errors(include_url=False)[0]
-        field, message = explain(err)
-        raise ScenarioError(label, field or format_path(err["loc"]), message) from None
+        total = _scan_yaml(rest)
+        data = decode(rest, label)
+        check_tree(data, label)
+    except Exception:  # noqa: BLE001 - any problem in the rest: the general reader words it
+        return None
+    if data.get("obstacles") != placeholder or total + nodes > MAX_NODES:
+        return None
+    scn = _validate({**data, "obstacles": []}, label).model_copy(update={"obstacles": table})
     check_consistency(scn, label)
     return _one_altitude_form(scn)
 
 
 def load_scenario(path: str | Path) -> tuple[ScenarioFile, str]:
-    """Read, validate and cross-check a scenario file; returns (scenario, yaml text)."""
+    """Read, validate and cross-check a scenario file; returns (scenario, yaml text).
+
+    A large obstacle list in the canonical one-line form is read by `fast` into an
+    `ObstacleTable` (`scenario.obstacles` is then that read-only sequence of `Obstacle`); any
+    other file goes through the general reader. Both give the same scenario and the same errors."""
     p = Path(path)
-    data, text = read_yaml(p)
-    return parse_scenario(data, str(p)), text
+    label = str(p)
+    text = read_text(p)
+    scn = _parse_fast(text, label)
+    if scn is None:
+        scn = parse_scenario(decode(text, label), label)
+    return scn, text

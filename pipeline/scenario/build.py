@@ -69,6 +69,12 @@ def obstacle_set(s: ScenarioFile) -> ObstacleSet:
     matmul, bit-identical to `Prism.box`; polygons oriented counter-clockwise as `Prism.polygon`
     does (their convexity was checked by `checks`). Footprints are views of shared arrays."""
     tab = ObstacleTable.from_models(s.obstacles)
+    if "obstacle_set" not in tab.cache:
+        tab.cache["obstacle_set"] = _build_obstacle_set(tab)
+    return tab.cache["obstacle_set"]
+
+
+def _build_obstacle_set(tab: ObstacleTable) -> ObstacleSet:
     n = len(tab)
     if n == 0:
         return ObstacleSet(prisms=())

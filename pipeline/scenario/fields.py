@@ -12,13 +12,13 @@ from typing import Annotated
 from pydantic import BaseModel, ConfigDict, Field
 
 # --- size limits (hostile or broken files must fail fast with a clear message) -------------------
-MAX_FILE_BYTES = 4 * 1024 * 1024   # a 10,000-waypoint, 10,000-building scenario is well below 2 MB
+MAX_FILE_BYTES = 64 * 1024 * 1024  # a 100,000-building city in one-line form is ~11 MB
 MAX_DEPTH = 16                     # the schema nests at most 5 levels (obstacles[i].polygon[j][k])
-MAX_NODES = 500_000                # YAML values after alias expansion (10,000 boxes ~ 100,000)
-MAX_ITEMS = 20_000                 # entries of any one list or mapping (the schema's caps are lower)
+MAX_NODES = 8_000_000              # YAML values after alias expansion (a box building ~ 17-19)
+MAX_ITEMS = 250_000                # entries of any one list or mapping (above the schema's caps)
 MAX_INT_DIGITS = 400               # longest integer literal decoded (floats overflow at ~309 digits)
 MAX_WAYPOINTS = 10_000
-MAX_OBSTACLES = 10_000
+MAX_OBSTACLES = 200_000
 MAX_POLYGON_VERTICES = 100
 # --- physical ranges -----------------------------------------------------------------------------
 MAX_COORD = 1e7          # |x|, |y|, |z| of any point [m] (10,000 km)

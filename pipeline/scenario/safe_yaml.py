@@ -49,7 +49,8 @@ class _Fail(Exception):
 def _scan_yaml(text: str, find: tuple[int, int] | None = None):
     """One pass over the YAML events (no recursion, no construction): depth, expanded size,
     recursive aliases, duplicate keys, integer literal length. Raises _Fail(path, message).
-    With `find=(line, column)` (0-based), returns the path of the node starting there instead."""
+    Returns the number of values once aliases are expanded; with `find=(line, column)` (0-based),
+    the path of the node starting there instead (None if there is none)."""
     E = yaml.events
     stack: list[list] = []  # [kind 'map'|'seq', path, index-or-expect_key, keys{}, current key, anchor]
     anchor_size: dict[str, int] = {}
@@ -135,7 +136,7 @@ def _scan_yaml(text: str, find: tuple[int, int] | None = None):
             _after_node(stack)
     finally:
         loader.dispose()
-    return None
+    return None if find is not None else total
 
 
 def _after_node(stack) -> None:
@@ -146,6 +147,13 @@ def _after_node(stack) -> None:
 
 
 def read_yaml(path: Path) -> tuple[dict, str]:
+    """Read, bound-check and decode a YAML file: (mapping, text)."""
+    text = read_text(path)
+    return decode(text, str(path)), text
+
+
+def read_text(path: Path) -> str:
+    """The file's text: at most MAX_FILE_BYTES, UTF-8 (one-line errors otherwise)."""
     label = str(path)
     try:
         with open(path, "rb") as fh:
@@ -164,6 +172,11 @@ def read_yaml(path: Path) -> tuple[dict, str]:
     except UnicodeDecodeError as exc:
         raise ScenarioError(label, "(file)", f"expected UTF-8 text (got byte 0x{raw[exc.start]:02x} "
                                              f"at offset {exc.start})") from None
+    return text
+
+
+def decode(text: str, label: str) -> dict:
+    """The mapping of a YAML text, after the bounded event pass (one-line errors otherwise)."""
     try:
         _scan_yaml(text)
         data = yaml.load(text, Loader=_Loader)  # noqa: S506 - a safe loader
@@ -190,7 +203,7 @@ def read_yaml(path: Path) -> tuple[dict, str]:
     if not isinstance(data, dict):
         got = "an empty file" if data is None else f"a {type(data).__name__}"
         raise ScenarioError(label, "(top level)", f"expected a mapping of fields (got {got})")
-    return data, text
+    return data
 
 
 def check_tree(data, label: str) -> None:

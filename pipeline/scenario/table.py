@@ -11,7 +11,7 @@ paths share one vectorized code path. Indexing yields an equivalent `Obstacle` m
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -36,6 +36,7 @@ class ObstacleTable(Sequence):
     vertices: np.ndarray
     base: np.ndarray
     top: np.ndarray
+    cache: dict = field(default_factory=dict, repr=False, compare=False)  # derived data (the prisms)
 
     def __len__(self) -> int:
         return len(self.names)
