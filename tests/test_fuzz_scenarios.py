@@ -578,9 +578,9 @@ def test_huge_lists_are_capped_with_a_clear_message(scratch):
     d["plan"]["waypoints"] = cyclic
     assert "nesting" in outcome_of_data(d).message
     assert time.perf_counter() - t0 < 20.0
-    # 10^6 waypoints as a file: over the size cap, or (with aliases) over the node cap
+    # waypoints as a file: over the size cap, or (with aliases, 10^6 of them) over the item cap
     p = write(scratch, dump(base).replace("waypoints:\n  - - -180.0\n    - 0.0\n  - - 180.0\n    - 0.0\n",
-                                          "waypoints: [" + ",".join(["[1,2]"] * 10**6) + "]\n"))
+                                          "waypoints: [" + ",".join(["[1,2]"] * (sc.MAX_FILE_BYTES // 6 + 1)) + "]\n"))
     assert outcome_of_file(p).field == "(file)"
     aliased = dump(base).replace("plan:\n", "w: &w [1.0, 2.0]\nplan:\n").replace(
         "waypoints:\n  - - -180.0\n    - 0.0\n  - - 180.0\n    - 0.0\n",
