@@ -139,7 +139,67 @@ def measure(config: dict, timeout: float = 3600.0) -> dict:
         return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
+def scale_rows(quick: bool = False) -> list[dict]:
+    """Loading and indexing at city scale (bench/citygen.py grid cities, in this process):
+    load + validate (`load_scenario`) of 1k, 10k and 100k buildings; writing the 316 x 316 city
+    file and loading it; building the spatial index over the 100k buildings and querying it with a
+    10 km flight's 6,000 ellipsoid bounding spheres (and the planning corridor around it)."""
+    import time
+
+    from bench.citygen import PITCH, city_yaml, street_y
+    from bench.common import median_seconds
+    from sutm.pipeline.scenario import ObstacleTable, load_scenario, obstacle_set
+    from sutm.stages.spatial import index_obstacles
+
+    out = []
+    sizes = [(32, 32), (100, 100)] + ([] if quick else [(316, 316)])
+    with tempfile.TemporaryDirectory() as tmp:
+        for nx, ny in sizes:
+            path = Path(tmp) / f"city_{nx}x{ny}.yaml"
+            t0 = time.perf_counter()
+            path.write_text(city_yaml(nx, ny))
+            t_gen = time.perf_counter() - t0
+            s, _ = load_scenario(path)
+            fast = isinstance(s.obstacles, ObstacleTable)
+            t_load = median_seconds(lambda: load_scenario(path), repeats=1 if nx > 200 else 3, warmup=0)
+            n = nx * ny
+            big = n >= 90_000
+            out.append(row(f"load + validate {n:,} buildings ({nx} x {ny} grid city YAML)", t_load, "s",
+                           "<= 3 s" if big else "", (t_load <= 3.0) if big else None, fast_path=fast,
+                           yaml_mb=path.stat().st_size / 2**20, generate_s=t_gen))
+            if big:
+                out.append(row(f"write + load the {nx} x {ny} city file ({n:,} buildings)", t_gen + t_load, "s",
+                               generate_s=t_gen, load_s=t_load))
+        obstacles = obstacle_set(s)
+        n = len(obstacles)
+        t0 = time.perf_counter()
+        index = index_obstacles(obstacles)
+        t_build = time.perf_counter() - t0
+        out.append(row(f"spatial index build, {n:,} buildings", t_build, "s", cells=len(index.keys),
+                       entries=len(index.items), cell_m=index.cell))
+        M = 6000
+        y = street_y(ny)
+        length = min(nx * PITCH, 10_000.0)
+        x = np.linspace(-0.5 * PITCH, -0.5 * PITCH + length, M)
+        centres = np.column_stack([x, np.full(M, y), np.full(M, 40.0)])
+        radii = np.linspace(2.0, 14.0, M)   # the tube's bounding spheres grow along the flight
+        pairs = index.spheres(centres, radii)
+        t_q = median_seconds(lambda: index.spheres(centres, radii), repeats=5)
+        out.append(row(f"spatial index query: {M:,} ellipsoid spheres ({length / 1000:.1f} km) over {n:,} buildings",
+                       t_q * 1e3, "ms", "<= 100 ms", t_q <= 0.1, candidate_pairs=len(pairs)))
+        t_c = median_seconds(lambda: index.corridor(centres[[0, -1], :2], 200.0, 30.0, 50.0), repeats=5)
+        out.append(row(f"spatial index corridor: 200 m either side of the {length / 1000:.1f} km plan", t_c * 1e3, "ms",
+                       buildings=len(index.corridor(centres[[0, -1], :2], 200.0, 30.0, 50.0))))
+    return out
+
+
 def run(quick: bool = False) -> list[dict]:
+    out = scale_rows(quick)
+    out.extend(large_run(quick))
+    return out
+
+
+def large_run(quick: bool = False) -> list[dict]:
     config = {"duration": 300.0 if quick else 1800.0, "runs": 200 if quick else 1000}
     if quick:
         config["rows"] = [2]
@@ -165,5 +225,5 @@ def run(quick: bool = False) -> list[dict]:
 
 
 if __name__ == "__main__":
-    for r in run(quick="--quick" in sys.argv):
+    for r in (scale_rows if "--scale" in sys.argv else run)(quick="--quick" in sys.argv):
         print(r)

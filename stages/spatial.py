@@ -269,10 +269,16 @@ def obstacle_boxes(obstacles) -> tuple[np.ndarray, np.ndarray]:
     prisms = obstacles.prisms
     n = len(prisms)
     lo, hi = np.empty((n, 3)), np.empty((n, 3))
-    for i, pr in enumerate(prisms):
-        fp = pr.footprint
-        lo[i, :2], hi[i, :2] = fp.min(axis=0), fp.max(axis=0)
-        lo[i, 2], hi[i, 2] = pr.z_min, pr.z_max
+    if n == 0:
+        return lo, hi
+    fps = [pr.footprint for pr in prisms]
+    counts = np.fromiter(map(len, fps), dtype=np.int64, count=n)
+    starts = np.cumsum(counts) - counts
+    V = np.concatenate(fps)
+    lo[:, :2] = np.minimum.reduceat(V, starts, axis=0)
+    hi[:, :2] = np.maximum.reduceat(V, starts, axis=0)
+    lo[:, 2] = np.fromiter((pr.z_min for pr in prisms), dtype=float, count=n)
+    hi[:, 2] = np.fromiter((pr.z_max for pr in prisms), dtype=float, count=n)
     return lo, hi
 
 
