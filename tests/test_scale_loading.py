@@ -180,3 +180,34 @@ def test_random_edits_slow(tmp_path, text):
 def test_caps_are_raised_and_still_bounded():
     assert sc.MAX_OBSTACLES == 200_000 and sc.MAX_ITEMS > sc.MAX_OBSTACLES
     assert sc.MAX_FILE_BYTES == 64 * 2**20 and sc.MAX_NODES == 8_000_000
+
+
+@st.composite
+def near_degenerate_polygons(draw):
+    k = draw(st.integers(3, 9))
+    scale = draw(st.sampled_from([1e-6, 1e-3, 1.0, 50.0, 1e6]))
+    off = draw(st.sampled_from([0.0, 1e3, 1e7 - 1e6]))
+    if draw(st.booleans()):
+        ang = sorted(draw(st.lists(st.floats(0, 2 * np.pi, exclude_max=True), min_size=k, max_size=k)))
+        pts = [[off + scale * np.cos(a), off + scale * np.sin(a)] for a in ang]
+    else:
+        pts = draw(st.lists(st.lists(st.integers(-3, 3).map(float), min_size=2, max_size=2), min_size=k, max_size=k))
+        pts = [[off + scale * x, off + scale * y] for x, y in pts]
+    if draw(st.booleans()):   # nudge one vertex by a hair (near-collinear, near-repeated)
+        i = draw(st.integers(0, k - 1))
+        pts[i] = [pts[i][0] + draw(st.sampled_from([0.0, 1e-12, -1e-9, 1e-6])) * scale, pts[i][1]]
+    if draw(st.booleans()):
+        pts = pts[::-1]
+    return np.array(pts)
+
+
+@settings(max_examples=400, deadline=None)
+@given(near_degenerate_polygons())
+def test_clearly_convex_implies_the_one_by_one_checks_pass(V):
+    from sutm.pipeline.scenario.table import clearly_convex
+    from sutm.stages.geometry import convexity_problem
+
+    if clearly_convex(V[None])[0]:
+        assert sc._self_intersection(V) is None
+        assert convexity_problem(V) is None
+        assert not np.any(np.linalg.norm(np.roll(V, -1, axis=0) - V, axis=1) == 0)
