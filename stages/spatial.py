@@ -39,6 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 
 _MARGIN = 1e-9  # of a cell: widens each query's cell range against rounding
+_CHUNK_BUDGET = 2_000_000  # candidate work per chunk of queries (bounds a query's memory)
 
 
 def _expand_ranges(start: np.ndarray, count: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -112,6 +113,35 @@ class GridIndex:
                          items=ob.astype(np.int64), big=np.flatnonzero(big).astype(np.int64), pad=pad)
 
     # --- candidate gathering -----------------------------------------------------------------------
+    def _cell_ranges(self, qlo: np.ndarray, qhi: np.ndarray):
+        i0 = np.floor((qlo - self.origin) / self.cell - _MARGIN).astype(np.int64)
+        i1 = np.floor((qhi - self.origin) / self.cell + _MARGIN).astype(np.int64)
+        # clip to the occupied key range (cells outside it are empty)
+        gmax = np.array([int(self.keys[-1] // self.stride), self.stride - 2])
+        i0 = np.maximum(i0, 0)
+        i1 = np.minimum(i1, gmax)
+        nx = np.maximum(i1[:, 0] - i0[:, 0] + 1, 0)
+        ny = np.maximum(i1[:, 1] - i0[:, 1] + 1, 0)
+        return i0, ny, nx * ny
+
+    def _chunks(self, qlo: np.ndarray, qhi: np.ndarray, budget: int | None = None):
+        """Consecutive query slices whose candidate work (cells, or every obstacle for a wide
+        query, plus the big list) stays within `budget`, so memory stays bounded."""
+        budget = _CHUNK_BUDGET if budget is None else budget
+        Q = len(qlo)
+        if Q == 0 or self.n == 0 or len(self.keys) == 0:
+            yield slice(0, Q)
+            return
+        _, _, ncell = self._cell_ranges(qlo, qhi)
+        est = np.where(ncell > max(len(self.keys), 64), self.n, ncell) + len(self.big) + 1
+        cum = np.cumsum(est)
+        lo = 0
+        while lo < Q:
+            hi = int(np.searchsorted(cum, (cum[lo - 1] if lo else 0) + budget, side="right"))
+            hi = min(max(hi, lo + 1), Q)
+            yield slice(lo, hi)
+            lo = hi
+
     def _candidates(self, qlo: np.ndarray, qhi: np.ndarray) -> np.ndarray:
         """Unique (query, obstacle) pairs (K,2), sorted, for every obstacle registered in a cell the
         query box qlo (Q,2) .. qhi (Q,2) touches, and every `big` obstacle (before any exact test).
@@ -124,15 +154,7 @@ class GridIndex:
         extra_o: list[np.ndarray] = []
         if len(self.keys) == 0:  # every obstacle is big
             return self._pairs_with(np.arange(Q, dtype=np.int64), self.big)
-        i0 = np.floor((qlo - self.origin) / self.cell - _MARGIN).astype(np.int64)
-        i1 = np.floor((qhi - self.origin) / self.cell + _MARGIN).astype(np.int64)
-        # clip to the occupied key range (cells outside it are empty)
-        gmax = np.array([int(self.keys[-1] // self.stride), self.stride - 2])
-        i0 = np.maximum(i0, 0)
-        i1 = np.minimum(i1, gmax)
-        nx = np.maximum(i1[:, 0] - i0[:, 0] + 1, 0)
-        ny = np.maximum(i1[:, 1] - i0[:, 1] + 1, 0)
-        ncell = nx * ny
+        i0, ny, ncell = self._cell_ranges(qlo, qhi)
         wide = ncell > max(len(self.keys), 64)
         if np.any(wide):
             w = self._pairs_with(np.flatnonzero(wide), np.arange(self.n, dtype=np.int64))
@@ -170,13 +192,17 @@ class GridIndex:
         r = np.broadcast_to(np.asarray(radii, dtype=float), (len(c),))
         if np.any(~np.isfinite(c)) or np.any(~(r >= 0)) or np.any(~np.isfinite(r)):
             raise ValueError("expected finite centres and finite radii >= 0")
-        cand = self._candidates(c[:, :2] - r[:, None], c[:, :2] + r[:, None])
-        if len(cand) == 0:
-            return cand
-        cc, rr = c[cand[:, 0]], r[cand[:, 0]]
-        d = np.maximum(np.maximum(self.lo[cand[:, 1]] - cc, cc - self.hi[cand[:, 1]]), 0.0)
-        keep = np.einsum("ij,ij->i", d, d) <= rr * rr
-        return cand[keep]
+        qlo, qhi = c[:, :2] - r[:, None], c[:, :2] + r[:, None]
+        out = [np.zeros((0, 2), dtype=np.int64)]
+        for sl in self._chunks(qlo, qhi):
+            cand = self._candidates(qlo[sl], qhi[sl])
+            if len(cand) == 0:
+                continue
+            cand[:, 0] += sl.start
+            cc, rr = c[cand[:, 0]], r[cand[:, 0]]
+            d = np.maximum(np.maximum(self.lo[cand[:, 1]] - cc, cc - self.hi[cand[:, 1]]), 0.0)
+            out.append(cand[np.einsum("ij,ij->i", d, d) <= rr * rr])
+        return np.concatenate(out)
 
     def near_points(self, points, r) -> np.ndarray:
         """(K,2) pairs (point, obstacle), sorted: the point is within r [m] of the padded AABB."""
@@ -196,12 +222,15 @@ class GridIndex:
             raise ValueError("expected finite segments a, b (S,2) and radii r >= 0")
         qlo = np.minimum(a, b) - r[:, None]
         qhi = np.maximum(a, b) + r[:, None]
-        cand = self._candidates(qlo, qhi)
-        if len(cand) == 0:
-            return cand
-        s, o = cand[:, 0], cand[:, 1]
-        keep = np.all((self.lo[o, :2] <= qhi[s]) & (qlo[s] <= self.hi[o, :2]), axis=1)
-        return cand[keep]
+        out = [np.zeros((0, 2), dtype=np.int64)]
+        for sl in self._chunks(qlo, qhi):
+            cand = self._candidates(qlo[sl], qhi[sl])
+            if len(cand) == 0:
+                continue
+            cand[:, 0] += sl.start
+            s, o = cand[:, 0], cand[:, 1]
+            out.append(cand[np.all((self.lo[o, :2] <= qhi[s]) & (qlo[s] <= self.hi[o, :2]), axis=1)])
+        return np.concatenate(out)
 
     def corridor(self, polyline, w: float, z_lo: float = -np.inf, z_hi: float = np.inf) -> np.ndarray:
         """Sorted obstacle indices whose padded 2-D AABB is within distance w [m] of the polyline

@@ -191,3 +191,22 @@ def test_segment_geometry_helpers():
     # the closest point is a box corner against the segment's interior
     assert segment_box_distance([[3, 0]], [[0, 3]], lo, hi)[0] == pytest.approx(0.0)
     assert segment_box_distance([[4, 0]], [[0, 4]], lo, hi)[0] == pytest.approx(1 / math.sqrt(2))
+
+
+def test_queries_are_chunked_and_still_exact(monkeypatch):
+    """Many wide queries are processed in bounded chunks; the result is the same."""
+    from sutm.stages import spatial
+    rng = np.random.default_rng(11)
+    obs = random_city(rng, 300)
+    ix = index_obstacles(obs, cell=15.0)
+    c, r = _queries(rng, 400, 2000.0)
+    r = r * 5
+    whole = ix.spheres(c, r)
+    assert np.array_equal(whole, brute_spheres(ix, c, r))
+    chunks = list(ix._chunks(c[:, :2] - r[:, None], c[:, :2] + r[:, None], budget=500))
+    assert len(chunks) > 3 and chunks[0].start == 0 and chunks[-1].stop == len(c)
+    assert all(a.stop == b.start for a, b in zip(chunks, chunks[1:]))
+    monkeypatch.setattr(spatial, "_CHUNK_BUDGET", 500)
+    assert np.array_equal(ix.spheres(c, r), whole)
+    a = c[:, :2]
+    assert np.array_equal(ix.segments_2d(a, a + 30.0, 20.0), brute_segments(ix, a, a + 30.0, 20.0))
