@@ -51,7 +51,8 @@ def same_scenario(a, b) -> None:
         assert type(x.top) is type(y.top) is float and type(x.base) is float
     ra = a.model_copy(update={"obstacles": []})
     rb = b.model_copy(update={"obstacles": []})
-    assert ra == rb
+    assert ra == rb and a == b and b == a
+    assert a.model_dump() == b.model_dump()
     pa, pb = sc.obstacle_set(a).prisms, sc.obstacle_set(b).prisms
     for p, q in zip(pa, pb):
         assert p.name == q.name and p.z_min == q.z_min and p.z_max == q.z_max and p.is_box == q.is_box

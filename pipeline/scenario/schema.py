@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from typing import Annotated, Union
 
-from pydantic import Discriminator, Field, Tag, field_validator
+from pydantic import Discriminator, Field, Tag, field_serializer, field_validator
 
 from .fields import (MAX_DURATION, MAX_OBSTACLES, MAX_POLYGON_VERTICES, MAX_TIME, MAX_WAYPOINTS,
                      Coord, Length, Speed, Strict, Vec2, WindComponent, num, vec3)
@@ -149,6 +149,11 @@ class ScenarioFile(Strict):
     scan: ScanSettings = ScanSettings()
     planner: PlannerSettings = PlannerSettings()
     seed: Annotated[int, Field(ge=0, lt=2**63)] = 0
+
+    @field_serializer("obstacles")
+    def _obstacles_out(self, obstacles):
+        """A list of mappings, whether `obstacles` is a list of models or a `table.ObstacleTable`."""
+        return [ob.model_dump() for ob in obstacles]
 
 
 # union tags pydantic puts into error locations, by the field that carries the union

@@ -64,6 +64,19 @@ class ObstacleTable(Sequence):
     def __repr__(self) -> str:
         return f"ObstacleTable({len(self)} obstacles)"
 
+    def __eq__(self, other):
+        """Equal to a table with the same columns, or to a list of equal `Obstacle` models."""
+        if isinstance(other, ObstacleTable):
+            return (self.names == other.names and all(
+                np.array_equal(getattr(self, f), getattr(other, f), equal_nan=getattr(self, f).dtype.kind == "f")
+                for f in ("has_box", "has_poly", "center", "size", "yaw", "vstart", "vcount", "vertices", "base",
+                          "top")))
+        if isinstance(other, (list, tuple)):
+            return len(self) == len(other) and all(a == b for a, b in zip(self, other))
+        return NotImplemented
+
+    __hash__ = None
+
     @staticmethod
     def from_models(obstacles) -> "ObstacleTable":
         """The columns of a list of `Obstacle` models (or a table, returned as is)."""
