@@ -311,6 +311,16 @@ def obstacle_boxes(obstacles) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
+def ellipsoid_bounding_radii(cov, c2: float) -> np.ndarray:
+    """(M,) radius [m] of the smallest centred sphere containing each ellipsoid
+    {z : (z - m)^T S^-1 (z - m) <= c2} for position covariances S (M,3,3) [m^2]: sqrt(c2 * l_max),
+    l_max the largest eigenvalue (negative round-off clipped to 0). Feed these with the means to
+    `GridIndex.spheres` for the tube scan's candidates."""
+    S = np.asarray(cov, dtype=float).reshape(-1, 3, 3)
+    lam = np.linalg.eigvalsh(0.5 * (S + np.swapaxes(S, 1, 2)))[:, -1]
+    return np.sqrt(float(c2) * np.maximum(lam, 0.0))
+
+
 def index_obstacles(obstacles, cell: float | None = None, pad: float | None = None) -> GridIndex:
     """The grid index of an `ObstacleSet` (indices are positions in `obstacles.prisms`)."""
     lo, hi = obstacle_boxes(obstacles)

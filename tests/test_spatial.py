@@ -210,3 +210,20 @@ def test_queries_are_chunked_and_still_exact(monkeypatch):
     assert np.array_equal(ix.spheres(c, r), whole)
     a = c[:, :2]
     assert np.array_equal(ix.segments_2d(a, a + 30.0, 20.0), brute_segments(ix, a, a + 30.0, 20.0))
+
+
+def test_ellipsoid_bounding_radii_contain_the_ellipsoids():
+    from sutm.stages.spatial import ellipsoid_bounding_radii
+
+    rng = np.random.default_rng(5)
+    A = rng.normal(0, 2, (50, 3, 3))
+    S = A @ np.swapaxes(A, 1, 2)
+    c2 = 16.2662
+    r = ellipsoid_bounding_radii(S, c2)
+    for k in range(50):
+        w, V = np.linalg.eigh(S[k])
+        u = rng.normal(size=(200, 3))
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        surface = (V @ (np.sqrt(c2 * w)[:, None] * u.T)).T        # points with Mahalanobis^2 = c2
+        assert np.all(np.linalg.norm(surface, axis=1) <= r[k] * (1 + 1e-12))
+        assert r[k] == pytest.approx(np.sqrt(c2 * w[-1]))
