@@ -20,7 +20,7 @@ from .build import (PreparedRun, corner_times, desired_for, flight_altitude, gus
                     initial_covariance, model_params, obstacle_set, prepare, rest_flags, waypoints_3d)
 from .checks import ENDPOINT_MARGIN, _self_intersection, check_consistency, footprint_slack  # noqa: F401
 from .errors import ScenarioError, _explain, _format_path, explain, format_path  # noqa: F401
-from .fields import (MAX_COORD, MAX_DEPTH, MAX_DURATION, MAX_FILE_BYTES, MAX_INT_DIGITS,  # noqa: F401
+from .fields import (MAX_ALIAS_NODES, MAX_COORD, MAX_DEPTH, MAX_DURATION, MAX_FILE_BYTES, MAX_INT_DIGITS,  # noqa: F401
                      MAX_ITEMS, MAX_NODES, MAX_OBSTACLES, MAX_POLYGON_VERTICES, MAX_SPEED, MAX_STEPS,
                      MAX_TIME, MAX_WAYPOINTS)
 from . import fast

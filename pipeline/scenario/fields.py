@@ -15,6 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field
 MAX_FILE_BYTES = 64 * 1024 * 1024  # a 100,000-building city in one-line form is ~11 MB
 MAX_DEPTH = 16                     # the schema nests at most 5 levels (obstacles[i].polygon[j][k])
 MAX_NODES = 8_000_000              # YAML values after alias expansion (a box building ~ 17-19)
+MAX_ALIAS_NODES = 1_000_000        # of those, values reached through aliases (YAML bombs fail fast)
 MAX_ITEMS = 250_000                # entries of any one list or mapping (above the schema's caps)
 MAX_INT_DIGITS = 400               # longest integer literal decoded (floats overflow at ~309 digits)
 MAX_WAYPOINTS = 10_000

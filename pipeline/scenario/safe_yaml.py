@@ -2,7 +2,8 @@
 
 The file is read only up to `MAX_FILE_BYTES`; a pass over the YAML event stream (iterative, no
 recursion, no construction) rejects nesting deeper than `MAX_DEPTH`, more than `MAX_NODES` values
-once aliases are expanded (YAML bombs), recursive aliases, duplicate keys and integer literals too
+once aliases are expanded, more than `MAX_ALIAS_NODES` of them reached through aliases (YAML bombs,
+rejected before anything is built), recursive aliases, duplicate keys and integer literals too
 long to convert. A decoded mapping handed to `parse_scenario` directly gets the same depth/size
 walk (`check_tree`).
 """
@@ -14,7 +15,7 @@ from pathlib import Path
 import yaml
 
 from .errors import ScenarioError, format_path
-from .fields import MAX_DEPTH, MAX_FILE_BYTES, MAX_INT_DIGITS, MAX_ITEMS, MAX_NODES
+from .fields import MAX_ALIAS_NODES, MAX_DEPTH, MAX_FILE_BYTES, MAX_INT_DIGITS, MAX_ITEMS, MAX_NODES
 
 _LOADER_BASE = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # libyaml when available (faster)
 
@@ -57,6 +58,7 @@ def _scan_yaml(text: str, find: tuple[int, int] | None = None):
     open_anchors: set[str] = set()
     sizes: list[int] = []   # expanded node count per open collection
     total = 0
+    aliased = 0   # values reached through aliases, expanded
     aliases = False
     loader = _LOADER_BASE(text)
     try:
@@ -96,6 +98,10 @@ def _scan_yaml(text: str, find: tuple[int, int] | None = None):
                 if ev.anchor in open_anchors:
                     raise _Fail(path, f"expected no recursive alias (*{ev.anchor} refers to a node that contains it)")
                 size = anchor_size.get(ev.anchor, 1)
+                aliased += size
+                if aliased > MAX_ALIAS_NODES:
+                    raise _Fail(path, f"expected at most {MAX_ALIAS_NODES:,} values reached through YAML "
+                                      f"aliases (a YAML bomb?)")
             elif isinstance(ev, E.ScalarEvent):
                 size = 1
                 tag = ev.tag
