@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from typing import Annotated, Literal, Union
 
-from pydantic import Discriminator, Field, Tag, field_validator
+from pydantic import Discriminator, Field, Tag, field_serializer, field_validator
 
 from .fields import (MAX_DURATION, MAX_OBSTACLES, MAX_POLYGON_VERTICES, MAX_TIME, MAX_WAYPOINTS,
                      Coord, Length, Speed, Strict, Vec2, WindComponent, num, vec3)
@@ -165,6 +165,11 @@ class ScenarioFile(Strict):
     seed: Annotated[int, Field(ge=0, lt=2**63)] = 0
     origin: Origin | None = None          # WGS84 origin of the local ENU frame (x east, y north, z up)
     buildings: Buildings | None = None    # GeoJSON buildings (appended to obstacles after parsing)
+
+    @field_serializer("obstacles")
+    def _obstacles_out(self, obstacles):
+        """A list of mappings, whether `obstacles` is a list of models or a `table.ObstacleTable`."""
+        return [ob.model_dump() for ob in obstacles]
 
 
 # union tags pydantic puts into error locations, by the field that carries the union
