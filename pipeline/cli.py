@@ -19,9 +19,32 @@ from .runfile import one_line
 
 _INT = re.compile(r"^[+-]?[0-9]{1,400}$")
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
+# plain (click-style) help: `--out DIR`, flags without a `<bool>` type column; -h and --help
+app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode=None,
+                  context_settings={"help_option_names": ["-h", "--help"]},
                   help="Uncertainty propagation, collision scan and chance-constrained replanning "
                        "of small-UAS flight plans.")
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("sutm")
+    except PackageNotFoundError:  # running from a source tree that was never installed
+        return "unknown (not installed)"
+
+
+def _show_version(value: bool) -> None:
+    if value:
+        typer.echo(f"sutm {_version()}")
+        raise typer.Exit(0)
+
+
+@app.callback()
+def _main(version: bool = typer.Option(False, "--version", callback=_show_version, is_eager=True,
+                                       help="print the version and exit")) -> None:
+    """Uncertainty propagation, collision scan and chance-constrained replanning of small-UAS flight plans."""
 
 
 _reported: list[int] = []  # exit codes whose one-line message has been printed
@@ -29,6 +52,8 @@ _committed: list[str] = []  # output directories of runs that completed in this 
 
 
 def _fail(code: int, message: str) -> None:
+    if code == 130 and sys.stderr.isatty():
+        sys.stderr.write("\r\x1b[K")  # the terminal echoed ^C on the current line: start a clean one
     typer.echo(f"sutm: {message}", err=True)
     _reported.append(code)
     raise typer.Exit(code)
@@ -100,7 +125,7 @@ def _load(scenario: Path, overrides: dict | None = None):
 
 
 @app.command()
-def validate(scenario: Path = typer.Argument(..., help="scenario YAML file")) -> None:
+def validate(scenario: Path = typer.Argument(..., metavar="SCENARIO", help="scenario YAML file")) -> None:
     """Check a scenario file (fields, cross-checks, work budget) without running it."""
 
     def go():
@@ -113,21 +138,28 @@ def validate(scenario: Path = typer.Argument(..., help="scenario YAML file")) ->
 
 @app.command()
 def run(
-    scenario: Path = typer.Argument(..., help="scenario YAML file"),
-    out: Optional[Path] = typer.Option(None, "--out", help="output directory (default runs/<name>)"),
-    seed: Optional[str] = typer.Option(None, "--seed", help="override the scenario's random seed (0 <= N < 2^63)"),
-    mc_runs: Optional[str] = typer.Option(None, "--mc-runs", help="override monte_carlo.runs (0, or 2 to 10^7)"),
+    scenario: Path = typer.Argument(..., metavar="SCENARIO", help="scenario YAML file"),
+    out: Optional[Path] = typer.Option(None, "--out", metavar="DIR", help="output directory (default runs/<name>)"),
+    seed: Optional[str] = typer.Option(None, "--seed", metavar="N",
+                                       help="override the scenario's random seed (0 <= N < 2^63)"),
+    mc_runs: Optional[str] = typer.Option(None, "--mc-runs", metavar="N",
+                                          help="override monte_carlo.runs (0, or 2 to 10^7)"),
     no_mc: bool = typer.Option(False, "--no-mc", help="skip the Monte Carlo stage"),
     no_replan: bool = typer.Option(False, "--no-replan", help="skip replanning even if the plan is unsafe"),
     fail_on_unsafe: bool = typer.Option(False, "--fail-on-unsafe", help="exit 4 if the final plan is UNSAFE"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress or table"),
-    no_figures: bool = typer.Option(False, "--no-figures", help="skip the MC-vs-LC PNG (~1-2 s)"),
+    no_figures: bool = typer.Option(False, "--no-figures", help="skip the MC-vs-LC PNGs (~2-4 s)"),
     view_after: bool = typer.Option(False, "--view", help="open the web viewer on the run when it ends"),
-    host: str = typer.Option("127.0.0.1", "--host", help="viewer address with --view"),
-    port: int = typer.Option(8080, "--port", min=0, max=65535, help="viewer port with --view (0: any free one)"),
+    host: str = typer.Option("127.0.0.1", "--host", metavar="ADDRESS", help="viewer address with --view"),
+    port: int = typer.Option(8080, "--port", metavar="PORT", min=0, max=65535,
+                             help="viewer port with --view (0: any free one)"),
 ) -> None:
-    """Run all stages on a scenario; commit DIR/<name>.mcap, summary.json and figures as one set."""
-    from . import report
+    """Run all stages on a scenario; commit DIR/<name>.mcap, summary.json and figures as one set.
+
+    On a terminal a line per stage shows its progress (stderr); in logs and pipes each finished
+    stage is one plain line. The table on stdout names each plan's verdict and every file written.
+    """
+    from . import progress, report
     from .run import RunOptions, prepare
     from .run import run as run_pipeline
 
@@ -136,13 +168,14 @@ def run(
         if not quiet and work.worth_a_note(no_mc=no_mc):
             typer.echo(f"sutm: note: {work.describe(no_mc=no_mc)}", err=True)
         prep = prepare(s, text, str(scenario), s.seed if seed is not None else None)
-        opts = RunOptions(out_dir=out, seed=prep.seed if seed is not None else None,
-                          mc_runs=s.monte_carlo.runs if mc_runs is not None else None, no_mc=no_mc,
-                          no_replan=no_replan, progress=not quiet and sys.stderr.isatty(), figures=not no_figures)
-        summary = run_pipeline(prep, opts)
+        with progress.for_terminal(sys.stderr, enabled=not quiet) as hook:  # stopped (line ended) on any exit
+            opts = RunOptions(out_dir=out, seed=prep.seed if seed is not None else None,
+                              mc_runs=s.monte_carlo.runs if mc_runs is not None else None, no_mc=no_mc,
+                              no_replan=no_replan, progress=hook, figures=not no_figures)
+            summary = run_pipeline(prep, opts)
         _committed.append(str(Path(summary["mcap"]).parent))
         if not quiet:
-            typer.echo(report.table(summary))
+            typer.echo(report.table(summary, color=_colour(sys.stdout)))
         return summary
 
     summary = _guard(go)
@@ -152,11 +185,18 @@ def run(
         raise typer.Exit(4)
 
 
+def _colour(stream) -> bool:
+    """Colour on a terminal unless NO_COLOR is set (https://no-color.org) or TERM=dumb."""
+    return stream.isatty() and not os.environ.get("NO_COLOR") and os.environ.get("TERM", "") != "dumb"
+
+
 @app.command()
 def view(
-    mcap: Path = typer.Argument(..., help="run file (DIR/<name>.mcap written by `sutm run`)"),
-    host: str = typer.Option("127.0.0.1", "--host", help="address to listen on (default: this machine only)"),
-    port: int = typer.Option(8080, "--port", min=0, max=65535, help="port (a taken one is an error; 0: any free one)"),
+    mcap: Path = typer.Argument(..., metavar="RUN.mcap", help="run file (DIR/<name>.mcap written by `sutm run`)"),
+    host: str = typer.Option("127.0.0.1", "--host", metavar="ADDRESS",
+                             help="address to listen on (default: this machine only)"),
+    port: int = typer.Option(8080, "--port", metavar="PORT", min=0, max=65535,
+                             help="port (a taken one is an error; 0: any free one)"),
 ) -> None:
     """Open the web viewer on a run: replays it from its MCAP file alone (Ctrl-C to stop)."""
     # Not through _guard: that imports the pipeline's stage modules, and the viewer reads MCAP only.
@@ -177,11 +217,11 @@ def view(
 
 @app.command()
 def diff(
-    a: Path = typer.Argument(..., help="run file A (the new run)"),
-    b: Path = typer.Argument(..., help="run file B (the reference; rtol scales |B|)"),
-    rtol: Optional[float] = typer.Option(None, "--rtol", min=0.0, help="relative tolerance for every topic"),
-    atol: Optional[float] = typer.Option(None, "--atol", min=0.0, help="absolute tolerance for every topic"),
-    max_report: int = typer.Option(5, "--max-report", min=1, help="differences listed per topic"),
+    a: Path = typer.Argument(..., metavar="A.mcap", help="run file A (the new run)"),
+    b: Path = typer.Argument(..., metavar="B.mcap", help="run file B (the reference; rtol scales |B|)"),
+    rtol: Optional[float] = typer.Option(None, "--rtol", metavar="R", min=0.0, help="relative tolerance for every topic"),
+    atol: Optional[float] = typer.Option(None, "--atol", metavar="A", min=0.0, help="absolute tolerance for every topic"),
+    max_report: int = typer.Option(5, "--max-report", metavar="N", min=1, help="differences listed per topic"),
 ) -> None:
     """Compare two runs decoded, value by value (exit 0 same, 1 different, 2 unreadable)."""
     from .diff import diff_command
@@ -190,7 +230,8 @@ def diff(
 
 
 @app.command()
-def deconflict(intents: list[Path] = typer.Argument(..., help="operational-intent JSON files (DIR/<name>_intent.json)")
+def deconflict(intents: list[Path] = typer.Argument(..., metavar="INTENT.json",
+                                                    help="operational-intent JSON files (DIR/<name>_intent.json)")
                ) -> None:
     """Check every pair of F3548 operational intents (exit 0 none, 1 conflicts, 2 bad input). Issue 16."""
     from .utm.deconflict import deconflict_command

@@ -11,6 +11,8 @@ earlier set or exactly the new one):
      (Linux >= 3.15; on a file system without it, two renames with a window in which DIR is
      briefly absent), then deletes the earlier set (now under the staging name).
   4. A failed run keeps only its MCAP, moved into DIR as `<name>.failed.mcap` by one rename.
+  5. A run that ends uncommitted (interrupted, failed before its MCAP) and had created DIR (and
+     missing parents) removes them again, under the lock, if they are empty.
 Under the lock, every `.<DIR name>.sutm-stage.*` sibling is left by a dead run and is removed, as
 are temporaries of earlier sutm versions inside DIR (`.*.partial`, `*.png.tmp`); nothing else.
 DIR may hold only a sutm run's outputs (OUTPUT_PATTERNS): the swap replaces the whole directory,
@@ -90,6 +92,7 @@ class OutputSet:
         self._lock_fd: int | None = None
         self.stage: Path | None = None
         self.committed = False
+        self.created: list[Path] = []  # DIR and parents made by this run: removed again if left empty uncommitted
 
     # -- setup ------------------------------------------------------------------------------
     def __enter__(self) -> "OutputSet":
@@ -114,9 +117,13 @@ class OutputSet:
             kind = "a regular file" if stat.S_ISREG(st.st_mode) else "a device, FIFO or socket"
             raise OutputDirError(f"{self.label}: --out: expected a directory (got {kind})")
         if st is None:
+            missing = [p for p in (shown, *shown.parents) if not os.path.lexists(p)]
             try:
-                shown.mkdir(parents=True, exist_ok=True)
-            except (NotADirectoryError, FileExistsError):
+                shown.mkdir(parents=True, exist_ok=False)
+                self.created = [Path(os.path.realpath(p)) for p in missing]  # deepest first
+            except FileExistsError:  # made by another run just now: use it as if it had been there
+                pass
+            except NotADirectoryError:
                 raise OutputDirError(f"{self.label}: --out: expected a directory (a parent is a file)") from None
             except PermissionError as exc:
                 raise OutputDirError(f"{self.label}: --out: cannot create it ({one_line(exc.strerror)})") from None
@@ -137,7 +144,14 @@ class OutputSet:
         except BlockingIOError:
             raise OutputDirError(f"{self.label}: --out: another sutm run is writing to this directory; "
                                  f"wait for it or choose another --out") from None
-        st_fd, st_now = os.fstat(fd), os.stat(self.dir)
+        st_fd = os.fstat(fd)
+        try:
+            st_now = os.stat(self.dir)
+        except FileNotFoundError:  # an interrupted run that had created it removed it again
+            st_now = None
+        if st_now is None:
+            raise OutputDirError(f"{self.label}: --out: another sutm run just replaced this directory; "
+                                 f"run again")
         if (st_fd.st_dev, st_fd.st_ino) != (st_now.st_dev, st_now.st_ino):
             raise OutputDirError(f"{self.label}: --out: another sutm run just replaced this directory; "
                                  f"run again")
@@ -209,6 +223,12 @@ class OutputSet:
     def _release(self) -> None:
         if self.stage is not None and not self.committed:
             shutil.rmtree(self.stage, ignore_errors=True)
+        if not self.committed and self._lock_fd is not None:
+            for d in self.created:  # still under the lock; only if empty (a failed run's MCAP keeps DIR)
+                try:
+                    os.rmdir(d)
+                except OSError:
+                    break
         if self._lock_fd is not None:
             os.close(self._lock_fd)
             self._lock_fd = None

@@ -43,7 +43,7 @@ class RunOptions:
     mc_runs: int | None = None
     no_mc: bool = False
     no_replan: bool = False
-    progress: bool = False
+    progress: object | None = None  # a progress.StageProgress hook (start/end of each stage), None: silent
     figures: bool = True
 
 
@@ -88,16 +88,21 @@ def run_stages(prep: PreparedRun, writer: RunWriter, options: RunOptions, out: R
 def _run_stages(prep: PreparedRun, writer: RunWriter, options: RunOptions, out: RunOutputs) -> RunOutputs:
     record.scenario(writer, prep)
     ev = plan_evaluator(prep)
+    hook = _progress_hook(options)
 
+    hook.start("nominal")
     t0 = time.perf_counter()
     nominal = ev.simulate(prep.desired, prep.grid)
     out.stage_seconds["nominal"] = time.perf_counter() - t0
+    hook.end("nominal")
     out.nominal = nominal
     record.nominal(writer, prep, nominal)
 
+    hook.start("lc")
     t0 = time.perf_counter()
     lc = ev.propagate(nominal)
     out.stage_seconds["lc"] = time.perf_counter() - t0
+    hook.end("lc")
     out.lc = lc
     record.lc(writer, prep, lc)
     record.scene_static(writer, prep, nominal)
@@ -107,20 +112,24 @@ def _run_stages(prep: PreparedRun, writer: RunWriter, options: RunOptions, out: 
     if runs >= 2 and not options.no_mc:
         from sutm.stages.mc import compare_with_lc, run_monte_carlo
 
+        advance = hook.start("mc", runs, "runs")
         t0 = time.perf_counter()
         mcr = run_monte_carlo(prep.model, prep.params, nominal, prep.P0, prep.obstacles, runs, prep.seed,
-                              s.monte_carlo.keep_samples, progress=_progress_bar("mc") if options.progress else None)
+                              s.monte_carlo.keep_samples, progress=advance)
         out.stage_seconds["mc"] = time.perf_counter() - t0
+        hook.end("mc")
         _check_finite("mc", mcr.t, mcr.cov, "the Monte Carlo covariance")
         comparison = compare_with_lc(mcr, lc)
         out.mc, out.mc_comparison = mcr, comparison
         record.mc(writer, prep, mcr, comparison)
         out.extra["monte_carlo"] = record.mc_summary(mcr, comparison)
 
+    hook.start("tube+scan")
     t0 = time.perf_counter()
     tube = ev.tube(nominal, lc)
     scan = ev.scan(tube, prep.obstacles)
     out.stage_seconds["tube+scan"] = time.perf_counter() - t0
+    hook.end("tube+scan")
     out.tube, out.scan = tube, scan
     record.tube_and_scan(writer, prep, tube, scan)
     out.extra["scan"] = record.scan_payload(scan)
@@ -130,12 +139,14 @@ def _run_stages(prep: PreparedRun, writer: RunWriter, options: RunOptions, out: 
     if not scan.safe and s.planner.enabled and not options.no_replan:
         t0 = time.perf_counter()
         problem = replan_problem(prep, tube)
+        advance = hook.start("replan", problem.settings.outer_iterations, "iterations")
         try:
-            result = replan(problem, ev, trajectory_builder(prep), prep.obstacles,
-                            vertical_half_band=float(tube.semi_axes.max(initial=0.0)))
+            result = replan(problem, _counting(ev, advance, problem.settings.outer_iterations), trajectory_builder(prep),
+                            prep.obstacles, vertical_half_band=float(tube.semi_axes.max(initial=0.0)))
         except ValueError as exc:
             raise StageError("replan", str(exc)) from None
         out.stage_seconds["replan"] = time.perf_counter() - t0
+        hook.end("replan")
         out.replan = result
         record.replan(writer, prep, result)
         out.extra["replan"] = replan_summary(result)
@@ -212,18 +223,21 @@ def tube_and_scan(prep: PreparedRun, nominal: NominalResult, lc: LCResult):
     return tube, ev.scan(tube, prep.obstacles)
 
 
-def _progress_bar(label: str):
-    import sys
+# --- progress: run_stages reports each stage's start and end to options.progress (pipeline/progress.py)
+def _progress_hook(options: RunOptions):
+    """The run's stage-progress hook (`progress.StageProgress`); a silent one when none is given."""
+    from .progress import NULL
 
-    def show(done: int, total: int) -> None:
-        frac = done / max(total, 1)
-        bar = "#" * int(30 * frac)
-        sys.stderr.write(f"\r  {label} [{bar:<30}] {done}/{total} runs")
-        if done >= total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
+    return options.progress if options.progress is not None else NULL
 
-    return show
+
+def _counting(ev, advance, total: int):
+    """The evaluator, counting the replanner's outer iterations (one `evaluate` each) for `advance`."""
+    if advance is None:
+        return ev
+    from .progress import CountingEvaluator
+
+    return CountingEvaluator(ev, lambda n: advance(min(n, total), total))
 
 
 def default_out_dir(s: ScenarioFile) -> Path:
@@ -270,13 +284,13 @@ def _run_into(prep: PreparedRun, options: RunOptions, outset, name: str) -> dict
             exc.failed_mcap = outset.keep_failed(f"{name}.mcap", f"{name}.failed.mcap")
             raise
         summary = summarize(prep, out, mcap_path)
-        if out.mc is not None and options.figures:
-            from .figures import plot_mc_vs_lc
+        if options.figures and (out.mc is not None or getattr(out, "verification_mc", None) is not None):
+            from .figures import write_figures  # the declared plan's and (with its MC) the replanned plan's
 
-            png = f"{name}_mc_vs_lc.png"
-            plot_mc_vs_lc(outset.staged(png), out.nominal, out.lc, out.mc, out.mc_comparison,
-                          f"{name}: LC vs Monte Carlo ({out.mc.runs} runs)")
-            summary["mc_figure"] = str(outset.final(png))
+            hook = _progress_hook(options)
+            hook.start("figures")
+            summary.update(write_figures(outset, name, prep.model, out, prep.scenario.beta))
+            hook.end("figures")
         if out.replan is not None and out.replan.final is not None:
             plan = f"{name}_replanned.yaml"
             write_bytes_new(outset.staged(plan), replanned_scenario_yaml(prep, out.replan).encode())

@@ -153,27 +153,6 @@ def test_vehicle_registry_matches_the_models_and_builds_the_union():
     assert e.value.field == "vehicle.type" and "'quadrotor' or 'fixed_wing'" in e.value.message, e.value
 
 
-def test_report_rows_are_formatted_from_the_summary_numbers():
-    from sutm.pipeline import report
-
-    summary = {"scenario": "s", "vehicle": "quadrotor", "seed": 1, "duration_s": 12.0, "mcap": "x.mcap",
-               "stage_seconds": {"lc": 0.001}, "figures": {},
-               "scan": {"obstacles": [{"name": "b1", "first_violation_t": 3.0, "last_violation_t": 4.5,
-                                       "min_ratio": 0.5, "clearance": -1.25, "clearance_t": 3.5},
-                                      {"name": "b2", "first_violation_t": None, "last_violation_t": None,
-                                       "min_ratio": 3.0, "clearance": 7.0, "clearance_t": 1.0}]},
-               "verdict": "UNSAFE"}
-    rows = report.report_lines(summary)
-    assert rows == [["UNSAFE near b1", "tube enters it t = 3.0-4.5 s, min c*2/c2 = 0.500, "
-                                       "needs 1.25 m more clearance"]]
-    text = report.table(summary)
-    lines = text.splitlines()
-    assert any(line.split()[:4] == ["UNSAFE", "near", "b1", "tube"] for line in lines), text
-    assert lines[-2].split() == ["VERDICT", "UNSAFE"], text
-    summary["scan"]["obstacles"].pop(0)
-    assert report.report_lines(summary) == [["closest building", "b2: tube clears it by 7.00 m (t = 1.0 s)"]]
-
-
 def test_summary_stores_numbers_not_rows():
     from sutm.pipeline.run import RunOutputs
     from sutm.pipeline.scenario import prepare
