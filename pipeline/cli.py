@@ -253,7 +253,8 @@ def main(argv=None) -> int:
     try:
         rv = app(args=argv, prog_name="sutm", standalone_mode=False)
     except ClickException as exc:
-        if type(exc).__name__ == "NoArgsIsHelpError":  # typer has printed the help already
+        if type(exc).__name__ == "NoArgsIsHelpError":  # bare `sutm`: the help, on stderr (plain help mode)
+            exc.show()
             return 2
         typer.echo(f"sutm: error: {one_line(exc.format_message(), 300)} (see sutm --help)", err=True)
         return exc.exit_code

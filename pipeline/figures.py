@@ -79,12 +79,12 @@ def mc_vs_lc_figure(nominal: NominalResult, lc: LCResult, mc: MCResult, comparis
     units = {**{n: "m" for n in pos_names}, **(units or {})}
     c = float(np.sqrt(beta_c2(beta, 3)))
     rows = len(names)
-    fig = Figure(figsize=(14.0, 2.25 * rows + 1.9), dpi=dpi)
-    # fixed margins (constrained layout measured ~45 % of the figure's cost); the bottom strip
-    # holds the legends, outside every panel
-    bottom = 1.35 / (2.25 * rows + 1.9)
-    fig.subplots_adjust(left=0.07, right=0.985, bottom=bottom, top=1 - 0.55 / (2.25 * rows + 1.9),
-                        wspace=0.25, hspace=0.42)
+    height = 2.25 * rows + 2.4  # [in]
+    fig = Figure(figsize=(14.0, height), dpi=dpi)
+    # fixed margins (constrained layout measured ~45 % of the figure's cost): 0.8 in on top for
+    # the title, 1.8 in at the bottom for the time axis and, below it, the legends (outside every panel)
+    fig.subplots_adjust(left=0.07, right=0.985, bottom=1.8 / height, top=1 - 0.8 / height, wspace=0.25, hspace=0.42)
+    legend_top = 1.05 / height
     FigureCanvasAgg(fig)
     axs = np.atleast_2d(fig.subplots(rows, 3, sharex=True))
     n = mc.runs
@@ -153,8 +153,8 @@ def mc_vs_lc_figure(nominal: NominalResult, lc: LCResult, mc: MCResult, comparis
         # one legend per column, below the bottom row: the first row carries every entry
         h, lab = axs[0, col].get_legend_handles_labels()
         fig.legend(h, lab, loc="upper center", fontsize=8, framealpha=0.9, ncol=1 if col == 0 else 2,
-                   bbox_to_anchor=(_column_centre(axs[-1, col]), 0.78 * bottom))
-    fig.suptitle(title, fontsize=13)
+                   bbox_to_anchor=(_column_centre(axs[-1, col]), legend_top))
+    fig.suptitle(title, fontsize=13, y=1 - 0.25 / height)
     return fig
 
 

@@ -122,7 +122,7 @@ class RichProgress:
         class Elapsed(ProgressColumn):
             def render(self, task):
                 sec = task.finished_time if task.finished_time is not None else task.elapsed
-                return Text(duration(sec or 0.0), style="progress.elapsed")
+                return Text(f"{duration(sec or 0.0):>9}", style="progress.elapsed")
 
         class Work(ProgressColumn):
             """done/total unit, rate and ETA -- only for stages that count work."""
@@ -132,10 +132,11 @@ class RichProgress:
                     return Text("")
                 unit = task.fields.get("unit", "")
                 s = f"{int(task.completed):,}/{int(task.total):,} {unit}"
-                speed = task.finished_speed or task.speed
+                sec = task.finished_time if task.finished_time is not None else task.elapsed
+                speed = task.completed / sec if sec and task.completed else None  # mean rate since the start
                 if speed:
                     s += f"  {speed:,.1f} {unit}/s"
-                if not task.finished and speed and task.total > task.completed:
+                if task.fields.get("state") == "running" and speed and task.total > task.completed:
                     s += f"  ETA {duration((task.total - task.completed) / speed)}"
                 return Text(s, style="progress.data.speed")
 

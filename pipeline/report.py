@@ -49,10 +49,9 @@ def _ratio_words(r: float) -> str:
     """What min c*²/c² means: c*² is the smallest squared Mahalanobis distance from the tube's
     centre to the building, c² the one the beta-tube must keep."""
     if r < 1:
-        return (f"min c*²/c² = {r:.3f}: the building lies at {r:.2f} of the squared Mahalanobis distance "
-                f"the tube must keep (below 1: inside the tube)")
-    return (f"min c*²/c² = {r:.3f}: the building lies at {r:.2f} times the squared Mahalanobis distance "
-            f"the tube must keep")
+        return (f"min c*²/c² = {r:.3f}: the building is at {r:.2f} of the squared Mahalanobis distance "
+                f"the tube must keep (< 1: inside)")
+    return f"min c*²/c² = {r:.3f}: the building is at {r:.2f} x the squared Mahalanobis distance the tube must keep"
 
 
 def _plan_findings(scan: dict | None) -> tuple[str, list[list[str]]]:
@@ -66,9 +65,9 @@ def _plan_findings(scan: dict | None) -> tuple[str, list[list[str]]]:
         detail = f"tube enters it t = {o['first_violation_t']:.1f}-{o.get('last_violation_t', float('nan')):.1f} s"
         if _finite(o.get("clearance")):
             detail += f", needs {-o['clearance']:.2f} m more clearance"
-        if _finite(o.get("min_ratio")):
-            detail += f"; {_ratio_words(o['min_ratio'])}"
         rows.append([f"  {one_line(o['name'], 80)}", detail])
+        if _finite(o.get("min_ratio")):
+            rows.append(["", _ratio_words(o["min_ratio"])])
     if bad:
         names = ", ".join(one_line(o["name"], 40) for o in bad[:3]) + (" ..." if len(bad) > 3 else "")
         return f"UNSAFE near {names}", rows
@@ -76,8 +75,9 @@ def _plan_findings(scan: dict | None) -> tuple[str, list[list[str]]]:
     if finite:
         o = min(finite, key=lambda o: o["clearance"])
         t = f" (t = {o['clearance_t']:.1f} s)" if _finite(o.get("clearance_t")) else ""
-        ratio = f"; {_ratio_words(o['min_ratio'])}" if _finite(o.get("min_ratio")) else ""
-        rows.append([f"  closest: {one_line(o['name'], 80)}", f"tube clears it by {o['clearance']:.2f} m{t}{ratio}"])
+        rows.append([f"  closest: {one_line(o['name'], 80)}", f"tube clears it by {o['clearance']:.2f} m{t}"])
+        if _finite(o.get("min_ratio")):
+            rows.append(["", _ratio_words(o["min_ratio"])])
         return f"clear of every building, closest {one_line(o['name'], 40)} by {o['clearance']:.2f} m", rows
     return "clear of every building", rows
 
@@ -181,12 +181,12 @@ def output_paths(summary: dict) -> list[tuple[str, str]]:
     """(what, path) of every file the run wrote, in the order of the table."""
     out = []
     if summary.get("mcap"):
-        out.append(("run file (MCAP)", summary["mcap"]))
+        out.append(("run (MCAP)", summary["mcap"]))
         out.append(("summary", str(Path(summary["mcap"]).parent / "summary.json")))
     if summary.get("mc_figure"):
-        out.append(("LC vs MC figure, declared plan", summary["mc_figure"]))
+        out.append(("figure, declared", summary["mc_figure"]))
     if summary.get("mc_figure_replanned"):
-        out.append(("LC vs MC figure, replanned plan", summary["mc_figure_replanned"]))
+        out.append(("figure, replanned", summary["mc_figure_replanned"]))
     if summary.get("replanned_scenario"):
         out.append(("replanned scenario", summary["replanned_scenario"]))
     if summary.get("intent"):

@@ -164,7 +164,7 @@ def test_table_names_each_plan_lists_every_output_and_uses_adaptive_units():
     assert "UNSAFE near b23" in rows["declared plan"]
     assert rows["replanned plan"].split("replanned plan")[1].strip().startswith("SAFE: clear of every building")
     assert rows["VERDICT"].split()[1:] == ["SAFE", "(the", "replanned", "plan)"]
-    assert "0.25 of the squared Mahalanobis distance the tube must keep" in rows["b23"]
+    assert "0.25 of the squared Mahalanobis distance the tube must keep" in text
     for path in ("/o/city.mcap", "/o/summary.json", "/o/city_mc_vs_lc.png", "/o/city_replanned_mc_vs_lc.png",
                  "/o/city_replanned.yaml", "/o/city_intent.json"):
         assert any(ln.endswith(path) and "wrote" in ln for ln in text.splitlines()), (path, text)
