@@ -106,7 +106,7 @@ def _replanned(summary: dict) -> bool:
 def verdict_plan(summary: dict) -> str:
     """Which plan the run's verdict is about: 'replanned' when a repaired plan exists, else 'declared'."""
     ver = summary.get("verification")
-    if isinstance(ver, dict) and isinstance(ver.get("plan"), str) and ver["plan"]:
+    if isinstance(ver, dict) and ver.get("plan") in ("declared", "replanned"):
         return ver["plan"]
     return "replanned" if _replanned(summary) else "declared"
 
@@ -127,7 +127,8 @@ def _verification_row(ver: dict) -> list[str] | None:
         return None
     parts = []
     if ver.get("runs") is not None:
-        parts.append(f"{ver['runs']:,} Monte Carlo runs of the {ver.get('plan', 'final')} plan")
+        plan = ver.get("plan") if isinstance(ver.get("plan"), str) else "final"
+        parts.append(f"{ver['runs']:,} Monte Carlo runs of the {one_line(plan, 40)} plan")
     p, lo, hi = ver.get("collision_probability"), ver.get("lower95"), ver.get("upper95")
     if _finite(p):
         ci = f" (95 % CI {100 * lo:.3f}-{100 * hi:.3f} %)" if _finite(lo) and _finite(hi) else \

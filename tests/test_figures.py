@@ -99,3 +99,31 @@ def test_the_replanned_plan_gets_its_figure_when_its_monte_carlo_exists(triple, 
         d = tmp_path / ("none" if vmc is None else "grid")
         assert set(figures.write_figures(_Outset(d), "run", prep.model, out, 0.999)) == {"mc_figure"}
         assert sorted(p.name for p in (d / "stage").iterdir()) == ["run_mc_vs_lc.png"]
+
+
+@pytest.mark.slow
+def test_a_run_carrying_the_replanned_plans_monte_carlo_writes_and_lists_its_figure(tmp_path, monkeypatch):
+    """The wiring in pipeline/run.py: `RunOutputs.verification_mc` (set here after the stages, as
+    the verification stage does) becomes `<name>_replanned_mc_vs_lc.png`, in the summary and the table."""
+    from sutm.pipeline import report
+    from sutm.pipeline import run as run_module
+    from sutm.pipeline.scenario import load_scenario
+    from tests.conftest import SCENARIOS
+
+    stages = run_module.run_stages
+
+    def with_final_mc(prep, writer, options, out):
+        stages(prep, writer, options, out)
+        if getattr(out, "verification_mc", None) is None:
+            f = out.replan.final
+            out.verification_mc = mc.run_monte_carlo(prep.model, prep.params, f.nominal, prep.P0, prep.obstacles,
+                                                     40, prep.seed + 1, 5)
+        return out
+
+    monkeypatch.setattr(run_module, "run_stages", with_final_mc)
+    s, text = load_scenario(SCENARIOS / "city.yaml", {"monte_carlo.runs": 40})
+    summary = run_module.run(run_module.prepare(s, text, "city.yaml"), run_module.RunOptions(out_dir=tmp_path / "o"))
+    png = tmp_path / "o" / "city_replanned_mc_vs_lc.png"
+    assert summary["mc_figure_replanned"] == str(png) and png.read_bytes()[:8] == PNG
+    assert (tmp_path / "o" / "city_mc_vs_lc.png").read_bytes()[:8] == PNG
+    assert any(ln.endswith(str(png)) for ln in report.table(summary).splitlines())

@@ -97,8 +97,9 @@ def test_city_run_on_a_terminal_shows_stages_both_plans_and_every_output(tmp_pat
     assert len(verdict) == 1 and "the replanned plan" in verdict[0], verdict
     assert re.search(r"VERDICT\s+\x1b\[", text)  # in colour on a TTY
     assert "squared Mahalanobis distance the tube must keep" in text
-    for name in ("city.mcap", "summary.json", "city_mc_vs_lc.png", "city_replanned.yaml"):
-        assert (out / name).is_file()
+    written = {p.name for p in out.iterdir()}
+    assert {"city.mcap", "summary.json", "city_mc_vs_lc.png", "city_replanned.yaml"} <= written, written
+    for name in written:  # every file of the output set is named in the table
         assert any(ln.rstrip().endswith(str(out / name)) and "wrote" in ln for ln in lines), (name, "\n".join(lines))
     assert not re.search(r"\b\d{4,}\.\d+ ms\b", text)  # durations in adaptive units
 
