@@ -204,3 +204,28 @@ def test_table_copes_with_a_minimal_or_failed_summary():
                                        (125.0, "2 min 05 s"), (3725.0, "1 h 02 min"), (float("nan"), "-")])
 def test_durations_in_adaptive_units(sec, text):
     assert report.duration(sec) == text
+
+
+def test_an_uncommitted_run_removes_the_directories_it_created_and_nothing_else(tmp_path):
+    from sutm.pipeline.output_set import OutputSet
+
+    new = tmp_path / "a" / "b" / "out"
+    with OutputSet(new) as outset:
+        (outset.staged("x.mcap")).write_bytes(b"partial")
+    assert not (tmp_path / "a").exists()  # interrupted before the commit: DIR and the parents it made are gone
+    existing = tmp_path / "kept"
+    existing.mkdir()
+    with OutputSet(existing / "out") as outset:
+        outset.staged("x.mcap").write_bytes(b"failed run")
+        outset.keep_failed("x.mcap", "x.failed.mcap")
+    assert (existing / "out" / "x.failed.mcap").read_bytes() == b"failed run"  # a failed run's MCAP keeps DIR
+    with OutputSet(tmp_path / "empty_before"):
+        pass
+    (tmp_path / "mine").mkdir()
+    with OutputSet(tmp_path / "mine"):
+        pass
+    assert (tmp_path / "mine").is_dir() and not (tmp_path / "empty_before").exists()
+    with OutputSet(tmp_path / "c") as outset:
+        outset.staged("s.mcap").write_bytes(b"done")
+        outset.commit()
+    assert (tmp_path / "c" / "s.mcap").read_bytes() == b"done"
