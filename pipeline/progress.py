@@ -94,7 +94,7 @@ class PlainProgress:
         what = ""
         if total is not None:
             rate = done / sec if sec > 0 else float("inf")
-            what = f"{_count(done, unit)} in " if done == total else f"{done:,}/{_count(total, unit)} in "
+            what = f"{_count(done, unit)} in " if done >= total else f"{_count(done, unit)} (of at most {total:,}) in "
             self.stream.write(f"sutm: stage {stage}: {what}{duration(sec)} ({rate:,.1f} {unit}/s)\n")
         else:
             self.stream.write(f"sutm: stage {stage}: {duration(sec)}\n")

@@ -48,6 +48,8 @@ def duration(sec) -> str:
 def _ratio_words(r: float) -> str:
     """What min c*²/c² means: c*² is the smallest squared Mahalanobis distance from the tube's
     centre to the building, c² the one the beta-tube must keep."""
+    if r <= 0:
+        return "min c*²/c² = 0: the planned path itself runs through the building"
     if r < 1:
         return (f"min c*²/c² = {r:.3f}: the building is at {r:.2f} of the squared Mahalanobis distance "
                 f"the tube must keep (< 1: inside)")
