@@ -33,7 +33,6 @@ from .mcap_io import create_exclusive
 LC_COLOR = "#1f4e9c"
 MC_COLOR = "#d0481b"
 SAMPLE_COLOR = "#9a9a9a"
-COLUMNS = ("mean", "variance", "deviation")
 
 
 def _sq(unit: str) -> str:

@@ -53,7 +53,7 @@ NULL = NullProgress()
 
 
 class _Clock:
-    """Per-stage start time, counted work and unit (shared by the plain and the rich hook)."""
+    """Per-stage start time, counted work and unit (of the plain hook)."""
 
     def __init__(self) -> None:
         self.t0: dict[str, float] = {}
@@ -112,12 +112,8 @@ class RichProgress:
 
     def __init__(self, stream: TextIO):
         from rich.console import Console
-        from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn
-
-        from rich.progress import ProgressColumn
+        from rich.progress import BarColumn, Progress, ProgressColumn, SpinnerColumn, TextColumn
         from rich.text import Text
-
-        clock = self.clock = _Clock()
 
         class Elapsed(ProgressColumn):
             def render(self, task):
@@ -167,7 +163,7 @@ class RichProgress:
         if exc_type is not None:
             note = "interrupted" if issubclass(exc_type, KeyboardInterrupt) or exc_type.__name__ == "Terminated" \
                 else "failed"
-            for stage, tid in self.tasks.items():
+            for tid in self.tasks.values():
                 task = self.progress.tasks[tid]
                 if not task.finished:
                     self.progress.update(tid, state=note, note=note)
@@ -175,7 +171,6 @@ class RichProgress:
         self.progress.stop()  # a last render, then the cursor goes below the display
 
     def start(self, stage: str, total: Optional[int] = None, unit: str = "") -> Optional[Advance]:
-        self.clock.start(stage, total, unit)
         counted = total is not None
         tid = self.progress.add_task(stage, total=total if counted else 1, stage=stage, counted=counted, unit=unit,
                                      state="running", note="")

@@ -16,7 +16,6 @@ import sys
 import termios
 import time
 from importlib.metadata import version
-from pathlib import Path
 
 import pytest
 
