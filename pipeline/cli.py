@@ -219,8 +219,10 @@ def view(
 def diff(
     a: Path = typer.Argument(..., metavar="A.mcap", help="run file A (the new run)"),
     b: Path = typer.Argument(..., metavar="B.mcap", help="run file B (the reference; rtol scales |B|)"),
-    rtol: Optional[float] = typer.Option(None, "--rtol", metavar="R", min=0.0, help="relative tolerance for every topic"),
-    atol: Optional[float] = typer.Option(None, "--atol", metavar="A", min=0.0, help="absolute tolerance for every topic"),
+    rtol: Optional[float] = typer.Option(None, "--rtol", metavar="R", min=0.0,
+                                         help="relative tolerance for every topic"),
+    atol: Optional[float] = typer.Option(None, "--atol", metavar="A", min=0.0,
+                                         help="absolute tolerance for every topic"),
     max_report: int = typer.Option(5, "--max-report", metavar="N", min=1, help="differences listed per topic"),
 ) -> None:
     """Compare two runs decoded, value by value (exit 0 same, 1 different, 2 unreadable)."""

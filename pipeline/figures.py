@@ -87,6 +87,7 @@ def mc_vs_lc_figure(nominal: NominalResult, lc: LCResult, mc: MCResult, comparis
     FigureCanvasAgg(fig)
     axs = np.atleast_2d(fig.subplots(rows, 3, sharex=True))
     n = mc.runs
+    # titles at a fixed place (y=1): matplotlib's automatic title placement measured ~1/4 of the cost
     for r, name in enumerate(names):
         i = mc.state_names.index(name)
         u = units.get(name, "")
@@ -107,7 +108,7 @@ def mc_vs_lc_figure(nominal: NominalResult, lc: LCResult, mc: MCResult, comparis
         ax.plot(nominal.t, nominal.x[:, i], color=LC_COLOR, lw=1.8, label="LC (nominal)", zorder=3)
         ax.plot(t, mc.mean[:, i], color=MC_COLOR, lw=1.4, ls="--", label=f"MC mean (N = {n:,})", zorder=4)
         ax.set_ylabel(f"{name}{ulab}")
-        ax.set_title(f"{name}: mean" + (" and scanned tube extent" if is_pos else ""), fontsize=10)
+        ax.set_title(f"{name}: mean" + (" and scanned tube extent" if is_pos else ""), fontsize=10, y=1.0, pad=4)
         # --- variance
         ax = axs[r, 1]
         mc_var = mc.cov[:, i, i]
@@ -117,7 +118,7 @@ def mc_vs_lc_figure(nominal: NominalResult, lc: LCResult, mc: MCResult, comparis
         ax.plot(lc.t, lc.P[:, i, i], color=LC_COLOR, lw=1.8, label="LC")
         ax.plot(t, mc_var, color=MC_COLOR, lw=1.2, ls="--", label="MC")
         ax.set_ylabel(f"$\\sigma^2$ {_sq(u)}".rstrip() if u else "$\\sigma^2$")
-        ax.set_title(f"{name}: variance", fontsize=10)
+        ax.set_title(f"{name}: variance", fontsize=10, y=1.0, pad=4)
         ax.set_ylim(bottom=0.0)
         # --- relative deviation
         ax = axs[r, 2]
@@ -134,9 +135,10 @@ def mc_vs_lc_figure(nominal: NominalResult, lc: LCResult, mc: MCResult, comparis
             j = int(np.argmin(np.abs(t - tm)))
             ax.plot([tm], [rel[j]], "o", ms=5, mfc="none", mec="k", label="max |dev|")
             inside = "inside" if comparison.inside_ci_at_max[k] else "outside"
-            ax.set_title(f"{name}: max |dev| {100 * m:.1f} % at {tm:.1f} s ({inside} band)", fontsize=10)
+            ax.set_title(f"{name}: max |dev| {100 * m:.1f} % at {tm:.1f} s ({inside} band)", fontsize=10,
+                         y=1.0, pad=4)
         else:
-            ax.set_title(f"{name}: variance deviation", fontsize=10)
+            ax.set_title(f"{name}: variance deviation", fontsize=10, y=1.0, pad=4)
         use = np.isfinite(rel) & (t >= comparison.settle_time)
         if np.any(use):
             lo = min(float(np.min(rel[use])), float(np.min(-ci[use])), -1.0)

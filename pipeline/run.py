@@ -141,8 +141,9 @@ def _run_stages(prep: PreparedRun, writer: RunWriter, options: RunOptions, out: 
         problem = replan_problem(prep, tube)
         advance = hook.start("replan", problem.settings.outer_iterations, "iterations")
         try:
-            result = replan(problem, _counting(ev, advance, problem.settings.outer_iterations), trajectory_builder(prep),
-                            prep.obstacles, vertical_half_band=float(tube.semi_axes.max(initial=0.0)))
+            result = replan(problem, _counting(ev, advance, problem.settings.outer_iterations),
+                            trajectory_builder(prep), prep.obstacles,
+                            vertical_half_band=float(tube.semi_axes.max(initial=0.0)))
         except ValueError as exc:
             raise StageError("replan", str(exc)) from None
         out.stage_seconds["replan"] = time.perf_counter() - t0
