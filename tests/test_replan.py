@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import yaml
@@ -86,7 +88,7 @@ def test_fail_on_unsafe_exit_code(tmp_path):
     res = runner.invoke(app, ["run", str(SCENARIOS / "paper_three_obstacles.yaml"), "--out", str(tmp_path),
                               "--no-mc", "--no-replan", "--fail-on-unsafe"])
     assert res.exit_code == 4, res.output
-    assert "UNSAFE near middle" in res.output
+    assert re.search(r"declared plan +UNSAFE near [^\n]*\bmiddle\b", res.output), res.output
     res = runner.invoke(app, ["run", str(SCENARIOS / "paper_three_obstacles.yaml"), "--out", str(tmp_path),
                               "--no-mc", "--fail-on-unsafe", "-q"])
     assert res.exit_code == 0, res.output

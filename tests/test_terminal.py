@@ -199,8 +199,8 @@ def test_table_copes_with_a_minimal_or_failed_summary():
 
 
 @pytest.mark.parametrize("sec, text", [(0.0, "0.00 µs"), (4.2e-7, "0.42 µs"), (0.00099, "990 µs"),
-                                       (0.0123, "12.3 ms"), (0.9996, "1.00 s"), (24.42804, "24.4 s"), (59.96, "1 min 00 s"),
-                                       (125.0, "2 min 05 s"), (3725.0, "1 h 02 min"), (float("nan"), "-")])
+                                       (0.0123, "12.3 ms"), (0.9996, "1.00 s"), (24.42804, "24.4 s"),
+                                       (59.96, "1 min 00 s"), (125.0, "2 min 05 s"), (3725.0, "1 h 02 min"), (float("nan"), "-")])
 def test_durations_in_adaptive_units(sec, text):
     assert report.duration(sec) == text
 
