@@ -144,6 +144,35 @@ def diff(
     raise typer.Exit(diff_command(a, b, rtol, atol, max_report))
 
 
+@app.command()
+def batch(
+    inputs: list[Path] = typer.Argument(..., help="scenario files, directories of them, or .jsonl plans (with --base)"),
+    out: Path = typer.Option(..., "--out", help="output directory (results.jsonl, conflicts.jsonl, batch.json)"),
+    base: Optional[Path] = typer.Option(None, "--base", help="base scenario of the plans in .jsonl inputs"),
+    workers: Optional[int] = typer.Option(None, "--workers", min=1, max=1024, help="local worker processes [cores]"),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask scheduler, e.g. tcp://127.0.0.1:8786"),
+    mc_runs: int = typer.Option(0, "--mc-runs", min=0, max=10_000_000, help="Monte Carlo runs per plan (0: screening)"),
+    seed: int = typer.Option(0, "--seed", min=0, max=2**63 - 1, help="batch seed (plan seeds derive from it and the id)"),
+    chunk: Optional[int] = typer.Option(None, "--chunk", min=1, max=100_000, help="plans per task"),
+    no_conflicts: bool = typer.Option(False, "--no-conflicts", help="skip the fleet conflict check"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress or summary"),
+) -> None:
+    """Screen many plans (nominal, LC, tube, scan; --mc-runs adds the Monte Carlo) and check fleet conflicts."""
+    from .batch import BatchOptions, run_batch
+    from .batch.report import Progress, summary_lines
+
+    def go():
+        if mc_runs == 1:
+            _fail(2, "error: --mc-runs: expected 0 (no Monte Carlo) or at least 2 runs (got 1)")
+        opts = BatchOptions(out_dir=out, workers=workers, scheduler=scheduler, mc_runs=mc_runs, seed=seed,
+                            chunk=chunk, conflicts=not no_conflicts)
+        rep = run_batch(list(inputs), opts, base=base, progress=None if quiet else Progress())
+        if not quiet:
+            typer.echo("\n".join(summary_lines(rep)))
+
+    _guard(go)
+
+
 def main() -> None:
     app()
 

@@ -1,0 +1,85 @@
+"""Append-only result files of a batch: `results.jsonl` (one row per plan) and `volumes.jsonl`
+(each plan's space-time volumes, for the fleet conflict check).
+
+Every row is one `write` of one complete line to a file opened with O_APPEND, so a row is either
+wholly there or not at all (POSIX appends of one buffer are not interleaved); the file is fsynced
+after every task. A line torn by a crash (no final newline, or not JSON) is cut off when the file
+is next opened, and its plan is screened again. Re-running with the same output directory skips
+every plan whose row is already there.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+
+def _clean(obj):
+    if isinstance(obj, float):
+        return obj if np.isfinite(obj) else None
+    if isinstance(obj, (np.floating, np.integer)):
+        return _clean(obj.item())
+    if isinstance(obj, np.ndarray):
+        return _clean(obj.tolist())
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    return obj
+
+
+class AppendLog:
+    """A JSON-lines file of rows keyed by `id`, opened for appending after cutting a torn tail."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.rows: dict[str, dict] = {}
+        if self.path.exists():
+            self._load()
+        flags = os.O_WRONLY | os.O_APPEND | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+        self.fd = os.open(self.path, flags, 0o644)
+
+    def _load(self) -> None:
+        data = self.path.read_bytes()
+        good = 0
+        pos = 0
+        while pos < len(data):
+            end = data.find(b"\n", pos)
+            if end < 0:
+                break  # torn last line
+            try:
+                row = json.loads(data[pos:end])
+            except ValueError:
+                break
+            if isinstance(row, dict) and isinstance(row.get("id"), str):
+                self.rows[row["id"]] = row
+            pos = good = end + 1
+        if good < len(data):
+            with open(self.path, "r+b") as fh:
+                fh.truncate(good)
+                os.fsync(fh.fileno())
+
+    def append(self, rows: list[dict]) -> None:
+        if not rows:
+            return
+        buf = b"".join(json.dumps(_clean(r), separators=(",", ":"), allow_nan=False).encode() + b"\n" for r in rows)
+        n = os.write(self.fd, buf)
+        if n != len(buf):
+            raise OSError(f"short write to {self.path} ({n} of {len(buf)} bytes)")
+        os.fsync(self.fd)
+        for r in rows:
+            self.rows[r["id"]] = r
+
+    def close(self) -> None:
+        if self.fd >= 0:
+            os.close(self.fd)
+            self.fd = -1
+
+
+def volumes_row(pid: str, vols) -> dict:
+    t0, t1, zl, zh, polys = vols
+    return {"id": pid, "t0": np.round(t0, 6), "t1": np.round(t1, 6), "z_lo": np.round(zl, 4), "z_hi": np.round(zh, 4),
+            "polygons": [np.round(p, 4) for p in polys]}

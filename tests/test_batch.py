@@ -1,0 +1,321 @@
+"""`sutm batch`: inputs, per-plan screening, resumability, fault tolerance, executors, conflicts."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sutm.pipeline.batch import BatchOptions, run_batch
+from sutm.pipeline.batch.conflicts import find_conflicts, volume_table
+from sutm.pipeline.batch.inputs import BatchInputError, parse_start_time, plan_seed, read_inputs
+from sutm.pipeline.batch.worker import ScreenOptions, screen_plan
+from sutm.stages.volumes import support_polygon, tube_volumes
+
+ROOT = Path(__file__).resolve().parents[1]
+CITY = ROOT / "scenarios" / "city.yaml"
+
+
+def _day(n, seed=0):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("make_day", ROOT / "scripts" / "make_day.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.day_plans(n, seed)
+
+
+def _jsonl(tmp_path, plans, name="plans.jsonl") -> Path:
+    p = tmp_path / name
+    p.write_text("".join(json.dumps(x) + "\n" for x in plans))
+    return p
+
+
+def _rows(path: Path) -> dict:
+    rows = {}
+    for line in path.read_text().splitlines():
+        r = json.loads(line)
+        r.pop("seconds", None)
+        rows[r["id"]] = r
+    return rows
+
+
+# --- inputs ------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("line, field", [
+    ("not json", "line 1"),
+    ("[1, 2]", "line 1"),
+    ('{"id": "a", "waypoints": [[0, 0], [1, 0]], "speed": 1, "colour": "red"}', "line 1: colour"),
+    ('{"waypoints": [[0, 0], [1, 0]], "speed": 1}', "line 1: id"),
+    ('{"id": "a/b", "waypoints": [[0, 0], [1, 0]], "speed": 1}', "line 1: id"),
+    ('{"id": "a", "speed": 1}', "line 1: waypoints"),
+    ('{"id": "a", "waypoints": [[0, 0], [1, 0]], "speed": NaN}', "line 1"),
+    ('{"id": "a", "waypoints": [[0, 0], [1, 0]], "speed": 1, "start_time": "yesterday"}', "line 1: start_time"),
+])
+def test_bad_jsonl_is_one_line_error(tmp_path, line, field):
+    p = tmp_path / "p.jsonl"
+    p.write_text(line + "\n")
+    with pytest.raises(BatchInputError) as e:
+        read_inputs([p], CITY)
+    msg = str(e.value)
+    assert "\n" not in msg and str(p) in msg and field in msg
+
+
+def test_duplicate_ids_and_missing_base(tmp_path):
+    plan = {"id": "a", "waypoints": [[-180, 0], [180, 0]], "speed": 6}
+    p = _jsonl(tmp_path, [plan, plan])
+    with pytest.raises(BatchInputError, match="line 2: id.*unique"):
+        read_inputs([p], CITY)
+    with pytest.raises(BatchInputError, match="--base"):
+        read_inputs([_jsonl(tmp_path, [plan], "q.jsonl")], None)
+
+
+def test_start_time_parsing():
+    assert parse_start_time("1970-01-01T00:01:00Z", "f", "x") == 60.0
+    assert parse_start_time("1970-01-01T00:00:01.5Z", "f", "x") == 1.5
+    assert parse_start_time(12.5, "f", "x") == 12.5
+    for bad in ("2026-12-15 08:00:00", "2026-12-15T08:00:00+02:00", True, None, float("inf")):
+        with pytest.raises(BatchInputError):
+            parse_start_time(bad, "f", "x")
+
+
+def test_plan_seed_depends_on_batch_seed_and_id_only():
+    assert plan_seed(1, "a") == plan_seed(1, "a")
+    assert len({plan_seed(1, "a"), plan_seed(2, "a"), plan_seed(1, "b")}) == 3
+    assert 0 <= plan_seed(2**63 - 1, "x") < 2**63
+
+
+# --- per-plan screening ---------------------------------------------------------------------------
+
+def test_screen_plan_matches_a_single_run_and_is_honest(tmp_path):
+    """A JSONL plan identical to the city's declared plan screens exactly like the city scenario:
+    same clearance; UNSAFE (b23); and a clear plan is UNVERIFIED without a Monte Carlo, never SAFE."""
+    from sutm.pipeline.run import prepare, tube_and_scan
+    from sutm.pipeline.scenario import load_scenario
+    from sutm.stages.lc import propagate_covariance
+    from sutm.stages.nominal import simulate_nominal
+
+    s, text = load_scenario(CITY)
+    prep = prepare(s, text, str(CITY))
+    nom = simulate_nominal(prep.model, prep.params, prep.desired, prep.grid)
+    _tube, scan = tube_and_scan(prep, nom, propagate_covariance(prep.model, prep.params, nom, prep.P0))
+    plans = [{"id": "declared", "waypoints": [[-180.0, 0.0], [180.0, 0.0]], "speed": 6.0},
+             {"id": "north", "waypoints": [[-180.0, 60.0], [180.0, 60.0]], "speed": 6.0}]
+    inp = read_inputs([_jsonl(tmp_path, plans)], CITY)
+    row, vols = screen_plan(inp.plans[0], inp.bases, ScreenOptions())
+    assert row["verdict"] == "UNSAFE" and row["critical_obstacle"] == "b23"
+    assert row["min_clearance_m"] == pytest.approx(float(np.nanmin(scan.clearance)), rel=1e-12)
+    assert [v["obstacle"] for v in row["violations"]] == ["b23"]
+    row2, _ = screen_plan(inp.plans[1], inp.bases, ScreenOptions())
+    assert row2["verdict"] == "UNVERIFIED" and row2["min_clearance_m"] > 0
+    assert {r["code"] for r in row2["verdict_reasons"]} == {"tube_clear", "mc_not_run"}
+
+
+def test_bad_plan_values_become_error_rows(tmp_path):
+    plans = [{"id": "neg", "waypoints": [[-180.0, 0.0], [180.0, 0.0]], "speed": -6.0},
+             {"id": "inside", "waypoints": [[-30.0, 21.75], [180.0, 0.0]], "speed": 6.0},
+             {"id": "zero", "waypoints": [[0.0, 0.0], [0.0, 0.0]], "speed": 6.0},
+             {"id": "veh", "waypoints": [[0.0, 0.0], [60.0, 0.0]], "speed": 6.0, "vehicle": {"mass": "heavy"}}]
+    inp = read_inputs([_jsonl(tmp_path, plans)], CITY)
+    for p in inp.plans:
+        row, vols = screen_plan(p, inp.bases, ScreenOptions())
+        assert row["verdict"] == "ERROR" and vols is None, row
+        assert row["error"]["stage"] == "input" and "\n" not in row["error"]["message"]
+
+
+# --- the batch, embedded executor ------------------------------------------------------------------
+
+def test_batch_resume_and_torn_line(tmp_path):
+    plans = _day(12, seed=3)
+    src = _jsonl(tmp_path, plans)
+    out = tmp_path / "out"
+    rep = run_batch([src], BatchOptions(out_dir=out, workers=1, chunk=5), base=CITY)
+    assert rep.done == 12 and rep.skipped == 0 and sum(rep.counts.values()) == 12
+    first = _rows(out / "results.jsonl")
+    # a crash mid-write leaves a torn last line: it is cut and that plan screened again
+    text = (out / "results.jsonl").read_bytes()
+    lines = text.splitlines(keepends=True)
+    (out / "results.jsonl").write_bytes(b"".join(lines[:-1]) + lines[-1][:20])
+    rep2 = run_batch([src], BatchOptions(out_dir=out, workers=1, chunk=5), base=CITY)
+    assert rep2.skipped == 11 and rep2.done == 1
+    assert _rows(out / "results.jsonl") == first
+    rep3 = run_batch([src], BatchOptions(out_dir=out, workers=1), base=CITY)
+    assert rep3.skipped == 12 and rep3.done == 0
+    assert json.loads((out / "batch.json").read_text())["total"] == 12
+
+
+def test_batch_cli_summary_and_exit_codes(tmp_path):
+    src = _jsonl(tmp_path, _day(6, seed=5))
+    out = tmp_path / "o"
+    r = subprocess.run([sys.executable, "-m", "sutm.pipeline.cli", "batch", str(src), "--base", str(CITY),
+                        "--out", str(out), "--workers", "1"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert "verdicts:" in r.stdout and "results:" in r.stdout and "fleet conflicts" in r.stdout
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text('{"id": 1}\n')
+    r = subprocess.run([sys.executable, "-m", "sutm.pipeline.cli", "batch", str(bad), "--base", str(CITY),
+                        "--out", str(out)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "line 1: id" in r.stderr
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                out.append(int(d.name))
+    return out
+
+
+@pytest.mark.slow
+def test_local_worker_killed_mid_batch_gives_identical_results(tmp_path):
+    src = _jsonl(tmp_path, _day(60, seed=11))
+    ref = run_batch([src], BatchOptions(out_dir=tmp_path / "ref", workers=2, chunk=10, conflicts=False), base=CITY)
+    assert ref.restarts == 0
+    killed = []
+
+    def killer():
+        deadline = time.time() + 120
+        while time.time() < deadline and not killed:
+            lines = (tmp_path / "k" / "results.jsonl")
+            if lines.exists() and lines.read_text().count("\n") >= 10:
+                kids = [k for k in _children(os.getpid()) if "spawn" in Path(f"/proc/{k}/cmdline").read_text()]
+                if kids:
+                    os.kill(kids[0], signal.SIGKILL)
+                    killed.append(kids[0])
+            time.sleep(0.05)
+
+    th = threading.Thread(target=killer)
+    th.start()
+    rep = run_batch([src], BatchOptions(out_dir=tmp_path / "k", workers=2, chunk=10, conflicts=False), base=CITY)
+    th.join()
+    assert killed and rep.restarts >= 1
+    assert _rows(tmp_path / "k" / "results.jsonl") == _rows(tmp_path / "ref" / "results.jsonl")
+
+
+@pytest.mark.slow
+def test_dask_cluster_matches_embedded_and_survives_a_killed_worker(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    src = _jsonl(tmp_path, _day(200, seed=21))
+    run_batch([src], BatchOptions(out_dir=tmp_path / "local", workers=2, conflicts=True), base=CITY)
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                  dashboard_address=None, protocol="tcp") as cluster:
+        rep = run_batch([src], BatchOptions(out_dir=tmp_path / "dask", scheduler=cluster.scheduler_address,
+                                            chunk=20), base=CITY)
+        assert rep.done == 200 and "Dask" in rep.executor
+        assert _rows(tmp_path / "dask" / "results.jsonl") == _rows(tmp_path / "local" / "results.jsonl")
+        assert (tmp_path / "dask" / "conflicts.jsonl").read_text() == (tmp_path / "local" / "conflicts.jsonl").read_text()
+        # kill one worker process mid-batch: the scheduler reschedules its tasks; results identical
+        client = distributed.Client(cluster.scheduler_address, set_as_default=False)
+        pids = client.run(os.getpid)
+        victim = sorted(pids.values())[0]
+        done = []
+
+        def killer():
+            deadline = time.time() + 120
+            f = tmp_path / "dask2" / "results.jsonl"
+            while time.time() < deadline:
+                if f.exists() and f.read_text().count("\n") >= 40:
+                    os.kill(victim, signal.SIGKILL)
+                    done.append(victim)
+                    return
+                time.sleep(0.05)
+
+        th = threading.Thread(target=killer)
+        th.start()
+        rep2 = run_batch([src], BatchOptions(out_dir=tmp_path / "dask2", scheduler=cluster.scheduler_address,
+                                             chunk=20), base=CITY)
+        th.join()
+        client.close()
+        assert done, "the worker was not killed mid-batch"
+        assert rep2.done == 200
+        assert _rows(tmp_path / "dask2" / "results.jsonl") == _rows(tmp_path / "local" / "results.jsonl")
+
+
+# --- volumes and conflicts -------------------------------------------------------------------------
+
+def test_support_polygon_contains_every_ellipse_and_is_tight():
+    rng = np.random.default_rng(0)
+    c = np.sqrt(16.2662)
+    for _ in range(50):
+        M = rng.integers(1, 20)
+        m = rng.normal(0, 50, (M, 2))
+        L = rng.normal(0, 3, (M, 2, 2))
+        S = L @ np.swapaxes(L, 1, 2) + 1e-6 * np.eye(2)
+        poly = support_polygon(m, S, c, k=32)
+        e = np.roll(poly, -1, axis=0) - poly
+        n = np.stack([e[:, 1], -e[:, 0]], axis=1)
+        n /= np.linalg.norm(n, axis=1)[:, None]
+        off = np.sum(n * poly, axis=1)
+        th = np.linspace(0, 2 * np.pi, 400)
+        for i in range(M):
+            w, V = np.linalg.eigh(S[i])
+            pts = m[i] + (np.stack([np.cos(th), np.sin(th)], 1) * (c * np.sqrt(w))) @ V.T
+            assert np.all(pts @ n.T <= off + 1e-9)
+        # tight: every edge touches some ellipse's support (within 1e-9)
+        h = np.max(m @ n.T + c * np.sqrt(np.einsum("ja,mab,jb->mj", n, S, n)), axis=0)
+        assert np.allclose(h, off, atol=1e-6)
+
+
+def _vol(t0, t1, x0, y0, size=10.0, z=(30, 50)):
+    sq = np.array([[x0, y0], [x0 + size, y0], [x0 + size, y0 + size], [x0, y0 + size]], float)
+    return {"t0": [t0], "t1": [t1], "z_lo": [z[0]], "z_hi": [z[1]], "polygons": [sq]}
+
+
+def test_conflicts_space_time_cases():
+    a = _vol(0, 60, 0, 0)
+    crossing = _vol(10, 70, 5, 5)
+    tab = volume_table([("a", 0.0, a), ("b", 0.0, crossing)])
+    (c,) = find_conflicts(tab)
+    assert (c.a, c.b) == ("a", "b") and c.t_start == 10 and c.t_end == 60 and c.overlap_area_m2 == pytest.approx(25)
+    assert find_conflicts(volume_table([("a", 0.0, a), ("b", 3600.0, crossing)])) == []  # an hour later
+    assert find_conflicts(volume_table([("a", 0.0, a), ("b", 0.0, _vol(0, 60, 0, 0, z=(60, 80)))])) == []
+    assert find_conflicts(volume_table([("a", 0.0, a), ("b", 0.0, _vol(0, 60, 10.02, 0))])) == []  # 2 cm apart
+    assert len(find_conflicts(volume_table([("a", 0.0, a), ("b", 0.0, _vol(0, 60, 9.995, 0))]))) == 1
+
+
+def test_conflicts_match_brute_force():
+    rng = np.random.default_rng(4)
+    items = []
+    for k in range(80):
+        t0 = rng.uniform(0, 500)
+        items.append((f"p{k}", 0.0, _vol(t0, t0 + rng.uniform(5, 60), rng.uniform(0, 200), rng.uniform(0, 200),
+                                          rng.uniform(5, 30), (rng.uniform(0, 40), rng.uniform(45, 90)))))
+    got = {(c.a, c.b) for c in find_conflicts(volume_table(items), max_pairs=50)}
+    import shapely
+
+    want = set()
+    for i in range(len(items)):
+        for j in range(i + 1, len(items)):
+            a, b = items[i][2], items[j][2]
+            if a["t0"][0] <= b["t1"][0] and b["t0"][0] <= a["t1"][0] and a["z_lo"][0] <= b["z_hi"][0] \
+                    and b["z_lo"][0] <= a["z_hi"][0] \
+                    and shapely.Polygon(a["polygons"][0]).intersects(shapely.Polygon(b["polygons"][0])):
+                want.add((items[i][0], items[j][0]))
+    assert got == want and len(want) > 5
+
+
+def test_tube_volumes_overlap_and_contain_the_tube():
+    t = np.arange(0, 30.01, 0.1)
+    center = np.stack([2.0 * t, np.zeros_like(t), np.full_like(t, 40.0)], axis=1)
+    cov = np.tile(np.diag([0.5, 0.3, 0.2]), (len(t), 1, 1)) * (1 + t[:, None, None] / 10)
+    v = tube_volumes(t, center, cov, 16.2662, segment_s=10.0, margin=1.0)
+    assert len(v) == 3 and v.t0[0] == 0 and v.t1[-1] == pytest.approx(30.0)
+    assert np.all(v.t1[:-1] == v.t0[1:])  # consecutive windows share an instant
+    import shapely
+
+    polys = [shapely.Polygon(p) for p in v.polygons]
+    assert all(polys[i].intersects(polys[i + 1]) for i in range(len(polys) - 1))
+    assert np.all(v.z_lo <= 40 - np.sqrt(16.2662 * 0.2)) and np.all(v.z_hi >= 40 + np.sqrt(16.2662 * 0.2))
