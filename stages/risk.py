@@ -316,17 +316,23 @@ def rice_entry_bound(t, center, cov, vel_mean, cov_pv, cov_vv, halfspaces, obsta
     for F, members in groups.items():  # obstacles with the same face count, batched (axis g)
         A = np.stack([np.asarray(halfspaces[o][0], float).reshape(F, 3) for o in members])  # (G,F,3)
         b = np.stack([np.asarray(halfspaces[o][1], float).reshape(F) for o in members])  # (G,F)
-        gap = b[None] - np.einsum("mi,gfi->mgf", m, A)  # (M,G,F): b - a^T m
-        SA = np.einsum("mij,gfj->mgfi", S, A)  # Sigma a_f
-        var = np.einsum("mgfi,gfi->mgf", SA, A)
-        cross = np.einsum("gfi,mij,gfj->mgf", A, C, A)  # Cov(a^T z, a^T zdot)
-        vv = np.einsum("gfi,mij,gfj->mgf", A, W, A)
+        G = len(members)
+        A2 = A.reshape(G * F, 3)
+        AA = (A2[:, :, None] * A2[:, None, :]).reshape(G * F, 9)  # a a^T, flattened: quadratic forms by matmul
+        gap = b[None] - (m @ A2.T).reshape(M, G, F)  # (M,G,F): b - a^T m
+        SA = np.swapaxes(S @ A2.T, 1, 2).reshape(M, G, F, 3)  # Sigma a_f
+        var = np.sum(SA * A[None], axis=3)
+        cross = (C.reshape(M, 9) @ AA.T).reshape(M, G, F)  # Cov(a^T z, a^T zdot)
+        vv = (W.reshape(M, 9) @ AA.T).reshape(M, G, F)
         ok = var > 1e-300
         vs = np.where(ok, var, 1.0)
-        mu_c = np.einsum("mi,gfi->mgf", v, A) + cross / vs * gap  # E[hdot_k | h_k = 0]
-        sd_c = np.sqrt(np.maximum(vv - cross * cross / vs, 0.0))
-        e1, e2 = _neg_part_moments(mu_c, sd_c)
         dens = np.where(ok, np.exp(-0.5 * gap * gap / vs) / np.sqrt(2 * math.pi * vs), 0.0)
+        live = dens > 0.0  # elsewhere the density underflowed: the face contributes exactly 0
+        e1 = np.zeros_like(dens)
+        e2 = np.zeros_like(dens)
+        mu_c = (v @ A2.T).reshape(M, G, F)[live] + cross[live] / vs[live] * gap[live]  # E[hdot_k | h_k = 0]
+        sd_c = np.sqrt(np.maximum(vv[live] - cross[live] * cross[live] / vs[live], 0.0))
+        e1[live], e2[live] = _neg_part_moments(mu_c, sd_c)
         flux = e1 * dens  # the Rice crossing density of the face's plane, without the other faces
         rows = np.nonzero(flux.max(axis=2) > FLUX_FLOOR)  # (instant, obstacle) pairs that matter
         mi, gi = rows

@@ -1,81 +1,170 @@
-"""Space-time volumes that contain a probability tube: the unit of strategic deconfliction.
+"""Space-time volumes that contain a probability tube, and the search for volumes that meet.
 
-A tube (times t (M,) [s], centres (M,3) [m], position covariances (M,3,3) [m²], the β ellipsoid
-(z − m)ᵀ Σ⁻¹ (z − m) ≤ c²) is cut into time segments. Each segment becomes one volume: a convex
-horizontal polygon that contains the horizontal β-ellipse of every instant of the segment (the
-projection of the ellipsoid onto x-y is the ellipse of the marginal covariance Σ_xy at the same
-c), an altitude band [min(z − c σ_z), max(z + c σ_z)] and a time window [t_first, t_last] of its
-instants. Consecutive segments share their boundary instant, so consecutive volumes overlap in
-space and time. Frame: local, x east, y north, z up [m]; times relative to the plan's start [s].
+One construction for every consumer: the fleet conflict check of `sutm batch` uses these volumes in
+the local frame, and the F3548 operational intent (pipeline/utm/intent.py) converts the same
+volumes to WGS84 (outline vertices to lat/lng, the altitude band to ellipsoidal heights, the times
+to RFC 3339). Frame: local, x east, y north, z up [m]; times relative to the plan's start [s].
 
-Containment is by construction: the polygon is the intersection of k half-planes
-u_jᵀx ≤ h(u_j) + margin, with h the support function of the union of the segment's ellipses,
-h(u) = max_i (uᵀm_i + c·√(uᵀΣ_i u)), over k directions u_j evenly spaced in angle. Every
-half-plane contains every ellipse (that is what the support function means), so their
-intersection does; with k ≥ 8 evenly spaced directions it is a bounded convex k-gon, at most
-1/cos(π/k) − 1 (2 % at k = 16, 0.5 % at k = 32) of the hull's local size larger than the convex
-hull of the union. `margin` [m] pads polygon and altitude band (vehicle size, geodesy).
+Construction (all conservative), for a tube of times t (N,), centres (N,3), position covariances
+(N,3,3) and the beta-ellipsoid (z - m)^T S^-1 (z - m) <= c^2:
+* per instant the horizontal projection of the 3-D ellipsoid is the ellipse u^T S_xy^-1 u <= c^2;
+  it lies inside the affine image of the regular k-gon circumscribing the unit circle (vertex
+  radius 1/cos(pi/k)) under c*chol(S_xy);
+* the flight is cut into segments (<= max_segment_s and <= max_segment_m of path); consecutive
+  segments share their boundary instant, so they overlap in space and time. A segment's outline is
+  the convex hull of its instants' polygons (it also contains every convex combination of
+  consecutive ellipses, i.e. the motion between tube samples), buffered by `margin_m` (mitre
+  joins), densified to edges <= max_edge_m;
+* altitude band: min/max over the segment of z -/+ c*sqrt(S_zz), -/+ margin;
+* times: the segment's instants widened by the along-track uncertainty over the ground speed,
+  c*sigma_along/max(|v|, v_min), capped at max_time_pad_s, plus clock_margin_s.
+
+`candidate_pairs` is the one search for volumes of different owners that may meet (the batch's
+local volumes and the deconfliction of geodetic intents both use it): a sweep over the volumes
+sorted by start time visits every pair whose (tolerance-widened) windows overlap once, then the
+altitude bands and the bounding boxes are compared vectorized; the caller tests the survivors'
+outlines exactly. The cost is proportional to the pairs that are close in time, not the fleet².
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 
 @dataclass(frozen=True)
+class VolumeConfig:
+    """Knobs of the construction (SI units): margin_m pads outline and band (vehicle half-size +
+    geodesy/rounding); sides: k of the circumscribed k-gons."""
+
+    margin_m: float = 1.0
+    sides: int = 16
+    max_segment_s: float = 10.0
+    max_segment_m: float = 40.0
+    max_edge_m: float = 500.0
+    v_min: float = 0.5
+    max_time_pad_s: float = 30.0
+    clock_margin_s: float = 1.0
+
+
+@dataclass(frozen=True)
 class TubeVolumes:
-    """V volumes: t0, t1 (V,) [s]; z_lo, z_hi (V,) [m]; polygons: list of (K_v, 2) counter-clockwise
-    convex vertices [m] (no repeated closing vertex)."""
+    """V volumes: t0, t1 (V,) [s] relative to the plan's start; z_lo, z_hi (V,) [m]; polygons:
+    list of (K_v, 2) counter-clockwise convex outline vertices [m] (no repeated closing vertex);
+    index: (V, 2) first and last tube instant of each segment."""
 
     t0: np.ndarray
     t1: np.ndarray
     z_lo: np.ndarray
     z_hi: np.ndarray
     polygons: list
+    index: np.ndarray
 
     def __len__(self) -> int:
         return int(self.t0.shape[0])
 
-
-def support_polygon(center_xy: np.ndarray, cov_xy: np.ndarray, c: float, k: int = 32,
-                    margin: float = 0.0) -> np.ndarray:
-    """(k, 2) counter-clockwise vertices of the k-gon ∩_j {u_jᵀx ≤ h(u_j) + margin} that contains
-    every ellipse {x : (x−m_i)ᵀ Σ_i⁻¹ (x−m_i) ≤ c²} of (M,2) centres and (M,2,2) covariances."""
-    ang = 2 * np.pi * np.arange(k) / k
-    u = np.stack([np.cos(ang), np.sin(ang)], axis=1)  # (k, 2)
-    quad = np.einsum("ja,mab,jb->mj", u, cov_xy, u)  # uᵀΣu (M, k)
-    h = np.max(center_xy @ u.T + c * np.sqrt(np.maximum(quad, 0.0)), axis=0) + margin  # (k,)
-    # vertex j: the lines of directions j and j+1 meet
-    u2, h2 = np.roll(u, -1, axis=0), np.roll(h, -1)
-    det = u[:, 0] * u2[:, 1] - u[:, 1] * u2[:, 0]  # sin(2π/k) > 0
-    x = (h * u2[:, 1] - h2 * u[:, 1]) / det
-    y = (u[:, 0] * h2 - u2[:, 0] * h) / det
-    return np.stack([x, y], axis=1)
+    def as_row(self) -> tuple:
+        """(t0, t1, z_lo, z_hi, polygons) as plain arrays (what the batch stores per plan)."""
+        return self.t0, self.t1, self.z_lo, self.z_hi, self.polygons
 
 
-def tube_volumes(t: np.ndarray, center: np.ndarray, cov: np.ndarray, c2: float, segment_s: float = 10.0,
-                 margin: float = 1.0, k: int = 32) -> TubeVolumes:
-    """Cut a tube into volumes of about `segment_s` [s]; see the module docstring."""
+def segments(t: np.ndarray, centre: np.ndarray, max_s: float, max_m: float) -> list[tuple[int, int]]:
+    """Index ranges [a, b] (inclusive, consecutive ones share an index) covering 0..N-1."""
+    n = len(t)
+    if n == 1:
+        return [(0, 0)]
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centre[:, :2], axis=0), axis=1))])
+    out, a = [], 0
+    while a < n - 1:
+        # the largest b with t[b] - t[a] <= max_s and s[b] - s[a] <= max_m (at least a + 1)
+        # (the differences as the loop `while t[b+1] - t[a] <= max_s ...` would compute them)
+        bt = a + int(np.searchsorted(t[a:] - t[a], max_s, side="right")) - 1
+        bs = a + int(np.searchsorted(s[a:] - s[a], max_m, side="right")) - 1
+        b = min(max(a + 1, min(bt, bs)), n - 1)
+        out.append((a, b))
+        a = b
+    return out
+
+
+def tube_volumes(t, centre, cov, c: float, cfg: VolumeConfig = VolumeConfig(), margin: float | None = None,
+                 max_s: float | None = None, max_m: float | None = None) -> TubeVolumes:
+    """The volumes of a tube at ellipsoid scale c (see the module docstring); margin, max_s, max_m
+    default to cfg's."""
+    import shapely
+
     t = np.asarray(t, float)
-    M = len(t)
-    if M == 0:
-        return TubeVolumes(np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), [])
-    c = float(np.sqrt(c2))
-    cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
-    sz = c * np.sqrt(np.maximum(cov[:, 2, 2], 0.0))
-    zlo_i, zhi_i = center[:, 2] - sz, center[:, 2] + sz
-    n_seg = max(1, int(np.ceil((t[-1] - t[0]) / segment_s - 1e-9)))
-    edges = np.searchsorted(t, t[0] + segment_s * np.arange(n_seg + 1), side="left")
-    edges[-1] = M - 1
-    t0, t1, zl, zh, out = [], [], [], [], []
-    for a, b in zip(edges[:-1], edges[1:]):
-        b = max(int(b), int(a))
-        sl = slice(int(a), b + 1)  # shares instant b with the next segment
-        out.append(support_polygon(center[sl, :2], cov[sl, :2, :2], c, k, margin))
-        t0.append(t[a])
-        t1.append(t[b])
-        zl.append(float(zlo_i[sl].min()) - margin)
-        zh.append(float(zhi_i[sl].max()) + margin)
-    return TubeVolumes(np.array(t0), np.array(t1), np.array(zl), np.array(zh), out)
+    centre = np.asarray(centre, float)
+    cov = 0.5 * (np.asarray(cov, float) + np.swapaxes(np.asarray(cov, float), 1, 2))
+    margin = cfg.margin_m if margin is None else float(margin)
+    max_s = cfg.max_segment_s if max_s is None else float(max_s)
+    max_m = cfg.max_segment_m if max_m is None else float(max_m)
+    n = len(t)
+    if n == 0:
+        z = np.zeros(0)
+        return TubeVolumes(z, z, z, z, [], np.zeros((0, 2), np.int64))
+    k = cfg.sides
+    Sxy = cov[:, :2, :2] + np.eye(2) * 1e-12 * max(1.0, float(np.abs(cov).max()))
+    L = np.linalg.cholesky(Sxy)
+    ang = 2 * np.pi * (np.arange(k) + 0.5) / k
+    unit = np.column_stack([np.cos(ang), np.sin(ang)]) / math.cos(math.pi / k)      # (k,2)
+    pts = centre[:, None, :2] + c * np.einsum("nij,kj->nki", L, unit)               # (n,k,2)
+    vhalf = c * np.sqrt(np.maximum(cov[:, 2, 2], 0.0))
+    vel = np.gradient(centre, t, axis=0) if n > 1 else np.zeros_like(centre)
+    speed = np.linalg.norm(vel[:, :2], axis=1)
+    along = np.where(speed[:, None] > 1e-9, vel[:, :2] / np.maximum(speed, 1e-9)[:, None], 0.0)
+    sig_along = np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", along, cov[:, :2, :2], along), 0.0))
+    pad = np.minimum(c * sig_along / np.maximum(speed, cfg.v_min), cfg.max_time_pad_s)
+    t0, t1, zl, zh, polys, idx = [], [], [], [], [], []
+    for a, b in segments(t, centre, max_s, max_m):
+        hull = shapely.multipoints(pts[a:b + 1].reshape(-1, 2)).convex_hull.buffer(margin, join_style="mitre")
+        hull = shapely.segmentize(hull, cfg.max_edge_m)
+        polys.append(np.asarray(shapely.get_coordinates(hull.exterior))[:-1])
+        zl.append(float(np.min(centre[a:b + 1, 2] - vhalf[a:b + 1])) - margin)
+        zh.append(float(np.max(centre[a:b + 1, 2] + vhalf[a:b + 1])) + margin)
+        p = float(np.max(pad[a:b + 1])) + cfg.clock_margin_s
+        t0.append(float(t[a]) - p)
+        t1.append(float(t[b]) + p)
+        idx.append((a, b))
+    return TubeVolumes(np.array(t0), np.array(t1), np.array(zl), np.array(zh), polys, np.array(idx, np.int64))
+
+
+def _time_pairs(t0: np.ndarray, t1: np.ndarray, max_pairs: int):
+    """Index pairs (i, j), i != j, with overlapping [t0, t1] windows, each once; yielded in blocks."""
+    order = np.argsort(t0, kind="stable")
+    s0, s1 = t0[order], t1[order]
+    hi = np.searchsorted(s0, s1, side="right")  # j in (i, hi_i) start no later than i ends
+    lo = np.arange(len(s0)) + 1
+    counts = np.maximum(hi - lo, 0)
+    start = 0
+    while start < len(s0):
+        csum = np.cumsum(counts[start:])
+        stop = start + max(1, int(np.searchsorted(csum, max_pairs, side="right")))
+        c = counts[start:stop]
+        if c.sum():
+            i = np.repeat(np.arange(start, stop), c)
+            offs = np.arange(c.sum()) - np.repeat(np.cumsum(c) - c, c)
+            j = lo[i] + offs
+            yield order[i], order[j]
+        start = stop
+
+
+def candidate_pairs(owner, t0, t1, z_lo, z_hi, bbox, tol_t: float = 0.0, tol_z: float = 0.0, pad: float = 0.0,
+                    max_pairs: int = 5_000_000):
+    """Yield blocks (i, j) of volume index pairs of different owners whose time windows (widened by
+    tol_t), altitude bands (tol_z) and bounding boxes bbox (V, 4) [x_min, y_min, x_max, y_max]
+    (widened by pad, in the boxes' units) overlap. Each unordered pair at most once."""
+    owner = np.asarray(owner)
+    t0 = np.asarray(t0, float)
+    t1 = np.asarray(t1, float) + tol_t
+    z_lo = np.asarray(z_lo, float)
+    z_hi = np.asarray(z_hi, float) + tol_z
+    bb = np.asarray(bbox, float).reshape(-1, 4)
+    lo_x, lo_y, hi_x, hi_y = bb[:, 0] - pad, bb[:, 1] - pad, bb[:, 2] + pad, bb[:, 3] + pad
+    for i, j in _time_pairs(t0, t1, max_pairs):
+        keep = owner[i] != owner[j]
+        keep &= (z_lo[i] <= z_hi[j]) & (z_lo[j] <= z_hi[i])
+        keep &= (lo_x[i] <= hi_x[j]) & (lo_x[j] <= hi_x[i]) & (lo_y[i] <= hi_y[j]) & (lo_y[j] <= hi_y[i])
+        if keep.any():
+            yield i[keep], j[keep]

@@ -18,7 +18,7 @@ from sutm.pipeline.batch import BatchOptions, run_batch
 from sutm.pipeline.batch.conflicts import find_conflicts, volume_table
 from sutm.pipeline.batch.inputs import BatchInputError, parse_start_time, plan_seed, read_inputs
 from sutm.pipeline.batch.worker import ScreenOptions, screen_plan
-from sutm.stages.volumes import support_polygon, tube_volumes
+from sutm.stages.volumes import tube_volumes
 
 ROOT = Path(__file__).resolve().parents[1]
 CITY = ROOT / "scenarios" / "city.yaml"
@@ -110,13 +110,55 @@ def test_screen_plan_matches_a_single_run_and_is_honest(tmp_path):
     plans = [{"id": "declared", "waypoints": [[-180.0, 0.0], [180.0, 0.0]], "speed": 6.0},
              {"id": "north", "waypoints": [[-180.0, 60.0], [180.0, 60.0]], "speed": 6.0}]
     inp = read_inputs([_jsonl(tmp_path, plans)], CITY)
-    row, vols = screen_plan(inp.plans[0], inp.bases, ScreenOptions())
+    row, vols, intent = screen_plan(inp.plans[0], inp.bases, ScreenOptions())
+    assert intent is None  # city.yaml has no origin
     assert row["verdict"] == "UNSAFE" and row["critical_obstacle"] == "b23"
     assert row["min_clearance_m"] == pytest.approx(float(np.nanmin(scan.clearance)), rel=1e-12)
     assert [v["obstacle"] for v in row["violations"]] == ["b23"]
-    row2, _ = screen_plan(inp.plans[1], inp.bases, ScreenOptions())
+    assert row["lc_risk"]["entry_bound_max_obstacle"] == "b23" and row["lc_risk"]["entry_bound_any"] > 0.01
+    row2, _, _ = screen_plan(inp.plans[1], inp.bases, ScreenOptions())
     assert row2["verdict"] == "UNVERIFIED" and row2["min_clearance_m"] > 0
     assert {r["code"] for r in row2["verdict_reasons"]} == {"tube_clear", "mc_not_run"}
+    assert row2["verification"] is None and 0.0 <= row2["lc_risk"]["entry_bound_any"] < 1e-3
+
+
+def test_screen_plan_with_monte_carlo_gives_clopper_pearson_figures(tmp_path):
+    """--mc-runs: the verdict rule's verification figures; 300 clean runs cannot certify 1e-3."""
+    from sutm.stages.risk import cp_upper
+
+    plans = [{"id": "north", "waypoints": [[-180.0, 60.0], [-60.0, 60.0]], "speed": 6.0}]
+    inp = read_inputs([_jsonl(tmp_path, plans)], CITY)
+    row, _, _ = screen_plan(inp.plans[0], inp.bases, ScreenOptions(mc_runs=300))
+    v = row["verification"]
+    assert v["runs"] == 300 and v["collision_count"] == 0 and v["upper95"] == pytest.approx(cp_upper(0, 300))
+    assert row["verdict"] == "UNVERIFIED" and "mc_too_few_runs" in {r["code"] for r in row["verdict_reasons"]}
+
+
+def test_numerical_fault_is_an_error_row_naming_stage_and_time(tmp_path, monkeypatch):
+    from sutm.stages.checks import NumericalFault
+    from sutm.stages.evaluate import PlanEvaluator
+
+    def boom(self, nominal):
+        raise NumericalFault("lc", 12.5, "the covariance became NaN/inf")
+
+    monkeypatch.setattr(PlanEvaluator, "propagate", boom)
+    plans = [{"id": "p", "waypoints": [[-180.0, 60.0], [180.0, 60.0]], "speed": 6.0}]
+    inp = read_inputs([_jsonl(tmp_path, plans)], CITY)
+    row, vols, _ = screen_plan(inp.plans[0], inp.bases, ScreenOptions())
+    assert row["verdict"] == "ERROR" and vols is None
+    assert row["error"]["stage"] == "lc" and row["error"]["t_s"] == 12.5 and "12.5" in row["error"]["message"]
+
+
+def test_plan_against_a_geodetic_base_gets_a_valid_intent(tmp_path):
+    from sutm.pipeline.utm.intent import validate_intent
+
+    plans = [{"id": "g1", "waypoints": [[-180.0, -10.0], [70.0, -10.0]], "speed": 8.0,
+              "start_time": "2026-06-01T15:00:00Z"}]
+    inp = read_inputs([_jsonl(tmp_path, plans)], ROOT / "scenarios" / "geodetic_city.yaml")
+    row, vols, intent = screen_plan(inp.plans[0], inp.bases, ScreenOptions())
+    assert row["error"] is None and validate_intent(intent) is None
+    assert intent["volumes"][0]["time_start"]["value"].startswith("2026-06-01T14:59:")  # start minus the pad
+    assert len(intent["volumes"]) == len(vols)  # the same volumes, in WGS84
 
 
 def test_bad_plan_values_become_error_rows(tmp_path):
@@ -126,7 +168,7 @@ def test_bad_plan_values_become_error_rows(tmp_path):
              {"id": "veh", "waypoints": [[0.0, 0.0], [60.0, 0.0]], "speed": 6.0, "vehicle": {"mass": "heavy"}}]
     inp = read_inputs([_jsonl(tmp_path, plans)], CITY)
     for p in inp.plans:
-        row, vols = screen_plan(p, inp.bases, ScreenOptions())
+        row, vols, _ = screen_plan(p, inp.bases, ScreenOptions())
         assert row["verdict"] == "ERROR" and vols is None, row
         assert row["error"]["stage"] == "input" and "\n" not in row["error"]["message"]
 
@@ -246,27 +288,30 @@ def test_dask_cluster_matches_embedded_and_survives_a_killed_worker(tmp_path):
 
 # --- volumes and conflicts -------------------------------------------------------------------------
 
-def test_support_polygon_contains_every_ellipse_and_is_tight():
+def test_tube_volumes_contain_every_ellipse_of_their_segment():
+    import shapely
+
     rng = np.random.default_rng(0)
     c = np.sqrt(16.2662)
-    for _ in range(50):
-        M = rng.integers(1, 20)
-        m = rng.normal(0, 50, (M, 2))
-        L = rng.normal(0, 3, (M, 2, 2))
-        S = L @ np.swapaxes(L, 1, 2) + 1e-6 * np.eye(2)
-        poly = support_polygon(m, S, c, k=32)
-        e = np.roll(poly, -1, axis=0) - poly
-        n = np.stack([e[:, 1], -e[:, 0]], axis=1)
-        n /= np.linalg.norm(n, axis=1)[:, None]
-        off = np.sum(n * poly, axis=1)
-        th = np.linspace(0, 2 * np.pi, 400)
-        for i in range(M):
-            w, V = np.linalg.eigh(S[i])
-            pts = m[i] + (np.stack([np.cos(th), np.sin(th)], 1) * (c * np.sqrt(w))) @ V.T
-            assert np.all(pts @ n.T <= off + 1e-9)
-        # tight: every edge touches some ellipse's support (within 1e-9)
-        h = np.max(m @ n.T + c * np.sqrt(np.einsum("ja,mab,jb->mj", n, S, n)), axis=0)
-        assert np.allclose(h, off, atol=1e-6)
+    th = np.linspace(0, 2 * np.pi, 200)
+    for _ in range(20):
+        n = int(rng.integers(2, 120))
+        t = np.cumsum(rng.uniform(0.05, 0.5, n))
+        centre = np.column_stack([np.cumsum(rng.normal(1, 2, n)), np.cumsum(rng.normal(0, 2, n)),
+                                  40 + rng.normal(0, 1, n)])
+        L = rng.normal(0, 2, (n, 3, 3))
+        cov = L @ np.swapaxes(L, 1, 2) + 1e-6 * np.eye(3)
+        v = tube_volumes(t, centre, cov, c)
+        assert v.index[0, 0] == 0 and v.index[-1, 1] == n - 1 and np.all(v.index[1:, 0] == v.index[:-1, 1])
+        for k, (a, b) in enumerate(v.index):
+            poly = shapely.Polygon(v.polygons[k])
+            assert v.t0[k] <= t[a] and v.t1[k] >= t[b]
+            for i in range(a, b + 1):
+                w, V = np.linalg.eigh(cov[i, :2, :2])
+                pts = centre[i, :2] + (np.stack([np.cos(th), np.sin(th)], 1) * (c * np.sqrt(w))) @ V.T
+                assert np.all(shapely.contains_xy(poly.buffer(1e-9), pts[:, 0], pts[:, 1]))
+                sz = c * np.sqrt(cov[i, 2, 2])
+                assert v.z_lo[k] <= centre[i, 2] - sz and v.z_hi[k] >= centre[i, 2] + sz
 
 
 def _vol(t0, t1, x0, y0, size=10.0, z=(30, 50)):
@@ -311,9 +356,9 @@ def test_tube_volumes_overlap_and_contain_the_tube():
     t = np.arange(0, 30.01, 0.1)
     center = np.stack([2.0 * t, np.zeros_like(t), np.full_like(t, 40.0)], axis=1)
     cov = np.tile(np.diag([0.5, 0.3, 0.2]), (len(t), 1, 1)) * (1 + t[:, None, None] / 10)
-    v = tube_volumes(t, center, cov, 16.2662, segment_s=10.0, margin=1.0)
-    assert len(v) == 3 and v.t0[0] == 0 and v.t1[-1] == pytest.approx(30.0)
-    assert np.all(v.t1[:-1] == v.t0[1:])  # consecutive windows share an instant
+    v = tube_volumes(t, center, cov, np.sqrt(16.2662))
+    assert len(v) == 3 and v.t0[0] < 0 and v.t1[-1] > 30.0  # 10 s (20 m) per segment; times padded
+    assert np.all(v.t1[:-1] > v.t0[1:])  # consecutive windows overlap
     import shapely
 
     polys = [shapely.Polygon(p) for p in v.polygons]

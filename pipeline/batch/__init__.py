@@ -8,7 +8,8 @@ Screening (the default) is the paper's affordable path: nominal + LC + tube + sc
 a verdict that is honest about it (a clear tube without a Monte Carlo is UNVERIFIED, never SAFE);
 `--mc-runs N` adds the Monte Carlo per plan. Output: `results.jsonl` (one row per plan; append-only,
 row order = completion order), `volumes.jsonl` (each plan's space-time volumes), `conflicts.jsonl`
-(pairs of plans whose volumes meet), `batch.json` (the run's summary).
+(pairs of plans whose volumes meet), `batch.json` (the run's summary) and, when the base scenario
+has an origin, `intents/<id>_intent.json` (each plan's F3548 operational intent).
 """
 
 from __future__ import annotations
@@ -110,8 +111,9 @@ def run_batch(paths: list[Path], options: BatchOptions, base: Path | None = None
     t0 = time.perf_counter()
     t_first, n_first = None, 0
     try:
-        for _index, rows, vols, stats in ex.run_tasks(screen_chunk, tasks, _split, _lost):
-            volumes.append([volumes_row(r["id"], v) for r, v in zip(rows, vols) if v is not None])
+        for _index, rows, extras, stats in ex.run_tasks(screen_chunk, tasks, _split, _lost):
+            volumes.append([volumes_row(r["id"], e[0]) for r, e in zip(rows, extras) if e is not None])
+            _write_intents(out, rows, extras)
             results.append(rows)
             rep.done += len(rows)
             if t_first is None:
@@ -169,6 +171,16 @@ def write_conflicts(out: Path, inputs: BatchInputs, rows: dict, vol_rows: dict) 
                                  "z_overlap_m": list(c.z_overlap_m), "overlap_area_m2": c.overlap_area_m2}))
     _write_text_atomic(out / "conflicts.jsonl", "".join(line + "\n" for line in lines))
     return len(found)
+
+
+def _write_intents(out: Path, rows: list[dict], extras: list) -> None:
+    """DIR/intents/<id>_intent.json of every plan that has one (written before its result row, so a
+    plan whose row is there has its intent too)."""
+    for r, e in zip(rows, extras):
+        if e is not None and e[1] is not None:
+            d = out / "intents"
+            d.mkdir(exist_ok=True)
+            _write_text_atomic(d / f"{r['id'].replace(':', '_')}_intent.json", json.dumps(e[1], indent=1) + "\n")
 
 
 def _write_text_atomic(path: Path, text: str) -> None:

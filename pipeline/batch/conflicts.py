@@ -1,12 +1,13 @@
 """Fleet-level strategic conflicts between the plans of a batch: pairs of plans whose space-time
 volumes overlap — in time, then in altitude, then as horizontal polygons.
 
-Volumes (see `sutm.stages.volumes`) are in the batch's one local frame (x east, y north, z up
-[m]); their time windows are shifted by each plan's start time [s]. The candidate search is a
-sweep over the volumes sorted by start time (every pair whose windows overlap is visited once),
-then a vectorized 3-D bounding-box test, and only then the exact polygon intersection (shapely,
-GEOS) on the survivors — the cost is proportional to the pairs that are close in time and space,
-not to the square of the fleet.
+Volumes (`sutm.stages.volumes.tube_volumes`, the construction the F3548 intents use too) are in the
+batch's one local frame (x east, y north, z up [m]); their time windows are shifted by each plan's
+start time [s]. Candidates come from `sutm.stages.volumes.candidate_pairs` (the one search, shared
+with `sutm deconflict`: a time sweep, then altitude bands and bounding boxes, vectorized); only the
+survivors get the exact polygon intersection (shapely, GEOS). Why two callers and not one function
+end to end: the batch's plans share one local frame and need no geodesy, while intents are WGS84
+documents whose outlines are flattened about a frame per pair (pipeline/utm/deconflict.py).
 """
 
 from __future__ import annotations
@@ -14,6 +15,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from sutm.stages.volumes import candidate_pairs
 
 
 @dataclass(frozen=True)
@@ -49,26 +52,6 @@ def volume_table(items: list[tuple[str, float, dict]]) -> VolumeTable:
     return VolumeTable(tuple(ids), cat(plan).astype(np.int64), cat(t0), cat(t1), cat(zl), cat(zh), bbox, polys)
 
 
-def _time_pairs(t0: np.ndarray, t1: np.ndarray, max_pairs: int):
-    """Index pairs (i, j), i != j, with overlapping [t0, t1] windows, each once; yielded in blocks."""
-    order = np.argsort(t0, kind="stable")
-    s0, s1 = t0[order], t1[order]
-    hi = np.searchsorted(s0, s1, side="right")  # j in (i, hi_i) start no later than i ends
-    lo = np.arange(len(s0)) + 1
-    counts = np.maximum(hi - lo, 0)
-    start = 0
-    while start < len(s0):
-        csum = np.cumsum(counts[start:])
-        stop = start + max(1, int(np.searchsorted(csum, max_pairs, side="right")))
-        c = counts[start:stop]
-        if c.sum():
-            i = np.repeat(np.arange(start, stop), c)
-            offs = np.arange(c.sum()) - np.repeat(np.cumsum(c) - c, c)
-            j = lo[i] + offs
-            yield order[i], order[j]
-        start = stop
-
-
 @dataclass(frozen=True)
 class Conflict:
     a: str
@@ -89,14 +72,7 @@ def find_conflicts(tab: VolumeTable, max_pairs: int = 5_000_000) -> list[Conflic
         return []
     geoms = None
     hits_i, hits_j = [], []
-    for i, j in _time_pairs(tab.t0, tab.t1, max_pairs):
-        keep = tab.plan[i] != tab.plan[j]
-        keep &= (tab.z_lo[i] <= tab.z_hi[j]) & (tab.z_lo[j] <= tab.z_hi[i])
-        bi, bj = tab.bbox[i], tab.bbox[j]
-        keep &= (bi[:, 0] <= bj[:, 2]) & (bj[:, 0] <= bi[:, 2]) & (bi[:, 1] <= bj[:, 3]) & (bj[:, 1] <= bi[:, 3])
-        i, j = i[keep], j[keep]
-        if not len(i):
-            continue
+    for i, j in candidate_pairs(tab.plan, tab.t0, tab.t1, tab.z_lo, tab.z_hi, tab.bbox, max_pairs=max_pairs):
         if geoms is None:
             geoms = shapely.polygons([p for p in tab.polygons])
         exact = shapely.intersects(geoms[i], geoms[j])

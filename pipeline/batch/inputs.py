@@ -21,7 +21,7 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..scenario import ScenarioError, _read_yaml
+from ..scenario import ScenarioError, read_yaml as _read_yaml
 
 MAX_JSONL_BYTES = 512 * 2**20   # a JSON-lines file of plans [bytes]
 MAX_LINE_BYTES = 2**20          # one plan line [bytes]

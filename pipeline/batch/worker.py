@@ -1,18 +1,26 @@
 """The per-plan work of `sutm batch`, run inside worker processes (local or Dask).
 
 `screen_chunk` takes a task — a chunk of plans plus the base scenarios they need — and returns one
-result row per plan and the plan's space-time volumes for the fleet-level conflict check. A
-worker process keeps what is expensive to rebuild across tasks: the compiled kernels (numba's
-on-disk cache, loaded once per process) and each base scenario, validated once (its obstacle
-models are reused by every plan flown against it, so a plan only validates its own fields).
+result row per plan, the plan's space-time volumes (local frame, for the fleet conflict check) and,
+when the base scenario has an origin, its F3548 operational intent.
 
-A plan that fails — bad values, a numerical fault, anything — becomes an ERROR row with a one-line
-message; the chunk goes on. Rows hold numbers only (units in the field names: _m, _s).
+A worker process keeps what is expensive to rebuild across tasks (`_BaseContext`, one per base
+scenario and vehicle override): the validated base scenario, its obstacle set (packed once by the
+scan), its LC risk half-spaces and one `PlanEvaluator` (stages/evaluate.py). A plan against a base
+validates only its own fields: the plan schema, then the cross-field checks against the base's
+already-checked obstacles (`check_consistency(..., obstacles=)`), not the whole scenario again.
+
+Per plan: evaluator -> nominal, LC, tube, scan (every numerical check of the pipeline: a
+`NumericalFault` becomes an ERROR row naming the stage and the time); the LC risk figure (the
+Rice-formula whole-flight entry bound, stages/risk.py: a bound for a Gaussian process with LC's
+moments, not a verification); with `mc_runs` >= 2 the Monte Carlo; the verdict by
+`stages.verdict.decide_verdict` (screening without a Monte Carlo is UNVERIFIED at best). A plan
+that fails for any other reason is an ERROR row too; the chunk goes on. Rows hold plain numbers
+(units in the field names: _m, _s).
 """
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import time
 from dataclasses import dataclass
@@ -21,20 +29,18 @@ import numpy as np
 
 from .inputs import BaseScenario, PlanSpec, plan_seed
 
-_BASES: dict[str, object] = {}  # per process: base key -> validated ScenarioFile
-_OBSTACLES: dict[str, object] = {}  # per process: base key -> its ObstacleSet (packed once by the scan)
+_CONTEXTS: dict[tuple, "_BaseContext"] = {}  # per process: (base key, vehicle override) -> context
 
 
 @dataclass(frozen=True)
 class ScreenOptions:
-    """mc_runs: Monte Carlo runs per plan (0: screening only, the LC tube and scan);
-    seed: batch seed (each plan's seed derives from it and the plan id); segment_s: length of
-    the conflict volumes [s]; margin_m: their padding [m]."""
+    """mc_runs: Monte Carlo runs per plan (0: screening only); seed: batch seed (each plan's seed
+    derives from it and the plan id); intents: build the F3548 intent of plans whose base has an
+    origin."""
 
     mc_runs: int = 0
     seed: int = 0
-    segment_s: float = 10.0
-    margin_m: float = 1.0
+    intents: bool = True
 
 
 @dataclass(frozen=True)
@@ -45,25 +51,56 @@ class ChunkTask:
     options: ScreenOptions
 
 
-def _scenario_for(spec: PlanSpec, bases: dict[str, BaseScenario], opts: ScreenOptions):
-    """The validated ScenarioFile of one plan (ScenarioError on bad values)."""
-    from ..scenario import ScenarioFile, parse_scenario
+@dataclass(frozen=True)
+class _BaseContext:
+    scenario: object            # the validated base ScenarioFile (vehicle override applied)
+    obstacles: object           # its ObstacleSet
+    halfspaces: list
+    evaluator: object           # PlanEvaluator of the base's vehicle, grid, beta, check interval
 
-    seed = plan_seed(opts.seed, spec.id)
-    if spec.base is None:
-        data = dict(spec.data)
-        data["seed"] = seed
-        if opts.mc_runs is not None:
-            data["monte_carlo"] = {**(data.get("monte_carlo") or {}), "runs": int(opts.mc_runs)}
-        return parse_scenario(data, spec.source)
-    base = _BASES.get(spec.base)
-    if base is None:
-        b = bases[spec.base]
-        base = parse_scenario(copy.deepcopy(b.data), b.label)
-        _BASES[spec.base] = base
-    fields = {name: getattr(base, name) for name in ScenarioFile.model_fields}
+
+def _context(spec: PlanSpec, bases: dict[str, BaseScenario]) -> _BaseContext:
+    """The cached context of the plan's base scenario (and vehicle override)."""
+    import copy
+    import json
+
+    from ..run import plan_evaluator
+    from ..scenario import parse_scenario, prepare
+    from sutm.stages.risk import obstacle_halfspaces
+
+    vehicle = spec.data.get("vehicle")
+    key = (spec.base, None if vehicle is None else json.dumps(vehicle, sort_keys=True, default=str))
+    ctx = _CONTEXTS.get(key)
+    if ctx is not None:
+        return ctx
+    b = bases[spec.base]
+    data = copy.deepcopy(b.data)
+    if vehicle is not None:
+        if not isinstance(vehicle, dict):
+            from ..scenario import ScenarioError
+
+            raise ScenarioError(spec.source, "vehicle",
+                                f"expected a mapping of vehicle fields (got {type(vehicle).__name__})")
+        data["vehicle"] = {**(data.get("vehicle") or {}), **vehicle}
+    s = parse_scenario(data, b.label if vehicle is None else spec.source)
+    prep = prepare(s, "", b.label)
+    ctx = _BaseContext(scenario=s, obstacles=prep.obstacles, halfspaces=obstacle_halfspaces(prep.obstacles.prisms),
+                       evaluator=plan_evaluator(prep))
+    if len(_CONTEXTS) >= 64:
+        _CONTEXTS.pop(next(iter(_CONTEXTS)))
+    _CONTEXTS[key] = ctx
+    return ctx
+
+
+def _plan_scenario(spec: PlanSpec, ctx: _BaseContext, seed: int, mc_runs: int):
+    """The validated ScenarioFile of a plan against its base (ScenarioError on bad values)."""
+    from pydantic import ValidationError
+
+    from ..scenario import Plan, ScenarioError, _one_altitude_form, check_consistency, explain, format_path
+
+    base = ctx.scenario
     plan = {k: v for k, v in base.plan.model_dump().items()
-            if k in ("blend_time", "start_at_rest", "end_at_rest") and v is not None}
+            if k in ("blend_time", "start_at_rest", "end_at_rest", "start_time") and v is not None}
     d = spec.data
     plan["waypoints"] = d["waypoints"]
     for k in ("speed", "times", "altitude", "blend_time"):
@@ -71,112 +108,176 @@ def _scenario_for(spec: PlanSpec, bases: dict[str, BaseScenario], opts: ScreenOp
             plan[k] = d[k]
     if "altitude" not in d and base.plan.altitude is not None and _is_2d(d["waypoints"]):
         plan["altitude"] = base.plan.altitude
-    fields["plan"] = plan
-    if "vehicle" in d:
-        if not isinstance(d["vehicle"], dict):
-            from ..scenario import ScenarioError
-
-            raise ScenarioError(spec.source, "vehicle", f"expected a mapping of vehicle fields (got {type(d['vehicle']).__name__})")
-        fields["vehicle"] = {**base.vehicle.model_dump(), **d["vehicle"]}
-    fields["name"] = spec.id.replace(":", "_")
-    fields["seed"] = seed
-    fields["monte_carlo"] = {**base.monte_carlo.model_dump(), "runs": int(opts.mc_runs), "keep_samples": 0}
-    return parse_scenario(fields, spec.source)
+    try:
+        p = Plan.model_validate(plan)
+    except ValidationError as exc:
+        err = exc.errors(include_url=False)[0]
+        field, message = explain(err)
+        where = field or format_path(err["loc"])
+        raise ScenarioError(spec.source, where if where.startswith("plan") else f"plan.{where}", message) from None
+    mc = base.monte_carlo.model_copy(update={"runs": int(mc_runs), "keep_samples": 0})
+    s = base.model_copy(update={"plan": p, "seed": seed, "monte_carlo": mc})
+    check_consistency(s, spec.source, obstacles=ctx.obstacles)
+    return _one_altitude_form(s)
 
 
 def _is_2d(wp) -> bool:
     return isinstance(wp, list) and bool(wp) and isinstance(wp[0], list) and len(wp[0]) == 2
 
 
-def _error_row(spec: PlanSpec, stage: str, message: str, seconds: float) -> dict:
+def _error_row(spec: PlanSpec, stage: str, message: str, seconds: float, t: float | None = None) -> dict:
     return {"id": spec.id, "scenario": spec.source, "verdict": "ERROR",
-            "verdict_reasons": [{"code": f"{stage}_error", "message": message}],
+            "verdict_reasons": [{"code": "stage_error", "message": f"a stage failed: {message}"}],
             "min_clearance_m": None, "critical_obstacle": None, "seconds": seconds,
-            "error": {"stage": stage, "message": message}}
+            "error": {"stage": stage, "t_s": t, "message": message}}
+
+
+def entry_bound(ev, check, halfspaces, names):
+    """The Rice-formula whole-flight entry bound (stages/risk.py) of one evaluated flight: LC's
+    position-velocity moments at the checked tube instants (the velocity states when the model has
+    them, else the position rows of the model Jacobian)."""
+    from sutm.stages.risk import rice_entry_bound, velocity_moments
+
+    model, nom, lc, tube = ev.model, check.nominal, check.lc, check.tube
+    idx = np.asarray(tube.index)
+    P = lc.P[idx]
+    if model.velocity_index is not None:
+        J = np.zeros((len(idx), 3, model.n_state))
+        J[:, [0, 1, 2], list(model.velocity_index)] = 1.0
+        vel = nom.x[idx][:, list(model.velocity_index)]
+    else:
+        J = np.array([model.jacobians(nom.x[i], nom.ref[i], ev.params)[0][list(model.position_index)] for i in idx])
+        vel = np.gradient(nom.x[:, list(model.position_index)], nom.t, axis=0)[idx]
+    cpv, cvv = velocity_moments(P, J, model.position_index)
+    return rice_entry_bound(tube.t, tube.center, tube.cov, vel, cpv, cvv, halfspaces, names)
 
 
 def screen_plan(spec: PlanSpec, bases: dict[str, BaseScenario], opts: ScreenOptions):
-    """One plan → (row, volumes or None). Never raises for a bad plan."""
-    from ..run import StageError, prepare, tube_and_scan, _check_finite, _check_psd
-    from ..scenario import ScenarioError
-    from sutm.stages.lc import propagate_covariance
-    from sutm.stages.nominal import simulate_nominal
-    from sutm.stages.volumes import tube_volumes
+    """One plan -> (row, volumes or None, intent dict or None). Never raises for a bad plan."""
+    from ..scenario import ScenarioError, desired_for, initial_covariance, parse_scenario
+    from sutm.stages.checks import NumericalFault
 
     t_start = time.perf_counter()
+    seed = plan_seed(opts.seed, spec.id)
     try:
-        s = _scenario_for(spec, bases, opts)
+        if spec.base is None:
+            data = dict(spec.data)
+            data["seed"] = seed
+            data["monte_carlo"] = {**(data.get("monte_carlo") or {}), "runs": int(opts.mc_runs), "keep_samples": 0}
+            s = parse_scenario(data, spec.source)
+            ctx = _context_of_scenario(s, spec)
+        else:
+            ctx = _context(spec, bases)
+            s = _plan_scenario(spec, ctx, seed, opts.mc_runs)
     except ScenarioError as exc:
-        return _error_row(spec, "input", str(exc), time.perf_counter() - t_start), None
+        return _error_row(spec, "input", str(exc), time.perf_counter() - t_start), None, None
     try:
-        prep = prepare(s, "", spec.source)
-        if spec.base is not None and "obstacles" not in spec.data:  # every plan of a base shares its buildings
-            prep = dataclasses.replace(prep, obstacles=_OBSTACLES.setdefault(spec.base, prep.obstacles))
-        nominal = simulate_nominal(prep.model, prep.params, prep.desired, prep.grid)
-        _check_finite("nominal", nominal.t_fine, nominal.x_fine, "the nominal state")
-        lc = propagate_covariance(prep.model, prep.params, nominal, prep.P0)
-        _check_finite("lc", lc.t, lc.P, "the covariance")
-        _check_psd(lc.t, lc.P)
-        try:
-            tube, scan = tube_and_scan(prep, nominal, lc)
-        except ValueError as exc:
-            raise StageError("tube", str(exc)) from None
+        desired = desired_for(s)
+        ev = ctx.evaluator
+        ref0 = desired.sample(np.array([0.0]))[0]
+        P0 = initial_covariance(s, ev.model, ev.params, ev.model.initial_state(ref0, ev.params), ref0)
+        if not np.array_equal(P0, ev.P0):
+            ev = dataclasses.replace(ev, P0=P0)
+        check = ev.evaluate(desired, ctx.obstacles)
+        bound = entry_bound(ev, check, ctx.halfspaces, ctx.obstacles.names)
         mc = None
         if opts.mc_runs >= 2:
+            from sutm.stages.checks import check_finite
             from sutm.stages.mc import run_monte_carlo
 
-            mc = run_monte_carlo(prep.model, prep.params, nominal, prep.P0, prep.obstacles, int(opts.mc_runs),
-                                 prep.seed, 0)
-            _check_finite("mc", mc.t, mc.cov, "the Monte Carlo covariance")
-        vols = tube_volumes(tube.t, tube.center, tube.cov, tube.c2, opts.segment_s, opts.margin_m)
-    except StageError as exc:
-        return _error_row(spec, exc.stage, str(exc), time.perf_counter() - t_start), None
+            mc = run_monte_carlo(ev.model, ev.params, check.nominal, P0, ctx.obstacles, int(opts.mc_runs), seed, 0)
+            check_finite("mc", mc.t, mc.cov, "the Monte Carlo covariance")
+        from sutm.stages.volumes import tube_volumes
+
+        vols = tube_volumes(check.tube.t, check.tube.center, check.tube.cov, float(np.sqrt(check.tube.c2)))
+        intent = _intent(s, spec, check.tube) if opts.intents else None
+    except NumericalFault as exc:
+        return _error_row(spec, exc.stage, exc.message, time.perf_counter() - t_start, exc.t), None, None
     except Exception as exc:  # noqa: BLE001 - one bad plan never stops the fleet
-        return _error_row(spec, "internal", f"{type(exc).__name__}: {exc}", time.perf_counter() - t_start), None
-    row = _row(spec, prep, scan, mc)
+        return _error_row(spec, "internal", f"{type(exc).__name__}: {exc}", time.perf_counter() - t_start), None, None
+    row = _row(spec, s, desired, check.scan, bound, mc, seed)
     row["seconds"] = time.perf_counter() - t_start
-    return row, vols
+    return row, vols, intent
 
 
-def _row(spec: PlanSpec, prep, scan, mc) -> dict:
-    from .verdict import plan_verdict
+def _context_of_scenario(s, spec: PlanSpec) -> _BaseContext:
+    """A whole-scenario plan (its own obstacles): a fresh context (not cached)."""
+    from ..run import plan_evaluator
+    from ..scenario import prepare
+    from sutm.stages.risk import obstacle_halfspaces
 
-    s = prep.scenario
+    prep = prepare(s, "", spec.source)
+    return _BaseContext(scenario=s, obstacles=prep.obstacles, halfspaces=obstacle_halfspaces(prep.obstacles.prisms),
+                        evaluator=plan_evaluator(prep))
+
+
+def _intent(s, spec: PlanSpec, tube) -> dict | None:
+    """The plan's F3548 operational intent (None without an origin in the base scenario)."""
+    import datetime as _dt
+
+    if getattr(s, "origin", None) is None:
+        return None
+    from ..utm.intent import build_intent
+    from ..utm.schema import start_datetime
+
+    if spec.start_time is not None:
+        t0 = _dt.datetime.fromtimestamp(spec.start_time, _dt.timezone.utc)
+    else:
+        t0 = start_datetime(s.plan.start_time)
+    info = {"provenance": {"tool": "sutm batch", "plan_id": spec.id, "source": spec.source,
+                           "method": "linear covariance (Berning et al. 2020) beta-tube"},
+            "verdict": "screening (see results.jsonl)"}
+    return build_intent(tube.t, tube.center, tube.cov, tube.beta, s.origin.frame, t0, sutm=info)
+
+
+def _row(spec: PlanSpec, s, desired, scan, bound, mc, seed: int) -> dict:
+    from sutm.stages.verdict import VerdictEvidence, decide_verdict, tube_violations
+
     clear = np.where(np.isfinite(scan.clearance), scan.clearance, np.inf)
     k = int(np.argmin(clear)) if len(clear) else -1
-    violations = [{"obstacle": scan.names[i], "first_t_s": float(scan.first_violation_t[i]),
-                   "last_t_s": float(scan.last_violation_t[i]), "clearance_m": float(scan.clearance[i])}
-                  for i in np.flatnonzero(np.isfinite(scan.first_violation_t))]
-    wp = np.asarray(prep.desired.corner_times)
-    verdict, reasons, verification = plan_verdict(scan, mc, s)
+    found = k >= 0 and bool(np.isfinite(clear[k]))
+    viol = tube_violations(scan.names, scan.first_violation_t, scan.last_violation_t)
+    ev = VerdictEvidence(tube_clear=bool(scan.safe), budget=1.0 - float(s.beta), tube_violations=viol,
+                         mc_ran=mc is not None, mc_runs=int(mc.runs) if mc is not None else 0,
+                         mc_obstacle_names=tuple(mc.obstacle_names) if mc is not None else (),
+                         mc_obstacle_counts=tuple(int(c) for c in mc.collision_count) if mc is not None else (),
+                         mc_diverged=int(mc.n_diverged) if mc is not None else 0)
+    v = decide_verdict(ev)
+    o = int(np.argmax(bound.per_obstacle)) if len(bound.per_obstacle) else -1
+    wp = np.asarray(desired.corner_times)
     return {
         "id": spec.id,
         "scenario": spec.source,
-        "verdict": verdict,
-        "verdict_reasons": reasons,
-        "min_clearance_m": float(clear[k]) if k >= 0 and np.isfinite(clear[k]) else None,
-        "critical_obstacle": scan.names[k] if k >= 0 and np.isfinite(clear[k]) else None,
-        "critical_t_s": float(scan.clearance_t[k]) if k >= 0 and np.isfinite(clear[k]) else None,
-        "violations": violations,
+        "verdict": v.verdict,
+        "verdict_reasons": [{"code": c, "message": m} for c, m in v.reasons],
+        "min_clearance_m": float(clear[k]) if found else None,
+        "critical_obstacle": scan.names[k] if found else None,
+        "critical_t_s": float(scan.clearance_t[k]) if found else None,
+        "violations": [{"obstacle": x.obstacle, "first_t_s": x.t_first, "last_t_s": x.t_last} for x in viol],
+        "lc_risk": {"entry_bound_any": float(bound.any),
+                    "entry_bound_max_obstacle": scan.names[o] if o >= 0 and bound.per_obstacle[o] > 0 else None,
+                    "entry_bound_max": float(bound.per_obstacle[o]) if o >= 0 else 0.0,
+                    "kind": "Rice whole-flight entry bound for a Gaussian process with LC's moments "
+                            "(a screening figure: LC can underestimate the variance)"},
         "duration_s": float(wp[-1] - wp[0]),
-        "seed": int(prep.seed),
+        "seed": int(seed),
         "start_time": spec.start_time,
-        "verification": verification,
+        "verification": v.verification if mc is not None else None,
         "error": None,
     }
 
 
 def screen_chunk(task: ChunkTask) -> tuple[int, list[dict], list, dict]:
-    """Screen every plan of a task: (task index, rows, volumes per row (None for ERROR rows),
-    worker stats {pid, peak_rss_mb})."""
+    """Screen every plan of a task: (task index, rows, (volumes, intent) per row (None for ERROR
+    rows), worker stats {pid, peak_rss_mb})."""
     import os
     import resource
 
     bases = {b.key: b for b in task.bases}
-    rows, vols = [], []
+    rows, extras = [], []
     for spec in task.plans:
-        r, v = screen_plan(spec, bases, task.options)
+        r, v, intent = screen_plan(spec, bases, task.options)
         rows.append(r)
-        vols.append(None if v is None else (v.t0, v.t1, v.z_lo, v.z_hi, v.polygons))
+        extras.append(None if v is None else (v.as_row(), intent))
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
-    return task.index, rows, vols, {"pid": os.getpid(), "peak_rss_mb": peak}
+    return task.index, rows, extras, {"pid": os.getpid(), "peak_rss_mb": peak}

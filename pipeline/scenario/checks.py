@@ -119,8 +119,10 @@ def check_one_altitude(s: ScenarioFile, pts: np.ndarray, fail) -> None:
                                f"check this plan without replanning")
 
 
-def check_consistency(s: ScenarioFile, label: str) -> None:
-    """Cross-field checks that the per-field schema cannot express."""
+def check_consistency(s: ScenarioFile, label: str, obstacles: ObstacleSet | None = None) -> None:
+    """Cross-field checks that the per-field schema cannot express. `obstacles`: the scenario's
+    obstacles, already validated (a plan flown against a checked base scenario): the per-obstacle
+    checks are skipped and the plan is checked against this set instead of a rebuilt one."""
     def fail(field, msg):
         raise ScenarioError(label, field, msg)
 
@@ -186,7 +188,7 @@ def check_consistency(s: ScenarioFile, label: str) -> None:
             fail(format_path(("initial", "std", name)),
                  f"unknown state (expected one of the {s.vehicle.type} states: {', '.join(model.state_names)})")
     names: dict[str, int] = {}
-    for i, ob in enumerate(s.obstacles):
+    for i, ob in enumerate(s.obstacles if obstacles is None else ()):
         where = f"obstacles[{i}]"
         if (ob.box is None) == (ob.polygon is None):
             fail(where, "expected exactly one of 'box' or 'polygon'")
@@ -207,7 +209,7 @@ def check_consistency(s: ScenarioFile, label: str) -> None:
             if problem:
                 fail(f"{where}.polygon", f"expected a convex footprint; it {problem}")
     if s.obstacles:
-        obstacles = obstacle_set(s)
+        obstacles = obstacle_set(s) if obstacles is None else obstacles
         check_one_altitude(s, pts, fail)
         check_endpoints(s, pts, obstacles, fail)
     extra = VEHICLES[s.vehicle.type].check_plan

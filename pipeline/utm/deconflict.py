@@ -8,8 +8,9 @@ not InterUSS's equirectangular sphere (13-20 cm off at 1 km). Precision as F3548
 IntersectionMinimumPrecisionCm = 1: volumes closer than TOLERANCE_M (1 cm, horizontally, in
 altitude and in time as 1 cm / 1 ms) count as overlapping, so an overlap of >= 1 cm is always
 found and a separation of > 1 cm is reported clear. Circle outlines become circumscribed
-64-gons. Many intents: an STRtree over the volumes' lat/lng bounding boxes (padded) finds the
-candidate pairs, then time and altitude are filtered vectorized and only survivors are intersected.
+64-gons. Many intents: `sutm.stages.volumes.candidate_pairs` (the one search, shared with
+`sutm batch`: a sweep over the time windows, then altitude bands and the volumes' padded lat/lng
+bounding boxes, vectorized) finds the candidate pairs; only survivors are intersected.
 """
 
 from __future__ import annotations
@@ -21,7 +22,8 @@ from pathlib import Path
 
 import numpy as np
 import shapely
-from shapely import STRtree
+
+from sutm.stages.volumes import candidate_pairs
 
 from .geodesy import LocalFrame
 from .intent import parse_rfc3339, validate_intent
@@ -107,21 +109,18 @@ def find_conflicts(intents: list[dict]) -> list[Conflict]:
     vols = _volumes(intents)
     if len(vols) < 2:
         return []
-    boxes = shapely.box([v.lng.min() - _BOX_PAD_DEG for v in vols], [v.lat.min() - _BOX_PAD_DEG for v in vols],
-                        [v.lng.max() + _BOX_PAD_DEG for v in vols], [v.lat.max() + _BOX_PAD_DEG for v in vols])
-    tree = STRtree(boxes)
-    ia, ib = tree.query(boxes, predicate="intersects")
     owner = np.array([v.intent for v in vols])
-    keep = (ia < ib) & (owner[ia] != owner[ib])
-    ia, ib = ia[keep], ib[keep]
     t0 = np.array([v.t0 for v in vols])
     t1 = np.array([v.t1 for v in vols])
     z0 = np.array([v.z0 for v in vols])
     z1 = np.array([v.z1 for v in vols])
-    ok = ((t0[ia] <= t1[ib] + TIME_TOLERANCE_S) & (t0[ib] <= t1[ia] + TIME_TOLERANCE_S)
-          & (z0[ia] <= z1[ib] + TOLERANCE_M) & (z0[ib] <= z1[ia] + TOLERANCE_M))
+    bbox = np.array([[v.lng.min(), v.lat.min(), v.lng.max(), v.lat.max()] for v in vols])
+    blocks = list(candidate_pairs(owner, t0, t1, z0, z1, bbox, tol_t=TIME_TOLERANCE_S, tol_z=TOLERANCE_M,
+                                  pad=_BOX_PAD_DEG))
+    ia = np.concatenate([i for i, _ in blocks]) if blocks else np.zeros(0, np.int64)
+    ib = np.concatenate([j for _, j in blocks]) if blocks else np.zeros(0, np.int64)
     out = []
-    for a, b in zip(ia[ok], ib[ok]):
+    for a, b in zip(ia, ib):
         va, vb = vols[a], vols[b]
         area, sep = _pair(va, vb)
         if sep > TOLERANCE_M:

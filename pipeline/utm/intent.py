@@ -4,7 +4,8 @@ Pure: inputs are the tube (times t (N,) [s], centres (N,3) ENU [m], position cov
 (N,3,3) [m^2], beta), the local frame, the start time and the margins; output is the JSON
 dict `{"volumes", "off_nominal_volumes", "priority", "sutm"}`.
 
-Construction (all conservative):
+Construction (all conservative; the local volumes are sutm.stages.volumes', shared with the
+fleet conflict check of `sutm batch`, converted here to WGS84):
 * per instant the horizontal projection of the 3-D beta ellipsoid (c^2 = chi2_3 quantile, the
   tube's) is the ellipse u^T S_xy^-1 u <= c^2; it lies inside the affine image of the regular
   k-gon circumscribing the unit circle (vertex radius 1/cos(pi/k)) under c*chol(S_xy);
@@ -36,7 +37,8 @@ import numpy as np
 import shapely
 import shapely.ops
 from scipy.stats import chi2
-from shapely.geometry import MultiPoint
+
+from sutm.stages.volumes import VolumeConfig, tube_volumes
 
 from .geodesy import LocalFrame
 
@@ -59,6 +61,12 @@ class IntentConfig:
     off_nominal_risk_factor: float = 0.01
     priority: int = 0
 
+    def volume_config(self) -> VolumeConfig:
+        """The geometric knobs, for the shared construction."""
+        return VolumeConfig(margin_m=self.margin_m, sides=self.sides, max_segment_s=self.max_segment_s,
+                            max_segment_m=self.max_segment_m, max_edge_m=self.max_edge_m, v_min=self.v_min,
+                            max_time_pad_s=self.max_time_pad_s, clock_margin_s=self.clock_margin_s)
+
 
 def rfc3339(t: _dt.datetime, up: bool = False) -> str:
     """UTC time as RFC 3339 with milliseconds and 'Z', rounded down (or up)."""
@@ -79,55 +87,23 @@ def parse_rfc3339(s: str) -> _dt.datetime:
     return t
 
 
-def _segments(t: np.ndarray, centre: np.ndarray, max_s: float, max_m: float) -> list[tuple[int, int]]:
-    """Index ranges [a, b] (inclusive, consecutive ones share an index) covering 0..N-1."""
-    n = len(t)
-    if n == 1:
-        return [(0, 0)]
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centre[:, :2], axis=0), axis=1))])
-    out, a = [], 0
-    while a < n - 1:
-        b = a + 1
-        while b < n - 1 and t[b + 1] - t[a] <= max_s and s[b + 1] - s[a] <= max_m:
-            b += 1
-        out.append((a, b))
-        a = b
-    return out
-
-
 def _volumes(t, centre, cov, c, frame: LocalFrame, t0: _dt.datetime, cfg: IntentConfig,
              margin: float, max_s: float, max_m: float) -> tuple[list[dict], list[np.ndarray]]:
-    n = len(t)
-    k = cfg.sides
-    Sxy = cov[:, :2, :2] + np.eye(2) * 1e-12 * max(1.0, float(np.abs(cov).max()))
-    L = np.linalg.cholesky(Sxy)
-    ang = 2 * np.pi * (np.arange(k) + 0.5) / k
-    unit = np.column_stack([np.cos(ang), np.sin(ang)]) / math.cos(math.pi / k)      # (k,2)
-    pts = centre[:, None, :2] + c * np.einsum("nij,kj->nki", L, unit)               # (n,k,2)
-    vhalf = c * np.sqrt(np.maximum(cov[:, 2, 2], 0.0))
-    vel = np.gradient(centre, t, axis=0) if n > 1 else np.zeros_like(centre)
-    speed = np.linalg.norm(vel[:, :2], axis=1)
-    along = np.where(speed[:, None] > 1e-9, vel[:, :2] / np.maximum(speed, 1e-9)[:, None], 0.0)
-    sig_along = np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", along, cov[:, :2, :2], along), 0.0))
-    pad = np.minimum(c * sig_along / np.maximum(speed, cfg.v_min), cfg.max_time_pad_s)
-    vols, outlines = [], []
-    for a, b in _segments(t, centre, max_s, max_m):
-        hull = MultiPoint(pts[a:b + 1].reshape(-1, 2)).convex_hull.buffer(margin, join_style="mitre")
-        hull = shapely.segmentize(hull, cfg.max_edge_m)
-        xy = np.asarray(shapely.get_coordinates(hull.exterior))[:-1]
-        z_lo = float(np.min(centre[a:b + 1, 2] - vhalf[a:b + 1])) - margin
-        z_hi = float(np.max(centre[a:b + 1, 2] + vhalf[a:b + 1])) + margin
+    """The local volumes of the tube (sutm.stages.volumes, the one construction) in WGS84."""
+    local = tube_volumes(t, centre, cov, c, cfg.volume_config(), margin, max_s, max_m)
+    vols = []
+    for xy, z_lo, z_hi, ta, tb in zip(local.polygons, local.z_lo, local.z_hi, local.t0, local.t1):
         m = len(xy)
         # ellipsoidal height at fixed ENU z grows with the distance from the origin's vertical:
         # its maximum over the convex outline is at a vertex, its minimum at the point nearest
         # the origin (the origin itself when inside)
-        near = np.asarray(shapely.get_coordinates(shapely.ops.nearest_points(hull, shapely.Point(0.0, 0.0))[0]))[0]
+        near = np.asarray(shapely.get_coordinates(shapely.ops.nearest_points(shapely.Polygon(xy),
+                                                                             shapely.Point(0.0, 0.0))[0]))[0]
         enu = np.concatenate([np.column_stack([xy, np.full(m, z_lo)]), np.column_stack([xy, np.full(m, z_hi)]),
                               [[near[0], near[1], z_lo]]])
         lat, lon, h = frame.to_geodetic(enu)
-        p = float(np.max(pad[a:b + 1])) + cfg.clock_margin_s
-        ts = t0 + _dt.timedelta(seconds=float(t[a]) - p)
-        te = t0 + _dt.timedelta(seconds=float(t[b]) + p)
+        ts = t0 + _dt.timedelta(seconds=float(ta))
+        te = t0 + _dt.timedelta(seconds=float(tb))
         vols.append({
             "volume": {
                 "outline_polygon": {"vertices": [{"lat": float(la), "lng": float(lo)}
@@ -140,8 +116,7 @@ def _volumes(t, centre, cov, c, frame: LocalFrame, t0: _dt.datetime, cfg: Intent
             "time_start": {"value": rfc3339(ts), "format": "RFC3339"},
             "time_end": {"value": rfc3339(te, up=True), "format": "RFC3339"},
         })
-        outlines.append(xy)
-    return vols, outlines
+    return vols, list(local.polygons)
 
 
 def _fit(t, centre, cov, c, frame, t0, cfg, margin):
