@@ -1,7 +1,9 @@
 """Fleet screening (`sutm batch`): throughput, scaling over local workers, conflict check, memory.
 
 Plans: a day of deliveries across the bundled city (scripts/make_day.py), screened against
-scenarios/city.yaml (nominal + LC + tube + scan per plan, no Monte Carlo). Rates are given both
+scenarios/city.yaml (nominal + LC + tube + scan + the Rice LC risk bound + conflict volumes per
+plan, no Monte Carlo). The rows record the machine's load average: on the shared 2-core machine
+the absolute rates are lower bounds, the ratios (2 vs 1 workers) are what to compare. Rates are given both
 for the whole batch and in steady state (after the first task returned: worker start-up, which
 loads the compiled kernels, excluded). The single-process row runs the same per-plan function in
 this process; the efficiency row compares 2 workers with 1 in the same run.
@@ -13,6 +15,8 @@ import importlib.util
 import tempfile
 import time
 from pathlib import Path
+
+import os
 
 import numpy as np
 
@@ -39,7 +43,8 @@ def run(quick: bool = False) -> list[dict]:
     from sutm.pipeline.batch.worker import ScreenOptions, screen_plan
 
     base = ROOT / "scenarios" / "city.yaml"
-    n = 300 if quick else 2000
+    n = 300 if quick else int(os.environ.get("SUTM_BENCH_BATCH_PLANS", "2000"))
+    load = os.getloadavg()[0]
     out = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -48,19 +53,20 @@ def run(quick: bool = False) -> list[dict]:
         opts = ScreenOptions()
         for p in inp.plans[:5]:
             screen_plan(p, inp.bases, opts)  # warm
-        m = min(len(inp.plans), 200 if quick else 500)
+        m = min(len(inp.plans), 100 if quick else 300)
         t0 = time.perf_counter()
         for p in inp.plans[:m]:
             screen_plan(p, inp.bases, opts)
         single = m / (time.perf_counter() - t0)
-        out.append(row("batch screening, one process (city, no MC)", single, "plans/s", "", None, plans=m))
+        out.append(row("batch screening, one process (city, no MC)", single, "plans/s", "", None, plans=m,
+                       load_average=load))
         reps = {}
         for w in (1, 2):
             reps[w] = run_batch([plans], BatchOptions(out_dir=tmp / f"w{w}", workers=w, conflicts=False), base=base)
         r2 = reps[2]
         out.append(row("batch screening, 2 local workers, steady state", r2.steady_rate, "plans/s", ">= 200",
                        r2.steady_rate >= 200, whole_batch_plans_per_s=r2.rate, plans=r2.done,
-                       single_process_plans_per_s=single))
+                       single_process_plans_per_s=single, load_average=os.getloadavg()[0]))
         eff = reps[2].steady_rate / (2 * reps[1].steady_rate)
         out.append(row("batch scaling efficiency, 2 vs 1 workers", 100 * eff, "%", ">= 80 %", eff >= 0.8,
                        one_worker_plans_per_s=reps[1].steady_rate, two_workers_plans_per_s=r2.steady_rate))

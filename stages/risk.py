@@ -23,6 +23,7 @@ window (`windowed`). See `decorrelation_window` for the window rule. Units: metr
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -79,6 +80,7 @@ def clopper_pearson_interval(k, n, confidence: float = CONFIDENCE):
     return cp_lower(k, n, c), cp_upper(k, n, c)
 
 
+@functools.lru_cache(maxsize=1024)  # pure; the verdict asks it for the same budget for every plan of a fleet
 def runs_needed(p_budget: float, k: int = 0, confidence: float = CONFIDENCE) -> int:
     """Smallest n with cp_upper(k, n) <= p_budget: the runs needed to certify the budget when k
     events are seen (k = 0: ceil(ln(1 - confidence) / ln(1 - p_budget)))."""

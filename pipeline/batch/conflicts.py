@@ -74,7 +74,9 @@ def find_conflicts(tab: VolumeTable, max_pairs: int = 5_000_000) -> list[Conflic
     hits_i, hits_j = [], []
     for i, j in candidate_pairs(tab.plan, tab.t0, tab.t1, tab.z_lo, tab.z_hi, tab.bbox, max_pairs=max_pairs):
         if geoms is None:
-            geoms = shapely.polygons([p for p in tab.polygons])
+            sizes = np.array([len(p) for p in tab.polygons])
+            closed = np.concatenate([np.vstack([p, p[:1]]) for p in tab.polygons])  # rings closed
+            geoms = shapely.polygons(shapely.linearrings(closed, indices=np.repeat(np.arange(len(sizes)), sizes + 1)))
         exact = shapely.intersects(geoms[i], geoms[j])
         hits_i.append(i[exact])
         hits_j.append(j[exact])
