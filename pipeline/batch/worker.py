@@ -64,9 +64,7 @@ def _context(spec: PlanSpec, bases: dict[str, BaseScenario]) -> _BaseContext:
     import copy
     import json
 
-    from ..run import plan_evaluator
-    from ..scenario import parse_scenario, prepare
-    from sutm.stages.risk import obstacle_halfspaces
+    from ..scenario import parse_scenario
 
     vehicle = spec.data.get("vehicle")
     key = (spec.base, None if vehicle is None else json.dumps(vehicle, sort_keys=True, default=str))
@@ -82,10 +80,7 @@ def _context(spec: PlanSpec, bases: dict[str, BaseScenario]) -> _BaseContext:
             raise ScenarioError(spec.source, "vehicle",
                                 f"expected a mapping of vehicle fields (got {type(vehicle).__name__})")
         data["vehicle"] = {**(data.get("vehicle") or {}), **vehicle}
-    s = parse_scenario(data, b.label if vehicle is None else spec.source)
-    prep = prepare(s, "", b.label)
-    ctx = _BaseContext(scenario=s, obstacles=prep.obstacles, halfspaces=obstacle_halfspaces(prep.obstacles.prisms),
-                       evaluator=plan_evaluator(prep))
+    ctx = _make_context(parse_scenario(data, b.label if vehicle is None else spec.source), b.label)
     if len(_CONTEXTS) >= 64:
         _CONTEXTS.pop(next(iter(_CONTEXTS)))
     _CONTEXTS[key] = ctx
@@ -165,7 +160,7 @@ def screen_plan(spec: PlanSpec, bases: dict[str, BaseScenario], opts: ScreenOpti
             data["seed"] = seed
             data["monte_carlo"] = {**(data.get("monte_carlo") or {}), "runs": int(opts.mc_runs), "keep_samples": 0}
             s = parse_scenario(data, spec.source)
-            ctx = _context_of_scenario(s, spec)
+            ctx = _make_context(s, spec.source)  # its own obstacles: not cached
         else:
             ctx = _context(spec, bases)
             s = _plan_scenario(spec, ctx, seed, opts.mc_runs)
@@ -200,13 +195,13 @@ def screen_plan(spec: PlanSpec, bases: dict[str, BaseScenario], opts: ScreenOpti
     return row, vols, intent
 
 
-def _context_of_scenario(s, spec: PlanSpec) -> _BaseContext:
-    """A whole-scenario plan (its own obstacles): a fresh context (not cached)."""
+def _make_context(s, label: str) -> _BaseContext:
+    """The evaluation context of a validated scenario: its obstacles, half-spaces and evaluator."""
     from ..run import plan_evaluator
     from ..scenario import prepare
     from sutm.stages.risk import obstacle_halfspaces
 
-    prep = prepare(s, "", spec.source)
+    prep = prepare(s, "", label)
     return _BaseContext(scenario=s, obstacles=prep.obstacles, halfspaces=obstacle_halfspaces(prep.obstacles.prisms),
                         evaluator=plan_evaluator(prep))
 
