@@ -12,6 +12,7 @@ documents whose outlines are flattened about a frame per pair (pipeline/utm/deco
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,10 +46,17 @@ def volume_table(items: list[tuple[str, float, dict]]) -> VolumeTable:
         t1.append(np.asarray(v["t1"], float) + start)
         zl.append(np.asarray(v["z_lo"], float))
         zh.append(np.asarray(v["z_hi"], float))
-        polys.extend(np.asarray(p, float) for p in v["polygons"])
+        polys.extend(v["polygons"])
     cat = (lambda a: np.concatenate(a) if a else np.zeros(0))
-    bbox = np.array([[p[:, 0].min(), p[:, 1].min(), p[:, 0].max(), p[:, 1].max()] for p in polys]) if polys \
-        else np.zeros((0, 4))
+    bbox = np.zeros((0, 4))
+    if polys:
+        sizes = np.fromiter((len(p) for p in polys), np.int64, len(polys))
+        flat = itertools.chain.from_iterable(itertools.chain.from_iterable(polys))  # x0, y0, x1, ...
+        xy = np.fromiter(flat, float, 2 * int(sizes.sum())).reshape(-1, 2)
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        bbox = np.column_stack([np.minimum.reduceat(xy[:, 0], starts), np.minimum.reduceat(xy[:, 1], starts),
+                                np.maximum.reduceat(xy[:, 0], starts), np.maximum.reduceat(xy[:, 1], starts)])
+        polys = np.split(xy, np.cumsum(sizes)[:-1])
     return VolumeTable(tuple(ids), cat(plan).astype(np.int64), cat(t0), cat(t1), cat(zl), cat(zh), bbox, polys)
 
 
@@ -74,9 +82,9 @@ def find_conflicts(tab: VolumeTable, max_pairs: int = 5_000_000) -> list[Conflic
     hits_i, hits_j = [], []
     for i, j in candidate_pairs(tab.plan, tab.t0, tab.t1, tab.z_lo, tab.z_hi, tab.bbox, max_pairs=max_pairs):
         if geoms is None:
-            sizes = np.array([len(p) for p in tab.polygons])
-            closed = np.concatenate([np.vstack([p, p[:1]]) for p in tab.polygons])  # rings closed
-            geoms = shapely.polygons(shapely.linearrings(closed, indices=np.repeat(np.arange(len(sizes)), sizes + 1)))
+            sizes = np.fromiter((len(p) for p in tab.polygons), np.int64, len(tab.polygons))
+            rings = shapely.linearrings(np.concatenate(tab.polygons), indices=np.repeat(np.arange(len(sizes)), sizes))
+            geoms = shapely.polygons(rings)  # (linearrings closes each ring)
         exact = shapely.intersects(geoms[i], geoms[j])
         hits_i.append(i[exact])
         hits_j.append(j[exact])
@@ -95,16 +103,14 @@ def find_conflicts(tab: VolumeTable, max_pairs: int = 5_000_000) -> list[Conflic
     i, j, key = i[order], j[order], key[order]
     first = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
     bounds = np.r_[first, len(key)]
-    out = []
-    for a, b in zip(bounds[:-1], bounds[1:]):
-        ii, jj = i[a:b], j[a:b]
-        f_i, f_j = int(ii[0]), int(jj[0])
-        area = float(shapely.area(shapely.intersection(geoms[f_i], geoms[f_j])))
-        out.append(Conflict(
-            a=tab.ids[tab.plan[f_i]], b=tab.ids[tab.plan[f_j]],
-            t_start=float(np.maximum(tab.t0[ii], tab.t0[jj]).min()),
-            t_end=float(np.minimum(tab.t1[ii], tab.t1[jj]).max()),
-            volume_pairs=int(b - a), first_volumes=(f_i, f_j),
-            z_overlap_m=(float(max(tab.z_lo[f_i], tab.z_lo[f_j])), float(min(tab.z_hi[f_i], tab.z_hi[f_j]))),
-            overlap_area_m2=area))
-    return out
+    fi, fj = i[first], j[first]  # the earliest overlapping pair of volumes of each pair of plans
+    area = shapely.area(shapely.intersection(geoms[fi], geoms[fj]))
+    t_start = np.minimum.reduceat(np.maximum(tab.t0[i], tab.t0[j]), first)
+    t_end = np.maximum.reduceat(np.minimum(tab.t1[i], tab.t1[j]), first)
+    z_lo = np.maximum(tab.z_lo[fi], tab.z_lo[fj])
+    z_hi = np.minimum(tab.z_hi[fi], tab.z_hi[fj])
+    count = np.diff(bounds)
+    return [Conflict(a=tab.ids[tab.plan[x]], b=tab.ids[tab.plan[y]], t_start=float(ts), t_end=float(te),
+                     volume_pairs=int(n), first_volumes=(int(x), int(y)), z_overlap_m=(float(zl), float(zh)),
+                     overlap_area_m2=float(ar))
+            for x, y, ts, te, n, zl, zh, ar in zip(fi, fj, t_start, t_end, count, z_lo, z_hi, area)]
