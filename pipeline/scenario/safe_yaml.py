@@ -2,7 +2,8 @@
 
 The file is read only up to `MAX_FILE_BYTES`; a pass over the YAML event stream (iterative, no
 recursion, no construction) rejects nesting deeper than `MAX_DEPTH`, more than `MAX_NODES` values
-once aliases are expanded (YAML bombs), recursive aliases, duplicate keys and integer literals too
+once aliases are expanded, more than `MAX_ALIAS_NODES` of them reached through aliases (YAML bombs,
+rejected before anything is built), recursive aliases, duplicate keys and integer literals too
 long to convert. A decoded mapping handed to `parse_scenario` directly gets the same depth/size
 walk (`check_tree`).
 """
@@ -14,7 +15,7 @@ from pathlib import Path
 import yaml
 
 from .errors import ScenarioError, format_path
-from .fields import MAX_DEPTH, MAX_FILE_BYTES, MAX_INT_DIGITS, MAX_ITEMS, MAX_NODES
+from .fields import MAX_ALIAS_NODES, MAX_DEPTH, MAX_FILE_BYTES, MAX_INT_DIGITS, MAX_ITEMS, MAX_NODES
 
 _LOADER_BASE = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # libyaml when available (faster)
 
@@ -49,13 +50,15 @@ class _Fail(Exception):
 def _scan_yaml(text: str, find: tuple[int, int] | None = None):
     """One pass over the YAML events (no recursion, no construction): depth, expanded size,
     recursive aliases, duplicate keys, integer literal length. Raises _Fail(path, message).
-    With `find=(line, column)` (0-based), returns the path of the node starting there instead."""
+    Returns the number of values once aliases are expanded; with `find=(line, column)` (0-based),
+    the path of the node starting there instead (None if there is none)."""
     E = yaml.events
     stack: list[list] = []  # [kind 'map'|'seq', path, index-or-expect_key, keys{}, current key, anchor]
     anchor_size: dict[str, int] = {}
     open_anchors: set[str] = set()
     sizes: list[int] = []   # expanded node count per open collection
     total = 0
+    aliased = 0   # values reached through aliases, expanded
     aliases = False
     loader = _LOADER_BASE(text)
     try:
@@ -95,6 +98,10 @@ def _scan_yaml(text: str, find: tuple[int, int] | None = None):
                 if ev.anchor in open_anchors:
                     raise _Fail(path, f"expected no recursive alias (*{ev.anchor} refers to a node that contains it)")
                 size = anchor_size.get(ev.anchor, 1)
+                aliased += size
+                if aliased > MAX_ALIAS_NODES:
+                    raise _Fail(path, f"expected at most {MAX_ALIAS_NODES:,} values reached through YAML "
+                                      f"aliases (a YAML bomb?)")
             elif isinstance(ev, E.ScalarEvent):
                 size = 1
                 tag = ev.tag
@@ -135,7 +142,7 @@ def _scan_yaml(text: str, find: tuple[int, int] | None = None):
             _after_node(stack)
     finally:
         loader.dispose()
-    return None
+    return None if find is not None else total
 
 
 def _after_node(stack) -> None:
@@ -146,6 +153,13 @@ def _after_node(stack) -> None:
 
 
 def read_yaml(path: Path) -> tuple[dict, str]:
+    """Read, bound-check and decode a YAML file: (mapping, text)."""
+    text = read_text(path)
+    return decode(text, str(path)), text
+
+
+def read_text(path: Path) -> str:
+    """The file's text: at most MAX_FILE_BYTES, UTF-8 (one-line errors otherwise)."""
     label = str(path)
     try:
         with open(path, "rb") as fh:
@@ -164,6 +178,11 @@ def read_yaml(path: Path) -> tuple[dict, str]:
     except UnicodeDecodeError as exc:
         raise ScenarioError(label, "(file)", f"expected UTF-8 text (got byte 0x{raw[exc.start]:02x} "
                                              f"at offset {exc.start})") from None
+    return text
+
+
+def decode(text: str, label: str) -> dict:
+    """The mapping of a YAML text, after the bounded event pass (one-line errors otherwise)."""
     try:
         _scan_yaml(text)
         data = yaml.load(text, Loader=_Loader)  # noqa: S506 - a safe loader
@@ -190,7 +209,7 @@ def read_yaml(path: Path) -> tuple[dict, str]:
     if not isinstance(data, dict):
         got = "an empty file" if data is None else f"a {type(data).__name__}"
         raise ScenarioError(label, "(top level)", f"expected a mapping of fields (got {got})")
-    return data, text
+    return data
 
 
 def check_tree(data, label: str) -> None:
