@@ -163,8 +163,10 @@ def check_obstacles(tab: ObstacleTable, fail) -> None:
         _check_one_obstacle(tab, i, first, fail)
 
 
-def check_consistency(s: ScenarioFile, label: str) -> None:
-    """Cross-field checks that the per-field schema cannot express."""
+def check_consistency(s: ScenarioFile, label: str, obstacles: ObstacleSet | None = None) -> None:
+    """Cross-field checks that the per-field schema cannot express. `obstacles`: the scenario's
+    obstacles, already validated (a plan flown against a checked base scenario): the per-obstacle
+    checks are skipped and the plan is checked against this set instead of a rebuilt one."""
     def fail(field, msg):
         raise ScenarioError(label, field, msg)
 
@@ -229,10 +231,10 @@ def check_consistency(s: ScenarioFile, label: str) -> None:
         if name not in model.state_names:
             fail(format_path(("initial", "std", name)),
                  f"unknown state (expected one of the {s.vehicle.type} states: {', '.join(model.state_names)})")
-    if len(s.obstacles):
+    if len(s.obstacles) and obstacles is None:
         check_obstacles(ObstacleTable.from_models(s.obstacles), fail)
     if s.obstacles:
-        obstacles = obstacle_set(s)
+        obstacles = obstacle_set(s) if obstacles is None else obstacles
         check_one_altitude(s, pts, fail)
         check_endpoints(s, pts, obstacles, fail)
     extra = VEHICLES[s.vehicle.type].check_plan
