@@ -17,6 +17,11 @@ Data topics (JSON, schema names `sutm.*`), one message per output time step unle
   /sutm/replan/result once: final waypoints (P,3), length [m], verdict, iterations, stop reason
   /sutm/nominal_final, /sutm/tube_final, /sutm/scan_final: the repaired plan, as above
   /scene/tube_final, /scene/paths_final: its scene
+  /sutm/verification  per verification round r (log time r s): covariance scale, the round's repaired
+                      plan, verdict, verdict_reasons, verification (MC of the plan the verdict is
+                      about: any-building / per-building probabilities with Clopper-Pearson 95 %
+                      bounds, diverged runs, MC/LC variance ratio, LC Rice bound); then one message
+                      with final: true (the run's verdict and the rounds' history)
   /sutm/summary       once at the end: the run summary (also summary.json)
 Scene topics (Foxglove schemas, frame "world", z up):
   /scene/obstacles    foxglove.SceneUpdate: buildings (triangles)
@@ -116,9 +121,16 @@ def mc(w: RunWriter, prep, mcr, comparison) -> None:
     w.write("/scene/mc_samples", 0.0, fg.scene_update(ents), "foxglove.SceneUpdate")
 
 
+def verification(w: RunWriter, t: float, payload: dict) -> None:
+    """One verification round (or, with final: true, the run's verdict) on /sutm/verification."""
+    w.write("/sutm/verification", float(t), payload, "sutm.Verification")
+
+
 def mc_summary(mcr, comparison) -> dict:
     return {
         "runs": mcr.runs, "seed": mcr.seed, "dt": mcr.dt, "collision_check": mcr.collision_check,
+        "any_collision_count": int(mcr.any_collision_count), "diverged_runs": int(mcr.diverged_runs),
+        "divergence_rule": mcr.divergence_rule,
         "channels": [{"channel": ch, "max_abs_rel_dev": float(comparison.max_abs_dev[i]),
                       "t_max": float(comparison.t_max[i]), "ci_half_at_max": float(comparison.ci_at_max[i]),
                       "inside_ci_at_max": bool(comparison.inside_ci_at_max[i]),

@@ -7,6 +7,7 @@ times each stage, streams the outputs into the run's MCAP file and writes summar
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -14,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from sutm.stages.checks import NumericalFault, check_finite
-from sutm.stages.evaluate import PlanEvaluator
+from sutm.stages.evaluate import FlightCheck, PlanEvaluator
 from sutm.stages.lc import LCResult
 from sutm.stages.nominal import NominalResult
 from sutm.stages.replan import LevelTrajectoryBuilder, ReplanProblem, ReplanSettings, replan
@@ -58,6 +59,7 @@ class RunOutputs:
     tube: object | None = None
     scan: object | None = None
     replan: object | None = None
+    verification: object | None = None
     extra: dict = field(default_factory=dict)
     stage_seconds: dict = field(default_factory=dict)
 
@@ -103,13 +105,14 @@ def _run_stages(prep: PreparedRun, writer: RunWriter, options: RunOptions, out: 
     record.scene_static(writer, prep, nominal)
 
     s = prep.scenario
-    runs = s.monte_carlo.runs if options.mc_runs is None else options.mc_runs
-    if runs >= 2 and not options.no_mc:
+    runs = mc_runs(prep, options)
+    if runs >= 2:
         from sutm.stages.mc import compare_with_lc, run_monte_carlo
 
         t0 = time.perf_counter()
         mcr = run_monte_carlo(prep.model, prep.params, nominal, prep.P0, prep.obstacles, runs, prep.seed,
-                              s.monte_carlo.keep_samples, progress=_progress_bar("mc") if options.progress else None)
+                              s.monte_carlo.keep_samples, progress=_progress_bar("mc") if options.progress else None,
+                              lc=lc)
         out.stage_seconds["mc"] = time.perf_counter() - t0
         _check_finite("mc", mcr.t, mcr.cov, "the Monte Carlo covariance")
         comparison = compare_with_lc(mcr, lc)
@@ -124,27 +127,144 @@ def _run_stages(prep: PreparedRun, writer: RunWriter, options: RunOptions, out: 
     out.tube, out.scan = tube, scan
     record.tube_and_scan(writer, prep, tube, scan)
     out.extra["scan"] = record.scan_payload(scan)
-    out.extra["verdict"] = "SAFE" if scan.safe else "UNSAFE"
-    out.extra["declared_plan_verdict"] = out.extra["verdict"]
+    out.extra["declared_plan_verdict"] = "SAFE" if scan.safe else "UNSAFE"  # the declared plan's tube
 
     if not scan.safe and s.planner.enabled and not options.no_replan:
         t0 = time.perf_counter()
-        problem = replan_problem(prep, tube)
-        try:
-            result = replan(problem, ev, trajectory_builder(prep), prep.obstacles,
-                            vertical_half_band=float(tube.semi_axes.max(initial=0.0)))
-        except ValueError as exc:
-            raise StageError("replan", str(exc)) from None
+        result = _replan(prep, ev, tube, 1.0)
         out.stage_seconds["replan"] = time.perf_counter() - t0
         out.replan = result
-        record.replan(writer, prep, result)
         out.extra["replan"] = replan_summary(result)
         if result.final is not None:
-            out.extra["verdict"] = "SAFE" if result.safe else "UNSAFE"
             out.extra["scan_replanned"] = record.scan_payload(result.final.scan)
-        else:
-            out.extra["verdict"] = "UNSAFE"
+    verify_stages(prep, ev, writer, options, out)
+    if out.replan is not None:
+        record.replan(writer, prep, out.replan)
     return out
+
+
+def mc_runs(prep: PreparedRun, options: RunOptions) -> int:
+    """Monte Carlo runs of this run: monte_carlo.runs or --mc-runs; 0 with --no-mc."""
+    if options.no_mc:
+        return 0
+    return prep.scenario.monte_carlo.runs if options.mc_runs is None else options.mc_runs
+
+
+def _replan(prep: PreparedRun, ev, declared_tube, scale: float):
+    """Algorithm 3 on tubes of the position covariance times `scale` (1: the plain evaluator)."""
+    from sutm.stages.verification import InflatedEvaluator
+
+    evaluator = ev if scale == 1.0 else InflatedEvaluator(ev, scale)
+    band = float(declared_tube.semi_axes.max(initial=0.0)) * float(np.sqrt(scale))
+    try:
+        return replan(replan_problem(prep), evaluator, trajectory_builder(prep), prep.obstacles,
+                      vertical_half_band=band)
+    except ValueError as exc:
+        raise StageError("replan", str(exc)) from None
+
+
+def verify_stages(prep: PreparedRun, ev: PlanEvaluator, writer: RunWriter, options: RunOptions,
+                  out: RunOutputs) -> None:
+    """Stage verification: the verdict on the plan it is about (the repaired plan if replanning
+    produced one, else the declared), backed by that plan's own Monte Carlo (the declared plan's is
+    reused, never run twice); then MC-in-the-loop rounds (`stages/verification.py`) while the
+    repaired plan's tube is clear but its Monte Carlo rejects it, at most planner.verification_rounds.
+    Every round is a message on /sutm/verification; the summary gets verdict, verdict_reasons,
+    verification and verification_rounds."""
+    from sutm.stages.verification import better, next_scale, verify_flight, wants_another_round
+
+    from .scenario.schema import risk_budget
+
+    s = prep.scenario
+    budget = risk_budget(s)
+    runs = mc_runs(prep, options)
+    progress = _progress_bar("verification mc") if options.progress else None
+
+    def verify(result):
+        """(verification, result with its final plan's TRUE tube and scan): a round's planner saw
+        an inflated tube, the verdict and the recorded final tube are the plan's own."""
+        if result is not None and result.final is not None:
+            f = result.final
+            tube = ev.tube(f.nominal, f.lc)
+            scan = ev.scan(tube, prep.obstacles)
+            result = dataclasses.replace(result, final=FlightCheck(f.desired, f.nominal, f.lc, tube, scan),
+                                         safe=bool(scan.safe))
+            return verify_flight(prep.model, prep.params, prep.P0, f.nominal, f.lc, tube, scan, prep.obstacles,
+                                 budget=budget, plan="replanned", runs=runs, seed=prep.seed,
+                                 progress=progress), result
+        return verify_flight(prep.model, prep.params, prep.P0, out.nominal, out.lc, out.tube, out.scan,
+                             prep.obstacles, budget=budget, plan="declared", runs=runs, seed=prep.seed,
+                             mc=out.mc), result
+
+    t0 = time.perf_counter()
+    result = out.replan
+    v, result = verify(result)
+    scale = 1.0
+    rounds = [_round_record(0, scale, result, v)]
+    record.verification(writer, 0.0, rounds[0])
+    best, best_result = v, result
+    if v.word == "SAFE":
+        stop = "verified SAFE"
+    elif result is None or result.final is None:
+        stop = "no repaired plan: the verdict is about the declared plan"
+    elif not wants_another_round(v):
+        stop = ("no Monte Carlo: nothing to plan around" if v.mc is None
+                else "the Monte Carlo shows no collision to plan around")
+    else:
+        for r in range(1, s.planner.verification_rounds + 1):
+            scale = next_scale(scale, v)
+            t1 = time.perf_counter()
+            result = _replan(prep, ev, out.tube, scale)
+            out.stage_seconds[f"replan round {r}"] = time.perf_counter() - t1
+            if result.final is None or not result.safe:
+                rounds.append(_round_record(r, scale, result, None))
+                record.verification(writer, float(r), rounds[-1])
+                stop = f"round {r}: no plan with a clear tube at covariance scale {scale:.3g}"
+                break
+            v, result = verify(result)
+            rounds.append(_round_record(r, scale, result, v))
+            record.verification(writer, float(r), rounds[-1])
+            if better(v, best):
+                best, best_result = v, result
+            if v.word == "SAFE":
+                stop = f"round {r}: verified SAFE"
+                break
+            if not wants_another_round(v):
+                stop = f"round {r}: the Monte Carlo shows no collision to plan around"
+                break
+        else:
+            stop = f"verification round limit ({s.planner.verification_rounds})"
+    out.stage_seconds["verification"] = time.perf_counter() - t0 - sum(
+        sec for k, sec in out.stage_seconds.items() if k.startswith("replan round"))
+    if best_result is not None:
+        out.replan = best_result
+        out.extra["replan"] = replan_summary(best_result)
+        if best_result.final is not None:
+            out.extra["scan_replanned"] = record.scan_payload(best_result.final.scan)
+    out.verification = best
+    from .summary import verification_summary
+
+    out.extra.update(verification_summary(best, rounds, stop))
+    record.verification(writer, float(len(rounds)), {
+        "final": True, "verdict": out.extra["verdict"], "verdict_reasons": out.extra["verdict_reasons"],
+        "verification": out.extra["verification"], "verification_rounds": out.extra["verification_rounds"]})
+
+
+def _round_record(r: int, scale: float, result, v) -> dict:
+    """One verification round as plain JSON (for /sutm/verification and the summary)."""
+    from .summary import verification_block
+
+    d = {"round": r, "covariance_scale": float(scale)}
+    if result is not None:
+        d["replan"] = {"reason": result.reason, "tube_clear": bool(result.safe),
+                       "length_m": float(result.length),
+                       "outer_iterations": len(result.iterations),
+                       "waypoints": result.final.waypoints.tolist() if result.final is not None else None}
+    if v is not None:
+        d.update(verification_block(v))
+    else:
+        d["verdict"] = None
+    return d
 
 
 def replan_problem(prep: PreparedRun, tube=None) -> ReplanProblem:
@@ -264,6 +384,7 @@ def _run_into(prep: PreparedRun, options: RunOptions, outset, name: str) -> dict
             summary = summarize(prep, out, outset.final(f"{name}.failed.mcap"))
             summary["verdict"] = "ERROR"
             summary["error"] = {"stage": exc.stage, "message": str(exc)}
+            summary["verdict_reasons"] = [{"code": "stage_error", "message": f"a stage failed: {exc}"}]
             writer.write("/sutm/error", 0.0, summary["error"], "sutm.Error")
             record.summary(writer, summary)
             writer.close()
@@ -319,6 +440,6 @@ def replanned_scenario_yaml(prep: PreparedRun, result) -> str:
     lengths = np.linalg.norm(np.diff(wp, axis=0), axis=1)
     data["plan"]["speed"] = float(np.sum(lengths) / (result.final.desired.corner_times[-1]
                                                       - result.final.desired.corner_times[0]))
-    header = (f"# Replanned by sutm from {prep.source}: {result.reason}; verdict "
-              f"{'SAFE' if result.safe else 'UNSAFE'}; length {result.length:.2f} m.\n")
+    header = (f"# Replanned by sutm from {prep.source}: {result.reason}; tube "
+              f"{'clear' if result.safe else 'NOT clear'}; length {result.length:.2f} m.\n")
     return header + yaml.safe_dump(data, sort_keys=False)

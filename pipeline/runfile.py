@@ -46,10 +46,11 @@ TOPIC_TUBE_FINAL = "/sutm/tube_final"
 TOPIC_SCAN_FINAL = "/sutm/scan_final"
 TOPIC_SUMMARY = "/sutm/summary"
 TOPIC_ERROR = "/sutm/error"
+TOPIC_VERIFICATION = "/sutm/verification"
 DATA_TOPICS = (
     TOPIC_SCENARIO, TOPIC_NOMINAL, TOPIC_LC, TOPIC_MC_STATS, TOPIC_MC_SAMPLES, TOPIC_MC_SUMMARY,
     TOPIC_TUBE, TOPIC_SCAN, TOPIC_SUMMARY, TOPIC_REPLAN_ITERATION, TOPIC_REPLAN_RESULT,
-    TOPIC_TUBE_FINAL, TOPIC_NOMINAL_FINAL, TOPIC_SCAN_FINAL, TOPIC_ERROR,
+    TOPIC_TUBE_FINAL, TOPIC_NOMINAL_FINAL, TOPIC_SCAN_FINAL, TOPIC_ERROR, TOPIC_VERIFICATION,
 )
 SCENE_TOPICS = ("/scene/obstacles", "/scene/paths", "/scene/tube", "/scene/mc_samples", "/scene/replan",
                 "/scene/tube_final", "/scene/paths_final", "/tf", "/vehicle/pose")
@@ -155,9 +156,33 @@ SCHEMAS: dict[str, dict] = {
         seconds=_n("wall time [s]"), planner_obstacles=_a("", {"type": "string"}),
         waypoints=_a("final waypoints (P, 3) [m]", _a("[x, y, z] [m]")), verdict={"type": "string"}),
     "sutm.Summary": {**_SUMMARY_ANY, "title": "sutm.Summary", "properties": {
-        "scenario": {"type": "string"}, "verdict": {"type": "string", "description": "SAFE, UNSAFE or ERROR"},
+        "scenario": {"type": "string"}, "verdict": {"type": "string", "description": "SAFE, UNSAFE, UNVERIFIED or ERROR"},
         "seed": {"type": "integer"}, "duration_s": _n("flight duration [s]"),
         "stage_seconds": {"type": "object", "description": "wall time per stage [s]"}}},
+    "sutm.Verification": _o(
+        "sutm.Verification", "one verification round (log time = round) or, with final, the run's verdict",
+        round={"type": "integer", "description": "0: the first verification; r > 0: MC-in-the-loop round r"},
+        final={"type": "boolean", "description": "the run's verdict (last message)"},
+        covariance_scale=_n("factor on the position covariance the round's planner protected against [1]"),
+        verdict={"type": ["string", "null"], "description": "SAFE, UNSAFE, UNVERIFIED or ERROR"},
+        verdict_reasons=_a("reason codes with a sentence each", _o(
+            "sutm.VerdictReason", "", code={"type": "string"}, message={"type": "string"})),
+        verification=_o(
+            "sutm.VerificationEvidence", "the Monte Carlo of the plan the verdict is about",
+            plan={"type": "string", "description": "declared or replanned"},
+            runs={"type": "integer"}, budget=_n("risk budget: max probability per flight of entering any building [1]"),
+            collision_probability={**_NULLNUM, "description": "fraction of runs that entered any building "
+                                   "(diverged runs counted as collisions) [1]"},
+            upper95={**_NULLNUM, "description": "one-sided 95 % Clopper-Pearson upper bound [1]"},
+            lower95={**_NULLNUM, "description": "one-sided 95 % Clopper-Pearson lower bound [1]"},
+            diverged_runs={"type": "integer"},
+            per_obstacle={"type": "object", "description": "per entered building: count, fraction, upper95, lower95"},
+            variance_ratio={"type": "object", "description": "per position channel: MC/LC variance ratio and "
+                            "its 95 % upper limit [1]"},
+            lc_risk={"type": ["object", "null"], "description": "LC Rice entry bound per building and any "
+                     "building (a bound for a Gaussian with LC's moments) beside the MC fraction"}),
+        replan={"type": "object", "description": "the round's repaired plan: reason, tube_clear, length_m, waypoints"},
+        verification_rounds={"type": "object", "description": "rounds run, stop reason, history"}),
     "sutm.Error": _o("sutm.Error", "a numerical fault in a stage", stage={"type": "string"},
                      message={"type": "string"}),
 }

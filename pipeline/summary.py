@@ -35,3 +35,28 @@ def summarize(prep, out, mcap_path: Path) -> dict:
         summary["figures"]["max_position_sigma_m"] = dict(zip("xyz", map(float, sig.max(axis=0))))
     summary.update(out.extra)
     return summary
+
+
+def verification_block(v) -> dict:
+    """verdict, verdict_reasons ([{code, message}]) and the verification object of one
+    `stages.verification.Verification` (JSON-ready)."""
+    from sutm.stages.verification import verification_dict
+
+    return {"verdict": v.word,
+            "verdict_reasons": [{"code": c, "message": m} for c, m in v.verdict.reasons],
+            "verification": verification_dict(v)}
+
+
+def verification_summary(v, rounds: list[dict], stop_reason: str) -> dict:
+    """The summary's verdict fields: the chosen plan's verdict block plus `verification_rounds`
+    (how many MC-in-the-loop rounds ran after the first verification, why they stopped, and each
+    round's covariance scale, plan and verdict)."""
+    d = verification_block(v)
+    d["verification_rounds"] = {
+        "rounds": len(rounds) - 1, "stop_reason": stop_reason,
+        "history": [{"round": r["round"], "covariance_scale": r["covariance_scale"], "verdict": r.get("verdict"),
+                     "upper95": (r.get("verification") or {}).get("upper95"),
+                     "collision_probability": (r.get("verification") or {}).get("collision_probability"),
+                     "replan_reason": (r.get("replan") or {}).get("reason"),
+                     "length_m": (r.get("replan") or {}).get("length_m")} for r in rounds]}
+    return d

@@ -40,10 +40,19 @@ nominal position from obstacle j (unit outward normals), so a run whose position
 |d_pos| < l_j(i) cannot be inside j; with l_min(i) = min_j l_j(i) most steps cost one comparison.
 The fraction of runs that ever entered each obstacle gets a Wilson 95 % score interval.
 
-Runs whose state becomes non-finite (or deviates by more than DIVERGED = 1e30 from the nominal)
-are stopped at the first output time where that is seen; `n_valid[k]` counts the runs that
-contribute at output time k (normally all of them; fewer means the statistics are conditional
-on not having diverged, which the caller should report).
+Whole flight, any building: a run that entered at least one obstacle at some fine step counts once
+in `any_collision_count`, however many obstacles or steps (the event the verdict's budget is about).
+
+Divergence rule (checked at every output time): a run has diverged when its state is non-finite
+(or deviates by more than DIVERGED = 1e30 from the nominal in any state) or, when LC is given, when
+its position deviates from the nominal by more than DIVERGE_SIGMA * sqrt(trace Sigma_LC(t)) +
+DIVERGE_FLOOR [m], Sigma_LC the LC position covariance (sqrt(trace) >= the largest sigma in any
+direction, so the radius is at least 10 sigma along every axis: a Gaussian run leaves it with a
+probability ~1e-20; LC's known optimism of the quadrotor, variance ratio < 2, keeps that below
+1e-9). The floor absorbs round-off where the covariance is ~0. A diverged run is stopped there,
+counted once in `diverged_runs`, and contributes no later statistics; `n_valid[k]` counts the
+runs that contribute at output time k (fewer than `runs` means the statistics are conditional on
+not having diverged, which the verdict reports and which blocks SAFE).
 """
 
 from __future__ import annotations
@@ -64,6 +73,8 @@ from .rng import ZIG_FI, ZIG_KI, ZIG_WI, fill_normals, seed_state, stream_key
 CHUNK_RUNS = 64  # runs per chunk: the unit of parallel work; fixes the summation order
 WILSON_Z = 1.959963984540054  # two-sided 95 %
 DIVERGED = 1e30  # a run whose deviation from the nominal exceeds this (any unit) has diverged
+DIVERGE_SIGMA = 10.0  # k: a position farther than k sqrt(trace Sigma_LC) + DIVERGE_FLOOR from the nominal has diverged
+DIVERGE_FLOOR = 0.1  # [m]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -122,12 +133,15 @@ def _accumulate(DT, cnt, s1, s2, s3, s4):
 @nb.njit(cache=True, parallel=True)
 def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first_chunk, n_chunks,
                     chunk_runs, runs_total, pos_idx, n_noise, ki, wi, fi, face_A, face_b, obs_off, nom_lb,
-                    nom_lb_min, lb_block, prune, samples, S1, S2, S3, S4, n_valid, coll):
+                    nom_lb_min, lb_block, prune, div_r2, samples, S1, S2, S3, S4, n_valid, coll, coll_any,
+                    n_div):
     """Integrate chunks first_chunk .. first_chunk + n_chunks - 1 (in parallel).
 
     Per chunk c (local index) writes S1[c] (K+1, n), S2[c] (K+1, n(n+1)/2) upper triangle row by
     row, S3[c], S4[c] (K+1, n) sums of d, d d^T, d^3, d^4; n_valid[c] (K+1,) contributing runs;
-    coll[c] (N_obs,) runs that entered each obstacle; samples[r] (K+1, 3) for runs r < len(samples).
+    coll[c] (N_obs,) runs that entered each obstacle; coll_any[c] runs that entered any obstacle;
+    n_div[c] runs that diverged (non-finite, or |d_pos|^2 > div_r2[k] at output time k [m^2]);
+    samples[r] (K+1, 3) for runs r < len(samples).
     All output arrays must be zero on entry. Within a chunk the time loop is outside the run loop:
     consecutive model evaluations are then independent, so the CPU overlaps their (long) latency
     chains instead of waiting for each step of one run.
@@ -212,8 +226,11 @@ def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first
                     d[a] = X[q, a] - x_fine[io, a]
                     if not abs(d[a]) <= DIVERGED:  # also catches NaN
                         finite = False
+                if finite and not (d[i0] * d[i0] + d[i1] * d[i1] + d[i2] * d[i2] <= div_r2[k]):
+                    finite = False
                 if not finite:
                     alive[q] = False
+                    n_div[c] += 1
                     if r < keep:
                         for kk in range(k, K + 1):
                             samples[r, kk, 0] = np.nan
@@ -230,9 +247,13 @@ def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first
                     samples[r, k, 2] = X[q, i2]
             _accumulate(DT, cnt, S1[c, k], S2[c, k], S3[c, k], S4[c, k])
         for q in range(nr):
+            any_hit = False
             for j in range(n_obs):
                 if hit[q, j]:
                     coll[c, j] += 1
+                    any_hit = True
+            if any_hit:
+                coll_any[c] += 1
 
 
 @nb.njit(cache=True)
@@ -313,7 +334,9 @@ class MCResult:
     m4 / m2^2 (3 for Gaussian); n_valid (K+1,) runs contributing at each time (== runs unless some
     diverged); runs, seed; samples_position (S, K+1, 3) [m] of runs 0..S-1; collision_count
     (N_obs,) runs whose position entered each obstacle at some fine step; collision_fraction,
-    wilson_low, wilson_high (N_obs,) its fraction and Wilson 95 % interval; obstacle_names;
+    wilson_low, wilson_high (N_obs,) its fraction and Wilson 95 % interval; any_collision_count runs
+    that entered any obstacle at some fine step of the whole flight (each run once); diverged_runs
+    and divergence_rule (see the module docstring); obstacle_names;
     state_names; position_index; dt [s] the Euler-Maruyama step; compare_channels: the model's
     state names compared with LC (`VehicleModel.compare_channels`).
     """
@@ -337,10 +360,14 @@ class MCResult:
     dt: float
     collision_check: str = "every fine step"
     compare_channels: tuple[str, ...] = ()
+    any_collision_count: int = 0
+    diverged_runs: int = 0
+    divergence_rule: str = "non-finite state"
 
     @property
     def n_diverged(self) -> int:
-        return int(self.runs - self.n_valid.min()) if len(self.n_valid) else 0
+        """Runs that diverged (by `divergence_rule`; each counted once)."""
+        return int(self.diverged_runs)
 
     @property
     def position_mean(self) -> np.ndarray:
@@ -355,13 +382,16 @@ class MCResult:
 def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalResult, P0: np.ndarray,
                     obstacles: ObstacleSet, runs: int, seed: int, keep_samples: int,
                     progress: Callable[[int, int], None] | None = None, *,
-                    prune: bool = True, batch_chunks: int | None = None) -> MCResult:
+                    prune: bool = True, batch_chunks: int | None = None, lc: LCResult | None = None,
+                    diverge_sigma: float = DIVERGE_SIGMA) -> MCResult:
     """Monte Carlo of the nonlinear stochastic model along `nominal`'s desired trajectory.
 
     runs >= 2 runs of Euler-Maruyama at nominal.grid.dt from X(0) ~ N(nominal.x_fine[0], P0);
     statistics on the output grid; `progress(done, runs)` is called between batches of chunks.
     prune=False disables the collision-check pruning and batch_chunks sets how many chunks one
     parallel call integrates (neither changes any result; both for tests and benchmarks).
+    lc (on the nominal's output grid) enables the k-sigma divergence rule, k = diverge_sigma;
+    without it only non-finite runs count as diverged.
     """
     if runs < 2:
         raise ValueError("Monte Carlo needs at least 2 runs")
@@ -380,6 +410,7 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
     keep = int(min(max(keep_samples, 0), runs))
     samples = np.zeros((keep, K + 1, 3))
     ntri = n * (n + 1) // 2
+    div_r2, rule = divergence_radius2(lc, K, diverge_sigma)
 
     n_chunks = -(-runs // CHUNK_RUNS)
     if batch_chunks is None:
@@ -397,23 +428,29 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
     B4 = np.empty((batch_chunks, K + 1, n))
     BV = np.empty((batch_chunks, K + 1), np.int64)
     BC = np.empty((batch_chunks, n_obs), np.int64)
+    BA = np.empty(batch_chunks, np.int64)
+    BD = np.empty(batch_chunks, np.int64)
+    TA = TD = 0
     seed_u = np.uint64(seed)
     for first in range(0, n_chunks, batch_chunks):
         nc = min(batch_chunks, n_chunks - first)
-        for arr in (B1, B2, B3, B4, BV, BC):
+        for arr in (B1, B2, B3, B4, BV, BC, BA, BD):
             arr.fill(0)
         # dynamic scheduling (one chunk at a time) balances threads slowed by other processes;
         # every chunk writes only its own slots, so the schedule cannot change a result
         with nb.parallel_chunksize(1):
             mc_batch_kernel(model.model_id, params, x_fine, ref_fine, g.lc_substeps, g.dt, S0, seed_u,
                             first, nc, CHUNK_RUNS, runs, pos_idx, model.n_noise, ZIG_KI, ZIG_WI, ZIG_FI, face_A, face_b,
-                            obs_off, lb, lb_min, LB_BLOCK, prune, samples, B1, B2, B3, B4, BV, BC)
+                            obs_off, lb, lb_min, LB_BLOCK, prune, div_r2, samples, B1, B2, B3, B4, BV, BC,
+                            BA, BD)
         _add_in_order(T1, B1, nc)
         _add_in_order(T2, B2, nc)
         _add_in_order(T3, B3, nc)
         _add_in_order(T4, B4, nc)
         TV += BV[:nc].sum(axis=0)
         TC += BC[:nc].sum(axis=0)
+        TA += int(BA[:nc].sum())
+        TD += int(BD[:nc].sum())
         if progress is not None:
             progress(min((first + nc) * CHUNK_RUNS, runs), runs)
 
@@ -442,7 +479,24 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
                     collision_fraction=frac, wilson_low=lo, wilson_high=hi,
                     obstacle_names=tuple(obstacles.names), state_names=tuple(model.state_names),
                     position_index=tuple(model.position_index), dt=float(g.dt),
-                    compare_channels=tuple(model.compare_channels))
+                    compare_channels=tuple(model.compare_channels), any_collision_count=int(TA),
+                    diverged_runs=int(TD), divergence_rule=rule)
+
+
+def divergence_radius2(lc: LCResult | None, K: int, k_sigma: float = DIVERGE_SIGMA) -> tuple[np.ndarray, str]:
+    """Squared divergence radius per output time (K+1,) [m^2] and the rule as text: (k sqrt(trace
+    Sigma_LC(t)) + DIVERGE_FLOOR)^2 with LC, else +inf (only non-finite states diverge)."""
+    if lc is None:
+        return np.full(K + 1, np.inf), "non-finite state"
+    k = float(k_sigma)
+    if not (math.isfinite(k) and k > 0):
+        raise ValueError(f"diverge_sigma must be positive and finite, got {k_sigma}")
+    if lc.P.shape[0] != K + 1:
+        raise ValueError("LC and the nominal are on different output grids")
+    tr = np.trace(lc.position_cov, axis1=1, axis2=2)
+    r = k * np.sqrt(np.maximum(tr, 0.0)) + DIVERGE_FLOOR
+    return np.ascontiguousarray(r * r), (f"non-finite state, or position farther than {k:g} sqrt(trace Sigma_LC(t)) "
+                                          f"+ {DIVERGE_FLOOR:g} m from the nominal")
 
 
 # ---------------------------------------------------------------------------------------------

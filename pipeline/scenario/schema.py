@@ -17,6 +17,7 @@ from .vehicles import VEHICLES, FixedWingVehicle, QuadrotorVehicle  # noqa: F401
 from sutm.pipeline.utm.schema import Buildings, Origin, check_start_time
 from sutm.stages.planner import PLANNER_NAMES
 from sutm.stages.replan import DEFAULTS as _RP
+from sutm.stages.verification import DEFAULT_VERIFICATION_ROUNDS
 
 VehicleUnion = Annotated[Union[tuple(v.model for v in VEHICLES.values())], Field(discriminator="type")]
 
@@ -146,6 +147,15 @@ class PlannerSettings(Strict):
     tol: num(gt=0, le=1.0) = Field(_RP.tol, description="relative cost-change tolerance of Algorithm 3")
     step: Length = Field(_RP.step, description="RRT steer distance [m]")
     speed: Speed | None = Field(None, description="ground speed of the replanned path [m/s]")
+    verification_rounds: Annotated[int, Field(ge=0, le=10)] = Field(
+        DEFAULT_VERIFICATION_ROUNDS, description="MC-in-the-loop rounds: Algorithm 3 runs again with an inflated "
+        "covariance when the repaired plan's tube is clear but its Monte Carlo rejects it (0: never)")
+
+
+class RiskSettings(Strict):
+    max_collision_probability: num(gt=0, lt=1) | None = Field(
+        None, description="risk budget: probability per flight that the vehicle ever enters any building "
+        "[1] (default 1 - beta)")
 
 
 class ScenarioFile(Strict):
@@ -162,9 +172,16 @@ class ScenarioFile(Strict):
     monte_carlo: MonteCarlo = MonteCarlo()
     scan: ScanSettings = ScanSettings()
     planner: PlannerSettings = PlannerSettings()
+    risk: RiskSettings = RiskSettings()
     seed: Annotated[int, Field(ge=0, lt=2**63)] = 0
     origin: Origin | None = None          # WGS84 origin of the local ENU frame (x east, y north, z up)
     buildings: Buildings | None = None    # GeoJSON buildings (appended to obstacles after parsing)
+
+
+def risk_budget(s: "ScenarioFile") -> float:
+    """risk.max_collision_probability, default 1 - beta (per flight, any building)."""
+    b = s.risk.max_collision_probability
+    return float(1.0 - s.beta) if b is None else float(b)
 
 
 # union tags pydantic puts into error locations, by the field that carries the union

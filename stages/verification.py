@@ -1,0 +1,232 @@
+"""Stage `verification`: the Monte Carlo of the plan the verdict is about, and the verdict.
+
+The verdict (`stages/verdict.py`) rests on evidence about ONE plan: the repaired plan when
+replanning produced one, else the declared plan. `verify_flight` gathers that evidence: the tube
+and its scan against every obstacle (is the beta-tube clear?), a Monte Carlo of the nonlinear
+stochastic model along the plan (`stages/mc.py`, `runs` runs with the k-sigma divergence rule
+against this plan's LC), from which the whole-flight any-building count, the per-building counts
+and the diverged runs go into `VerdictEvidence`, and the MC/LC variance ratio per position
+channel (its 95 % upper limit over t >= the comparison's settle time). A Monte Carlo that was
+already run on the same flight (the declared plan's, when nothing was replanned) is passed in and
+reused, never run twice. Without a Monte Carlo (runs < 2) the verdict is at best UNVERIFIED.
+
+Beside it, the LC-only whole-flight figure: the Rice entry bound of `stages/risk.py`
+(`rice_entry_bound`) per building and for any building, from LC's joint position-velocity moments
+on the checked instants. It is a bound for a Gaussian process with LC's moments -- as optimistic
+as LC's covariance is (the quadrotor in strong gusts) -- a screening figure, never a verification.
+
+MC-in-the-loop replanning (`InflatedEvaluator`, `next_scale`, `wants_another_round`): when the
+repaired plan's tube is clear but its Monte Carlo shows collisions that keep the verdict from
+SAFE, the planner is run again on tubes whose position covariance is multiplied by a scale s:
+s_1 = 1 and s_{r+1} = s_r * max(u_r, MIN_GROWTH), u_r the largest 95 % upper limit of the MC/LC
+variance ratio over the position channels measured on round r's plan. The scaled tube contains
+the true one (s >= 1), so a plan whose scaled tube is clear has a clear true tube too; the
+verdict is always decided on the true tube and a fresh Monte Carlo of the new plan.
+
+Pure: no I/O. Units SI (m, s, m^2).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from .evaluate import FlightCheck, PlanEvaluator
+from .geometry import ObstacleSet
+from .lc import LCResult
+from .mc import MCResult, MCvsLC, compare_with_lc, run_monte_carlo
+from .models import VehicleModel
+from .nominal import NominalResult
+from .risk import EntryBound, obstacle_halfspaces, rice_entry_bound, runs_needed, velocity_moments
+from .scan import ScanResult
+from .trajectory import DesiredTrajectory
+from .tube import TubeResult
+from .verdict import Verdict, VerdictEvidence, decide_verdict, tube_violations, variance_ratio
+
+DEFAULT_VERIFICATION_ROUNDS = 3  # planner.verification_rounds: Algorithm 3 runs after the first verification
+MIN_GROWTH = 1.25  # the covariance scale grows by at least this factor per verification round
+MAX_SCALE = 100.0  # no round scales the covariance by more (10x the tube's semi-axes)
+# reason codes after which another planning round can help: the Monte Carlo saw collisions
+ROUND_CODES = ("mc_upper_bound_exceeds_budget", "mc_lower_bound_exceeds_budget", "runs_diverged")
+
+
+@dataclass(frozen=True)
+class Verification:
+    """The evidence and verdict about one plan.
+
+    plan 'declared' | 'replanned'; verdict (`verdict.Verdict`: verdict, reasons, verification
+    dict); mc / comparison the Monte Carlo of this plan and its deviation from LC (None without a
+    Monte Carlo); mc_reused: the Monte Carlo was the declared plan's (not run again); rice the LC
+    Rice entry bound (None without obstacles); evidence the `VerdictEvidence` it was decided on.
+    """
+
+    plan: str
+    verdict: Verdict
+    evidence: VerdictEvidence
+    mc: MCResult | None
+    comparison: MCvsLC | None
+    mc_reused: bool
+    rice: EntryBound | None
+
+    @property
+    def word(self) -> str:
+        return self.verdict.verdict
+
+
+def rice_figure(model: VehicleModel, params: np.ndarray, nominal: NominalResult, lc: LCResult, tube: TubeResult,
+                obstacles: ObstacleSet) -> EntryBound | None:
+    """LC's Rice entry bound on the checked instants of `tube` (None without obstacles).
+
+    The velocity moments come from the position rows J of the state Jacobian at the nominal
+    (Cov(r, r') = P J^T, Cov(r') = J P J^T); the mean velocity is the nominal's central difference."""
+    if len(obstacles) == 0:
+        return None
+    idx = np.asarray(tube.index, int)
+    pos_rows = list(model.position_index)
+    J = np.array([model.jacobians(nominal.x[i], nominal.ref[i], params)[0][pos_rows] for i in idx])
+    pos = nominal.x[:, pos_rows]
+    vel = np.gradient(pos, nominal.t, axis=0)[idx] if len(nominal.t) > 1 else np.zeros((len(idx), 3))
+    cpv, cvv = velocity_moments(lc.P[idx], J, model.position_index)
+    return rice_entry_bound(tube.t, tube.center, tube.cov, vel, cpv, cvv, obstacle_halfspaces(obstacles.prisms),
+                            obstacles.names)
+
+
+def evidence(scan: ScanResult, budget: float, plan: str, mc: MCResult | None = None,
+             comparison: MCvsLC | None = None) -> VerdictEvidence:
+    """The verdict's evidence from a scan (against every obstacle) and, if run, the Monte Carlo."""
+    viol = tube_violations(scan.names, scan.first_violation_t, scan.last_violation_t)
+    if mc is None:
+        return VerdictEvidence(tube_clear=bool(scan.safe), budget=float(budget), plan=plan, tube_violations=viol)
+    ratio = {}
+    if comparison is not None:
+        ratio = variance_ratio(comparison.channels, comparison.rel_dev, comparison.ci_half, comparison.t,
+                               comparison.settle_time)
+    return VerdictEvidence(tube_clear=bool(scan.safe), budget=float(budget), plan=plan, tube_violations=viol,
+                           mc_ran=True, mc_runs=int(mc.runs), mc_any_count=int(mc.any_collision_count),
+                           mc_obstacle_names=tuple(mc.obstacle_names),
+                           mc_obstacle_counts=tuple(int(c) for c in mc.collision_count),
+                           mc_diverged=int(mc.diverged_runs), variance_ratio=ratio)
+
+
+def verify_flight(model: VehicleModel, params: np.ndarray, P0: np.ndarray, nominal: NominalResult, lc: LCResult,
+                  tube: TubeResult, scan: ScanResult, obstacles: ObstacleSet, *, budget: float, plan: str,
+                  runs: int, seed: int, keep_samples: int = 0, mc: MCResult | None = None,
+                  progress: Callable[[int, int], None] | None = None) -> Verification:
+    """Verify one flight (nominal, LC, tube, scan against ALL obstacles). `mc` (of this very flight,
+    with the divergence rule against this `lc`) is reused if given; else `runs` >= 2 runs are made
+    with `seed`; runs < 2 and no `mc`: no Monte Carlo (UNVERIFIED at best)."""
+    reused = mc is not None
+    if mc is None and runs >= 2:
+        mc = run_monte_carlo(model, params, nominal, P0, obstacles, runs, seed, keep_samples, progress, lc=lc)
+    comparison = compare_with_lc(mc, lc) if mc is not None else None
+    ev = evidence(scan, budget, plan, mc, comparison)
+    verdict = decide_verdict(ev)
+    rice = rice_figure(model, params, nominal, lc, tube, obstacles)
+    return Verification(plan=plan, verdict=verdict, evidence=ev, mc=mc, comparison=comparison, mc_reused=reused,
+                        rice=rice)
+
+
+def verification_dict(v: Verification) -> dict:
+    """The summary's `verification` object: the verdict's own dict plus the Monte Carlo's
+    identity, the diverged-run rule, `runs_needed` when the runs are too few for the budget at the
+    observed count, and the LC Rice figure next to the MC's estimate (JSON-ready)."""
+    d = dict(v.verdict.verification)
+    budget = float(d["budget"])
+    if v.mc is not None:
+        d["seed"] = int(v.mc.seed)
+        d["mc_reused"] = bool(v.mc_reused)
+        d["divergence_rule"] = v.mc.divergence_rule
+        d["any_count"] = int(v.mc.any_collision_count)
+        k = int(d.get("collision_count", 0))
+        upper = d.get("upper95")
+        if upper is not None and upper > budget and k / v.mc.runs < budget:
+            d["runs_needed"] = int(runs_needed(budget, 0) if k == 0 else _runs_needed_at_rate(k / v.mc.runs, budget))
+    else:
+        d["runs_needed"] = int(runs_needed(budget, 0))
+    d["lc_risk"] = lc_risk_dict(v)
+    return d
+
+
+def _runs_needed_at_rate(rate: float, budget: float) -> int:
+    from .verdict import _runs_at_rate
+
+    return _runs_at_rate(rate, budget)
+
+
+def lc_risk_dict(v: Verification) -> dict | None:
+    """The LC Rice entry bound per building (non-zero ones) and for any building, with the MC's
+    fraction beside it, and the note that it is a bound for a Gaussian with LC's moments."""
+    if v.rice is None:
+        return None
+    mc_frac = {}
+    if v.mc is not None:
+        mc_frac = {n: float(c) / v.mc.runs for n, c in zip(v.mc.obstacle_names, v.mc.collision_count)}
+    per = {n: {"rice_bound": float(p), "mc_fraction": mc_frac.get(n)}
+           for n, p in zip(v.rice.obstacle_names, v.rice.per_obstacle) if p > 1e-12 or mc_frac.get(n, 0.0) > 0}
+    return {"method": "rice_entry_bound", "any_building": float(v.rice.any),
+            "mc_any_fraction": (float(v.mc.any_collision_count) / v.mc.runs) if v.mc is not None else None,
+            "per_obstacle": per,
+            "note": "an upper bound of the whole-flight entry probability for a Gaussian process with LC's "
+                    "moments: as optimistic as LC's covariance (a screening figure, not a verification)"}
+
+
+# ---------------------------------------------------------------------------------------------
+# MC-in-the-loop replanning
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class InflatedEvaluator:
+    """`PlanEvaluator` whose tubes use the position covariance times `scale` (>= 1): what the
+    planner protects against in a verification round. `check.lc` stays the true LC."""
+
+    base: PlanEvaluator
+    scale: float
+
+    def __post_init__(self):
+        if not (math.isfinite(self.scale) and self.scale >= 1.0):
+            raise ValueError(f"covariance scale must be finite and >= 1, got {self.scale}")
+
+    def evaluate(self, desired: DesiredTrajectory, obstacles: ObstacleSet) -> FlightCheck:
+        nominal = self.base.simulate(desired)
+        lc = self.base.propagate(nominal)
+        tube = self.base.tube(nominal, dataclasses.replace(lc, P=lc.P * self.scale))
+        return FlightCheck(desired, nominal, lc, tube, self.base.scan(tube, obstacles))
+
+    def rescan(self, check: FlightCheck, obstacles: ObstacleSet) -> FlightCheck:
+        return self.base.rescan(check, obstacles)
+
+
+def wants_another_round(v: Verification) -> bool:
+    """True when the plan's tube is clear but the Monte Carlo's collisions (or diverged runs) keep
+    it from SAFE: a plan farther from the buildings can help. Not after a skipped Monte Carlo, nor
+    for 'too few runs' with no collision (more margin cannot change that)."""
+    return (v.word != "SAFE" and v.evidence.tube_clear and v.mc is not None
+            and any(c in ROUND_CODES for c in v.verdict.codes))
+
+
+def next_scale(scale: float, v: Verification) -> float:
+    """s_{r+1} = s_r * max(u_r, MIN_GROWTH), capped at MAX_SCALE; u_r the largest upper 95 % limit
+    of the MC/LC variance ratio over the position channels of round r's plan."""
+    ups = [u for _, u in v.evidence.variance_ratio.values() if math.isfinite(u)]
+    growth = max([MIN_GROWTH] + ups)
+    return float(min(scale * growth, MAX_SCALE))
+
+
+VERDICT_RANK = {"SAFE": 0, "UNVERIFIED": 1, "UNSAFE": 2, "ERROR": 3}
+
+
+def better(a: Verification, b: Verification | None) -> bool:
+    """a is a better outcome than b: a better verdict, or the same with a lower 95 % upper bound."""
+    if b is None:
+        return True
+    ra, rb = VERDICT_RANK[a.word], VERDICT_RANK[b.word]
+    if ra != rb:
+        return ra < rb
+    ua = a.verdict.verification.get("upper95")
+    ub = b.verdict.verification.get("upper95")
+    return ua is not None and ub is not None and ua < ub
