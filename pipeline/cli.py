@@ -2,7 +2,7 @@
 
 Exit codes: 0 success; 1 internal error; 2 bad input (one line naming file and field);
 3 a numerical fault in a stage; 4 the plan is UNSAFE and --fail-on-unsafe was given;
-130 interrupted.
+5 the plan is UNVERIFIED and --fail-on-unverified was given; 130 interrupted.
 """
 
 from __future__ import annotations
@@ -120,6 +120,8 @@ def run(
     no_mc: bool = typer.Option(False, "--no-mc", help="skip the Monte Carlo stage"),
     no_replan: bool = typer.Option(False, "--no-replan", help="skip replanning even if the plan is unsafe"),
     fail_on_unsafe: bool = typer.Option(False, "--fail-on-unsafe", help="exit 4 if the final plan is UNSAFE"),
+    fail_on_unverified: bool = typer.Option(False, "--fail-on-unverified",
+                                            help="exit 5 if the verdict is UNVERIFIED (e.g. --no-mc, too few runs)"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress or table"),
     no_figures: bool = typer.Option(False, "--no-figures", help="skip the MC-vs-LC PNG (~1-2 s)"),
     view_after: bool = typer.Option(False, "--view", help="open the web viewer on the run when it ends"),
@@ -150,6 +152,8 @@ def run(
         view(Path(summary["mcap"]), host=host, port=port)
     if fail_on_unsafe and summary.get("verdict") == "UNSAFE":
         raise typer.Exit(4)
+    if fail_on_unverified and summary.get("verdict") == "UNVERIFIED":
+        raise typer.Exit(5)
 
 
 @app.command()

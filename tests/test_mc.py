@@ -339,7 +339,8 @@ def short_quad(quad_prep):
 def _same(a: mc.MCResult, b: mc.MCResult) -> bool:
     return (np.array_equal(a.mean, b.mean) and np.array_equal(a.cov, b.cov)
             and np.array_equal(a.samples_position, b.samples_position)
-            and np.array_equal(a.collision_count, b.collision_count) and np.array_equal(a.var_se, b.var_se))
+            and np.array_equal(a.collision_count, b.collision_count) and np.array_equal(a.var_se, b.var_se)
+            and a.any_collision_count == b.any_collision_count and a.diverged_runs == b.diverged_runs)
 
 
 def test_deterministic_for_a_seed_regardless_of_threads_and_batching(short_quad):
@@ -362,6 +363,58 @@ def test_deterministic_for_a_seed_regardless_of_threads_and_batching(short_quad)
     longer = mc.run_monte_carlo(prep.model, prep.params, nominal, prep.P0, obstacles, runs=1500, seed=21,
                                 keep_samples=5)
     assert np.array_equal(ref.samples_position, longer.samples_position)
+
+
+def test_any_building_count_is_the_whole_flight_union(short_quad):
+    """A run counts once in the any-building count, however many buildings and steps: a box split
+    into two halves (their union is exactly the box) gives an any-count equal to the whole box's
+    count, and max <= any <= sum of the per-building counts; deterministic per seed whatever the
+    batching or thread count."""
+    prep, nominal = short_quad
+    whole = ObstacleSet((Prism.box("b", (3.0, 0.3), (2.0, 0.4), 0.0, 30.0),))
+    halves = ObstacleSet((Prism.box("w", (2.5, 0.3), (1.0, 0.4), 0.0, 30.0),
+                          Prism.box("e", (3.5, 0.3), (1.0, 0.4), 0.0, 30.0),
+                          Prism.box("far", (3.0, 40.0), (2.0, 2.0), 0.0, 30.0)))
+    kw = dict(runs=1000, seed=21, keep_samples=0)
+    a = mc.run_monte_carlo(prep.model, prep.params, nominal, prep.P0, whole, **kw)
+    b = mc.run_monte_carlo(prep.model, prep.params, nominal, prep.P0, halves, **kw)
+    assert 0 < a.collision_count[0] < 1000 and a.any_collision_count == a.collision_count[0]
+    assert b.any_collision_count == a.collision_count[0]
+    c = b.collision_count
+    assert c[2] == 0 and c[:2].max() <= b.any_collision_count <= c[:2].sum()
+    assert c[:2].sum() > b.any_collision_count  # some runs entered both halves: counted once
+    old = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        one = mc.run_monte_carlo(prep.model, prep.params, nominal, prep.P0, halves, batch_chunks=1, **kw)
+    finally:
+        numba.set_num_threads(old)
+    assert _same(b, one)
+
+
+def test_k_sigma_divergence_rule(short_quad):
+    """With LC, a run whose position leaves the nominal by more than k sqrt(trace Sigma_LC) + 0.1 m
+    has diverged: at k = 10 none of 1,000 well-behaved runs does; at k = 0.5 many do, each counted
+    once, n_valid falls by exactly that number, and every kept run that never diverged stayed
+    within the radius at every output time."""
+    prep, nominal = short_quad
+    lc = propagate_covariance(prep.model, prep.params, nominal, prep.P0)
+    kw = dict(runs=1000, seed=4, keep_samples=200)
+    ok = mc.run_monte_carlo(prep.model, prep.params, nominal, prep.P0, NO_OBSTACLES, lc=lc, **kw)
+    assert ok.diverged_runs == 0 and np.all(ok.n_valid == 1000) and "10 sqrt(trace" in ok.divergence_rule
+    tight = mc.run_monte_carlo(prep.model, prep.params, nominal, prep.P0, NO_OBSTACLES, lc=lc, diverge_sigma=0.5,
+                               **kw)
+    assert 0 < tight.diverged_runs < 1000 and tight.n_valid[-1] == 1000 - tight.diverged_runs
+    r2, _ = mc.divergence_radius2(lc, nominal.grid.n_out, 0.5)
+    pos = nominal.x[:, list(prep.model.position_index)]
+    d2 = ((tight.samples_position - pos[None]) ** 2).sum(axis=2)
+    dead = ~np.isfinite(d2).all(axis=1)
+    assert np.all(d2[~dead] <= r2[None, :] * (1 + 1e-12))
+    assert 0 < dead.sum() <= tight.diverged_runs
+    # the statistics of the survivors are unchanged by the rule where nobody diverged yet
+    assert np.array_equal(ok.cov[0], tight.cov[0])
+    with pytest.raises(ValueError):
+        mc.run_monte_carlo(prep.model, prep.params, nominal, prep.P0, NO_OBSTACLES, lc=lc, diverge_sigma=0.0, **kw)
 
 
 def test_memory_does_not_grow_with_runs(short_quad):

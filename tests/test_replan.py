@@ -74,7 +74,9 @@ def test_final_verdict_is_honest_when_the_planner_missed_an_obstacle(three, monk
 def test_replanned_scenario_file_runs_and_is_safe(tmp_path):
     prep = prepared("paper_three_obstacles.yaml")
     summary = run(prep, RunOptions(out_dir=tmp_path, mc_runs=0))
-    assert summary["declared_plan_verdict"] == "UNSAFE" and summary["verdict"] == "SAFE"
+    # the repaired plan's tube is clear; without a Monte Carlo the verdict is honestly UNVERIFIED
+    assert summary["declared_plan_verdict"] == "UNSAFE" and summary["replan"]["safe"]
+    assert summary["verdict"] == "UNVERIFIED" and summary["verification"]["plan"] == "replanned"
     repaired = tmp_path / "paper_three_obstacles_replanned.yaml"
     s, text = load_scenario(repaired)
     prep2 = prepare(s, text, str(repaired))
@@ -117,7 +119,8 @@ def test_visibility_graph_planner_ends_safe_at_the_exact_optimum_of_its_final_bu
     res = runner.invoke(app, ["run", str(path), "--out", str(tmp_path / "out"), "--no-mc", "-q"])
     assert res.exit_code == 0, res.output
     summary = __import__("json").loads((tmp_path / "out" / "summary.json").read_text())
-    assert summary["declared_plan_verdict"] == "UNSAFE" and summary["verdict"] == "SAFE"
+    assert summary["declared_plan_verdict"] == "UNSAFE" and summary["replan"]["safe"]
+    assert summary["verdict"] == "UNVERIFIED"  # --no-mc
     rp = summary["replan"]
     assert rp["reason"].startswith("converged")
     s, _ = load_scenario(path)

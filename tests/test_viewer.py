@@ -132,7 +132,8 @@ def test_reader_on_real_run(quad_run):
     t0 = time.perf_counter()
     run = load_run(path)
     assert time.perf_counter() - t0 < 3.0
-    assert run.name == "paper_quadrotor" and run.verdict == summary["verdict"] == "SAFE"
+    # 200 Monte Carlo runs cannot bound the risk below 1e-3: an honest UNVERIFIED
+    assert run.name == "paper_quadrotor" and run.verdict == summary["verdict"] == "UNVERIFIED"
     K = len(run.nominal.t)
     assert run.nominal.position.shape == (K, 3) and run.nominal.desired.shape == (K, 3)
     assert run.lc.sigma.shape == (K, 3) and run.mc.sigma.shape == (len(run.mc.t), 3)
@@ -471,7 +472,7 @@ def test_cli_view_serves_and_stops_on_signal(quad_run):
         try:
             port = None
             for line in p.stdout:
-                m = re.search(r"sutm view: paper_quadrotor \(SAFE\) at http://127\.0\.0\.1:(\d+)", line)
+                m = re.search(r"sutm view: paper_quadrotor \(UNVERIFIED\) at http://127\.0\.0\.1:(\d+)", line)
                 if m:
                     port = int(m.group(1))
                     break

@@ -1,0 +1,244 @@
+"""The verified verdict: the Monte Carlo of the plan the verdict is about, the risk budget, the
+codes, MC-in-the-loop rounds; never a false SAFE."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from sutm.pipeline.cli import app
+from sutm.pipeline.run import RunOptions, plan_evaluator, prepare, run
+from sutm.pipeline.runfile import read_run
+from sutm.pipeline.scenario import load_scenario
+from sutm.stages import mc as mc_mod
+from sutm.stages.risk import cp_upper
+from sutm.stages.verification import verify_flight
+from tests.conftest import SCENARIOS, prepared
+
+runner = CliRunner()
+BUNDLED = sorted(SCENARIOS.glob("*.yaml"))  # scenarios other helpers add are covered too
+
+
+def _prep_from(data: dict, tmp_path: Path, name: str = "case"):
+    path = tmp_path / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    s, text = load_scenario(path)
+    return prepare(s, text, str(path)), path
+
+
+def _summary(out_dir: Path) -> dict:
+    return json.loads((out_dir / "summary.json").read_text())
+
+
+def _codes(summary: dict) -> list[str]:
+    return [r["code"] for r in summary["verdict_reasons"]]
+
+
+def _assert_safe_is_backed(summary: dict, min_runs: int = 2) -> None:
+    """The verdict rule, checked from the summary's own numbers with an independent bound."""
+    if summary["verdict"] != "SAFE":
+        return
+    v = summary["verification"]
+    n, k = v["runs"], v["collision_count"]
+    assert n >= min_runs and v["diverged_runs"] == 0
+    assert "tube_clear" in _codes(summary)
+    assert v["upper95"] == pytest.approx(cp_upper(k, n), rel=1e-12) and v["upper95"] <= v["budget"]
+    assert k / n <= v["budget"]
+    final_scan = summary["scan_replanned"] if v["plan"] == "replanned" else summary["scan"]
+    assert final_scan["safe"]
+
+
+# ---------------------------------------------------------------------------------------------
+# fast
+# ---------------------------------------------------------------------------------------------
+
+
+def test_no_mc_is_unverified_with_mc_not_run(tmp_path):
+    res = runner.invoke(app, ["run", str(SCENARIOS / "paper_quadrotor.yaml"), "--out", str(tmp_path), "--no-mc",
+                              "-q", "--fail-on-unsafe"])
+    assert res.exit_code == 0, res.output
+    s = _summary(tmp_path)
+    assert s["verdict"] == "UNVERIFIED" and s["declared_plan_verdict"] == "SAFE"
+    assert _codes(s)[:2] == ["tube_clear", "mc_not_run"]
+    v = s["verification"]
+    assert v["plan"] == "declared" and v["runs"] == 0 and v["upper95"] is None
+    assert v["budget"] == pytest.approx(1e-3) and v["runs_needed"] == 2995
+    # UNVERIFIED fails only when asked
+    res = runner.invoke(app, ["run", str(SCENARIOS / "paper_quadrotor.yaml"), "--out", str(tmp_path), "--no-mc",
+                              "-q", "--fail-on-unverified"])
+    assert res.exit_code == 5, res.output
+    # the MCAP carries the verdict on /sutm/verification (round 0 and the final message)
+    contents = read_run(tmp_path / "paper_quadrotor.mcap")
+    msgs = [json.loads(b) for _, b in contents.topics["/sutm/verification"]]
+    assert msgs[0]["round"] == 0 and msgs[-1]["final"] and msgs[-1]["verdict"] == "UNVERIFIED"
+
+
+def test_declared_mc_is_reused_and_too_few_runs_is_unverified(tmp_path):
+    prep = prepared("paper_quadrotor.yaml")
+    s = run(prep, RunOptions(out_dir=tmp_path, mc_runs=600, figures=False))
+    v = s["verification"]
+    assert v["plan"] == "declared" and v["mc_reused"] and v["runs"] == 600 and v["seed"] == prep.seed
+    assert s["monte_carlo"]["runs"] == 600 and s["monte_carlo"]["any_collision_count"] == v["any_count"]
+    assert s["verdict"] == "UNVERIFIED" and "mc_too_few_runs" in _codes(s)
+    assert v["runs_needed"] == 2995 and v["upper95"] == pytest.approx(cp_upper(0, 600))
+    assert set(v["variance_ratio"]) == {"x", "y", "z"}
+    assert s["verification_rounds"]["rounds"] == 0
+
+
+def test_risk_budget_field(tmp_path):
+    data = yaml.safe_load((SCENARIOS / "paper_quadrotor.yaml").read_text())
+    for bad in (0.0, 1.0, -0.1, "0.1", float("nan")):
+        data["risk"] = {"max_collision_probability": bad}
+        path = tmp_path / "bad.yaml"
+        path.write_text(yaml.safe_dump(data))
+        res = runner.invoke(app, ["validate", str(path)])
+        assert res.exit_code == 2, (bad, res.output)
+        assert "risk.max_collision_probability" in res.output and len(res.output.strip().splitlines()) == 1
+    data["risk"] = {"max_collision_probability": 0.01}
+    prep, _ = _prep_from(data, tmp_path)
+    s = run(prep, RunOptions(out_dir=tmp_path / "out", mc_runs=400, figures=False))
+    # 0 collisions in 400 runs: upper bound 0.746 % <= 1 %: SAFE at this budget (and only at it)
+    assert s["verification"]["budget"] == 0.01
+    if s["verification"]["collision_count"] == 0:
+        assert s["verdict"] == "SAFE"
+    _assert_safe_is_backed(s)
+
+
+def test_diverged_runs_block_safe():
+    """The same clear flight and Monte Carlo: SAFE with the standard rule, not SAFE (runs_diverged)
+    when the divergence radius is made so tight that runs leave it."""
+    prep = prepared("paper_quadrotor.yaml")
+    ev = plan_evaluator(prep)
+    check = ev.evaluate(prep.desired, prep.obstacles)
+    assert check.scan.safe
+    kw = dict(budget=1e-3, plan="declared", runs=3000, seed=5)
+    args = (prep.model, prep.params, prep.P0, check.nominal, check.lc, check.tube, check.scan, prep.obstacles)
+    good = verify_flight(*args, **kw)
+    assert good.mc.diverged_runs == 0 and good.mc.any_collision_count == 0 and good.word == "SAFE"
+    tight = mc_mod.run_monte_carlo(prep.model, prep.params, check.nominal, prep.P0, prep.obstacles, 3000, 5, 0,
+                                   lc=check.lc, diverge_sigma=1.0)
+    assert tight.diverged_runs > 0
+    bad = verify_flight(*args, mc=tight, **kw)
+    assert bad.word != "SAFE" and "runs_diverged" in bad.verdict.codes
+    assert bad.verdict.verification["diverged_runs"] == tight.diverged_runs
+
+
+def _beside_scenario(tmp_path: Path) -> dict:
+    """A level street flight with one building placed 1.2 tube semi-axes beside the path: the
+    beta-tube is clear by construction, the Monte Carlo enters the building often."""
+    data = yaml.safe_load((SCENARIOS / "city.yaml").read_text())
+    data["name"] = "beside"
+    data["beta"] = 0.5
+    data["risk"] = {"max_collision_probability": 1e-3}
+    data["planner"]["enabled"] = False
+    data["obstacles"] = [{"name": "far", "box": {"center": [0.0, 150.0], "size": [20.0, 20.0]}, "top": 80.0}]
+    prep, _ = _prep_from(data, tmp_path, "probe")
+    tube = plan_evaluator(prep).evaluate(prep.desired, prep.obstacles).tube
+    gap = 1.2 * float(tube.semi_axes.max())
+    data["obstacles"] = [{"name": "beside", "box": {"center": [0.0, gap + 10.0], "size": [300.0, 20.0]},
+                          "top": 80.0}]
+    return data
+
+
+def test_clear_tube_but_monte_carlo_hits_is_never_safe(tmp_path):
+    data = _beside_scenario(tmp_path)
+    prep, _ = _prep_from(data, tmp_path)
+    s = run(prep, RunOptions(out_dir=tmp_path / "out", mc_runs=2000, figures=False))
+    assert s["scan"]["safe"] and s["declared_plan_verdict"] == "SAFE"  # the tube alone would say SAFE
+    v = s["verification"]
+    assert v["collision_probability"] > v["budget"] and s["verdict"] == "UNSAFE"
+    assert "mc_lower_bound_exceeds_budget" in _codes(s)
+    assert v["per_obstacle"]["beside"]["count"] == v["any_count"] > 0
+    # the LC Rice figure is reported beside the MC's estimate. It is NOT a bound of the true risk
+    # here: this quadrotor in strong gusts has an optimistic LC (measured: Rice 0.11 % against
+    # an MC fraction above 0.4 %), which is why only the Monte Carlo verifies
+    lr = v["lc_risk"]
+    assert lr["method"] == "rice_entry_bound" and "not a verification" in lr["note"]
+    assert lr["mc_any_fraction"] == pytest.approx(v["any_count"] / 2000)
+    assert 0.0 < lr["any_building"] <= 1.0 and set(lr["per_obstacle"]) == {"beside"}
+
+
+def test_mc_in_the_loop_rounds(tmp_path):
+    """beta = 0.9 with a 1e-3 budget: the repaired plan's 90 % tube is clear but its Monte Carlo
+    hits; each further round scales the planner's covariance by >= 1.25, every round is on
+    /sutm/verification, the kept plan is the best round's, and a SAFE is backed."""
+    data = yaml.safe_load((SCENARIOS / "paper_three_obstacles.yaml").read_text())
+    data["name"] = "case"
+    data["beta"] = 0.9
+    data["risk"] = {"max_collision_probability": 1e-3}
+    data["planner"]["verification_rounds"] = 2
+    prep, _ = _prep_from(data, tmp_path)
+    s = run(prep, RunOptions(out_dir=tmp_path / "out", mc_runs=3000, figures=False))
+    vr = s["verification_rounds"]
+    hist = vr["history"]
+    assert hist[0]["round"] == 0 and hist[0]["covariance_scale"] == 1.0
+    assert hist[0]["verdict"] != "SAFE" and hist[0]["collision_probability"] > 0  # round 0 hits
+    assert 1 <= vr["rounds"] <= 2 and len(hist) == vr["rounds"] + 1 and vr["stop_reason"]
+    for a, b in zip(hist, hist[1:]):
+        assert b["covariance_scale"] >= 1.25 * a["covariance_scale"] - 1e-12
+    msgs = [json.loads(b) for _, b in read_run(tmp_path / "out" / "case.mcap").topics["/sutm/verification"]]
+    assert [m.get("round") for m in msgs[:-1]] == [h["round"] for h in hist] and msgs[-1]["final"]
+    assert s["verification"]["plan"] == "replanned"
+    _assert_safe_is_backed(s)
+    ups = [h["upper95"] for h in hist if h["verdict"] is not None]
+    assert s["verification"]["upper95"] == pytest.approx(min(ups)) or s["verdict"] == "SAFE"
+    # the repaired plan written out is the kept round's
+    rp = yaml.safe_load((tmp_path / "out" / "case_replanned.yaml").read_text())
+    assert np.allclose(np.asarray(rp["plan"]["waypoints"]), np.asarray(s["replan"]["waypoints"])[:, :2], atol=1e-3)
+
+
+def test_no_mc_never_replans_for_verification(tmp_path):
+    """A skipped Monte Carlo gives UNVERIFIED on the repaired plan, with no verification round."""
+    res = runner.invoke(app, ["run", str(SCENARIOS / "paper_three_obstacles.yaml"), "--out", str(tmp_path),
+                              "--no-mc", "-q"])
+    assert res.exit_code == 0, res.output
+    s = _summary(tmp_path)
+    assert s["declared_plan_verdict"] == "UNSAFE" and s["replan"]["safe"]
+    assert s["verdict"] == "UNVERIFIED" and "mc_not_run" in _codes(s) and s["verification"]["plan"] == "replanned"
+    assert s["verification_rounds"]["rounds"] == 0
+
+
+# ---------------------------------------------------------------------------------------------
+# slow: every bundled scenario at >= 10,000 runs, and the repaired plan confirmed independently
+# ---------------------------------------------------------------------------------------------
+
+VERIFY_RUNS = 10_000
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("path", BUNDLED, ids=[p.stem for p in BUNDLED])
+def test_bundled_safe_is_backed_by_a_10k_monte_carlo(path, tmp_path):
+    s0, text = load_scenario(path)
+    runs = max(VERIFY_RUNS, s0.monte_carlo.runs)
+    res = runner.invoke(app, ["run", str(path), "--out", str(tmp_path / "a"), "--mc-runs", str(runs), "-q",
+                              "--no-figures"])
+    assert res.exit_code == 0, res.output
+    s = _summary(tmp_path / "a")
+    assert s["verdict"] in ("SAFE", "UNSAFE", "UNVERIFIED")
+    _assert_safe_is_backed(s, VERIFY_RUNS)
+    if s["verdict"] == "SAFE" and s["verification"]["plan"] == "replanned":
+        # the repaired YAML, without replanning, with another seed: SAFE again
+        repaired = Path(s["replanned_scenario"])
+        res = runner.invoke(app, ["run", str(repaired), "--out", str(tmp_path / "b"), "--no-replan", "--seed",
+                                  str(s["seed"] + 1000), "--mc-runs", str(runs), "-q", "--no-figures"])
+        assert res.exit_code == 0, res.output
+        s2 = _summary(tmp_path / "b")
+        assert s2["verification"]["plan"] == "declared" and s2["seed"] == s["seed"] + 1000
+        assert s2["verdict"] == "SAFE", s2["verdict_reasons"]
+        _assert_safe_is_backed(s2, VERIFY_RUNS)
+
+
+@pytest.mark.slow
+def test_city_ends_safe_and_verified(tmp_path):
+    """The main job: the declared city plan is UNSAFE, the final verdict SAFE on a 10k Monte Carlo
+    of the repaired plan (possibly after MC-in-the-loop rounds)."""
+    prep = prepared("city.yaml")
+    s = run(prep, RunOptions(out_dir=tmp_path, figures=False))
+    assert s["declared_plan_verdict"] == "UNSAFE"
+    assert s["verdict"] == "SAFE", (s["verdict_reasons"], s["verification_rounds"])
+    _assert_safe_is_backed(s, VERIFY_RUNS)
