@@ -127,6 +127,10 @@ SCHEMAS: dict[str, dict] = {
     "sutm.MonteCarloSummary": _o(
         "sutm.MonteCarloSummary", "Monte Carlo check of LC", runs={"type": "integer"}, seed={"type": "integer"},
         dt=_n("Euler-Maruyama step [s]"), collision_check={"type": "string"},
+        any_collision_count={"type": "integer", "description": "runs that entered any building at some time "
+                             "of the whole flight (each run once)"},
+        diverged_runs={"type": "integer", "description": "runs stopped by the divergence rule"},
+        divergence_rule={"type": "string"},
         channels=_a("per channel deviation of the MC variance from LC", _o(
             "sutm.ChannelDeviation", "", channel={"type": "string"},
             max_abs_rel_dev=_n("max |MC var - LC var| / LC var [1]"), t_max=_n("time of the max [s]"),

@@ -32,7 +32,7 @@ refgen = load_refgen()
 
 DECLARED_PLAN = ["/sutm/nominal", "/sutm/lc", "/sutm/tube", "/sutm/scan", "/scene/obstacles", "/scene/paths",
                  "/scene/tube", "/tf", "/vehicle/pose"]
-MC = ["/sutm/mc/stats", "/sutm/mc/samples", "/sutm/mc/summary", "/scene/mc_samples"]
+MC = ["/sutm/mc/stats", "/sutm/mc/samples", "/sutm/mc/summary", "/scene/mc_samples", "/sutm/verification"]
 REPLAN = ["/sutm/replan/iteration", "/sutm/replan/result", "/scene/replan", "/sutm/nominal_final",
           "/sutm/tube_final", "/sutm/scan_final", "/scene/tube_final", "/scene/paths_final"]
 RECORDS_SEED = ["/sutm/scenario", "/sutm/summary", "metadata:scenario"]
@@ -90,7 +90,8 @@ def test_other_seed_changes_only_the_monte_carlo(quad):
     assert [d.path for d in result.different["/sutm/scenario"].shown] == ["/sutm/scenario[0].seed"]
     assert result.different["metadata:scenario"].shown[0].path == "metadata:scenario.seed"
     for d in result.different["/sutm/summary"].shown:
-        assert d.path == "/sutm/summary[0].seed" or d.path.startswith("/sutm/summary[0].monte_carlo."), d.path
+        assert d.path == "/sutm/summary[0].seed" or d.path.startswith(
+            ("/sutm/summary[0].monte_carlo.", "/sutm/summary[0].verification", "/sutm/summary[0].verdict_reasons")), d.path
 
 
 def test_fresh_process_same_numbers(three, tmp_path):
