@@ -7,7 +7,7 @@ clear tube: a Monte Carlo that was skipped is UNVERIFIED; one whose 95 % LOWER b
 budget (significantly too risky) is UNSAFE; every other outcome (interval straddling the budget,
 too few runs, diverged runs) is UNVERIFIED and says how many runs would be needed. Diverged runs
 are counted as collisions (a run that lost the vehicle proves nothing about clearing buildings).
-A failed stage is ERROR. See docs/verdict.md for the table and the codes.
+A failed stage is ERROR. See the README, "The verdict", for the table and the codes.
 """
 
 from __future__ import annotations
