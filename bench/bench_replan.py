@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
 import subprocess
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -63,14 +66,21 @@ def run(quick: bool = False) -> list[dict]:
     out.append(row("replan with the visibility-graph planner (Algorithm 3)", float(np.median(vt)), "s", "<= 1 s",
                    float(np.median(vt)) <= 1.0 and res_vg.safe, safe=res_vg.safe, length_m=res_vg.length,
                    rel_gap_to_optimum=res_vg.length / opt_vg - 1.0, outer_iterations=len(res_vg.iterations)))
-    # the whole user-facing command, warm compile cache, in a fresh process
+    # the whole user-facing command, warm compile cache, in a fresh process: declared-plan MC,
+    # replanning, the verification MC of the repaired plan (and any MC-in-the-loop rounds)
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [sys.executable, "-m", "sutm.pipeline.cli", "run", str(ROOT / "scenarios" / "city.yaml"),
                "--out", tmp, "-q"]
         subprocess.run(cmd, check=True, capture_output=True)  # warm the compile cache
+        load = os.getloadavg()[0]
         t0 = time.perf_counter()
         subprocess.run(cmd, check=True, capture_output=True)
         t_city = time.perf_counter() - t0
-    out.append(row("sutm run scenarios/city.yaml (all stages, 10k MC, fresh process)", t_city, "s", "<= 15 s",
-                   t_city <= 15.0))
+        summary = json.loads((Path(tmp) / "summary.json").read_text())
+    ver = summary.get("verification", {})
+    out.append(row("sutm run scenarios/city.yaml (all stages, 10k MC + 10k verification MC, fresh process)",
+                   t_city, "s", "<= 15 s", t_city <= 15.0, verdict=summary.get("verdict"),
+                   verification_runs=ver.get("runs"), upper95=ver.get("upper95"),
+                   verification_rounds=summary.get("verification_rounds", {}).get("rounds"),
+                   stage_seconds=summary.get("stage_seconds"), load_average_1min=load))
     return out
