@@ -203,7 +203,7 @@ def verify_stages(prep: PreparedRun, ev: PlanEvaluator, writer: RunWriter, optio
     rounds = [_round_record(0, scale, result, v)]
     record.verification(writer, 0.0, rounds[0])
     best, best_result = v, result
-    if v.word == "SAFE":
+    if v.word == "SAFE" and not wants_another_round(v):
         stop = "verified SAFE"
     elif result is None or result.final is None:
         stop = "no repaired plan: the verdict is about the declared plan"
@@ -226,11 +226,9 @@ def verify_stages(prep: PreparedRun, ev: PlanEvaluator, writer: RunWriter, optio
             record.verification(writer, float(r), rounds[-1])
             if better(v, best):
                 best, best_result = v, result
-            if v.word == "SAFE":
-                stop = f"round {r}: verified SAFE"
-                break
             if not wants_another_round(v):
-                stop = f"round {r}: the Monte Carlo shows no collision to plan around"
+                stop = (f"round {r}: verified SAFE" if v.word == "SAFE"
+                        else f"round {r}: the Monte Carlo shows no collision to plan around")
                 break
         else:
             stop = f"verification round limit ({s.planner.verification_rounds})"

@@ -17,7 +17,8 @@ as LC's covariance is (the quadrotor in strong gusts) -- a screening figure, nev
 
 MC-in-the-loop replanning (`InflatedEvaluator`, `next_scale`, `wants_another_round`): when the
 repaired plan's tube is clear but its Monte Carlo shows collisions that keep the verdict from
-SAFE, the planner is run again on tubes whose position covariance is multiplied by a scale s:
+SAFE -- or let it pass with a 95 % upper bound above PLANNING_MARGIN of the budget, too close
+to survive an independent confirmation -- the planner is run again on tubes whose position covariance is multiplied by a scale s:
 s_1 = 1 and s_{r+1} = s_r * max(u_r, MIN_GROWTH), u_r the largest 95 % upper limit of the MC/LC
 variance ratio over the position channels measured on round r's plan. The scaled tube contains
 the true one (s >= 1), so a plan whose scaled tube is clear has a clear true tube too; the
@@ -49,6 +50,7 @@ from .verdict import Verdict, VerdictEvidence, decide_verdict, tube_violations, 
 
 DEFAULT_VERIFICATION_ROUNDS = 3  # planner.verification_rounds: Algorithm 3 runs after the first verification
 MIN_GROWTH = 1.25  # the covariance scale grows by at least this factor per verification round
+PLANNING_MARGIN = 0.5  # rounds go on while a SAFE plan with collisions has upper95 > this * budget
 MAX_SCALE = 100.0  # no round scales the covariance by more (10x the tube's semi-axes)
 # reason codes after which another planning round can help: the Monte Carlo saw collisions
 ROUND_CODES = ("mc_upper_bound_exceeds_budget", "mc_lower_bound_exceeds_budget", "runs_diverged")
@@ -201,12 +203,18 @@ class InflatedEvaluator:
         return self.base.rescan(check, obstacles)
 
 
-def wants_another_round(v: Verification) -> bool:
-    """True when the plan's tube is clear but the Monte Carlo's collisions (or diverged runs) keep
-    it from SAFE: a plan farther from the buildings can help. Not after a skipped Monte Carlo, nor
-    for 'too few runs' with no collision (more margin cannot change that)."""
-    return (v.word != "SAFE" and v.evidence.tube_clear and v.mc is not None
-            and any(c in ROUND_CODES for c in v.verdict.codes))
+def wants_another_round(v: Verification, margin: float = PLANNING_MARGIN) -> bool:
+    """True when the plan's tube is clear but its Monte Carlo saw collisions (or diverged runs) and
+    either they keep it from SAFE, or its 95 % upper bound exceeds margin * budget (a SAFE that
+    close to the budget would fail an independent confirmation with another seed about half the
+    time): a plan farther from the buildings can help. Not after a skipped Monte Carlo, nor for
+    'too few runs' with no collision (more margin cannot change that)."""
+    if not (v.evidence.tube_clear and v.mc is not None):
+        return False
+    if v.word != "SAFE":
+        return any(c in ROUND_CODES for c in v.verdict.codes)
+    ver = v.verdict.verification
+    return int(ver.get("collision_count", 0)) > 0 and float(ver["upper95"]) > margin * float(ver["budget"])
 
 
 def next_scale(scale: float, v: Verification) -> float:
