@@ -334,54 +334,113 @@ def test_scene_of_real_replanned_run(replan_run, server):
     app = ViewerApp(server, run)
     try:
         assert time.perf_counter() - t0 < 3.0 and app.build_seconds < 3.0
-        for key in ("grid", "buildings", "labels", "desired", "nominal", "repaired", "samples", "tube", "tube_final",
-                    "buffers", "tree", "planner_path", "iteration_tube", "markers", "vehicle"):
+        for key in ("grid", "buildings", "labels", "paths", "flown", "tube", "buffers", "tree", "planner_path",
+                    "markers", "vehicle", "current", "first_violation"):
             assert key in app.layers, key
             assert app.layers[key].checkbox is not None, key
-        # tube: every drawn ellipsoid in one of two batched meshes, the violating ones red
-        tube_nodes = app.layers["tube"].nodes
+        assert not app.layers["tree"].on and not app.layers["samples"].on  # heavy layers off by default
+        keys = [v.key for v in app.views]
+        assert keys[0] == "declared" and keys[-1] == "final" and all(k.startswith("iteration") for k in keys[1:-1])
+        # opens on the story: the declared plan violates a building, so it is shown first, tinted
+        assert app.view.key == "declared" and app.plan_choice.value == "declared"
+        crit = app.view.critical
+        assert crit is not None and crit["clearance"] < 0
+        assert "UNSAFE" in app.story_md.content and crit["name"] in app.story_md.content
+        # the declared tube: every drawn ellipsoid in one of two batched meshes, the violating ones vermillion
+        tube_nodes = app.layers["tube"].per_plan["declared"]
         idx, _, _ = _tube_instances(run.tube, 1e-3)
         assert sum(_instances(n) for n in tube_nodes) == len(idx)
         red = [n for n in tube_nodes if n.name.endswith("/violating")]
         assert red and _instances(red[0]) == int(run.tube.violating[idx].sum())
         assert tuple(np.asarray(red[0].batched_colors).reshape(-1, 3)[0]) == VIOLATING
-        # camera frames everything
+        assert all(n.visible for n in tube_nodes)
+        assert not any(n.visible for n in app.layers["tube"].per_plan["final"])
+        hit = [n for n in app.layers["buildings"].per_plan["declared"] if n.name.endswith("/violated")]
+        assert hit and hit[0].visible
+        # the camera frames the story: the critical building is in view
         cam = np.array(server.initial_camera.position)
         look = np.array(server.initial_camera.look_at)
-        lo, hi = run.bounds()
-        assert np.all(look >= lo) and np.all(look <= hi)
-        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        o = next(o for o in run.obstacles if o.name == crit["name"])
+        corners = np.column_stack([o.footprint, np.full(len(o.footprint), min(o.z_max, 50.0))])
         assert _in_view(corners, cam, look, server.initial_camera.fov, 1.3)
-        # the vehicle replays the repaired plan by default; the slider drives it
-        assert app.plan_choice is not None and app.plan_choice.value == "repaired"
-        k = len(run.nominal_final.t) // 2
+        # the slider drives the vehicle along the plan shown
+        k = len(run.nominal.t) // 2
         app.time_slider.value = k
-        assert app.step == k
-        assert np.allclose(app.vehicle.position, run.nominal_final.position[k])
-        assert f"{run.nominal_final.t[k]:.2f} s" in app.time_text.value
-        j = np.searchsorted(run.tube_final.t, run.nominal_final.t[k] + 1e-9, side="right") - 1
+        assert app.step == k and np.allclose(app.vehicle.position, run.nominal.position[k])
+        assert f"{run.nominal.t[k]:.2f} s" in app.time_text.value
+        # switching to the final plan changes scene, tint and panel together
+        app.plan_choice.value = "final"
+        assert app.view.key == "final"
+        assert np.allclose(app.vehicle.position, run.nominal_final.position[app.step])
+        j = np.searchsorted(run.tube_final.t, run.nominal_final.t[app.step] + 1e-9, side="right") - 1
         assert np.allclose(app.current_ellipsoid.position, run.tube_final.center[j])
-        assert np.allclose(app.current_ellipsoid.scale, np.maximum(run.tube_final.semi_axes[j], 1e-3))
-        app.plan_choice.value = "original"
-        assert np.allclose(app.vehicle.position, run.nominal.position[app.step])
-        # outer-iteration selector: only the chosen iteration's planner state is visible
+        assert all(n.visible for n in app.layers["tube"].per_plan["final"])
+        assert not any(n.visible for n in app.layers["tube"].per_plan["declared"])
+        assert "replanned plan" in app.story_md.content
         ms = [it.m for it in run.replan]
-        assert app.iteration_slider is not None and app.iteration == ms[-1]
-        app.iteration_slider.value = ms[0]
+        assert app.iteration == ms[-1]
+        # a planner iteration: only its planner state is visible
+        app.layers["tree"].checkbox.value = True
+        app.plan_choice.value = f"iteration {ms[0]}"
         for key in ("tree", "planner_path"):
             vis = {m: all(n.visible for n in nodes) for m, nodes in app.layers[key].per_iteration.items()}
             assert vis[ms[0]] and not any(v for m, v in vis.items() if m != ms[0]), key
-        assert f"iteration {ms[0]}" in app.iteration_text.content
+        assert f"planner iteration {ms[0]}" in app.story_md.content
         # layer toggles
         app.layers["buildings"].checkbox.value = False
-        assert not any(n.visible for n in app.layers["buildings"].nodes)
+        assert not any(n.visible for nodes in app.layers["buildings"].per_plan.values() for n in nodes)
         app.layers["tree"].checkbox.value = False
         assert not any(n.visible for nodes in app.layers["tree"].per_iteration.values() for n in nodes)
-        app.layers["tree"].checkbox.value = True
-        assert all(n.visible for n in app.layers["tree"].per_iteration[ms[0]])
         assert len(app.plots) == 1
+        # legend: a swatch per coloured layer
+        assert app.legend.content.count("border-radius:3px") >= 8
+        # picking: a ray straight down onto the critical building selects it
+        c = np.nanmean(o.footprint, axis=0)
+
+        class _Ev:
+            ray_origin = (float(c[0]), float(c[1]), o.z_max + 100.0)
+            ray_direction = (0.0, 0.0, -1.0)
+
+        app._on_building_click(_Ev())
+        assert app.selected == crit["name"] and "clearance" in app.selected_md.content
     finally:
         app.close()
+
+
+def test_ray_pick_against_brute_force():
+    from sutm.viewer.mcap_reader import Obstacle
+    from sutm.viewer.story import ray_pick
+
+    rng = np.random.default_rng(3)
+    obst = []
+    for k in range(15):
+        c = rng.uniform(-100, 100, 2)
+        ang = np.sort(rng.uniform(0, 2 * np.pi, 6))
+        fp = c + 10 * np.stack([np.cos(ang), np.sin(ang)], 1)
+        obst.append(Obstacle(f"o{k}", fp, 0.0, float(rng.uniform(10, 60))))
+    for _ in range(200):
+        o = rng.uniform(-150, 150, 3) + np.array([0, 0, 80])
+        d = rng.normal(size=3)
+        d[2] = -abs(d[2]) - 0.2
+        hit = ray_pick(obst, o, d)
+        # brute force: march along the ray
+        ts = np.linspace(0, 600, 60001)
+        pts = o + ts[:, None] * (d / np.linalg.norm(d))
+        first = None
+        for t, p in zip(ts, pts):
+            for i, ob in enumerate(obst):
+                if ob.z_min <= p[2] <= ob.z_max:
+                    import matplotlib.path as mp
+
+                    if mp.Path(ob.footprint).contains_point(p[:2]):
+                        first = (i, t)
+                        break
+            if first:
+                break
+        if first is None:
+            assert hit is None or hit[1] > 599
+        else:
+            assert hit is not None and hit[0] == first[0] and abs(hit[1] - first[1]) < 0.02
 
 
 def test_playback_advances_and_loops(synthetic, server):
@@ -390,6 +449,7 @@ def test_playback_advances_and_loops(synthetic, server):
     run = load_run(synthetic)
     app = ViewerApp(server, run, fps=50.0)
     try:
+        app.plan_choice.value = "final"
         app.speed.value = "4x"
         app.toggle_play()
         assert app.playing and app.play_button.label == "Pause"
@@ -416,16 +476,13 @@ def test_scene_of_synthetic_run(synthetic, server):
     app = ViewerApp(server, run)
     try:
         assert set(app.layers["buffers"].per_iteration) == {1, 2, 3}
-        assert set(app.layers["iteration_tube"].per_iteration) == {1, 3}  # iteration 2 has no tube
-        assert set(app.layers["planner_path"].per_iteration) == {1, 3}    # ... and an empty path
-        assert not app.layers["iteration_tube"].on  # off by default
+        assert set(app.layers["planner_path"].per_iteration) == {1, 3}    # iteration 2 has an empty path
         # the clockwise shed footprint is reoriented; both buildings drawn, the violated one tinted
-        names = sorted(n.name for n in app.layers["buildings"].nodes)
-        assert names == ["/buildings/clear", "/buildings/violated"]
-        app.iteration_slider.value = 1
-        assert "cost —" in app.iteration_text.content  # null cost shown as a dash
+        names = sorted(n.name.rsplit("/", 1)[1] for n in app.layers["buildings"].per_plan["declared"])
+        assert names == ["clear", "violated"]
+        app.plan_choice.value = "iteration 1"
         app.set_step(10 ** 6)  # clamped
-        assert app.step == len(run.nominal_final.t) - 1
+        assert app.step == len(app.plan()[0].t) - 1
     finally:
         app.close()
 
@@ -435,7 +492,7 @@ def test_open_field_run_has_no_planner_controls(quad_run, server):
 
     app = ViewerApp(server, load_run(quad_run[0]))
     try:
-        assert app.iteration_slider is None and app.plan_choice is None
+        assert app.plan_choice is None and app.view.key == "declared"
         assert "buildings" not in app.layers or app.layers["buildings"].checkbox is None
         assert "tube" in app.layers and "samples" in app.layers
     finally:

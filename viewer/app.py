@@ -1,21 +1,30 @@
 """The sutm viewer: a viser web app replaying one run from its MCAP file.
 
-`serve(mcap_path, host, port, block)` loads the run once (`mcap_reader.load_run`), builds the
-whole scene with numpy (`ViewerApp`), and serves it. Per-frame work during playback is three
-node updates (vehicle marker, its ellipsoid, the time read-out).
+`serve(mcap_path, host, port, block)` loads the run once (`mcap_reader.load_run`) and gives every
+browser tab its own `ViewerApp` (its own layers, plan shown, camera and playback; stopped when the
+tab leaves). Per-frame work during playback is two node updates (vehicle marker, its ellipsoid)
+and the time read-out; the σ(t) cursor is refreshed at 4 Hz.
 
-Scene (z up): ground grid, buildings (true footprints, solid; buildings the tube violates are
-tinted), per outer planner iteration the buffered footprints (translucent), the RRT tree and
-the best path; desired, nominal and repaired trajectories; kept Monte Carlo samples; the
-beta-ellipsoid tube (batched meshes of a low-poly unit icosphere with per-instance positions,
-quaternions and scales; violating ellipsoids in a red one); start and goal markers; the vehicle
-with its current ellipsoid.
+It opens on the story (`story.py`): when the declared plan is unsafe, the camera frames the
+critical building and the violating part of the declared tube, that building is tinted, the
+violating ellipsoids are vermillion, a marker sits at the first violation, and the panel lists
+each violation with its times, the missing clearance and the Monte Carlo fraction of runs that
+entered the building. The "Plan shown" switch (declared / each planner iteration / final)
+changes scene, tint and panel together. Click a building for its figures. Colours: Okabe–Ito
+(colour-blind safe), with a legend under the layer toggles.
+
+Scene (z up): ground grid, buildings, per outer planner iteration the buffered footprints, the
+RRT tree (off by default) and the best path; desired and nominal trajectories of the plan shown;
+kept Monte Carlo samples (off by default); the β-ellipsoid tube (batched meshes of a low-poly
+unit icosphere; violating ellipsoids in their own mesh); start and goal; the vehicle, kept at a
+constant size on screen, with its current ellipsoid.
 """
 
 from __future__ import annotations
 
 import html
 import math
+import os
 import signal
 import socket
 import threading
@@ -29,23 +38,9 @@ import viser
 from . import geometry as geo
 from .mcap_reader import RunData, Trajectory, Tube, ViewerError, load_run
 
-# Colours (RGB 0-255).
-BUILDING = (148, 156, 170)
-BUILDING_HIT = (196, 120, 110)
-BUFFER = (255, 150, 40)
-DESIRED = (40, 100, 235)
-NOMINAL = (20, 150, 70)
-REPAIRED = (150, 50, 200)
-SAMPLES = (130, 140, 185)
-TUBE = (245, 150, 20)
-TUBE_FINAL = (90, 170, 240)
-VIOLATING = (225, 30, 30)
-TREE = (178, 182, 192)
-PLANNER_PATH = (220, 40, 150)
-START = (30, 170, 70)
-GOAL = (215, 60, 40)
-VEHICLE = (25, 25, 35)
-CURRENT = (0, 190, 230)
+from .story import (BUFFER, BUILDING, BUILDING_HIT, CURRENT, DESIRED, GOAL, NOMINAL, PLANNER_PATH, REPAIRED,
+                    SAMPLES, START, TREE, TUBE, VEHICLE, VIOLATING, PlanView, hex_color, plan_views, ray_pick,
+                    story_box)
 
 # "toon3" compiles faster in software WebGL but bands badly on large flat building faces.
 MATERIAL = "standard"
@@ -66,21 +61,32 @@ MAX_SAMPLE_SEGMENTS = 6000
 
 @dataclass
 class Layer:
-    """A toggleable group of scene nodes; per-iteration nodes show only for the selected iteration."""
+    """A toggleable group of scene nodes. `nodes` always follow the checkbox; `per_plan` nodes show
+    only for the plan view shown (keyed by PlanView.key), `per_iteration` ones only for the planner
+    iteration that view belongs to."""
 
     label: str
     checkbox: viser.GuiCheckboxHandle | None = None
     nodes: list = field(default_factory=list)
+    per_plan: dict[str, list] = field(default_factory=dict)
     per_iteration: dict[int, list] = field(default_factory=dict)
     default: bool = True
+    color: tuple | None = None  # legend swatch
 
     @property
     def on(self) -> bool:
         return self.checkbox.value if self.checkbox is not None else self.default
 
-    def apply(self, iteration: int | None) -> None:
+    @property
+    def empty(self) -> bool:
+        return not self.nodes and not self.per_plan and not self.per_iteration
+
+    def apply(self, plan: str, iteration: int | None) -> None:
         for n in self.nodes:
             n.visible = self.on
+        for key, nodes in self.per_plan.items():
+            for n in nodes:
+                n.visible = self.on and key == plan
         for m, nodes in self.per_iteration.items():
             for n in nodes:
                 n.visible = self.on and m == iteration
@@ -93,39 +99,50 @@ def _fmt(x, unit: str = "", digits: int = 2) -> str:
 
 
 def _tube_instances(tube: Tube, min_scale: float, limit: int = MAX_TUBE_INSTANCES):
-    """Indices of the ellipsoids to draw (strided to `limit`, violating ones always kept)."""
+    """Strided instance indices (violating ones always kept), scales and unit quaternions."""
     n = len(tube)
-    idx = np.arange(n)
-    if n > limit:
-        stride = int(math.ceil(n / limit))
-        keep = np.zeros(n, bool)
-        keep[::stride] = True
-        keep |= tube.violating
-        idx = idx[keep]
-    ok = np.all(np.isfinite(tube.center[idx]), axis=1) & np.all(np.isfinite(tube.semi_axes[idx]), axis=1)
-    idx = idx[ok]
+    stride = max(1, int(math.ceil(n / limit)))
+    keep = np.zeros(n, bool)
+    keep[::stride] = True
+    keep |= tube.violating
+    ok = np.all(np.isfinite(tube.center), axis=1) & np.all(np.isfinite(tube.semi_axes), axis=1) \
+        & np.all(np.isfinite(tube.quat_wxyz), axis=1)
+    idx = np.flatnonzero(keep & ok)
     scales = np.maximum(tube.semi_axes[idx], min_scale)
-    quats = tube.quat_wxyz[idx].copy()
-    bad = ~np.all(np.isfinite(quats), axis=1) | (np.linalg.norm(quats, axis=1) < 1e-9)
-    quats[bad] = (1.0, 0.0, 0.0, 0.0)
-    quats /= np.linalg.norm(quats, axis=1, keepdims=True)
+    q = tube.quat_wxyz[idx]
+    quats = q / np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-12)
     return idx, scales, quats
 
 
 class ViewerApp:
-    """Scene and GUI for one run on a ViserServer; thread-safe playback."""
+    """Scene, GUI and playback of one run for one viewer target.
 
-    def __init__(self, server: viser.ViserServer, run: RunData, fps: float = 20.0):
-        self.server = server
+    The target is a viser `ClientHandle` (what `serve` uses: every browser tab gets its own
+    ViewerApp — its own layers, plan, camera and playback, stopped when the tab leaves) or a
+    `ViserServer` (one shared view, for scripts and tests). Thread-safe playback.
+    """
+
+    def __init__(self, target, run: RunData, fps: float = 20.0):
+        self.target = target
+        self.scene, self.gui = target.scene, target.gui
+        self.is_client = isinstance(target, viser.ClientHandle)
+        self.server = target if isinstance(target, viser.ViserServer) else None
         self.run = run
         self.fps = fps
         self.layers: dict[str, Layer] = {}
-        self.iteration: int | None = run.replan[-1].m if run.replan else None
+        self.views: list[PlanView] = plan_views(run)
+        self.view_by_key = {v.key: v for v in self.views}
+        # open on the story: the declared plan when it violates something, else the final plan
+        declared = self.views[0]
+        final = self.view_by_key.get("final")
+        self.view = declared if (declared.violated or final is None) else final
         self.playing = False
         self._play_time = 0.0
         self._stop = threading.Event()
         self._lock = threading.RLock()
         self.step = 0
+        self.selected: str | None = None
+        self._last_cursor = 0.0
 
         lo, hi = run.bounds()
         self.lo, self.hi = lo, hi
@@ -135,41 +152,62 @@ class ViewerApp:
         self._unit_sphere = geo.icosphere(1 if n_inst * 80 <= TUBE_TRIANGLE_BUDGET else 0)
 
         t0 = time.perf_counter()
-        server.scene.set_up_direction("+z")
-        server.gui.configure_theme(control_width="medium", show_logo=False, show_share_button=False,
-                                   brand_color=(40, 100, 235))
-        server.gui.main_panel.dock_right()
+        self.scene.set_up_direction("+z")
+        self.gui.configure_theme(control_width="medium", show_logo=False, show_share_button=False,
+                                 brand_color=(0, 114, 178))
+        self.gui.main_panel.dock_right()
         self._frame_camera()
-        with server.atomic():
+        with target.atomic():
             self._build_scene()
             self._build_gui()
-            self.set_step(0)
+            self.set_plan(self.view.key)
         self.build_seconds = time.perf_counter() - t0
+        if self.is_client and os.environ.get("SUTM_VIEWER_NO_MARKER_SCALE") is None:
+            target.camera.on_update(lambda _cam: self._scale_marker())
         self._thread = threading.Thread(target=self._playback_loop, name="sutm-viewer-playback", daemon=True)
         self._thread.start()
 
-    # ---------------------------------------------------------------- scene
+    # ---------------------------------------------------------------- camera
     def _frame_camera(self) -> None:
-        cam = self.server.initial_camera
-        cam.fov = fov = CAMERA_FOV
-        # Side view for open-field flights; a steeper one over buildings, which would hide the paths.
+        """Frame the story — the critical building and the violating part of the declared tube —
+        when there is one; else everything."""
+        box = story_box(self.run, self.views[0])
+        lo, hi = box if box is not None else (self.lo, self.hi)
         direction = (-0.3, -0.8, 1.5) if self.run.obstacles else (-0.8, -1.0, 0.45)
-        pos, look = geo.camera_pose(self.lo, self.hi, fov, direction=direction)
+        if box is not None:
+            direction = (-0.3, -0.7, 1.8)  # steep: streets between tall buildings stay in view
+        pos, look = geo.camera_pose(lo, hi, CAMERA_FOV, direction=direction)
         self.camera_position, self.camera_look_at = pos, look
-        cam.look_at = tuple(look)
-        cam.position = tuple(pos)
-        cam.up = (0.0, 0.0, 1.0)
+        server = self.target._viser_server if self.is_client else self.target
+        cams = [server.initial_camera] + ([self.target.camera] if self.is_client else [])
+        for cam in cams:
+            cam.fov = CAMERA_FOV
+            cam.look_at = tuple(map(float, look))
+            cam.position = tuple(map(float, pos))
+        server.initial_camera.up = (0.0, 0.0, 1.0)
+        if self.is_client:
+            self.target.camera.up_direction = (0.0, 0.0, 1.0)
 
-    def _layer(self, key: str, label: str, default: bool = True) -> Layer:
+    def _scale_marker(self) -> None:
+        """Keep the vehicle marker a constant size on screen (~1.5 % of the view's depth)."""
+        try:
+            cam = np.asarray(self.target.camera.position, float)
+            p = np.asarray(self.vehicle.position, float)
+            r = max(0.2, 0.012 * float(np.linalg.norm(cam - p)))
+            self.vehicle.scale = (r, r, r)
+        except Exception:  # noqa: BLE001 - the client may be leaving
+            pass
+
+    def _layer(self, key: str, label: str, default: bool = True, color=None) -> Layer:
         if key not in self.layers:
-            self.layers[key] = Layer(label=label, default=default)
+            self.layers[key] = Layer(label=label, default=default, color=color)
         return self.layers[key]
 
+    # ---------------------------------------------------------------- scene
     def _build_scene(self) -> None:
-        run, scene = self.run, self.server.scene
+        run, scene = self.run, self.scene
         lo, hi = self.lo, self.hi
 
-        # Ground grid around everything, on z = 0 (or below the lowest point).
         extent = float(np.max(hi[:2] - lo[:2]))
         size = np.full(2, extent * 1.3 + 10.0)
         cell = geo.nice_step(float(max(size)), 20)
@@ -181,81 +219,96 @@ class ViewerApp:
                               fade_distance=float(max(size)) * 4, shadow_opacity=0.0)
         self._layer("grid", "Ground grid").nodes.append(grid)
 
-        # Buildings: true footprints, solid; the ones the beta-tube touches tinted.
-        hit = set()
-        for scan in (run.scan_final or run.scan,):
-            for o in (scan or {}).get("obstacles", []):
-                if o.get("first_violation_t") is not None:
-                    hit.add(o["name"])
-        groups = {False: [], True: []}
-        for o in run.obstacles:
-            groups[o.name in hit].append(geo.extrude(o.footprint, o.z_min, o.z_max))
-        buildings = self._layer("buildings", "Buildings")
-        for is_hit, meshes in groups.items():
-            if meshes:
-                v, f = geo.merge(meshes)
-                buildings.nodes.append(scene.add_mesh_simple(
-                    f"/buildings/{'violated' if is_hit else 'clear'}", v, f,
-                    color=BUILDING_HIT if is_hit else BUILDING, flat_shading=True, material=MATERIAL,
-                    side="double", cast_shadow=False, receive_shadow=False))
-        if run.obstacles:
-            labels = self._layer("labels", "Building names", default=len(run.obstacles) <= 12)
-            for o in run.obstacles:
-                c = np.nanmean(o.footprint, axis=0)
-                labels.nodes.append(scene.add_label(f"/labels/{o.name}", o.name, anchor="bottom-center",
-                                                    position=(float(c[0]), float(c[1]), o.z_max + 0.5),
-                                                    font_screen_scale=0.8))
+        # Buildings, per plan view: the ones that view's tube violates tinted.
+        buildings = self._layer("buildings", "Buildings", color=BUILDING)
+        self._layer("buildings_hit", "Violated building", color=BUILDING_HIT)  # legend entry only
+        meshes = [geo.extrude(o.footprint, o.z_min, o.z_max) for o in run.obstacles]
+        if meshes:
+            for view in self.views:
+                hit = {o["name"] for o in view.violated}
+                for is_hit in (False, True):
+                    sel = [m for o, m in zip(run.obstacles, meshes) if (o.name in hit) == is_hit]
+                    if not sel:
+                        continue
+                    v, f = geo.merge(sel)
+                    node = scene.add_mesh_simple(
+                        f"/buildings/{view.key.replace(' ', '_')}/{'violated' if is_hit else 'clear'}", v, f,
+                        color=BUILDING_HIT if is_hit else BUILDING, flat_shading=True, material=MATERIAL,
+                        side="double", cast_shadow=False, receive_shadow=False)
+                    node.on_click(self._on_building_click)
+                    buildings.per_plan.setdefault(view.key, []).append(node)
+            self._labels()
 
-        # Trajectories.
-        nom = run.nominal
-        self._line("desired", "Desired", nom.desired, DESIRED, 2.0)
-        self._line("nominal", "Nominal", nom.position, NOMINAL, 3.0)
-        if run.nominal_final is not None:
-            self._line("repaired", "Repaired", run.nominal_final.position, REPAIRED, 3.5)
-            self._line("repaired_desired", "Repaired desired", run.nominal_final.desired, REPAIRED, 1.5,
-                       default=False)
-        elif run.replan_result and run.replan_result.get("waypoints"):
-            wp = np.array(run.replan_result["waypoints"], dtype=float).reshape(-1, 3)
-            self._line("repaired", "Repaired plan", wp, REPAIRED, 3.5)
+        # Trajectories, per plan view.
+        paths = self._layer("paths", "Desired path", color=DESIRED)
+        flown = self._layer("flown", "Nominal flight", color=NOMINAL)
+        for view in self.views:
+            if view.key.startswith("iteration") or view.trajectory is None:
+                continue
+            tr = view.trajectory
+            color = REPAIRED if view.key == "final" else NOMINAL
+            for layer, pts, rgb, th in ((paths, tr.desired, DESIRED, 2.0), (flown, tr.position, color, 3.5)):
+                node = self._line_node(f"/paths/{view.key}/{'desired' if layer is paths else 'nominal'}", pts, rgb, th)
+                if node is not None:
+                    layer.per_plan.setdefault(view.key, []).append(node)
+        if "final" in self.view_by_key:
+            self.layers["flown"].label = "Nominal flight (replanned: purple)"
 
         if run.mc_samples is not None and run.mc_samples.size:
             S, K = run.mc_samples.shape[:2]
             stride = max(1, int(math.ceil(S * (K - 1) / MAX_SAMPLE_SEGMENTS)))
             seg = geo.many_polylines(run.mc_samples[:, geo.stride_index(K, stride)])
             if len(seg):
-                self._layer("samples", "MC samples").nodes.append(scene.add_line_segments(
-                    "/mc_samples", seg, SAMPLES, thickness=1.0, thickness_units="screen"))
+                self._layer("samples", "MC samples (declared plan)", default=False, color=SAMPLES).per_plan[
+                    "declared"] = [scene.add_line_segments("/mc_samples", seg, SAMPLES, thickness=1.0,
+                                                           thickness_units="screen")]
 
-        # beta-ellipsoid tubes.
-        if run.tube is not None and len(run.tube):
-            self._tube("tube", "β-tube" + (" (original)" if run.tube_final is not None else ""),
-                       "/tube/original", run.tube, TUBE)
-        if run.tube_final is not None and len(run.tube_final):
-            self._tube("tube_final", "β-tube (repaired)", "/tube/final", run.tube_final, TUBE_FINAL)
+        # beta-ellipsoid tube of each plan view; violating ellipsoids in their own colour.
+        tube = self._layer("tube", "β-tube", color=TUBE)
+        self._layer("tube_violating", "β-tube inside a building", color=VIOLATING)
+        for view in self.views:
+            if view.tube is not None and len(view.tube):
+                nodes = self._tube_nodes(f"/tube/{view.key.replace(' ', '_')}", view.tube, TUBE)
+                if nodes:
+                    tube.per_plan[view.key] = nodes
+
+        # First violation of each view: a marker and a label.
+        fv = self._layer("first_violation", "First violation", color=VIOLATING)
+        for view in self.views:
+            p = view.first_violation_point()
+            crit = view.critical
+            if p is None or crit is None:
+                continue
+            t = view.tube.t[int(np.argmax(view.tube.violating))]
+            name = view.key.replace(" ", "_")
+            fv.per_plan[view.key] = [
+                scene.add_icosphere(f"/first_violation/{name}/marker", radius=self.marker_radius * 0.9,
+                                    color=VIOLATING, subdivisions=1, material=MATERIAL, position=tuple(map(float, p))),
+                scene.add_label(f"/first_violation/{name}/label",
+                                f"tube enters {crit['name']} at t = {t:.1f} s", anchor="bottom-center",
+                                position=(float(p[0]), float(p[1]), float(p[2]) + 2.5 * self.marker_radius)),
+            ]
 
         # Planner evolution, per outer iteration.
         if run.replan:
-            buf = self._layer("buffers", "Buffers")
-            tree = self._layer("tree", "RRT tree")
-            path = self._layer("planner_path", "Planner path")
-            itube = self._layer("iteration_tube", "Iteration tube", default=False)
+            buf = self._layer("buffers", "Planner buffers", color=BUFFER)
+            tree = self._layer("tree", "RRT tree", default=False, color=TREE)
+            path = self._layer("planner_path", "Planner path", color=PLANNER_PATH)
             obst = {o.name: o for o in run.obstacles}
             for it in run.replan:
                 meshes = []
                 for i, fp in enumerate(it.buffered_footprints):
                     b = it.buffers[i] if i < len(it.buffers) else np.nan
                     if not len(fp) or (np.isfinite(b) and b <= 1e-3):
-                        continue  # no buffer: the footprint itself
+                        continue
                     o = obst.get(it.obstacle_names[i]) if i < len(it.obstacle_names) else None
-                    # The planner buffers footprints only (2D at its altitude): same heights as the
-                    # building, a hair taller so the tops do not z-fight.
                     z0 = o.z_min if o else 0.0
                     z1 = o.z_max if o else 2.0 * it.altitude
                     meshes.append(geo.extrude(fp, z0 - 0.02, z1 + max(0.05, 0.003 * (z1 - z0))))
                 if meshes:
                     v, f = geo.merge(meshes)
                     buf.per_iteration.setdefault(it.m, []).append(scene.add_mesh_simple(
-                        f"/replan/{it.m}/buffers", v, f, color=BUFFER, opacity=0.22, flat_shading=True,
+                        f"/replan/{it.m}/buffers", v, f, color=BUFFER, opacity=0.3, flat_shading=True,
                         material=MATERIAL, side="double", cast_shadow=False, receive_shadow=False))
                 if len(it.tree_edges):
                     pts = geo.lift(it.tree_edges, it.altitude).astype(np.float32)
@@ -264,46 +317,62 @@ class ViewerApp:
                 if len(it.path) >= 2:
                     seg = geo.polyline_segments(geo.lift(it.path, it.altitude))
                     path.per_iteration.setdefault(it.m, []).append(scene.add_line_segments(
-                        f"/replan/{it.m}/path", seg, PLANNER_PATH, thickness=4.0, thickness_units="screen"))
-                if it.tube is not None and len(it.tube):
-                    nodes = self._tube_nodes(f"/replan/{it.m}/tube", it.tube, TUBE_FINAL)
-                    if nodes:
-                        itube.per_iteration.setdefault(it.m, []).extend(nodes)
+                        f"/replan/{it.m}/path", seg, PLANNER_PATH, thickness=3.0, thickness_units="screen"))
 
-        # Start and goal of the (original) desired path.
-        markers = self._layer("markers", "Start / goal")
-        des = nom.desired[np.all(np.isfinite(nom.desired), axis=1)]
+        # Start and goal.
+        markers = self._layer("markers", "Start / goal", color=START)
+        des = run.nominal.desired[np.all(np.isfinite(run.nominal.desired), axis=1)]
         if not len(des):
-            des = nom.position
-        goal = des[-1]
-        if run.replan_result and run.replan_result.get("waypoints"):
-            wp = np.array(run.replan_result["waypoints"], dtype=float).reshape(-1, 3)
-            if len(wp) and np.all(np.isfinite(wp[-1])):
-                goal = wp[-1]
+            des = run.nominal.position
         r = self.marker_radius
-        for name, p, color in (("start", des[0], START), ("goal", goal, GOAL)):
+        for name, p, color in (("start", des[0], START), ("goal", des[-1], GOAL)):
             markers.nodes.append(scene.add_icosphere(f"/markers/{name}", radius=r * 1.3, color=color,
                                                      subdivisions=2, material=MATERIAL,
                                                      position=tuple(map(float, p))))
             markers.nodes.append(scene.add_label(f"/markers/{name}_label", name, anchor="bottom-center",
                                                  position=(float(p[0]), float(p[1]), float(p[2]) + 2.2 * r)))
 
-        # Vehicle and its current ellipsoid.
-        vehicle = self._layer("vehicle", "Vehicle")
-        self.vehicle = scene.add_icosphere("/vehicle/marker", radius=0.35 * r, color=VEHICLE, subdivisions=2,
-                                           material=MATERIAL)
+        # Vehicle (constant on-screen size, see _scale_marker) and its current ellipsoid.
+        vehicle = self._layer("vehicle", "Vehicle", color=VEHICLE)
         v, f = geo.icosphere(2)
-        self.current_ellipsoid = scene.add_mesh_simple("/vehicle/ellipsoid", v, f, color=CURRENT, opacity=0.45,
+        self.vehicle = scene.add_mesh_simple("/vehicle/marker", v, f, color=VEHICLE, material=MATERIAL,
+                                             scale=(0.6 * r, 0.6 * r, 0.6 * r), cast_shadow=False,
+                                             receive_shadow=False)
+        self.vehicle_label = scene.add_label("/vehicle/marker/label", "vehicle", anchor="bottom-center",
+                                             position=(0.0, 0.0, 1.6), font_screen_scale=0.8)
+        self.current_ellipsoid = scene.add_mesh_simple("/vehicle/ellipsoid", v, f, color=CURRENT, opacity=0.5,
                                                        material=MATERIAL, cast_shadow=False, receive_shadow=False)
-        vehicle.nodes += [self.vehicle, self.current_ellipsoid]
+        self._layer("current", "Current ellipsoid", color=CURRENT).nodes.append(self.current_ellipsoid)
+        vehicle.nodes += [self.vehicle, self.vehicle_label]
 
-    def _line(self, key, label, points, color, thickness, default=True) -> None:
+    def _labels(self) -> None:
+        """Names of the buildings that matter (violated in any view, buffered, the closest) on by
+        default; all the others in a layer of their own, off above 12 buildings."""
+        run = self.run
+        matter = set()
+        for view in self.views:
+            matter |= {o["name"] for o in view.violated}
+            rows = sorted((o for o in view.obstacles if o.get("clearance") is not None), key=lambda o: o["clearance"])
+            matter |= {o["name"] for o in rows[:3]}
+        for it in run.replan[-1:]:
+            matter |= {n for n, b in zip(it.obstacle_names, it.buffers) if np.isfinite(b) and b > 1e-3}
+        key_layer = self._layer("labels", "Names: buildings that matter")
+        other = self._layer("labels_all", "Names: other buildings", default=len(run.obstacles) <= 12)
+        for o in run.obstacles:
+            c = np.nanmean(o.footprint, axis=0)
+            node = self.scene.add_label(f"/labels/{o.name}", o.name, anchor="bottom-center",
+                                        position=(float(c[0]), float(c[1]), o.z_max + 0.5), font_screen_scale=0.9)
+            (key_layer if o.name in matter else other).nodes.append(node)
+
+    def _line_node(self, name, points, color, thickness):
+        points = np.asarray(points, float)
+        points = points[np.all(np.isfinite(points), axis=1)]
         n = len(points)
+        if n < 2:
+            return None
         stride = max(1, int(math.ceil((n - 1) / MAX_LINE_SEGMENTS)))
-        seg = geo.polyline_segments(np.asarray(points)[geo.stride_index(n, stride)])
-        if len(seg):
-            self._layer(key, label, default).nodes.append(self.server.scene.add_line_segments(
-                f"/paths/{key}", seg, color, thickness=thickness, thickness_units="screen"))
+        seg = geo.polyline_segments(points[geo.stride_index(n, stride)])
+        return self.scene.add_line_segments(name, seg, color, thickness=thickness, thickness_units="screen")
 
     def _tube_nodes(self, name: str, tube: Tube, color) -> list:
         """The tube as two batched meshes (clear, violating), one colour and opacity each.
@@ -315,87 +384,151 @@ class ViewerApp:
         idx, scales, quats = _tube_instances(tube, min_scale=1e-3)
         v, f = self._unit_sphere
         nodes = []
-        for kind, sel, rgb, opacity in (("clear", ~tube.violating[idx], color, 0.18),
-                                        ("violating", tube.violating[idx], VIOLATING, 0.5)):
+        for kind, sel, rgb, opacity in (("clear", ~tube.violating[idx], color, 0.16),
+                                        ("violating", tube.violating[idx], VIOLATING, 0.75)):
             if not np.any(sel):
                 continue
-            nodes.append(self.server.scene.add_batched_meshes_simple(
+            nodes.append(self.scene.add_batched_meshes_simple(
                 f"{name}/{kind}", v, f, batched_wxyzs=quats[sel].astype(np.float32),
                 batched_positions=tube.center[idx][sel].astype(np.float32),
                 batched_scales=scales[sel].astype(np.float32), batched_colors=rgb, opacity=opacity, lod="off",
                 material=MATERIAL, cast_shadow=False, receive_shadow=False))
         return nodes
 
-    def _tube(self, key, label, name, tube, color) -> None:
-        nodes = self._tube_nodes(name, tube, color)
-        if nodes:
-            self._layer(key, label).nodes.extend(nodes)
-
     # ---------------------------------------------------------------- plans
     def plan(self) -> tuple[Trajectory, Tube | None]:
-        """The trajectory and tube the vehicle replays (repaired if chosen and present)."""
-        if self.run.nominal_final is not None and getattr(self, "plan_choice", None) is not None \
-                and self.plan_choice.value == "repaired":
-            return self.run.nominal_final, self.run.tube_final
-        return self.run.nominal, self.run.tube
+        """The trajectory and tube the vehicle replays: those of the plan view shown."""
+        v = self.view
+        if v.trajectory is None:
+            return self.run.nominal, self.run.tube
+        return v.trajectory, v.tube
+
+    def set_plan(self, key: str) -> None:
+        """Show plan view `key` ('declared', 'iteration m', 'final'): scene, tint, panel together."""
+        with self._lock:
+            self.view = self.view_by_key.get(key, self.views[0])
+            it = self.view.iteration
+            with self.target.atomic():
+                for layer in self.layers.values():
+                    layer.apply(self.view.key, it)
+                if getattr(self, "plan_choice", None) is not None and self.plan_choice.value != self.view.key:
+                    self.plan_choice.value = self.view.key
+                if getattr(self, "story_md", None) is not None:
+                    self.story_md.content = self._story_markdown()
+                    self.table_md.content = self._table_markdown()
+                if getattr(self, "time_slider", None) is not None:
+                    n = len(self.plan()[0].t)
+                    self.time_slider.max = max(n - 1, 1)
+                    self.set_step(min(self.step, n - 1))
+
+    # back-compatibility with the iteration slider's API
+    @property
+    def iteration(self) -> int | None:
+        return self.view.iteration
+
+    def set_iteration(self, m: int | None) -> None:
+        self.set_plan(f"iteration {m}")
 
     # ---------------------------------------------------------------- GUI
     def _build_gui(self) -> None:
-        gui, run = self.server.gui, self.run
+        gui, run = self.gui, self.run
+        gui.add_html(self._verdict_html())
+        self.plan_choice = None
+        if len(self.views) > 1:
+            self.plan_choice = gui.add_dropdown("Plan shown", tuple(v.key for v in self.views),
+                                                initial_value=self.view.key)
+            self.plan_choice.on_update(lambda e: self.set_plan(str(e.target.value)))
+        self.story_md = gui.add_markdown("")
 
         with gui.add_folder("Playback"):
-            self.plan_choice = None
-            if run.nominal_final is not None:
-                self.plan_choice = gui.add_dropdown("Replay", ("repaired", "original"), initial_value="repaired")
-                self.plan_choice.on_update(lambda _e: self._on_plan_change())
             n = len(self.plan()[0].t)
             self.time_slider = gui.add_slider("Time step", min=0, max=max(n - 1, 1), step=1, initial_value=0)
-            self.time_text = gui.add_text("Time", "", disabled=True)
+            self.time_md = gui.add_markdown("")
             self.play_button = gui.add_button("Play", icon=viser.Icon.PLAYER_PLAY)
             self.speed = gui.add_dropdown("Speed", SPEEDS, initial_value="1x")
             self.loop = gui.add_checkbox("Loop", True)
             self.time_slider.on_update(self._on_slider)
             self.play_button.on_click(lambda _e: self.toggle_play())
 
-            self.iteration_slider = None
-            if run.replan:
-                ms = [it.m for it in run.replan]
-                self.iteration_slider = gui.add_slider("Outer iteration", min=min(ms), max=max(max(ms), min(ms) + 1),
-                                                       step=1, initial_value=self.iteration)
-                self.iteration_text = gui.add_markdown("")
-                self.iteration_slider.on_update(lambda e: self.set_iteration(int(e.target.value)))
+        with gui.add_folder("Buildings"):
+            self.selected_md = gui.add_markdown("Click a building for its clearance and Monte Carlo fraction.")
+            self.table_md = gui.add_markdown("")
 
-        with gui.add_folder("Run"):
-            gui.add_html(self._verdict_html())
-            gui.add_markdown(self._info_markdown())
-
-        with gui.add_folder("Position σ(t): LC (solid) vs MC (dashed)"):
+        with gui.add_folder("Position σ(t)"):
             self.plots = self._sigma_plots()
 
         with gui.add_folder("Layers"):
             for key, layer in self.layers.items():
-                if not layer.nodes and not layer.per_iteration:
+                if layer.empty:
                     continue
                 layer.checkbox = gui.add_checkbox(layer.label, layer.default)
-                layer.checkbox.on_update(lambda _e, lay=layer: lay.apply(self.iteration))
-                layer.apply(self.iteration)
+                layer.checkbox.on_update(lambda _e, lay=layer: lay.apply(self.view.key, self.view.iteration))
+            self.legend = gui.add_html(self._legend_html())
 
-        if run.replan:
-            self.set_iteration(self.iteration)
+        with gui.add_folder("Run", expand_by_default=False):
+            gui.add_markdown(self._info_markdown())
+
+    def _legend_html(self) -> str:
+        items = []
+        for layer in self.layers.values():
+            if layer.color is None:
+                continue
+            items.append(f'<div style="display:flex;align-items:center;gap:6px;font-size:0.85em">'
+                         f'<span style="display:inline-block;width:14px;height:14px;border-radius:3px;'
+                         f'background:{hex_color(layer.color)}"></span>{html.escape(layer.label)}</div>')
+        return '<div class="sutm-legend" style="display:grid;grid-template-columns:1fr 1fr;gap:3px 10px">' \
+            + "".join(items) + "</div>"
 
     def _verdict_html(self) -> str:
         v = self.run.verdict
-        color = {"SAFE": "#138a3a", "UNSAFE": "#c62020", "ERROR": "#b35c00"}.get(v.upper(), "#666")
+        color = {"SAFE": "#138a3a", "UNSAFE": "#c62020", "ERROR": "#b35c00", "UNVERIFIED": "#8a6d00"}.get(
+            v.upper(), "#666")
         name = html.escape(self.run.name)
-        note = ""
-        if self.run.replan_result is not None and self.run.scan is not None and not self.run.scan.get("safe", True):
-            note = " <span style='font-size:0.6em;color:#666;font-weight:400'>after replanning</span>"
+        about = "the replanned plan" if "final" in self.view_by_key else "the declared plan"
         err = ""
         if self.run.error:
             err = (f'<div style="color:#b35c00;font-size:0.85em">{html.escape(str(self.run.error.get("message", "")))}'
                    f"</div>")
         return (f'<div style="padding:4px 2px"><div style="font-size:0.95em;color:#444">{name}</div>'
-                f'<div style="font-size:1.5em;font-weight:700;color:{color}">{html.escape(v)}{note}</div>{err}</div>')
+                f'<div style="font-size:1.5em;font-weight:700;color:{color}">{html.escape(v)}'
+                f' <span style="font-size:0.55em;color:#666;font-weight:400">verdict on {about}</span></div>{err}</div>')
+
+    def _story_markdown(self) -> str:
+        """What the plan shown does: its violations (times, clearance, MC fraction) or its margin."""
+        v = self.view
+        lines = [f"**{v.label}**: " + ("tube clear" if v.safe else "UNSAFE" if v.safe is False else "—")]
+        for o in sorted(v.violated, key=lambda o: o.get("clearance") or 0.0):
+            when = ""
+            if o.get("first_violation_t") is not None:
+                when = f" from t = {_fmt(o['first_violation_t'], '', 1)} to {_fmt(o.get('last_violation_t'), ' s', 1)}"
+            short = o.get("clearance")
+            mc = v.mc.get(o["name"])
+            mc_txt = f"; Monte Carlo: {100 * mc:.2f} % of runs entered it" if mc is not None else ""
+            lines.append(f"- tube inside **{o['name']}**{when}, "
+                         f"{_fmt(-short if short is not None else None, ' m')} short{mc_txt}")
+        if not v.violated:
+            crit = v.critical
+            if crit is not None:
+                lines.append(f"- closest: **{crit['name']}**, clearance {_fmt(crit.get('clearance'), ' m')}")
+        return "  \n".join(lines)
+
+    def _table_markdown(self) -> str:
+        v = self.view
+        obst = [o for o in v.obstacles if o.get("clearance") is not None]
+        if not obst:
+            return "No obstacles near this plan." if v.obstacles is not None else ""
+        ordered = sorted(obst, key=lambda o: o["clearance"])
+        rows = ["| building | clearance | c\\*²/c² | tube inside | MC |", "|:--|--:|--:|:--|--:|"]
+        for o in ordered[:TABLE_ROWS]:
+            fv, lv = o.get("first_violation_t"), o.get("last_violation_t")
+            when = f"{_fmt(fv, '', 1)}–{_fmt(lv, ' s', 1)}" if fv is not None else ("yes" if o.get("violated") else "never")
+            mc = v.mc.get(o["name"])
+            rows.append(f"| {html.escape(o['name'])} | {_fmt(o.get('clearance'), ' m')} | {_fmt(o.get('min_ratio'))} "
+                        f"| {when} | {'—' if mc is None else f'{100 * mc:.2f} %'} |")
+        if len(ordered) > TABLE_ROWS:
+            rows.append(f"| … {len(ordered) - TABLE_ROWS} more | | | | |")
+        return ("c\\*²/c² < 1: the β-ellipsoid reaches into the building (1 = just touching).  \n\n"
+                + "\n".join(rows))
 
     def _info_markdown(self) -> str:
         run = self.run
@@ -413,48 +546,86 @@ class ViewerApp:
                          + (f" ({rr['reason']})" if rr.get("reason") else ""))
         stages = (run.summary or {}).get("stage_seconds") or {}
         if stages:
-            lines.append("**Stages**: " + ", ".join(
-                f"{k} {_fmt(float(v) * 1e3 if v is not None else None, ' ms', 0)}" for k, v in stages.items()))
-        out = "  \n".join(lines)
-        scan = run.scan_final or run.scan
-        obst = (scan or {}).get("obstacles") or []
-        if obst:
-            ordered = sorted(obst, key=lambda o: (o.get("clearance") is None, o.get("clearance") or 0.0))
-            rows = ["", "", "| obstacle | clearance | c\\*²/c² | tube inside |", "|:--|--:|--:|:--|"]
-            for o in ordered[:TABLE_ROWS]:
-                fv, lv = o.get("first_violation_t"), o.get("last_violation_t")
-                when = f"{_fmt(fv, '', 1)}–{_fmt(lv, ' s', 1)}" if fv is not None else "never"
-                rows.append(f"| {o['name']} | {_fmt(o.get('clearance'), ' m')} | {_fmt(o.get('min_ratio'))} "
-                            f"| {when} |")
-            if len(ordered) > TABLE_ROWS:
-                rows.append(f"| … {len(ordered) - TABLE_ROWS} more | | | |")
-            out += "\n".join(rows)
-        elif scan is not None:
-            out += "  \nNo obstacles."
-        return out
+            lines.append("**Stages**: " + ", ".join(f"{k} {_duration(v)}" for k, v in stages.items()))
+        return "  \n".join(lines)
+
+    def _on_building_click(self, event) -> None:
+        hit = ray_pick(self.run.obstacles, event.ray_origin, event.ray_direction)
+        if hit is None:
+            return
+        self.select(self.run.obstacles[hit[0]].name)
+
+    def select(self, name: str) -> None:
+        """Show a building's clearance, violation window and MC fraction in the panel."""
+        self.selected = name
+        parts = [f"**{html.escape(name)}**"]
+        for v in self.views:
+            if v.key.startswith("iteration"):
+                continue
+            row = next((o for o in v.obstacles if o.get("name") == name), None)
+            if row is None:
+                continue
+            txt = f"{v.label}: clearance {_fmt(row.get('clearance'), ' m')}"
+            if row.get("first_violation_t") is not None:
+                txt += f", tube inside {_fmt(row['first_violation_t'], '', 1)}–{_fmt(row.get('last_violation_t'), ' s', 1)}"
+            if name in v.mc:
+                txt += f", MC {100 * v.mc[name]:.2f} % of runs"
+            parts.append(txt)
+        self.selected_md.content = "  \n".join(parts)
 
     def _sigma_plots(self) -> list:
-        run, gui = self.run, self.server.gui
+        """LC (solid) and MC (dashed) position σ per axis, the MC's 95 % band (Gaussian: σ·(1 ±
+        1.96/√(2(n−1)))), and a marker at the replayed time (`_update_cursor`)."""
+        run, gui = self.run, self.gui
         if run.lc is None and run.mc is None:
             gui.add_markdown("No covariance data in this run.")
             return []
         base = run.lc if run.lc is not None else run.mc
         t = np.asarray(base.t, float)
-        data, series = [t], [{"label": "t [s]"}]
-        for axis, name, color in ((0, "x", "#d62728"), (1, "y", "#2ca02c"), (2, "z", "#1f77b4")):
+        data, series, bands = [t], [{"label": "t [s]"}], []
+        runs = int((run.mc_summary or {}).get("runs") or 0)
+        half = 1.96 / math.sqrt(2 * (runs - 1)) if runs > 1 else None
+        for axis, name, color in ((0, "x", "#d55e00"), (1, "y", "#009e73"), (2, "z", "#0072b2")):
             if run.lc is not None:
                 data.append(np.nan_to_num(run.lc.sigma[:, axis]))
                 series.append({"label": f"LC {name}", "stroke": color, "width": 2})
             if run.mc is not None:
-                data.append(np.interp(t, run.mc.t, np.nan_to_num(run.mc.sigma[:, axis])))
+                mc = np.interp(t, run.mc.t, np.nan_to_num(run.mc.sigma[:, axis]))
+                data.append(mc)
                 series.append({"label": f"MC {name}", "stroke": color, "width": 1.5, "dash": (5, 4)})
-        plot = gui.add_uplot(tuple(np.asarray(d, float) for d in data), tuple(series),
-                             title="position σ [m] vs t [s]", height=230, scales={"x": {"time": False}})
+                if half is not None:
+                    data += [mc * (1 + half), mc * max(1 - half, 0.0)]
+                    series += [{"label": f"MC {name} 95%", "stroke": color + "40", "width": 0.5},
+                               {"label": f"MC {name} 95% lo", "stroke": color + "40", "width": 0.5}]
+                    bands.append({"series": (len(series) - 2, len(series) - 1), "fill": color + "22"})
+        data.append(np.full_like(t, np.nan))
+        series.append({"label": "now", "stroke": "#000000", "width": 0, "points": {"show": True, "size": 9}})
+        self._plot_t = t
+        self._plot_data = [np.asarray(d, float) for d in data]
+        plot = gui.add_uplot(tuple(self._plot_data), tuple(series), bands=tuple(bands) or None,
+                             title="position σ [m] vs t [s] — LC solid, MC dashed (band: MC 95 %)", height=240,
+                             scales={"x": {"time": False}})
         return [plot]
+
+    def _update_cursor(self, t: float, force: bool = False) -> None:
+        if not getattr(self, "plots", None):
+            return
+        now = time.monotonic()
+        if not force and now - self._last_cursor < 0.25:  # 4 Hz: plot data go over the wire whole
+            return
+        self._last_cursor = now
+        tt = self._plot_t
+        k = int(np.clip(np.searchsorted(tt, t), 0, len(tt) - 1))
+        cur = np.full_like(tt, np.nan)
+        ymax = max(float(np.nanmax(d)) for d in self._plot_data[1:-1]) if len(self._plot_data) > 2 else 1.0
+        cur[k] = 0.0 if not np.isfinite(ymax) else 0.0
+        self._plot_data[-1] = cur
+        self.plots[0].data = tuple(self._plot_data)
 
     # ---------------------------------------------------------------- state updates
     def set_step(self, k: int) -> None:
-        """Move the vehicle marker and its ellipsoid to time step k of the replayed plan."""
+        """Move the vehicle marker and its ellipsoid to time step k of the replayed plan: the only
+        per-step scene updates (two nodes and the time read-out)."""
         traj, tube = self.plan()
         n = len(traj.t)
         if n == 0:
@@ -464,7 +635,7 @@ class ViewerApp:
             self.step = k
             t = float(traj.t[k])
             p = traj.position[k]
-            with self.server.atomic():
+            with self.target.atomic():
                 if np.all(np.isfinite(p)):
                     self.vehicle.position = tuple(map(float, p))
                 if tube is not None and len(tube):
@@ -474,11 +645,20 @@ class ViewerApp:
                         self.current_ellipsoid.position = tuple(map(float, tube.center[j]))
                         self.current_ellipsoid.wxyz = tuple(map(float, q / np.linalg.norm(q)))
                         self.current_ellipsoid.scale = tuple(float(max(s, 1e-3)) for s in tube.semi_axes[j])
-                        self.current_ellipsoid.color = VIOLATING if tube.violating[j] else CURRENT
-                else:  # no tube for this plan: shrink rather than hide (the layer toggle owns visibility)
+                        color = VIOLATING if tube.violating[j] else CURRENT
+                        if getattr(self, "_ell_color", None) != color:
+                            self.current_ellipsoid.color = self._ell_color = color
+                else:
                     self.current_ellipsoid.scale = (1e-6, 1e-6, 1e-6)
-                if hasattr(self, "time_text"):
-                    self.time_text.value = f"{t:.2f} s of {float(traj.t[-1]):.2f} s (step {k}/{n - 1})"
+                if hasattr(self, "time_md"):
+                    self.time_md.content = f"**t = {t:.2f} s** of {float(traj.t[-1]):.2f} s · step {k} of {n - 1}"
+            if self.is_client:
+                self._scale_marker()
+            self._update_cursor(t, force=not self.playing)
+
+    @property
+    def time_text(self):  # the time read-out (markdown); `.value` kept for scripts and tests
+        return _TextShim(self.time_md)
 
     def _on_slider(self, event) -> None:
         k = int(event.target.value)
@@ -486,28 +666,6 @@ class ViewerApp:
             traj, _ = self.plan()
             self._play_time = float(traj.t[min(k, len(traj.t) - 1)])
         self.set_step(k)
-
-    def _on_plan_change(self) -> None:
-        n = len(self.plan()[0].t)
-        self.time_slider.max = max(n - 1, 1)
-        self.set_step(min(self.step, n - 1))
-
-    def set_iteration(self, m: int | None) -> None:
-        """Show the planner state (buffers, tree, path, tube) of outer iteration m."""
-        self.iteration = m
-        for layer in self.layers.values():
-            if layer.per_iteration:
-                layer.apply(m)
-        it = next((i for i in self.run.replan if i.m == m), None)
-        if it is not None and getattr(self, "iteration_text", None) is not None:
-            nonzero = [(n, float(b)) for n, b in zip(it.obstacle_names, it.buffers) if not (b <= 1e-3)]
-            buf = ", ".join(f"{n} {_fmt(b, '', 1)}" for n, b in nonzero[:6]) + (" …" if len(nonzero) > 6 else "")
-            if not nonzero:
-                buf = f"none (all {len(it.buffers)} at 0)"
-            cl = np.asarray(it.clearance, float)
-            mincl = _fmt(float(np.nanmin(cl)), " m") if cl.size and np.any(np.isfinite(cl)) else "—"
-            self.iteration_text.content = (f"iteration {it.m}: cost {_fmt(it.cost, ' m', 1)}, "
-                                           f"min clearance {mincl}  \nbuffers [m]: {buf}")
 
     def toggle_play(self, playing: bool | None = None) -> None:
         self.playing = (not self.playing) if playing is None else bool(playing)
@@ -541,13 +699,91 @@ class ViewerApp:
                     self.time_slider.value = k
                 if at_end:
                     self.toggle_play(False)
-            except Exception:  # noqa: BLE001 - keep the loop alive; the server may be stopping
+            except Exception:  # noqa: BLE001 - keep the loop alive; the client may be leaving
                 if self._stop.is_set():
                     return
 
     def close(self) -> None:
         self._stop.set()
-        self._thread.join(timeout=2.0)
+        if self._thread is not threading.current_thread():
+            self._thread.join(timeout=2.0)
+
+
+class _TextShim:
+    def __init__(self, md):
+        self._md = md
+
+    @property
+    def value(self) -> str:
+        return self._md.content
+
+
+def _duration(seconds) -> str:
+    """Adaptive units: 850 µs, 12.3 ms, 4.21 s, 2 min 5 s."""
+    if seconds is None or not math.isfinite(float(seconds)):
+        return "—"
+    s = float(seconds)
+    if s < 1e-3:
+        return f"{s * 1e6:.0f} µs"
+    if s < 1:
+        return f"{s * 1e3:.1f} ms"
+    if s < 120:
+        return f"{s:.2f} s"
+    return f"{int(s // 60)} min {s % 60:.0f} s"
+
+
+class ViewerService:
+    """A viser server that gives every browser tab its own ViewerApp of one run.
+
+    `views` maps client ids to their apps; a tab that closes has its playback stopped and its
+    app dropped.
+    """
+
+    def __init__(self, server: viser.ViserServer, run: RunData):
+        self.server = server
+        self.run = run
+        self.views: dict[int, ViewerApp] = {}
+        self._lock = threading.Lock()
+        server.on_client_connect(self._connect)
+        server.on_client_disconnect(self._disconnect)
+
+    def _connect(self, client) -> None:
+        try:
+            app = ViewerApp(client, self.run)
+        except Exception as exc:  # noqa: BLE001 - viser swallows callback errors: say it
+            import sys
+            import traceback
+
+            print(f"sutm view: could not build the view for a client: {type(exc).__name__}: {exc}", file=sys.stderr)
+            if os.environ.get("SUTM_DEBUG"):
+                traceback.print_exc()
+            raise
+        with self._lock:
+            self.views[client.client_id] = app
+
+    def _disconnect(self, client) -> None:
+        with self._lock:
+            app = self.views.pop(client.client_id, None)
+        if app is not None:
+            app.close()
+
+    def view_for(self, client, timeout: float = 20.0) -> ViewerApp:
+        """The app of a connected client (waits for its scene to be built)."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            with self._lock:
+                app = self.views.get(client.client_id)
+            if app is not None:
+                return app
+            time.sleep(0.05)
+        raise TimeoutError("the viewer did not build a view for this client")
+
+    def close(self) -> None:
+        with self._lock:
+            apps = list(self.views.values())
+            self.views.clear()
+        for app in apps:
+            app.close()
 
 
 def check_address(host: str, port: int) -> None:
@@ -567,18 +803,18 @@ def check_address(host: str, port: int) -> None:
 
 
 def serve_app(mcap_path: str | Path, host: str = "127.0.0.1", port: int = 8080,
-              verbose: bool = True) -> ViewerApp:
-    """Load the run, start a ViserServer and build the viewer on it (non-blocking)."""
+              verbose: bool = True) -> ViewerService:
+    """Load the run, start a ViserServer and serve a per-tab viewer on it (non-blocking)."""
     run = load_run(mcap_path)
     check_address(host, port)
     server = viser.ViserServer(host=host, port=port, label=f"sutm · {run.name}", verbose=verbose)
     try:
-        app = ViewerApp(server, run)
+        service = ViewerService(server, run)
     except BaseException:
         server.stop()
         raise
-    server._sutm_viewer = app  # so callers holding only the server can reach the app
-    return app
+    server._sutm_viewer = service  # so callers holding only the server can reach it
+    return service
 
 
 def _raise_interrupt(signum, frame):

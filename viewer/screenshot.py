@@ -29,24 +29,25 @@ def screenshot(mcap_path: str | Path, out_png: str | Path, width: int = 1600, he
     from playwright.sync_api import sync_playwright
 
     out_png = Path(out_png)
-    app = serve_app(mcap_path, host="127.0.0.1", port=0, verbose=False)
-    server = app.server
+    service = serve_app(mcap_path, host="127.0.0.1", port=0, verbose=False)
+    server = service.server
     try:
-        # Show the vehicle part-way along the flight so its ellipsoid is visible.
-        n = len(app.plan()[0].t)
-        app.time_slider.value = int(round(step_fraction * (n - 1)))
         with sync_playwright() as p:
             b = browser.launch(p)
             try:
                 page = b.new_page(viewport={"width": width, "height": height}, device_scale_factor=1)
                 page.goto(f"http://127.0.0.1:{server.get_port()}/", wait_until="domcontentloaded")
                 client = browser.wait_for_client(server, timeout=timeout)
+                app = service.view_for(client, timeout=timeout)
+                # Show the vehicle part-way along the flight so its ellipsoid is visible.
+                n = len(app.plan()[0].t)
+                app.time_slider.value = int(round(step_fraction * (n - 1)))
                 browser.wait_for_scene(client, width=min(width, 800), height=min(height, 500),
                                        timeout=timeout)
                 if zoom != 1.0:
                     look = np.asarray(app.vehicle.position, float)
                     offset = np.asarray(app.camera_position) - np.asarray(app.camera_look_at)
-                    with server.atomic():
+                    with client.atomic():
                         client.camera.position = tuple(look + zoom * offset)
                         client.camera.look_at = tuple(look)
                     time.sleep(0.5)
@@ -59,7 +60,7 @@ def screenshot(mcap_path: str | Path, out_png: str | Path, width: int = 1600, he
             finally:
                 b.close()
     finally:
-        app.close()
+        service.close()
         server.stop()
     return out_png
 

@@ -1,0 +1,203 @@
+"""What a run's viewer has to tell, computed once from the run file (no viser, no sutm.stages).
+
+The story of a run is a list of plan views — the declared plan, each outer planner iteration and
+the final (replanned) plan — each with its trajectory, tube, per-building scan results and
+verdict; and, for the declared plan, what went wrong where: the critical building, the violating
+time window and the Monte Carlo fraction of runs that entered it. The camera frames that.
+
+Also here: a ray–prism intersection for click picking, and the colour palette (Okabe–Ito, which
+stays distinguishable under the common colour-vision deficiencies).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .mcap_reader import Obstacle, RunData, Trajectory, Tube
+
+# Okabe & Ito (2008) colour-blind-safe palette, RGB 0-255.
+OI_ORANGE = (230, 159, 0)
+OI_SKY = (86, 180, 233)
+OI_GREEN = (0, 158, 115)
+OI_YELLOW = (240, 228, 66)
+OI_BLUE = (0, 114, 178)
+OI_VERMILLION = (213, 94, 0)
+OI_PURPLE = (204, 121, 167)
+OI_BLACK = (30, 30, 30)
+
+BUILDING = (150, 158, 172)
+BUILDING_HIT = (222, 120, 60)     # violated by the plan shown (vermillion-tinted)
+BUFFER = OI_YELLOW
+DESIRED = OI_BLUE
+NOMINAL = OI_GREEN
+REPAIRED = OI_PURPLE
+SAMPLES = (140, 140, 150)
+TUBE = OI_SKY                     # the tube of the plan shown
+VIOLATING = OI_VERMILLION         # its ellipsoids that touch a building
+TREE = (175, 178, 186)
+PLANNER_PATH = OI_BLACK
+START = OI_GREEN
+GOAL = OI_VERMILLION
+VEHICLE = OI_BLACK
+CURRENT = OI_ORANGE               # the vehicle's current ellipsoid
+
+
+def hex_color(rgb) -> str:
+    return "#%02x%02x%02x" % tuple(int(c) for c in rgb)
+
+
+@dataclass
+class PlanView:
+    """One plan the viewer can show. key: 'declared', 'final' or 'iteration m'."""
+
+    key: str
+    label: str
+    trajectory: Trajectory | None
+    tube: Tube | None
+    obstacles: list[dict]           # scan rows: name, clearance, min_ratio, first/last_violation_t
+    safe: bool | None
+    iteration: int | None = None    # planner iteration whose buffers/tree/path go with this view
+    mc: dict = field(default_factory=dict)  # obstacle name -> MC fraction of runs that entered it
+
+    @property
+    def violated(self) -> list[dict]:
+        return [o for o in self.obstacles if o.get("violated") or o.get("first_violation_t") is not None]
+
+    @property
+    def critical(self) -> dict | None:
+        """The violated building with the most negative clearance, else the closest one."""
+        rows = self.violated or [o for o in self.obstacles if o.get("clearance") is not None]
+        if not rows:
+            return None
+        return min(rows, key=lambda o: o["clearance"] if o.get("clearance") is not None else math.inf)
+
+    def first_violation_point(self) -> np.ndarray | None:
+        """Tube centre at the first violating instant [m], or None."""
+        if self.tube is None or not len(self.tube) or not np.any(self.tube.violating):
+            return None
+        return self.tube.center[int(np.argmax(self.tube.violating))]
+
+
+def _mc_fractions(run: RunData) -> dict:
+    out = {}
+    for c in (run.mc_summary or {}).get("collisions", []) or []:
+        if isinstance(c, dict) and c.get("obstacle") is not None and c.get("fraction") is not None:
+            out[str(c["obstacle"])] = float(c["fraction"])
+    return out
+
+
+def _iteration_rows(it, names_all: list[str]) -> list[dict]:
+    rows = []
+    cl = np.asarray(it.clearance, float)
+    for i, name in enumerate(it.obstacle_names):
+        d = float(cl[i]) if i < len(cl) and np.isfinite(cl[i]) else None
+        rows.append({"name": name, "clearance": d, "min_ratio": None, "first_violation_t": None,
+                     "last_violation_t": None, "violated": d is not None and d < 0})
+    return rows
+
+
+def plan_views(run: RunData) -> list[PlanView]:
+    """Declared, each outer iteration, final — those the run file has."""
+    views = []
+    scan = run.scan or {}
+    views.append(PlanView("declared", "declared plan", run.nominal, run.tube, list(scan.get("obstacles") or []),
+                          scan.get("safe"), mc=_mc_fractions(run)))
+    names = [o.name for o in run.obstacles]
+    for it in run.replan:
+        traj = None
+        if it.tube is not None and len(it.tube):
+            traj = Trajectory(t=it.tube.t, position=it.tube.center, desired=it.tube.center)
+        views.append(PlanView(f"iteration {it.m}", f"planner iteration {it.m}", traj, it.tube,
+                              _iteration_rows(it, names), it.safe, iteration=it.m))
+    if run.nominal_final is not None:
+        sf = run.scan_final or {}
+        ver = ((run.summary or {}).get("verification") or {})
+        mc = {str(k): float(v) for k, v in (ver.get("per_obstacle") or {}).items()
+              if isinstance(v, (int, float))} if isinstance(ver.get("per_obstacle"), dict) else {}
+        views.append(PlanView("final", "replanned plan", run.nominal_final, run.tube_final,
+                              list(sf.get("obstacles") or []), sf.get("safe"),
+                              iteration=run.replan[-1].m if run.replan else None, mc=mc))
+    return views
+
+
+def story_box(run: RunData, view: PlanView) -> tuple[np.ndarray, np.ndarray] | None:
+    """Box (lo, hi) [m] around the critical building and the violating part of the view's tube."""
+    if not view.violated:
+        return None
+    crit = view.critical
+    obst = {o.name: o for o in run.obstacles}
+    pts = []
+    if crit is not None and crit["name"] in obst:
+        o = obst[crit["name"]]
+        pts += [np.column_stack([o.footprint, np.full(len(o.footprint), o.z_min)]),
+                np.column_stack([o.footprint, np.full(len(o.footprint), min(o.z_max, 2 * _alt(view) + 10))])]
+    if view.tube is not None and np.any(view.tube.violating):
+        tb = view.tube
+        sel = tb.violating
+        r = np.nanmax(tb.semi_axes[sel], axis=1, keepdims=True)
+        pts += [tb.center[sel] - r, tb.center[sel] + r]
+    allp = np.concatenate([p.reshape(-1, 3) for p in pts]) if pts else np.zeros((0, 3))
+    allp = allp[np.all(np.isfinite(allp), axis=1)]
+    if not len(allp):
+        return None
+    lo, hi = allp.min(axis=0), allp.max(axis=0)
+    pad = 0.6 * max(float(np.max(hi - lo)), 20.0)  # some street around it
+    return lo - pad, hi + pad
+
+
+def _alt(view: PlanView) -> float:
+    if view.trajectory is not None and len(view.trajectory.position):
+        z = view.trajectory.position[:, 2]
+        z = z[np.isfinite(z)]
+        if len(z):
+            return float(np.median(z))
+    return 0.0
+
+
+def ray_pick(obstacles: list[Obstacle], origin, direction) -> tuple[int, float] | None:
+    """Nearest obstacle a ray hits: (index, distance [m]) or None. Slab test against each
+    convex prism: the footprint's edge half-planes plus the bottom and top planes."""
+    o = np.asarray(origin, float)
+    d = np.asarray(direction, float)
+    n = np.linalg.norm(d)
+    if not np.isfinite(n) or n == 0 or not np.all(np.isfinite(o)):
+        return None
+    d = d / n
+    best = None
+    for i, ob in enumerate(obstacles):
+        fp = np.asarray(ob.footprint, float)
+        if len(fp) < 3:
+            continue
+        area = 0.5 * np.sum(fp[:, 0] * np.roll(fp[:, 1], -1) - np.roll(fp[:, 0], -1) * fp[:, 1])
+        if area < 0:
+            fp = fp[::-1]
+        e = np.roll(fp, -1, axis=0) - fp
+        nrm = np.column_stack([e[:, 1], -e[:, 0]])  # outward for counter-clockwise
+        A = np.column_stack([nrm, np.zeros(len(nrm))])
+        b = np.sum(nrm * fp, axis=1)
+        A = np.vstack([A, [0, 0, 1.0], [0, 0, -1.0]])
+        b = np.concatenate([b, [ob.z_max, -ob.z_min]])
+        t0, t1 = 0.0, math.inf
+        num = b - A @ o
+        den = A @ d
+        ok = True
+        for nu, de in zip(num, den):
+            if abs(de) < 1e-15:
+                if nu < 0:
+                    ok = False
+                    break
+                continue
+            t = nu / de
+            if de < 0:
+                t0 = max(t0, t)
+            else:
+                t1 = min(t1, t)
+            if t0 > t1:
+                ok = False
+                break
+        if ok and (best is None or t0 < best[1]):
+            best = (i, float(t0))
+    return best
