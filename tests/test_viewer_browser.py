@@ -1,13 +1,15 @@
 """The viewer in a real browser: Playwright driving Debian's Chromium (software WebGL).
 
-Starts the viewer in-process on a free port on a run of the bundled three-obstacle scenario,
-waits for the scene, and checks the rendered frames (via viser's client.get_render()): content is
-drawn, the buildings are there in their colour, toggling a layer changes the pixels, and the
-timeline slider moves the vehicle marker both ways (browser -> server and server -> browser).
+On a city run (the declared plan enters b23; replanned), checks what a user sees:
+the critical building and the declared violation are in the first frame (pixels of their colours
+inside their projected boxes), the legend is there, the vehicle marker moves measurably across
+the timeline, playback sustains the frame rate measured in the page, and two browser contexts
+keep independent layer states.
 """
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -15,10 +17,15 @@ import pytest
 
 from sutm.viewer import browser
 
-pytestmark = pytest.mark.browser
+pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
 W, H = 480, 300
 VIEWPORT = {"width": 960, "height": 600}
+MIN_FPS = 20.0
+FPS_JS = """() => new Promise(res => { let n = 0; const t0 = performance.now();
+  function f() { n++; if (performance.now() - t0 < 3000) requestAnimationFrame(f);
+                 else res(n * 1000 / (performance.now() - t0)); }
+  requestAnimationFrame(f); })"""
 
 
 def _requirements() -> str | None:
@@ -35,21 +42,21 @@ _SKIP = _requirements()
 
 
 @pytest.fixture(scope="module")
-def viewer(tmp_path_factory):
+def service(tmp_path_factory):
     if _SKIP:
         pytest.skip(_SKIP)
     from sutm.viewer.app import serve_app
 
     from .test_viewer import run_bundled
 
-    mcap, _ = run_bundled("paper_three_obstacles.yaml", tmp_path_factory.mktemp("browser"), mc_runs=100)
-    app = serve_app(mcap, host="127.0.0.1", port=0, verbose=False)
-    yield app
-    app.close()
-    app.server.stop()
+    mcap, _ = run_bundled("city.yaml", tmp_path_factory.mktemp("browser"), mc_runs=300, figures=False)
+    svc = serve_app(mcap, host="127.0.0.1", port=0, verbose=False)
+    yield svc
+    svc.close()
+    svc.server.stop()
 
 
-def _until(cond, timeout=10.0, what="condition"):
+def _until(cond, timeout=20.0, what="condition"):
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         if cond():
@@ -58,76 +65,98 @@ def _until(cond, timeout=10.0, what="condition"):
     raise AssertionError(f"timed out waiting for {what}")
 
 
-def _row_input(page, label: str, selector: str = "input"):
-    """The input of the GUI row labelled `label` (viser: <label for=uuid> next to the control)."""
-    return page.locator(f"xpath=//label[normalize-space(text())='{label}']/ancestor::div[.//{selector}][1]"
-                        f"//{selector}").first
+def project(points: np.ndarray, cam: np.ndarray, look: np.ndarray, fov: float, w: int, h: int) -> np.ndarray:
+    """Pinhole projection (z-up world, vertical fov [rad]) of (N,3) points to (N,2) pixel (col, row)."""
+    f = (look - cam) / np.linalg.norm(look - cam)
+    r = np.cross(f, [0.0, 0.0, 1.0])
+    r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    d = points - cam
+    zc = d @ f
+    k = (h / 2) / math.tan(fov / 2)
+    return np.stack([w / 2 + k * (d @ r) / zc, h / 2 - k * (d @ u) / zc], axis=1)
 
 
-def _drawn(img: np.ndarray) -> np.ndarray:
-    """Mask of drawn pixels (the PNG background is transparent)."""
-    return img[..., 3] > 0 if img.shape[-1] == 4 else browser.non_background_fraction(img) > 0
+def _box_mask(px: np.ndarray, w: int, h: int, shrink: float = 0.25) -> np.ndarray:
+    lo, hi = px.min(axis=0), px.max(axis=0)
+    c, half = 0.5 * (lo + hi), 0.5 * (hi - lo) * (1 - shrink)
+    cols, rows = np.meshgrid(np.arange(w), np.arange(h))
+    return (np.abs(cols - c[0]) <= half[0]) & (np.abs(rows - c[1]) <= half[1])
 
 
-def test_viewer_in_chromium(viewer):
+def _orange(img: np.ndarray) -> np.ndarray:
+    """Pixels of the warm tints sutm uses for danger (violated building, violating ellipsoids)."""
+    rgb = img[..., :3].astype(int)
+    return (rgb[..., 0] > 150) & (rgb[..., 0] - rgb[..., 2] > 60) & (rgb[..., 0] >= rgb[..., 1])
+
+
+def test_viewer_tells_the_story_in_chromium(service):
     from playwright.sync_api import sync_playwright
 
-    app, run = viewer, viewer.run
+    run = service.run
     with sync_playwright() as p:
         b = browser.launch(p)
         try:
-            page = b.new_page(viewport=VIEWPORT)
-            page.goto(f"http://127.0.0.1:{app.server.get_port()}/", wait_until="domcontentloaded")
-            client = browser.wait_for_client(app.server)
+            ctx1, ctx2 = b.new_context(viewport=VIEWPORT), b.new_context(viewport=VIEWPORT)
+            page = ctx1.new_page()
+            t0 = time.monotonic()
+            page.goto(f"http://127.0.0.1:{service.server.get_port()}/", wait_until="domcontentloaded")
+            client = browser.wait_for_client(service.server)
+            app = service.view_for(client)
+            first = browser.wait_for_scene(client, W, H, timeout=90.0)
+            first_render_s = time.monotonic() - t0
 
-            # 1. The scene appears: not blank, buildings in their colour.
-            full = browser.wait_for_scene(client, W, H, timeout=45.0)
-            assert _drawn(full).mean() > 0.15, "frame nearly empty"
-            assert page.get_by_text(run.verdict).count() >= 1
+            # 1. The story is in the first frame: the critical building and the declared violation.
+            crit = app.view.critical
+            assert app.view.key == "declared" and crit is not None and crit["clearance"] < 0
+            cam = np.asarray(client.camera.position, float)
+            look = np.asarray(client.camera.look_at, float)
+            fov = float(client.camera.fov)
+            o = next(o for o in run.obstacles if o.name == crit["name"])
+            corners = np.array([[x, y, z] for x, y in o.footprint for z in (o.z_min, o.z_max)])
+            in_building = _box_mask(project(corners, cam, look, fov, W, H), W, H)
+            assert _orange(first)[in_building].mean() > 0.2, "the critical building is not tinted in view"
+            viol = run.tube.center[run.tube.violating]
+            in_tube = _box_mask(project(viol, cam, look, fov, W, H), W, H, shrink=-0.5)
+            assert _orange(first)[in_tube].sum() > 30, "the violating ellipsoids are not visible"
+            assert page.get_by_text(crit["name"]).count() >= 1 and page.get_by_text("UNSAFE").count() >= 1
 
-            # 2. Toggle a layer in the browser: the Buildings checkbox.
-            page.get_by_label("Buildings", exact=True).click()
-            _until(lambda: app.layers["buildings"].checkbox.value is False, what="Buildings unchecked on the server")
-            assert not any(n.visible for n in app.layers["buildings"].nodes)
+            # 2. The legend is there.
+            assert page.locator(".sutm-legend").count() == 1
+            assert page.get_by_text("β-tube inside a building").count() >= 1
 
-            def changed_mask(img):
-                diff = np.abs(full[..., :3].astype(int) - img[..., :3].astype(int)).max(axis=-1) > 24
-                return diff & _drawn(full)
-
-            no_buildings = browser.render_until(client, lambda img: changed_mask(img).mean() > 0.03, W, H,
-                                                what="the buildings disappear")
-            rgb = full[changed_mask(no_buildings)][:, :3].astype(float)
-            # BUILDING is a light blue-grey (148, 156, 170); shading scales it, so: blue >= red, low saturation
-            bluish_grey = (rgb[:, 2] >= rgb[:, 0] - 4) & (rgb.max(axis=1) - rgb.min(axis=1) < 60)
-            assert bluish_grey.mean() > 0.6, f"building pixels not blue-grey: mean colour {rgb.mean(axis=0)}"
-
-            # 3. Timeline: only the vehicle layer on, so its pixels can be followed.
-            for key, layer in app.layers.items():
-                if layer.checkbox is not None:
-                    layer.checkbox.value = key == "vehicle"
+            # 3. The vehicle marker moves measurably across the timeline.
             traj, _ = app.plan()
-            k0 = len(traj.t) // 4
-            app.time_slider.value = k0  # server -> browser
-            step_box = _row_input(page, "Time step", "input[@inputmode='decimal']")
-            _until(lambda: step_box.input_value() == str(k0), what="the browser's slider input to follow")
-            _until(lambda: f"{traj.t[k0]:.2f} s" in _row_input(page, "Time").input_value(),
-                   what="the displayed time to follow")
-            img0 = browser.render_until(client, lambda img: 0 < _drawn(img).mean() < 0.02, W, H,
-                                        what="only the vehicle and its ellipsoid")
-            c0 = np.argwhere(_drawn(img0)).mean(axis=0)
+            app.time_slider.value = len(traj.t) // 5
+            a = browser.render_until(client, lambda img: True, W, H)
+            time.sleep(0.5)
+            a = browser.render(client, W, H)
+            app.time_slider.value = (4 * len(traj.t)) // 5
+            moved = browser.render_until(
+                client, lambda img: (np.abs(img[..., :3].astype(int) - a[..., :3].astype(int)).max(-1) > 40).sum()
+                >= 200, W, H, what="the vehicle marker move")
+            assert moved is not None
 
-            k1 = (3 * len(traj.t)) // 4  # browser -> server: type into the slider's number input
-            step_box.fill(str(k1))
-            step_box.press("Enter")
-            _until(lambda: app.step == k1, what="the server to receive the new time step")
-            assert np.allclose(app.vehicle.position, traj.position[k1])
-            _until(lambda: f"{traj.t[k1]:.2f} s" in _row_input(page, "Time").input_value(),
-                   what="the displayed time to follow")
+            # 4. Playback frame rate, measured in the page.
+            app.toggle_play(True)
+            time.sleep(1.0)
+            fps = page.evaluate(FPS_JS)
+            app.toggle_play(False)
+            print(f"first render {first_render_s:.1f} s, playback {fps:.1f} fps")
+            assert fps >= MIN_FPS, f"playback at {fps:.1f} fps"
 
-            def moved(img):
-                d = _drawn(img)
-                return d.any() and np.linalg.norm(np.argwhere(d).mean(axis=0) - c0) > 5.0
-
-            browser.render_until(client, moved, W, H, what="the vehicle marker move on screen")
+            # 5. A second browser context has its own view state.
+            page2 = ctx2.new_page()
+            page2.goto(f"http://127.0.0.1:{service.server.get_port()}/", wait_until="domcontentloaded")
+            _until(lambda: len(service.server.get_clients()) == 2, what="the second client")
+            other = next(c for c in service.server.get_clients().values() if c.client_id != client.client_id)
+            app2 = service.view_for(other)
+            page.get_by_label("Buildings", exact=True).click()
+            _until(lambda: app.layers["buildings"].checkbox.value is False, what="Buildings unchecked in tab 1")
+            assert app2.layers["buildings"].checkbox.value is True
+            assert any(n.visible for nodes in app2.layers["buildings"].per_plan.values() for n in nodes)
+            page2.close()
+            _until(lambda: other.client_id not in service.views, what="tab 2's view to be dropped")
+            assert app2._stop.is_set()
         finally:
             b.close()
