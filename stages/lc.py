@@ -14,11 +14,23 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import numba as nb
 import numpy as np
 
-from .models import JAC_WORK_SHAPE, VehicleModel, model_jac
+from .models import VehicleModel, model_eval
 from .nominal import NominalResult
+
+# Cholesky factor L (lower) of the Gram matrix W = [[4, 2, -1], [2, 16, 2], [-1, 2, 4]] / 30 of the
+# quadratic Lagrange basis on nodes 0, 1/2, 1 (W_ab = int_0^1 l_a l_b du): W = L L^T, L[a, k] = _W_Lak
+_W_L00 = math.sqrt(4.0 / 30.0)
+_W_L10 = (2.0 / 30.0) / _W_L00
+_W_L20 = (-1.0 / 30.0) / _W_L00
+_W_L11 = math.sqrt(16.0 / 30.0 - _W_L10 ** 2)
+_W_L21 = (2.0 / 30.0 - _W_L20 * _W_L10) / _W_L11
+_W_L22 = math.sqrt(4.0 / 30.0 - _W_L20 ** 2 - _W_L21 ** 2)
+SPLIT_RATE = 0.5  # h * rate above which the step's transition is two RK4 half steps
 
 
 @dataclass(frozen=True)
@@ -37,74 +49,212 @@ class LCResult:
 
 
 @nb.njit(cache=True, inline="always")
-def _lyap_rhs(A, Q, P, out, nz_cols, nz_count):
-    """out = A P + P A^T + Q using the nonzero columns of each row of A."""
-    n = P.shape[0]
-    for i in range(n):
-        for j in range(n):
+def _linearize_at(model_id, x, ref, p, A, Bn, nz_cols, nz_count, xdot, zero_n, work):
+    """A = df/dX, B_n = df/dn and the nonzero columns of each row of A, into caller buffers.
+
+    Returns a rate indicator [1/s]: max_i (|a_ii| + sum_j sqrt|a_ij a_ji|), a Gershgorin-type
+    bound on the fast modes that does not depend on the states' units (diagonal scaling)."""
+    n = A.shape[0]
+    model_eval(model_id, x, ref, zero_n, p, xdot, True, A, Bn, work)
+    rate = 0.0
+    for r in range(n):
+        c = 0
+        row = 0.0
+        for k in range(n):
+            a = A[r, k]
+            if a != 0.0:
+                nz_cols[r, c] = k
+                c += 1
+                row += abs(a) if k == r else math.sqrt(abs(a * A[k, r]))
+        nz_count[r] = c
+        rate = max(rate, row)
+    return rate
+
+
+@nb.njit(cache=True, inline="always")
+def _sp_mul(A, nz_cols, nz_count, X, out):
+    """out = A X (X (n, m)) using the nonzero columns of each row of A."""
+    m = X.shape[1]
+    for i in range(A.shape[0]):
+        for j in range(m):
             out[i, j] = 0.0
         for q in range(nz_count[i]):
             k = nz_cols[i, q]
             a = A[i, k]
-            for j in range(n):
-                out[i, j] += a * P[k, j]
-    for i in range(n):
-        for j in range(i, n):
-            s = out[i, j] + out[j, i] + Q[i, j]
-            out[i, j] = s
-            out[j, i] = s
+            for j in range(m):
+                out[i, j] += a * X[k, j]
 
 
 @nb.njit(cache=True, inline="always")
-def _linearize_at(model_id, x, ref, p, A, Q, nz_cols, nz_count, xdot, zero_n, Bn, work):
-    """A = df/dX, Q = B_n B_n^T and the nonzero columns of each row of A, into caller buffers."""
-    n = A.shape[0]
-    model_jac(model_id, x, ref, zero_n, p, xdot, A, Bn, work)
-    for r in range(n):
+def _mul(A, X, out):
+    """out = A X, dense (A (n, n), X (n, m))."""
+    m = X.shape[1]
+    for i in range(A.shape[0]):
+        for j in range(m):
+            out[i, j] = 0.0
+        for k in range(A.shape[1]):
+            a = A[i, k]
+            for j in range(m):
+                out[i, j] += a * X[k, j]
+
+
+@nb.njit(cache=True, inline="always")
+def _nz_pattern(A, cols, count):
+    """cols[r, :count[r]] = the nonzero columns of row r of A."""
+    for r in range(A.shape[0]):
         c = 0
-        for k in range(n):
+        for k in range(A.shape[1]):
             if A[r, k] != 0.0:
-                nz_cols[r, c] = k
+                cols[r, c] = k
                 c += 1
-        nz_count[r] = c
-        for j in range(r, n):
+        count[r] = c
+
+
+@nb.njit(cache=True, inline="always")
+def _rk4_transition(Aa, ca, na, Am, cm, nm, Ab, cb, nbb, dt, Phi, K, T):
+    """Phi = classical RK4 of X' = A X, X(0) = I, over dt with A = Aa, Am, Ab at the start, the
+    middle and the end: I + dt/6 (K1 + 2 K2 + 2 K3 + K4), K1 = Aa, K2 = Am (I + dt/2 K1),
+    K3 = Am (I + dt/2 K2), K4 = Ab (I + dt K3)."""
+    n = Phi.shape[0]
+    _sp_mul(Am, cm, nm, Aa, T)
+    for i in range(n):
+        for j in range(n):
+            K[i, j] = Am[i, j] + 0.5 * dt * T[i, j]
+            Phi[i, j] = Aa[i, j] + 2.0 * K[i, j]
+    _sp_mul(Am, cm, nm, K, T)
+    for i in range(n):
+        for j in range(n):
+            K[i, j] = Am[i, j] + 0.5 * dt * T[i, j]
+            Phi[i, j] += 2.0 * K[i, j]
+    _sp_mul(Ab, cb, nbb, K, T)
+    for i in range(n):
+        for j in range(n):
+            Phi[i, j] = (1.0 if i == j else 0.0) + dt / 6.0 * (Phi[i, j] + Ab[i, j] + dt * T[i, j])
+
+
+@nb.njit(cache=True, inline="always")
+def _interp(A0, A1, A2, l0, l1, l2, out):
+    """out = l0 A0 + l1 A1 + l2 A2 (Lagrange interpolation weights)."""
+    for i in range(out.shape[0]):
+        for j in range(out.shape[1]):
+            out[i, j] = l0 * A0[i, j] + l1 * A1[i, j] + l2 * A2[i, j]
+
+
+@nb.njit(cache=True, inline="always")
+def _lc_step(A0, c0, n0, B0, A1, c1, n1, B1, A2, c2, n2, B2, P, h, split, Phi, Phi1, Phi2, K, T, M, Aq, cq,
+             nq, G0, G1, F, Z, L1):
+    """P <- Phi P Phi^T + Q_d over one step h (in place); see the module docstring.
+
+    Phi: classical RK4 of X' = A X over the step with A at t, t + h/2, t + h (A0, A1, A2); if
+    `split` (fast modes, h * rate > SPLIT_RATE), the product of two RK4 half steps with A at t,
+    t + h/4, t + h/2 and t + h/2, t + 3h/4, t + h, A at the quarter points being the quadratic
+    interpolant of A0, A1, A2 (RK4's error in a mode e^{lambda h} is (lambda h)^5/120: 6e-4 at
+    lambda h = 0.6, which would bias the variance balance of a fast, noise-driven state by 1e-3). Q_d = int Phi(t+h, s) B B^T Phi(t+h, s)^T ds with G(s) =
+    Phi(t+h, s) B(s) replaced by its quadratic interpolant through G(t) = Phi B0,
+    G(t+h/2) = Phi(t+h, t+h/2) B1, G(t+h) = B2: Q_d = h sum_ab W_ab G_a G_b^T, W the (positive
+    definite) Gram matrix of the quadratic Lagrange basis, evaluated as h F F^T with F = G (L x I),
+    W = L L^T. Phi P Phi^T is a congruence and Q_d a Gram matrix, so P stays symmetric positive
+    semidefinite up to rounding.
+    """
+    n = P.shape[0]
+    m = B0.shape[1]
+    if split:
+        _interp(A0, A1, A2, 0.375, 0.75, -0.125, Aq)  # A(t + h/4)
+        _nz_pattern(Aq, cq, nq)
+        _rk4_transition(A0, c0, n0, Aq, cq, nq, A1, c1, n1, 0.5 * h, Phi1, K, T)
+        _interp(A0, A1, A2, -0.125, 0.75, 0.375, Aq)  # A(t + 3h/4)
+        _nz_pattern(Aq, cq, nq)
+        _rk4_transition(A1, c1, n1, Aq, cq, nq, A2, c2, n2, 0.5 * h, Phi2, K, T)
+        _mul(Phi2, Phi1, Phi)
+        _mul(Phi2, B1, G1)
+    else:
+        _rk4_transition(A0, c0, n0, A1, c1, n1, A2, c2, n2, h, Phi, K, T)
+        # G1 = Phi(t+h, t+h/2) B1: RK4 of Y' = A Y with step h/2 (A(t + 3h/4) interpolated)
+        _interp(A0, A1, A2, -0.125, 0.75, 0.375, Aq)
+        _nz_pattern(Aq, cq, nq)
+        _sp_mul(A1, c1, n1, B1, L1)
+        for i in range(n):
+            for r in range(m):
+                G1[i, r] = B1[i, r] + h / 12.0 * L1[i, r]
+                Z[i, r] = B1[i, r] + 0.25 * h * L1[i, r]
+        _sp_mul(Aq, cq, nq, Z, L1)
+        for i in range(n):
+            for r in range(m):
+                G1[i, r] += h / 6.0 * L1[i, r]
+                Z[i, r] = B1[i, r] + 0.25 * h * L1[i, r]
+        _sp_mul(Aq, cq, nq, Z, L1)
+        for i in range(n):
+            for r in range(m):
+                G1[i, r] += h / 6.0 * L1[i, r]
+                Z[i, r] = B1[i, r] + 0.5 * h * L1[i, r]
+        _sp_mul(A2, c2, n2, Z, L1)
+        for i in range(n):
+            for r in range(m):
+                G1[i, r] += h / 12.0 * L1[i, r]
+    _mul(Phi, B0, G0)
+    # Q_d = h F F^T with F = [G0 G1 B2] (L x I), W = L L^T (Cholesky): a Gram matrix
+    for i in range(n):
+        for r in range(m):
+            g0 = G0[i, r]
+            g1 = G1[i, r]
+            g2 = B2[i, r]
+            F[i, r] = _W_L00 * g0 + _W_L10 * g1 + _W_L20 * g2
+            F[i, m + r] = _W_L11 * g1 + _W_L21 * g2
+            F[i, 2 * m + r] = _W_L22 * g2
+    _mul(Phi, P, M)  # M = Phi P; then P = M Phi^T (upper triangle, mirrored) + Q_d
+    for i in range(n):
+        for j in range(i, n):
             acc = 0.0
-            for q in range(Bn.shape[1]):
-                acc += Bn[r, q] * Bn[j, q]
-            Q[r, j] = acc
-            Q[j, r] = acc
+            for k in range(n):
+                acc += M[i, k] * Phi[j, k]
+            qd = 0.0
+            for c in range(3 * m):
+                qd += F[i, c] * F[j, c]
+            v = acc + h * qd
+            P[i, j] = v
+            P[j, i] = v
 
 
 @nb.njit(cache=True)
-def lc_plan_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, P_out, full):
-    """RK4 of P' = A P + P A^T + Q for one plan, with A, Q linearized at the half-step samples
-    (2K+1) as the recursion reaches them (t, t + h/2, t + h; the end one is the next start), into
-    preallocated buffers: allocation-free inside the loop, nothing grows with the flight length."""
+def lc_plan_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, n_noise, work_rows, work_cols, P_out, full):
+    """P+ = Phi P Phi^T + Q_d per output step h for one plan (`_lc_step`), with A, B_n linearized
+    at the half-step samples (2K+1) as the recursion reaches them (t, t + h/2, t + h; the end one
+    is the next start), into preallocated buffers: allocation-free inside the loop, nothing grows
+    with the flight length. n_noise and the Jacobian scratch shape come from the model."""
     n = P0.shape[0]
+    m = n_noise
     K = (x_half.shape[0] - 1) // 2
-    k1 = np.empty((n, n))
-    k2 = np.empty((n, n))
-    k3 = np.empty((n, n))
-    k4 = np.empty((n, n))
-    Ps = np.empty((n, n))
     P = P0.copy()
     xdot = np.empty(n)
-    zero_n = np.zeros(3)
-    Bn = np.empty((n, 3))
-    work = np.empty(JAC_WORK_SHAPE)
+    zero_n = np.zeros(m)
+    work = np.empty((work_rows, work_cols))
     A0 = np.empty((n, n))
     A1 = np.empty((n, n))
     A2 = np.empty((n, n))
-    Q0 = np.empty((n, n))
-    Q1 = np.empty((n, n))
-    Q2 = np.empty((n, n))
+    B0 = np.empty((n, m))
+    B1 = np.empty((n, m))
+    B2 = np.empty((n, m))
     c0 = np.empty((n, n), dtype=np.int32)
     c1 = np.empty((n, n), dtype=np.int32)
     c2 = np.empty((n, n), dtype=np.int32)
     n0 = np.empty(n, dtype=np.int32)
     n1 = np.empty(n, dtype=np.int32)
     n2 = np.empty(n, dtype=np.int32)
-    _linearize_at(model_id, x_half[0], ref_half[0], p, A0, Q0, c0, n0, xdot, zero_n, Bn, work)
+    Phi = np.empty((n, n))
+    Phi1 = np.empty((n, n))
+    Phi2 = np.empty((n, n))
+    Kb = np.empty((n, n))
+    T = np.empty((n, n))
+    M = np.empty((n, n))
+    Aq = np.empty((n, n))
+    cq = np.empty((n, n), dtype=np.int32)
+    nq = np.empty(n, dtype=np.int32)
+    G0 = np.empty((n, m))
+    G1 = np.empty((n, m))
+    F = np.empty((n, 3 * m))
+    Z = np.empty((n, m))
+    L1 = np.empty((n, m))
+    r0 = _linearize_at(model_id, x_half[0], ref_half[0], p, A0, B0, c0, n0, xdot, zero_n, work)
     for k in range(K + 1):
         if full:
             P_out[k, :, :] = P
@@ -115,34 +265,23 @@ def lc_plan_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, P_out, full):
         if k == K:
             break
         i0 = 2 * k
-        _linearize_at(model_id, x_half[i0 + 1], ref_half[i0 + 1], p, A1, Q1, c1, n1, xdot, zero_n, Bn, work)
-        _linearize_at(model_id, x_half[i0 + 2], ref_half[i0 + 2], p, A2, Q2, c2, n2, xdot, zero_n, Bn, work)
-        _lyap_rhs(A0, Q0, P, k1, c0, n0)
-        for a in range(n):
-            for b in range(n):
-                Ps[a, b] = P[a, b] + 0.5 * h * k1[a, b]
-        _lyap_rhs(A1, Q1, Ps, k2, c1, n1)
-        for a in range(n):
-            for b in range(n):
-                Ps[a, b] = P[a, b] + 0.5 * h * k2[a, b]
-        _lyap_rhs(A1, Q1, Ps, k3, c1, n1)
-        for a in range(n):
-            for b in range(n):
-                Ps[a, b] = P[a, b] + h * k3[a, b]
-        _lyap_rhs(A2, Q2, Ps, k4, c2, n2)
-        for a in range(n):
-            for b in range(n):
-                P[a, b] += h / 6.0 * (k1[a, b] + 2.0 * k2[a, b] + 2.0 * k3[a, b] + k4[a, b])
+        r1 = _linearize_at(model_id, x_half[i0 + 1], ref_half[i0 + 1], p, A1, B1, c1, n1, xdot, zero_n, work)
+        r2 = _linearize_at(model_id, x_half[i0 + 2], ref_half[i0 + 2], p, A2, B2, c2, n2, xdot, zero_n, work)
+        split = h * max(r0, r1, r2) > SPLIT_RATE
+        _lc_step(A0, c0, n0, B0, A1, c1, n1, B1, A2, c2, n2, B2, P, h, split, Phi, Phi1, Phi2, Kb, T, M, Aq,
+                 cq, nq, G0, G1, F, Z, L1)
+        r0 = r2
         A0, A2 = A2, A0
-        Q0, Q2 = Q2, Q0
+        B0, B2 = B2, B0
         c0, c2 = c2, c0
         n0, n2 = n2, n0
 
 
 @nb.njit(cache=True, parallel=True)
-def lc_batch_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, P_out, full):
+def lc_batch_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, n_noise, work_rows, work_cols, P_out, full):
     for b in nb.prange(x_half.shape[0]):
-        lc_plan_kernel(model_id, x_half[b], ref_half[b], p[b], P0[b], h, pos_idx, P_out[b], full)
+        lc_plan_kernel(model_id, x_half[b], ref_half[b], p[b], P0[b], h, pos_idx, n_noise, work_rows,
+                       work_cols, P_out[b], full)
 
 
 def propagate_covariance(model: VehicleModel, params: np.ndarray, nominal: NominalResult,
@@ -154,8 +293,9 @@ def propagate_covariance(model: VehicleModel, params: np.ndarray, nominal: Nomin
     x_half = np.ascontiguousarray(nominal.x_fine[::half])
     ref_half = np.ascontiguousarray(nominal.ref_fine[::half])
     P = np.empty((g.n_out + 1, n, n))
-    lc_plan_kernel(model.model_id, x_half, ref_half, params, np.asarray(P0, float), g.lc_dt,
-                   np.asarray(model.position_index, np.int64), P, True)
+    lc_plan_kernel(model.model_id, x_half, ref_half, np.ascontiguousarray(params, float),
+                   np.ascontiguousarray(P0, float), g.lc_dt, np.asarray(model.position_index, np.int64),
+                   model.n_noise, *model.jac_work_shape, P, True)
     return LCResult(t=nominal.t, P=P, position_index=model.position_index)
 
 
@@ -164,7 +304,7 @@ def propagate_covariance_batch(model: VehicleModel, params: np.ndarray, x_half: 
                                position_only: bool = True) -> np.ndarray:
     """LC for many plans at once (parallel over plans), from `simulate_nominal_batch` output.
 
-    params (B, n_param), x_half (B, 2K+1, n) and ref_half (B, 2K+1, 9) at the LC half steps,
+    params (B, n_param), x_half (B, 2K+1, n) and ref_half (B, 2K+1, n_ref) at the LC half steps,
     P0 (B, n, n) -> P (B, K+1, 3, 3) position covariances [m^2] if position_only else (B, K+1, n, n).
     """
     B, m, n = x_half.shape
@@ -173,7 +313,8 @@ def propagate_covariance_batch(model: VehicleModel, params: np.ndarray, x_half: 
     P = np.empty(shape)
     lc_batch_kernel(model.model_id, np.ascontiguousarray(x_half), np.ascontiguousarray(ref_half),
                     np.ascontiguousarray(params, float), np.ascontiguousarray(P0, float), lc_dt,
-                    np.asarray(model.position_index, np.int64), P, not position_only)
+                    np.asarray(model.position_index, np.int64), model.n_noise, *model.jac_work_shape, P,
+                    not position_only)
     return P
 
 
