@@ -43,7 +43,8 @@ def replan_run(tmp_path_factory):
     return run_bundled("paper_three_obstacles.yaml", tmp_path_factory.mktemp("three"), mc_runs=200)
 
 
-def write_synthetic_run(path: Path, *, replan: bool = True, final: bool = True, nulls: bool = True) -> Path:
+def write_synthetic_run(path: Path, *, replan: bool = True, final: bool = True, nulls: bool = True,
+                        summary_extra: dict | None = None) -> Path:
     """A small sutm run written with the pipeline's RunWriter, incl. the replanning topics.
 
     Exercises what real runs rarely contain: null (non-finite) values, an iteration without a
@@ -68,7 +69,8 @@ def write_synthetic_run(path: Path, *, replan: bool = True, final: bool = True, 
     with RunWriter(path) as w:
         w.write("/sutm/summary", 10.0, {"scenario": "synthetic", "verdict": "SAFE" if (replan and final) else "UNSAFE",
                                         "duration_s": 10.0,
-                                        "stage_seconds": {"nominal": 0.01, "lc": 0.002, "tube+scan": 0.003}})
+                                        "stage_seconds": {"nominal": 0.01, "lc": 0.002, "tube+scan": 0.003},
+                                        **(summary_extra or {})})
         w.write("/sutm/scenario", 0.0, {"name": "synthetic", "vehicle": "quadrotor", "yaml": "name: synthetic\n",
                                         "state_names": [f"x{i}" for i in range(9)], "position_index": [0, 1, 2],
                                         "beta": 0.999, "obstacles": obstacles})
@@ -483,6 +485,79 @@ def test_scene_of_synthetic_run(synthetic, server):
         app.plan_choice.value = "iteration 1"
         app.set_step(10 ** 6)  # clamped
         assert app.step == len(app.plan()[0].t) - 1
+    finally:
+        app.close()
+
+
+VERIFIED = {
+    "verdict": "SAFE",
+    "verdict_reasons": [{"code": "tube_clear", "message": "the beta-tube of the replanned plan is clear"},
+                        {"code": "mc_upper_bound_within_budget", "message": "1 of 2,000 runs collided (tower: 1)"},
+                        "a plain-string reason", {"code": "junk"}],
+    "verification": {"plan": "replanned", "runs": 2000, "collision_probability": 0.0005, "upper95": 0.00237,
+                     "lower95": 2.6e-5, "budget": 0.01, "diverged_runs": 0,
+                     "per_obstacle": {"tower": {"count": 1, "fraction": 0.0005, "upper95": 0.00237, "lower95": 2.6e-5},
+                                      "shed": "not a number", "ghost": {"fraction": None}}},
+}
+
+
+def test_verification_of_the_final_plan_in_the_panel(tmp_path, server):
+    from sutm.viewer.app import ViewerApp
+
+    run = load_run(write_synthetic_run(tmp_path / "v.mcap", summary_extra=VERIFIED))
+    app = ViewerApp(server, run)
+    try:
+        md = app.verification_md.content
+        assert "the beta-tube of the replanned plan is clear" in md and "1 of 2,000 runs collided" in md
+        assert "a plain-string reason" in md
+        assert "Monte Carlo of the replanned plan" in md and "2,000 runs" in md
+        assert "0.05 %" in md and "0.237 %" in md and "budget 1 %" in md and "**tower** 0.05 %" in md
+        assert "shed" not in md and "ghost" not in md  # malformed entries dropped, not shown as 0
+        final = app.view_by_key["final"]
+        assert final.mc == {"tower": 0.0005}
+        assert "tower" not in app.views[0].mc  # the replanned plan's MC is not the declared plan's
+    finally:
+        app.close()
+
+
+def test_verification_shapes_read_defensively(tmp_path):
+    from sutm.viewer.story import plan_views, verification
+
+    run = load_run(write_synthetic_run(tmp_path / "a.mcap"))
+    assert verification(run) is None
+    run.summary = {"verification": {"plan": "declared", "runs": "many", "per_obstacle": {"tower": 0.25, "x": True}},
+                   "verdict_reasons": "not a list"}
+    ver = verification(run)
+    assert ver["runs"] is None and ver["reasons"] == [] and list(ver["per_obstacle"]) == ["tower"]
+    views = plan_views(run)
+    assert views[0].mc["tower"] == 0.25 and views[-1].key == "final" and views[-1].mc == {}
+    run.summary = {"verification": [1, 2], "verdict_reasons": [{"message": "why"}]}
+    assert verification(run)["reasons"] == [("", "why")] and verification(run)["per_obstacle"] == {}
+
+
+def test_seek_box_and_rate_limited_readouts(synthetic, server):
+    from sutm.viewer.app import ViewerApp
+
+    run = load_run(synthetic)
+    app = ViewerApp(server, run)
+    app._stop.set()
+    app._thread.join()  # drive the steps by hand
+    try:
+        traj, _ = app.plan()
+        app.seek.value = 4.3  # what the browser's "Go to t" box sends
+        k = int(np.searchsorted(traj.t, 4.3, side="right") - 1)
+        assert app.step == k and app.time_slider.value == k and f"t = {traj.t[k]:.2f} s" in app.time_text.value
+        cursor = np.asarray(app.plots[0].data[-1])
+        assert np.flatnonzero(np.isfinite(cursor)).tolist() == [int(np.searchsorted(app._plot_t, traj.t[k]))]
+        # while playing, only the marker and its ellipsoid follow every step; the read-outs at SLOW_HZ
+        app.playing = True
+        app._last_cursor = 0.0
+        app.set_step(10)
+        app.set_step(11)
+        assert np.allclose(app.vehicle.position, traj.position[11])
+        assert "step 10 of" in app.time_text.value and app.seek.value == pytest.approx(traj.t[10])
+        app.toggle_play(False)  # pausing brings them up to date
+        assert "step 11 of" in app.time_text.value and app.seek.value == pytest.approx(traj.t[11])
     finally:
         app.close()
 

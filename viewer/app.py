@@ -43,7 +43,7 @@ from .mcap_reader import RunData, Trajectory, Tube, ViewerError, _one_line, load
 
 from .story import (BUFFER, BUILDING, BUILDING_HIT, CURRENT, DESIRED, GOAL, NOMINAL, PLANNER_PATH, REPAIRED,
                     SAMPLES, START, TREE, TUBE, VEHICLE, VIOLATING, PlanView, hex_color, plan_views, ray_pick,
-                    story_box)
+                    story_box, verification)
 
 # "toon3" compiles faster in software WebGL but bands badly on large flat building faces.
 MATERIAL = "standard"
@@ -54,11 +54,18 @@ SPEEDS = ("0.25x", "0.5x", "1x", "2x", "4x", "8x", "16x")
 # triangles (measured: 3 batched meshes of 900 80-face icospheres ~2 fps, 20-face ones ~30 fps), so
 # each tube is strided to MAX_TUBE_INSTANCES (violating ellipsoids kept) and the unit sphere is an
 # icosahedron when the default-visible tubes would exceed TUBE_TRIANGLE_BUDGET.
-MAX_TUBE_INSTANCES = 600
+MAX_TUBE_INSTANCES = 250
 TUBE_TRIANGLE_BUDGET = 60_000
 # Fat-line segments are the costliest primitive in software WebGL (27k segments: ~2 fps); long
 # polylines are strided to these budgets (endpoints kept).
 MAX_LINE_SEGMENTS = 3000
+# Lighting: viser's default is an HDRI environment map (PMREM-filtered on the client) plus a
+# directional light with three shadow cascades, i.e. three extra scene passes per frame. Neither
+# adds anything to flat-shaded prisms, and in software WebGL they dominate the frame; "light" is
+# viser's two directional lights without shadows plus an ambient term. SUTM_VIEWER_LIGHTING=viser
+# restores viser's default (for comparisons).
+LIGHTING = os.environ.get("SUTM_VIEWER_LIGHTING", "light")
+SLOW_HZ = 4.0  # time read-out, σ cursor and marker size during playback (full rate when paused)
 MAX_SAMPLE_SEGMENTS = 6000
 
 
@@ -134,6 +141,7 @@ class ViewerApp:
         self.fps = fps
         self.layers: dict[str, Layer] = {}
         self.views: list[PlanView] = plan_views(run)
+        self.verification = verification(run)
         self.view_by_key = {v.key: v for v in self.views}
         # open on the story: the declared plan when it violates something, else the final plan
         declared = self.views[0]
@@ -146,6 +154,8 @@ class ViewerApp:
         self.step = 0
         self.selected: str | None = None
         self._last_cursor = 0.0
+        self.seek = None
+        self._seeking = False
 
         lo, hi = run.bounds()
         self.lo, self.hi = lo, hi
@@ -156,6 +166,10 @@ class ViewerApp:
 
         t0 = time.perf_counter()
         self.scene.set_up_direction("+z")
+        if LIGHTING != "viser":
+            self.scene.configure_environment_map(None)
+            self.scene.configure_default_lights(enabled=True, cast_shadow=False)
+            self.scene.add_light_ambient("/light/ambient", intensity=1.2)
         self.gui.configure_theme(control_width="medium", show_logo=False, show_share_button=False,
                                  brand_color=(0, 114, 178))
         self.gui.main_panel.dock_right()
@@ -388,7 +402,7 @@ class ViewerApp:
         v, f = self._unit_sphere
         nodes = []
         for kind, sel, rgb, opacity in (("clear", ~tube.violating[idx], color, 0.16),
-                                        ("violating", tube.violating[idx], VIOLATING, 0.75)):
+                                        ("violating", tube.violating[idx], VIOLATING, 1.0)):
             if not np.any(sel):
                 continue
             nodes.append(self.scene.add_batched_meshes_simple(
@@ -422,6 +436,8 @@ class ViewerApp:
                 if getattr(self, "time_slider", None) is not None:
                     n = len(self.plan()[0].t)
                     self.time_slider.max = max(n - 1, 1)
+                    if self.seek is not None:
+                        self.seek.max = max(float(self.plan()[0].t[-1]), 0.01)
                     self.set_step(min(self.step, n - 1))
 
     # back-compatibility with the iteration slider's API
@@ -436,6 +452,9 @@ class ViewerApp:
     def _build_gui(self) -> None:
         gui, run = self.gui, self.run
         gui.add_html(self._verdict_html())
+        self.verification_md = None
+        if self.verification is not None:
+            self.verification_md = gui.add_markdown(self._verification_markdown())
         self.plan_choice = None
         if len(self.views) > 1:
             self.plan_choice = gui.add_dropdown("Plan shown", tuple(v.key for v in self.views),
@@ -447,6 +466,11 @@ class ViewerApp:
             n = len(self.plan()[0].t)
             self.time_slider = gui.add_slider("Time step", min=0, max=max(n - 1, 1), step=1, initial_value=0)
             self.time_md = gui.add_markdown("")
+            # viser's uPlot handle sends nothing back to Python (no click or cursor events), so
+            # "click the σ plot to seek" is this box: type a time, the timeline jumps there.
+            self.seek = gui.add_number("Go to t [s]", 0.0, min=0.0, max=max(float(self.plan()[0].t[-1]), 0.01),
+                                       step=0.01, hint="jump the timeline (and the σ(t) cursor) to this time")
+            self.seek.on_update(self._on_seek)
             self.play_button = gui.add_button("Play", icon=viser.Icon.PLAYER_PLAY)
             self.speed = gui.add_dropdown("Speed", SPEEDS, initial_value="1x")
             self.loop = gui.add_checkbox("Loop", True)
@@ -487,7 +511,9 @@ class ViewerApp:
         color = {"SAFE": "#138a3a", "UNSAFE": "#c62020", "ERROR": "#b35c00", "UNVERIFIED": "#8a6d00"}.get(
             v.upper(), "#666")
         name = html.escape(self.run.name)
-        about = "the replanned plan" if "final" in self.view_by_key else "the declared plan"
+        plan = (self.verification or {}).get("plan")
+        about = f"the {plan} plan" if plan else (
+            "the replanned plan" if "final" in self.view_by_key else "the declared plan")
         err = ""
         if self.run.error:
             err = (f'<div style="color:#b35c00;font-size:0.85em">{html.escape(str(self.run.error.get("message", "")))}'
@@ -495,6 +521,32 @@ class ViewerApp:
         return (f'<div style="padding:4px 2px"><div style="font-size:0.95em;color:#444">{name}</div>'
                 f'<div style="font-size:1.5em;font-weight:700;color:{color}">{html.escape(v)}'
                 f' <span style="font-size:0.55em;color:#666;font-weight:400">verdict on {about}</span></div>{err}</div>')
+
+    def _verification_markdown(self) -> str:
+        """Why the verdict is what it is: its reasons, and the Monte Carlo of the plan it is about
+        (collision probability with its 95 % upper bound against the budget, per building)."""
+        ver = self.verification
+        if ver is None:
+            return ""
+        pct = lambda p: "—" if p is None else f"{100 * p:.3g} %"  # noqa: E731
+        lines = [f"- {html.escape(msg)}" for _code, msg in ver["reasons"]]
+        if ver["runs"]:
+            head = (f"**Monte Carlo of the {html.escape(ver['plan'] or 'verified')} plan**: {ver['runs']:,} runs, "
+                    f"collision probability {pct(ver['collision_probability'])} "
+                    f"(95 % upper bound {pct(ver['upper95'])}")
+            head += f"; budget {pct(ver['budget'])})" if ver["budget"] is not None else ")"
+            if ver["diverged_runs"]:
+                head += f", {ver['diverged_runs']} diverged"
+            lines += ["", head, ""]
+            per = list(ver["per_obstacle"].items())
+            if per:
+                lines.append("- entered: " + ", ".join(
+                    f"**{html.escape(n)}** {pct(r['fraction'])}"
+                    + (f" (≤ {pct(r['upper95'])})" if r["upper95"] is not None else "") for n, r in per[:6])
+                    + (f", {len(per) - 6} more" if len(per) > 6 else ""))
+            else:
+                lines.append("- no run entered a building")
+        return "\n".join(lines).strip()
 
     def _story_markdown(self) -> str:
         """What the plan shown does: its violations (times, clearance, MC fraction) or its margin."""
@@ -610,25 +662,25 @@ class ViewerApp:
                              scales={"x": {"time": False}})
         return [plot]
 
-    def _update_cursor(self, t: float, force: bool = False) -> None:
+    def _update_cursor(self, t: float) -> None:
+        """Move the σ plot's "now" point to time t (the plot's data go over the wire whole: the
+        caller rate-limits this during playback)."""
         if not getattr(self, "plots", None):
             return
-        now = time.monotonic()
-        if not force and now - self._last_cursor < 0.25:  # 4 Hz: plot data go over the wire whole
-            return
-        self._last_cursor = now
         tt = self._plot_t
         k = int(np.clip(np.searchsorted(tt, t), 0, len(tt) - 1))
         cur = np.full_like(tt, np.nan)
-        ymax = max(float(np.nanmax(d)) for d in self._plot_data[1:-1]) if len(self._plot_data) > 2 else 1.0
-        cur[k] = 0.0 if not np.isfinite(ymax) else 0.0
+        cur[k] = 0.0
         self._plot_data[-1] = cur
         self.plots[0].data = tuple(self._plot_data)
 
     # ---------------------------------------------------------------- state updates
     def set_step(self, k: int) -> None:
-        """Move the vehicle marker and its ellipsoid to time step k of the replayed plan: the only
-        per-step scene updates (two nodes and the time read-out)."""
+        """Move the vehicle marker and its ellipsoid to time step k of the replayed plan.
+
+        These two nodes are the only per-step scene updates. The time read-out, the σ cursor,
+        the seek box and the marker's on-screen size follow at SLOW_HZ during playback (each is
+        a GUI message and a React re-render in the page) and at once when paused."""
         traj, tube = self.plan()
         n = len(traj.t)
         if n == 0:
@@ -638,6 +690,8 @@ class ViewerApp:
             self.step = k
             t = float(traj.t[k])
             p = traj.position[k]
+            now = time.monotonic()
+            slow = not self.playing or now - self._last_cursor >= 1.0 / SLOW_HZ
             with self.target.atomic():
                 if np.all(np.isfinite(p)):
                     self.vehicle.position = tuple(map(float, p))
@@ -653,11 +707,19 @@ class ViewerApp:
                             self.current_ellipsoid.color = self._ell_color = color
                 else:
                     self.current_ellipsoid.scale = (1e-6, 1e-6, 1e-6)
-                if hasattr(self, "time_md"):
-                    self.time_md.content = f"**t = {t:.2f} s** of {float(traj.t[-1]):.2f} s · step {k} of {n - 1}"
-            if self.is_client:
-                self._scale_marker()
-            self._update_cursor(t, force=not self.playing)
+                if slow:
+                    self._last_cursor = now
+                    if hasattr(self, "time_md"):
+                        self.time_md.content = f"**t = {t:.2f} s** of {float(traj.t[-1]):.2f} s · step {k} of {n - 1}"
+                    if getattr(self, "seek", None) is not None and not self._seeking:
+                        self._seeking = True
+                        try:
+                            self.seek.value = round(t, 2)
+                        finally:
+                            self._seeking = False
+                    if self.is_client:
+                        self._scale_marker()
+                    self._update_cursor(t)
 
     @property
     def time_text(self):  # the time read-out (markdown); `.value` kept for scripts and tests
@@ -670,6 +732,27 @@ class ViewerApp:
             self._play_time = float(traj.t[min(k, len(traj.t) - 1)])
         self.set_step(k)
 
+    def seek_time(self, t: float) -> int:
+        """Jump the timeline to the last step at or before time t [s]; the step."""
+        traj, _ = self.plan()
+        k = int(np.clip(np.searchsorted(traj.t, float(t) + 1e-9, side="right") - 1, 0, len(traj.t) - 1))
+        self._play_time = float(traj.t[k])
+        if self.time_slider.value != k:
+            self.time_slider.value = k
+        else:
+            self.set_step(k)
+        return k
+
+    def _on_seek(self, event) -> None:
+        if self._seeking:  # our own read-out update, not a request
+            return
+        try:
+            t = float(event.target.value)
+        except (TypeError, ValueError):
+            return
+        if math.isfinite(t):
+            self.seek_time(t)
+
     def toggle_play(self, playing: bool | None = None) -> None:
         self.playing = (not self.playing) if playing is None else bool(playing)
         traj, _ = self.plan()
@@ -678,6 +761,8 @@ class ViewerApp:
         self._play_time = float(traj.t[self.step])
         self.play_button.label = "Pause" if self.playing else "Play"
         self.play_button.icon = viser.Icon.PLAYER_PAUSE if self.playing else viser.Icon.PLAYER_PLAY
+        if not self.playing:
+            self.set_step(self.step)  # the read-outs rate-limited during playback catch up
 
     def _playback_loop(self) -> None:
         last = time.monotonic()

@@ -112,15 +112,65 @@ def plan_views(run: RunData) -> list[PlanView]:
             traj = Trajectory(t=it.tube.t, position=it.tube.center, desired=it.tube.center)
         views.append(PlanView(f"iteration {it.m}", f"planner iteration {it.m}", traj, it.tube,
                               _iteration_rows(it, names), it.safe, iteration=it.m))
+    ver = verification(run)
+    if ver is not None and ver["plan"] == "declared":
+        views[0].mc = {**views[0].mc, **{k: v["fraction"] for k, v in ver["per_obstacle"].items()}}
     if run.nominal_final is not None:
         sf = run.scan_final or {}
-        ver = ((run.summary or {}).get("verification") or {})
-        mc = {str(k): float(v) for k, v in (ver.get("per_obstacle") or {}).items()
-              if isinstance(v, (int, float))} if isinstance(ver.get("per_obstacle"), dict) else {}
+        mc = {k: v["fraction"] for k, v in ver["per_obstacle"].items()} \
+            if ver is not None and ver["plan"] in ("replanned", "final") else {}
         views.append(PlanView("final", "replanned plan", run.nominal_final, run.tube_final,
                               list(sf.get("obstacles") or []), sf.get("safe"),
                               iteration=run.replan[-1].m if run.replan else None, mc=mc))
     return views
+
+
+def _num(x) -> float | None:
+    if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(float(x)):
+        return None
+    return float(x)
+
+
+def verification(run: RunData) -> dict | None:
+    """The verification of the plan the verdict is about — the summary's `verification` (its
+    Monte Carlo) and `verdict_reasons` — normalised, or None when the summary has neither.
+
+    Read defensively (the run file may come from another version): numbers that are not finite
+    numbers become None; `per_obstacle` may map a name to a fraction or to {count, fraction,
+    upper95, lower95}; a reason may be {code, message} or a string. Returns {plan, runs, budget,
+    collision_probability, upper95, lower95, diverged_runs, per_obstacle: {name: {fraction,
+    count, upper95}}, reasons: [(code, message)], verdict}."""
+    summary = run.summary if isinstance(run.summary, dict) else {}
+    ver = summary.get("verification")
+    reasons_in = summary.get("verdict_reasons")
+    if not isinstance(ver, dict) and not isinstance(reasons_in, list):
+        return None
+    ver = ver if isinstance(ver, dict) else {}
+    per = {}
+    raw = ver.get("per_obstacle")
+    for name, v in (raw.items() if isinstance(raw, dict) else ()):
+        row = v if isinstance(v, dict) else {"fraction": v}
+        frac = _num(row.get("fraction"))
+        if frac is None:
+            continue
+        count = row.get("count")
+        per[str(name)] = {"fraction": frac, "count": int(count) if _num(count) is not None else None,
+                          "upper95": _num(row.get("upper95"))}
+    reasons = []
+    for r in reasons_in if isinstance(reasons_in, list) else ():
+        if isinstance(r, dict) and r.get("message") is not None:
+            reasons.append((str(r.get("code") or ""), str(r["message"])))
+        elif isinstance(r, str):
+            reasons.append(("", r))
+    runs = ver.get("runs")
+    plan = ver.get("plan")
+    return {"plan": str(plan) if isinstance(plan, str) else None,
+            "runs": int(runs) if _num(runs) is not None else None,
+            "budget": _num(ver.get("budget")), "collision_probability": _num(ver.get("collision_probability")),
+            "upper95": _num(ver.get("upper95")), "lower95": _num(ver.get("lower95")),
+            "diverged_runs": int(ver["diverged_runs"]) if _num(ver.get("diverged_runs")) is not None else None,
+            "per_obstacle": dict(sorted(per.items(), key=lambda kv: -kv[1]["fraction"])),
+            "reasons": reasons, "verdict": summary.get("verdict") if isinstance(summary.get("verdict"), str) else None}
 
 
 def story_box(run: RunData, view: PlanView) -> tuple[np.ndarray, np.ndarray] | None:
