@@ -55,7 +55,7 @@ SPEEDS = ("0.25x", "0.5x", "1x", "2x", "4x", "8x", "16x")
 # each tube is strided to MAX_TUBE_INSTANCES (violating ellipsoids kept) and the unit sphere is an
 # icosahedron when the default-visible tubes would exceed TUBE_TRIANGLE_BUDGET.
 MAX_TUBE_INSTANCES = 250
-TUBE_TRIANGLE_BUDGET = 60_000
+TUBE_TRIANGLE_BUDGET = 20_000
 # Fat-line segments are the costliest primitive in software WebGL (27k segments: ~2 fps); long
 # polylines are strided to these budgets (endpoints kept).
 MAX_LINE_SEGMENTS = 3000

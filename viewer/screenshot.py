@@ -20,11 +20,13 @@ from .mcap_reader import RunFileError
 
 
 def screenshot(mcap_path: str | Path, out_png: str | Path, width: int = 1600, height: int = 1000,
-               step_fraction: float = 0.55, zoom: float = 1.0, timeout: float = 90.0) -> Path:
+               step_fraction: float = 0.55, zoom: float = 1.0, timeout: float = 90.0,
+               plan: str | None = None) -> Path:
     """Render the viewer on `mcap_path` and write the page to `out_png`; returns the path.
 
     step_fraction places the vehicle along the flight; zoom < 1 moves the camera towards the
     vehicle along the initial viewing direction (1: the initial camera, framing the whole run).
+    plan: the plan view to show ('declared', 'final', 'iteration m'; None: the one it opens on).
     """
     from playwright.sync_api import sync_playwright
 
@@ -39,6 +41,10 @@ def screenshot(mcap_path: str | Path, out_png: str | Path, width: int = 1600, he
                 page.goto(f"http://127.0.0.1:{server.get_port()}/", wait_until="domcontentloaded")
                 client = browser.wait_for_client(server, timeout=timeout)
                 app = service.view_for(client, timeout=timeout)
+                if plan is not None:
+                    if plan not in app.view_by_key:
+                        raise ValueError(f"no plan view {plan!r} in this run (has: {', '.join(app.view_by_key)})")
+                    app.set_plan(plan)
                 # Show the vehicle part-way along the flight so its ellipsoid is visible.
                 n = len(app.plan()[0].t)
                 app.time_slider.value = int(round(step_fraction * (n - 1)))
@@ -80,10 +86,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--at", type=float, default=0.55, help="timeline position as a fraction of the flight")
     ap.add_argument("--zoom", type=float, default=1.0,
                     help="camera distance factor towards the vehicle (1: frame the whole run)")
+    ap.add_argument("--plan", default=None, help="plan view: declared, final or 'iteration M' (default: the story's)")
     args = ap.parse_args(argv)
     try:
-        path = screenshot(args.mcap, args.out, args.width, args.height, args.at, args.zoom)
-    except RunFileError as exc:
+        path = screenshot(args.mcap, args.out, args.width, args.height, args.at, args.zoom, plan=args.plan)
+    except (RunFileError, ValueError) as exc:
         print(f"sutm screenshot: error: {exc}", file=sys.stderr)
         return 2
     except ImportError:
