@@ -329,7 +329,7 @@ def _instances(node) -> int:
 
 
 def test_scene_of_real_replanned_run(replan_run, server):
-    from sutm.viewer.app import VIOLATING, ViewerApp, _tube_instances
+    from sutm.viewer.app import VIOLATING, ViewerApp, _linear_rgb, _tube_instances
 
     run = load_run(replan_run[0])
     t0 = time.perf_counter()
@@ -354,7 +354,9 @@ def test_scene_of_real_replanned_run(replan_run, server):
         assert sum(_instances(n) for n in tube_nodes) == len(idx)
         red = [n for n in tube_nodes if n.name.endswith("/violating")]
         assert red and _instances(red[0]) == int(run.tube.violating[idx].sum())
-        assert tuple(np.asarray(red[0].batched_colors).reshape(-1, 3)[0]) == VIOLATING
+        # per-instance colours bypass three.js's sRGB conversion: sent linear, shown as vermillion
+        assert tuple(np.asarray(red[0].batched_colors).reshape(-1, 3)[0]) == _linear_rgb(VIOLATING)
+        assert _linear_rgb((255, 255, 255)) == (255, 255, 255) and _linear_rgb((213, 94, 0)) == (170, 29, 0)
         assert all(n.visible for n in tube_nodes)
         assert not any(n.visible for n in app.layers["tube"].per_plan["final"])
         hit = [n for n in app.layers["buildings"].per_plan["declared"] if n.name.endswith("/violated")]
@@ -556,8 +558,10 @@ def test_seek_box_and_rate_limited_readouts(synthetic, server):
         app.set_step(11)
         assert np.allclose(app.vehicle.position, traj.position[11])
         assert "step 10 of" in app.time_text.value and app.seek.value == pytest.approx(traj.t[10])
+        assert app.time_slider.value == 10
         app.toggle_play(False)  # pausing brings them up to date
         assert "step 11 of" in app.time_text.value and app.seek.value == pytest.approx(traj.t[11])
+        assert app.time_slider.value == 11 and app.step == 11
     finally:
         app.close()
 

@@ -2,8 +2,8 @@
 
 `serve(mcap_path, host, port, block)` loads the run once (`mcap_reader.load_run`) and gives every
 browser tab its own `ViewerApp` (its own layers, plan shown, camera and playback; stopped when the
-tab leaves). Per-frame work during playback is two node updates (vehicle marker, its ellipsoid)
-and the time read-out; the σ(t) cursor is refreshed at 4 Hz.
+tab leaves). Per-frame work during playback is two node updates (vehicle marker, its ellipsoid);
+the slider, time read-out, seek box and σ(t) cursor follow at 4 Hz (SLOW_HZ).
 
 It opens on the story (`story.py`): when the declared plan is unsafe, the camera frames the
 critical building and the violating part of the declared tube, that building is tinted, the
@@ -108,6 +108,15 @@ def _fmt(x, unit: str = "", digits: int = 2) -> str:
     return f"{x:.{digits}f}{unit}"
 
 
+def _linear_rgb(rgb) -> tuple:
+    """sRGB 0-255 -> the linear 0-255 values viser's batched meshes expect: their per-instance
+    colours skip three.js's colour-space conversion, so vermillion (213, 94, 0) passed as is
+    shows as an orange-yellow next to the legend's swatch."""
+    c = np.asarray(rgb, float) / 255.0
+    lin = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    return tuple(int(round(255 * v)) for v in lin)
+
+
 def _tube_instances(tube: Tube, min_scale: float, limit: int = MAX_TUBE_INSTANCES):
     """Strided instance indices (violating ones always kept), scales and unit quaternions."""
     n = len(tube)
@@ -155,7 +164,7 @@ class ViewerApp:
         self.selected: str | None = None
         self._last_cursor = 0.0
         self.seek = None
-        self._seeking = False
+        self._seeking = False  # set while set_step writes the seek box / slider (not a request)
 
         lo, hi = run.bounds()
         self.lo, self.hi = lo, hi
@@ -408,7 +417,8 @@ class ViewerApp:
             nodes.append(self.scene.add_batched_meshes_simple(
                 f"{name}/{kind}", v, f, batched_wxyzs=quats[sel].astype(np.float32),
                 batched_positions=tube.center[idx][sel].astype(np.float32),
-                batched_scales=scales[sel].astype(np.float32), batched_colors=rgb, opacity=opacity, lod="off",
+                batched_scales=scales[sel].astype(np.float32), batched_colors=_linear_rgb(rgb), opacity=opacity,
+                lod="off",
                 material=MATERIAL, cast_shadow=False, receive_shadow=False))
         return nodes
 
@@ -678,9 +688,9 @@ class ViewerApp:
     def set_step(self, k: int) -> None:
         """Move the vehicle marker and its ellipsoid to time step k of the replayed plan.
 
-        These two nodes are the only per-step scene updates. The time read-out, the σ cursor,
-        the seek box and the marker's on-screen size follow at SLOW_HZ during playback (each is
-        a GUI message and a React re-render in the page) and at once when paused."""
+        These two nodes are the only per-step updates. The slider, the time read-out, the σ
+        cursor, the seek box and the marker's on-screen size follow at SLOW_HZ during playback
+        (each is a GUI message and a React re-render in the page) and at once when paused."""
         traj, tube = self.plan()
         n = len(traj.t)
         if n == 0:
@@ -711,10 +721,13 @@ class ViewerApp:
                     self._last_cursor = now
                     if hasattr(self, "time_md"):
                         self.time_md.content = f"**t = {t:.2f} s** of {float(traj.t[-1]):.2f} s · step {k} of {n - 1}"
-                    if getattr(self, "seek", None) is not None and not self._seeking:
+                    if not self._seeking:
                         self._seeking = True
                         try:
-                            self.seek.value = round(t, 2)
+                            if getattr(self, "time_slider", None) is not None and self.time_slider.value != k:
+                                self.time_slider.value = k
+                            if self.seek is not None:
+                                self.seek.value = round(t, 2)
                         finally:
                             self._seeking = False
                     if self.is_client:
@@ -726,6 +739,8 @@ class ViewerApp:
         return _TextShim(self.time_md)
 
     def _on_slider(self, event) -> None:
+        if self._seeking:  # set_step catching the slider up with playback
+            return
         k = int(event.target.value)
         if event.client is not None or not self.playing:
             traj, _ = self.plan()
@@ -783,8 +798,8 @@ class ViewerApp:
                         self._play_time = float(traj.t[-1])
                         at_end = True
                 k = int(np.clip(np.searchsorted(traj.t, self._play_time, side="right") - 1, 0, len(traj.t) - 1))
-                if k != self.time_slider.value:
-                    self.time_slider.value = k
+                if k != self.step:
+                    self.set_step(k)  # the slider follows at SLOW_HZ (set_step)
                 if at_end:
                     self.toggle_play(False)
             except Exception:  # noqa: BLE001 - keep the loop alive; the client may be leaving
