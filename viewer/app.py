@@ -410,7 +410,7 @@ class ViewerApp:
         idx, scales, quats = _tube_instances(tube, min_scale=1e-3)
         v, f = self._unit_sphere
         nodes = []
-        for kind, sel, rgb, opacity in (("clear", ~tube.violating[idx], color, 0.16),
+        for kind, sel, rgb, opacity in (("clear", ~tube.violating[idx], color, 0.25),
                                         ("violating", tube.violating[idx], VIOLATING, 1.0)):
             if not np.any(sel):
                 continue
