@@ -64,12 +64,22 @@ def run(quick: bool = False) -> list[dict]:
     g = prep.grid
     xh, rh = simulate_nominal_batch(prep.model, params[:8], desired[:8], g, x0[:8])  # compile/warm
     propagate_covariance_batch(prep.model, params[:8], xh, rh, P0[:8], g.lc_dt)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     xh, rh = simulate_nominal_batch(prep.model, params, desired, g, x0)
-    t_nom = time.perf_counter() - t0
+    t_nom, c_nom = time.perf_counter() - t0, time.process_time() - c0
+    simulate_nominal_batch(prep.model, params[:8], desired[:8], g, x0[:8], step=g.lc_dt / 2)  # warm
+    t0, c0 = time.perf_counter(), time.process_time()
+    simulate_nominal_batch(prep.model, params, desired, g, x0, step=g.lc_dt / 2)
+    t_nom2, c_nom2 = time.perf_counter() - t0, time.process_time() - c0
+    c0 = time.process_time()
     t_lc = median_seconds(lambda: propagate_covariance_batch(prep.model, params, xh, rh, P0, g.lc_dt),
                           3 if quick else 5, warmup=0)
+    c_lc = (time.process_time() - c0) / (3 if quick else 5)
     out.append(row("batched lc quadrotor plans", n_plans / t_lc, "plans/s", ">= 2000 plans/s", n_plans / t_lc >= 2000,
-                   plans=n_plans, seconds=t_lc))
-    out.append(row("batched nominal+lc quadrotor plans", n_plans / (t_lc + t_nom), "plans/s", plans=n_plans))
+                   plans=n_plans, seconds=t_lc, cpu_ms_per_plan=c_lc / n_plans * 1e3))
+    out.append(row("batched nominal (at dt, = single plan) + lc", n_plans / (t_lc + t_nom), "plans/s", plans=n_plans,
+                   nominal_cpu_ms_per_plan=c_nom / n_plans * 1e3))
+    out.append(row("batched nominal (RK4 at lc_dt/2, screening) + lc", n_plans / (t_lc + t_nom2), "plans/s",
+                   ">= 2500 plans/s", n_plans / (t_lc + t_nom2) >= 2500, plans=n_plans,
+                   nominal_cpu_ms_per_plan=c_nom2 / n_plans * 1e3, nominal_speedup=t_nom / t_nom2))
     return out

@@ -16,6 +16,7 @@ import numpy as np
 from sutm.stages.checks import NumericalFault, check_finite
 from sutm.stages.evaluate import PlanEvaluator
 from sutm.stages.lc import LCResult
+from sutm.stages.sigma_point import SigmaPointSettings
 from sutm.stages.nominal import NominalResult
 from sutm.stages.replan import LevelTrajectoryBuilder, ReplanProblem, ReplanSettings, replan
 
@@ -64,8 +65,10 @@ class RunOutputs:
 
 def plan_evaluator(prep: PreparedRun) -> PlanEvaluator:
     """The run's plan evaluator: its vehicle, P0, time grid, beta and check interval."""
+    pr = prep.scenario.propagation
     return PlanEvaluator(model=prep.model, params=prep.params, P0=prep.P0, dt=prep.grid.dt,
-                         lc_substeps=prep.grid.lc_substeps, beta=prep.scenario.beta, check_every=check_every(prep))
+                         lc_substeps=prep.grid.lc_substeps, beta=prep.scenario.beta, check_every=check_every(prep),
+                         propagation=pr.method, sigma_point=SigmaPointSettings(alpha=pr.alpha, kappa=pr.kappa))
 
 
 def _check_finite(stage: str, t: np.ndarray, values: np.ndarray, what: str) -> None:

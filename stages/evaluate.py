@@ -7,6 +7,11 @@ it, so both get the same numerical-fault checks: a NaN/inf or a genuinely indefi
 raises one `NumericalFault(stage, t, what)` naming the sub-stage and the time. The steps are
 public too (`simulate`, `propagate`, `tube`, `scan`) so the pipeline can time and record each.
 `rescan` scans an existing tube against other obstacles without re-simulating.
+
+Propagation (issue 20): `propagation="linear"` (default) is the paper's LC (`stages/lc.py`),
+`"sigma_point"` the statistically linearized propagation of mean and covariance
+(`stages/sigma_point.py`, rule `sigma_point`); its tube is centred on the propagated mean, not on
+the nominal. Both pass the same finite/PSD checks, and the replanner gets whichever was chosen.
 """
 
 from __future__ import annotations
@@ -18,11 +23,14 @@ import numpy as np
 from .checks import LC_FULL_REL_TOL, PSD_REL_TOL, NumericalFault, check_finite, check_psd
 from .geometry import ObstacleSet
 from .lc import LCResult, propagate_covariance
+from .sigma_point import SigmaPointResult, SigmaPointSettings, propagate_sigma_point
 from .models import VehicleModel
 from .nominal import NominalResult, TimeGrid, simulate_nominal
 from .scan import ScanResult, scan_tube
 from .trajectory import DesiredTrajectory
 from .tube import TubeResult, compute_tube
+
+PROPAGATION_METHODS = ("linear", "sigma_point")
 
 
 @dataclass(frozen=True)
@@ -31,7 +39,7 @@ class FlightCheck:
 
     desired: DesiredTrajectory
     nominal: NominalResult
-    lc: LCResult
+    lc: LCResult | SigmaPointResult  # the selected propagation's result
     tube: TubeResult
     scan: ScanResult
 
@@ -44,7 +52,8 @@ class FlightCheck:
 @dataclass(frozen=True)
 class PlanEvaluator:
     """Propagate and scan plans of one vehicle. dt [s] nominal step; lc_substeps (even) per LC step;
-    beta in (0, 1); check_every: tube check interval in LC steps (>= 1)."""
+    beta in (0, 1); check_every: tube check interval in LC steps (>= 1); propagation: one of
+    PROPAGATION_METHODS; sigma_point: the rule when propagation == "sigma_point"."""
 
     model: VehicleModel
     params: np.ndarray
@@ -53,6 +62,14 @@ class PlanEvaluator:
     lc_substeps: int
     beta: float
     check_every: int = 1
+    propagation: str = "linear"
+    sigma_point: SigmaPointSettings = SigmaPointSettings()
+
+    def __post_init__(self):
+        if self.propagation not in PROPAGATION_METHODS:
+            raise ValueError(f"propagation must be one of {', '.join(PROPAGATION_METHODS)} (got {self.propagation!r})")
+        if self.propagation == "sigma_point":
+            self.sigma_point.weights(self.model.n_state)  # raises on a rule with a negative weight
 
     def grid_for(self, desired: DesiredTrajectory) -> TimeGrid:
         """The smallest grid covering the trajectory's duration."""
@@ -64,17 +81,26 @@ class PlanEvaluator:
         check_finite("nominal", nominal.t_fine, nominal.x_fine, "the nominal state")
         return nominal
 
-    def propagate(self, nominal: NominalResult) -> LCResult:
-        """Stage lc, checked finite and positive semi-definite (position block at PSD_REL_TOL)."""
-        lc = propagate_covariance(self.model, self.params, nominal, self.P0)
+    def propagate(self, nominal: NominalResult) -> LCResult | SigmaPointResult:
+        """Stage lc (the selected propagation), checked finite and positive semi-definite
+        (position block at PSD_REL_TOL)."""
+        if self.propagation == "sigma_point":
+            lc = propagate_sigma_point(self.model, self.params, nominal, self.P0, self.sigma_point)
+            check_finite("lc", lc.t, lc.x, "the propagated mean")
+        else:
+            lc = propagate_covariance(self.model, self.params, nominal, self.P0)
         check_finite("lc", lc.t, lc.P, "the covariance")
         check_psd("lc", lc.t, lc.position_cov, "the position covariance", PSD_REL_TOL)
         check_psd("lc", lc.t, lc.P, "the covariance", LC_FULL_REL_TOL)
         return lc
 
-    def tube(self, nominal: NominalResult, lc: LCResult) -> TubeResult:
-        """Stage tube: the beta-ellipsoids at every check_every-th LC time."""
-        pos = nominal.x[:, list(self.model.position_index)]
+    def tube(self, nominal: NominalResult, lc: LCResult | SigmaPointResult) -> TubeResult:
+        """Stage tube: the beta-ellipsoids at every check_every-th LC time, centred on the nominal
+        (linear) or on the propagated mean (sigma_point)."""
+        if isinstance(lc, SigmaPointResult):
+            pos = lc.position_mean
+        else:
+            pos = nominal.x[:, list(self.model.position_index)]
         try:
             return compute_tube(lc.t, pos, lc.position_cov, self.beta, check_every=self.check_every)
         except ValueError as exc:  # unreachable after `propagate`'s checks unless called with other data

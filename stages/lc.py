@@ -48,7 +48,7 @@ class LCResult:
         return self.P[:, i[:, None], i[None, :]]
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def _linearize_at(model_id, x, ref, p, A, Bn, nz_cols, nz_count, xdot, zero_n, work):
     """A = df/dX, B_n = df/dn and the nonzero columns of each row of A, into caller buffers.
 
@@ -65,40 +65,62 @@ def _linearize_at(model_id, x, ref, p, A, Bn, nz_cols, nz_count, xdot, zero_n, w
             if a != 0.0:
                 nz_cols[r, c] = k
                 c += 1
-                row += abs(a) if k == r else math.sqrt(abs(a * A[k, r]))
+                if k == r:
+                    row += abs(a)
+                else:
+                    b = A[k, r]
+                    if b != 0.0:
+                        row += math.sqrt(abs(a * b))
         nz_count[r] = c
         rate = max(rate, row)
     return rate
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def _sp_mul(A, nz_cols, nz_count, X, out):
-    """out = A X (X (n, m)) using the nonzero columns of each row of A."""
+    """out = A X (X (n, m)) using the nonzero columns of each row of A (register accumulation:
+    out must not alias X)."""
     m = X.shape[1]
     for i in range(A.shape[0]):
+        c = nz_count[i]
         for j in range(m):
-            out[i, j] = 0.0
-        for q in range(nz_count[i]):
-            k = nz_cols[i, q]
-            a = A[i, k]
-            for j in range(m):
-                out[i, j] += a * X[k, j]
+            acc = 0.0
+            for q in range(c):
+                k = nz_cols[i, q]
+                acc += A[i, k] * X[k, j]
+            out[i, j] = acc
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def _mul(A, X, out):
-    """out = A X, dense (A (n, n), X (n, m))."""
+    """out = A X, dense (A (n, n), X (n, m); out must not alias X)."""
     m = X.shape[1]
     for i in range(A.shape[0]):
         for j in range(m):
+            acc = 0.0
+            for k in range(A.shape[1]):
+                acc += A[i, k] * X[k, j]
+            out[i, j] = acc
+
+
+@nb.njit(cache=True)
+def _mul_sparse_right(A, B, out):
+    """out = A B with B (n, m) mostly zero (B_n: the noise enters a few states): the zero entries
+    of B are skipped; out must not alias A or B."""
+    n = A.shape[0]
+    m = B.shape[1]
+    for i in range(n):
+        for j in range(m):
             out[i, j] = 0.0
-        for k in range(A.shape[1]):
-            a = A[i, k]
-            for j in range(m):
-                out[i, j] += a * X[k, j]
+    for j in range(m):
+        for k in range(B.shape[0]):
+            b = B[k, j]
+            if b != 0.0:
+                for i in range(n):
+                    out[i, j] += A[i, k] * b
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def _nz_pattern(A, cols, count):
     """cols[r, :count[r]] = the nonzero columns of row r of A."""
     for r in range(A.shape[0]):
@@ -110,7 +132,7 @@ def _nz_pattern(A, cols, count):
         count[r] = c
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def _rk4_transition(Aa, ca, na, Am, cm, nm, Ab, cb, nbb, dt, Phi, K, T):
     """Phi = classical RK4 of X' = A X, X(0) = I, over dt with A = Aa, Am, Ab at the start, the
     middle and the end: I + dt/6 (K1 + 2 K2 + 2 K3 + K4), K1 = Aa, K2 = Am (I + dt/2 K1),
@@ -132,7 +154,7 @@ def _rk4_transition(Aa, ca, na, Am, cm, nm, Ab, cb, nbb, dt, Phi, K, T):
             Phi[i, j] = (1.0 if i == j else 0.0) + dt / 6.0 * (Phi[i, j] + Ab[i, j] + dt * T[i, j])
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def _interp(A0, A1, A2, l0, l1, l2, out):
     """out = l0 A0 + l1 A1 + l2 A2 (Lagrange interpolation weights)."""
     for i in range(out.shape[0]):
@@ -140,7 +162,7 @@ def _interp(A0, A1, A2, l0, l1, l2, out):
             out[i, j] = l0 * A0[i, j] + l1 * A1[i, j] + l2 * A2[i, j]
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def _lc_step(A0, c0, n0, B0, A1, c1, n1, B1, A2, c2, n2, B2, P, h, split, Phi, Phi1, Phi2, K, T, M, Aq, cq,
              nq, G0, G1, F, Z, L1):
     """P <- Phi P Phi^T + Q_d over one step h (in place); see the module docstring.
@@ -166,7 +188,7 @@ def _lc_step(A0, c0, n0, B0, A1, c1, n1, B1, A2, c2, n2, B2, P, h, split, Phi, P
         _nz_pattern(Aq, cq, nq)
         _rk4_transition(A1, c1, n1, Aq, cq, nq, A2, c2, n2, 0.5 * h, Phi2, K, T)
         _mul(Phi2, Phi1, Phi)
-        _mul(Phi2, B1, G1)
+        _mul_sparse_right(Phi2, B1, G1)
     else:
         _rk4_transition(A0, c0, n0, A1, c1, n1, A2, c2, n2, h, Phi, K, T)
         # G1 = Phi(t+h, t+h/2) B1: RK4 of Y' = A Y with step h/2 (A(t + 3h/4) interpolated)
@@ -191,7 +213,7 @@ def _lc_step(A0, c0, n0, B0, A1, c1, n1, B1, A2, c2, n2, B2, P, h, split, Phi, P
         for i in range(n):
             for r in range(m):
                 G1[i, r] += h / 12.0 * L1[i, r]
-    _mul(Phi, B0, G0)
+    _mul_sparse_right(Phi, B0, G0)
     # Q_d = h F F^T with F = [G0 G1 B2] (L x I), W = L L^T (Cholesky): a Gram matrix
     for i in range(n):
         for r in range(m):
@@ -293,7 +315,7 @@ def propagate_covariance(model: VehicleModel, params: np.ndarray, nominal: Nomin
     x_half = np.ascontiguousarray(nominal.x_fine[::half])
     ref_half = np.ascontiguousarray(nominal.ref_fine[::half])
     P = np.empty((g.n_out + 1, n, n))
-    lc_plan_kernel(model.model_id, x_half, ref_half, np.ascontiguousarray(params, float),
+    lc_plan_kernel(model.tag, x_half, ref_half, np.ascontiguousarray(params, float),
                    np.ascontiguousarray(P0, float), g.lc_dt, np.asarray(model.position_index, np.int64),
                    model.n_noise, *model.jac_work_shape, P, True)
     return LCResult(t=nominal.t, P=P, position_index=model.position_index)
@@ -311,7 +333,7 @@ def propagate_covariance_batch(model: VehicleModel, params: np.ndarray, x_half: 
     K = (m - 1) // 2
     shape = (B, K + 1, 3, 3) if position_only else (B, K + 1, n, n)
     P = np.empty(shape)
-    lc_batch_kernel(model.model_id, np.ascontiguousarray(x_half), np.ascontiguousarray(ref_half),
+    lc_batch_kernel(model.tag, np.ascontiguousarray(x_half), np.ascontiguousarray(ref_half),
                     np.ascontiguousarray(params, float), np.ascontiguousarray(P0, float), lc_dt,
                     np.asarray(model.position_index, np.int64), model.n_noise, *model.jac_work_shape, P,
                     not position_only)

@@ -139,25 +139,38 @@ def simulate_nominal(model: VehicleModel, params: np.ndarray, desired: DesiredTr
         x0 = model.initial_state(desired.sample(np.array([0.0]))[0], params)
     x_fine = np.empty((grid.n_fine + 1, model.n_state))
     ref_fine = np.empty((grid.n_fine + 1, model.n_ref))
-    rk4_nominal_kernel(model.model_id, np.asarray(x0, float), *_traj_args(desired), grid.dt,
+    rk4_nominal_kernel(model.tag, np.asarray(x0, float), *_traj_args(desired), grid.dt,
                        np.ascontiguousarray(params, float), 1, model.n_noise, x_fine, ref_fine)
     return NominalResult(grid=grid, t_fine=grid.t_fine, x_fine=x_fine, ref_fine=ref_fine)
 
 
 def simulate_nominal_batch(model: VehicleModel, params: np.ndarray, desired: list[DesiredTrajectory],
-                           grid: TimeGrid, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                           grid: TimeGrid, x0: np.ndarray, step: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Batched nominal for B plans on one grid: params (B, n_param), x0 (B, n_state).
 
     Returns (x, ref) sampled at the LC half steps only, (B, 2K+1, n_state) and (B, 2K+1, n_ref): what
     `propagate_covariance_batch` needs, without materializing B fine-grid trajectories.
+
+    step [s]: the RK4 step; None (default) is grid.dt, i.e. exactly the single-plan nominal. For
+    screening many plans a coarser step that divides lc_dt / 2 (e.g. lc_dt / 2 itself) is 5x
+    cheaper at the default grid: the nominal only feeds LC at the half steps, and its RK4 error
+    there stays far below LC's own (tests/test_lc.py measures the difference of the position
+    variances: <= 1e-6 relative on the benchmark's quadrotor plans at step = lc_dt / 2).
     """
     from .trajectory import pack_trajectories
 
     B = len(desired)
-    half = grid.lc_substeps // 2
+    half_dt = 0.5 * grid.lc_dt
+    if step is None:
+        h, keep = grid.dt, grid.lc_substeps // 2
+    else:
+        keep = int(round(half_dt / step))
+        if not (step > 0 and keep >= 1 and abs(keep * step - half_dt) <= 1e-9 * half_dt):
+            raise ValueError(f"nominal step must divide lc_dt / 2 = {half_dt:g} s (got {step!r})")
+        h = half_dt / keep
     x_half = np.empty((B, 2 * grid.n_out + 1, model.n_state))
     ref_half = np.empty((B, 2 * grid.n_out + 1, model.n_ref))
-    rk4_nominal_batch_kernel(model.model_id, np.ascontiguousarray(x0, float), *pack_trajectories(desired),
-                             grid.dt, np.ascontiguousarray(params, float), half, model.n_noise, x_half,
+    rk4_nominal_batch_kernel(model.tag, np.ascontiguousarray(x0, float), *pack_trajectories(desired),
+                             h, np.ascontiguousarray(params, float), keep, model.n_noise, x_half,
                              ref_half)
     return x_half, ref_half

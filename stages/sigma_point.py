@@ -57,10 +57,14 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
-from .models import JAC_WORK_SHAPE, VehicleModel, model_jac
+from numba.core import types
+from numba.extending import overload
+
+from .models import VehicleModel, model_eval, model_tag
 from .nominal import NominalResult
 
-SCALAR_CUBIC = -1  # built-in 1-state test model x' = -a x - b x^3 + c n (the Gaussian-closure oracle)
+# tag of the built-in 1-state test model x' = -a x - b x^3 + c n (the Gaussian-closure oracle)
+SCALAR_CUBIC = model_tag(-1)
 
 
 @dataclass(frozen=True)
@@ -120,17 +124,31 @@ class SigmaPointResult:
 # ---------------------------------------------------------------------------------------------
 
 
-@nb.njit(cache=True, inline="always")
-def _eval_jac(model_id, x, ref, zero_n, p, xdot, A, B, work):
-    """f, df/dX, df/dn of the vehicle model, or of the built-in scalar test model."""
-    if model_id == SCALAR_CUBIC:
-        xdot[0] = -p[0] * x[0] - p[1] * x[0] ** 3
-        A[0, 0] = -p[0] - 3.0 * p[1] * x[0] * x[0]
-        for q in range(B.shape[1]):
-            B[0, q] = 0.0
-        B[0, 0] = p[2]
-    else:
-        model_jac(model_id, x, ref, zero_n, p, xdot, A, B, work)
+def _eval_jac(model, x, ref, zero_n, p, xdot, A, B, work):
+    """f, df/dX, df/dn of the vehicle model (its tag), or of the built-in scalar test model
+    (SCALAR_CUBIC); resolved at compile time (overload below), callable from Python too."""
+    _eval_jac_py(model, x, ref, zero_n, p, xdot, A, B, work)
+
+
+@overload(_eval_jac)
+def _eval_jac_overload(model, x, ref, zero_n, p, xdot, A, B, work):
+    if isinstance(model, types.UniTuple) and model.count == len(SCALAR_CUBIC):
+        def cubic(model, x, ref, zero_n, p, xdot, A, B, work):
+            xdot[0] = -p[0] * x[0] - p[1] * x[0] ** 3
+            A[0, 0] = -p[0] - 3.0 * p[1] * x[0] * x[0]
+            for q in range(B.shape[1]):
+                B[0, q] = 0.0
+            B[0, 0] = p[2]
+        return cubic
+
+    def vehicle(model, x, ref, zero_n, p, xdot, A, B, work):
+        model_eval(model, x, ref, zero_n, p, xdot, True, A, B, work)
+    return vehicle
+
+
+@nb.njit(cache=True)
+def _eval_jac_py(model, x, ref, zero_n, p, xdot, A, B, work):
+    _eval_jac(model, x, ref, zero_n, p, xdot, A, B, work)
 
 
 @nb.njit(cache=True)
@@ -283,12 +301,13 @@ def _lyap_stage(A, Q, P, P_in, c, h, out):
 
 
 @nb.njit(cache=True)
-def sp_plan_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, tol, pos_idx, m_out, P_out, full):
+def sp_plan_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, tol, pos_idx, n_noise, work_rows, work_cols,
+                   m_out, P_out, full):
     """Sigma-point propagation of one plan from (m0, P0) with r_des at the half steps (2K+1, 9);
     m_out (K+1, n), P_out (K+1, n, n) if full else (K+1, 3, 3). Allocation-free inside the loop."""
     n = m0.shape[0]
     K = (ref_half.shape[0] - 1) // 2
-    nq = 3
+    nq = n_noise
     m = m0.copy()
     P = P0.copy()
     for i in range(n):
@@ -316,7 +335,7 @@ def sp_plan_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, tol, pos_idx, m_
     A = np.empty((n, n))
     Bn = np.empty((n, nq))
     zero_n = np.zeros(nq)
-    work = np.empty(JAC_WORK_SHAPE)
+    work = np.empty((work_rows, work_cols))
     K2 = np.empty((n, n))
     K3 = np.empty((n, n))
     T = np.empty((n, n))
@@ -383,10 +402,11 @@ def sp_plan_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, tol, pos_idx, m_
 
 
 @nb.njit(cache=True, parallel=True)
-def sp_batch_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, tol, pos_idx, m_out, P_out, full):
+def sp_batch_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, tol, pos_idx, n_noise, work_rows, work_cols,
+                    m_out, P_out, full):
     for b in nb.prange(m0.shape[0]):
-        sp_plan_kernel(model_id, m0[b], ref_half[b], p[b], P0[b], h, s, w0, wi, tol, pos_idx, m_out[b],
-                       P_out[b], full)
+        sp_plan_kernel(model_id, m0[b], ref_half[b], p[b], P0[b], h, s, w0, wi, tol, pos_idx, n_noise, work_rows,
+                       work_cols, m_out[b], P_out[b], full)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -416,9 +436,9 @@ def propagate_sigma_point(model: VehicleModel, params: np.ndarray, nominal: Nomi
     ref_half = np.ascontiguousarray(nominal.ref_fine[::half], float)
     m = np.empty((g.n_out + 1, n))
     P = np.empty((g.n_out + 1, n, n))
-    sp_plan_kernel(model.model_id, np.ascontiguousarray(nominal.x_fine[0], float), ref_half,
+    sp_plan_kernel(model.tag, np.ascontiguousarray(nominal.x_fine[0], float), ref_half,
                    np.ascontiguousarray(params, float), P0, g.lc_dt, s, w0, wi, settings.rank_tol,
-                   np.asarray(model.position_index, np.int64), m, P, True)
+                   np.asarray(model.position_index, np.int64), model.n_noise, *model.jac_work_shape, m, P, True)
     return SigmaPointResult(t=nominal.t, x=m, P=P, position_index=model.position_index)
 
 
@@ -439,9 +459,9 @@ def propagate_sigma_point_batch(model: VehicleModel, params: np.ndarray, x0: np.
     s, w0, wi = settings.weights(n)
     m = np.empty((B, K + 1, n))
     P = np.empty((B, K + 1, 3, 3) if position_only else (B, K + 1, n, n))
-    sp_batch_kernel(model.model_id, np.ascontiguousarray(x0, float), ref_half, np.ascontiguousarray(params, float),
-                    P0, lc_dt, s, w0, wi, settings.rank_tol, np.asarray(model.position_index, np.int64), m, P,
-                    not position_only)
+    sp_batch_kernel(model.tag, np.ascontiguousarray(x0, float), ref_half, np.ascontiguousarray(params, float),
+                    P0, lc_dt, s, w0, wi, settings.rank_tol, np.asarray(model.position_index, np.int64),
+                    model.n_noise, *model.jac_work_shape, m, P, not position_only)
     return m, P
 
 

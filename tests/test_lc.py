@@ -104,6 +104,56 @@ def test_batched_lc_equals_plan_by_plan(quad_prep):
         assert np.array_equal(P_pos[b], lc.position_cov)
 
 
+def test_coarse_batched_nominal_leaves_lc_within_1e_6(quad_prep):
+    """The screening option `step = lc_dt / 2` of simulate_nominal_batch (RK4 at the LC half step
+    instead of dt): the nominal at the half steps moves by < 1e-5 m and LC's position variances by
+    <= 1e-6 relative (measured 2.7e-7); a step that does not divide lc_dt / 2 is refused."""
+    prep = quad_prep
+    m, g = prep.model, prep.grid
+    rng = np.random.default_rng(3)
+    desired, params, x0s = [], [], []
+    for b in range(6):
+        wp = prep.desired.waypoints.copy()
+        wp[1:-1, 1] += rng.normal(0, 10)
+        d = build_desired_trajectory(wp, prep.desired.corner_times, 2.0, True, True)
+        p = prep.params.copy()
+        p[quadrotor.P_SIG:quadrotor.P_SIG + 3] *= rng.uniform(0.5, 1.5)
+        desired.append(d), params.append(p), x0s.append(m.initial_state(d.sample(np.array([0.0]))[0], p))
+    params, x0s = np.array(params), np.array(x0s)
+    P0 = np.repeat(prep.P0[None], len(desired), axis=0)
+    xf, rf = simulate_nominal_batch(m, params, desired, g, x0s)
+    xc, rc = simulate_nominal_batch(m, params, desired, g, x0s, step=g.lc_dt / 2)
+    assert np.array_equal(rf, rc)  # the reference is exact at any step
+    assert 0 < np.abs(xf[..., :3] - xc[..., :3]).max() <= 1e-5
+    Pf = propagate_covariance_batch(m, params, xf, rf, P0, g.lc_dt)
+    Pc = propagate_covariance_batch(m, params, xc, rc, P0, g.lc_dt)
+    vf, vc = np.diagonal(Pf, axis1=2, axis2=3), np.diagonal(Pc, axis1=2, axis2=3)
+    k = g.t_out >= 2.0
+    assert np.abs(vc / vf - 1)[:, k].max() <= 1e-6
+    with pytest.raises(ValueError, match="divide"):
+        simulate_nominal_batch(m, params, desired, g, x0s, step=0.03)
+
+
+def test_model_dispatch_is_resolved_at_compile_time():
+    """A kernel typed with a model's tag gets that model's evaluate only (the cold start compiles
+    what the run uses); an integer id still dispatches at run time (all models compiled)."""
+    from numba.core import types
+
+    from sutm.stages.models import MODELS, _model_eval_overload, fixedwing, model_tag
+
+    arr = types.float64[::1]
+    for model in MODELS.values():
+        tag_type = types.typeof(model.tag)
+        assert tag_type == types.UniTuple(types.int64, model.model_id + 2) and model.tag == model_tag(model.model_id)
+        impl = _model_eval_overload(tag_type, *([arr] * 9))
+        (cell,) = impl.__closure__
+        module = quadrotor if model.name == "quadrotor" else fixedwing
+        assert cell.cell_contents is module.evaluate
+    assert _model_eval_overload(types.int64, *([arr] * 9)).__closure__ is None
+    with pytest.raises(ValueError):
+        model_tag(-5)
+
+
 def test_covariance_is_symmetric_and_grows_from_zero(quad_prep):
     prep = quad_prep
     nominal = simulate_nominal(prep.model, prep.params, prep.desired, prep.grid)

@@ -92,7 +92,7 @@ def _run_scalar(a, b, c, m0, P0, h, K):
     Po = np.empty((K + 1, 1, 1))
     s, w0, wi = SigmaPointSettings().weights(1)
     spm.sp_plan_kernel(spm.SCALAR_CUBIC, np.array([m0]), ref, np.array([a, b, c]), np.array([[P0]]), h,
-                       s, w0, wi, 1e-12, np.zeros(3, np.int64), mo, Po, True)
+                       s, w0, wi, 1e-12, np.zeros(3, np.int64), 1, 1, 1, mo, Po, True)
     return mo[:, 0], Po[:, 0, 0]
 
 
@@ -290,3 +290,66 @@ def test_paper_fixedwing_sigma_point_within_5_percent_of_mc():
     _, ex = _excess(r["sigma_point"])
     assert np.nanmax(ex) <= 0.05
     assert np.nanmax(r["sigma_point"].max_abs_dev[:3]) <= 0.08
+
+
+# ------------------------------------------------------------------------------------------
+# wiring: scenario `propagation:` block -> PlanEvaluator (issue 20)
+# ------------------------------------------------------------------------------------------
+
+def _scenario_dict(name):
+    import yaml
+
+    return yaml.safe_load((ROOT / "scenarios" / name).read_text())
+
+
+def test_propagation_block_defaults_and_one_line_errors():
+    from sutm.pipeline.scenario import ScenarioError, parse_scenario
+
+    d = _scenario_dict("paper_quadrotor.yaml")
+    s = parse_scenario(d, "x.yaml")
+    assert (s.propagation.method, s.propagation.alpha, s.propagation.kappa) == ("linear", 1.0, 0.0)
+    d["propagation"] = {"method": "sigma_point", "alpha": 1.5, "kappa": 2.0}
+    s = parse_scenario(d, "x.yaml")
+    assert (s.propagation.method, s.propagation.alpha, s.propagation.kappa) == ("sigma_point", 1.5, 2.0)
+    for bad, where in (({"method": "unscented"}, "propagation.method"), ({"alpha": 0.5}, "propagation.alpha"),
+                       ({"kappa": -1.0}, "propagation.kappa"), ({"beta": 2.0}, "propagation")):
+        d["propagation"] = bad
+        with pytest.raises(ScenarioError) as exc:
+            parse_scenario(d, "x.yaml")
+        msg = str(exc.value)
+        assert where in msg and "\n" not in msg.strip(), msg
+
+
+def test_evaluator_selects_sigma_point_and_centres_the_tube_on_the_propagated_mean():
+    from dataclasses import replace
+
+    from sutm.pipeline.run import plan_evaluator
+    from sutm.stages.evaluate import PlanEvaluator
+    from sutm.stages.lc import LCResult
+
+    prep = prepared("paper_quadrotor.yaml")
+    ev_lin = plan_evaluator(prep)
+    assert ev_lin.propagation == "linear"
+    s = prep.scenario.model_copy(update={"propagation": prep.scenario.propagation.model_copy(
+        update={"method": "sigma_point", "kappa": 1.0})})
+    ev_sp = plan_evaluator(replace(prep, scenario=s))
+    assert ev_sp.propagation == "sigma_point" and ev_sp.sigma_point == SigmaPointSettings(alpha=1.0, kappa=1.0)
+    obstacles = prep.obstacles
+    c_lin = ev_lin.evaluate(prep.desired, obstacles)
+    c_sp = ev_sp.evaluate(prep.desired, obstacles)
+    assert isinstance(c_lin.lc, LCResult) and not isinstance(c_lin.lc, spm.SigmaPointResult)
+    assert isinstance(c_sp.lc, spm.SigmaPointResult)
+    direct = propagate_sigma_point(prep.model, prep.params, c_sp.nominal, prep.P0, SigmaPointSettings(kappa=1.0))
+    assert np.array_equal(c_sp.lc.P, direct.P) and np.array_equal(c_sp.lc.x, direct.x)
+    k = c_sp.tube.index
+    assert np.array_equal(c_sp.tube.center, direct.position_mean[k])
+    assert np.array_equal(c_lin.tube.center, c_lin.nominal.x[k][:, :3])
+    # the propagated mean separates from the nominal in gusts (the mean drag is not the drag of the mean)
+    assert np.abs(c_sp.tube.center - c_lin.tube.center).max() > 1e-3
+    # and the sigma-point tube is the larger one (LC is optimistic for this quadrotor)
+    assert c_sp.tube.semi_axes[-50:].max() > c_lin.tube.semi_axes[-50:].max()
+    with pytest.raises(ValueError, match="propagation"):
+        PlanEvaluator(prep.model, prep.params, prep.P0, 0.01, 10, 0.999, propagation="unscented")
+    with pytest.raises(ValueError, match="weights"):
+        PlanEvaluator(prep.model, prep.params, prep.P0, 0.01, 10, 0.999, propagation="sigma_point",
+                      sigma_point=SigmaPointSettings(alpha=0.5))

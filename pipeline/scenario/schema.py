@@ -148,6 +148,18 @@ class PlannerSettings(Strict):
     speed: Speed | None = Field(None, description="ground speed of the replanned path [m/s]")
 
 
+class Propagation(Strict):
+    """How the covariance is propagated (issue 20): `linear` is the paper's LC (linearized at the
+    nominal); `sigma_point` propagates mean and covariance together over sigma points
+    (stages/sigma_point.py) and centres the tube on the propagated mean. alpha, kappa: the
+    sigma-point spread alpha sqrt(n + kappa); alpha >= 1 and kappa >= 0 keep every weight >= 0
+    for every vehicle (the defaults 1, 0 are the cubature rule)."""
+
+    method: Literal["linear", "sigma_point"] = Field("linear", description="linear (LC, default) or sigma_point")
+    alpha: num(ge=1.0, le=10.0) = Field(1.0, description="sigma-point spread factor [-]")
+    kappa: num(ge=0.0, le=100.0) = Field(0.0, description="sigma-point spread offset [-]")
+
+
 class ScenarioFile(Strict):
     name: str = Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$",
                       description="run name; letters, digits, _ . - (it names the output files, so no paths)")
@@ -162,6 +174,7 @@ class ScenarioFile(Strict):
     monte_carlo: MonteCarlo = MonteCarlo()
     scan: ScanSettings = ScanSettings()
     planner: PlannerSettings = PlannerSettings()
+    propagation: Propagation = Propagation()
     seed: Annotated[int, Field(ge=0, lt=2**63)] = 0
     origin: Origin | None = None          # WGS84 origin of the local ENU frame (x east, y north, z up)
     buildings: Buildings | None = None    # GeoJSON buildings (appended to obstacles after parsing)

@@ -6,30 +6,58 @@ f(X, X_des(t), n, theta) and, on request, its analytic Jacobians A = df/dX and B
 caller-provided scratch of MODEL.jac_work_shape). f is affine in the noise n, so Euler-Maruyama
 with n = xi / sqrt(dt) uses the very same function.
 
-Adding a vehicle (docs/adding-a-vehicle.md): a module here, its `MODEL` in `_REGISTERED`, and its
-branch in `model_eval`. numba cannot cache kernels that take functions as arguments, so the
-compiled kernels dispatch on the integer model id, and `model_eval` is the one place that lists
-the models' `evaluate` functions (the contract test checks that every registered model reaches
-its own).
+Adding a vehicle (docs/adding-a-vehicle.md): a module here and its `MODEL` in `_REGISTERED`.
+
+Compile-time dispatch. numba cannot cache kernels that take functions as arguments, so the
+kernels take the model's *tag* (`VehicleModel.tag`, `model_tag(id)`): a tuple of zeros whose
+length, id + TAG_OFFSET, is part of its numba type. `model_eval` is an `@overload` that reads that
+length while typing and returns only that model's `evaluate`: a kernel compiled for a quadrotor
+contains no fixed-wing code (the cold start compiles only what the run uses), and each model gets
+its own cached specialization. An integer model id is still accepted (one runtime branch per
+registered model, all compiled), for callers not yet passing the tag.
 """
 
 from __future__ import annotations
 
 import numba as nb
+from numba.core import types
+from numba.extending import overload
 
 from . import fixedwing, quadrotor
-from .base import N_REF, VehicleModel
+from .base import N_REF, TAG_OFFSET, VehicleModel, model_tag
 
 _REGISTERED = (quadrotor.MODEL, fixedwing.MODEL)
+_EVALUATE = {quadrotor.MODEL_ID: quadrotor.evaluate, fixedwing.MODEL_ID: fixedwing.evaluate}
 
 
-@nb.njit(cache=True, inline="always")
-def model_eval(model_id, x, ref, n, p, xdot, want_jac, A, B, work):
-    """Dispatch to the model's compiled f (and A, B if want_jac, using scratch `work`)."""
-    if model_id == quadrotor.MODEL_ID:
-        quadrotor.evaluate(x, ref, n, p, xdot, want_jac, A, B, work)
-    elif model_id == fixedwing.MODEL_ID:
-        fixedwing.evaluate(x, ref, n, p, xdot, want_jac, A, B, work)
+def model_eval(model, x, ref, n, p, xdot, want_jac, A, B, work):
+    """f (and A = df/dX, B = df/dn if want_jac, using scratch `work`) of the model `model` (its tag
+    or its integer id). Compiled code resolves it through the overload below; from Python it
+    runs the compiled twin (`VehicleModel.f`/`jacobians` are the convenient forms)."""
+    _model_eval_py(model, x, ref, n, p, xdot, want_jac, A, B, work)
+
+
+@overload(model_eval)
+def _model_eval_overload(model, x, ref, n, p, xdot, want_jac, A, B, work):
+    if isinstance(model, types.UniTuple) and model.count - TAG_OFFSET in _EVALUATE:
+        ev = _EVALUATE[model.count - TAG_OFFSET]
+
+        def impl(model, x, ref, n, p, xdot, want_jac, A, B, work):
+            ev(x, ref, n, p, xdot, want_jac, A, B, work)
+        return impl
+    if isinstance(model, types.Integer):
+        def impl_id(model, x, ref, n, p, xdot, want_jac, A, B, work):
+            if model == quadrotor.MODEL_ID:
+                quadrotor.evaluate(x, ref, n, p, xdot, want_jac, A, B, work)
+            elif model == fixedwing.MODEL_ID:
+                fixedwing.evaluate(x, ref, n, p, xdot, want_jac, A, B, work)
+        return impl_id
+    return None
+
+
+@nb.njit(cache=True)
+def _model_eval_py(model, x, ref, n, p, xdot, want_jac, A, B, work):
+    model_eval(model, x, ref, n, p, xdot, want_jac, A, B, work)
 
 
 def _registry(models) -> dict[str, VehicleModel]:
@@ -65,4 +93,4 @@ FIXED_WING_MODEL = fixedwing.MODEL
 QUADROTOR = quadrotor.MODEL_ID
 FIXED_WING = fixedwing.MODEL_ID
 
-__all__ = ["MODELS", "N_REF", "VehicleModel", "model_eval", "QUADROTOR_MODEL", "FIXED_WING_MODEL"]
+__all__ = ["MODELS", "N_REF", "TAG_OFFSET", "VehicleModel", "model_eval", "model_tag", "QUADROTOR_MODEL", "FIXED_WING_MODEL"]

@@ -12,6 +12,15 @@ from typing import Callable
 import numpy as np
 
 N_REF = 9  # reference vector of every model: r_des (3) [m], r_des' (3) [m/s], r_des'' (3) [m/s^2]
+TAG_OFFSET = 2  # a model's compile-time tag is a tuple of id + TAG_OFFSET zeros (ids >= -1)
+
+
+def model_tag(model_id: int) -> tuple:
+    """The compile-time tag of model `model_id` (see `models.model_eval`): its numba type,
+    UniTuple(int64, model_id + TAG_OFFSET), selects the model while a kernel is typed."""
+    if model_id + TAG_OFFSET < 1:
+        raise ValueError(f"model id {model_id} has no tag (ids >= {1 - TAG_OFFSET})")
+    return (0,) * (model_id + TAG_OFFSET)
 
 
 @dataclass(frozen=True)
@@ -54,6 +63,11 @@ class VehicleModel:
     typical_speed: float
     n_ref: int = N_REF
 
+    @property
+    def tag(self) -> tuple:
+        """The tag the compiled kernels take instead of the id: they then contain this model only."""
+        return model_tag(self.model_id)
+
     def compare_indices(self) -> tuple[int, ...]:
         """State indices of `compare_channels`."""
         return tuple(self.state_names.index(c) for c in self.compare_channels)
@@ -68,7 +82,7 @@ class VehicleModel:
 
         xdot = np.empty(self.n_state)
         dummy = np.empty((1, 1))
-        model_eval(self.model_id, np.ascontiguousarray(x, float), np.ascontiguousarray(ref, float),
+        model_eval(self.tag, np.ascontiguousarray(x, float), np.ascontiguousarray(ref, float),
                    np.ascontiguousarray(n, float), np.ascontiguousarray(p, float), xdot, False,
                    dummy, dummy, dummy)
         return xdot
@@ -81,6 +95,6 @@ class VehicleModel:
         A = np.empty((self.n_state, self.n_state))
         B = np.empty((self.n_state, self.n_noise))
         nn = np.zeros(self.n_noise) if n is None else np.ascontiguousarray(n, float)
-        model_eval(self.model_id, np.ascontiguousarray(x, float), np.ascontiguousarray(ref, float),
+        model_eval(self.tag, np.ascontiguousarray(x, float), np.ascontiguousarray(ref, float),
                    nn, np.ascontiguousarray(p, float), xdot, True, A, B, self.work())
         return A, B
