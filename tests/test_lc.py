@@ -123,7 +123,7 @@ def test_coarse_batched_nominal_leaves_lc_within_1e_6(quad_prep):
     P0 = np.repeat(prep.P0[None], len(desired), axis=0)
     xf, rf = simulate_nominal_batch(m, params, desired, g, x0s)
     xc, rc = simulate_nominal_batch(m, params, desired, g, x0s, step=g.lc_dt / 2)
-    assert np.array_equal(rf, rc)  # the reference is exact at any step
+    assert np.abs(rf - rc).max() <= 1e-9  # the reference is exact at any step (up to t = i h rounding)
     assert 0 < np.abs(xf[..., :3] - xc[..., :3]).max() <= 1e-5
     Pf = propagate_covariance_batch(m, params, xf, rf, P0, g.lc_dt)
     Pc = propagate_covariance_batch(m, params, xc, rc, P0, g.lc_dt)
@@ -137,13 +137,14 @@ def test_coarse_batched_nominal_leaves_lc_within_1e_6(quad_prep):
 def test_model_dispatch_is_resolved_at_compile_time():
     """A kernel typed with a model's tag gets that model's evaluate only (the cold start compiles
     what the run uses); an integer id still dispatches at run time (all models compiled)."""
+    import numba
     from numba.core import types
 
     from sutm.stages.models import MODELS, _model_eval_overload, fixedwing, model_tag
 
     arr = types.float64[::1]
     for model in MODELS.values():
-        tag_type = types.typeof(model.tag)
+        tag_type = numba.typeof(model.tag)
         assert tag_type == types.UniTuple(types.int64, model.model_id + 2) and model.tag == model_tag(model.model_id)
         impl = _model_eval_overload(tag_type, *([arr] * 9))
         (cell,) = impl.__closure__
