@@ -17,7 +17,9 @@ from sutm.stages.checks import NumericalFault, check_finite
 from sutm.stages.evaluate import PlanEvaluator
 from sutm.stages.lc import LCResult
 from sutm.stages.nominal import NominalResult
-from sutm.stages.replan import LevelTrajectoryBuilder, ReplanProblem, ReplanSettings, replan
+from sutm.stages.replan import (AccelerationLimitedBuilder, FilletedBuilder, LevelTrajectoryBuilder,  # noqa: F401
+                                ReplanProblem, ReplanSettings, replan)
+from sutm.stages.trajectory import turn_radius
 
 from . import record
 from .mcap_io import RunWriter, json_bytes, write_bytes_new
@@ -173,21 +175,27 @@ def replan_settings(s: ScenarioFile) -> ReplanSettings:
                           outer_iterations=p.outer_iterations, n_max=p.n_max, n_conv=p.n_conv, tol=p.tol, step=p.step)
 
 
-def trajectory_builder(prep: PreparedRun) -> LevelTrajectoryBuilder:
+def trajectory_builder(prep: PreparedRun):
     """2-D path -> desired trajectory at the declared altitude, at planner.speed (default: the
-    declared plan's mean ground speed), with the declared blend and rest conditions."""
+    declared plan's mean ground speed). Fixed-wing: fillet arcs of radius V^2 / (g tan max_bank) at
+    every corner (`FilletedBuilder`); quadrotor: the declared blend and rest conditions with every
+    window widened so that |r_des''| <= vehicle.max_acceleration (`AccelerationLimitedBuilder`)."""
     s = prep.scenario
     if s.plan.altitude is None:
         raise StageError("replan", "replanning needs a constant-altitude plan ([x, y] waypoints with plan.altitude)")
     wp = waypoints_3d(s)
     length = float(np.sum(np.linalg.norm(np.diff(wp, axis=0), axis=1)))
     duration = float(corner_times(s)[-1] - corner_times(s)[0])
-    speed = s.planner.speed or length / duration
+    speed = float(s.planner.speed or length / duration)
+    if s.vehicle.type == "fixed_wing":
+        return FilletedBuilder(altitude=float(s.plan.altitude), speed=speed,
+                               radius=turn_radius(speed, s.vehicle.max_bank, s.vehicle.gravity))
     desired = prep.desired
     start_rest = bool(np.allclose(desired.v_before, 0.0))
     end_rest = bool(np.allclose(desired.v_before + desired.dv.sum(axis=0), 0.0))
-    return LevelTrajectoryBuilder(altitude=float(s.plan.altitude), speed=float(speed), blend_time=s.plan.blend_time,
-                                  start_at_rest=start_rest, end_at_rest=end_rest)
+    return AccelerationLimitedBuilder(altitude=float(s.plan.altitude), speed=speed, blend_time=s.plan.blend_time,
+                                      start_at_rest=start_rest, end_at_rest=end_rest,
+                                      max_acceleration=float(s.vehicle.max_acceleration))
 
 
 def replan_summary(result) -> dict:

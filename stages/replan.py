@@ -31,7 +31,9 @@ import numpy as np
 
 from .geometry import ObstacleSet, Prism
 from .planner import PLANNER_NAMES, Termination, make_planner, path_length
-from .trajectory import DesiredTrajectory, build_desired_trajectory, corner_times_from_speed
+from .trajectory import (DesiredTrajectory, build_acceleration_limited_trajectory,
+                         build_desired_trajectory, build_filleted_trajectory, corner_times_from_speed,
+                         distance_to_polyline)
 
 if TYPE_CHECKING:  # types only: replan reaches nominal/LC/tube/scan solely through the evaluator
     from .evaluate import FlightCheck
@@ -45,7 +47,10 @@ class ReplanSettings:
     buffer; outer_iterations M of Algorithm 3; n_max inner iterations per outer iteration; n_conv
     and tol the inner convergence rule (relative cost change over n_conv iterations); step [m]
     RRT* steer length. Buffer policy: buffer_margin [m] clearance the update aims at, buffer_tol [m]
-    the largest buffer move still counted as settled, shrink_factor the damping of a shrink.
+    the largest buffer move still counted as settled, shrink_factor the damping of a shrink; no buffer
+    is smaller than the candidate's path offset near its obstacle (`path_offsets`: how far the nominal
+    departs from the planned polyline there, fillets or blends plus tracking error). tracking_bound [m]: the largest nominal
+    tracking error |r - r_des| accepted for the final plan (reported in `ReplanResult.info`).
     outer_iterations = 12 is the value the scenario schema always had (every stored reference was
     recorded through the schema); the 8 that ReplanProblem and the README carried was never used by
     a run.
@@ -61,6 +66,7 @@ class ReplanSettings:
     buffer_margin: float = 0.1
     buffer_tol: float = 0.1
     shrink_factor: float = 0.5
+    tracking_bound: float = 5.0
 
     def __post_init__(self):
         if self.algorithm not in PLANNER_NAMES:
@@ -68,7 +74,7 @@ class ReplanSettings:
         if not (self.outer_iterations >= 1 and self.n_max >= 1 and self.n_conv >= 1):
             raise ValueError("outer_iterations, n_max and n_conv must be >= 1")
         if not (self.initial_buffer >= 0 and self.tol > 0 and self.step > 0 and self.buffer_tol >= 0
-                and 0 < self.shrink_factor <= 1):
+                and 0 < self.shrink_factor <= 1 and self.tracking_bound > 0):
             raise ValueError("initial_buffer >= 0, tol > 0, step > 0, buffer_tol >= 0, 0 < shrink_factor <= 1")
 
 
@@ -115,6 +121,88 @@ class LevelTrajectoryBuilder:
         wp = np.column_stack([path2d, np.full(len(path2d), self.altitude)])
         return build_desired_trajectory(wp, corner_times_from_speed(wp, self.speed), self.blend_time,
                                         self.start_at_rest, self.end_at_rest)
+
+
+def _level_waypoints(path2d, altitude: float) -> np.ndarray:
+    path2d = np.asarray(path2d, float)
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(path2d, axis=0), axis=1) > 1e-6])
+    path2d = path2d[keep]
+    return np.column_stack([path2d, np.full(len(path2d), float(altitude))])
+
+
+@dataclass(frozen=True)
+class AccelerationLimitedBuilder:
+    """Quadrotor: 2-D path -> blended trajectory whose commanded acceleration |r_des''| stays <=
+    max_acceleration [m/s^2] (`trajectory.build_acceleration_limited_trajectory`: each corner's window
+    widened to 1.5 |dv| / a_max). When a corner's window cannot fit in half of its legs at `speed`,
+    the whole path is flown slower, at the largest speed at which every window fits (the windows
+    needed grow with the speed and the room shrinks with it: need/room ~ speed^2)."""
+
+    altitude: float
+    speed: float
+    blend_time: float
+    start_at_rest: bool
+    end_at_rest: bool
+    max_acceleration: float
+
+    def speed_for(self, wp: np.ndarray) -> float:
+        """The flight speed [m/s]: `speed`, or slower so that every corner's window fits."""
+        ct = corner_times_from_speed(wp, self.speed)
+        base = build_desired_trajectory(wp, ct, self.blend_time, self.start_at_rest, self.end_at_rest)
+        need = 1.5 * np.linalg.norm(base.dv, axis=1) / self.max_acceleration
+        d = np.diff(ct)
+        room = np.minimum(np.concatenate([[np.inf], d]), np.concatenate([d, [np.inf]]))
+        ratio = float(np.max(need / room))
+        return self.speed if ratio <= 1.0 else self.speed / np.sqrt(ratio) * (1.0 - 1e-9)
+
+    def __call__(self, path2d) -> DesiredTrajectory:
+        wp = _level_waypoints(path2d, self.altitude)
+        ct = corner_times_from_speed(wp, self.speed_for(wp))
+        return build_acceleration_limited_trajectory(wp, ct, self.blend_time, self.start_at_rest,
+                                                     self.end_at_rest, self.max_acceleration)
+
+
+@dataclass(frozen=True)
+class FilletedBuilder:
+    """Fixed-wing: 2-D path -> constant-speed trajectory whose every corner is a fillet arc of curvature
+    <= 1/radius [1/m] (`trajectory.build_filleted_trajectory`, radius = turn_radius(V, max_bank)), legs
+    too short for their fillets merged away. Never starts or ends at rest."""
+
+    altitude: float
+    speed: float
+    radius: float
+
+    def __call__(self, path2d) -> DesiredTrajectory:
+        return build_filleted_trajectory(_level_waypoints(path2d, self.altitude), self.speed, self.radius).trajectory
+
+
+def path_offsets(check: "FlightCheck", path2d, footprints, buffers) -> np.ndarray:
+    """Per planner obstacle, how far [m] the candidate's nominal departs from the planned 2-D polyline
+    where it matters for that obstacle: the largest distance dev(t) of the nominal from the polyline
+    (fillets or blends plus tracking error) over the output times at which the nominal lies within
+    buffer_i + dev(t) of footprint i (half-plane distance, a lower bound of the Euclidean one, so the
+    set is never too small); 0 where the nominal never comes that close."""
+    pos = check.nominal.x[:, 0:2]  # every registered model's states start x, y, z
+    poly = np.column_stack([np.asarray(path2d, float), np.zeros(len(path2d))])
+    dev = distance_to_polyline(np.column_stack([pos, np.zeros(len(pos))]), poly)
+    out = np.zeros(len(footprints))
+    for i, fp in enumerate(footprints):
+        v = np.asarray(fp, float)
+        e = np.roll(v, -1, axis=0) - v
+        n = np.stack([e[:, 1], -e[:, 0]], axis=1)
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        n *= np.sign(np.sum(n * (v - v.mean(axis=0)), axis=1, keepdims=True))  # outward, either winding
+        dist = np.max(pos @ n.T - np.sum(n * v, axis=1), axis=1)
+        near = dist <= buffers[i] + dev
+        if np.any(near):
+            out[i] = float(dev[near].max())
+    return out
+
+
+def tracking_error(check: "FlightCheck") -> float:
+    """Largest distance [m] between the nominal and its desired position over the flight (fine grid)."""
+    nom = check.nominal
+    return float(np.linalg.norm(nom.x_fine[:, 0:3] - nom.ref_fine[:, 0:3], axis=1).max(initial=0.0))
 
 
 @dataclass(frozen=True)
@@ -183,6 +271,7 @@ def replan(p: ReplanProblem, evaluator: Evaluator, build: Callable[[np.ndarray],
     best_safe: FlightCheck | None = None
     best_safe_len = np.inf
     best_safe_m = last_m = 0
+    offsets: dict[int, float] = {}
     for m in range(1, cfg.outer_iterations + 1):
         t0 = time.perf_counter()
         rep = planner.solve(inner)
@@ -207,7 +296,11 @@ def replan(p: ReplanProblem, evaluator: Evaluator, build: Callable[[np.ndarray],
                                          check, d, time.perf_counter() - t0))
         step = cfg.buffer_margin - d
         step = np.where(step < 0.0, cfg.shrink_factor * step, step)
-        new_buffers = np.clip(buffers + step, 0.0, planner.max_buffers())
+        # the flown path departs from the planned polyline by the fillets/blends and the tracking
+        # error: a buffer below that lets the polyline pass closer than the nominal itself would
+        off = path_offsets(check, path, [pr.footprint for pr in prisms], buffers)
+        offsets[m] = float(off.max(initial=0.0))
+        new_buffers = np.clip(np.maximum(buffers + step, off), 0.0, planner.max_buffers())
         moved = np.abs(new_buffers - buffers)
         if check.scan.safe and np.all(moved <= cfg.buffer_tol):
             reason = "converged: tube clear and buffers settled"
@@ -233,5 +326,13 @@ def replan(p: ReplanProblem, evaluator: Evaluator, build: Callable[[np.ndarray],
         length = path_length(final.waypoints[:, :2])
         if not safe and reason.startswith("converged"):
             reason = "tube touches an obstacle outside the planner's altitude band"
+    info: dict = {"tracking_bound_m": cfg.tracking_bound,
+                  "path_offset_m": [offsets.get(it.m, float("nan")) for it in iterations]}
+    if final is not None:
+        err = tracking_error(final)
+        info["max_tracking_error_m"] = err
+        info["tracking_within_bound"] = bool(err <= cfg.tracking_bound)
+        if not err <= cfg.tracking_bound:
+            reason += f"; the final plan's nominal departs {err:.2f} m from its desired path (bound {cfg.tracking_bound:g} m)"
     return ReplanResult(iterations=iterations, planner_obstacles=idx, final=final, safe=safe, reason=reason,
-                        length=length, chosen_iteration=chosen_m, seconds=time.perf_counter() - t_start)
+                        length=length, chosen_iteration=chosen_m, seconds=time.perf_counter() - t_start, info=info)

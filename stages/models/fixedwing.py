@@ -55,11 +55,21 @@ VELOCITY = None  # ground velocity is not a state; derived from V, psi, gamma an
 GUSTS = (9, 10, 11, 12, 13)
 GAMMA_ARG_LIMIT = 0.95
 
-# parameter vector layout
+# parameter vector layout: the scenario's parameters, then quantities derived from them once in
+# `pack_params` (gust-filter coefficients, 1/m, the outer loop's limits) so that f, evaluated
+# 10^8 times by a Monte Carlo, spends no square root or division on constants
 (P_M, P_G, P_RHO, P_S, P_CD0, P_K, P_KMU, P_KCL, P_KT1, P_KT2, P_KH, P_KETA, P_LAM1, P_LAM2,
- P_SU, P_SV, P_SW, P_LU, P_LV, P_LW, P_WMX, P_WMY, P_WMZ, P_VFLOOR, P_MUMAX) = range(25)
-N_PARAM = 25
+ P_SU, P_SV, P_SW, P_LU, P_LV, P_LW, P_WMX, P_WMY, P_WMZ, P_VFLOOR, P_MUMAX,
+ P_CU, P_CV1, P_CV2, P_CW1, P_CW2, P_ILU, P_ILV, P_ILW, P_IM, P_ALAT, P_ALON, P_KAW, P_KAWV,
+ P_VBAND) = range(39)
+N_PARAM = 39
 DEFAULT_MAX_BANK = math.radians(30.0)  # [rad]
+# Anti-windup of the lateral dynamic-extension loop (see `evaluate`): back-calculation gains [1/s] of
+# psi_des on the bank saturation's excess and of V_des on the airspeed band's excess, and the band's
+# half-width as a fraction of the desired airspeed
+ANTIWINDUP_GAIN = 1.0
+AIRSPEED_GAIN = 4.0
+AIRSPEED_BAND = 0.3
 
 # gradient slots: 0..16 are the inputs (14 states, 3 noises); intermediates follow
 (I_X, I_Y, I_Z, I_V, I_PSI, I_GAM, I_T, I_VD, I_PSID, I_EU, I_EV1, I_EV2, I_EW1, I_EW2,
@@ -88,7 +98,34 @@ def pack_params(mass, air_density, wing_area, cd0, k_induced, kappa_mu, kappa_cl
     p[P_WMX:P_WMZ + 1] = mean_wind
     p[P_VFLOOR] = airspeed_floor
     p[P_MUMAX] = max_bank
+    # derived: w_u = sigma_u sqrt(2 V/L_u) eta_u etc. as coefficient * sqrt(V_eff) (* V_eff)
+    su, sv, sw = p[P_SU], p[P_SV], p[P_SW]
+    lu, lv, lw = p[P_LU], p[P_LV], p[P_LW]
+    p[P_CU] = su * math.sqrt(2.0 / lu)
+    p[P_CV1] = sv * math.sqrt(3.0 / lv)
+    p[P_CV2] = sv / (lv * math.sqrt(lv))
+    p[P_CW1] = sw * math.sqrt(3.0 / lw)
+    p[P_CW2] = sw / (lw * math.sqrt(lw))
+    p[P_ILU], p[P_ILV], p[P_ILW] = 1.0 / lu, 1.0 / lv, 1.0 / lw
+    p[P_IM] = 1.0 / mass
+    # the horizontal acceleration the outer loop may command: what a coordinated turn at mu_max gives
+    p[P_ALAT] = p[P_ALON] = gravity * math.tan(max_bank)
+    p[P_KAW] = ANTIWINDUP_GAIN
+    p[P_KAWV] = AIRSPEED_GAIN
+    p[P_VBAND] = AIRSPEED_BAND
     return p
+
+
+@nb.njit(cache=True, inline="always")
+def smooth_saturation(u, limit):
+    """(sat(u), dsat/du): identity for |u| <= limit/2, then a tanh tail that approaches +-limit
+    (value, slope and curvature continuous at the knee; |sat(u)| < limit always)."""
+    knee = 0.5 * limit
+    au = abs(u)
+    if au <= knee:
+        return u, 1.0
+    th = math.tanh((au - knee) / knee)
+    return math.copysign(knee * (1.0 + th), u), 1.0 - th * th
 
 
 @nb.njit(cache=True, inline="always")
@@ -99,12 +136,7 @@ def bank_saturation(mu_cmd, mu_max):
     then mu = sign(mu_cmd) (k + k tanh((|mu_cmd| - k)/k)), k = mu_max/2: value, slope and curvature
     continuous at the knee, |mu| < mu_max always.
     """
-    knee = 0.5 * mu_max
-    amc = abs(mu_cmd)
-    if amc <= knee:
-        return mu_cmd, 1.0
-    th = math.tanh((amc - knee) / knee)
-    return math.copysign(knee * (1.0 + th), mu_cmd), 1.0 - th * th
+    return smooth_saturation(mu_cmd, mu_max)
 
 
 def bank_angle(x: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -171,6 +203,7 @@ def evaluate(x, ref, n, p, xdot, want_jac, A, B, G):
     (its first 17 rows are (re)set to the identity here; every other row is written before read).
     """
     m = p[P_M]
+    im = p[P_IM]
     g = p[P_G]
     W = m * g
     V = x[3]
@@ -185,26 +218,28 @@ def evaluate(x, ref, n, p, xdot, want_jac, A, B, G):
     sp = math.sin(psi)
     vf = p[P_VFLOOR]
     vt = math.sqrt(V * V + vf * vf)
-    # Dryden channels (unit-intensity noise, RMS = sigma)
-    au = vt / p[P_LU]
-    cu = p[P_SU] * math.sqrt(2.0 * au)
+    sv = math.sqrt(vt)
+    # Dryden channels (unit-intensity noise, RMS = sigma); sigma sqrt(2 a) = P_CU sqrt(V_eff) etc.
+    au = vt * p[P_ILU]
+    cu = p[P_CU] * sv
     eud = -au * x[9] + n[0]
     wu = cu * x[9]
     wud = cu * eud
-    av = vt / p[P_LV]
-    cv1 = p[P_SV] * math.sqrt(3.0 * av)
-    cv2 = p[P_SV] * av * math.sqrt(av)
+    av = vt * p[P_ILV]
+    cv1 = p[P_CV1] * sv
+    cv2 = p[P_CV2] * vt * sv
     ev1d = -2.0 * av * x[10] - av * av * x[11] + n[1]
     wv = cv1 * x[10] + cv2 * x[11]
     wvd = cv1 * ev1d + cv2 * x[10]
-    aw = vt / p[P_LW]
-    cw1 = p[P_SW] * math.sqrt(3.0 * aw)
-    cw2 = p[P_SW] * aw * math.sqrt(aw)
+    aw = vt * p[P_ILW]
+    cw1 = p[P_CW1] * sv
+    cw2 = p[P_CW2] * vt * sv
     ew1d = -2.0 * aw * x[12] - aw * aw * x[13] + n[2]
     ww = cw1 * x[12] + cw2 * x[13]
     wwd = cw1 * ew1d + cw2 * x[12]
     # frames
-    mu, dmu = bank_saturation(p[P_KMU] * (psid - psi), p[P_MUMAX])
+    mu_cmd = p[P_KMU] * (psid - psi)
+    mu, dmu = bank_saturation(mu_cmd, p[P_MUMAX])
     cm = math.cos(mu)
     sm = math.sin(mu)
     iD = (cg * cp, cg * sp, sg)
@@ -221,6 +256,7 @@ def evaluate(x, ref, n, p, xdot, want_jac, A, B, G):
     vel = (V * iD[0] + p[P_WMX] + wg[0], V * iD[1] + p[P_WMY] + wg[1], V * iD[2] + p[P_WMZ] + wg[2])
     # inner loops
     q = 0.5 * p[P_RHO] * p[P_S] * V * V
+    iq = 1.0 / q
     num = ref[5] - p[P_KH] * (x[2] - ref[2])
     arg = num / V
     clipped = False
@@ -231,17 +267,17 @@ def evaluate(x, ref, n, p, xdot, want_jac, A, B, G):
         arg = -GAMMA_ARG_LIMIT
         clipped = True
     gamd = math.asin(arg)
-    clb = W * cg / q
+    clb = W * cg * iq
     cl = clb + p[P_KCL] * (gamd - gam)
     L = q * cl
     D = q * (p[P_CD0] + p[P_K] * cl * cl)
-    tb = W * sg + q * p[P_CD0] + p[P_K] * (W * cg) * (W * cg) / q
+    tb = W * sg + q * p[P_CD0] + p[P_K] * (W * cg) * (W * cg) * iq
     td = tb + p[P_KT2] * (Vd - V)
     wdi = wgd[0] * iD[0] + wgd[1] * iD[1] + wgd[2] * iD[2]
     wdn = wgd[0] * en0[0] + wgd[1] * en0[1] + wgd[2] * en0[2]
     wdl = wgd[0] * el0[0] + wgd[1] * el0[1]
     numg = L * cm - W * cg
-    nump = L * sm / m - wdl
+    nump = L * sm * im - wdl
     den = V * cg
     # lateral outer loop
     kq = p[P_KETA]
@@ -256,16 +292,32 @@ def evaluate(x, ref, n, p, xdot, want_jac, A, B, G):
     nv = cpd * r0 + spd * r1
     npd = -spd * r0 + cpd * r1
     den2 = Vd * cg
+    # anti-windup: the commanded acceleration (along / across psi_des) is limited to g tan(mu_max)
+    # (what a coordinated turn at the bank limit gives); psi_des is pulled back by the bank
+    # saturation's excess (mu_cmd - mu) / kappa_mu, and V_des into a band of +-P_VBAND of the desired
+    # airspeed, both with gain P_KAW (back-calculation). All exactly inactive on small signals.
+    nvs, dnv = smooth_saturation(nv, p[P_ALON])
+    nps, dnp = smooth_saturation(npd, p[P_ALAT])
+    vr0 = ref[3] - p[P_WMX]
+    vr1 = ref[4] - p[P_WMY]
+    vr2 = ref[5] - p[P_WMZ]
+    vref = math.sqrt(vr0 * vr0 + vr1 * vr1 + vr2 * vr2)
+    dev = Vd - vref
+    devs, ddev = smooth_saturation(dev, max(p[P_VBAND] * vref, 0.1))
+    kaw = p[P_KAW]
+    kmu = p[P_KMU]
+    ex_psi = (mu_cmd - mu) / kmu if kmu > 0.0 else 0.0
 
     xdot[0] = vel[0]
     xdot[1] = vel[1]
     xdot[2] = vel[2]
-    xdot[3] = (T - D) / m - g * sg - wdi
+    iV = 1.0 / V
+    xdot[3] = (T - D) * im - g * sg - wdi
     xdot[4] = nump / den
-    xdot[5] = numg / (m * V) - wdn / V
+    xdot[5] = (numg * im - wdn) * iV
     xdot[6] = p[P_KT1] * (td - T)
-    xdot[7] = nv / cg
-    xdot[8] = npd / den2
+    xdot[7] = nvs / cg - p[P_KAWV] * (dev - devs)
+    xdot[8] = nps / den2 - kaw * ex_psi
     xdot[9] = eud
     xdot[10] = ev1d
     xdot[11] = x[10]
@@ -278,12 +330,12 @@ def evaluate(x, ref, n, p, xdot, want_jac, A, B, G):
         for k in range(17):
             G[i, k] = 1.0 if i == k else 0.0
     _s1(G, S_VT, V / vt, I_V)
-    _s1(G, S_AU, 1.0 / p[P_LU], S_VT)
+    _s1(G, S_AU, p[P_ILU], S_VT)
     _s1(G, S_CU, cu / (2.0 * au), S_AU)
     _s3(G, S_EUD, -x[9], S_AU, -au, I_EU, 1.0, I_N0)
     _s2(G, S_WU, x[9], S_CU, cu, I_EU)
     _s2(G, S_WUD, eud, S_CU, cu, S_EUD)
-    _s1(G, S_AV, 1.0 / p[P_LV], S_VT)
+    _s1(G, S_AV, p[P_ILV], S_VT)
     _s1(G, S_CV1, cv1 / (2.0 * av), S_AV)
     _s1(G, S_CV2, 1.5 * cv2 / av, S_AV)
     _s3(G, S_EV1D, -2.0 * x[10] - 2.0 * av * x[11], S_AV, -2.0 * av, I_EV1, -av * av, I_EV2)
@@ -292,7 +344,7 @@ def evaluate(x, ref, n, p, xdot, want_jac, A, B, G):
     _a3(G, S_WV, x[11], S_CV2, cv2, I_EV2, 0.0, I_EV2)
     _s2(G, S_WVD, ev1d, S_CV1, cv1, S_EV1D)
     _a3(G, S_WVD, x[10], S_CV2, cv2, I_EV1, 0.0, I_EV1)
-    _s1(G, S_AW, 1.0 / p[P_LW], S_VT)
+    _s1(G, S_AW, p[P_ILW], S_VT)
     _s1(G, S_CW1, cw1 / (2.0 * aw), S_AW)
     _s1(G, S_CW2, 1.5 * cw2 / aw, S_AW)
     _s3(G, S_EW1D, -2.0 * x[12] - 2.0 * aw * x[13], S_AW, -2.0 * aw, I_EW1, -aw * aw, I_EW2)
@@ -382,8 +434,10 @@ def evaluate(x, ref, n, p, xdot, want_jac, A, B, G):
         r5 = (G[S_NUMG, k] / (m * V) - numg / (m * V * V) * G[I_V, k]
               - G[S_WDN, k] / V + wdn / (V * V) * G[I_V, k])
         r6 = p[P_KT1] * (G[S_TD, k] - G[I_T, k])
-        r7 = G[S_NV, k] / cg - nv / (cg * cg) * G[S_CG, k]
-        r8 = G[S_NP, k] / den2 - npd / (den2 * den2) * G[S_DEN2, k]
+        r7 = dnv * G[S_NV, k] / cg - nvs / (cg * cg) * G[S_CG, k] - p[P_KAWV] * (1.0 - ddev) * G[I_VD, k]
+        r8 = dnp * G[S_NP, k] / den2 - nps / (den2 * den2) * G[S_DEN2, k]
+        if kmu > 0.0:
+            r8 -= kaw * (1.0 - dmu) * (G[I_PSID, k] - G[I_PSI, k])
         M = A if k < 14 else B
         c = k if k < 14 else k - 14
         M[0, c] = r0

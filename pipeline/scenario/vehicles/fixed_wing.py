@@ -1,5 +1,5 @@
 """Scenario schema of the fixed-wing (appendix B): fields, gains, parameter vector, gust channels,
-and the plan checks its controller needs (V_des > 0, no +-90 deg pitch)."""
+and the plan checks its controller needs (V_des > 0, no +-90 deg pitch, corners within the bank limit)."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import numpy as np
 from pydantic import Field
 
 from sutm.stages.models import fixedwing
+from sutm.stages.trajectory import build_desired_trajectory, corner_feasibility
 
 from ..fields import AirDensity, Gain, Mass, Strict, num
 
@@ -91,3 +92,19 @@ def check_plan(s, pts: np.ndarray, ct: np.ndarray, fail) -> None:
             j = int(np.argmax(steep))
             fail(f"plan.waypoints[{j + 1}]", "expected the fixed-wing's blended turn at this waypoint flatter "
                                              "than ~78 deg (the controller is singular at +-90 deg pitch)")
+    check_corners(s, pts, ct, fail)
+
+
+def check_corners(s, pts: np.ndarray, ct: np.ndarray, fail) -> None:
+    """Every blended corner of the declared plan within the bank limit: its peak horizontal
+    acceleration 1.5 |dv_h| / w needs tan(mu) = a / g <= tan(max_bank) (`corner_feasibility`)."""
+    traj = build_desired_trajectory(pts, ct, s.plan.blend_time, False, False)
+    bad = corner_feasibility(traj, s.vehicle.max_bank, s.vehicle.gravity)
+    if bad:
+        c = max(bad, key=lambda b: b.bank_needed)
+        fail(f"plan.waypoints[{c.index}]",
+             f"expected a corner the fixed-wing can fly at its speed: it turns {math.degrees(c.turn_angle):.0f}° "
+             f"in a {traj.widths[c.index]:.2f} s blend, a peak acceleration of {c.acceleration:.2f} m/s^2 that "
+             f"needs a bank of {math.degrees(c.bank_needed):.0f}° (max_bank {math.degrees(c.bank_max):.0f}°); "
+             f"lengthen plan.blend_time, fly slower or split the turn "
+             f"(got {len(bad)} such corner{'s' if len(bad) > 1 else ''})")

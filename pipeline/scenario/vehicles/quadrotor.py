@@ -36,6 +36,9 @@ class QuadrotorVehicle(Strict):
     air_density: AirDensity = Field(1.225, description="air density rho [kg/m^3]")
     reference_area: num(gt=0, le=1e3) = Field(description="drag reference area S [m^2]")
     drag_coefficient: num(ge=0, le=100.0) = Field(description="drag coefficient C_D [-]")
+    max_acceleration: num(gt=0, le=100.0) = Field(
+        4.9, description="largest commanded acceleration |r_des''| of a replanned path [m/s^2] (0.5 g): "
+        "its corner blends are widened until they stay within it")
     gains: QuadrotorGains = QuadrotorGains()
 
 
