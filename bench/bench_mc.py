@@ -6,7 +6,7 @@ the CPU time per run-step, and the peak memory of one call of the stage measured
 samples, results) and, in a fresh child process, the peak resident set during the call minus the
 resident set before it (all memory incl. numba's own allocations; Linux VmHWM after resetting it
 through /proc/self/clear_refs, falling back to the ru_maxrss growth), for 10 000 and 100 000 runs. The fixed-wing (14
-states, 35 s) is timed as well, without a target. Timings depend on the machine being otherwise
+states, 35 s, 3,500 steps) has the target <= 1.2 s (issue 18) beside its 2.86 s baseline. Timings depend on the machine being otherwise
 idle: `load_avg_1min` is recorded with each timing, and `idle_estimate_s` = CPU time / threads is
 what the wall time would be on otherwise idle cores (the stage is embarrassingly parallel: runs
 are independent, the serial combine of partial sums is < 1 % of the work).
@@ -27,6 +27,8 @@ from bench.common import ROOT, prepared, row
 from sutm.stages.geometry import ObstacleSet
 from sutm.stages.mc import run_monte_carlo
 from sutm.stages.nominal import simulate_nominal
+
+FW_BASELINE_S = 2.86  # fixed-wing MC 10k runs before issue 18's changes (python -m bench, idle 2 cores)
 
 _CHILD = r"""
 import json, resource, sys
@@ -111,16 +113,18 @@ def run(quick: bool = False) -> list[dict]:
                        idle_estimate_s=cpu / threads,
                        run_steps_per_s=runs * steps / wall, threads=threads, repeats=reps,
                        load_avg_1min=load, tracemalloc_peak_mb=peak))
-    # the same with the scenario's obstacles (none in the paper scenario) -> identical cost;
-    # fixed-wing for reference
+    # fixed-wing (issue 18): target <= 1.2 s for 10,000 runs x 3,500 steps; baseline 2.86 s (the figure
+    # before the derived parameters, error_model="numpy" and the anti-windup, same idle machine)
     fw = prepared("paper_fixedwing.yaml")
     nom_fw = simulate_nominal(fw.model, fw.params, fw.desired, fw.grid)
     run_monte_carlo(fw.model, fw.params, nom_fw, fw.P0, no_obs, 256, fw.seed, 30)
+    load = os.getloadavg()[0]
     wall, cpu = _timed(lambda: run_monte_carlo(fw.model, fw.params, nom_fw, fw.P0, no_obs, 10_000, fw.seed, 30),
                        1 if quick else 3)
-    out.append(row(f"mc fixed-wing 10000 runs x {fw.grid.n_fine} steps", wall, "s", cpu_s=cpu,
-                   ns_per_run_step_cpu=cpu / (10_000 * fw.grid.n_fine) * 1e9, threads=threads,
-                   load_avg_1min=os.getloadavg()[0]))
+    out.append(row(f"mc fixed-wing 10000 runs x {fw.grid.n_fine} steps", wall, "s", "<= 1.2 s", wall <= 1.2,
+                   baseline_s=FW_BASELINE_S, speedup=FW_BASELINE_S / wall, cpu_s=cpu,
+                   ns_per_run_step_cpu=cpu / (10_000 * fw.grid.n_fine) * 1e9, idle_estimate_s=cpu / threads,
+                   threads=threads, load_avg_1min=load))
     if not quick:
         for runs in (10_000, 100_000):
             growth, peak, how = _child_rss_growth_mb(runs)

@@ -29,6 +29,19 @@ w_g' = w_u' i_D + w_v' e_lat + w_w' e_nrm.
     e = (x, y) - (x, y)_des, e' = (x', y') - (x', y')_des (ground velocity incl. wind), S = e' + k_eta e
     [V_des', psi_des'] = A^-1 ((x, y)_des'' - k_eta e' - Lambda S),  A = cg [[cpd, -V_des spd], [spd, V_des cpd]]
 
+Anti-windup of that dynamic-extension loop (without it a saturated bank lets psi_des and V_des
+integrate without bound: V -> 1,273 m/s after one sharp corner). With a = (x, y)_des'' - k_eta e' -
+Lambda S rotated into the psi_des frame (a_along, a_across):
+
+    V_des'   = sat(a_along, a_max) / cg - k_V (dV - sat(dV, b V_ref)),   dV = V_des - V_ref
+    psi_des' = sat(a_across, a_max) / (V_des cg) - k_aw (mu_cmd - mu) / kappa_mu
+
+a_max = g tan(mu_max) (the horizontal acceleration of a coordinated turn at the bank limit), sat the
+smooth saturation of the bank (identity below half its limit), V_ref = |r_des' - w_mean| the desired
+airspeed, b = AIRSPEED_BAND, k_aw = ANTIWINDUP_GAIN and k_V = AIRSPEED_GAIN [1/s] (back-calculation:
+psi_des is pulled back by the heading the saturated bank cannot follow, V_des into the band). On
+small signals every term is exactly the unlimited loop's.
+
 The Jacobian is analytic: the chain rule is hand-coded alongside f in one function (one source of
 truth), each intermediate carrying its gradient with respect to [X, n] (17 columns).
 """
@@ -195,7 +208,10 @@ def _a3(G, d, a, i, b, j, c, l):
         G[d, k] += a * G[i, k] + b * G[j, k] + c * G[l, k]
 
 
-@nb.njit(cache=True)
+# error_model="numpy": a division by zero gives inf/NaN (caught by the stages' finiteness checks and
+# the Monte Carlo's divergence test) instead of raising; without the exception paths the Monte
+# Carlo's f is ~1/3 cheaper (issue 18)
+@nb.njit(cache=True, error_model="numpy")
 def evaluate(x, ref, n, p, xdot, want_jac, A, B, G):
     """xdot = f(x, ref, n); if want_jac also A = df/dx and B = df/dn (f is affine in n).
 
