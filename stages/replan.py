@@ -298,7 +298,9 @@ def replan(p: ReplanProblem, evaluator: Evaluator, build: Callable[[np.ndarray],
         step = np.where(step < 0.0, cfg.shrink_factor * step, step)
         # the flown path departs from the planned polyline by the fillets/blends and the tracking
         # error: a buffer below that lets the polyline pass closer than the nominal itself would
-        off = path_offsets(check, path, [pr.footprint for pr in prisms], buffers)
+        # (a check without a nominal, e.g. a test's synthetic evaluator, has no offset to add)
+        off = (path_offsets(check, path, [pr.footprint for pr in prisms], buffers)
+               if getattr(check, "nominal", None) is not None else np.zeros(len(prisms)))
         offsets[m] = float(off.max(initial=0.0))
         new_buffers = np.clip(np.maximum(buffers + step, off), 0.0, planner.max_buffers())
         moved = np.abs(new_buffers - buffers)
@@ -328,7 +330,7 @@ def replan(p: ReplanProblem, evaluator: Evaluator, build: Callable[[np.ndarray],
             reason = "tube touches an obstacle outside the planner's altitude band"
     info: dict = {"tracking_bound_m": cfg.tracking_bound,
                   "path_offset_m": [offsets.get(it.m, float("nan")) for it in iterations]}
-    if final is not None:
+    if final is not None and getattr(final, "nominal", None) is not None:
         err = tracking_error(final)
         info["max_tracking_error_m"] = err
         info["tracking_within_bound"] = bool(err <= cfg.tracking_bound)

@@ -266,6 +266,8 @@ class FilletedPlan:
 
 
 MAX_SUB_TURN = np.radians(10.0)  # heading change per sub-chord of an arc
+MIN_ARC_CHORD = 1.0  # [m] a corner whose arc would be shorter is merged away (straightened): a
+# millimetre leg's direction would be at the mercy of any rounding of the waypoints (a written plan)
 
 
 def _turns(p: np.ndarray) -> np.ndarray:
@@ -301,7 +303,8 @@ def build_filleted_trajectory(waypoints, speed: float, radius: float) -> Fillete
     peak acceleration 1.5 V^2 / R_arc at speed V cos(dtheta/2), so R_arc = 1.5 radius / cos^2(5 deg)
     keeps the peak curvature <= 1/radius, and r, r', r'' stay continuous. A leg too short for the
     tangent lengths R_arc tan(theta/2) of its two corners plus one sub-chord loses its interior
-    vertex with the smaller turn (repeated until every leg fits). Starts and ends at speed (no rest).
+    vertex with the smaller turn (repeated until every leg fits); so does a corner turning so little
+    that its arc would be shorter than MIN_ARC_CHORD (1 m). Starts and ends at speed (no rest).
     """
     p0 = np.asarray(waypoints, float)
     V = float(speed)
@@ -323,11 +326,15 @@ def build_filleted_trajectory(waypoints, speed: float, radius: float) -> Fillete
         legs = np.linalg.norm(np.diff(p, axis=0), axis=1)
         need = tan_len[:-1] + tan_len[1:] + np.maximum(chord[:-1], chord[1:])
         bad = np.flatnonzero((legs < need) & ((th[:-1] > 0) | (th[1:] > 0)))
-        if len(bad) == 0:
+        tiny = np.flatnonzero((th > 0) & (2.0 * R * np.sin(0.5 * th) < MIN_ARC_CHORD))
+        if len(bad) == 0 and len(tiny) == 0:
             break
-        i = int(bad[np.argmax(need[bad] - legs[bad])])
-        cand = [j for j in (i, i + 1) if 0 < j < len(p) - 1]
-        drop = min(cand, key=lambda j: th[j])
+        if len(tiny):
+            drop = int(tiny[np.argmin(th[tiny])])
+        else:
+            i = int(bad[np.argmax(need[bad] - legs[bad])])
+            cand = [j for j in (i, i + 1) if 0 < j < len(p) - 1]
+            drop = min(cand, key=lambda j: th[j])
         if np.linalg.norm(p[drop + 1] - p[drop - 1]) <= 1e-9 * max(R, 1.0):
             raise ValueError(f"waypoint {int(keep[drop])} cannot be merged away (its neighbours coincide): "
                              f"the plan turns back within the turn radius {radius:.1f} m")

@@ -124,6 +124,22 @@ def test_filleted_builder_respects_the_turn_radius():
     assert np.allclose(ref[0, :2], path[0]) and np.allclose(ref[-1, :2], path[-1])
 
 
+@pytest.mark.parametrize("V", [10.0, 18.0])
+def test_filleted_plan_survives_being_written_with_rounded_waypoints(V):
+    """The replanned YAML keeps 4 decimals of the fillet points and re-blends them with the declared
+    blend_time: a nearly collinear planner vertex (a 1e-4 rad turn) must not leave a millimetre leg
+    whose rounded direction needs a bank of 80 deg (found on city_fw_18); every corner of the
+    re-read plan stays within max_bank."""
+    R = turn_radius(V, MU_MAX)
+    path = np.array([[-180.0, 0.0], [-100.0, -6.0], [-20.0, -12.0 + 1e-4 * 80.0], [40.0, -16.5], [180.0, 0.0]])
+    d = FilletedBuilder(altitude=40.0, speed=V, radius=R)(path)
+    legs = np.linalg.norm(np.diff(d.waypoints, axis=0), axis=1)
+    assert legs.min() >= 0.999  # MIN_ARC_CHORD
+    wp = np.round(d.waypoints, 4)
+    again = build_desired_trajectory(wp, corner_times_from_speed(wp, V), 2.0, False, False)
+    assert corner_feasibility(again, MU_MAX) == []
+
+
 def test_acceleration_limited_builder_keeps_the_limit_and_slows_down_when_it_must():
     a_max = 2.0
     b = AccelerationLimitedBuilder(altitude=40.0, speed=6.0, blend_time=3.0, start_at_rest=True, end_at_rest=True,
