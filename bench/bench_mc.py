@@ -29,6 +29,8 @@ from sutm.stages.mc import run_monte_carlo
 from sutm.stages.nominal import simulate_nominal
 
 FW_BASELINE_S = 2.86  # fixed-wing MC 10k runs before issue 18's changes (python -m bench, idle 2 cores)
+# measured side by side on a loaded machine, 1 thread, 2,000 runs: 168-171 CPU-ns per run-step before,
+# 106 after (x1.6): about 1.8 s projected on the idle machine, short of the 1.2 s target
 
 _CHILD = r"""
 import json, resource, sys
