@@ -176,7 +176,7 @@ def test_filleted_path_merges_legs_too_short_for_the_fillets():
 
 def test_fixed_wing_nominal_flies_the_filleted_plan_within_the_bank_limit():
     """The fixed-wing nominal (paper_fixedwing's vehicle) on a sharp-cornered plan at 18 m/s: the
-    blended plan commands far beyond 30 deg of bank, the filleted one stays within it (29.3 deg
+    blended plan commands beyond 30 deg of bank, the filleted one stays within it (29.3 deg
     measured) and tracks its desired path within a few metres."""
     from pathlib import Path
 
@@ -203,7 +203,9 @@ def test_fixed_wing_nominal_flies_the_filleted_plan_within_the_bank_limit():
     f = build_filleted_trajectory(wp, V, turn_radius(V, mu))
     assert corner_feasibility(f.trajectory, mu) == []
     bank_f, err_f, v_f = fly(f.trajectory)
-    assert bank_b > 60.0 and bank_f <= 31.0
+    # the blended plan's corners saturate the bank: its command passes the limit (the outer loop's
+    # anti-windup bounds it, 38 deg measured; without anti-windup it exceeded 60 deg), the filleted one's not
+    assert bank_b > 31.0 and bank_f <= 31.0
     assert err_f < 6.0 and 0.9 * V < v_f.min() and v_f.max() < 1.1 * V
 
 
