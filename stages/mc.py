@@ -439,7 +439,7 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
         # dynamic scheduling (one chunk at a time) balances threads slowed by other processes;
         # every chunk writes only its own slots, so the schedule cannot change a result
         with nb.parallel_chunksize(1):
-            mc_batch_kernel(model.model_id, params, x_fine, ref_fine, g.lc_substeps, g.dt, S0, seed_u,
+            mc_batch_kernel(model.tag, params, x_fine, ref_fine, g.lc_substeps, g.dt, S0, seed_u,
                             first, nc, CHUNK_RUNS, runs, pos_idx, model.n_noise, ZIG_KI, ZIG_WI, ZIG_FI, face_A, face_b,
                             obs_off, lb, lb_min, LB_BLOCK, prune, div_r2, samples, B1, B2, B3, B4, BV, BC,
                             BA, BD)
