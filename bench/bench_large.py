@@ -110,6 +110,14 @@ def go(data, out):
     t_run = time.perf_counter() - t0
     return summary, t_load, t_prep, t_run, path.stat().st_size, prep
 
+import sutm.pipeline.run as _run_mod
+_captured = {{}}
+_run_stages = _run_mod.run_stages
+def _capture(prep, writer, options, out):
+    _captured["out"] = out
+    return _run_stages(prep, writer, options, out)
+_run_mod.run_stages = _capture
+
 tmp = sys.argv[1]
 t0 = time.perf_counter()
 small = city_scenario(nx=5, ny=5, rows=(1, 3), duration=60.0, runs=64)
@@ -119,7 +127,9 @@ rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 big = city_scenario(**json.loads(sys.argv[2]))
 summary, t_load, t_prep, t_run, yaml_bytes, prep = go(big, os.path.join(tmp, "big"))
 rss_after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-print(json.dumps({{"stage_seconds": summary["stage_seconds"], "load_s": t_load, "prepare_s": t_prep,
+from bench.bench_large import record_twice
+rec = record_twice(prep, _captured["out"], summary, tmp)
+print(json.dumps({{"recording": rec, "stage_seconds": summary["stage_seconds"], "load_s": t_load, "prepare_s": t_prep,
                   "run_s": t_run, "warm_s": t_warm, "rss_before_kb": rss_before, "rss_after_kb": rss_after,
                   "mcap_bytes": os.path.getsize(summary["mcap"]), "yaml_bytes": yaml_bytes,
                   "verdict": summary["verdict"], "duration_s": summary["duration_s"],
@@ -127,6 +137,63 @@ print(json.dumps({{"stage_seconds": summary["stage_seconds"], "load_s": t_load, 
                   "waypoints": len(big["plan"]["waypoints"]), "runs": big["monte_carlo"]["runs"],
                   "figures": summary["figures"]}}))
 """
+
+
+LEGACY_RECORDER_COMMIT = "6567a51"  # the last commit with the format-2 recorder (one message per sample)
+_LEGACY_FILES = ("record.py", "foxglove.py", "mcap_io.py", "runfile.py")
+
+
+def _legacy_recorder(tmp: str):
+    """The format-2 recorder of LEGACY_RECORDER_COMMIT, imported from git as a private package
+    (the before of the recording rows), or None without git."""
+    import importlib
+    pkg = Path(tmp) / "legacy_rec" / "sutm_legacy_recorder"
+    pkg.mkdir(parents=True, exist_ok=True)
+    for name in _LEGACY_FILES:
+        proc = subprocess.run(["git", "show", f"{LEGACY_RECORDER_COMMIT}:pipeline/{name}"], cwd=str(ROOT),
+                              capture_output=True)
+        if proc.returncode != 0:
+            return None
+        (pkg / name).write_bytes(proc.stdout)
+    (pkg / "__init__.py").write_text("")
+    sys.path.insert(0, str(pkg.parent))
+    return importlib.import_module("sutm_legacy_recorder.record"), importlib.import_module("sutm_legacy_recorder.mcap_io")
+
+
+def _record(rec, writer_cls, path: Path, prep, out, summary: dict, new: bool) -> float:
+    """Record a run's stage outputs as pipeline/run.py does; wall seconds."""
+    import time
+    t0 = time.perf_counter()
+    with writer_cls(path, staged=True) as w:
+        rec.scenario(w, prep)
+        rec.nominal(w, prep, out.nominal)
+        rec.lc(w, prep, out.lc)
+        rec.scene_static(w, prep, out.nominal)
+        if out.mc is not None:
+            rec.mc(w, prep, out.mc, out.mc_comparison)
+        rec.tube_and_scan(w, prep, out.tube, out.scan)
+        if out.replan is not None:
+            rec.replan(w, prep, out.replan)
+        if new:
+            rec.flight_scene(w, prep, out)
+        rec.summary(w, summary)
+    return time.perf_counter() - t0
+
+
+def record_twice(prep, out, summary: dict, tmp: str) -> dict:
+    """The same stage outputs recorded by today's recorder and by the format-2 one (before)."""
+    from sutm.pipeline import record
+    from sutm.pipeline.mcap_io import RunWriter
+    res = {}
+    p = Path(tmp) / "rec_new.mcap"
+    res["new_s"] = _record(record, RunWriter, p, prep, out, summary, new=True)
+    res["new_bytes"] = p.stat().st_size
+    legacy = _legacy_recorder(tmp)
+    if legacy is not None:
+        p = Path(tmp) / "rec_legacy.mcap"
+        res["legacy_s"] = _record(legacy[0], legacy[1].RunWriter, p, prep, out, summary, new=False)
+        res["legacy_bytes"] = p.stat().st_size
+    return res
 
 
 def measure(config: dict, timeout: float = 3600.0) -> dict:
@@ -161,7 +228,29 @@ def run(quick: bool = False) -> list[dict]:
                    rss_before_big_run_mb=d["rss_before_kb"] / 1024.0,
                    growth_mb=(d["rss_after_kb"] - d["rss_before_kb"]) / 1024.0, **common))
     out.append(row(f"{label}: MCAP size", d["mcap_bytes"] / 2**20, "MB", scenario_yaml_kb=d["yaml_bytes"] / 1024.0))
+    out.extend(recording_rows(label, d))
     return out
+
+
+def recording_rows(label: str, d: dict) -> list[dict]:
+    """Recording the same stage outputs twice in the child: format 3 (today) and format 2 (before,
+    LEGACY_RECORDER_COMMIT). Share = recording / (stages + recording). Targets (issue 18):
+    share <= 15 %, file <= 50 % of format 2's."""
+    rec, stages = d["recording"], sum(d["stage_seconds"].values())
+    rows = []
+    if "legacy_s" in rec:
+        rows.append(row(f"{label}: recording, format 2 (before, {LEGACY_RECORDER_COMMIT})", rec["legacy_s"], "s",
+                        share_of_run=rec["legacy_s"] / (stages + rec["legacy_s"]),
+                        mcap_mb=rec["legacy_bytes"] / 2**20))
+    share = rec["new_s"] / (stages + rec["new_s"])
+    rows.append(row(f"{label}: recording, format 3 (after): share of the run", rec["new_s"], "s", "share <= 15 %",
+                    share <= 0.15, share_of_run=share, mcap_mb=rec["new_bytes"] / 2**20))
+    if "legacy_s" in rec:
+        ratio = rec["new_bytes"] / rec["legacy_bytes"]
+        rows.append(row(f"{label}: recording, format 3 (after): MCAP size", rec["new_bytes"] / 2**20, "MB",
+                        "<= 50 % of format 2", ratio <= 0.5, ratio_to_format2=ratio,
+                        format2_mb=rec["legacy_bytes"] / 2**20, speedup=rec["legacy_s"] / rec["new_s"]))
+    return rows
 
 
 if __name__ == "__main__":

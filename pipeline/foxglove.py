@@ -7,10 +7,20 @@ table following Foxglove's published message definitions (field names, types and
 tests/test_foxglove.py checks them, and every 3D message of a real run, against its own
 transcription of the official definitions (foxglove/schemas, schemas/jsonschema/*.json).
 JSON times are {"sec": int, "nsec": int}.
+
+Bulk geometry (line and triangle points, tube spheres) is encoded once per array, not per point:
+`points_raw` writes an (N, 3) array as a JSON list of Point3 objects straight from msgspec's
+encoding of the array (split and one template per point), embedded in the message as `msgspec.Raw`; the values are
+the same doubles as a per-point dict would give. `to_plain` turns such a message back into plain
+Python objects (tests, json.dumps).
 """
 
 from __future__ import annotations
 
+import json
+import math
+
+import msgspec
 import numpy as np
 
 _TIME = {"type": "object", "title": "time",
@@ -104,19 +114,60 @@ def pose(position, q_wxyz=(1.0, 0.0, 0.0, 0.0)) -> dict:
     return {"position": vec(position), "orientation": quat_wxyz(q_wxyz)}
 
 
-def entity(t: float, entity_id: str, **primitives) -> dict:
+def entity(t: float, entity_id: str, meta: list[dict] | None = None, **primitives) -> dict:
     """A SceneEntity in the world frame with every primitive list present (empty if unused)."""
     e = {"timestamp": time_msg(t), "frame_id": WORLD, "id": entity_id, "lifetime": {"sec": 0, "nsec": 0},
-         "frame_locked": False, "metadata": []}
+         "frame_locked": False, "metadata": meta or []}
     for key in ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts", "models"):
         e[key] = primitives.get(key, [])
     return e
 
 
+_ENC = msgspec.json.Encoder()
+_POINT = b'{"x":%b,"y":%b,"z":%b}'
+
+
+def points_raw(points) -> msgspec.Raw:
+    """An (N, 3) array as the JSON text of a list of Point3/Vector3 objects ({"x", "y", "z"})."""
+    a = np.asarray(points, dtype=float).reshape(-1, 3)
+    if not len(a):
+        return msgspec.Raw(b"[]")
+    if not np.all(np.isfinite(a)):
+        raise ValueError("Foxglove points must be finite")
+    rows = _ENC.encode(a.tolist())[2:-2].split(b"],[")  # [[x,y,z],[x,y,z],...]
+    return msgspec.Raw(b"[" + b",".join([_POINT % tuple(r.split(b",")) for r in rows]) + b"]")
+
+
+def to_plain(msg):
+    """A message with Raw parts as plain JSON objects (dicts, lists, numbers)."""
+    return json.loads(_ENC.encode(msg))
+
+
 def line(points: np.ndarray, rgba, thickness=2.0, line_type=0, scale_invariant=True) -> dict:
     """LinePrimitive: type 0 LINE_STRIP, 2 LINE_LIST (2 points per segment)."""
     return {"type": line_type, "pose": IDENTITY, "thickness": float(thickness), "scale_invariant": scale_invariant,
-            "points": [vec(p) for p in np.asarray(points)], "color": color(*rgba), "colors": [], "indices": []}
+            "points": points_raw(points), "color": color(*rgba), "colors": [], "indices": []}
+
+
+def spheres(centers, quats_wxyz, sizes, colors_rgba) -> msgspec.Raw:
+    """SpherePrimitives (JSON text of the list): centres (N, 3), quaternions w, x, y, z (N, 4), sizes
+    (N, 3) (diameters per axis), colours (N, 4)."""
+    c, q, d, k = (np.asarray(a, dtype=float).reshape(-1, m) for a, m in
+                  ((centers, 3), (quats_wxyz, 4), (sizes, 3), (colors_rgba, 4)))
+    if not len(c):
+        return msgspec.Raw(b"[]")
+    rows = np.concatenate([c, q[:, [1, 2, 3, 0]], d, k], axis=1)
+    if not np.all(np.isfinite(rows)):
+        raise ValueError("Foxglove spheres must be finite")
+    parts = _ENC.encode(rows.tolist())[2:-2].split(b"],[")
+    tmpl = (b'{"pose":{"position":{"x":%b,"y":%b,"z":%b},"orientation":{"x":%b,"y":%b,"z":%b,"w":%b}},'
+            b'"size":{"x":%b,"y":%b,"z":%b},"color":{"r":%b,"g":%b,"b":%b,"a":%b}}')
+    return msgspec.Raw(b"[" + b",".join([tmpl % tuple(r.split(b",")) for r in parts]) + b"]")
+
+
+def metadata(**pairs) -> list[dict]:
+    """SceneEntity metadata: KeyValuePairs, values as strings (floats in shortest repr)."""
+    return [{"key": k, "value": v if isinstance(v, str) else _ENC.encode(v).decode()} for k, v in pairs.items()]
 
 
 def prism_triangles(footprint: np.ndarray, z_min: float, z_max: float, rgba) -> dict:
@@ -130,8 +181,15 @@ def prism_triangles(footprint: np.ndarray, z_min: float, z_max: float, rgba) -> 
         pts += [bottom[i], bottom[j], top[j], bottom[i], top[j], top[i]]
     for i in range(1, k - 1):
         pts += [top[0], top[i], top[i + 1], bottom[0], bottom[i + 1], bottom[i]]
-    return {"pose": IDENTITY, "points": [vec(p) for p in pts], "color": color(*rgba), "colors": [], "indices": []}
+    return {"pose": IDENTITY, "points": points_raw(pts), "color": color(*rgba), "colors": [], "indices": []}
 
 
 def scene_update(entities: list[dict], deletions: list[dict] | None = None) -> dict:
     return {"deletions": deletions or [], "entities": entities}
+
+
+def to_json_number(v: float) -> bytes:
+    """A finite float as JSON text (shortest round-trip repr)."""
+    if not math.isfinite(v):
+        raise ValueError("Foxglove numbers must be finite")
+    return _ENC.encode(float(v))

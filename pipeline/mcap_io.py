@@ -17,6 +17,7 @@ import os
 import secrets
 from pathlib import Path
 
+import msgspec
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
@@ -24,7 +25,7 @@ from . import foxglove
 from .runfile import FORMAT_RECORD, FORMAT_VERSION, LIBRARY, PROFILE, SCHEMAS
 
 def _clean(obj):
-    """JSON-safe copy: numpy to lists, non-finite floats to None."""
+    """JSON-safe copy: numpy to lists, non-finite floats to None (summary.json's reference rule)."""
     if isinstance(obj, dict):
         return {k: _clean(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
@@ -43,8 +44,25 @@ def _clean(obj):
     return obj
 
 
+def _enc_hook(obj):
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"cannot encode {type(obj).__name__} as JSON")
+
+
+# msgspec writes the shortest round-trip repr of every float (the values decode to the same
+# doubles as json.dumps would write) and non-finite floats as null, like _clean; about 8x faster
+# than json.dumps(_clean(...)) on numeric arrays. `Raw` embeds pre-encoded JSON (pipeline/foxglove.py).
+_ENCODER = msgspec.json.Encoder(enc_hook=_enc_hook)
+Raw = msgspec.Raw
+
+
 def encode(obj) -> bytes:
-    return json.dumps(_clean(obj), separators=(",", ":"), allow_nan=False).encode()
+    return _ENCODER.encode(obj)
 
 
 def create_exclusive(path: Path, mode: int = 0o666):
@@ -106,10 +124,12 @@ class RunWriter:
 
     def write(self, topic: str, t: float, message: dict, schema_name: str | None = None,
               schema: dict | None = None) -> None:
-        """Log `message` at simulation time t [s] (log and publish time = t in ns)."""
+        """Log `message` (a JSON-able object, or its encoded bytes) at simulation time t [s] (log and
+        publish time = t in ns)."""
         cid = self.channel(topic, schema_name or "sutm." + topic.strip("/").replace("/", "."), schema)
         ns = int(round(t * 1e9))
-        self._writer.add_message(channel_id=cid, log_time=ns, publish_time=ns, data=encode(message))
+        data = message if isinstance(message, bytes) else encode(message)
+        self._writer.add_message(channel_id=cid, log_time=ns, publish_time=ns, data=data)
 
     def metadata(self, name: str, values: dict[str, str]) -> None:
         self._writer.add_metadata(name=name, data={k: str(v) for k, v in values.items()})

@@ -1,35 +1,57 @@
 """What each stage writes into the run's MCAP file (topics, Foxglove scene); the topic names and the
-`/sutm/*` JSON schemas are the contract in `pipeline/runfile.py`.
+`/sutm/*` JSON schemas are the contract in `pipeline/runfile.py` (format version 3).
 
-Data topics (JSON, schema names `sutm.*`), one message per output time step unless noted:
+Time series are written as arrays, a block of up to BLOCK samples per message (log time = the
+block's first t), not one message per sample: readers concatenate the blocks in log-time order.
+Data topics (JSON, schema names `sutm.*`):
   /sutm/scenario      once: name, source path, seed, YAML text, model state names and units
-  /sutm/nominal       t [s], state (n), desired (9: r_des [m], r_des' [m/s], r_des'' [m/s^2])
-  /sutm/lc            t [s], P (n*n row-major, state units^2), position_sigma (3) [m]
-  /sutm/mc/stats      t [s], mean (n), cov (n*n), position_sigma (3) [m], var_se (n): MC moments
-  /sutm/mc/samples    once: t (K+1,), positions (S, K+1, 3) [m] of the kept sample runs
+  /sutm/nominal       blocks: t (k,) [s], state (k, n), desired (k, 9: r_des [m], r_des' [m/s], r_des'' [m/s^2])
+  /sutm/lc            blocks: t, P_upper (k, n(n+1)/2: upper triangle of P row by row, state units^2),
+                      position_sigma (k, 3) [m]
+  /sutm/mc/stats      blocks: t, mean (k, n), cov_upper (k, n(n+1)/2), position_sigma (k, 3) [m],
+                      var_se (k, n): MC moments
+  /sutm/mc/samples    once: t (K',), positions (S, K', 3) [m] of the kept sample runs at the output
+                      times, thinned like /tf on long flights (K' <= FOXGLOVE_MAX_STEPS; the
+                      statistics of all runs are /sutm/mc/stats at every output time)
   /sutm/mc/summary    once: runs, seed, per-channel deviation from LC with CI, collision fractions
-  /sutm/tube          per checked time: t, center (3) [m], semi_axes (3) [m], quat_wxyz (4),
-                      cov (9) [m^2], violating (bool, against any obstacle)
+  /sutm/tube          blocks of checked times: t, center (k, 3) [m], semi_axes (k, 3) [m],
+                      quat_wxyz (k, 4), cov (k, 9) [m^2], violating (k,) (against any obstacle)
   /sutm/scan          once: c2, beta, safe, per obstacle name, min_ratio (c*^2/c^2), clearance [m],
                       clearance_t, first/last violation time [s] (null if none)
-  /sutm/replan/iteration  per outer iteration m (log time m seconds): buffers [m], path (P,2),
-                      cost [m], tree edges (E,2,2), tube center/semi_axes/quat, clearance [m]
+  /sutm/replan/iteration  per outer iteration m: buffers [m], path (P,2), cost [m], tree edges
+                      (E,2,2), tube center/semi_axes/quat, clearance [m]
   /sutm/replan/result once: final waypoints (P,3), length [m], verdict, iterations, stop reason
   /sutm/nominal_final, /sutm/tube_final, /sutm/scan_final: the repaired plan, as above
-  /scene/tube_final, /scene/paths_final: its scene
   /sutm/summary       once at the end: the run summary (also summary.json)
+Planner clock: outer iterations are not events of the flight. /sutm/replan/iteration and the
+/scene/replan* topics carry log time 0 (shown from the start of the flight timeline); their
+order is the iteration number m (a field, and the topic name /scene/replan/mNN). /sutm/replan/result
+is logged at the end of the flight.
 Scene topics (Foxglove schemas, frame "world", z up):
-  /scene/obstacles    foxglove.SceneUpdate: buildings (triangles)
+  /scene/obstacles    foxglove.SceneUpdate: buildings (triangles), tinted by the verdict's plan
+                      (violated red; violated only by the declared plan orange), with metadata:
+                      name, verdict, clearance [m], min_ratio, first/last violation [s] of the
+                      plan the verdict is about, the declared plan's when it was replanned, and
+                      the Monte Carlo collision fraction
   /scene/paths        foxglove.SceneUpdate: desired and nominal trajectories (line strips)
   /scene/tube         foxglove.SceneUpdate: beta-ellipsoids (spheres; violating ones red)
-  /scene/mc_samples   foxglove.SceneUpdate: kept Monte Carlo sample trajectories
-  /scene/replan       foxglove.SceneUpdate per outer iteration: RRT tree (line list), best path,
-                      buffered obstacles
-  /tf                 foxglove.FrameTransform world -> vehicle along the nominal
-  /vehicle/pose       foxglove.PoseInFrame of the nominal vehicle
+  /scene/mc_samples   foxglove.SceneUpdate: kept Monte Carlo sample trajectories (thinned like /tf)
+  /scene/replan/mNN   foxglove.SceneUpdate of outer iteration NN: RRT tree (line list), best
+                      path, buffered obstacles; /scene/replan: the last iteration's
+  /scene/ellipsoid    foxglove.SceneUpdate per checked time of the verdict's plan: one entity
+                      "ellipsoid/current" (replaced at every time), the current beta-ellipsoid
+  /tf                 foxglove.FrameTransform world -> "vehicle" along the nominal of the plan the
+                      verdict is about (the replanned plan when there is one), and, when it was
+                      replanned, world -> "vehicle_declared" along the declared plan's nominal
+  /vehicle/pose       foxglove.PoseInFrame of "vehicle"
+/tf, /vehicle/pose and /scene/ellipsoid are per output (checked) time, thinned on long flights to at
+most FOXGLOVE_MAX_STEPS messages per frame and topic (the last time always kept; Foxglove
+interpolates transforms); the full-resolution data are on the /sutm/* topics.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -38,9 +60,46 @@ from .mcap_io import RunWriter
 
 # schemas of the sutm.* names come from the run-file contract (runfile.SCHEMAS) via RunWriter
 
+BLOCK = 1000                 # samples per message of a time series
+FOXGLOVE_MAX_STEPS = 3000    # per-time Foxglove messages per frame and topic, at most
+
 BUILDING_RGBA = (0.55, 0.58, 0.63, 1.0)
+VIOLATED_RGBA = (0.85, 0.25, 0.25, 1.0)
+DECLARED_VIOLATED_RGBA = (0.95, 0.6, 0.2, 1.0)
 DESIRED_RGBA = (0.2, 0.4, 1.0, 1.0)
 NOMINAL_RGBA = (0.1, 0.75, 0.3, 1.0)
+TUBE_RGBA = (0.95, 0.65, 0.1, 0.25)
+VIOLATION_RGBA = (0.9, 0.1, 0.1, 0.6)
+CURRENT_RGBA = (0.2, 0.8, 0.95, 0.45)
+SAMPLE_RGBA = (0.6, 0.6, 0.9, 0.5)
+BUFFER_RGBA = (0.9, 0.3, 0.3, 0.25)
+TREE_RGBA = (0.3, 0.3, 0.3, 0.6)
+REPAIRED_RGBA = (0.95, 0.2, 0.8, 1.0)
+
+
+def _blocks(w: RunWriter, topic: str, schema: str, t: np.ndarray, **series) -> None:
+    """A time series as messages of up to BLOCK samples: {"t": t[a:b], name: array[a:b], ...}."""
+    t = np.asarray(t, dtype=float)
+    for a in range(0, max(len(t), 1), BLOCK):
+        msg = {"t": t[a:a + BLOCK]}
+        for k, v in series.items():
+            msg[k] = v[a:a + BLOCK]
+        w.write(topic, float(t[a]) if len(t) else 0.0, msg, schema)
+
+
+def _upper(m: np.ndarray) -> np.ndarray:
+    """(K, n, n) -> (K, n(n+1)/2): the upper triangle row by row."""
+    n = m.shape[-1]
+    i, j = np.triu_indices(n)
+    return m[:, i, j]
+
+
+def _steps(n: int) -> np.ndarray:
+    """Indices of at most FOXGLOVE_MAX_STEPS of n samples, evenly strided, the last always kept."""
+    if n <= FOXGLOVE_MAX_STEPS:
+        return np.arange(n)
+    idx = np.arange(0, n, math.ceil(n / (FOXGLOVE_MAX_STEPS - 1)))
+    return np.append(idx, n - 1) if idx[-1] != n - 1 else idx
 
 
 def obstacles_payload(prep) -> list[dict]:
@@ -61,31 +120,17 @@ def scenario(w: RunWriter, prep) -> None:
     w.attachment("scenario.yaml", "application/yaml", prep.yaml_text.encode())
 
 
-def nominal(w: RunWriter, prep, nom) -> None:
-    for t, x, ref in zip(nom.t, nom.x, nom.ref):
-        w.write("/sutm/nominal", float(t), {"t": float(t), "state": x, "desired": ref},
-                "sutm.NominalSample")
-    pos = nom.x[:, list(prep.model.position_index)]
-    for t, p in zip(nom.t, pos):
-        tr = {"timestamp": fg.time_msg(t), "parent_frame_id": fg.WORLD, "child_frame_id": "vehicle",
-              "translation": fg.vec(p), "rotation": fg.quat_wxyz((1, 0, 0, 0))}
-        w.write("/tf", float(t), tr, "foxglove.FrameTransform")
-        w.write("/vehicle/pose", float(t), {"timestamp": fg.time_msg(t), "frame_id": fg.WORLD,
-                                            "pose": fg.pose(p)}, "foxglove.PoseInFrame")
+def nominal(w: RunWriter, prep, nom, topic: str = "/sutm/nominal") -> None:
+    _blocks(w, topic, "sutm.NominalSeries", nom.t, state=nom.x, desired=nom.ref)
 
 
 def lc(w: RunWriter, prep, lcr) -> None:
     sig = np.sqrt(np.maximum(np.diagonal(lcr.position_cov, axis1=1, axis2=2), 0.0))
-    for t, P, s in zip(lcr.t, lcr.P, sig):
-        w.write("/sutm/lc", float(t), {"t": float(t), "P": P.ravel(), "position_sigma": s},
-                "sutm.CovarianceSample")
+    _blocks(w, "/sutm/lc", "sutm.CovarianceSeries", lcr.t, P_upper=_upper(lcr.P), position_sigma=sig)
 
 
 def scene_static(w: RunWriter, prep, nom) -> None:
-    ents = [fg.entity(0.0, f"building/{p.name}",
-                      triangles=[fg.prism_triangles(p.footprint, p.z_min, p.z_max, BUILDING_RGBA)])
-            for p in prep.obstacles.prisms]
-    w.write("/scene/obstacles", 0.0, fg.scene_update(ents), "foxglove.SceneUpdate")
+    """The declared plan's paths (the buildings come with the verdict, `flight_scene`)."""
     pos = nom.x[:, list(prep.model.position_index)]
     paths = [fg.entity(0.0, "path/desired", lines=[fg.line(nom.ref[:, :3], DESIRED_RGBA)]),
              fg.entity(0.0, "path/nominal", lines=[fg.line(pos, NOMINAL_RGBA)])]
@@ -96,22 +141,16 @@ def summary(w: RunWriter, summ: dict) -> None:
     w.write("/sutm/summary", float(summ.get("duration_s", 0.0)), summ, "sutm.Summary")
 
 
-TUBE_RGBA = (0.95, 0.65, 0.1, 0.25)
-VIOLATION_RGBA = (0.9, 0.1, 0.1, 0.6)
-SAMPLE_RGBA = (0.6, 0.6, 0.9, 0.5)
-
-
 def mc(w: RunWriter, prep, mcr, comparison) -> None:
     idx = list(prep.model.position_index)
-    for k, t in enumerate(mcr.t):
-        cov = mcr.cov[k]
-        w.write("/sutm/mc/stats", float(t), {
-            "t": float(t), "mean": mcr.mean[k], "cov": cov.ravel(),
-            "position_sigma": np.sqrt(np.maximum(np.diagonal(cov)[idx], 0.0)), "var_se": mcr.var_se[k]},
-            "sutm.MonteCarloSample")
-    w.write("/sutm/mc/samples", 0.0, {"t": mcr.t, "positions": mcr.samples_position}, "sutm.MonteCarloSamples")
+    sig = np.sqrt(np.maximum(np.diagonal(mcr.cov, axis1=1, axis2=2)[:, idx], 0.0))
+    _blocks(w, "/sutm/mc/stats", "sutm.MonteCarloSeries", mcr.t, mean=mcr.mean, cov_upper=_upper(mcr.cov),
+            position_sigma=sig, var_se=mcr.var_se)
+    k = _steps(mcr.samples_position.shape[1])  # illustrations: thinned on long flights
+    w.write("/sutm/mc/samples", 0.0, {"t": mcr.t[k], "positions": mcr.samples_position[:, k]},
+            "sutm.MonteCarloSamples")
     w.write("/sutm/mc/summary", float(mcr.t[-1]), mc_summary(mcr, comparison), "sutm.MonteCarloSummary")
-    ents = [fg.entity(0.0, f"mc/sample/{i}", lines=[fg.line(sp, SAMPLE_RGBA, thickness=1.0)])
+    ents = [fg.entity(0.0, f"mc/sample/{i}", lines=[fg.line(sp[k], SAMPLE_RGBA, thickness=1.0)])
             for i, sp in enumerate(mcr.samples_position)]
     w.write("/scene/mc_samples", 0.0, fg.scene_update(ents), "foxglove.SceneUpdate")
 
@@ -131,16 +170,18 @@ def mc_summary(mcr, comparison) -> dict:
     }
 
 
+def _violating(tube, scan) -> np.ndarray:
+    return scan.violation.any(axis=1) if scan.violation.size else np.zeros(len(tube.t), bool)
+
+
 def tube_and_scan(w: RunWriter, prep, tube, scan, topic_suffix: str = "") -> None:
-    violating = scan.violation.any(axis=1) if scan.violation.size else np.zeros(len(tube.t), bool)
-    for k, t in enumerate(tube.t):
-        w.write("/sutm/tube" + topic_suffix, float(t), {
-            "t": float(t), "center": tube.center[k], "semi_axes": tube.semi_axes[k], "quat_wxyz": tube.quat_wxyz[k],
-            "cov": tube.cov[k].ravel(), "violating": bool(violating[k])}, "sutm.TubeSample")
+    violating = _violating(tube, scan)
+    _blocks(w, "/sutm/tube" + topic_suffix, "sutm.TubeSeries", tube.t, center=tube.center,
+            semi_axes=tube.semi_axes, quat_wxyz=tube.quat_wxyz, cov=tube.cov.reshape(len(tube.t), -1),
+            violating=violating)
     w.write("/sutm/scan" + topic_suffix, float(tube.t[-1]), scan_payload(scan), "sutm.ScanResult")
-    spheres = [{"pose": fg.pose(tube.center[k], tube.quat_wxyz[k]),
-                "size": fg.vec(2.0 * tube.semi_axes[k]),
-                "color": fg.color(*(VIOLATION_RGBA if violating[k] else TUBE_RGBA))} for k in range(len(tube.t))]
+    colors = np.where(violating[:, None], VIOLATION_RGBA, TUBE_RGBA)
+    spheres = fg.spheres(tube.center, tube.quat_wxyz, 2.0 * tube.semi_axes, colors)
     w.write("/scene/tube" + topic_suffix, 0.0, fg.scene_update([fg.entity(0.0, "tube", spheres=spheres)]),
             "foxglove.SceneUpdate")
 
@@ -153,37 +194,39 @@ def scan_payload(scan) -> dict:
         for i, n in enumerate(scan.names)]}
 
 
-BUFFER_RGBA = (0.9, 0.3, 0.3, 0.25)
-TREE_RGBA = (0.3, 0.3, 0.3, 0.6)
-REPAIRED_RGBA = (0.95, 0.2, 0.8, 1.0)
-
-
 def replan(w: RunWriter, prep, result) -> None:
+    """Outer iterations at log time 0 (the planner's clock is the iteration number m, not the
+    flight's time), then the result and the repaired plan."""
     names = [prep.obstacles.prisms[i].name for i in result.planner_obstacles]
+    z = float(prep.scenario.plan.altitude)
     for it in result.iterations:
-        msg = {"m": it.m, "altitude": float(prep.scenario.plan.altitude), "obstacle_names": names,
+        msg = {"m": it.m, "altitude": z, "obstacle_names": names,
                "buffers": it.buffers, "buffered_footprints": [np.asarray(f) for f in it.buffered_footprints],
                "path": it.path, "cost": it.cost, "tree_edges": it.tree_edges, "clearance": it.clearance,
                "inner_iterations": it.inner_iterations, "inner_reason": it.inner_reason, "seconds": it.seconds}
         if it.check is not None:
             tb = it.check.tube
-            viol = it.check.scan.violation.any(axis=1) if it.check.scan.violation.size else np.zeros(len(tb.t), bool)
             msg["tube"] = {"t": tb.t, "center": tb.center, "semi_axes": tb.semi_axes, "quat_wxyz": tb.quat_wxyz,
-                           "violating": viol}
+                           "violating": _violating(tb, it.check.scan)}
             msg["safe"] = bool(it.check.scan.safe)
-        w.write("/sutm/replan/iteration", float(it.m), msg, "sutm.ReplanIteration")
-        z = float(prep.scenario.plan.altitude)
+        w.write("/sutm/replan/iteration", 0.0, msg, "sutm.ReplanIteration")
         edges = np.asarray(it.tree_edges).reshape(-1, 2)
         tree_pts = np.column_stack([edges, np.full(len(edges), z)]) if len(edges) else np.zeros((0, 3))
-        ents = [fg.entity(float(it.m), "replan/tree", lines=[fg.line(tree_pts, TREE_RGBA, 1.0, line_type=2)])]
+        ents = [fg.entity(0.0, "replan/tree", fg.metadata(iteration=int(it.m)),
+                          lines=[fg.line(tree_pts, TREE_RGBA, 1.0, line_type=2)])]
         if len(it.path):
-            ents.append(fg.entity(float(it.m), "replan/path", lines=[
+            ents.append(fg.entity(0.0, "replan/path", fg.metadata(iteration=int(it.m), cost_m=it.cost), lines=[
                 fg.line(np.column_stack([it.path, np.full(len(it.path), z)]), REPAIRED_RGBA, 3.0)]))
         for i, fp in enumerate(it.buffered_footprints):
             pr = prep.obstacles.prisms[result.planner_obstacles[i]]
-            ents.append(fg.entity(float(it.m), f"replan/buffer/{pr.name}", triangles=[
-                fg.prism_triangles(np.asarray(fp), pr.z_min, pr.z_max, BUFFER_RGBA)]))
-        w.write("/scene/replan", float(it.m), fg.scene_update(ents), "foxglove.SceneUpdate")
+            ents.append(fg.entity(0.0, f"replan/buffer/{pr.name}",
+                                  fg.metadata(name=pr.name, buffer_m=float(it.buffers[i]),
+                                              clearance_m=float(it.clearance[i])),
+                                  triangles=[fg.prism_triangles(np.asarray(fp), pr.z_min, pr.z_max, BUFFER_RGBA)]))
+        update = fg.scene_update(ents)
+        w.write(f"/scene/replan/m{int(it.m):02d}", 0.0, update, "foxglove.SceneUpdate")
+        if it is result.iterations[-1]:
+            w.write("/scene/replan", 0.0, update, "foxglove.SceneUpdate")
     res = {"reason": result.reason, "safe": result.safe, "length": result.length,
            "iterations": len(result.iterations), "seconds": result.seconds,
            "planner_obstacles": [prep.obstacles.prisms[i].name for i in result.planner_obstacles]}
@@ -191,11 +234,94 @@ def replan(w: RunWriter, prep, result) -> None:
         f = result.final
         res["waypoints"] = f.waypoints
         res["verdict"] = "SAFE" if result.safe else "UNSAFE"
-        for t, x, ref in zip(f.nominal.t, f.nominal.x, f.nominal.ref):
-            w.write("/sutm/nominal_final", float(t), {"t": float(t), "state": x, "desired": ref},
-                    "sutm.NominalSample")
+        nominal(w, prep, f.nominal, "/sutm/nominal_final")
         tube_and_scan(w, prep, f.tube, f.scan, topic_suffix="_final")
         pos = f.nominal.x[:, list(prep.model.position_index)]
         w.write("/scene/paths_final", 0.0, fg.scene_update(
             [fg.entity(0.0, "path/repaired", lines=[fg.line(pos, REPAIRED_RGBA, 3.0)])]), "foxglove.SceneUpdate")
-    w.write("/sutm/replan/result", float(len(result.iterations)), res, "sutm.ReplanResult")
+    end = float(result.final.nominal.t[-1]) if result.final is not None else 0.0
+    w.write("/sutm/replan/result", end, res, "sutm.ReplanResult")
+
+
+# --- the scene of the plan the verdict is about --------------------------------------------------
+
+def verdict_plan(out):
+    """(nominal, tube, scan) of the plan the verdict is about: the replanned one when there is one."""
+    rp = getattr(out, "replan", None)
+    if rp is not None and getattr(rp, "final", None) is not None:
+        return rp.final.nominal, rp.final.tube, rp.final.scan
+    return out.nominal, out.tube, out.scan
+
+
+def _frame(w: RunWriter, prep, nom, child: str, pose_topic: bool) -> None:
+    pos = nom.x[:, list(prep.model.position_index)]
+    k = _steps(len(nom.t))
+    for t, p in zip(nom.t[k].tolist(), pos[k].tolist()):
+        ns = int(round(t * 1e9))
+        stamp = b'{"sec":%d,"nsec":%d}' % divmod(ns, 1_000_000_000)
+        xyz = b'{"x":%b,"y":%b,"z":%b}' % tuple(fg.to_json_number(v) for v in p)
+        w.write("/tf", t, b'{"timestamp":%b,"parent_frame_id":"world","child_frame_id":"%b","translation":%b,'
+                b'"rotation":{"x":0.0,"y":0.0,"z":0.0,"w":1.0}}' % (stamp, child.encode(), xyz),
+                "foxglove.FrameTransform")
+        if pose_topic:
+            w.write("/vehicle/pose", t, b'{"timestamp":%b,"frame_id":"world","pose":{"position":%b,'
+                    b'"orientation":{"x":0.0,"y":0.0,"z":0.0,"w":1.0}}}' % (stamp, xyz), "foxglove.PoseInFrame")
+
+
+def _current_ellipsoid(w: RunWriter, tube, scan) -> None:
+    violating = _violating(tube, scan)
+    for k in _steps(len(tube.t)).tolist():
+        t = float(tube.t[k])
+        sphere = fg.spheres(tube.center[k], tube.quat_wxyz[k], 2.0 * tube.semi_axes[k],
+                            VIOLATION_RGBA if violating[k] else CURRENT_RGBA)
+        ent = fg.entity(t, "ellipsoid/current", fg.metadata(t_s=t, violating=bool(violating[k])), spheres=sphere)
+        w.write("/scene/ellipsoid", t, fg.scene_update([ent]), "foxglove.SceneUpdate")
+
+
+def _scan_meta(scan, prefix: str) -> dict[str, dict]:
+    """Per obstacle name: metadata pairs of one plan's scan."""
+    out = {}
+    for i, n in enumerate(scan.names):
+        fv, lv = float(scan.first_violation_t[i]), float(scan.last_violation_t[i])
+        d = {f"{prefix}verdict": "violated" if math.isfinite(fv) else "clear",
+             f"{prefix}clearance_m": float(scan.clearance[i]), f"{prefix}min_ratio": float(scan.min_ratio[i])}
+        if math.isfinite(fv):
+            d[f"{prefix}first_violation_s"] = fv
+            d[f"{prefix}last_violation_s"] = lv
+        out[n] = d
+    return out
+
+
+def obstacles_scene(w: RunWriter, prep, out) -> None:
+    """/scene/obstacles: buildings tinted and annotated with the verdict's plan (and the declared one)."""
+    _, _, scan = verdict_plan(out)
+    replanned = scan is not out.scan
+    meta = _scan_meta(scan, "") if scan is not None else {}
+    declared = _scan_meta(out.scan, "declared_") if replanned and out.scan is not None else {}
+    mc = getattr(out, "mc", None)
+    frac = ({n: float(f) for n, f in zip(mc.obstacle_names, mc.collision_fraction)} if mc is not None else {})
+    ents = []
+    for p in prep.obstacles.prisms:
+        m, dm = meta.get(p.name, {}), declared.get(p.name, {})
+        rgba = (VIOLATED_RGBA if m.get("verdict") == "violated" else
+                DECLARED_VIOLATED_RGBA if dm.get("declared_verdict") == "violated" else BUILDING_RGBA)
+        pairs = {"name": p.name, "z_min_m": float(p.z_min), "z_max_m": float(p.z_max), **m, **dm}
+        if p.name in frac:
+            pairs["mc_collision_fraction"] = frac[p.name]
+        ents.append(fg.entity(0.0, f"building/{p.name}", fg.metadata(**pairs),
+                              triangles=[fg.prism_triangles(p.footprint, p.z_min, p.z_max, rgba)]))
+    w.write("/scene/obstacles", 0.0, fg.scene_update(ents), "foxglove.SceneUpdate")
+
+
+def flight_scene(w: RunWriter, prep, out) -> None:
+    """After the last stage (or a fault): buildings with metadata, the vehicle frames and the
+    current ellipsoid, all of the plan the verdict is about (see the module docstring)."""
+    obstacles_scene(w, prep, out)
+    nom, tube, scan = verdict_plan(out)
+    if nom is None:
+        return
+    _frame(w, prep, nom, "vehicle", pose_topic=True)
+    if nom is not out.nominal:
+        _frame(w, prep, out.nominal, "vehicle_declared", pose_topic=False)
+    if tube is not None and scan is not None:
+        _current_ellipsoid(w, tube, scan)

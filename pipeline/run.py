@@ -144,6 +144,7 @@ def _run_stages(prep: PreparedRun, writer: RunWriter, options: RunOptions, out: 
             out.extra["scan_replanned"] = record.scan_payload(result.final.scan)
         else:
             out.extra["verdict"] = "UNSAFE"
+    record.flight_scene(writer, prep, out)
     return out
 
 
@@ -264,6 +265,7 @@ def _run_into(prep: PreparedRun, options: RunOptions, outset, name: str) -> dict
             summary = summarize(prep, out, outset.final(f"{name}.failed.mcap"))
             summary["verdict"] = "ERROR"
             summary["error"] = {"stage": exc.stage, "message": str(exc)}
+            record.flight_scene(writer, prep, out)  # what the earlier stages produced
             writer.write("/sutm/error", 0.0, summary["error"], "sutm.Error")
             record.summary(writer, summary)
             writer.close()

@@ -8,6 +8,10 @@ it imports neither `sutm.stages` nor the pipeline, so the viewer may use it.
 * `PROFILE` ("sutm", the MCAP header profile) and `FORMAT_VERSION`, recorded in the metadata
   record `FORMAT_RECORD` ({"format_version": ...}). Files written before the record existed
   (header library exactly "sutm", no record) are format "1"; readers accept `KNOWN_FORMATS`.
+  Format 3 writes the time series (/sutm/nominal*, /sutm/lc, /sutm/mc/stats, /sutm/tube*) as
+  blocks of arrays (`*Series` schemas) and covariances as upper triangles (P_upper, cov_upper);
+  formats 1 and 2 have one message per sample (`*Sample` schemas, full P and cov). The readers
+  (`sutm diff`, `viewer/mcap_reader.py`) take both.
 * `read_run(path)`: refuses non-regular files and files above `MAX_RUN_BYTES` before opening
   (O_NONBLOCK, so a FIFO cannot hang), checks both magics, the profile and format version, every
   chunk CRC (offset named), the data-section CRC and the summary CRC, and bounds every record.
@@ -25,11 +29,11 @@ from pathlib import Path
 
 PROFILE = "sutm"
 LIBRARY = "sutm"
-FORMAT_VERSION = "2"
-KNOWN_FORMATS = ("1", "2")
+FORMAT_VERSION = "3"
+KNOWN_FORMATS = ("1", "2", "3")  # 3: time series as blocks of arrays, covariances as upper triangles
 FORMAT_RECORD = "sutm.format"
 MCAP_MAGIC = b"\x89MCAP0\r\n"
-MAX_RUN_BYTES = 1 << 30  # 1 GiB: the largest bundled-size run (1,000 buildings, 30 min) is 43 MB
+MAX_RUN_BYTES = 1 << 30  # 1 GiB: the largest benchmarked run (1,000 buildings, 30 min) is ~20 MB
 
 TOPIC_SCENARIO = "/sutm/scenario"
 TOPIC_NOMINAL = "/sutm/nominal"
@@ -52,7 +56,8 @@ DATA_TOPICS = (
     TOPIC_TUBE_FINAL, TOPIC_NOMINAL_FINAL, TOPIC_SCAN_FINAL, TOPIC_ERROR,
 )
 SCENE_TOPICS = ("/scene/obstacles", "/scene/paths", "/scene/tube", "/scene/mc_samples", "/scene/replan",
-                "/scene/tube_final", "/scene/paths_final", "/tf", "/vehicle/pose")
+                "/scene/tube_final", "/scene/paths_final", "/scene/ellipsoid", "/tf", "/vehicle/pose")
+SCENE_REPLAN_ITERATION = "/scene/replan/m{m:02d}"  # one topic per outer iteration (format 3)
 
 
 class RunFileError(Exception):
@@ -121,8 +126,8 @@ SCHEMAS: dict[str, dict] = {
         position_sigma=_a("position standard deviation x, y, z (3) [m]"),
         var_se=_a("standard error of each sample variance (n) [state units^2]")),
     "sutm.MonteCarloSamples": _o(
-        "sutm.MonteCarloSamples", "kept sample runs", t=_a("times (K+1) [s]"),
-        positions=_a("positions (S, K+1, 3) [m]", _a("(K+1, 3)", _a("[x, y, z] [m]")))),
+        "sutm.MonteCarloSamples", "kept sample runs (thinned to at most 3,000 times on long flights)", t=_a("times (K') [s]"),
+        positions=_a("positions (S, K', 3) [m]", _a("(K', 3)", _a("[x, y, z] [m]")))),
     "sutm.MonteCarloSummary": _o(
         "sutm.MonteCarloSummary", "Monte Carlo check of LC", runs={"type": "integer"}, seed={"type": "integer"},
         dt=_n("Euler-Maruyama step [s]"), collision_check={"type": "string"},
@@ -135,10 +140,33 @@ SCHEMAS: dict[str, dict] = {
             "sutm.Collision", "", obstacle={"type": "string"}, count={"type": "integer"},
             fraction=_n("fraction of runs [1]"), wilson95=_a("Wilson 95 % interval [1]")))),
     "sutm.TubeSample": _o("sutm.TubeSample", "beta-ellipsoid at one checked time", **_TUBE_PROPS),
+    "sutm.NominalSeries": _o(
+        "sutm.NominalSeries", "noise-free state at k output times (a block of the series)",
+        t=_a("simulation times (k) [s]"), state=_a("states (k, n), units of state_units", _a("state (n)")),
+        desired=_a("(k, 9): r_des [m], r_des' [m/s], r_des'' [m/s^2]", _a("(9)"))),
+    "sutm.CovarianceSeries": _o(
+        "sutm.CovarianceSeries", "LC covariance at k output times (a block of the series)",
+        t=_a("simulation times (k) [s]"),
+        P_upper=_a("state covariance, upper triangle row by row (k, n(n+1)/2) [state units^2]",
+                   _a("P[0,0], P[0,1], .., P[0,n-1], P[1,1], .., P[n-1,n-1]")),
+        position_sigma=_a("position standard deviation x, y, z (k, 3) [m]", _a("(3) [m]"))),
+    "sutm.MonteCarloSeries": _o(
+        "sutm.MonteCarloSeries", "Monte Carlo moments at k output times (a block of the series)",
+        t=_a("simulation times (k) [s]"), mean=_a("sample mean (k, n) [state units]", _a("(n)")),
+        cov_upper=_a("sample covariance, upper triangle row by row (k, n(n+1)/2) [state units^2]", _a("")),
+        position_sigma=_a("position standard deviation x, y, z (k, 3) [m]", _a("(3) [m]")),
+        var_se=_a("standard error of each sample variance (k, n) [state units^2]", _a("(n)"))),
+    "sutm.TubeSeries": _o(
+        "sutm.TubeSeries", "beta-ellipsoids at k checked times (a block of the series)",
+        t=_a("simulation times (k) [s]"), center=_a("ellipsoid centres, nominal positions (k, 3) [m]", _a("(3)")),
+        semi_axes=_a("beta-ellipsoid semi-axes (k, 3) [m]", _a("(3)")),
+        quat_wxyz=_a("orientation quaternions w, x, y, z (k, 4)", _a("(4)")),
+        cov=_a("position covariances (k, 9: 3x3 row-major) [m^2]", _a("(9)")),
+        violating=_a("the ellipsoid enters an obstacle (k)", {"type": "boolean"})),
     "sutm.ScanResult": _o("sutm.ScanResult", "collision scan of a tube", c2=_n("chi^2 quantile c^2 [1]"),
                           safe={"type": "boolean"}, obstacles=_a("per obstacle", _SCAN_OBSTACLE)),
     "sutm.ReplanIteration": _o(
-        "sutm.ReplanIteration", "one outer iteration of the replanner (log time m s)",
+        "sutm.ReplanIteration", "one outer iteration of the replanner (log time 0 from format 3, m s before; order: m)",
         m={"type": "integer"}, altitude=_n("flight altitude [m]"),
         obstacle_names=_a("obstacles in the planner", {"type": "string"}),
         buffers=_a("obstacle buffers [m]"),

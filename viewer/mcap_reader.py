@@ -1,7 +1,8 @@
 """Read one sutm run back from its MCAP file (the viewer's only input).
 
 The run is read once, topic by topic, into numpy arrays (`RunData`); the viewer never imports
-`sutm.stages`. Non-finite floats are stored as JSON null and come back as NaN. Optional topics
+`sutm.stages`. Non-finite floats are stored as JSON null and come back as NaN. Time series are
+read in both layouts: blocks of arrays per message (format 3) and one message per sample (1, 2). Optional topics
 (Monte Carlo, tube and scan, replanning, the final plan) are None or empty when absent.
 
 `load_run` raises `RunFileError` with a one-line message for a missing, unreadable, truncated,
@@ -101,7 +102,8 @@ class RunData:
     nominal: Trajectory
     lc: Sigma | None = None
     mc: Sigma | None = None
-    mc_samples: np.ndarray | None = None   # (S, K+1, 3)
+    mc_samples: np.ndarray | None = None   # (S, K', 3): the kept runs at mc_samples_t
+    mc_samples_t: np.ndarray | None = None  # (K',) [s]: all output times, or (format 3, long flights) a thinned subset
     mc_summary: dict | None = None
     tube: Tube | None = None
     scan: dict | None = None
@@ -175,16 +177,49 @@ def read_messages(path: Path) -> tuple[dict[str, list[dict]], str]:
 _one_line = runfile.one_line
 
 
+def _is_block(msgs: list[dict]) -> bool:
+    """Format 3 writes a series as blocks of arrays ({"t": [..], ...}); earlier formats one sample a message."""
+    return bool(msgs) and isinstance(msgs[0].get("t"), list)
+
+
+def _series(msgs: list[dict], key: str, tail: tuple[int, ...], fill=None) -> np.ndarray:
+    """One field of a series over all its messages, (K, *tail) (NaN where a message lacks it)."""
+    if _is_block(msgs):
+        parts = []
+        for m in msgs:
+            k = len(m["t"])
+            v = m.get(key)
+            parts.append(farray(v, tail).reshape(k, *tail) if v is not None and k else np.full((k, *tail), np.nan))
+        return np.concatenate(parts) if parts else np.zeros((0, *tail))
+    rows = [m.get(key) if m.get(key) is not None else (fill if fill is not None else [np.nan] * int(np.prod(tail)))
+            for m in msgs]
+    return farray(rows, tail).reshape(len(msgs), *tail)
+
+
+def _times(msgs: list[dict]) -> np.ndarray:
+    if _is_block(msgs):
+        return np.concatenate([farray(m["t"]) for m in msgs]) if msgs else np.zeros(0)
+    return farray([m["t"] for m in msgs])
+
+
 def _trajectory(msgs: list[dict], position_index: list[int]) -> Trajectory:
-    t = farray([m["t"] for m in msgs])
-    state = farray([m["state"] for m in msgs])
+    t = _times(msgs)
+    if _is_block(msgs):
+        state = np.concatenate([farray(m["state"]).reshape(len(m["t"]), -1) for m in msgs])
+    else:
+        state = farray([m["state"] for m in msgs])
     pos = state[:, position_index] if state.ndim == 2 and state.size else np.zeros((len(t), 3))
-    desired = farray([m.get("desired") or [np.nan] * 9 for m in msgs])
+    desired = _series(msgs, "desired", (9,))
     des = desired[:, :3] if desired.ndim == 2 and desired.shape[1] >= 3 else np.full((len(t), 3), np.nan)
     return Trajectory(t=t, position=pos, desired=des)
 
 
 def _tube(msgs: list[dict]) -> Tube:
+    if _is_block(msgs):
+        viol = np.concatenate([np.array([bool(v) for v in (m.get("violating") or [False] * len(m["t"]))], bool)
+                               for m in msgs])
+        return _tube_arrays(_times(msgs), _series(msgs, "center", (3,)), _series(msgs, "semi_axes", (3,)),
+                            _series(msgs, "quat_wxyz", (4,)), viol)
     return _tube_arrays(
         [m["t"] for m in msgs], [m["center"] for m in msgs], [m["semi_axes"] for m in msgs],
         [m["quat_wxyz"] for m in msgs], [bool(m.get("violating")) for m in msgs])
@@ -203,8 +238,7 @@ def _tube_arrays(t, center, semi_axes, quat, violating) -> Tube:
 
 
 def _sigma(msgs: list[dict]) -> Sigma:
-    t = farray([m["t"] for m in msgs])
-    return Sigma(t=t, sigma=farray([m["position_sigma"] for m in msgs], (3,)).reshape(len(t), 3))
+    return Sigma(t=_times(msgs), sigma=_series(msgs, "position_sigma", (3,)))
 
 
 def _iteration(msg: dict, all_names: list[str]) -> ReplanIteration:
@@ -266,6 +300,8 @@ def _build(path: Path, by_topic: dict[str, list[dict]]) -> RunData:
         pos = farray(samples["positions"])
         if pos.ndim == 3 and pos.shape[2] == 3:
             run.mc_samples = pos
+            ts = farray(samples.get("t"))
+            run.mc_samples_t = ts if ts.shape == (pos.shape[1],) else None
     run.mc_summary = once("/sutm/mc/summary")
     if by_topic.get("/sutm/tube"):
         run.tube = _tube(by_topic["/sutm/tube"])
