@@ -149,20 +149,32 @@ def line(points: np.ndarray, rgba, thickness=2.0, line_type=0, scale_invariant=T
             "points": points_raw(points), "color": color(*rgba), "colors": [], "indices": []}
 
 
-def spheres(centers, quats_wxyz, sizes, colors_rgba) -> msgspec.Raw:
-    """SpherePrimitives (JSON text of the list): centres (N, 3), quaternions w, x, y, z (N, 4), sizes
+def rows_json(values) -> list[bytes]:
+    """An (N, m) finite array as N byte strings "v1,v2,..,vm" (JSON numbers, shortest repr)."""
+    a = np.asarray(values, dtype=float)
+    if not len(a):
+        return []
+    if not np.all(np.isfinite(a)):
+        raise ValueError("Foxglove numbers must be finite")
+    return _ENC.encode(a.reshape(len(a), -1).tolist())[2:-2].split(b"],[")
+
+
+_SPHERE = (b'{"pose":{"position":{"x":%b,"y":%b,"z":%b},"orientation":{"x":%b,"y":%b,"z":%b,"w":%b}},'
+           b'"size":{"x":%b,"y":%b,"z":%b},"color":{"r":%b,"g":%b,"b":%b,"a":%b}}')
+
+
+def sphere_items(centers, quats_wxyz, sizes, colors_rgba) -> list[bytes]:
+    """SpherePrimitives, one JSON text each: centres (N, 3), quaternions w, x, y, z (N, 4), sizes
     (N, 3) (diameters per axis), colours (N, 4)."""
     c, q, d, k = (np.asarray(a, dtype=float).reshape(-1, m) for a, m in
                   ((centers, 3), (quats_wxyz, 4), (sizes, 3), (colors_rgba, 4)))
-    if not len(c):
-        return msgspec.Raw(b"[]")
-    rows = np.concatenate([c, q[:, [1, 2, 3, 0]], d, k], axis=1)
-    if not np.all(np.isfinite(rows)):
-        raise ValueError("Foxglove spheres must be finite")
-    parts = _ENC.encode(rows.tolist())[2:-2].split(b"],[")
-    tmpl = (b'{"pose":{"position":{"x":%b,"y":%b,"z":%b},"orientation":{"x":%b,"y":%b,"z":%b,"w":%b}},'
-            b'"size":{"x":%b,"y":%b,"z":%b},"color":{"r":%b,"g":%b,"b":%b,"a":%b}}')
-    return msgspec.Raw(b"[" + b",".join([tmpl % tuple(r.split(b",")) for r in parts]) + b"]")
+    rows = rows_json(np.concatenate([c, q[:, [1, 2, 3, 0]], d, k], axis=1)) if len(c) else []
+    return [_SPHERE % tuple(r.split(b",")) for r in rows]
+
+
+def spheres(centers, quats_wxyz, sizes, colors_rgba) -> msgspec.Raw:
+    """The JSON list of `sphere_items` (for a SceneEntity's `spheres`)."""
+    return msgspec.Raw(b"[" + b",".join(sphere_items(centers, quats_wxyz, sizes, colors_rgba)) + b"]")
 
 
 def metadata(**pairs) -> list[dict]:
@@ -170,8 +182,7 @@ def metadata(**pairs) -> list[dict]:
     return [{"key": k, "value": v if isinstance(v, str) else _ENC.encode(v).decode()} for k, v in pairs.items()]
 
 
-def prism_triangles(footprint: np.ndarray, z_min: float, z_max: float, rgba) -> dict:
-    """TriangleListPrimitive of a convex extruded polygon (walls, top and bottom)."""
+def _prism_points(footprint, z_min: float, z_max: float) -> list[tuple]:
     k = len(footprint)
     bottom = [(x, y, z_min) for x, y in footprint]
     top = [(x, y, z_max) for x, y in footprint]
@@ -181,15 +192,27 @@ def prism_triangles(footprint: np.ndarray, z_min: float, z_max: float, rgba) -> 
         pts += [bottom[i], bottom[j], top[j], bottom[i], top[j], top[i]]
     for i in range(1, k - 1):
         pts += [top[0], top[i], top[i + 1], bottom[0], bottom[i + 1], bottom[i]]
-    return {"pose": IDENTITY, "points": points_raw(pts), "color": color(*rgba), "colors": [], "indices": []}
+    return pts
+
+
+def prism_triangles(footprint: np.ndarray, z_min: float, z_max: float, rgba) -> dict:
+    """TriangleListPrimitive of a convex extruded polygon (walls, top and bottom)."""
+    return prisms_triangles([(footprint, z_min, z_max)], [rgba])[0]
+
+
+def prisms_triangles(prisms, colors) -> list[dict]:
+    """TriangleListPrimitives of many prisms (footprint, z_min, z_max), encoded in one pass."""
+    pts = [_prism_points(np.asarray(fp, dtype=float).tolist(), float(z0), float(z1)) for fp, z0, z1 in prisms]
+    rows = rows_json(np.array([p for ps in pts for p in ps], dtype=float).reshape(-1, 3))
+    out, at = [], 0
+    for ps, rgba in zip(pts, colors):
+        body = b",".join([_POINT % tuple(r.split(b",")) for r in rows[at:at + len(ps)]])
+        at += len(ps)
+        out.append({"pose": IDENTITY, "points": msgspec.Raw(b"[" + body + b"]"), "color": color(*rgba),
+                    "colors": [], "indices": []})
+    return out
 
 
 def scene_update(entities: list[dict], deletions: list[dict] | None = None) -> dict:
     return {"deletions": deletions or [], "entities": entities}
 
-
-def to_json_number(v: float) -> bytes:
-    """A finite float as JSON text (shortest round-trip repr)."""
-    if not math.isfinite(v):
-        raise ValueError("Foxglove numbers must be finite")
-    return _ENC.encode(float(v))

@@ -253,29 +253,47 @@ def verdict_plan(out):
     return out.nominal, out.tube, out.scan
 
 
+def _stamps(t: np.ndarray) -> list[bytes]:
+    ns = np.rint(np.asarray(t, dtype=float) * 1e9).astype(np.int64)
+    sec, nsec = np.divmod(ns, 1_000_000_000)
+    return [b'{"sec":%d,"nsec":%d}' % qr for qr in zip(sec.tolist(), nsec.tolist())]
+
+
+_TF = (b'{"timestamp":%b,"parent_frame_id":"world","child_frame_id":"%b","translation":{"x":%b,"y":%b,"z":%b},'
+       b'"rotation":{"x":0.0,"y":0.0,"z":0.0,"w":1.0}}')
+_POSE = (b'{"timestamp":%b,"frame_id":"world","pose":{"position":{"x":%b,"y":%b,"z":%b},'
+         b'"orientation":{"x":0.0,"y":0.0,"z":0.0,"w":1.0}}}')
+
+
 def _frame(w: RunWriter, prep, nom, child: str, pose_topic: bool) -> None:
-    pos = nom.x[:, list(prep.model.position_index)]
+    """/tf world -> child (and /vehicle/pose) along a nominal, encoded by template per step."""
     k = _steps(len(nom.t))
-    for t, p in zip(nom.t[k].tolist(), pos[k].tolist()):
-        ns = int(round(t * 1e9))
-        stamp = b'{"sec":%d,"nsec":%d}' % divmod(ns, 1_000_000_000)
-        xyz = b'{"x":%b,"y":%b,"z":%b}' % tuple(fg.to_json_number(v) for v in p)
-        w.write("/tf", t, b'{"timestamp":%b,"parent_frame_id":"world","child_frame_id":"%b","translation":%b,'
-                b'"rotation":{"x":0.0,"y":0.0,"z":0.0,"w":1.0}}' % (stamp, child.encode(), xyz),
-                "foxglove.FrameTransform")
+    t = nom.t[k]
+    pos = nom.x[k][:, list(prep.model.position_index)]
+    name = child.encode()
+    for tk, stamp, xyz in zip(t.tolist(), _stamps(t), fg.rows_json(pos)):
+        x, y, z = xyz.split(b",")
+        w.write("/tf", tk, _TF % (stamp, name, x, y, z), "foxglove.FrameTransform")
         if pose_topic:
-            w.write("/vehicle/pose", t, b'{"timestamp":%b,"frame_id":"world","pose":{"position":%b,'
-                    b'"orientation":{"x":0.0,"y":0.0,"z":0.0,"w":1.0}}}' % (stamp, xyz), "foxglove.PoseInFrame")
+            w.write("/vehicle/pose", tk, _POSE % (stamp, x, y, z), "foxglove.PoseInFrame")
+
+
+_ELLIPSOID = (b'{"deletions":[],"entities":[{"timestamp":%b,"frame_id":"world","id":"ellipsoid/current",'
+              b'"lifetime":{"sec":0,"nsec":0},"frame_locked":false,"metadata":[{"key":"t_s","value":"%b"},'
+              b'{"key":"violating","value":"%b"}],"arrows":[],"cubes":[],"spheres":[%b],"cylinders":[],'
+              b'"lines":[],"triangles":[],"texts":[],"models":[]}]}')
 
 
 def _current_ellipsoid(w: RunWriter, tube, scan) -> None:
-    violating = _violating(tube, scan)
-    for k in _steps(len(tube.t)).tolist():
-        t = float(tube.t[k])
-        sphere = fg.spheres(tube.center[k], tube.quat_wxyz[k], 2.0 * tube.semi_axes[k],
-                            VIOLATION_RGBA if violating[k] else CURRENT_RGBA)
-        ent = fg.entity(t, "ellipsoid/current", fg.metadata(t_s=t, violating=bool(violating[k])), spheres=sphere)
-        w.write("/scene/ellipsoid", t, fg.scene_update([ent]), "foxglove.SceneUpdate")
+    """/scene/ellipsoid: one entity "ellipsoid/current", replaced at every (thinned) checked time."""
+    k = _steps(len(tube.t))
+    viol = _violating(tube, scan)[k]
+    t = tube.t[k]
+    colors = np.where(viol[:, None], VIOLATION_RGBA, CURRENT_RGBA)
+    items = fg.sphere_items(tube.center[k], tube.quat_wxyz[k], 2.0 * tube.semi_axes[k], colors)
+    for tk, stamp, ts, v, sphere in zip(t.tolist(), _stamps(t), fg.rows_json(t[:, None]), viol.tolist(), items):
+        w.write("/scene/ellipsoid", tk, _ELLIPSOID % (stamp, ts, b"true" if v else b"false", sphere),
+                "foxglove.SceneUpdate")
 
 
 def _scan_meta(scan, prefix: str) -> dict[str, dict]:
@@ -300,16 +318,18 @@ def obstacles_scene(w: RunWriter, prep, out) -> None:
     declared = _scan_meta(out.scan, "declared_") if replanned and out.scan is not None else {}
     mc = getattr(out, "mc", None)
     frac = ({n: float(f) for n, f in zip(mc.obstacle_names, mc.collision_fraction)} if mc is not None else {})
-    ents = []
+    ents, colors = [], []
     for p in prep.obstacles.prisms:
         m, dm = meta.get(p.name, {}), declared.get(p.name, {})
-        rgba = (VIOLATED_RGBA if m.get("verdict") == "violated" else
-                DECLARED_VIOLATED_RGBA if dm.get("declared_verdict") == "violated" else BUILDING_RGBA)
+        colors.append(VIOLATED_RGBA if m.get("verdict") == "violated" else
+                      DECLARED_VIOLATED_RGBA if dm.get("declared_verdict") == "violated" else BUILDING_RGBA)
         pairs = {"name": p.name, "z_min_m": float(p.z_min), "z_max_m": float(p.z_max), **m, **dm}
         if p.name in frac:
             pairs["mc_collision_fraction"] = frac[p.name]
-        ents.append(fg.entity(0.0, f"building/{p.name}", fg.metadata(**pairs),
-                              triangles=[fg.prism_triangles(p.footprint, p.z_min, p.z_max, rgba)]))
+        ents.append(fg.entity(0.0, f"building/{p.name}", fg.metadata(**pairs)))
+    tris = fg.prisms_triangles([(p.footprint, p.z_min, p.z_max) for p in prep.obstacles.prisms], colors)
+    for e, tri in zip(ents, tris):
+        e["triangles"] = [tri]
     w.write("/scene/obstacles", 0.0, fg.scene_update(ents), "foxglove.SceneUpdate")
 
 

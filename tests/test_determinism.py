@@ -30,8 +30,10 @@ from tests.conftest import load_refgen  # noqa: E402
 
 refgen = load_refgen()
 
-DECLARED_PLAN = ["/sutm/nominal", "/sutm/lc", "/sutm/tube", "/sutm/scan", "/scene/obstacles", "/scene/paths",
-                 "/scene/tube", "/tf", "/vehicle/pose"]
+DECLARED_PLAN = ["/sutm/nominal", "/sutm/lc", "/sutm/tube", "/sutm/scan", "/scene/paths", "/scene/tube"]
+# the scene of the plan the verdict is about (the replanned one, which depends on the seed) and the
+# buildings annotated with its clearances and the Monte Carlo fractions (format 3)
+VERDICT_PLAN = ["/tf", "/vehicle/pose", "/scene/ellipsoid", "/scene/obstacles"]
 MC = ["/sutm/mc/stats", "/sutm/mc/samples", "/sutm/mc/summary", "/scene/mc_samples"]
 REPLAN = ["/sutm/replan/iteration", "/sutm/replan/result", "/scene/replan", "/sutm/nominal_final",
           "/sutm/tube_final", "/sutm/scan_final", "/scene/tube_final", "/scene/paths_final"]
@@ -83,7 +85,8 @@ def test_other_seed_changes_only_the_monte_carlo(quad):
     result = diff_runs(quad["seed2"], quad["a"], max_report=1000, **EXACT)
     differ = set(result.different)
     assert set(MC) <= differ, result.report()
-    assert differ <= set(MC) | set(RECORDS_SEED), result.report()
+    # /scene/obstacles carries each building's Monte Carlo collision fraction as metadata
+    assert differ <= set(MC) | set(RECORDS_SEED) | {"/scene/obstacles"}, result.report()
     ra, rb = read_run(quad["seed2"]), read_run(quad["a"])
     for topic in DECLARED_PLAN:
         assert ra.topics[topic] == rb.topics[topic], f"{topic} depends on the seed"
@@ -107,8 +110,12 @@ def test_fresh_process_same_numbers(three, tmp_path):
     assert result.equal, result.report()
     ra, rb = read_run(fresh), read_run(three)
     volatile = {"/sutm/summary", "/sutm/replan/iteration", "/sutm/replan/result"}  # wall-clock `seconds`
-    for topic in set(DECLARED_PLAN + MC + REPLAN) - volatile:
+    for topic in set(DECLARED_PLAN + MC + REPLAN + VERDICT_PLAN) - volatile:
         assert ra.topics[topic] == rb.topics[topic], f"{topic}: not byte-identical in a fresh process"
+
+
+def ra_topics(path) -> list[str]:
+    return list(read_run(path).topics)
 
 
 def test_other_seed_also_replans_differently(three, tmp_path):
@@ -116,7 +123,8 @@ def test_other_seed_also_replans_differently(three, tmp_path):
     result = diff_runs(other, three, max_report=1000, **EXACT)
     differ = set(result.different)
     assert set(MC) <= differ and {"/sutm/replan/iteration", "/scene/replan"} <= differ, result.report()
-    assert differ <= set(MC) | set(REPLAN) | set(RECORDS_SEED), result.report()
+    iterations = {t for t in set(ra_topics(other)) | set(ra_topics(three)) if t.startswith("/scene/replan/m")}
+    assert differ <= set(MC) | set(REPLAN) | set(RECORDS_SEED) | set(VERDICT_PLAN) | iterations, result.report()
     ra, rb = read_run(other), read_run(three)
     for topic in DECLARED_PLAN:
         assert ra.topics[topic] == rb.topics[topic], f"{topic} depends on the seed"

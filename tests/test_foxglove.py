@@ -243,7 +243,7 @@ def check_run(path: Path, validate_jsonschema: bool) -> set[str]:
     for suffix in ("", "_final"):
         if f"/scene/tube{suffix}" not in run.topics:
             continue
-        samples = [json.loads(d) for _, d in run.topics[f"/sutm/tube{suffix}"]]
+        samples = tube_samples(run, f"/sutm/tube{suffix}")
         c2 = json.loads(run.topics[f"/sutm/scan{suffix}"][0][1])["c2"]
         (_, scene), = run.topics[f"/scene/tube{suffix}"]
         spheres = [s for e in json.loads(scene)["entities"] for s in e["spheres"]]
@@ -259,12 +259,96 @@ def check_run(path: Path, validate_jsonschema: bool) -> set[str]:
             P = c2 * np.array(tb["cov"]).reshape(3, 3)
             np.testing.assert_allclose(E, P, rtol=0, atol=1e-9 * max(np.abs(P).max(), 1e-300),
                                        err_msg=f"/scene/tube{suffix} sphere {k} is not the beta-ellipsoid")
-    # the vehicle frame follows the nominal: /tf translation = /vehicle/pose position
-    for (_, a), (_, b) in zip(run.topics["/tf"], run.topics["/vehicle/pose"]):
-        tf, pose = json.loads(a), json.loads(b)
-        assert (tf["parent_frame_id"], tf["child_frame_id"]) == (fg.WORLD, "vehicle")
-        assert pose["frame_id"] == fg.WORLD and tf["translation"] == pose["pose"]["position"]
+    if run_format(path) < 3:  # formats 1, 2: /tf and /vehicle/pose along the declared nominal
+        for (_, a), (_, b) in zip(run.topics["/tf"], run.topics["/vehicle/pose"]):
+            tf, pose = json.loads(a), json.loads(b)
+            assert (tf["parent_frame_id"], tf["child_frame_id"]) == (fg.WORLD, "vehicle")
+            assert pose["frame_id"] == fg.WORLD and tf["translation"] == pose["pose"]["position"]
+        return topics
+    check_verdict_plan_scene(run)
     return topics
+
+
+def run_format(path) -> int:
+    from sutm.pipeline.runfile import read_run as read_contents
+    return int(read_contents(path).format_version)
+
+
+def tube_samples(run, topic: str) -> list[dict]:
+    """Per-sample dicts of a tube topic in either layout (format 3: blocks of arrays)."""
+    out = []
+    for _, d in run.topics[topic]:
+        m = json.loads(d)
+        if isinstance(m["t"], list):
+            out += [{k: m[k][i] for k in m} for i in range(len(m["t"]))]
+        else:
+            out.append(m)
+    return out
+
+
+def nominal_positions(run, topic: str) -> dict[int, list[float]]:
+    """log time [ns] of each output time -> nominal position (format 3 blocks)."""
+    scen = json.loads(run.topics["/sutm/scenario"][0][1])
+    idx = scen["position_index"]
+    out = {}
+    for _, d in run.topics[topic]:
+        m = json.loads(d)
+        for t, x in zip(m["t"], m["state"]):
+            out[int(round(t * 1e9))] = [x[i] for i in idx]
+    return out
+
+
+def check_verdict_plan_scene(run) -> None:
+    """Format 3: /tf "vehicle" and /vehicle/pose follow the nominal of the plan the verdict is about
+    (/sutm/nominal_final when replanned), "vehicle_declared" the declared /sutm/nominal; the current
+    ellipsoid is that plan's tube; buildings carry their clearance and verdict as metadata;
+    planner iterations are at log time 0, not on the flight's timeline."""
+    replanned = "/sutm/nominal_final" in run.topics
+    verdict_nom = nominal_positions(run, "/sutm/nominal_final" if replanned else "/sutm/nominal")
+    declared_nom = nominal_positions(run, "/sutm/nominal")
+    frames: dict[str, list] = {}
+    for log_time, d in run.topics["/tf"]:
+        tf = json.loads(d)
+        assert tf["parent_frame_id"] == fg.WORLD
+        frames.setdefault(tf["child_frame_id"], []).append((log_time, tf))
+    assert set(frames) == ({"vehicle", "vehicle_declared"} if replanned else {"vehicle"})
+    for child, nom in (("vehicle", verdict_nom), ("vehicle_declared", declared_nom)):
+        for log_time, tf in frames.get(child, []):
+            assert [tf["translation"][a] for a in "xyz"] == nom[log_time], f"/tf {child} at {log_time} ns"
+        if child in frames:  # the whole flight: first and last output time
+            assert frames[child][0][0] == min(nom) and frames[child][-1][0] == max(nom)
+    poses = [(lt, json.loads(d)) for lt, d in run.topics["/vehicle/pose"]]
+    assert [lt for lt, _ in poses] == [lt for lt, _ in frames["vehicle"]]
+    for (_, pose), (_, tf) in zip(poses, frames["vehicle"]):
+        assert pose["frame_id"] == fg.WORLD and pose["pose"]["position"] == tf["translation"]
+    # the current ellipsoid: one entity, replaced at every checked time, the verdict plan's tube
+    tube = {int(round(s["t"] * 1e9)): s for s in tube_samples(run, "/sutm/tube_final" if replanned else "/sutm/tube")}
+    assert run.topics["/scene/ellipsoid"]
+    for log_time, d in run.topics["/scene/ellipsoid"]:
+        (ent,) = json.loads(d)["entities"]
+        (sphere,) = ent["spheres"]
+        assert ent["id"] == "ellipsoid/current"
+        s = tube[log_time]
+        assert [sphere["pose"]["position"][a] for a in "xyz"] == s["center"]
+        np.testing.assert_allclose([sphere["size"][a] for a in "xyz"], 2 * np.array(s["semi_axes"]), rtol=1e-15)
+    # buildings: name, verdict and clearance of the verdict's plan (and the declared plan's)
+    scan = json.loads(run.topics["/sutm/scan_final" if replanned else "/sutm/scan"][-1][1])
+    declared = json.loads(run.topics["/sutm/scan"][-1][1])
+    (_, d), = run.topics["/scene/obstacles"]
+    meta = {e["id"]: {kv["key"]: kv["value"] for kv in e["metadata"]} for e in json.loads(d)["entities"]}
+    for ob, dob in zip(scan["obstacles"], declared["obstacles"]):
+        m = meta[f"building/{ob['name']}"]
+        assert m["name"] == ob["name"] and float(m["clearance_m"]) == ob["clearance"]
+        assert m["verdict"] == ("clear" if ob["first_violation_t"] is None else "violated")
+        if replanned:
+            assert float(m["declared_clearance_m"]) == dob["clearance"]
+    # planner iterations: their own topics, all at log time 0
+    its = [t for t in run.topics if t.startswith("/scene/replan/m")]
+    if replanned:
+        ms = [json.loads(d)["m"] for _, d in run.topics["/sutm/replan/iteration"]]
+        assert sorted(its) == [f"/scene/replan/m{m:02d}" for m in ms]
+    for t in its + ["/sutm/replan/iteration", "/scene/replan"]:
+        assert all(lt == 0 for lt, _ in run.topics.get(t, [])), f"{t}: planner iterations on the flight timeline"
 
 
 @pytest.fixture(scope="module")
@@ -286,8 +370,25 @@ def test_stored_references_3d_topics(name):
     check_run(refgen.reference_path(name), validate_jsonschema=False)
 
 
+def test_replanned_run_tf_follows_the_final_nominal(fresh_run):
+    """Issue 15: in a replanned run /tf "vehicle" is the replanned plan's nominal, not the declared one."""
+    run = read_run(fresh_run)
+    assert "/sutm/nominal_final" in run.topics
+    final = nominal_positions(run, "/sutm/nominal_final")
+    declared = nominal_positions(run, "/sutm/nominal")
+    tf = [(lt, json.loads(d)) for lt, d in run.topics["/tf"]]
+    vehicle = [(lt, m) for lt, m in tf if m["child_frame_id"] == "vehicle"]
+    assert len(vehicle) == len(final)
+    for lt, m in vehicle:
+        assert [m["translation"][a] for a in "xyz"] == final[lt]
+    # the two plans differ somewhere: the test can tell which one /tf follows
+    common = set(final) & set(declared)
+    assert max(np.abs(np.subtract(final[t], declared[t])).max() for t in common) > 0.5
+
+
 def test_checks_catch_bad_messages():
-    good = fg.scene_update([fg.entity(1.5, "e", lines=[fg.line(np.zeros((4, 3)), (1, 0, 0, 1), line_type=2)])])
+    good = fg.to_plain(fg.scene_update([fg.entity(1.5, "e", lines=[fg.line(np.zeros((4, 3)), (1, 0, 0, 1),
+                                                                           line_type=2)])]))
     found: dict = {}
     check_message(good, "foxglove.SceneUpdate", "m", found)
     check_semantics("/scene/x", 0, good, found)

@@ -77,8 +77,10 @@ def test_one_percent_drag_change_fails_naming_topic_and_field(name, tmp_path, ca
     for topic in ("/sutm/nominal", "/sutm/lc", "/sutm/tube", "/sutm/mc/stats", "/scene/tube", "/tf"):
         assert topic in diff, report
         assert re.search(rf"^  (first|largest): +{re.escape(topic)}\[\d+\]\.\w+", report, re.M), report
-    assert re.search(r"^  first: +/sutm/lc\[\d+\]\.P\[\d+\]: \S+ vs \S+ \(abs \S+, rel \S+\)$", report, re.M), report
-    assert re.search(r"^  first: +/sutm/nominal\[\d+\]\.state\[\d+\]: ", report, re.M), report
+    # format 3: /sutm/lc[block].P_upper[sample in the block][upper-triangle index]
+    assert re.search(r"^  first: +/sutm/lc\[\d+\]\.P_upper\[\d+\]\[\d+\]: \S+ vs \S+ \(abs \S+, rel \S+\)$", report,
+                     re.M), report
+    assert re.search(r"^  first: +/sutm/nominal\[\d+\]\.state\[\d+\]\[\d+\]: ", report, re.M), report
     assert f"/sutm/lc: " in report and "first:" in report and "largest:" in report
     # the inputs as recorded did not change: only computed numbers differ
     assert "/sutm/scenario" not in diff and "attachment:scenario.yaml" not in diff
