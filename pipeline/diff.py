@@ -57,8 +57,10 @@ ziggurat draw falls the other side of a layer edge, an RRT* branch, a collision 
 principle flip across machines; then the report names the topic and path.
 
 Report: per differing topic the first difference in file order and the largest one (by its ratio
-to the tolerance), with the JSON path, e.g.
-    /sutm/lc[17].P[40]: 0.0012345 vs 0.0012346 (abs 1e-07, rel 8.1e-05)
+to the tolerance), with the JSON path, e.g. (format 3: message 0 holds samples 0-999 of the series)
+    /sutm/lc[0].P_upper[17][40]: 0.0012345 vs 0.0012346 (abs 1e-07, rel 8.1e-05)
+Files of different format versions (2 against 3) differ in their layout, so they compare as
+different: regenerate the reference.
 Exit codes of `diff_command`: 0 equal within tolerance, 1 different, 2 a file is unreadable,
 corrupt (a chunk, data-section or summary CRC), not a regular file, above the size cap, or not a
 sutm run of a known format version (one line on stderr, no traceback). Files are read through the

@@ -132,8 +132,6 @@ def points_raw(points) -> msgspec.Raw:
     a = np.asarray(points, dtype=float).reshape(-1, 3)
     if not len(a):
         return msgspec.Raw(b"[]")
-    if not np.all(np.isfinite(a)):
-        raise ValueError("Foxglove points must be finite")
     rows = _ENC.encode(a.tolist())[2:-2].split(b"],[")  # [[x,y,z],[x,y,z],...]
     return msgspec.Raw(b"[" + b",".join([_POINT % tuple(r.split(b",")) for r in rows]) + b"]")
 
@@ -150,12 +148,11 @@ def line(points: np.ndarray, rgba, thickness=2.0, line_type=0, scale_invariant=T
 
 
 def rows_json(values) -> list[bytes]:
-    """An (N, m) finite array as N byte strings "v1,v2,..,vm" (JSON numbers, shortest repr)."""
+    """An (N, m) array as N byte strings "v1,v2,..,vm" (JSON numbers, shortest repr; a non-finite
+    value, which the stages never pass on, would be null, as everywhere in the file)."""
     a = np.asarray(values, dtype=float)
     if not len(a):
         return []
-    if not np.all(np.isfinite(a)):
-        raise ValueError("Foxglove numbers must be finite")
     return _ENC.encode(a.reshape(len(a), -1).tolist())[2:-2].split(b"],[")
 
 

@@ -410,3 +410,48 @@ def test_checks_catch_bad_messages():
     fails(lambda m: m["entities"][0]["lines"][0].update(colour={}), "unknown")
     fails(lambda m: m["entities"][0]["lines"][0].update(type=3), "not in enum")
     fails(lambda m: m["entities"][0]["lines"][0]["points"][0].update(x=True), "not a JSON number")
+
+
+def test_viewer_reader_takes_both_layouts(tmp_path):
+    """viewer/mcap_reader.load_run gives the same arrays from one message per sample (formats 1, 2)
+    and from blocks of arrays (format 3; blocks of BLOCK samples, here split across messages)."""
+    from sutm.pipeline import record
+    from sutm.pipeline.mcap_io import RunWriter
+    from sutm.viewer.mcap_reader import load_run
+
+    rng = np.random.default_rng(3)
+    K = record.BLOCK + 7  # two blocks
+    t = np.arange(K) * 0.1
+    state = rng.standard_normal((K, 6))
+    desired = rng.standard_normal((K, 9))
+    sigma = rng.random((K, 3))
+    center, semi = rng.standard_normal((K, 3)), rng.random((K, 3))
+    quat = np.tile([1.0, 0.0, 0.0, 0.0], (K, 1))
+    viol = rng.random(K) < 0.3
+    scen = {"name": "x", "position_index": [0, 1, 2], "obstacles": []}
+    paths = {}
+    for layout in ("sample", "block"):
+        p = tmp_path / f"{layout}.mcap"
+        with RunWriter(p, staged=True) as w:
+            w.write("/sutm/scenario", 0.0, scen, "sutm.Scenario")
+            if layout == "sample":
+                for k in range(K):
+                    w.write("/sutm/nominal", t[k], {"t": t[k], "state": state[k], "desired": desired[k]})
+                    w.write("/sutm/lc", t[k], {"t": t[k], "P": np.eye(6).ravel(), "position_sigma": sigma[k]})
+                    w.write("/sutm/tube", t[k], {"t": t[k], "center": center[k], "semi_axes": semi[k],
+                                                 "quat_wxyz": quat[k], "cov": np.eye(3).ravel(),
+                                                 "violating": bool(viol[k])})
+            else:
+                record._blocks(w, "/sutm/nominal", "sutm.NominalSeries", t, state=state, desired=desired)
+                record._blocks(w, "/sutm/lc", "sutm.CovarianceSeries", t, P_upper=np.ones((K, 21)),
+                               position_sigma=sigma)
+                record._blocks(w, "/sutm/tube", "sutm.TubeSeries", t, center=center, semi_axes=semi,
+                               quat_wxyz=quat, cov=np.ones((K, 9)), violating=viol)
+        paths[layout] = p
+    a, b = load_run(paths["sample"]), load_run(paths["block"])
+    assert len(read_run(paths["block"]).topics["/sutm/nominal"]) == 2
+    for x, y in ((a.nominal, b.nominal), (a.lc, b.lc), (a.tube, b.tube)):
+        for f in x.__dataclass_fields__:
+            np.testing.assert_array_equal(getattr(x, f), getattr(y, f), err_msg=f)
+    np.testing.assert_array_equal(b.nominal.position, state[:, :3])
+    np.testing.assert_array_equal(b.tube.violating, viol)
