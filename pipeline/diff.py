@@ -16,7 +16,8 @@ Keys listed as ignored are skipped wherever they occur in that topic's messages:
 clock times or file paths, which differ from run to run by nature. In /sutm/summary, any string that
 names a file inside the run's own output directory (the directory of its `mcap` entry) is compared
 as `<run dir>/NAME`, so the location of the run does not matter but the files it wrote do.
-Orientations are compared as rotations: q and -q are one rotation (`orientation`, `rotation`,
+Foxglove metadata values ({"key", "value"} pairs) that are numbers written as text are compared
+as numbers. Orientations are compared as rotations: q and -q are one rotation (`orientation`, `rotation`,
 `quat_wxyz`), and the orientation of a tube ellipsoid (`quat_wxyz` beside `semi_axes`, or a sphere
 primitive's pose with its size) is compared through the ellipsoid matrix R diag(s^2) R^T -- within
 (nearly) equal semi-axes the eigenvectors are arbitrary, and round-off may turn them.
@@ -379,8 +380,25 @@ def _sphere_orientation_ok(a: dict, b: dict, parts: list, tol: Tolerance) -> boo
     return bool(_orientation_ok(np.array(qa, float), np.array(qb, float), np.array(sa) / 2, np.array(sb) / 2, tol))
 
 
+def _float_text(v) -> float | None:
+    try:
+        x = float(v)
+    except (TypeError, ValueError):
+        return None
+    return x if math.isfinite(x) else None
+
+
 def _compare(a, b, tol: Tolerance, prefix: str, parts: list, sink: _Sink) -> None:
     ta, tb = type(a), type(b)
+    if (ta is dict and tb is dict and a.keys() == b.keys() == {"key", "value"} and type(a["value"]) is str
+            and type(b["value"]) is str and a["key"] == b["key"]):
+        # Foxglove metadata KeyValuePair: a number written as text is compared as a number
+        x, y = _float_text(a["value"]), _float_text(b["value"])
+        if x is not None and y is not None:
+            parts.append("value")
+            _numbers(x, y, tol, prefix, parts, sink)
+            parts.pop()
+            return
     if ta is dict and tb is dict:
         key, aligned = _special_orientation(a, b, tol)
         skip = key if aligned is None else None

@@ -294,3 +294,16 @@ def test_tolerance_table():
     assert sdiff.tolerance_for("/sutm/tube_final") == sdiff.tolerance_for("/sutm/tube")
     assert sdiff.tolerance_for("/something/new") == sdiff.TIGHT
     assert sdiff.tolerance_for("/sutm/lc", rtol=0.1, atol=0.2) == sdiff.Tolerance(0.1, 0.2, frozenset())
+
+
+def test_metadata_numbers_compared_as_numbers():
+    """Foxglove KeyValuePair values holding numbers as text follow the numeric tolerance."""
+    sink_tol = sdiff.Tolerance(1e-9, 1e-9)
+    td = sdiff.TopicDiff("/scene/x", 1, 1, sink_tol)
+    sink = sdiff._Sink(td, 5)
+    kv = lambda v: {"key": "clearance_m", "value": v}  # noqa: E731
+    sdiff._compare(kv("3.070028383415173"), kv("3.070028383416169"), sink_tol, "m", [], sink)
+    assert td.n_differences == 0
+    sdiff._compare(kv("3.07"), kv("3.08"), sink_tol, "m", [], sink)
+    sdiff._compare(kv("violated"), kv("clear"), sink_tol, "m", [], sink)
+    assert td.n_differences == 2
