@@ -157,6 +157,7 @@ def _run_stages(prep: PreparedRun, writer: RunWriter, options: RunOptions, out: 
     verify_stages(prep, ev, writer, options, out)
     if out.replan is not None:
         record.replan(writer, prep, out.replan)
+    record.flight_scene(writer, prep, out)
     return out
 
 
@@ -415,6 +416,7 @@ def _run_into(prep: PreparedRun, options: RunOptions, outset, name: str) -> dict
             summary["verdict"] = "ERROR"
             summary["error"] = {"stage": exc.stage, "message": str(exc)}
             summary["verdict_reasons"] = [{"code": "stage_error", "message": f"a stage failed: {exc}"}]
+            record.flight_scene(writer, prep, out)  # what the earlier stages produced
             writer.write("/sutm/error", 0.0, summary["error"], "sutm.Error")
             record.summary(writer, summary)
             writer.close()

@@ -77,8 +77,10 @@ def test_one_percent_drag_change_fails_naming_topic_and_field(name, tmp_path, ca
     for topic in ("/sutm/nominal", "/sutm/lc", "/sutm/tube", "/sutm/mc/stats", "/scene/tube", "/tf"):
         assert topic in diff, report
         assert re.search(rf"^  (first|largest): +{re.escape(topic)}\[\d+\]\.\w+", report, re.M), report
-    assert re.search(r"^  first: +/sutm/lc\[\d+\]\.P\[\d+\]: \S+ vs \S+ \(abs \S+, rel \S+\)$", report, re.M), report
-    assert re.search(r"^  first: +/sutm/nominal\[\d+\]\.state\[\d+\]: ", report, re.M), report
+    # format 3: /sutm/lc[block].P_upper[sample in the block][upper-triangle index]
+    assert re.search(r"^  first: +/sutm/lc\[\d+\]\.P_upper\[\d+\]\[\d+\]: \S+ vs \S+ \(abs \S+, rel \S+\)$", report,
+                     re.M), report
+    assert re.search(r"^  first: +/sutm/nominal\[\d+\]\.state\[\d+\]\[\d+\]: ", report, re.M), report
     assert f"/sutm/lc: " in report and "first:" in report and "largest:" in report
     # the inputs as recorded did not change: only computed numbers differ
     assert "/sutm/scenario" not in diff and "attachment:scenario.yaml" not in diff
@@ -292,3 +294,16 @@ def test_tolerance_table():
     assert sdiff.tolerance_for("/sutm/tube_final") == sdiff.tolerance_for("/sutm/tube")
     assert sdiff.tolerance_for("/something/new") == sdiff.TIGHT
     assert sdiff.tolerance_for("/sutm/lc", rtol=0.1, atol=0.2) == sdiff.Tolerance(0.1, 0.2, frozenset())
+
+
+def test_metadata_numbers_compared_as_numbers():
+    """Foxglove KeyValuePair values holding numbers as text follow the numeric tolerance."""
+    sink_tol = sdiff.Tolerance(1e-9, 1e-9)
+    td = sdiff.TopicDiff("/scene/x", 1, 1, sink_tol)
+    sink = sdiff._Sink(td, 5)
+    kv = lambda v: {"key": "clearance_m", "value": v}  # noqa: E731
+    sdiff._compare(kv("3.070028383415173"), kv("3.070028383416169"), sink_tol, "m", [], sink)
+    assert td.n_differences == 0
+    sdiff._compare(kv("3.07"), kv("3.08"), sink_tol, "m", [], sink)
+    sdiff._compare(kv("violated"), kv("clear"), sink_tol, "m", [], sink)
+    assert td.n_differences == 2
