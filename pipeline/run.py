@@ -197,7 +197,8 @@ def verify_stages(prep: PreparedRun, ev: PlanEvaluator, writer: RunWriter, optio
     budget = risk_budget(s)
     runs = mc_runs(prep, options)
     hook = _progress_hook(options)
-    advance = hook.start("verify", runs if runs >= 2 else None, "runs")
+    fresh_mc = runs >= 2 and out.replan is not None and out.replan.final is not None  # else the declared MC is reused
+    advance = hook.start("verify", runs if fresh_mc else None, "runs")
     progress = advance
 
     def verify(result):

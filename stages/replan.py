@@ -241,6 +241,14 @@ class ReplanResult:
     info: dict = field(default_factory=dict)
 
 
+def _footprint_holds(footprint: np.ndarray, point) -> bool:
+    """`point` (x, y) [m] inside or on the convex footprint (either winding)."""
+    v = np.asarray(footprint, float)
+    e = np.roll(v, -1, axis=0) - v
+    cross = e[:, 0] * (point[1] - v[:, 1]) - e[:, 1] * (point[0] - v[:, 0])
+    return bool(np.all(cross >= 0) or np.all(cross <= 0))
+
+
 def relevant_obstacles(obstacles: ObstacleSet, altitude: float, half_band: float) -> np.ndarray:
     """Indices of obstacles whose [z_min, z_max] meets [altitude - half_band, altitude + half_band]."""
     return np.array([i for i, pr in enumerate(obstacles.prisms)
@@ -256,6 +264,13 @@ def replan(p: ReplanProblem, evaluator: Evaluator, build: Callable[[np.ndarray],
     t_start = time.perf_counter()
     cfg = p.settings
     idx = relevant_obstacles(obstacles, p.altitude, vertical_half_band)
+    # A building that enters the planner only through the tube's vertical extent (its roof just below
+    # the altitude, or its base just above) and whose footprint holds the start or goal cannot be
+    # planned around in 2-D: leave it to the final 3-D re-check against every obstacle, which
+    # reports the plan UNSAFE if the tube really meets it (never a false SAFE).
+    idx = np.array([i for i in idx if obstacles.prisms[i].z_min <= p.altitude <= obstacles.prisms[i].z_max
+                    or not (_footprint_holds(obstacles.prisms[i].footprint, p.start)
+                            or _footprint_holds(obstacles.prisms[i].footprint, p.goal))], dtype=int)
     prisms: tuple[Prism, ...] = tuple(obstacles.prisms[i] for i in idx)
     planner_set = ObstacleSet(prisms=prisms)
     (x0, x1), (y0, y1) = p.bounds

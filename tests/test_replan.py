@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 
 import numpy as np
@@ -311,3 +312,22 @@ def test_fake_evaluator_no_path_is_unsafe_without_a_plan():
     res = fake_replan(ev, obstacles=ObstacleSet(prisms=(wall,)))
     assert res.final is None and not res.safe and res.reason == "no path around the buffered obstacles"
     assert ev.calls == 0
+
+
+def test_start_above_a_low_roof_inside_the_tube_band_is_not_a_fault(tmp_path):
+    """A pad whose roof is just below the flight altitude, under the start: it meets the tube's
+    vertical band, so the 2-D planner would see a footprint holding its own start (formerly exit 3,
+    'start or goal lies inside buffered obstacle(s)'). It is left to the final 3-D re-check, which
+    gives an honest verdict on the plan, never a fault."""
+    data = yaml.safe_load((SCENARIOS / "paper_three_obstacles.yaml").read_text())
+    start = data["plan"]["waypoints"][0]
+    alt = float(data["plan"]["altitude"])
+    data["obstacles"].append({"name": "pad", "box": {"center": [start[0], start[1]], "size": [6.0, 6.0]},
+                              "base": 0.0, "top": alt - 0.5})
+    path = tmp_path / "pad.yaml"
+    path.write_text(yaml.safe_dump(data))
+    res = CliRunner().invoke(app, ["run", str(path), "--out", str(tmp_path / "o"), "--no-mc", "-q"])
+    assert res.exit_code == 0, res.output
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert summary["verdict"] in ("UNSAFE", "UNVERIFIED")
+    assert summary["declared_plan_verdict"] == "UNSAFE"

@@ -30,8 +30,11 @@ def test_run_writes_every_stage_output(quad_prep, tmp_path):
     assert json.loads((tmp_path / "summary.json").read_text()) == json.loads(json.dumps(summary))
     topics = read_topics(mcap_path)
     K = quad_prep.grid.n_out
-    for topic in ("/sutm/nominal", "/sutm/lc", "/tf", "/vehicle/pose"):
+    for topic in ("/tf", "/vehicle/pose"):  # one message per output time (format 3: <= 3,000 of them)
         assert len(topics[topic]) == K + 1, topic
+    for topic in ("/sutm/nominal", "/sutm/lc"):  # time series: arrays in blocks, every output time once
+        t = np.concatenate([m[2]["t"] for m in topics[topic]])
+        assert len(t) == K + 1 and np.allclose(t, quad_prep.grid.t_out, rtol=0, atol=1e-9), topic
     assert topics["/tf"][0][0] == "foxglove.FrameTransform"
     assert topics["/scene/obstacles"][0][0] == "foxglove.SceneUpdate"
     scn = topics["/sutm/scenario"][0][2]
@@ -39,12 +42,17 @@ def test_run_writes_every_stage_output(quad_prep, tmp_path):
     # full numeric data round-trips exactly
     nominal = simulate_nominal(quad_prep.model, quad_prep.params, quad_prep.desired, quad_prep.grid)
     lc = propagate_covariance(quad_prep.model, quad_prep.params, nominal, quad_prep.P0)
-    P = np.array([m[2]["P"] for m in topics["/sutm/lc"]]).reshape(lc.P.shape)
+    n = quad_prep.model.n_state
+    iu = np.triu_indices(n)
+    P_upper = np.concatenate([np.asarray(m[2]["P_upper"], float) for m in topics["/sutm/lc"]])
+    P = np.zeros((len(P_upper), n, n))
+    P[:, iu[0], iu[1]] = P_upper
+    P[:, iu[1], iu[0]] = P_upper  # the upper triangle, row by row, of a symmetric P
     assert np.array_equal(P, lc.P)
-    x = np.array([m[2]["state"] for m in topics["/sutm/nominal"]])
+    x = np.concatenate([np.asarray(m[2]["state"], float) for m in topics["/sutm/nominal"]])
     assert np.array_equal(x, nominal.x)
-    times = [m[1] for m in topics["/sutm/lc"]]
-    assert times == sorted(times) and times[-1] == int(round(lc.t[-1] * 1e9))
+    times = [m[1] for m in topics["/sutm/lc"]]  # a block's log time is its first sample's
+    assert times == sorted(times) and times[0] == 0
     assert summary["figures"]["final_position_sigma_m"]["x"] > 0
 
 
@@ -67,6 +75,7 @@ def test_monte_carlo_run_writes_figure_and_statistics(fw_prep, tmp_path):
     png = tmp_path / "paper_fixedwing_mc_vs_lc.png"
     assert png.exists() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     topics = read_topics(tmp_path / "paper_fixedwing.mcap")
-    assert len(topics["/sutm/mc/stats"]) == fw_prep.grid.n_out + 1
+    t = np.concatenate([m[2]["t"] for m in topics["/sutm/mc/stats"]])
+    assert len(t) == fw_prep.grid.n_out + 1 and np.allclose(t, fw_prep.grid.t_out, rtol=0, atol=1e-9)
     mc = summary["monte_carlo"]
     assert mc["runs"] == 300 and {c["channel"] for c in mc["channels"]} >= {"x", "y", "z"}

@@ -127,7 +127,7 @@ def test_a_run_into_a_pipe_prints_plain_stage_lines_and_no_control_characters(tm
         assert not re.search(r"[\x00-\x08\x0b-\x1f\x7f]", stream), repr(stream)  # no \r, no escapes
     assert re.search(r"^sutm: stage mc: 20 runs in [0-9.]+ (µs|ms|s|min)", p.stderr, re.M), p.stderr
     assert re.search(r"^sutm: stage nominal: [0-9.]+ (µs|ms|s)$", p.stderr, re.M), p.stderr
-    assert re.search(r"^\s+VERDICT\s+SAFE \(the declared plan\)$", p.stdout, re.M), p.stdout
+    assert re.search(r"^\s+VERDICT\s+UNVERIFIED \(the declared plan\)$", p.stdout, re.M), p.stdout  # 20 MC runs bound nothing
     assert str(out / "paper_quadrotor.mcap") in p.stdout and str(out / "summary.json") in p.stdout
 
 
