@@ -21,7 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from .geodesy import LocalFrame
 from .geojson import MAX_DISTANCE, MAX_PIECES, GeoJSONError, as_obstacles, load_buildings
-from .intent import parse_rfc3339
+from .intent import _finite, parse_rfc3339
 
 UtmInputError = GeoJSONError      # FILE: FIELD: message
 
@@ -98,15 +98,6 @@ def _key(parent: str, k) -> str:
 def _fail(label, field, msg):
     raise UtmInputError(label, field, msg)
 
-
-def _finite(x) -> bool:
-    """A real number (not bool) that converts to a finite float (huge ints do not)."""
-    if not isinstance(x, (int, float)) or isinstance(x, bool):
-        return False
-    try:
-        return math.isfinite(float(x))
-    except OverflowError:
-        return False
 
 
 def _origin(data: dict, label: str) -> Origin:
