@@ -60,6 +60,7 @@ import numpy as np
 from numba.core import types
 from numba.extending import overload
 
+from .lc import LCResult
 from .models import VehicleModel, model_eval, model_tag
 from .nominal import NominalResult
 
@@ -94,24 +95,12 @@ class SigmaPointSettings:
 
 
 @dataclass(frozen=True)
-class SigmaPointResult:
-    """Propagated mean and covariance on the LC output grid.
+class SigmaPointResult(LCResult):
+    """Propagated mean and covariance on the LC output grid: an LCResult (t (K+1,) [s], P (K+1, n, n)
+    [state units^2], position_index, position_cov) plus x (K+1, n), the propagated mean E[X]
+    (centre the tube here, not on the nominal). compare_with_lc accepts it as it is."""
 
-    t (K+1,) [s]; x (K+1, n) propagated mean E[X] (centre the tube here, not on the nominal);
-    P (K+1, n, n) covariance [state units^2]; position_index: where position lives in X.
-    Field-compatible with LCResult (t, P, position_cov), so compare_with_lc accepts it.
-    """
-
-    t: np.ndarray
-    x: np.ndarray
-    P: np.ndarray
-    position_index: tuple[int, int, int]
-
-    @property
-    def position_cov(self) -> np.ndarray:
-        """(K+1, 3, 3) position covariance [m^2]."""
-        i = np.asarray(self.position_index)
-        return self.P[:, i[:, None], i[None, :]]
+    x: np.ndarray = None
 
     @property
     def position_mean(self) -> np.ndarray:
