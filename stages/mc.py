@@ -66,7 +66,7 @@ import numpy as np
 
 from .geometry import ObstacleSet, pack_halfspaces
 from .lc import LCResult
-from .models import VehicleModel, model_eval
+from .models import VehicleModel, model_eval_inline
 from .nominal import NominalResult
 from .rng import ZIG_FI, ZIG_KI, ZIG_WI, fill_normals, seed_state, stream_key
 
@@ -201,7 +201,7 @@ def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first
                             x[a] = X[q, a]
                         for j in range(nw):
                             nn[j] = Z[q, s * nw + j] * inv_sqrt_dt
-                        model_eval(model_id, x, ref, nn, p, xdot, False, dummy, dummy, dummy)
+                        model_eval_inline(model_id, x, ref, nn, p, xdot, False, dummy, dummy, dummy)
                         for a in range(n):
                             x[a] += dt * xdot[a]
                             X[q, a] = x[a]

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
-from .models import VehicleModel, model_eval
+from .models import VehicleModel, model_eval_inline
 from .trajectory import DesiredTrajectory, reference_at
 
 
@@ -80,14 +80,12 @@ def rk4_nominal_kernel(model_id, x0, traj_start, traj_vb, traj_ct, traj_dv, traj
     m = (x_out.shape[0] - 1) * keep_every
     zero_n = np.zeros(n_noise)
     dummy = np.empty((1, 1))
-    k1 = np.empty(nx)
-    k2 = np.empty(nx)
-    k3 = np.empty(nx)
-    k4 = np.empty(nx)
+    kst = np.empty((4, nx))  # the RK4 stage derivatives k1..k4
     xs = np.empty(nx)
-    r0 = np.empty(nref)
-    r1 = np.empty(nref)
-    r2 = np.empty(nref)
+    rr = np.empty((3, nref))  # the reference at t, t + dt/2, t + dt
+    r0 = rr[0]
+    r1 = rr[1]
+    r2 = rr[2]
     x = x0.copy()
     reference_at(traj_start, traj_vb, traj_ct, traj_dv, traj_w, traj_n, 0.0, r0)
     x_out[0, :] = x
@@ -96,18 +94,19 @@ def rk4_nominal_kernel(model_id, x0, traj_start, traj_vb, traj_ct, traj_dv, traj
         t = i * dt
         reference_at(traj_start, traj_vb, traj_ct, traj_dv, traj_w, traj_n, t + 0.5 * dt, r1)
         reference_at(traj_start, traj_vb, traj_ct, traj_dv, traj_w, traj_n, t + dt, r2)
-        model_eval(model_id, x, r0, zero_n, p, k1, False, dummy, dummy, dummy)
+        # one call site of the (inlined) model for the four stages: x + c_s dt k_{s-1}, c = 0, 1/2, 1/2, 1
+        for s in range(4):
+            if s == 0:
+                for j in range(nx):
+                    xs[j] = x[j]
+            else:
+                c = dt if s == 3 else 0.5 * dt
+                for j in range(nx):
+                    xs[j] = x[j] + c * kst[s - 1, j]
+            ri = 0 if s == 0 else (2 if s == 3 else 1)
+            model_eval_inline(model_id, xs, rr[ri], zero_n, p, kst[s], False, dummy, dummy, dummy)
         for j in range(nx):
-            xs[j] = x[j] + 0.5 * dt * k1[j]
-        model_eval(model_id, xs, r1, zero_n, p, k2, False, dummy, dummy, dummy)
-        for j in range(nx):
-            xs[j] = x[j] + 0.5 * dt * k2[j]
-        model_eval(model_id, xs, r1, zero_n, p, k3, False, dummy, dummy, dummy)
-        for j in range(nx):
-            xs[j] = x[j] + dt * k3[j]
-        model_eval(model_id, xs, r2, zero_n, p, k4, False, dummy, dummy, dummy)
-        for j in range(nx):
-            x[j] += dt / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+            x[j] += dt / 6.0 * (kst[0, j] + 2.0 * kst[1, j] + 2.0 * kst[2, j] + kst[3, j])
         for j in range(nref):
             r0[j] = r2[j]
         if (i + 1) % keep_every == 0:

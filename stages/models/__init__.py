@@ -37,8 +37,21 @@ def model_eval(model, x, ref, n, p, xdot, want_jac, A, B, work):
     _model_eval_py(model, x, ref, n, p, xdot, want_jac, A, B, work)
 
 
-@overload(model_eval)
-def _model_eval_overload(model, x, ref, n, p, xdot, want_jac, A, B, work):
+def model_eval_inline(model, x, ref, n, p, xdot, want_jac, A, B, work):
+    """`model_eval`, inlined into the calling kernel's IR (numba `inline="always"`).
+
+    For the hot loops that evaluate f once per run per step (the Monte Carlo, the nominal): a
+    compiled call passes ~10 arrays (a struct and reference-count updates each) and keeps
+    `want_jac` a runtime value, which measured 2.5x the Monte Carlo's cost per run-step; inlined,
+    the call disappears and the Jacobian branch folds away. Inlining costs compile time at every
+    call site, so each such kernel has exactly one call site and LC and the sigma point (whose
+    per-step cost is the matrix algebra, not the call) keep `model_eval`."""
+    _model_eval_py(model, x, ref, n, p, xdot, want_jac, A, B, work)
+
+
+def _model_eval_impl(model):
+    """The compiled body for `model`'s numba type: its tag (that model's `evaluate` only) or an
+    integer id (one runtime branch per registered model)."""
     if isinstance(model, types.UniTuple) and model.count - TAG_OFFSET in _EVALUATE:
         ev = _EVALUATE[model.count - TAG_OFFSET]
 
@@ -53,6 +66,16 @@ def _model_eval_overload(model, x, ref, n, p, xdot, want_jac, A, B, work):
                 fixedwing.evaluate(x, ref, n, p, xdot, want_jac, A, B, work)
         return impl_id
     return None
+
+
+@overload(model_eval)
+def _model_eval_overload(model, x, ref, n, p, xdot, want_jac, A, B, work):
+    return _model_eval_impl(model)
+
+
+@overload(model_eval_inline, inline="always")
+def _model_eval_inline_overload(model, x, ref, n, p, xdot, want_jac, A, B, work):
+    return _model_eval_impl(model)
 
 
 @nb.njit(cache=True)
@@ -93,4 +116,4 @@ FIXED_WING_MODEL = fixedwing.MODEL
 QUADROTOR = quadrotor.MODEL_ID
 FIXED_WING = fixedwing.MODEL_ID
 
-__all__ = ["MODELS", "N_REF", "TAG_OFFSET", "VehicleModel", "model_eval", "model_tag", "QUADROTOR_MODEL", "FIXED_WING_MODEL"]
+__all__ = ["MODELS", "N_REF", "TAG_OFFSET", "VehicleModel", "model_eval", "model_eval_inline", "model_tag", "QUADROTOR_MODEL", "FIXED_WING_MODEL"]
