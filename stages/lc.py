@@ -1,13 +1,15 @@
 """Stage `lc`: linear covariance propagation along the nominal trajectory (paper section 3.1).
 
-Solves the Lyapunov differential equation P' = A P + P A^T + B_n B_n^T, A = df/dX and
-B_n = df/dn at the nominal (noise-free) trajectory, with classical RK4 at the output step lc_dt.
-The RK4 stage times t, t + h/2, t + h lie on the nominal's fine grid, so A and B_n are evaluated
-exactly there, as the recursion reaches them (two Jacobians per step, the end one reused). A
-single plan runs serially (parallel regions stall for a scheduler slice on a loaded machine);
-batches run in parallel over plans. A P is formed with the
-zero pattern of A skipped (A is sparse for both models) and A P + P A^T = M + M^T keeps P exactly
-symmetric. Units: P in the state's units squared (m^2 for the position block).
+Propagates the covariance of the Lyapunov differential equation P' = A P + P A^T + B_n B_n^T,
+A = df/dX and B_n = df/dn at the nominal (noise-free) trajectory, in its discrete form
+P+ = Phi P Phi^T + Q_d per output step lc_dt (`_lc_step`): a congruence plus a Gram matrix, so P
+stays symmetric positive semidefinite by construction (RK4 on the differential equation does
+not). A and B_n are evaluated exactly at t, t + h/2, t + h on the nominal's fine grid, as the
+recursion reaches them (two Jacobians per step, the end one reused). A single plan runs serially
+(parallel regions stall for a scheduler slice on a loaded machine); batches run in parallel over
+plans. The products skip the zero pattern of A and of Phi (sparse for both models) and run
+along contiguous rows (vectorized without reassociating any sum, so the result is independent of
+the SIMD width). Units: P in the state's units squared (m^2 for the position block).
 """
 
 from __future__ import annotations
@@ -78,29 +80,34 @@ def _linearize_at(model_id, x, ref, p, A, Bn, nz_cols, nz_count, xdot, zero_n, w
 
 @nb.njit(cache=True)
 def _sp_mul(A, nz_cols, nz_count, X, out):
-    """out = A X (X (n, m)) using the nonzero columns of each row of A (register accumulation:
-    out must not alias X)."""
+    """out = A X (X (n, m)) using the nonzero columns of each row of A; out must not alias X.
+
+    Row-axpy order (out[i, :] += A[i, k] X[k, :] over the nonzero k in order): the innermost loop
+    runs along contiguous rows, so LLVM vectorizes it without reassociating any sum (each
+    out[i, j] still accumulates its terms in the order of k)."""
     m = X.shape[1]
     for i in range(A.shape[0]):
         c = nz_count[i]
         for j in range(m):
-            acc = 0.0
-            for q in range(c):
-                k = nz_cols[i, q]
-                acc += A[i, k] * X[k, j]
-            out[i, j] = acc
+            out[i, j] = 0.0
+        for q in range(c):
+            k = nz_cols[i, q]
+            a = A[i, k]
+            for j in range(m):
+                out[i, j] += a * X[k, j]
 
 
 @nb.njit(cache=True)
 def _mul(A, X, out):
-    """out = A X, dense (A (n, n), X (n, m); out must not alias X)."""
+    """out = A X, dense (A (n, n), X (n, m); out must not alias X); row-axpy order as `_sp_mul`."""
     m = X.shape[1]
     for i in range(A.shape[0]):
         for j in range(m):
-            acc = 0.0
-            for k in range(A.shape[1]):
-                acc += A[i, k] * X[k, j]
-            out[i, j] = acc
+            out[i, j] = 0.0
+        for k in range(A.shape[1]):
+            a = A[i, k]
+            for j in range(m):
+                out[i, j] += a * X[k, j]
 
 
 @nb.njit(cache=True)
@@ -164,7 +171,7 @@ def _interp(A0, A1, A2, l0, l1, l2, out):
 
 @nb.njit(cache=True)
 def _lc_step(A0, c0, n0, B0, A1, c1, n1, B1, A2, c2, n2, B2, P, h, split, Phi, Phi1, Phi2, K, T, M, Aq, cq,
-             nq, G0, G1, F, Z, L1):
+             nq, G0, G1, F, Z, L1, Q, FT):
     """P <- Phi P Phi^T + Q_d over one step h (in place); see the module docstring.
 
     Phi: classical RK4 of X' = A X over the step with A at t, t + h/2, t + h (A0, A1, A2); if
@@ -187,7 +194,8 @@ def _lc_step(A0, c0, n0, B0, A1, c1, n1, B1, A2, c2, n2, B2, P, h, split, Phi, P
         _interp(A0, A1, A2, -0.125, 0.75, 0.375, Aq)  # A(t + 3h/4)
         _nz_pattern(Aq, cq, nq)
         _rk4_transition(A1, c1, n1, Aq, cq, nq, A2, c2, n2, 0.5 * h, Phi2, K, T)
-        _mul(Phi2, Phi1, Phi)
+        _nz_pattern(Phi2, cq, nq)
+        _sp_mul(Phi2, cq, nq, Phi1, Phi)
         _mul_sparse_right(Phi2, B1, G1)
     else:
         _rk4_transition(A0, c0, n0, A1, c1, n1, A2, c2, n2, h, Phi, K, T)
@@ -223,11 +231,16 @@ def _lc_step(A0, c0, n0, B0, A1, c1, n1, B1, A2, c2, n2, B2, P, h, split, Phi, P
             F[i, r] = _W_L00 * g0 + _W_L10 * g1 + _W_L20 * g2
             F[i, m + r] = _W_L11 * g1 + _W_L21 * g2
             F[i, 2 * m + r] = _W_L22 * g2
-    _mul(Phi, P, M)  # M = Phi P; then P = M Phi^T (upper triangle, mirrored) + Q_d
+    # M = Phi P; then P = M Phi^T (upper triangle, mirrored) + Q_d, both over the nonzero columns
+    # of Phi's rows (decoupled channels and the gust filters leave Phi sparse: 33 of 81 entries for
+    # the quadrotor, 135 of 196 for the fixed-wing). Skipping exact zeros changes no sum.
+    _nz_pattern(Phi, cq, nq)
+    _sp_mul(Phi, cq, nq, P, M)
     for i in range(n):
         for j in range(i, n):
             acc = 0.0
-            for k in range(n):
+            for q in range(nq[j]):
+                k = cq[j, q]
                 acc += M[i, k] * Phi[j, k]
             qd = 0.0
             for c in range(3 * m):
@@ -276,6 +289,8 @@ def lc_plan_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, n_noise, work_
     F = np.empty((n, 3 * m))
     Z = np.empty((n, m))
     L1 = np.empty((n, m))
+    Q = np.empty((n, n))
+    FT = np.empty((3 * m, n))
     r0 = _linearize_at(model_id, x_half[0], ref_half[0], p, A0, B0, c0, n0, xdot, zero_n, work)
     for k in range(K + 1):
         if full:
@@ -291,7 +306,7 @@ def lc_plan_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, n_noise, work_
         r2 = _linearize_at(model_id, x_half[i0 + 2], ref_half[i0 + 2], p, A2, B2, c2, n2, xdot, zero_n, work)
         split = h * max(r0, r1, r2) > SPLIT_RATE
         _lc_step(A0, c0, n0, B0, A1, c1, n1, B1, A2, c2, n2, B2, P, h, split, Phi, Phi1, Phi2, Kb, T, M, Aq,
-                 cq, nq, G0, G1, F, Z, L1)
+                 cq, nq, G0, G1, F, Z, L1, Q, FT)
         r0 = r2
         A0, A2 = A2, A0
         B0, B2 = B2, B0
