@@ -20,6 +20,8 @@ import math
 
 import numba as nb
 import numpy as np
+from numba.core import cgutils, types
+from numba.extending import intrinsic
 
 from .models import VehicleModel, model_eval
 from .nominal import NominalResult
@@ -171,7 +173,7 @@ def _interp(A0, A1, A2, l0, l1, l2, out):
 
 @nb.njit(cache=True)
 def _lc_step(A0, c0, n0, B0, A1, c1, n1, B1, A2, c2, n2, B2, P, h, split, Phi, Phi1, Phi2, K, T, M, Aq, cq,
-             nq, G0, G1, F, Z, L1, Q, FT):
+             nq, G0, G1, Z, L1, Q, FT):
     """P <- Phi P Phi^T + Q_d over one step h (in place); see the module docstring.
 
     Phi: classical RK4 of X' = A X over the step with A at t, t + h/2, t + h (A0, A1, A2); if
@@ -222,15 +224,27 @@ def _lc_step(A0, c0, n0, B0, A1, c1, n1, B1, A2, c2, n2, B2, P, h, split, Phi, P
             for r in range(m):
                 G1[i, r] += h / 12.0 * L1[i, r]
     _mul_sparse_right(Phi, B0, G0)
-    # Q_d = h F F^T with F = [G0 G1 B2] (L x I), W = L L^T (Cholesky): a Gram matrix
+    # Q_d = h F F^T with F = [G0 G1 B2] (L x I), W = L L^T (Cholesky): a Gram matrix, accumulated
+    # as the outer products of F's columns over their nonzero entries (the noise drives a few
+    # states: the quadrotor's F has 3 nonzeros per column). FT[c, :] is column c of F.
     for i in range(n):
         for r in range(m):
             g0 = G0[i, r]
             g1 = G1[i, r]
             g2 = B2[i, r]
-            F[i, r] = _W_L00 * g0 + _W_L10 * g1 + _W_L20 * g2
-            F[i, m + r] = _W_L11 * g1 + _W_L21 * g2
-            F[i, 2 * m + r] = _W_L22 * g2
+            FT[r, i] = _W_L00 * g0 + _W_L10 * g1 + _W_L20 * g2
+            FT[m + r, i] = _W_L11 * g1 + _W_L21 * g2
+            FT[2 * m + r, i] = _W_L22 * g2
+        for j in range(i, n):
+            Q[i, j] = 0.0
+    for c in range(3 * m):
+        for a in range(n):
+            fa = FT[c, a]
+            if fa != 0.0:
+                for b in range(a, n):
+                    fb = FT[c, b]
+                    if fb != 0.0:
+                        Q[a, b] += fa * fb
     # M = Phi P; then P = M Phi^T (upper triangle, mirrored) + Q_d, both over the nonzero columns
     # of Phi's rows (decoupled channels and the gust filters leave Phi sparse: 33 of 81 entries for
     # the quadrotor, 135 of 196 for the fixed-wing). Skipping exact zeros changes no sum.
@@ -242,12 +256,60 @@ def _lc_step(A0, c0, n0, B0, A1, c1, n1, B1, A2, c2, n2, B2, P, h, split, Phi, P
             for q in range(nq[j]):
                 k = cq[j, q]
                 acc += M[i, k] * Phi[j, k]
-            qd = 0.0
-            for c in range(3 * m):
-                qd += F[i, c] * F[j, c]
-            v = acc + h * qd
+            v = acc + h * Q[i, j]
             P[i, j] = v
             P[j, i] = v
+
+
+@intrinsic
+def _voidptr(typingctx, addr):
+    """The integer address `addr` as a void pointer (for `nb.carray`)."""
+    if not isinstance(addr, types.Integer):
+        return None
+
+    def codegen(context, builder, signature, args):
+        return builder.inttoptr(args[0], cgutils.voidptr_t)
+    return types.voidptr(addr), codegen
+
+
+@nb.njit(cache=True)
+def _pad(size):
+    """size rounded up to 8 elements (64-byte aligned views)."""
+    return (size + 7) // 8 * 8
+
+
+@nb.njit(cache=True)
+def _unmanaged_f(block, offset, rows, cols):
+    """(rows, cols) float64 view of block[offset:] without a meminfo: passing it to a compiled
+    function costs no atomic reference count. The caller keeps `block` alive while it is used."""
+    return nb.carray(_voidptr(block.ctypes.data + 8 * offset), (rows, cols), np.float64)
+
+
+@nb.njit(cache=True)
+def _unmanaged_i(block, offset, rows, cols):
+    """(rows, cols) int32 view of block[offset:] without a meminfo (see `_unmanaged_f`)."""
+    return nb.carray(_voidptr(block.ctypes.data + 4 * offset), (rows, cols), np.int32)
+
+
+@nb.njit(cache=True)
+def _unmanaged_f1(block, offset, size):
+    """(size,) float64 view of block[offset:] without a meminfo (see `_unmanaged_f`)."""
+    return nb.carray(_voidptr(block.ctypes.data + 8 * offset), (size,), np.float64)
+
+
+@nb.njit(cache=True)
+def _unmanaged_i1(block, offset, size):
+    """(size,) int32 view of block[offset:] without a meminfo (see `_unmanaged_f`)."""
+    return nb.carray(_voidptr(block.ctypes.data + 4 * offset), (size,), np.int32)
+
+
+@nb.njit(cache=True)
+def _sample(x_half, ref_half, i, xs, rs):
+    """xs, rs = x_half[i], ref_half[i] by element (no view, so no reference count)."""
+    for j in range(xs.shape[0]):
+        xs[j] = x_half[i, j]
+    for j in range(rs.shape[0]):
+        rs[j] = ref_half[i, j]
 
 
 @nb.njit(cache=True)
@@ -259,42 +321,77 @@ def lc_plan_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, n_noise, work_
     n = P0.shape[0]
     m = n_noise
     K = (x_half.shape[0] - 1) // 2
-    P = P0.copy()
-    xdot = np.empty(n)
-    zero_n = np.zeros(m)
-    work = np.empty((work_rows, work_cols))
-    A0 = np.empty((n, n))
-    A1 = np.empty((n, n))
-    A2 = np.empty((n, n))
-    B0 = np.empty((n, m))
-    B1 = np.empty((n, m))
-    B2 = np.empty((n, m))
-    c0 = np.empty((n, n), dtype=np.int32)
-    c1 = np.empty((n, n), dtype=np.int32)
-    c2 = np.empty((n, n), dtype=np.int32)
-    n0 = np.empty(n, dtype=np.int32)
-    n1 = np.empty(n, dtype=np.int32)
-    n2 = np.empty(n, dtype=np.int32)
-    Phi = np.empty((n, n))
-    Phi1 = np.empty((n, n))
-    Phi2 = np.empty((n, n))
-    Kb = np.empty((n, n))
-    T = np.empty((n, n))
-    M = np.empty((n, n))
-    Aq = np.empty((n, n))
-    cq = np.empty((n, n), dtype=np.int32)
-    nq = np.empty(n, dtype=np.int32)
-    G0 = np.empty((n, m))
-    G1 = np.empty((n, m))
-    F = np.empty((n, 3 * m))
-    Z = np.empty((n, m))
-    L1 = np.empty((n, m))
-    Q = np.empty((n, n))
-    FT = np.empty((3 * m, n))
-    r0 = _linearize_at(model_id, x_half[0], ref_half[0], p, A0, B0, c0, n0, xdot, zero_n, work)
+    nr = ref_half.shape[1]
+    np_ = p.shape[0]
+    # Every array the per-step helpers take is a view of one float block and one int32 block
+    # without a meminfo (`_unmanaged_f`): a compiled call increments and decrements the
+    # reference count of each managed array it is passed (two atomic operations each), and the
+    # helpers take ~100 arrays per step -- measured a third of the quadrotor LC's time. `fblock`
+    # and `iblock` stay alive for the whole kernel. The parameters, P and the nominal samples are
+    # copied into it for the same reason.
+    nn = _pad(n * n)
+    nm = _pad(n * m)
+    fblock = np.empty(12 * nn + 7 * nm + _pad(3 * m * n) + _pad(work_rows * work_cols)
+                      + 3 * _pad(n) + 2 * _pad(nr) + _pad(m) + _pad(np_))
+    iblock = np.empty(4 * nn + 4 * _pad(n), dtype=np.int32)
+    fo = 0
+    P = _unmanaged_f(fblock, fo, n, n)
+    A0 = _unmanaged_f(fblock, fo + nn, n, n)
+    A1 = _unmanaged_f(fblock, fo + 2 * nn, n, n)
+    A2 = _unmanaged_f(fblock, fo + 3 * nn, n, n)
+    Phi = _unmanaged_f(fblock, fo + 4 * nn, n, n)
+    Phi1 = _unmanaged_f(fblock, fo + 5 * nn, n, n)
+    Phi2 = _unmanaged_f(fblock, fo + 6 * nn, n, n)
+    Kb = _unmanaged_f(fblock, fo + 7 * nn, n, n)
+    T = _unmanaged_f(fblock, fo + 8 * nn, n, n)
+    M = _unmanaged_f(fblock, fo + 9 * nn, n, n)
+    Aq = _unmanaged_f(fblock, fo + 10 * nn, n, n)
+    Q = _unmanaged_f(fblock, fo + 11 * nn, n, n)
+    fo += 12 * nn
+    B0 = _unmanaged_f(fblock, fo, n, m)
+    B1 = _unmanaged_f(fblock, fo + nm, n, m)
+    B2 = _unmanaged_f(fblock, fo + 2 * nm, n, m)
+    G0 = _unmanaged_f(fblock, fo + 3 * nm, n, m)
+    G1 = _unmanaged_f(fblock, fo + 4 * nm, n, m)
+    Z = _unmanaged_f(fblock, fo + 5 * nm, n, m)
+    L1 = _unmanaged_f(fblock, fo + 6 * nm, n, m)
+    fo += 7 * nm
+    FT = _unmanaged_f(fblock, fo, 3 * m, n)
+    fo += _pad(3 * m * n)
+    work = _unmanaged_f(fblock, fo, work_rows, work_cols)
+    fo += _pad(work_rows * work_cols)
+    xdot = _unmanaged_f1(fblock, fo, n)
+    xs1 = _unmanaged_f1(fblock, fo + _pad(n), n)
+    xs2 = _unmanaged_f1(fblock, fo + 2 * _pad(n), n)
+    fo += 3 * _pad(n)
+    rs1 = _unmanaged_f1(fblock, fo, nr)
+    rs2 = _unmanaged_f1(fblock, fo + _pad(nr), nr)
+    fo += 2 * _pad(nr)
+    zero_n = _unmanaged_f1(fblock, fo, m)
+    fo += _pad(m)
+    pu = _unmanaged_f1(fblock, fo, np_)
+    for i in range(m):
+        zero_n[i] = 0.0
+    for i in range(np_):
+        pu[i] = p[i]
+    for i in range(n):
+        for j in range(n):
+            P[i, j] = P0[i, j]
+    c0 = _unmanaged_i(iblock, 0, n, n)
+    c1 = _unmanaged_i(iblock, nn, n, n)
+    c2 = _unmanaged_i(iblock, 2 * nn, n, n)
+    cq = _unmanaged_i(iblock, 3 * nn, n, n)
+    n0 = _unmanaged_i1(iblock, 4 * nn, n)
+    n1 = _unmanaged_i1(iblock, 4 * nn + _pad(n), n)
+    n2 = _unmanaged_i1(iblock, 4 * nn + 2 * _pad(n), n)
+    nq = _unmanaged_i1(iblock, 4 * nn + 3 * _pad(n), n)
+    _sample(x_half, ref_half, 0, xs2, rs2)
+    r0 = _linearize_at(model_id, xs2, rs2, pu, A0, B0, c0, n0, xdot, zero_n, work)
     for k in range(K + 1):
         if full:
-            P_out[k, :, :] = P
+            for a in range(n):
+                for b in range(n):
+                    P_out[k, a, b] = P[a, b]
         else:
             for a in range(3):
                 for b in range(3):
@@ -302,11 +399,13 @@ def lc_plan_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, n_noise, work_
         if k == K:
             break
         i0 = 2 * k
-        r1 = _linearize_at(model_id, x_half[i0 + 1], ref_half[i0 + 1], p, A1, B1, c1, n1, xdot, zero_n, work)
-        r2 = _linearize_at(model_id, x_half[i0 + 2], ref_half[i0 + 2], p, A2, B2, c2, n2, xdot, zero_n, work)
+        _sample(x_half, ref_half, i0 + 1, xs1, rs1)
+        _sample(x_half, ref_half, i0 + 2, xs2, rs2)
+        r1 = _linearize_at(model_id, xs1, rs1, pu, A1, B1, c1, n1, xdot, zero_n, work)
+        r2 = _linearize_at(model_id, xs2, rs2, pu, A2, B2, c2, n2, xdot, zero_n, work)
         split = h * max(r0, r1, r2) > SPLIT_RATE
         _lc_step(A0, c0, n0, B0, A1, c1, n1, B1, A2, c2, n2, B2, P, h, split, Phi, Phi1, Phi2, Kb, T, M, Aq,
-                 cq, nq, G0, G1, F, Z, L1, Q, FT)
+                 cq, nq, G0, G1, Z, L1, Q, FT)
         r0 = r2
         A0, A2 = A2, A0
         B0, B2 = B2, B0
