@@ -15,6 +15,7 @@ from pathlib import Path
 import yaml
 
 from .errors import ScenarioError, format_path
+from ..files import InputFileError, read_regular
 from .fields import MAX_ALIAS_NODES, MAX_DEPTH, MAX_FILE_BYTES, MAX_INT_DIGITS, MAX_ITEMS, MAX_NODES
 
 _LOADER_BASE = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # libyaml when available (faster)
@@ -162,17 +163,9 @@ def read_text(path: Path) -> str:
     """The file's text: at most MAX_FILE_BYTES, UTF-8 (one-line errors otherwise)."""
     label = str(path)
     try:
-        with open(path, "rb") as fh:
-            raw = fh.read(MAX_FILE_BYTES + 1)
-    except FileNotFoundError:
-        raise ScenarioError(label, "(file)", "file not found") from None
-    except IsADirectoryError:
-        raise ScenarioError(label, "(file)", "expected a file (got a directory)") from None
-    except OSError as exc:
-        raise ScenarioError(label, "(file)", f"cannot read: {exc.strerror or exc}") from None
-    if len(raw) > MAX_FILE_BYTES:
-        raise ScenarioError(label, "(file)", f"expected a file of at most {MAX_FILE_BYTES // 2**20} MB "
-                                             f"(got more than {MAX_FILE_BYTES:,} bytes)")
+        raw = read_regular(path, MAX_FILE_BYTES)
+    except InputFileError as exc:
+        raise ScenarioError(label, "(file)", str(exc)) from None
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:

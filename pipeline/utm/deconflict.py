@@ -25,6 +25,7 @@ import shapely
 
 from sutm.stages.volumes import candidate_pairs
 
+from ..files import InputFileError, read_regular
 from .geodesy import LocalFrame
 from .intent import parse_rfc3339, validate_intent
 
@@ -142,16 +143,9 @@ def load_intent(path: str | Path) -> dict:
     """Read and validate an intent JSON file (bounded); IntentFileError with one line otherwise."""
     label = str(path)
     try:
-        with open(path, "rb") as fh:
-            raw = fh.read(MAX_INTENT_BYTES + 1)
-    except FileNotFoundError:
-        raise IntentFileError(f"{label}: (file): file not found") from None
-    except IsADirectoryError:
-        raise IntentFileError(f"{label}: (file): expected a file (got a directory)") from None
-    except OSError as exc:
-        raise IntentFileError(f"{label}: (file): cannot read: {exc.strerror or exc}") from None
-    if len(raw) > MAX_INTENT_BYTES:
-        raise IntentFileError(f"{label}: (file): expected at most {MAX_INTENT_BYTES // 2**20} MB (got more)")
+        raw = read_regular(path, MAX_INTENT_BYTES)
+    except InputFileError as exc:
+        raise IntentFileError(f"{label}: (file): {exc}") from None
 
     def reject(name):
         raise ValueError(f"non-finite number {name}")

@@ -26,6 +26,7 @@ import numpy as np
 import shapely
 from shapely.geometry import MultiPoint, Polygon
 
+from ..files import InputFileError, read_regular
 from .geodesy import LocalFrame
 
 MAX_FILE_BYTES = 16 * 1024 * 1024
@@ -72,16 +73,9 @@ def read_geojson(path: str | Path, label: str | None = None) -> dict:
     """Bounded read of a GeoJSON file (size, UTF-8, NaN/inf, nesting); returns the decoded object."""
     label = str(path) if label is None else label
     try:
-        with open(path, "rb") as fh:
-            raw = fh.read(MAX_FILE_BYTES + 1)
-    except FileNotFoundError:
-        raise GeoJSONError(label, "(file)", "file not found") from None
-    except IsADirectoryError:
-        raise GeoJSONError(label, "(file)", "expected a file (got a directory)") from None
-    except OSError as exc:
-        raise GeoJSONError(label, "(file)", f"cannot read: {exc.strerror or exc}") from None
-    if len(raw) > MAX_FILE_BYTES:
-        raise GeoJSONError(label, "(file)", f"expected at most {MAX_FILE_BYTES // 2**20} MB (got more)")
+        raw = read_regular(path, MAX_FILE_BYTES)
+    except InputFileError as exc:
+        raise GeoJSONError(label, "(file)", str(exc)) from None
     try:
         return json.loads(raw.decode("utf-8"), parse_constant=_reject_constant)
     except UnicodeDecodeError as exc:
