@@ -42,8 +42,8 @@ from . import geometry as geo
 from .mcap_reader import RunData, Trajectory, Tube, ViewerError, _one_line, load_run
 
 from .story import (BUFFER, BUILDING, BUILDING_HIT, CURRENT, DESIRED, GOAL, NOMINAL, PLANNER_PATH, REPAIRED,
-                    SAMPLES, START, TREE, TUBE, VEHICLE, VIOLATING, PlanView, hex_color, plan_views, ray_pick,
-                    story_box, verification)
+                    SAMPLES, START, TREE, TUBE, VEHICLE, VIOLATING, PlanView, _aabbs, hex_color, near_buildings,
+                    plan_views, ray_pick, scene_bounds, story_box, verification)
 
 # "toon3" compiles faster in software WebGL but bands badly on large flat building faces.
 MATERIAL = "standard"
@@ -67,6 +67,20 @@ MAX_LINE_SEGMENTS = 3000
 LIGHTING = os.environ.get("SUTM_VIEWER_LIGHTING", "light")
 SLOW_HZ = 4.0  # time read-out, σ cursor and marker size during playback (full rate when paused)
 MAX_SAMPLE_SEGMENTS = 6000
+# Polylines (desired, nominal, planner paths) are drawn Douglas–Peucker-simplified: a fat-line
+# segment is a screen-space quad with a heavy vertex shader, and a 631-sample street flight
+# is a handful of straight pieces. Tolerance: LINE_TOLERANCE of the scene's size, at least 1 cm.
+LINE_TOLERANCE = 1e-4
+# Level of detail for large cities: buildings within NEAR_DISTANCE [m] of a drawn path (or named
+# by a scan, a violation or a buffer) are drawn per plan view (tinted, labelled); with more than
+# LOD_MIN_BUILDINGS buildings the others go into one static mesh, without bottom faces, walls for
+# the nearest FAR_WALL_TRIANGLES triangles' worth and roofs only beyond, at most FAR_TRIANGLES.
+NEAR_DISTANCE = 60.0
+LOD_MIN_BUILDINGS = 200
+FAR_WALL_TRIANGLES = 120_000
+FAR_TRIANGLES = 240_000
+MAX_LABELS = 300  # building name labels (the ones that matter first, then the nearest)
+PLOT_POINTS = 240  # the σ(t) plot's samples (its data go over the wire whole at each cursor move)
 
 
 @dataclass
@@ -166,7 +180,10 @@ class ViewerApp:
         self.seek = None
         self._seeking = False  # set while set_step writes the seek box / slider (not a request)
 
-        lo, hi = run.bounds()
+        self.near = near_buildings(run, self.views, NEAR_DISTANCE, min_count=LOD_MIN_BUILDINGS)
+        self.far_drawn = self.far_roofs = self.far_dropped = 0
+        self._aabbs = _aabbs(run.obstacles)
+        lo, hi = scene_bounds(run, self.near)
         self.lo, self.hi = lo, hi
         span = float(np.linalg.norm(hi - lo))
         self.marker_radius = max(0.4, 0.01 * span)
@@ -245,24 +262,32 @@ class ViewerApp:
                               fade_distance=float(max(size)) * 4, shadow_opacity=0.0)
         self._layer("grid", "Ground grid").nodes.append(grid)
 
-        # Buildings, per plan view: the ones that view's tube violates tinted.
+        # Buildings, with a level of detail: those near a plan (within NEAR_DISTANCE of any plan's
+        # path or planner path in plan view, or named by a scan, a violation or a buffer) per plan
+        # view, the ones that view's tube violates tinted; all the others in one static mesh
+        # shared by every view, without bottom faces and, beyond FAR_TRIANGLE_BUDGET, roofs only.
         buildings = self._layer("buildings", "Buildings", color=BUILDING)
         self._layer("buildings_hit", "Violated building", color=BUILDING_HIT)  # legend entry only
-        meshes = [geo.extrude(o.footprint, o.z_min, o.z_max) for o in run.obstacles]
-        if meshes:
+        near = self.near
+        if run.obstacles:
+            near_idx = np.flatnonzero(near)
             for view in self.views:
                 hit = {o["name"] for o in view.violated}
                 for is_hit in (False, True):
-                    sel = [m for o, m in zip(run.obstacles, meshes) if (o.name in hit) == is_hit]
+                    sel = [i for i in near_idx if (run.obstacles[i].name in hit) == is_hit]
                     if not sel:
                         continue
-                    v, f = geo.merge(sel)
+                    v, f = geo.extrude_many([run.obstacles[i].footprint for i in sel],
+                                            [run.obstacles[i].z_min for i in sel], [run.obstacles[i].z_max for i in sel])
                     node = scene.add_mesh_simple(
                         f"/buildings/{view.key.replace(' ', '_')}/{'violated' if is_hit else 'clear'}", v, f,
                         color=BUILDING_HIT if is_hit else BUILDING, flat_shading=True, material=MATERIAL,
-                        side="double", cast_shadow=False, receive_shadow=False)
+                        side="front", cast_shadow=False, receive_shadow=False)
                     node.on_click(self._on_building_click)
                     buildings.per_plan.setdefault(view.key, []).append(node)
+            far = self._far_mesh()
+            if far is not None:
+                buildings.nodes.append(far)
             self._labels()
 
         # Trajectories, per plan view.
@@ -335,13 +360,15 @@ class ViewerApp:
                     v, f = geo.merge(meshes)
                     buf.per_iteration.setdefault(it.m, []).append(scene.add_mesh_simple(
                         f"/replan/{it.m}/buffers", v, f, color=BUFFER, opacity=0.3, flat_shading=True,
-                        material=MATERIAL, side="double", cast_shadow=False, receive_shadow=False))
+                        material=MATERIAL, side="front", cast_shadow=False, receive_shadow=False))
                 if len(it.tree_edges):
                     pts = geo.lift(it.tree_edges, it.altitude).astype(np.float32)
                     tree.per_iteration.setdefault(it.m, []).append(scene.add_line_segments(
                         f"/replan/{it.m}/tree", pts, TREE, thickness=1.0, thickness_units="screen"))
                 if len(it.path) >= 2:
-                    seg = geo.polyline_segments(geo.lift(it.path, it.altitude))
+                    p3 = geo.lift(it.path, it.altitude)
+                    p3 = p3[np.all(np.isfinite(p3), axis=1)]
+                    seg = geo.polyline_segments(p3[geo.simplify_polyline(p3, self._line_tolerance())])
                     path.per_iteration.setdefault(it.m, []).append(scene.add_line_segments(
                         f"/replan/{it.m}/path", seg, PLANNER_PATH, thickness=3.0, thickness_units="screen"))
 
@@ -371,6 +398,36 @@ class ViewerApp:
         self._layer("current", "Current ellipsoid", color=CURRENT).nodes.append(self.current_ellipsoid)
         vehicle.nodes += [self.vehicle, self.vehicle_label]
 
+    def _far_mesh(self):
+        """The buildings not near any plan as one static node (None if there are none): walls and
+        roofs for the nearest up to FAR_WALL_TRIANGLES, roofs only beyond, none beyond
+        FAR_TRIANGLES (counts in far_drawn, far_roofs, far_dropped)."""
+        run = self.run
+        far = np.flatnonzero(~self.near)
+        if not len(far):
+            return None
+        lo, hi = self._aabbs
+        c = 0.5 * (lo[far, :2] + hi[far, :2])
+        focus = 0.5 * (self.lo[:2] + self.hi[:2])
+        far = far[np.argsort(np.linalg.norm(c - focus, axis=1), kind="stable")]
+        k = np.array([len(run.obstacles[i].footprint) for i in far])
+        full = np.cumsum(3 * k - 2) <= FAR_WALL_TRIANGLES      # walls 2k + roof k-2
+        roof_cum = np.cumsum(np.where(full, 3 * k - 2, k - 2))
+        keep = roof_cum <= FAR_TRIANGLES
+        walls, roofs = far[full & keep], far[~full & keep]
+        self.far_drawn, self.far_roofs, self.far_dropped = int(len(walls)), int(len(roofs)), int(np.sum(~keep))
+        obs = run.obstacles
+        v1, f1 = geo.extrude_many([obs[i].footprint for i in walls], [obs[i].z_min for i in walls],
+                                  [obs[i].z_max for i in walls], bottom=False)
+        v2, f2 = geo.roofs([obs[i].footprint for i in roofs], [obs[i].z_max for i in roofs])
+        v, f = geo.merge([(v1, f1), (v2, f2)])
+        if not len(f):
+            return None
+        node = self.scene.add_mesh_simple("/buildings/far", v, f, color=BUILDING, flat_shading=True,
+                                          material=MATERIAL, side="front", cast_shadow=False, receive_shadow=False)
+        node.on_click(self._on_building_click)
+        return node
+
     def _labels(self) -> None:
         """Names of the buildings that matter (violated in any view, buffered, the closest) on by
         default; all the others in a layer of their own, off above 12 buildings."""
@@ -383,12 +440,23 @@ class ViewerApp:
         for it in run.replan[-1:]:
             matter |= {n for n, b in zip(it.obstacle_names, it.buffers) if np.isfinite(b) and b > 1e-3}
         key_layer = self._layer("labels", "Names: buildings that matter")
-        other = self._layer("labels_all", "Names: other buildings", default=len(run.obstacles) <= 12)
-        for o in run.obstacles:
+        near = np.flatnonzero(self.near)
+        other = self._layer("labels_all", "Names: other buildings" + (" (near the flight)" if len(near) < len(run.obstacles)
+                                                                      else ""), default=len(near) <= 12)
+        lo, hi = self._aabbs
+        focus = 0.5 * (self.lo[:2] + self.hi[:2])
+        order = near[np.argsort(np.linalg.norm(0.5 * (lo[near, :2] + hi[near, :2]) - focus, axis=1), kind="stable")]
+        first = [i for i in order if run.obstacles[i].name in matter]
+        rest = [i for i in order if run.obstacles[i].name not in matter]
+        for i in (first + rest)[:MAX_LABELS]:
+            o = run.obstacles[i]
             c = np.nanmean(o.footprint, axis=0)
             node = self.scene.add_label(f"/labels/{o.name}", o.name, anchor="bottom-center",
                                         position=(float(c[0]), float(c[1]), o.z_max + 0.5), font_screen_scale=0.9)
             (key_layer if o.name in matter else other).nodes.append(node)
+
+    def _line_tolerance(self) -> float:
+        return max(0.01, LINE_TOLERANCE * float(np.linalg.norm(self.hi - self.lo)))
 
     def _line_node(self, name, points, color, thickness):
         points = np.asarray(points, float)
@@ -396,6 +464,8 @@ class ViewerApp:
         n = len(points)
         if n < 2:
             return None
+        points = points[geo.simplify_polyline(points, self._line_tolerance())]
+        n = len(points)
         stride = max(1, int(math.ceil((n - 1) / MAX_LINE_SEGMENTS)))
         seg = geo.polyline_segments(points[geo.stride_index(n, stride)])
         return self.scene.add_line_segments(name, seg, color, thickness=thickness, thickness_units="screen")
@@ -615,7 +685,7 @@ class ViewerApp:
         return "  \n".join(lines)
 
     def _on_building_click(self, event) -> None:
-        hit = ray_pick(self.run.obstacles, event.ray_origin, event.ray_direction)
+        hit = ray_pick(self.run.obstacles, event.ray_origin, event.ray_direction, aabbs=self._aabbs)
         if hit is None:
             return
         self.select(self.run.obstacles[hit[0]].name)
@@ -646,13 +716,15 @@ class ViewerApp:
             gui.add_markdown("No covariance data in this run.")
             return []
         base = run.lc if run.lc is not None else run.mc
-        t = np.asarray(base.t, float)
+        t_all = np.asarray(base.t, float)
+        sel = geo.stride_index(len(t_all), int(math.ceil(len(t_all) / PLOT_POINTS)))
+        t = t_all[sel]
         data, series, bands = [t], [{"label": "t [s]"}], []
         runs = int((run.mc_summary or {}).get("runs") or 0)
         half = 1.96 / math.sqrt(2 * (runs - 1)) if runs > 1 else None
         for axis, name, color in ((0, "x", "#d55e00"), (1, "y", "#009e73"), (2, "z", "#0072b2")):
             if run.lc is not None:
-                data.append(np.nan_to_num(run.lc.sigma[:, axis]))
+                data.append(np.interp(t, np.asarray(run.lc.t, float), np.nan_to_num(run.lc.sigma[:, axis])))
                 series.append({"label": f"LC {name}", "stroke": color, "width": 2})
             if run.mc is not None:
                 mc = np.interp(t, run.mc.t, np.nan_to_num(run.mc.sigma[:, axis]))

@@ -143,3 +143,96 @@ def camera_pose(lo: np.ndarray, hi: np.ndarray, fov: float,
     need = np.maximum(np.abs(rel @ right) / tan_h, np.abs(rel @ vup) / tan_v) + rel @ d
     dist = max(float(np.max(need)), 5.0)
     return center + d * dist, center
+
+
+def simplify_polyline(points: np.ndarray, tol: float) -> np.ndarray:
+    """Indices of a Douglas–Peucker simplification of a polyline (N, 3) [m]: every dropped point
+    lies within `tol` [m] of the kept chord that spans it (endpoints always kept; rows with
+    NaN must be removed first). Sorted, unique."""
+    p = np.asarray(points, dtype=float).reshape(-1, 3)
+    n = len(p)
+    if n <= 2:
+        return np.arange(n)
+    keep = np.zeros(n, bool)
+    keep[0] = keep[-1] = True
+    stack = [(0, n - 1)]
+    while stack:
+        a, b = stack.pop()
+        if b - a < 2:
+            continue
+        seg = p[b] - p[a]
+        rel = p[a + 1:b] - p[a]
+        L2 = float(seg @ seg)
+        if L2 > 0:
+            s = np.clip(rel @ seg / L2, 0.0, 1.0)
+            d2 = np.sum((rel - s[:, None] * seg) ** 2, axis=1)
+        else:
+            d2 = np.sum(rel ** 2, axis=1)
+        i = int(np.argmax(d2))
+        if d2[i] > tol * tol:
+            m = a + 1 + i
+            keep[m] = True
+            stack += [(a, m), (m, b)]
+    return np.flatnonzero(keep)
+
+
+def extrude_many(footprints: list, z_min, z_max, bottom: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """One mesh of closed prisms over convex footprints (list of (K_i, 2)) from z_min[i] to
+    z_max[i] [m]; the same faces as `extrude` per prism (outward winding), vectorized over the
+    prisms of each vertex count. bottom=False leaves out the bottom caps (never seen from
+    above the ground: the level of detail of distant buildings). Vertices float32, faces uint32."""
+    z0 = np.asarray(z_min, float).reshape(-1)
+    z1 = np.asarray(z_max, float).reshape(-1)
+    groups: dict[int, list[int]] = {}
+    fps = []
+    for i, fp in enumerate(footprints):
+        f = ccw(fp)
+        fps.append(f)
+        if len(f) >= 3:
+            groups.setdefault(len(f), []).append(i)
+    verts, faces, off = [], [], 0
+    for k, idx in sorted(groups.items()):
+        fp = np.stack([fps[i] for i in idx])               # (M, k, 2)
+        m = len(idx)
+        bot = np.concatenate([fp, np.broadcast_to(z0[idx][:, None, None], (m, k, 1))], axis=2)
+        top = np.concatenate([fp, np.broadcast_to(z1[idx][:, None, None], (m, k, 1))], axis=2)
+        v = np.concatenate([bot, top], axis=1).reshape(-1, 3)  # prism j: rows 2k*j .. 2k*j + 2k-1
+        i_ = np.arange(k)
+        j_ = (i_ + 1) % k
+        fan = np.arange(1, k - 1)
+        parts = [np.column_stack([i_, j_, j_ + k]), np.column_stack([i_, j_ + k, i_ + k]),
+                 np.column_stack([np.full(k - 2, k), fan + k, fan + k + 1])]
+        if bottom:
+            parts.append(np.column_stack([np.zeros(k - 2, int), fan + 1, fan]))
+        tmpl = np.concatenate(parts)                            # (F, 3), one prism
+        f = tmpl[None, :, :] + (off + 2 * k * np.arange(m))[:, None, None]
+        verts.append(v)
+        faces.append(f.reshape(-1, 3))
+        off += len(v)
+    if not verts:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint32)
+    return np.concatenate(verts).astype(np.float32), np.concatenate(faces).astype(np.uint32)
+
+
+def roofs(footprints: list, z_top) -> tuple[np.ndarray, np.ndarray]:
+    """Top caps only of prisms over convex footprints at heights z_top[i] [m] (facing +z): the
+    coarsest level of detail of distant buildings. Vertices float32, faces uint32."""
+    z = np.asarray(z_top, float).reshape(-1)
+    verts, faces, off = [], [], 0
+    groups: dict[int, list[int]] = {}
+    fps = [ccw(fp) for fp in footprints]
+    for i, f in enumerate(fps):
+        if len(f) >= 3:
+            groups.setdefault(len(f), []).append(i)
+    for k, idx in sorted(groups.items()):
+        fp = np.stack([fps[i] for i in idx])
+        m = len(idx)
+        v = np.concatenate([fp, np.broadcast_to(z[idx][:, None, None], (m, k, 1))], axis=2).reshape(-1, 3)
+        fan = np.arange(1, k - 1)
+        tmpl = np.column_stack([np.zeros(k - 2, int), fan, fan + 1])
+        verts.append(v)
+        faces.append((tmpl[None] + (off + k * np.arange(m))[:, None, None]).reshape(-1, 3))
+        off += len(v)
+    if not verts:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint32)
+    return np.concatenate(verts).astype(np.float32), np.concatenate(faces).astype(np.uint32)

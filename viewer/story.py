@@ -207,17 +207,48 @@ def _alt(view: PlanView) -> float:
     return 0.0
 
 
-def ray_pick(obstacles: list[Obstacle], origin, direction) -> tuple[int, float] | None:
-    """Nearest obstacle a ray hits: (index, distance [m]) or None. Slab test against each
-    convex prism: the footprint's edge half-planes plus the bottom and top planes."""
+def _aabbs(obstacles: list[Obstacle]) -> tuple[np.ndarray, np.ndarray]:
+    """Axis-aligned boxes (lo, hi), each (N, 3) [m], of the obstacles (NaN for empty footprints)."""
+    n = len(obstacles)
+    lo, hi = np.full((n, 3), np.nan), np.full((n, 3), np.nan)
+    for i, ob in enumerate(obstacles):
+        fp = np.asarray(ob.footprint, float).reshape(-1, 2)
+        if len(fp):
+            lo[i, :2], hi[i, :2] = fp.min(axis=0), fp.max(axis=0)
+            lo[i, 2], hi[i, 2] = ob.z_min, ob.z_max
+    return lo, hi
+
+
+def ray_pick(obstacles: list[Obstacle], origin, direction, aabbs=None) -> tuple[int, float] | None:
+    """Nearest obstacle a ray hits: (index, distance [m]) or None. A vectorized slab test against
+    the obstacles' bounding boxes (`aabbs`, from `_aabbs`, computed if not given) picks the
+    candidates; each is then tested exactly as a convex prism: the footprint's edge half-planes
+    plus the bottom and top planes."""
     o = np.asarray(origin, float)
     d = np.asarray(direction, float)
     n = np.linalg.norm(d)
     if not np.isfinite(n) or n == 0 or not np.all(np.isfinite(o)):
         return None
     d = d / n
+    lo, hi = aabbs if aabbs is not None else _aabbs(obstacles)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / np.where(np.abs(d) < 1e-15, np.nan, d)
+        ta, tb = (lo - o) * inv, (hi - o) * inv
+        near_t = np.fmin(ta, tb)
+        far_t = np.fmax(ta, tb)
+        # axes the ray runs parallel to: inside the slab or missed
+        par = np.abs(d) < 1e-15
+        inside = (o >= lo) & (o <= hi)
+        near_t = np.where(par, np.where(inside, -np.inf, np.inf), near_t)
+        far_t = np.where(par, np.where(inside, np.inf, -np.inf), far_t)
+        t_in = np.max(near_t, axis=1)
+        t_out = np.min(far_t, axis=1)
+    cand = np.flatnonzero(np.isfinite(t_out) & (t_out >= np.maximum(t_in, 0.0) - 1e-9))
     best = None
-    for i, ob in enumerate(obstacles):
+    for i in cand[np.argsort(t_in[cand], kind="stable")]:
+        if best is not None and t_in[i] > best[1] + 1e-9:
+            break  # boxes sorted by entry: no later prism can be nearer
+        ob = obstacles[i]
         fp = np.asarray(ob.footprint, float)
         if len(fp) < 3:
             continue
@@ -249,5 +280,93 @@ def ray_pick(obstacles: list[Obstacle], origin, direction) -> tuple[int, float] 
                 ok = False
                 break
         if ok and (best is None or t0 < best[1]):
-            best = (i, float(t0))
+            best = (int(i), float(t0))
     return best
+
+
+def plan_paths(run: RunData, views: list[PlanView]) -> list[np.ndarray]:
+    """Every path the scene draws, as (N, 3) polylines [m] without NaN rows: each view's nominal
+    and desired trajectory, and each planner iteration's path at its altitude."""
+    out = []
+    for v in views:
+        if v.trajectory is not None:
+            out += [v.trajectory.position, v.trajectory.desired]
+    for it in run.replan:
+        if len(it.path):
+            out.append(np.column_stack([it.path, np.full(len(it.path), it.altitude)]))
+    return [p[np.all(np.isfinite(p), axis=1)] for p in (np.asarray(q, float).reshape(-1, 3) for q in out)]
+
+
+def near_buildings(run: RunData, views: list[PlanView], distance: float, min_count: int = 0) -> np.ndarray:
+    """Bool mask over run.obstacles: the buildings the viewer shows in full detail — named by a
+    scan row of any view (clearance known), violated, or buffered by the planner, or whose
+    footprint comes within `distance` [m] (horizontally) of any drawn path. A superset by
+    construction (bounding circle of the footprint against path points spaced <= distance / 4).
+    With at most `min_count` buildings, all of them."""
+    n = len(run.obstacles)
+    if n <= min_count:
+        return np.ones(n, bool)
+    mask = np.zeros(n, bool)
+    index = {o.name: i for i, o in enumerate(run.obstacles)}
+    named = set()
+    for v in views:
+        named |= {o["name"] for o in v.obstacles if o.get("clearance") is not None or o.get("violated")}
+    for it in run.replan:
+        named |= {nm for nm, b in zip(it.obstacle_names, it.buffers) if np.isfinite(b) and b > 1e-3}
+    for nm in named:
+        if nm in index:
+            mask[index[nm]] = True
+    pts = []
+    step = max(distance / 4.0, 1e-3)
+    for p in plan_paths(run, views):
+        if len(p) < 2:
+            pts.append(p[:, :2])
+            continue
+        seg = np.diff(p[:, :2], axis=0)
+        L = np.linalg.norm(seg, axis=1)
+        k = np.maximum(1, np.ceil(L / step).astype(int))
+        # k points per segment (its start and k-1 inner points), plus the last point
+        s = np.concatenate([np.arange(m) / m for m in k]) if len(k) else np.zeros(0)
+        rep = np.repeat(np.arange(len(seg)), k)
+        pts.append(np.vstack([p[rep, :2] + s[:, None] * seg[rep], p[-1:, :2]]))
+    pts = np.vstack(pts) if pts else np.zeros((0, 2))
+    if len(pts):
+        from scipy.spatial import cKDTree
+
+        centre = np.zeros((n, 2))
+        radius = np.zeros(n)
+        for i, o in enumerate(run.obstacles):
+            fp = np.asarray(o.footprint, float).reshape(-1, 2)
+            if len(fp):
+                c = 0.5 * (fp.min(axis=0) + fp.max(axis=0))
+                centre[i], radius[i] = c, float(np.max(np.linalg.norm(fp - c, axis=1)))
+        dist, _ = cKDTree(pts).query(centre, k=1)
+        mask |= dist <= distance + radius + 0.5 * step
+    return mask
+
+
+def scene_bounds(run: RunData, obstacle_mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Axis-aligned box (lo, hi) [m] around the trajectories, tubes, planner paths and the
+    obstacles selected by obstacle_mask (all when None): `RunData.bounds` restricted to what
+    the camera and the marker sizes should fit (the near part of a large city)."""
+    pts = [run.nominal.position, run.nominal.desired]
+    for i, o in enumerate(run.obstacles):
+        if obstacle_mask is not None and not obstacle_mask[i]:
+            continue
+        fp = o.footprint
+        pts.append(np.column_stack([fp, np.full(len(fp), o.z_min)]))
+        pts.append(np.column_stack([fp, np.full(len(fp), o.z_max)]))
+    for tube in (run.tube, run.tube_final):
+        if tube is not None and len(tube):
+            r = np.nanmax(tube.semi_axes, axis=1, keepdims=True)
+            pts += [tube.center - r, tube.center + r]
+    if run.nominal_final is not None:
+        pts.append(run.nominal_final.position)
+    for it in run.replan:
+        if len(it.path):
+            pts.append(np.column_stack([it.path, np.full(len(it.path), it.altitude)]))
+    allp = np.concatenate([np.asarray(p, float).reshape(-1, 3) for p in pts if np.size(p)])
+    allp = allp[np.all(np.isfinite(allp), axis=1)]
+    if not len(allp):
+        return np.zeros(3), np.ones(3)
+    return allp.min(axis=0), allp.max(axis=0)
