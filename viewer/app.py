@@ -3,7 +3,7 @@
 `serve(mcap_path, host, port, block)` loads the run once (`mcap_reader.load_run`) and gives every
 browser tab its own `ViewerApp` (its own layers, plan shown, camera and playback; stopped when the
 tab leaves). Per-frame work during playback is two node updates (vehicle marker, its ellipsoid);
-the slider, time read-out, seek box and σ(t) cursor follow at 4 Hz (SLOW_HZ).
+the slider, time read-out and seek box follow at 4 Hz (SLOW_HZ), the σ(t) cursor at 2 Hz (PLOT_HZ).
 
 It opens on the story (`story.py`): when the declared plan is unsafe, the camera frames the
 critical building and the violating part of the declared tube, that building is tinted, the
@@ -65,7 +65,8 @@ MAX_LINE_SEGMENTS = 3000
 # viser's two directional lights without shadows plus an ambient term. SUTM_VIEWER_LIGHTING=viser
 # restores viser's default (for comparisons).
 LIGHTING = os.environ.get("SUTM_VIEWER_LIGHTING", "light")
-SLOW_HZ = 4.0  # time read-out, σ cursor and marker size during playback (full rate when paused)
+SLOW_HZ = 4.0  # time read-out, slider and marker size during playback (full rate when paused)
+PLOT_HZ = 2.0  # the σ(t) cursor during playback: each move re-sends and redraws the whole plot
 MAX_SAMPLE_SEGMENTS = 6000
 # Polylines (desired, nominal, planner paths) are drawn Douglas–Peucker-simplified: a fat-line
 # segment is a screen-space quad with a heavy vertex shader, and a 631-sample street flight
@@ -177,6 +178,7 @@ class ViewerApp:
         self.step = 0
         self.selected: str | None = None
         self._last_cursor = 0.0
+        self._last_plot = 0.0
         self.seek = None
         self._seeking = False  # set while set_step writes the seek box / slider (not a request)
 
@@ -255,11 +257,13 @@ class ViewerApp:
         size = np.full(2, extent * 1.3 + 10.0)
         cell = geo.nice_step(float(max(size)), 20)
         center = 0.5 * (lo[:2] + hi[:2])
-        grid = scene.add_grid("/ground", width=float(size[0]), height=float(size[1]), plane="xy",
-                              cell_size=cell, section_size=cell * 5, cell_color=(225, 228, 232),
-                              section_color=(190, 195, 205), position=(float(center[0]), float(center[1]),
-                                                                       float(min(0.0, lo[2]))),
-                              fade_distance=float(max(size)) * 4, shadow_opacity=0.0)
+        # The ground grid as 1-px line segments: viser's grid is a transparent plane whose fragment
+        # shader (lights, derivatives) runs on every ground pixel, a large part of each frame in
+        # software WebGL; lines cost only their pixels and share the trajectories' line program.
+        z0 = float(min(0.0, lo[2]))
+        grid = scene.add_line_segments("/ground", *geo.grid_segments(center, size, cell, 5, z0, (225, 228, 232),
+                                                                     (190, 195, 205)),
+                                       thickness=1.0, thickness_units="screen")
         self._layer("grid", "Ground grid").nodes.append(grid)
 
         # Buildings, with a level of detail: those near a plan (within NEAR_DISTANCE of any plan's
@@ -760,9 +764,10 @@ class ViewerApp:
     def set_step(self, k: int) -> None:
         """Move the vehicle marker and its ellipsoid to time step k of the replayed plan.
 
-        These two nodes are the only per-step updates. The slider, the time read-out, the σ
-        cursor, the seek box and the marker's on-screen size follow at SLOW_HZ during playback
-        (each is a GUI message and a React re-render in the page) and at once when paused."""
+        These two nodes are the only per-step updates (transforms and scale of existing nodes,
+        one atomic batch). The slider, the time read-out, the seek box and the marker's on-screen
+        size follow at SLOW_HZ during playback, the σ cursor at PLOT_HZ (each is a GUI message and
+        a React re-render in the page), all at once when paused."""
         traj, tube = self.plan()
         n = len(traj.t)
         if n == 0:
@@ -804,7 +809,9 @@ class ViewerApp:
                             self._seeking = False
                     if self.is_client:
                         self._scale_marker()
-                    self._update_cursor(t)
+                    if not self.playing or now - self._last_plot >= 1.0 / PLOT_HZ:
+                        self._last_plot = now
+                        self._update_cursor(t)
 
     @property
     def time_text(self):  # the time read-out (markdown); `.value` kept for scripts and tests

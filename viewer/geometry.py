@@ -236,3 +236,23 @@ def roofs(footprints: list, z_top) -> tuple[np.ndarray, np.ndarray]:
     if not verts:
         return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint32)
     return np.concatenate(verts).astype(np.float32), np.concatenate(faces).astype(np.uint32)
+
+
+def grid_segments(center, size, cell: float, section_every: int, z: float, cell_rgb, section_rgb):
+    """A square-celled ground grid as line segments: points (N, 2, 3) [m] and per-point colours
+    (N, 2, 3) uint8. Lines every `cell` [m] over the rectangle of `size` (sx, sy) around `center`
+    (x, y) at height z, aligned to multiples of `cell`; every `section_every`-th line (multiples of
+    section_every * cell) in section_rgb, the others in cell_rgb."""
+    cx, cy = float(center[0]), float(center[1])
+    hx, hy = 0.5 * float(size[0]), 0.5 * float(size[1])
+    segs, cols = [], []
+    for axis, (c, h, oc, oh) in enumerate(((cx, hx, cy, hy), (cy, hy, cx, hx))):
+        k0, k1 = int(np.ceil((c - h) / cell)), int(np.floor((c + h) / cell))
+        for k in range(k0, k1 + 1):
+            u = k * cell
+            a, b = [u, oc - oh], [u, oc + oh]
+            if axis == 1:
+                a, b = a[::-1], b[::-1]
+            segs.append([[a[0], a[1], z], [b[0], b[1], z]])
+            cols.append([section_rgb if k % section_every == 0 else cell_rgb] * 2)
+    return np.asarray(segs, np.float32).reshape(-1, 2, 3), np.asarray(cols, np.uint8).reshape(-1, 2, 3)
