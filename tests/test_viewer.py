@@ -621,3 +621,177 @@ def test_cli_view_serves_and_stops_on_signal(quad_run):
             if p.poll() is None:
                 p.kill()
             p.stdout.close()
+
+
+# ------------------------------------------------------------------ large cities (level of detail)
+def big_city_run(nx: int, ny: int, seed: int = 7):
+    """A RunData (no file) of an nx x ny grid city: 60 m blocks, one box per block (24-36 m a
+    side, 18-120 m tall), a straight street flight at 40 m along y = 30 m (between block rows 0
+    and 1) with a β-tube of 1-3 m semi-axes; the scan names the two buildings beside the street
+    nearest the middle of the flight, one of them violated."""
+    from pathlib import Path as _P
+
+    from sutm.viewer.mcap_reader import Obstacle, RunData, Trajectory, Tube
+
+    rng = np.random.default_rng(seed)
+    ii, jj = np.divmod(np.arange(nx * ny), ny)
+    cx, cy = ii * 60.0, (jj - ny // 2) * 60.0
+    sx, sy = rng.uniform(24, 36, nx * ny), rng.uniform(24, 36, nx * ny)
+    top = rng.choice([18.0, 25.0, 45.0, 60.0, 80.0, 120.0], nx * ny)
+    obstacles = [Obstacle(f"b{k}", np.array([[x - a / 2, y - b / 2], [x + a / 2, y - b / 2], [x + a / 2, y + b / 2],
+                                             [x - a / 2, y + b / 2]]), 0.0, float(h), True)
+                 for k, (x, y, a, b, h) in enumerate(zip(cx, cy, sx, sy, top))]
+    length = (nx - 1) * 60.0
+    t = np.linspace(0.0, length / 6.0, max(int(length / 6.0 / 0.1), 2) + 1)
+    pos = np.column_stack([6.0 * t, np.full_like(t, 30.0), np.full_like(t, 40.0)])
+    traj = Trajectory(t=t, position=pos, desired=pos.copy())
+    semi = np.column_stack([1 + 2 * t / t[-1]] * 3)
+    mid = (nx // 2) * ny + ny // 2
+    viol = np.abs(pos[:, 0] - cx[mid]) < 10.0
+    tube = Tube(t=t, center=pos, semi_axes=semi, quat_wxyz=np.tile([1.0, 0, 0, 0], (len(t), 1)), violating=viol)
+    scan = {"safe": False, "obstacles": [
+        {"name": f"b{mid}", "clearance": -1.0, "min_ratio": 0.5, "first_violation_t": float(t[viol][0]),
+         "last_violation_t": float(t[viol][-1]), "violated": True},
+        {"name": f"b{mid + 1}", "clearance": 3.0, "min_ratio": 2.0, "first_violation_t": None,
+         "last_violation_t": None}]}
+    return RunData(path=_P("big.mcap"), scenario={"name": "big", "vehicle": "quadrotor", "beta": 0.999},
+                   obstacles=obstacles, nominal=traj, tube=tube, scan=scan, summary={"verdict": "UNSAFE"})
+
+
+def test_near_buildings_is_a_superset_of_the_exact_neighbourhood():
+    """Every building whose footprint comes within NEAR_DISTANCE of the flight (shapely's exact
+    polygon-to-polyline distance) is drawn in full; none much farther is."""
+    import shapely
+
+    from sutm.viewer.app import NEAR_DISTANCE
+    from sutm.viewer.story import near_buildings, plan_views
+
+    run = big_city_run(30, 12)
+    run.nominal.position[:, 1] += 8.0 * np.sin(run.nominal.t / 7.0)  # a wavy path, not grid-aligned
+    views = plan_views(run)
+    near = near_buildings(run, views, NEAR_DISTANCE)
+    line = shapely.LineString(run.nominal.position[:, :2])
+    exact = np.array([shapely.Polygon(o.footprint).distance(line) for o in run.obstacles])
+    named = {r["name"] for r in run.scan["obstacles"]}
+    assert np.all(near[exact <= NEAR_DISTANCE]), "a building within the near distance was merged away"
+    assert not np.any(near[(exact > NEAR_DISTANCE + 40.0) & ~np.isin([o.name for o in run.obstacles], list(named))])
+    assert 0.1 < near.mean() < 0.6
+    assert all(near[i] for i, o in enumerate(run.obstacles) if o.name in named)
+
+
+def test_large_city_level_of_detail(tmp_path):
+    """10,000 buildings: the distant ones in one static node, the scene's node count independent
+    of the city's size (name labels aside, at most MAX_LABELS), every building drawn, picking
+    still exact."""
+    import viser
+
+    from sutm.viewer import app as A
+
+    counts = {}
+    for side in (20, 100):
+        run = big_city_run(side, side)
+        server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+        try:
+            app = A.ViewerApp(server, run)
+            try:
+                nodes = len(server.scene._handle_from_node_name)
+                far = [n for n in app.layers["buildings"].nodes]
+                assert len(far) == 1, "the distant buildings are not one node"
+                assert app.near.sum() <= 4 * side + 2  # the rows beside the street
+                assert app.far_drawn + app.far_roofs == (~app.near).sum() and app.far_dropped == 0
+                labels = sum(len(app.layers[k].nodes) for k in ("labels", "labels_all"))
+                assert labels <= A.MAX_LABELS
+                counts[side] = nodes - labels
+                # the camera and marker sizes follow the flight, not the whole city
+                assert app.marker_radius < 15.0
+                # a click on a far building's roof picks it
+                k = len(run.obstacles) - 1
+                o = run.obstacles[k]
+                assert not app.near[k]
+                c = o.footprint.mean(axis=0)
+
+                class _Ev:
+                    ray_origin = (float(c[0]), float(c[1]), o.z_max + 50.0)
+                    ray_direction = (0.0, 0.0, -1.0)
+
+                app._on_building_click(_Ev())
+                assert app.selected == o.name
+            finally:
+                app.close()
+        finally:
+            server.stop()
+    assert counts[100] == counts[20] < 100, f"scene nodes (names aside) grow with the city: {counts}"
+
+
+def test_far_mesh_triangle_budget():
+    """Beyond FAR_WALL_TRIANGLES the farthest buildings are roofs only, beyond FAR_TRIANGLES none."""
+    import viser
+
+    from sutm.viewer import app as A
+
+    run = big_city_run(60, 60)
+    old = A.FAR_WALL_TRIANGLES, A.FAR_TRIANGLES
+    A.FAR_WALL_TRIANGLES, A.FAR_TRIANGLES = 10_000, 14_000
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        app = A.ViewerApp(server, run)
+        try:
+            far = app.layers["buildings"].nodes[0]
+            assert len(far.faces) == 14_000  # boxes: 10 triangles with walls (no bottom), 2 as a roof
+            assert app.far_drawn == 10_000 // 10 and app.far_roofs == 4_000 // 2 and app.far_dropped > 0
+            assert app.far_drawn + app.far_roofs + app.far_dropped == (~app.near).sum()
+        finally:
+            app.close()
+    finally:
+        A.FAR_WALL_TRIANGLES, A.FAR_TRIANGLES = old
+        server.stop()
+
+
+def test_mesh_and_line_helpers():
+    """extrude_many = extrude prism by prism (clockwise input too), outward faces; roofs face +z;
+    Douglas–Peucker keeps every dropped point within the tolerance; the grid's lines."""
+    rng = np.random.default_rng(5)
+    fps, z0, z1 = [], [], []
+    for k in (3, 4, 4, 5, 8, 4):
+        ang = np.sort(rng.uniform(0, 2 * np.pi, k))
+        fp = rng.uniform(-50, 50, 2) + rng.uniform(3, 9) * np.stack([np.cos(ang), np.sin(ang)], 1)
+        fps.append(fp[::-1] if k == 4 else fp)  # some clockwise
+        z0.append(float(rng.uniform(0, 2)))
+        z1.append(float(rng.uniform(10, 40)))
+
+    def tris(v, f):
+        return sorted(tuple(np.round(v[t], 4).ravel()) for t in f)
+
+    v, f = geo.extrude_many(fps, z0, z1)
+    assert tris(v, f) == tris(*geo.merge([geo.extrude(fp, a, b) for fp, a, b in zip(fps, z0, z1)]))
+    for i, fp in enumerate(fps):  # outward: each face normal points away from its prism's axis
+        c = np.array([*np.mean(fp, axis=0), 0.5 * (z0[i] + z1[i])])
+        vi, fi = geo.extrude(fp, z0[i], z1[i])
+        a, b, cc = vi[fi[:, 0]], vi[fi[:, 1]], vi[fi[:, 2]]
+        nrm = np.cross(b - a, cc - a)
+        assert np.all(np.sum(nrm * ((a + b + cc) / 3 - c), axis=1) > 0)
+    vb, fb = geo.extrude_many(fps, z0, z1, bottom=False)
+    assert len(fb) == len(f) - sum(len(fp) - 2 for fp in fps)
+    vr, fr = geo.roofs(fps, z1)
+    assert len(fr) == sum(len(fp) - 2 for fp in fps)
+    a, b, cc = vr[fr[:, 0]], vr[fr[:, 1]], vr[fr[:, 2]]
+    assert np.all(np.cross(b - a, cc - a)[:, 2] > 0)
+
+    t = np.linspace(0, 20, 2001)
+    p = np.column_stack([t, 3 * np.sin(t / 3), 0.1 * t])
+    for tol in (0.001, 0.05, 0.5):
+        keep = geo.simplify_polyline(p, tol)
+        assert keep[0] == 0 and keep[-1] == len(p) - 1 and np.all(np.diff(keep) > 0)
+        for a_, b_ in zip(keep[:-1], keep[1:]):  # every dropped point within tol of its chord
+            seg = p[b_] - p[a_]
+            rel = p[a_:b_ + 1] - p[a_]
+            s = np.clip(rel @ seg / (seg @ seg), 0, 1)
+            assert np.max(np.linalg.norm(rel - s[:, None] * seg, axis=1)) <= tol * (1 + 1e-9)
+    assert len(geo.simplify_polyline(p, 0.5)) < len(geo.simplify_polyline(p, 0.05)) < 200
+    line = np.column_stack([np.linspace(0, 1, 50), np.zeros(50), np.zeros(50)])
+    assert list(geo.simplify_polyline(line, 1e-6)) == [0, 49]
+
+    seg, col = geo.grid_segments((5.0, -3.0), (40.0, 20.0), 5.0, 5, 0.0, (1, 1, 1), (9, 9, 9))
+    xs = sorted(set(np.round(seg[seg[:, 0, 0] == seg[:, 1, 0]][:, 0, 0], 6)))
+    assert xs == list(np.arange(-15.0, 25.1, 5.0))
+    assert np.all(col[np.isclose(seg[:, 0, 0] % 25.0, 0) & (seg[:, 0, 0] == seg[:, 1, 0])] == 9)

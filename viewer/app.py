@@ -80,7 +80,7 @@ NEAR_DISTANCE = 60.0
 LOD_MIN_BUILDINGS = 200
 FAR_WALL_TRIANGLES = 120_000
 FAR_TRIANGLES = 240_000
-MAX_LABELS = 300  # building name labels (the ones that matter first, then the nearest)
+MAX_LABELS = 200  # building name labels (the ones that matter first, then the nearest)
 PLOT_POINTS = 240  # the σ(t) plot's samples (its data go over the wire whole at each cursor move)
 
 
@@ -188,7 +188,11 @@ class ViewerApp:
         lo, hi = scene_bounds(run, self.near)
         self.lo, self.hi = lo, hi
         span = float(np.linalg.norm(hi - lo))
-        self.marker_radius = max(0.4, 0.01 * span)
+        # markers (start, goal, first violation) ~1 % of what the camera frames: the story's box
+        # when there is one (a long flight's span would make them tens of metres wide there)
+        box = story_box(run, self.views[0])
+        framed = span if box is None else min(span, 2.0 * float(np.linalg.norm(box[1] - box[0])))
+        self.marker_radius = max(0.4, 0.01 * framed)
         n_inst = sum(min(len(tb), MAX_TUBE_INSTANCES) for tb in (run.tube, run.tube_final) if tb is not None)
         self._unit_sphere = geo.icosphere(1 if n_inst * 80 <= TUBE_TRIANGLE_BUDGET else 0)
 
@@ -683,6 +687,12 @@ class ViewerApp:
             lines.append(f"**Replanned**: {rr.get('iterations', '?')} outer iterations, "
                          f"length {_fmt(rr.get('length'), ' m', 1)}, {rr.get('verdict', '')}"
                          + (f" ({rr['reason']})" if rr.get("reason") else ""))
+        n_far = int((~self.near).sum())
+        if n_far:
+            lines.append(f"**Level of detail**: {len(run.obstacles):,} buildings, {len(run.obstacles) - n_far:,} near the "
+                         f"flight drawn in full; {n_far:,} distant ones merged ({self.far_drawn:,} with walls, "
+                         f"{self.far_roofs:,} roofs only" + (f", {self.far_dropped:,} farthest not drawn" if self.far_dropped
+                                                             else "") + ")")
         stages = (run.summary or {}).get("stage_seconds") or {}
         if stages:
             lines.append("**Stages**: " + ", ".join(f"{k} {_duration(v)}" for k, v in stages.items()))

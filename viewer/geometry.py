@@ -13,6 +13,24 @@ def ccw(footprint: np.ndarray) -> np.ndarray:
     return fp[::-1].copy() if area2 < 0 else fp
 
 
+def footprint_groups(footprints: list) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    """Footprints grouped by vertex count K >= 3: [(K, indices (M,), counter-clockwise
+    footprints (M, K, 2))], vectorized `ccw` (one pass over the list, numpy per group)."""
+    by_k: dict[int, list[int]] = {}
+    arrs = [np.asarray(fp, dtype=float).reshape(-1, 2) for fp in footprints]
+    for i, a in enumerate(arrs):
+        if len(a) >= 3:
+            by_k.setdefault(len(a), []).append(i)
+    out = []
+    for k, idx in sorted(by_k.items()):
+        fp = np.stack([arrs[i] for i in idx])
+        x, y = fp[..., 0], fp[..., 1]
+        area2 = np.sum(x * np.roll(y, -1, axis=1) - np.roll(x, -1, axis=1) * y, axis=1)
+        fp[area2 < 0] = fp[area2 < 0, ::-1]
+        out.append((k, np.asarray(idx), fp))
+    return out
+
+
 def extrude(footprint: np.ndarray, z_min: float, z_max: float) -> tuple[np.ndarray, np.ndarray]:
     """Closed prism over a convex footprint: vertices (2K, 3) float32, faces (4K-4, 3) uint32.
 
@@ -183,16 +201,8 @@ def extrude_many(footprints: list, z_min, z_max, bottom: bool = True) -> tuple[n
     above the ground: the level of detail of distant buildings). Vertices float32, faces uint32."""
     z0 = np.asarray(z_min, float).reshape(-1)
     z1 = np.asarray(z_max, float).reshape(-1)
-    groups: dict[int, list[int]] = {}
-    fps = []
-    for i, fp in enumerate(footprints):
-        f = ccw(fp)
-        fps.append(f)
-        if len(f) >= 3:
-            groups.setdefault(len(f), []).append(i)
     verts, faces, off = [], [], 0
-    for k, idx in sorted(groups.items()):
-        fp = np.stack([fps[i] for i in idx])               # (M, k, 2)
+    for k, idx, fp in footprint_groups(footprints):        # fp (M, k, 2)
         m = len(idx)
         bot = np.concatenate([fp, np.broadcast_to(z0[idx][:, None, None], (m, k, 1))], axis=2)
         top = np.concatenate([fp, np.broadcast_to(z1[idx][:, None, None], (m, k, 1))], axis=2)
@@ -219,13 +229,7 @@ def roofs(footprints: list, z_top) -> tuple[np.ndarray, np.ndarray]:
     coarsest level of detail of distant buildings. Vertices float32, faces uint32."""
     z = np.asarray(z_top, float).reshape(-1)
     verts, faces, off = [], [], 0
-    groups: dict[int, list[int]] = {}
-    fps = [ccw(fp) for fp in footprints]
-    for i, f in enumerate(fps):
-        if len(f) >= 3:
-            groups.setdefault(len(f), []).append(i)
-    for k, idx in sorted(groups.items()):
-        fp = np.stack([fps[i] for i in idx])
+    for k, idx, fp in footprint_groups(footprints):
         m = len(idx)
         v = np.concatenate([fp, np.broadcast_to(z[idx][:, None, None], (m, k, 1))], axis=2).reshape(-1, 3)
         fan = np.arange(1, k - 1)

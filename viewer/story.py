@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .geometry import footprint_groups
 from .mcap_reader import Obstacle, RunData, Trajectory, Tube
 
 # Okabe & Ito (2008) colour-blind-safe palette, RGB 0-255.
@@ -211,11 +212,12 @@ def _aabbs(obstacles: list[Obstacle]) -> tuple[np.ndarray, np.ndarray]:
     """Axis-aligned boxes (lo, hi), each (N, 3) [m], of the obstacles (NaN for empty footprints)."""
     n = len(obstacles)
     lo, hi = np.full((n, 3), np.nan), np.full((n, 3), np.nan)
-    for i, ob in enumerate(obstacles):
-        fp = np.asarray(ob.footprint, float).reshape(-1, 2)
-        if len(fp):
-            lo[i, :2], hi[i, :2] = fp.min(axis=0), fp.max(axis=0)
-            lo[i, 2], hi[i, 2] = ob.z_min, ob.z_max
+    for _k, idx, fp in footprint_groups([ob.footprint for ob in obstacles]):
+        lo[idx, :2], hi[idx, :2] = fp.min(axis=1), fp.max(axis=1)
+    lo[:, 2] = [ob.z_min for ob in obstacles]
+    hi[:, 2] = [ob.z_max for ob in obstacles]
+    bad = np.isnan(lo[:, 0])
+    lo[bad], hi[bad] = np.nan, np.nan
     return lo, hi
 
 
@@ -335,11 +337,9 @@ def near_buildings(run: RunData, views: list[PlanView], distance: float, min_cou
 
         centre = np.zeros((n, 2))
         radius = np.zeros(n)
-        for i, o in enumerate(run.obstacles):
-            fp = np.asarray(o.footprint, float).reshape(-1, 2)
-            if len(fp):
-                c = 0.5 * (fp.min(axis=0) + fp.max(axis=0))
-                centre[i], radius[i] = c, float(np.max(np.linalg.norm(fp - c, axis=1)))
+        for _k, idx, fp in footprint_groups([o.footprint for o in run.obstacles]):
+            c = 0.5 * (fp.min(axis=1) + fp.max(axis=1))
+            centre[idx], radius[idx] = c, np.max(np.linalg.norm(fp - c[:, None, :], axis=2), axis=1)
         dist, _ = cKDTree(pts).query(centre, k=1)
         mask |= dist <= distance + radius + 0.5 * step
     return mask
