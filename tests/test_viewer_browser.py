@@ -28,6 +28,9 @@ VIEWPORT = {"width": 960, "height": 600}
 import os as _os  # noqa: E402
 
 MIN_FPS = float(_os.environ.get("SUTM_MIN_FPS", "3.0"))
+# First render (page load to a settled frame): the issue's target is 8 s; the default ceiling is
+# loose for loaded CI machines, SUTM_MAX_FIRST_RENDER=8 checks the target.
+MAX_FIRST_RENDER = float(_os.environ.get("SUTM_MAX_FIRST_RENDER", "30.0"))
 FPS_JS = """() => new Promise(res => { let n = 0; const t0 = performance.now();
   function f() { n++; if (performance.now() - t0 < 3000) requestAnimationFrame(f);
                  else res(n * 1000 / (performance.now() - t0)); }
@@ -148,8 +151,9 @@ def test_viewer_tells_the_story_in_chromium(service):
             time.sleep(1.0)
             fps = page.evaluate(FPS_JS)
             app.toggle_play(False)
-            print(f"first render {first_render_s:.1f} s, playback {fps:.1f} fps")
+            print(f"first render {first_render_s:.1f} s, playback {fps:.1f} fps, load {_os.getloadavg()[0]:.1f}")
             assert fps >= MIN_FPS, f"playback at {fps:.1f} fps"
+            assert first_render_s <= MAX_FIRST_RENDER, f"first render after {first_render_s:.1f} s"
 
             # 5. A second browser context has its own view state.
             page2 = ctx2.new_page()
@@ -166,3 +170,46 @@ def test_viewer_tells_the_story_in_chromium(service):
             assert app2._stop.is_set()
         finally:
             b.close()
+
+
+def test_large_city_opens_and_plays(tmp_path):
+    """A 10,000-building city (distant buildings in one mesh): the page renders the city and the
+    flight, and playback keeps the same frame-rate floor as the bundled city."""
+    if _SKIP:
+        pytest.skip(_SKIP)
+    import viser
+    from playwright.sync_api import sync_playwright
+
+    from sutm.viewer.app import ViewerService
+
+    from .test_viewer import big_city_run
+
+    run = big_city_run(100, 100)
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    svc = ViewerService(server, run)
+    try:
+        with sync_playwright() as p:
+            b = browser.launch(p)
+            try:
+                page = b.new_context(viewport=VIEWPORT).new_page()
+                t0 = time.monotonic()
+                page.goto(f"http://127.0.0.1:{server.get_port()}/", wait_until="domcontentloaded")
+                client = browser.wait_for_client(server)
+                app = svc.view_for(client)
+                img = browser.wait_for_scene(client, W, H, timeout=90.0)
+                first_render_s = time.monotonic() - t0
+                assert len(app.layers["buildings"].nodes) == 1 and app.far_dropped == 0
+                assert browser.color_fraction(img, (150, 158, 172), tol=60) > 0.05, "no buildings in view"
+                assert _orange(img).sum() > 30, "the violated building / violating tube is not in view"
+                app.toggle_play(True)
+                time.sleep(1.0)
+                fps = page.evaluate(FPS_JS)
+                app.toggle_play(False)
+                print(f"10,000 buildings: first render {first_render_s:.1f} s, playback {fps:.1f} fps, "
+                      f"load {_os.getloadavg()[0]:.1f}")
+                assert fps >= MIN_FPS, f"playback at {fps:.1f} fps"
+            finally:
+                b.close()
+    finally:
+        svc.close()
+        server.stop()
