@@ -265,9 +265,8 @@ class ViewerApp:
         # shader (lights, derivatives) runs on every ground pixel, a large part of each frame in
         # software WebGL; lines cost only their pixels and share the trajectories' line program.
         z0 = float(min(0.0, lo[2]))
-        grid = scene.add_line_segments("/ground", *geo.grid_segments(center, size, cell, 5, z0, (225, 228, 232),
-                                                                     (190, 195, 205)),
-                                       thickness=1.0, thickness_units="screen")
+        grid = self._segments("/ground", *geo.grid_segments(center, size, cell, 5, z0, (225, 228, 232),
+                                                            (190, 195, 205)), thickness=1.0)
         self._layer("grid", "Ground grid").nodes.append(grid)
 
         # Buildings, with a level of detail: those near a plan (within NEAR_DISTANCE of any plan's
@@ -319,8 +318,7 @@ class ViewerApp:
             seg = geo.many_polylines(run.mc_samples[:, geo.stride_index(K, stride)])
             if len(seg):
                 self._layer("samples", "MC samples (declared plan)", default=False, color=SAMPLES).per_plan[
-                    "declared"] = [scene.add_line_segments("/mc_samples", seg, SAMPLES, thickness=1.0,
-                                                           thickness_units="screen")]
+                    "declared"] = [self._segments("/mc_samples", seg, SAMPLES, thickness=1.0)]
 
         # beta-ellipsoid tube of each plan view; violating ellipsoids in their own colour.
         tube = self._layer("tube", "β-tube", color=TUBE)
@@ -341,8 +339,7 @@ class ViewerApp:
             t = view.tube.t[int(np.argmax(view.tube.violating))]
             name = view.key.replace(" ", "_")
             fv.per_plan[view.key] = [
-                scene.add_icosphere(f"/first_violation/{name}/marker", radius=self.marker_radius * 0.9,
-                                    color=VIOLATING, subdivisions=1, material=MATERIAL, position=tuple(map(float, p))),
+                self._sphere(f"/first_violation/{name}/marker", self.marker_radius * 0.9, VIOLATING, p, subdivisions=1),
                 scene.add_label(f"/first_violation/{name}/label",
                                 f"tube enters {crit['name']} at t = {t:.1f} s", anchor="bottom-center",
                                 position=(float(p[0]), float(p[1]), float(p[2]) + 2.5 * self.marker_radius)),
@@ -371,14 +368,14 @@ class ViewerApp:
                         material=MATERIAL, side="front", cast_shadow=False, receive_shadow=False))
                 if len(it.tree_edges):
                     pts = geo.lift(it.tree_edges, it.altitude).astype(np.float32)
-                    tree.per_iteration.setdefault(it.m, []).append(scene.add_line_segments(
-                        f"/replan/{it.m}/tree", pts, TREE, thickness=1.0, thickness_units="screen"))
+                    tree.per_iteration.setdefault(it.m, []).append(self._segments(
+                        f"/replan/{it.m}/tree", pts, TREE, thickness=1.0))
                 if len(it.path) >= 2:
                     p3 = geo.lift(it.path, it.altitude)
                     p3 = p3[np.all(np.isfinite(p3), axis=1)]
                     seg = geo.polyline_segments(p3[geo.simplify_polyline(p3, self._line_tolerance())])
-                    path.per_iteration.setdefault(it.m, []).append(scene.add_line_segments(
-                        f"/replan/{it.m}/path", seg, PLANNER_PATH, thickness=3.0, thickness_units="screen"))
+                    path.per_iteration.setdefault(it.m, []).append(self._segments(
+                        f"/replan/{it.m}/path", seg, PLANNER_PATH, thickness=3.0))
 
         # Start and goal.
         markers = self._layer("markers", "Start / goal", color=START)
@@ -387,22 +384,21 @@ class ViewerApp:
             des = run.nominal.position
         r = self.marker_radius
         for name, p, color in (("start", des[0], START), ("goal", des[-1], GOAL)):
-            markers.nodes.append(scene.add_icosphere(f"/markers/{name}", radius=r * 1.3, color=color,
-                                                     subdivisions=2, material=MATERIAL,
-                                                     position=tuple(map(float, p))))
+            markers.nodes.append(self._sphere(f"/markers/{name}", r * 1.3, color, p, subdivisions=2))
             markers.nodes.append(scene.add_label(f"/markers/{name}_label", name, anchor="bottom-center",
                                                  position=(float(p[0]), float(p[1]), float(p[2]) + 2.2 * r)))
 
         # Vehicle (constant on-screen size, see _scale_marker) and its current ellipsoid.
         vehicle = self._layer("vehicle", "Vehicle", color=VEHICLE)
         v, f = geo.icosphere(2)
-        self.vehicle = scene.add_mesh_simple("/vehicle/marker", v, f, color=VEHICLE, material=MATERIAL,
+        self.vehicle = scene.add_mesh_simple("/vehicle/marker", v, f, color=VEHICLE, material=MATERIAL, flat_shading=True,
                                              scale=(0.6 * r, 0.6 * r, 0.6 * r), cast_shadow=False,
                                              receive_shadow=False)
         self.vehicle_label = scene.add_label("/vehicle/marker/label", "vehicle", anchor="bottom-center",
                                              position=(0.0, 0.0, 1.6), font_screen_scale=0.8)
         self.current_ellipsoid = scene.add_mesh_simple("/vehicle/ellipsoid", v, f, color=CURRENT, opacity=0.5,
-                                                       material=MATERIAL, cast_shadow=False, receive_shadow=False)
+                                                       material=MATERIAL, flat_shading=True, cast_shadow=False,
+                                                       receive_shadow=False)
         self._layer("current", "Current ellipsoid", color=CURRENT).nodes.append(self.current_ellipsoid)
         vehicle.nodes += [self.vehicle, self.vehicle_label]
 
@@ -463,6 +459,25 @@ class ViewerApp:
                                         position=(float(c[0]), float(c[1]), o.z_max + 0.5), font_screen_scale=0.9)
             (key_layer if o.name in matter else other).nodes.append(node)
 
+    def _segments(self, name, seg, color, thickness: float):
+        """Screen-space line segments (N, 2, 3) [m], always with per-point colours: every line
+        node then shares one shader program (a plain-coloured LineMaterial is another program,
+        compiled on first sight — slow in software WebGL)."""
+        seg = np.asarray(seg, np.float32).reshape(-1, 2, 3)
+        col = np.asarray(color, np.uint8)
+        if col.shape != seg.shape:
+            col = np.broadcast_to(col.reshape(-1)[:3], seg.shape)
+        return self.scene.add_line_segments(name, seg, np.ascontiguousarray(col), thickness=thickness,
+                                            thickness_units="screen")
+
+    def _sphere(self, name, radius: float, color, position, subdivisions: int = 2):
+        """An opaque flat-shaded icosphere: the buildings' shader program (viser's add_icosphere
+        is smooth-shaded, one more program to compile)."""
+        v, f = geo.icosphere(subdivisions)
+        return self.scene.add_mesh_simple(name, v * float(radius), f, color=color, flat_shading=True,
+                                          material=MATERIAL, position=tuple(map(float, position)),
+                                          cast_shadow=False, receive_shadow=False)
+
     def _line_tolerance(self) -> float:
         return max(0.01, LINE_TOLERANCE * float(np.linalg.norm(self.hi - self.lo)))
 
@@ -476,7 +491,7 @@ class ViewerApp:
         n = len(points)
         stride = max(1, int(math.ceil((n - 1) / MAX_LINE_SEGMENTS)))
         seg = geo.polyline_segments(points[geo.stride_index(n, stride)])
-        return self.scene.add_line_segments(name, seg, color, thickness=thickness, thickness_units="screen")
+        return self._segments(name, seg, color, thickness)
 
     def _tube_nodes(self, name: str, tube: Tube, color) -> list:
         """The tube as two batched meshes (clear, violating), one colour and opacity each.
@@ -1019,6 +1034,9 @@ def serve_app(mcap_path: str | Path, host: str = "127.0.0.1", port: int = 8080,
         sys.stderr.write(f"sutm view: warning: listening on {address} ({_one_line(host)}), beyond this "
                          f"machine: anyone who can reach port {port} can see the run\n")
     server = viser.ViserServer(host=host, port=port, label=f"sutm · {run.name}", verbose=verbose)
+    if LIGHTING != "viser":  # in the state every tab receives first, before its own view's messages
+        server.scene.configure_environment_map(None)
+        server.scene.configure_default_lights(enabled=True, cast_shadow=False)
     try:
         service = ViewerService(server, run)
     except BaseException:
