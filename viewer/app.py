@@ -3,7 +3,7 @@
 `serve(mcap_path, host, port, block)` loads the run once (`mcap_reader.load_run`) and gives every
 browser tab its own `ViewerApp` (its own layers, plan shown, camera and playback; stopped when the
 tab leaves). Per-frame work during playback is two node updates (vehicle marker, its ellipsoid);
-the slider, time read-out, seek box and σ(t) cursor follow at 4 Hz (SLOW_HZ).
+the slider, time read-out and seek box follow at 4 Hz (SLOW_HZ), the σ(t) cursor at 2 Hz (PLOT_HZ).
 
 It opens on the story (`story.py`): when the declared plan is unsafe, the camera frames the
 critical building and the violating part of the declared tube, that building is tinted, the
@@ -42,8 +42,8 @@ from . import geometry as geo
 from .mcap_reader import RunData, Trajectory, Tube, ViewerError, _one_line, load_run
 
 from .story import (BUFFER, BUILDING, BUILDING_HIT, CURRENT, DESIRED, GOAL, NOMINAL, PLANNER_PATH, REPAIRED,
-                    SAMPLES, START, TREE, TUBE, VEHICLE, VIOLATING, PlanView, hex_color, plan_views, ray_pick,
-                    story_box, verification)
+                    SAMPLES, START, TREE, TUBE, VEHICLE, VIOLATING, PlanView, _aabbs, hex_color, near_buildings,
+                    plan_views, ray_pick, scene_bounds, story_box, verification)
 
 # "toon3" compiles faster in software WebGL but bands badly on large flat building faces.
 MATERIAL = "standard"
@@ -65,8 +65,23 @@ MAX_LINE_SEGMENTS = 3000
 # viser's two directional lights without shadows plus an ambient term. SUTM_VIEWER_LIGHTING=viser
 # restores viser's default (for comparisons).
 LIGHTING = os.environ.get("SUTM_VIEWER_LIGHTING", "light")
-SLOW_HZ = 4.0  # time read-out, σ cursor and marker size during playback (full rate when paused)
+SLOW_HZ = 4.0  # time read-out, slider and marker size during playback (full rate when paused)
+PLOT_HZ = 2.0  # the σ(t) cursor during playback: each move re-sends and redraws the whole plot
 MAX_SAMPLE_SEGMENTS = 6000
+# Polylines (desired, nominal, planner paths) are drawn Douglas–Peucker-simplified: a fat-line
+# segment is a screen-space quad with a heavy vertex shader, and a 631-sample street flight
+# is a handful of straight pieces. Tolerance: LINE_TOLERANCE of the scene's size, at least 1 cm.
+LINE_TOLERANCE = 1e-4
+# Level of detail for large cities: buildings within NEAR_DISTANCE [m] of a drawn path (or named
+# by a scan, a violation or a buffer) are drawn per plan view (tinted, labelled); with more than
+# LOD_MIN_BUILDINGS buildings the others go into one static mesh, without bottom faces, walls for
+# the nearest FAR_WALL_TRIANGLES triangles' worth and roofs only beyond, at most FAR_TRIANGLES.
+NEAR_DISTANCE = 60.0
+LOD_MIN_BUILDINGS = 200
+FAR_WALL_TRIANGLES = 120_000
+FAR_TRIANGLES = 240_000
+MAX_LABELS = 200  # building name labels (the ones that matter first, then the nearest)
+PLOT_POINTS = 240  # the σ(t) plot's samples (its data go over the wire whole at each cursor move)
 
 
 @dataclass
@@ -163,13 +178,21 @@ class ViewerApp:
         self.step = 0
         self.selected: str | None = None
         self._last_cursor = 0.0
+        self._last_plot = 0.0
         self.seek = None
         self._seeking = False  # set while set_step writes the seek box / slider (not a request)
 
-        lo, hi = run.bounds()
+        self.near = near_buildings(run, self.views, NEAR_DISTANCE, min_count=LOD_MIN_BUILDINGS)
+        self.far_drawn = self.far_roofs = self.far_dropped = 0
+        self._aabbs = _aabbs(run.obstacles)
+        lo, hi = scene_bounds(run, self.near)
         self.lo, self.hi = lo, hi
         span = float(np.linalg.norm(hi - lo))
-        self.marker_radius = max(0.4, 0.01 * span)
+        # markers (start, goal, first violation) ~1 % of what the camera frames: the story's box
+        # when there is one (a long flight's span would make them tens of metres wide there)
+        box = story_box(run, self.views[0])
+        framed = span if box is None else min(span, 2.0 * float(np.linalg.norm(box[1] - box[0])))
+        self.marker_radius = max(0.4, 0.01 * framed)
         n_inst = sum(min(len(tb), MAX_TUBE_INSTANCES) for tb in (run.tube, run.tube_final) if tb is not None)
         self._unit_sphere = geo.icosphere(1 if n_inst * 80 <= TUBE_TRIANGLE_BUDGET else 0)
 
@@ -238,31 +261,40 @@ class ViewerApp:
         size = np.full(2, extent * 1.3 + 10.0)
         cell = geo.nice_step(float(max(size)), 20)
         center = 0.5 * (lo[:2] + hi[:2])
-        grid = scene.add_grid("/ground", width=float(size[0]), height=float(size[1]), plane="xy",
-                              cell_size=cell, section_size=cell * 5, cell_color=(225, 228, 232),
-                              section_color=(190, 195, 205), position=(float(center[0]), float(center[1]),
-                                                                       float(min(0.0, lo[2]))),
-                              fade_distance=float(max(size)) * 4, shadow_opacity=0.0)
+        # The ground grid as 1-px line segments: viser's grid is a transparent plane whose fragment
+        # shader (lights, derivatives) runs on every ground pixel, a large part of each frame in
+        # software WebGL; lines cost only their pixels and share the trajectories' line program.
+        z0 = float(min(0.0, lo[2]))
+        grid = self._segments("/ground", *geo.grid_segments(center, size, cell, 5, z0, (225, 228, 232),
+                                                            (190, 195, 205)), thickness=1.0)
         self._layer("grid", "Ground grid").nodes.append(grid)
 
-        # Buildings, per plan view: the ones that view's tube violates tinted.
+        # Buildings, with a level of detail: those near a plan (within NEAR_DISTANCE of any plan's
+        # path or planner path in plan view, or named by a scan, a violation or a buffer) per plan
+        # view, the ones that view's tube violates tinted; all the others in one static mesh
+        # shared by every view, without bottom faces and, beyond FAR_TRIANGLE_BUDGET, roofs only.
         buildings = self._layer("buildings", "Buildings", color=BUILDING)
         self._layer("buildings_hit", "Violated building", color=BUILDING_HIT)  # legend entry only
-        meshes = [geo.extrude(o.footprint, o.z_min, o.z_max) for o in run.obstacles]
-        if meshes:
+        near = self.near
+        if run.obstacles:
+            near_idx = np.flatnonzero(near)
             for view in self.views:
                 hit = {o["name"] for o in view.violated}
                 for is_hit in (False, True):
-                    sel = [m for o, m in zip(run.obstacles, meshes) if (o.name in hit) == is_hit]
+                    sel = [i for i in near_idx if (run.obstacles[i].name in hit) == is_hit]
                     if not sel:
                         continue
-                    v, f = geo.merge(sel)
+                    v, f = geo.extrude_many([run.obstacles[i].footprint for i in sel],
+                                            [run.obstacles[i].z_min for i in sel], [run.obstacles[i].z_max for i in sel])
                     node = scene.add_mesh_simple(
                         f"/buildings/{view.key.replace(' ', '_')}/{'violated' if is_hit else 'clear'}", v, f,
                         color=BUILDING_HIT if is_hit else BUILDING, flat_shading=True, material=MATERIAL,
-                        side="double", cast_shadow=False, receive_shadow=False)
+                        side="front", cast_shadow=False, receive_shadow=False)
                     node.on_click(self._on_building_click)
                     buildings.per_plan.setdefault(view.key, []).append(node)
+            far = self._far_mesh()
+            if far is not None:
+                buildings.nodes.append(far)
             self._labels()
 
         # Trajectories, per plan view.
@@ -286,8 +318,7 @@ class ViewerApp:
             seg = geo.many_polylines(run.mc_samples[:, geo.stride_index(K, stride)])
             if len(seg):
                 self._layer("samples", "MC samples (declared plan)", default=False, color=SAMPLES).per_plan[
-                    "declared"] = [scene.add_line_segments("/mc_samples", seg, SAMPLES, thickness=1.0,
-                                                           thickness_units="screen")]
+                    "declared"] = [self._segments("/mc_samples", seg, SAMPLES, thickness=1.0)]
 
         # beta-ellipsoid tube of each plan view; violating ellipsoids in their own colour.
         tube = self._layer("tube", "β-tube", color=TUBE)
@@ -308,8 +339,7 @@ class ViewerApp:
             t = view.tube.t[int(np.argmax(view.tube.violating))]
             name = view.key.replace(" ", "_")
             fv.per_plan[view.key] = [
-                scene.add_icosphere(f"/first_violation/{name}/marker", radius=self.marker_radius * 0.9,
-                                    color=VIOLATING, subdivisions=1, material=MATERIAL, position=tuple(map(float, p))),
+                self._sphere(f"/first_violation/{name}/marker", self.marker_radius * 0.9, VIOLATING, p, subdivisions=1),
                 scene.add_label(f"/first_violation/{name}/label",
                                 f"tube enters {crit['name']} at t = {t:.1f} s", anchor="bottom-center",
                                 position=(float(p[0]), float(p[1]), float(p[2]) + 2.5 * self.marker_radius)),
@@ -335,15 +365,17 @@ class ViewerApp:
                     v, f = geo.merge(meshes)
                     buf.per_iteration.setdefault(it.m, []).append(scene.add_mesh_simple(
                         f"/replan/{it.m}/buffers", v, f, color=BUFFER, opacity=0.3, flat_shading=True,
-                        material=MATERIAL, side="double", cast_shadow=False, receive_shadow=False))
+                        material=MATERIAL, side="front", cast_shadow=False, receive_shadow=False))
                 if len(it.tree_edges):
                     pts = geo.lift(it.tree_edges, it.altitude).astype(np.float32)
-                    tree.per_iteration.setdefault(it.m, []).append(scene.add_line_segments(
-                        f"/replan/{it.m}/tree", pts, TREE, thickness=1.0, thickness_units="screen"))
+                    tree.per_iteration.setdefault(it.m, []).append(self._segments(
+                        f"/replan/{it.m}/tree", pts, TREE, thickness=1.0))
                 if len(it.path) >= 2:
-                    seg = geo.polyline_segments(geo.lift(it.path, it.altitude))
-                    path.per_iteration.setdefault(it.m, []).append(scene.add_line_segments(
-                        f"/replan/{it.m}/path", seg, PLANNER_PATH, thickness=3.0, thickness_units="screen"))
+                    p3 = geo.lift(it.path, it.altitude)
+                    p3 = p3[np.all(np.isfinite(p3), axis=1)]
+                    seg = geo.polyline_segments(p3[geo.simplify_polyline(p3, self._line_tolerance())])
+                    path.per_iteration.setdefault(it.m, []).append(self._segments(
+                        f"/replan/{it.m}/path", seg, PLANNER_PATH, thickness=3.0))
 
         # Start and goal.
         markers = self._layer("markers", "Start / goal", color=START)
@@ -352,24 +384,53 @@ class ViewerApp:
             des = run.nominal.position
         r = self.marker_radius
         for name, p, color in (("start", des[0], START), ("goal", des[-1], GOAL)):
-            markers.nodes.append(scene.add_icosphere(f"/markers/{name}", radius=r * 1.3, color=color,
-                                                     subdivisions=2, material=MATERIAL,
-                                                     position=tuple(map(float, p))))
+            markers.nodes.append(self._sphere(f"/markers/{name}", r * 1.3, color, p, subdivisions=2))
             markers.nodes.append(scene.add_label(f"/markers/{name}_label", name, anchor="bottom-center",
                                                  position=(float(p[0]), float(p[1]), float(p[2]) + 2.2 * r)))
 
         # Vehicle (constant on-screen size, see _scale_marker) and its current ellipsoid.
         vehicle = self._layer("vehicle", "Vehicle", color=VEHICLE)
         v, f = geo.icosphere(2)
-        self.vehicle = scene.add_mesh_simple("/vehicle/marker", v, f, color=VEHICLE, material=MATERIAL,
+        self.vehicle = scene.add_mesh_simple("/vehicle/marker", v, f, color=VEHICLE, material=MATERIAL, flat_shading=True,
                                              scale=(0.6 * r, 0.6 * r, 0.6 * r), cast_shadow=False,
                                              receive_shadow=False)
         self.vehicle_label = scene.add_label("/vehicle/marker/label", "vehicle", anchor="bottom-center",
                                              position=(0.0, 0.0, 1.6), font_screen_scale=0.8)
         self.current_ellipsoid = scene.add_mesh_simple("/vehicle/ellipsoid", v, f, color=CURRENT, opacity=0.5,
-                                                       material=MATERIAL, cast_shadow=False, receive_shadow=False)
+                                                       material=MATERIAL, flat_shading=True, cast_shadow=False,
+                                                       receive_shadow=False)
         self._layer("current", "Current ellipsoid", color=CURRENT).nodes.append(self.current_ellipsoid)
         vehicle.nodes += [self.vehicle, self.vehicle_label]
+
+    def _far_mesh(self):
+        """The buildings not near any plan as one static node (None if there are none): walls and
+        roofs for the nearest up to FAR_WALL_TRIANGLES, roofs only beyond, none beyond
+        FAR_TRIANGLES (counts in far_drawn, far_roofs, far_dropped)."""
+        run = self.run
+        far = np.flatnonzero(~self.near)
+        if not len(far):
+            return None
+        lo, hi = self._aabbs
+        c = 0.5 * (lo[far, :2] + hi[far, :2])
+        focus = 0.5 * (self.lo[:2] + self.hi[:2])
+        far = far[np.argsort(np.linalg.norm(c - focus, axis=1), kind="stable")]
+        k = np.array([len(run.obstacles[i].footprint) for i in far])
+        full = np.cumsum(3 * k - 2) <= FAR_WALL_TRIANGLES      # walls 2k + roof k-2
+        roof_cum = np.cumsum(np.where(full, 3 * k - 2, k - 2))
+        keep = roof_cum <= FAR_TRIANGLES
+        walls, roofs = far[full & keep], far[~full & keep]
+        self.far_drawn, self.far_roofs, self.far_dropped = int(len(walls)), int(len(roofs)), int(np.sum(~keep))
+        obs = run.obstacles
+        v1, f1 = geo.extrude_many([obs[i].footprint for i in walls], [obs[i].z_min for i in walls],
+                                  [obs[i].z_max for i in walls], bottom=False)
+        v2, f2 = geo.roofs([obs[i].footprint for i in roofs], [obs[i].z_max for i in roofs])
+        v, f = geo.merge([(v1, f1), (v2, f2)])
+        if not len(f):
+            return None
+        node = self.scene.add_mesh_simple("/buildings/far", v, f, color=BUILDING, flat_shading=True,
+                                          material=MATERIAL, side="front", cast_shadow=False, receive_shadow=False)
+        node.on_click(self._on_building_click)
+        return node
 
     def _labels(self) -> None:
         """Names of the buildings that matter (violated in any view, buffered, the closest) on by
@@ -383,12 +444,42 @@ class ViewerApp:
         for it in run.replan[-1:]:
             matter |= {n for n, b in zip(it.obstacle_names, it.buffers) if np.isfinite(b) and b > 1e-3}
         key_layer = self._layer("labels", "Names: buildings that matter")
-        other = self._layer("labels_all", "Names: other buildings", default=len(run.obstacles) <= 12)
-        for o in run.obstacles:
+        near = np.flatnonzero(self.near)
+        other = self._layer("labels_all", "Names: other buildings" + (" (near the flight)" if len(near) < len(run.obstacles)
+                                                                      else ""), default=len(near) <= 12)
+        lo, hi = self._aabbs
+        focus = 0.5 * (self.lo[:2] + self.hi[:2])
+        order = near[np.argsort(np.linalg.norm(0.5 * (lo[near, :2] + hi[near, :2]) - focus, axis=1), kind="stable")]
+        first = [i for i in order if run.obstacles[i].name in matter]
+        rest = [i for i in order if run.obstacles[i].name not in matter]
+        for i in (first + rest)[:MAX_LABELS]:
+            o = run.obstacles[i]
             c = np.nanmean(o.footprint, axis=0)
             node = self.scene.add_label(f"/labels/{o.name}", o.name, anchor="bottom-center",
                                         position=(float(c[0]), float(c[1]), o.z_max + 0.5), font_screen_scale=0.9)
             (key_layer if o.name in matter else other).nodes.append(node)
+
+    def _segments(self, name, seg, color, thickness: float):
+        """Screen-space line segments (N, 2, 3) [m], always with per-point colours: every line
+        node then shares one shader program (a plain-coloured LineMaterial is another program,
+        compiled on first sight — slow in software WebGL)."""
+        seg = np.asarray(seg, np.float32).reshape(-1, 2, 3)
+        col = np.asarray(color, np.uint8)
+        if col.shape != seg.shape:
+            col = np.broadcast_to(col.reshape(-1)[:3], seg.shape)
+        return self.scene.add_line_segments(name, seg, np.ascontiguousarray(col), thickness=thickness,
+                                            thickness_units="screen")
+
+    def _sphere(self, name, radius: float, color, position, subdivisions: int = 2):
+        """An opaque flat-shaded icosphere: the buildings' shader program (viser's add_icosphere
+        is smooth-shaded, one more program to compile)."""
+        v, f = geo.icosphere(subdivisions)
+        return self.scene.add_mesh_simple(name, v * float(radius), f, color=color, flat_shading=True,
+                                          material=MATERIAL, position=tuple(map(float, position)),
+                                          cast_shadow=False, receive_shadow=False)
+
+    def _line_tolerance(self) -> float:
+        return max(0.01, LINE_TOLERANCE * float(np.linalg.norm(self.hi - self.lo)))
 
     def _line_node(self, name, points, color, thickness):
         points = np.asarray(points, float)
@@ -396,9 +487,11 @@ class ViewerApp:
         n = len(points)
         if n < 2:
             return None
+        points = points[geo.simplify_polyline(points, self._line_tolerance())]
+        n = len(points)
         stride = max(1, int(math.ceil((n - 1) / MAX_LINE_SEGMENTS)))
         seg = geo.polyline_segments(points[geo.stride_index(n, stride)])
-        return self.scene.add_line_segments(name, seg, color, thickness=thickness, thickness_units="screen")
+        return self._segments(name, seg, color, thickness)
 
     def _tube_nodes(self, name: str, tube: Tube, color) -> list:
         """The tube as two batched meshes (clear, violating), one colour and opacity each.
@@ -609,13 +702,19 @@ class ViewerApp:
             lines.append(f"**Replanned**: {rr.get('iterations', '?')} outer iterations, "
                          f"length {_fmt(rr.get('length'), ' m', 1)}, {rr.get('verdict', '')}"
                          + (f" ({rr['reason']})" if rr.get("reason") else ""))
+        n_far = int((~self.near).sum())
+        if n_far:
+            lines.append(f"**Level of detail**: {len(run.obstacles):,} buildings, {len(run.obstacles) - n_far:,} near the "
+                         f"flight drawn in full; {n_far:,} distant ones merged ({self.far_drawn:,} with walls, "
+                         f"{self.far_roofs:,} roofs only" + (f", {self.far_dropped:,} farthest not drawn" if self.far_dropped
+                                                             else "") + ")")
         stages = (run.summary or {}).get("stage_seconds") or {}
         if stages:
             lines.append("**Stages**: " + ", ".join(f"{k} {_duration(v)}" for k, v in stages.items()))
         return "  \n".join(lines)
 
     def _on_building_click(self, event) -> None:
-        hit = ray_pick(self.run.obstacles, event.ray_origin, event.ray_direction)
+        hit = ray_pick(self.run.obstacles, event.ray_origin, event.ray_direction, aabbs=self._aabbs)
         if hit is None:
             return
         self.select(self.run.obstacles[hit[0]].name)
@@ -646,13 +745,15 @@ class ViewerApp:
             gui.add_markdown("No covariance data in this run.")
             return []
         base = run.lc if run.lc is not None else run.mc
-        t = np.asarray(base.t, float)
+        t_all = np.asarray(base.t, float)
+        sel = geo.stride_index(len(t_all), int(math.ceil(len(t_all) / PLOT_POINTS)))
+        t = t_all[sel]
         data, series, bands = [t], [{"label": "t [s]"}], []
         runs = int((run.mc_summary or {}).get("runs") or 0)
         half = 1.96 / math.sqrt(2 * (runs - 1)) if runs > 1 else None
         for axis, name, color in ((0, "x", "#d55e00"), (1, "y", "#009e73"), (2, "z", "#0072b2")):
             if run.lc is not None:
-                data.append(np.nan_to_num(run.lc.sigma[:, axis]))
+                data.append(np.interp(t, np.asarray(run.lc.t, float), np.nan_to_num(run.lc.sigma[:, axis])))
                 series.append({"label": f"LC {name}", "stroke": color, "width": 2})
             if run.mc is not None:
                 mc = np.interp(t, run.mc.t, np.nan_to_num(run.mc.sigma[:, axis]))
@@ -688,9 +789,10 @@ class ViewerApp:
     def set_step(self, k: int) -> None:
         """Move the vehicle marker and its ellipsoid to time step k of the replayed plan.
 
-        These two nodes are the only per-step updates. The slider, the time read-out, the σ
-        cursor, the seek box and the marker's on-screen size follow at SLOW_HZ during playback
-        (each is a GUI message and a React re-render in the page) and at once when paused."""
+        These two nodes are the only per-step updates (transforms and scale of existing nodes,
+        one atomic batch). The slider, the time read-out, the seek box and the marker's on-screen
+        size follow at SLOW_HZ during playback, the σ cursor at PLOT_HZ (each is a GUI message and
+        a React re-render in the page), all at once when paused."""
         traj, tube = self.plan()
         n = len(traj.t)
         if n == 0:
@@ -732,7 +834,9 @@ class ViewerApp:
                             self._seeking = False
                     if self.is_client:
                         self._scale_marker()
-                    self._update_cursor(t)
+                    if not self.playing or now - self._last_plot >= 1.0 / PLOT_HZ:
+                        self._last_plot = now
+                        self._update_cursor(t)
 
     @property
     def time_text(self):  # the time read-out (markdown); `.value` kept for scripts and tests
@@ -930,6 +1034,9 @@ def serve_app(mcap_path: str | Path, host: str = "127.0.0.1", port: int = 8080,
         sys.stderr.write(f"sutm view: warning: listening on {address} ({_one_line(host)}), beyond this "
                          f"machine: anyone who can reach port {port} can see the run\n")
     server = viser.ViserServer(host=host, port=port, label=f"sutm · {run.name}", verbose=verbose)
+    if LIGHTING != "viser":  # in the state every tab receives first, before its own view's messages
+        server.scene.configure_environment_map(None)
+        server.scene.configure_default_lights(enabled=True, cast_shadow=False)
     try:
         service = ViewerService(server, run)
     except BaseException:

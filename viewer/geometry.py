@@ -13,6 +13,24 @@ def ccw(footprint: np.ndarray) -> np.ndarray:
     return fp[::-1].copy() if area2 < 0 else fp
 
 
+def footprint_groups(footprints: list) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    """Footprints grouped by vertex count K >= 3: [(K, indices (M,), counter-clockwise
+    footprints (M, K, 2))], vectorized `ccw` (one pass over the list, numpy per group)."""
+    by_k: dict[int, list[int]] = {}
+    arrs = [np.asarray(fp, dtype=float).reshape(-1, 2) for fp in footprints]
+    for i, a in enumerate(arrs):
+        if len(a) >= 3:
+            by_k.setdefault(len(a), []).append(i)
+    out = []
+    for k, idx in sorted(by_k.items()):
+        fp = np.stack([arrs[i] for i in idx])
+        x, y = fp[..., 0], fp[..., 1]
+        area2 = np.sum(x * np.roll(y, -1, axis=1) - np.roll(x, -1, axis=1) * y, axis=1)
+        fp[area2 < 0] = fp[area2 < 0, ::-1]
+        out.append((k, np.asarray(idx), fp))
+    return out
+
+
 def extrude(footprint: np.ndarray, z_min: float, z_max: float) -> tuple[np.ndarray, np.ndarray]:
     """Closed prism over a convex footprint: vertices (2K, 3) float32, faces (4K-4, 3) uint32.
 
@@ -143,3 +161,102 @@ def camera_pose(lo: np.ndarray, hi: np.ndarray, fov: float,
     need = np.maximum(np.abs(rel @ right) / tan_h, np.abs(rel @ vup) / tan_v) + rel @ d
     dist = max(float(np.max(need)), 5.0)
     return center + d * dist, center
+
+
+def simplify_polyline(points: np.ndarray, tol: float) -> np.ndarray:
+    """Indices of a Douglas–Peucker simplification of a polyline (N, 3) [m]: every dropped point
+    lies within `tol` [m] of the kept chord that spans it (endpoints always kept; rows with
+    NaN must be removed first). Sorted, unique."""
+    p = np.asarray(points, dtype=float).reshape(-1, 3)
+    n = len(p)
+    if n <= 2:
+        return np.arange(n)
+    keep = np.zeros(n, bool)
+    keep[0] = keep[-1] = True
+    stack = [(0, n - 1)]
+    while stack:
+        a, b = stack.pop()
+        if b - a < 2:
+            continue
+        seg = p[b] - p[a]
+        rel = p[a + 1:b] - p[a]
+        L2 = float(seg @ seg)
+        if L2 > 0:
+            s = np.clip(rel @ seg / L2, 0.0, 1.0)
+            d2 = np.sum((rel - s[:, None] * seg) ** 2, axis=1)
+        else:
+            d2 = np.sum(rel ** 2, axis=1)
+        i = int(np.argmax(d2))
+        if d2[i] > tol * tol:
+            m = a + 1 + i
+            keep[m] = True
+            stack += [(a, m), (m, b)]
+    return np.flatnonzero(keep)
+
+
+def extrude_many(footprints: list, z_min, z_max, bottom: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """One mesh of closed prisms over convex footprints (list of (K_i, 2)) from z_min[i] to
+    z_max[i] [m]; the same faces as `extrude` per prism (outward winding), vectorized over the
+    prisms of each vertex count. bottom=False leaves out the bottom caps (never seen from
+    above the ground: the level of detail of distant buildings). Vertices float32, faces uint32."""
+    z0 = np.asarray(z_min, float).reshape(-1)
+    z1 = np.asarray(z_max, float).reshape(-1)
+    verts, faces, off = [], [], 0
+    for k, idx, fp in footprint_groups(footprints):        # fp (M, k, 2)
+        m = len(idx)
+        bot = np.concatenate([fp, np.broadcast_to(z0[idx][:, None, None], (m, k, 1))], axis=2)
+        top = np.concatenate([fp, np.broadcast_to(z1[idx][:, None, None], (m, k, 1))], axis=2)
+        v = np.concatenate([bot, top], axis=1).reshape(-1, 3)  # prism j: rows 2k*j .. 2k*j + 2k-1
+        i_ = np.arange(k)
+        j_ = (i_ + 1) % k
+        fan = np.arange(1, k - 1)
+        parts = [np.column_stack([i_, j_, j_ + k]), np.column_stack([i_, j_ + k, i_ + k]),
+                 np.column_stack([np.full(k - 2, k), fan + k, fan + k + 1])]
+        if bottom:
+            parts.append(np.column_stack([np.zeros(k - 2, int), fan + 1, fan]))
+        tmpl = np.concatenate(parts)                            # (F, 3), one prism
+        f = tmpl[None, :, :] + (off + 2 * k * np.arange(m))[:, None, None]
+        verts.append(v)
+        faces.append(f.reshape(-1, 3))
+        off += len(v)
+    if not verts:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint32)
+    return np.concatenate(verts).astype(np.float32), np.concatenate(faces).astype(np.uint32)
+
+
+def roofs(footprints: list, z_top) -> tuple[np.ndarray, np.ndarray]:
+    """Top caps only of prisms over convex footprints at heights z_top[i] [m] (facing +z): the
+    coarsest level of detail of distant buildings. Vertices float32, faces uint32."""
+    z = np.asarray(z_top, float).reshape(-1)
+    verts, faces, off = [], [], 0
+    for k, idx, fp in footprint_groups(footprints):
+        m = len(idx)
+        v = np.concatenate([fp, np.broadcast_to(z[idx][:, None, None], (m, k, 1))], axis=2).reshape(-1, 3)
+        fan = np.arange(1, k - 1)
+        tmpl = np.column_stack([np.zeros(k - 2, int), fan, fan + 1])
+        verts.append(v)
+        faces.append((tmpl[None] + (off + k * np.arange(m))[:, None, None]).reshape(-1, 3))
+        off += len(v)
+    if not verts:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint32)
+    return np.concatenate(verts).astype(np.float32), np.concatenate(faces).astype(np.uint32)
+
+
+def grid_segments(center, size, cell: float, section_every: int, z: float, cell_rgb, section_rgb):
+    """A square-celled ground grid as line segments: points (N, 2, 3) [m] and per-point colours
+    (N, 2, 3) uint8. Lines every `cell` [m] over the rectangle of `size` (sx, sy) around `center`
+    (x, y) at height z, aligned to multiples of `cell`; every `section_every`-th line (multiples of
+    section_every * cell) in section_rgb, the others in cell_rgb."""
+    cx, cy = float(center[0]), float(center[1])
+    hx, hy = 0.5 * float(size[0]), 0.5 * float(size[1])
+    segs, cols = [], []
+    for axis, (c, h, oc, oh) in enumerate(((cx, hx, cy, hy), (cy, hy, cx, hx))):
+        k0, k1 = int(np.ceil((c - h) / cell)), int(np.floor((c + h) / cell))
+        for k in range(k0, k1 + 1):
+            u = k * cell
+            a, b = [u, oc - oh], [u, oc + oh]
+            if axis == 1:
+                a, b = a[::-1], b[::-1]
+            segs.append([[a[0], a[1], z], [b[0], b[1], z]])
+            cols.append([section_rgb if k % section_every == 0 else cell_rgb] * 2)
+    return np.asarray(segs, np.float32).reshape(-1, 2, 3), np.asarray(cols, np.uint8).reshape(-1, 2, 3)
