@@ -27,6 +27,8 @@ import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .files import InputFileError, open_regular
+
 PROFILE = "sutm"
 LIBRARY = "sutm"
 FORMAT_VERSION = "3"
@@ -258,18 +260,16 @@ def read_bytes_checked(path: Path, what: str = "file", cap: int = MAX_RUN_BYTES,
     label = one_line(path, 500)
     check_regular_file(path, what, cap)
     try:
-        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
-    except OSError as exc:
-        raise RunFileError(f"{label}: cannot read: {one_line(exc.strerror or exc)}") from None
-    with os.fdopen(fd, "rb") as f:
-        st = os.fstat(f.fileno())
-        if not stat.S_ISREG(st.st_mode) or st.st_size > cap:
-            raise RunFileError(f"{label}: changed while opening (not a regular file below {cap:,} bytes)")
+        fh = open_regular(path, cap)  # O_NONBLOCK, re-checked on the descriptor
+    except InputFileError as exc:
+        raise RunFileError(f"{label}: {exc} ({what})") from None
+    with fh as f:
+        size = os.fstat(f.fileno()).st_size
         try:
             if magic is not None:  # cheap checks first: a large foreign file is refused at once
                 if f.read(len(magic)) != magic:
                     raise RunFileError(f"{label}: not an MCAP file (no MCAP magic at the start)")
-                if st.st_size < 2 * len(magic) + 29 or (f.seek(-len(magic), os.SEEK_END), f.read())[1] != magic:
+                if size < 2 * len(magic) + 29 or (f.seek(-len(magic), os.SEEK_END), f.read())[1] != magic:
                     raise RunFileError(f"{label}: truncated MCAP file (no end magic: the file was cut or "
                                        f"the run was interrupted)")
                 f.seek(0)
