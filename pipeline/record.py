@@ -17,7 +17,8 @@ Data topics (JSON, schema names `sutm.*`):
   /sutm/tube          blocks of checked times: t, center (k, 3) [m], semi_axes (k, 3) [m],
                       quat_wxyz (k, 4), cov (k, 9) [m^2], violating (k,) (against any obstacle)
   /sutm/scan          once: c2, beta, safe, per obstacle name, min_ratio (c*^2/c^2), clearance [m],
-                      clearance_t, first/last violation time [s] (null if none)
+                      clearance_t, first/last violation time [s] (null if none): only the obstacles
+                      near the tube (`ScanResult.near`, within 150 m; every bundled scenario's all)
   /sutm/replan/iteration  per outer iteration m: buffers [m], path (P,2), cost [m], tree edges
                       (E,2,2), tube center/semi_axes/quat, clearance [m]
   /sutm/replan/result once: final waypoints (P,3), length [m], verdict, iterations, stop reason
@@ -184,7 +185,17 @@ def mc_summary(mcr, comparison) -> dict:
 
 
 def _violating(tube, scan) -> np.ndarray:
+    """(M,) bool: the checked ellipsoid violates some obstacle (from the scan's pairs, no (M,N) array)."""
+    v = getattr(scan, "violating", None)
+    if v is not None:
+        return np.asarray(v, bool)
     return scan.violation.any(axis=1) if scan.violation.size else np.zeros(len(tube.t), bool)
+
+
+def _near(scan) -> np.ndarray:
+    """Indices of the obstacles the scan has per-obstacle results for (all, for a scan without `near`)."""
+    near = getattr(scan, "near", None)
+    return np.arange(len(scan.names)) if near is None else np.flatnonzero(near)
 
 
 def tube_and_scan(w: RunWriter, prep, tube, scan, topic_suffix: str = "") -> None:
@@ -204,7 +215,7 @@ def scan_payload(scan) -> dict:
         {"name": n, "min_ratio": float(scan.min_ratio[i]), "clearance": float(scan.clearance[i]),
          "clearance_t": float(scan.clearance_t[i]),
          "first_violation_t": float(scan.first_violation_t[i]), "last_violation_t": float(scan.last_violation_t[i])}
-        for i, n in enumerate(scan.names)]}
+        for i, n in ((int(i), scan.names[i]) for i in _near(scan))]}
 
 
 def replan(w: RunWriter, prep, result) -> None:
@@ -312,7 +323,8 @@ def _current_ellipsoid(w: RunWriter, tube, scan) -> None:
 def _scan_meta(scan, prefix: str) -> dict[str, dict]:
     """Per obstacle name: metadata pairs of one plan's scan."""
     out = {}
-    for i, n in enumerate(scan.names):
+    for i in _near(scan).tolist():
+        n = scan.names[i]
         fv, lv = float(scan.first_violation_t[i]), float(scan.last_violation_t[i])
         d = {f"{prefix}verdict": "violated" if math.isfinite(fv) else "clear",
              f"{prefix}clearance_m": float(scan.clearance[i]), f"{prefix}min_ratio": float(scan.min_ratio[i])}

@@ -107,11 +107,11 @@ class PlanEvaluator:
             raise NumericalFault("tube", float("nan"), str(exc)) from None
 
     def scan(self, tube: TubeResult, obstacles: ObstacleSet) -> ScanResult:
-        """Stage scan: every checked ellipsoid against every obstacle."""
+        """Stage scan: the checked ellipsoids against the obstacles near the tube (`scan.scan_tube`)."""
         scan = scan_tube(tube, obstacles)
-        bad = np.isnan(scan.c2star)  # a NaN c*^2 compares as "no violation": it must never pass silently
-        if bad.any():
-            k, i = np.argwhere(bad)[0]
+        bad = np.flatnonzero(np.isnan(scan.pair_c2star))  # a NaN c*^2 compares as "no violation": never pass
+        if len(bad):
+            k, i = scan.pair_t[bad[0]], scan.pair_obstacle[bad[0]]
             raise NumericalFault("scan", float(scan.t[k]), f"c*^2 of obstacle {scan.names[i]} became NaN")
         i = np.flatnonzero(np.isnan(scan.clearance))
         if len(i):

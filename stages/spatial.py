@@ -325,3 +325,64 @@ def index_obstacles(obstacles, cell: float | None = None, pad: float | None = No
     """The grid index of an `ObstacleSet` (indices are positions in `obstacles.prisms`)."""
     lo, hi = obstacle_boxes(obstacles)
     return GridIndex.build(lo, hi, cell=cell, pad=pad)
+
+
+def obstacle_spheres(obstacles) -> tuple[np.ndarray, np.ndarray]:
+    """(centre (N,3), radius (N,)) [m] of each prism's bounding sphere (`Prism.bounding_sphere`:
+    footprint centroid at mid-height, radius hypot(largest vertex distance, half height)), computed
+    in bulk. Equal to the per-prism method up to rounding (a few ulps; the index pads for that)."""
+    prisms = obstacles.prisms
+    n = len(prisms)
+    if n == 0:
+        return np.zeros((0, 3)), np.zeros(0)
+    fps = [pr.footprint for pr in prisms]
+    counts = np.fromiter(map(len, fps), dtype=np.int64, count=n)
+    starts = np.cumsum(counts) - counts
+    V = np.concatenate(fps)
+    cxy = np.add.reduceat(V, starts, axis=0) / counts[:, None]
+    r2 = np.maximum.reduceat(np.sum((V - np.repeat(cxy, counts, axis=0)) ** 2, axis=1), starts)
+    zlo = np.fromiter((pr.z_min for pr in prisms), dtype=float, count=n)
+    zhi = np.fromiter((pr.z_max for pr in prisms), dtype=float, count=n)
+    centre = np.column_stack([cxy, 0.5 * (zlo + zhi)])
+    return centre, np.hypot(np.sqrt(r2), 0.5 * (zhi - zlo))
+
+
+@dataclass(frozen=True)
+class ObstacleIndex:
+    """The spatial indexes of one `ObstacleSet` (built once, `obstacle_index`): `boxes` over the
+    prisms' AABBs (the planner corridor, point queries) and `spheres` over the cubes
+    [c - s, c + s] around each bounding sphere (c, r) with s = r (1 + 1e-9) + 1e-6 m, so that
+    `spheres.spheres(p, R)` returns every obstacle whose bounding sphere a ball (p, R) meets (the
+    scan's sphere prefilter) and more. centre, radius: the bounding spheres (N,3), (N,) [m]."""
+
+    boxes: GridIndex
+    spheres: GridIndex
+    centre: np.ndarray
+    radius: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return self.boxes.n
+
+
+_INDEX_CACHE: dict = {}
+
+
+def obstacle_index(obstacles) -> ObstacleIndex:
+    """`ObstacleIndex` of an `ObstacleSet`, cached by object identity (the set is frozen)."""
+    import weakref
+
+    key = id(obstacles)
+    hit = _INDEX_CACHE.get(key)
+    if hit is not None and hit[0]() is obstacles:
+        return hit[1]
+    lo, hi = obstacle_boxes(obstacles)
+    c, r = obstacle_spheres(obstacles)
+    s = (r * (1.0 + 1e-9) + 1e-6)[:, None]
+    idx = ObstacleIndex(boxes=GridIndex.build(lo, hi), spheres=GridIndex.build(c - s, c + s), centre=c, radius=r)
+    try:
+        ref = weakref.ref(obstacles, lambda _r, k=key: _INDEX_CACHE.pop(k, None))
+    except TypeError:
+        return idx
+    _INDEX_CACHE[key] = (ref, idx)
+    return idx

@@ -135,29 +135,43 @@ def clearance_to_prism(center, cov, prism: Prism, c2: float, return_fallbacks: b
 # --------------------------------------------------------------------------------------------
 
 
+NEAR = 150.0  # [m] per-obstacle results for obstacles whose bounding sphere comes this close to the tube's
+
+
 @dataclass(frozen=True)
 class ScanResult:
     """Outcome of scanning a tube (M checked times) against N obstacles.
 
-    t (M,) [s]; c2 = c^2; names (N,); c2star (M,N) exact c*^2 where the bounding spheres meet
-    (the primal end of the certified bracket; its lower end where the bracket stayed open), +inf
-    where the prefilter proved them apart; c2star_lower (M,N) the certified lower bound (weak
-    duality, rounding margin subtracted); violation (M,N) = c2star_lower < c2: the verdict uses
-    the lower bound; first_violation_t, last_violation_t (N,) [s], NaN if none; min_ratio (N,) the exact
-    min over all checked times of c*^2/c2 (certified lower bound), prefiltered times included,
-    for every obstacle whose bounding sphere the tube meets at least once; inf for an obstacle
-    the prefilter proves apart at every time (then c*^2 > c2 throughout; the min is not computed); clearance (N,) [m] min over t of the certified signed clearance d;
-    clearance_t (N,) [s] the time attaining it; safe = no violation anywhere;
-    n_exact, n_clearance: exact c*^2 / clearance evaluations done; n_fallback: c*^2 certificates
-    not closed by the enumeration (dual-ascent fallback run); n_uncertified: of those, gaps still
-    open (their lower bound was used); n_clearance_fallback: clearances found again by bisection.
+    t (M,) [s]; c2 = c^2; names (N,). Per (time, obstacle) pair only where the bounding spheres of
+    the ellipsoid and the obstacle meet, sorted by time then obstacle: pair_t (P,) time index,
+    pair_obstacle (P,) obstacle index, pair_c2star (P,) exact c*^2 (the primal end of the certified
+    bracket; its lower end where the bracket stayed open), pair_c2lower (P,) the certified lower
+    bound (weak duality, rounding margin subtracted); a violation is pair_c2lower < c2 (the verdict
+    uses the lower bound). Everywhere else the sphere prefilter proved c*^2 > c2. The dense (M,N)
+    views `c2star`, `c2star_lower`, `violation` are built on demand (tests, small scans only).
+
+    Per obstacle (N,): near = its bounding sphere comes within `near_distance` [m] of the bounding
+    sphere of some checked ellipsoid (always true with near_distance = inf); the rest are more
+    than near_distance from the tube at every checked time and get no per-obstacle results
+    (min_ratio, clearance +inf, clearance_t, first/last_violation_t NaN). first_violation_t,
+    last_violation_t [s], NaN if none; min_ratio the exact min over all checked times of
+    c*^2/c2 (certified lower bound), prefiltered times included, for every obstacle whose bounding
+    sphere the tube meets at least once; inf for an obstacle the prefilter proves apart at every
+    time (then c*^2 > c2 throughout; the min is not computed); clearance [m] min over t of the
+    certified signed clearance d (near obstacles); clearance_t [s] the time attaining it; safe = no
+    violation anywhere; n_exact, n_clearance: exact c*^2 / clearance evaluations done; n_fallback:
+    c*^2 certificates not closed by the enumeration (dual-ascent fallback run); n_uncertified: of
+    those, gaps still open (their lower bound was used); n_clearance_fallback: clearances found
+    again by bisection.
     """
 
     t: np.ndarray
     c2: float
     names: tuple[str, ...]
-    c2star: np.ndarray
-    violation: np.ndarray
+    pair_t: np.ndarray
+    pair_obstacle: np.ndarray
+    pair_c2star: np.ndarray
+    pair_c2lower: np.ndarray
     first_violation_t: np.ndarray
     last_violation_t: np.ndarray
     min_ratio: np.ndarray
@@ -166,57 +180,279 @@ class ScanResult:
     safe: bool
     n_exact: int
     n_clearance: int
-    c2star_lower: np.ndarray | None = None
+    near: np.ndarray
+    near_distance: float = NEAR
     n_fallback: int = 0
     n_uncertified: int = 0
     n_clearance_fallback: int = 0
 
+    def _dense(self, values: np.ndarray) -> np.ndarray:
+        out = np.full((len(self.t), len(self.names)), np.inf)
+        out[self.pair_t, self.pair_obstacle] = values
+        return out
 
-def scan_tube(tube: TubeResult, obstacles: ObstacleSet) -> ScanResult:
-    """Scan every checked ellipsoid of `tube` against every obstacle (sphere prefilter, certified c*^2, clearance)."""
+    @property
+    def c2star(self) -> np.ndarray:
+        """(M,N) c*^2 where the spheres meet, +inf elsewhere (dense; O(M N) memory)."""
+        return self._dense(self.pair_c2star)
+
+    @property
+    def c2star_lower(self) -> np.ndarray:
+        """(M,N) certified lower bound of c*^2, +inf where the prefilter proved the pair apart (dense)."""
+        return self._dense(self.pair_c2lower)
+
+    @property
+    def violation(self) -> np.ndarray:
+        """(M,N) bool: c2star_lower < c2 (dense)."""
+        out = np.zeros((len(self.t), len(self.names)), dtype=bool)
+        v = self.pair_c2lower < self.c2
+        out[self.pair_t[v], self.pair_obstacle[v]] = True
+        return out
+
+    @property
+    def violating(self) -> np.ndarray:
+        """(M,) bool: the ellipsoid at that checked time violates some obstacle."""
+        out = np.zeros(len(self.t), dtype=bool)
+        out[self.pair_t[self.pair_c2lower < self.c2]] = True
+        return out
+
+    @property
+    def near_index(self) -> np.ndarray:
+        """Indices of the near obstacles (those with per-obstacle results), ascending."""
+        return np.flatnonzero(self.near)
+
+
+def _finish(tube: TubeResult, obstacles: ObstacleSet, N: int, pt, po, pc2, plo, c2min, dmin, targ, near,
+            near_distance: float, counts) -> ScanResult:
+    M = len(tube.t)
+    order = np.lexsort((po, pt))
+    pt, po, pc2, plo = pt[order], po[order], pc2[order], plo[order]
+    v = plo < tube.c2
+    first = np.full(N, np.nan)
+    last = np.full(N, np.nan)
+    if v.any():
+        vt, vo = pt[v], po[v]
+        first_t = np.full(N, M, dtype=np.int64)
+        last_t = np.full(N, -1, dtype=np.int64)
+        np.minimum.at(first_t, vo, vt)
+        np.maximum.at(last_t, vo, vt)
+        hit = last_t >= 0
+        first[hit] = tube.t[first_t[hit]]
+        last[hit] = tube.t[last_t[hit]]
+    clear_t = np.full(N, np.nan)
+    ok = targ >= 0
+    clear_t[ok] = tube.t[targ[ok]]
+    n_ex, n_cl, n_fb, n_unc, n_dfb = (int(x) for x in counts)
+    return ScanResult(
+        t=tube.t, c2=float(tube.c2), names=tuple(p.name for p in obstacles.prisms),
+        pair_t=pt.astype(np.int64), pair_obstacle=po.astype(np.int64), pair_c2star=pc2, pair_c2lower=plo,
+        first_violation_t=first, last_violation_t=last, min_ratio=c2min / tube.c2, clearance=dmin,
+        clearance_t=clear_t, safe=not bool(v.any()), n_exact=n_ex, n_clearance=n_cl, near=near,
+        near_distance=float(near_distance), n_fallback=n_fb, n_uncertified=n_unc, n_clearance_fallback=n_dfb,
+    )
+
+
+def _tube_radius(tube: TubeResult) -> np.ndarray:
+    """(M,) radius [m] of each checked ellipsoid's bounding sphere (regularised covariance)."""
+    M = len(tube.t)
+    if not M:
+        return np.zeros(0)
+    tr = np.trace(tube.cov, axis1=1, axis2=2)
+    eps = REG_REL * np.maximum(tr, 1.0)
+    return np.sqrt(np.max(tube.semi_axes, axis=1) ** 2 + tube.c2 * eps)
+
+
+def scan_tube_dense(tube: TubeResult, obstacles: ObstacleSet) -> ScanResult:
+    """The reference scan: every checked ellipsoid against every obstacle (O(M N) time and memory;
+    `_scan_kernel`), every obstacle near. `scan_tube` must agree with it bit for bit on the near
+    obstacles (tested); kept for the tests and the benchmark's before/after."""
     pk = _packed(obstacles)
     center = np.ascontiguousarray(tube.center, dtype=float)
     cov = np.ascontiguousarray(tube.cov, dtype=float)
     M, N = len(center), pk.n
-    tr = np.trace(cov, axis1=1, axis2=2)
-    eps = REG_REL * np.maximum(tr, 1.0)
-    radius = np.sqrt(np.max(tube.semi_axes, axis=1) ** 2 + tube.c2 * eps) if M else np.zeros(0)
+    radius = _tube_radius(tube)
     if N == 0 or M == 0:
-        c2star = np.full((M, N), np.inf)
-        c2low = c2star.copy()
-        c2min = np.full(N, np.inf)
-        dmin, targ, n_ex, n_cl, n_fb, n_unc, n_dfb = np.full(N, np.inf), np.full(N, -1), 0, 0, 0, 0, 0
+        e = np.zeros(0, dtype=np.int64)
+        return _finish(tube, obstacles, N, e, e, np.zeros(0), np.zeros(0), np.full(N, np.inf), np.full(N, np.inf),
+                       np.full(N, -1), np.ones(N, dtype=bool), np.inf, (0, 0, 0, 0, 0))
+    c2star, c2low, c2min, dmin, targ, n_ex, n_cl, n_fb, n_unc, n_dfb = _k._scan_kernel(
+        center, cov, radius, float(tube.c2), pk.max_faces, pk.ref, pk.rho, pk.cheb,
+        pk.isbox, pk.lbk, pk.lbb, pk.zlo, pk.zhi, pk.cyaw, pk.syaw, pk.half,
+        pk.A, pk.b, pk.foff, pk.fsets, pk.fsize, pk.fsoff, pk.asets, pk.asize, pk.asoff,
+    )  # fmt: skip
+    pt, po = np.nonzero((c2low != np.inf) | (c2star != np.inf))
+    return _finish(tube, obstacles, N, pt, po, c2star[pt, po], c2low[pt, po], c2min, dmin, targ,
+                   np.ones(N, dtype=bool), np.inf, (n_ex, n_cl, n_fb, n_unc, n_dfb))
+
+
+_BLOCK = 64  # checked times per block of the candidate query
+_TIME_CELL = 50.0  # [m] grid cell of the index over the tube's centres
+
+
+def _blocks(center: np.ndarray, radius: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bounding spheres (centre (B,3), radius (B,)) [m] of consecutive blocks of _BLOCK ellipsoid spheres."""
+    M = len(center)
+    nb = -(-M // _BLOCK)
+    pad = nb * _BLOCK - M
+    c = np.concatenate([center, np.repeat(center[-1:], pad, axis=0)]).reshape(nb, _BLOCK, 3)
+    r = np.concatenate([radius, np.repeat(radius[-1:], pad)]).reshape(nb, _BLOCK)
+    bc = c.mean(axis=1)
+    br = np.max(np.linalg.norm(c - bc[:, None, :], axis=2) + r, axis=1)
+    return bc, br * (1.0 + 1e-9) + 1e-6
+
+
+def _time_lists(tindex, ref: np.ndarray, reach: np.ndarray, M: int) -> tuple[np.ndarray, np.ndarray]:
+    """CSR (toff (K+1,), tidx) of the checked times whose centre lies within reach_k [m] of ref_k
+    (a superset: the index pads), ascending per obstacle; reach_k = inf: every time."""
+    K = len(ref)
+    fin = np.isfinite(reach)
+    counts = np.zeros(K, dtype=np.int64)
+    parts_o, parts_t = [], []
+    if fin.any():
+        q = np.flatnonzero(fin)
+        pairs = tindex.spheres(ref[q], reach[q])
+        parts_o.append(q[pairs[:, 0]])
+        parts_t.append(pairs[:, 1])
+    if (~fin).any():
+        q = np.flatnonzero(~fin)
+        parts_o.append(np.repeat(q, M))
+        parts_t.append(np.tile(np.arange(M, dtype=np.int64), len(q)))
+    o = np.concatenate(parts_o) if parts_o else np.zeros(0, dtype=np.int64)
+    t = np.concatenate(parts_t) if parts_t else np.zeros(0, dtype=np.int64)
+    order = np.lexsort((t, o))
+    o, t = o[order], t[order]
+    counts = np.bincount(o, minlength=K)
+    toff = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    return toff, np.ascontiguousarray(t, dtype=np.int64)
+
+
+def _span(center: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """(K,) an upper bound [m] of the distance from each ref (K,3) to the farthest tube centre."""
+    lo, hi = center.min(axis=0), center.max(axis=0)
+    mid = 0.5 * (lo + hi)
+    return np.linalg.norm(ref - mid, axis=1) + 0.5 * float(np.linalg.norm(hi - lo)) + 1.0
+
+
+def _subpack(pk: PackedObstacles, idx: np.ndarray) -> PackedObstacles:
+    """The packing of the obstacles idx (local indices of pk), its tables re-sliced (no repacking)."""
+    def rows(off, arr):
+        cnt = off[idx + 1] - off[idx]
+        sel = np.repeat(off[idx], cnt) + (np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt))
+        return np.ascontiguousarray(arr[sel]), np.concatenate([[0], np.cumsum(cnt)]).astype(np.int64)
+
+    A, foff = rows(pk.foff, pk.A)
+    b, _ = rows(pk.foff, pk.b)
+    fsets, fsoff = rows(pk.fsoff, pk.fsets)
+    fsize, _ = rows(pk.fsoff, pk.fsize)
+    asets, asoff = rows(pk.asoff, pk.asets)
+    asize, _ = rows(pk.asoff, pk.asize)
+    take = {f: np.ascontiguousarray(getattr(pk, f)[idx]) for f in
+            ("ref", "rho", "cheb", "isbox", "lbk", "lbb", "zlo", "zhi", "cyaw", "syaw", "half")}
+    return PackedObstacles(n=len(idx), A=A, b=b, foff=foff, fsets=fsets, fsize=fsize, fsoff=fsoff, asets=asets,
+                           asize=asize, asoff=asoff, max_faces=int(np.max(np.diff(foff), initial=0)), **take)
+
+
+def scan_tube(tube: TubeResult, obstacles: ObstacleSet, near: float = NEAR) -> ScanResult:
+    """Scan the checked ellipsoids of `tube` against the obstacles (sphere prefilter, certified c*^2,
+    clearance), touching only the obstacles within `near` [m] of the tube and, for each of them,
+    only the checked times that can matter.
+
+    Candidates come from the spatial index (`spatial.obstacle_index`): blocks of the tube's
+    bounding spheres, grown by `near`, give the obstacles that may come near; for each, an index
+    over the tube's centres gives the times whose centre lies within a reach rho_o + R_max + near
+    of its bounding-sphere centre, enlarged until the times left out provably change nothing:
+    (i) they are more than `near` away and apart from the bounding sphere; (ii) their cheap bound
+    of c*^2, c2 ((D - rho)/R_max)^2 >= the smallest c*^2 at a time the spheres meet, so the exact
+    minimum never looks at them; (iii) their cheap clearance bound lba >= alpha_o D - beta_o - R_max
+    (a face-distance bound: alpha = 1/sqrt 3, beta = the largest half size for a box) exceeds the
+    first clearance upper bound, so the clearance never looks at them. Then the kernel does, on
+    those times, exactly what the reference scan (`scan_tube_dense`) does on all of them: the
+    results are bit-identical on every near obstacle (tested). near = inf: every obstacle and time.
+    Memory: O(M + pairs examined), never (M x N)."""
+    from ..spatial import GridIndex, obstacle_index
+
+    center = np.ascontiguousarray(tube.center, dtype=float)
+    cov = np.ascontiguousarray(tube.cov, dtype=float)
+    M, N = len(center), len(obstacles)
+    if not near >= 0:
+        raise ValueError(f"near must be >= 0 (got {near})")
+    radius = _tube_radius(tube)
+    empty = np.zeros(0, dtype=np.int64)
+    if N == 0 or M == 0:
+        return _finish(tube, obstacles, N, empty, empty, np.zeros(0), np.zeros(0), np.full(N, np.inf),
+                       np.full(N, np.inf), np.full(N, -1), np.zeros(N, dtype=bool), near, (0, 0, 0, 0, 0))
+    c2 = float(tube.c2)
+    if np.isfinite(near):
+        oi = obstacle_index(obstacles)
+        bc, br = _blocks(center, radius)
+        cand = oi.spheres.near_points_any(bc, br + near)
     else:
-        c2star, c2low, c2min, dmin, targ, n_ex, n_cl, n_fb, n_unc, n_dfb = _k._scan_kernel(
-            center, cov, radius, float(tube.c2), pk.max_faces, pk.ref, pk.rho, pk.cheb,
-            pk.isbox, pk.lbk, pk.lbb, pk.zlo, pk.zhi, pk.cyaw, pk.syaw, pk.half,
-            pk.A, pk.b, pk.foff, pk.fsets, pk.fsize, pk.fsoff, pk.asets, pk.asize, pk.asoff,
+        cand = np.arange(N, dtype=np.int64)
+    if len(cand) == N:
+        pk = _packed(obstacles)
+    else:
+        pk = pack_obstacles(tuple(obstacles.prisms[i] for i in cand))
+    K = len(cand)
+    R_max = float(radius.max())
+    rho1 = pk.rho * (1.0 + 1e-12) + 1e-12
+    scale = 1.0 + np.max(np.abs(pk.ref), axis=1) + pk.rho + R_max
+    margin = 1e-7 * scale
+    # clearance bound lba >= alpha D - beta - R (see the docstring)
+    hz = np.maximum(pk.zhi, -pk.zlo)
+    alpha = np.where(pk.isbox, 1.0 / np.sqrt(3.0), pk.lbk / (1.0 + pk.lbk)) * (1.0 - 1e-9)
+    beta = np.where(pk.isbox, np.max(pk.half, axis=1), (pk.lbb + pk.lbk * hz) / (1.0 + pk.lbk))
+    reach = rho1 + R_max + near + margin
+    tindex = GridIndex.build(center, center, cell=_TIME_CELL) if np.isfinite(near) else None
+    parts: list = []
+    c2min = np.full(N, np.inf)
+    dmin = np.full(N, np.inf)
+    targ = np.full(N, -1, dtype=np.int64)
+    near_flag = np.zeros(N, dtype=bool)
+    counts = np.zeros(5, dtype=np.int64)
+    todo = np.arange(K, dtype=np.int64)
+    for _ in range(64):
+        if len(todo) == 0:
+            break
+        sub = _subpack(pk, todo) if len(todo) < K else pk
+        toff, tidx = (_time_lists(tindex, sub.ref, reach[todo], M) if tindex is not None
+                      else (np.arange(len(todo) + 1, dtype=np.int64) * M, np.tile(np.arange(M, dtype=np.int64), len(todo))))
+        (pc2, plo, nr, best0, cmin, dm, tg, ufirst, lbamin, *cnt) = _k._scan_sparse_kernel(
+            center, cov, radius, c2, float(near), sub.max_faces, sub.ref, sub.rho, sub.cheb,
+            sub.isbox, sub.lbk, sub.lbb, sub.zlo, sub.zhi, sub.cyaw, sub.syaw, sub.half,
+            sub.A, sub.b, sub.foff, sub.fsets, sub.fsize, sub.fsoff, sub.asets, sub.asize, sub.asoff, toff, tidx,
         )  # fmt: skip
-    viol = c2low < tube.c2
-    anyv = viol.any(axis=0)
-    first = np.full(N, np.nan)
-    last = np.full(N, np.nan)
-    if M:
-        first[anyv] = tube.t[np.argmax(viol[:, anyv], axis=0)]
-        last[anyv] = tube.t[M - 1 - np.argmax(viol[::-1, anyv], axis=0)]
-    min_ratio = c2min / tube.c2
-    clear_t = np.where(targ >= 0, tube.t[np.maximum(targ, 0)] if M else np.nan, np.nan)
-    return ScanResult(
-        t=tube.t,
-        c2=float(tube.c2),
-        names=tuple(p.name for p in obstacles.prisms),
-        c2star=c2star,
-        violation=viol,
-        first_violation_t=first,
-        last_violation_t=last,
-        min_ratio=min_ratio,
-        clearance=dmin,
-        clearance_t=clear_t,
-        safe=not bool(anyv.any()),
-        n_exact=int(n_ex),
-        n_clearance=int(n_cl),
-        c2star_lower=c2low,
-        n_fallback=int(n_fb),
-        n_uncertified=int(n_unc),
-        n_clearance_fallback=int(n_dfb),
-    )
+        r = reach[todo]
+        need = np.zeros(len(todo))
+        with np.errstate(over="ignore", invalid="ignore"):
+            # (ii) times left out have lbs >= c2 (e_q / R_max)^2 (1 - 1e-12) with e_q ~ D - rho
+            met = np.isfinite(best0)
+            e_req = R_max * np.sqrt(best0 * (1.0 + 1e-9) / (c2 * (1.0 - 1e-12)))
+            need = np.where(met, pk.rho[todo] + (e_req + 1e-12) / (1.0 - 1e-12) + margin[todo], need)
+            # (iii) times left out have lba > max(U_first, min lba) (near obstacles only)
+            target = np.maximum(ufirst, lbamin)
+            need_cl = (target + beta[todo] + R_max + margin[todo]) / alpha[todo] + margin[todo]
+            need = np.where(nr, np.maximum(need, need_cl), need)
+            need = np.where(np.isnan(need), np.inf, need)
+        done = (need <= r) | ~np.isfinite(r)
+        counts += np.asarray(cnt, dtype=np.int64)  # work done, rejected passes included
+        if done.any():
+            idx = np.flatnonzero(done)
+            gi = cand[todo[idx]]
+            c2min[gi], dmin[gi], targ[gi], near_flag[gi] = cmin[idx], dm[idx], tg[idx], nr[idx]
+            # pairs where the spheres meet, of the accepted obstacles
+            owner = np.repeat(np.arange(len(todo)), np.diff(toff))
+            keep = ((plo != np.inf) | (pc2 != np.inf)) & done[owner]  # met pairs (NaN kept: evaluate rejects it)
+            parts.append((tidx[keep], cand[todo[owner[keep]]], pc2[keep], plo[keep]))
+        grow = ~done
+        # the next reach: what was found needed (times within it may change it once more)
+        reach[todo[grow]] = np.maximum(need[grow] * 1.25, reach[todo[grow]] * 2.0)
+        reach[todo[grow]] = np.where(reach[todo[grow]] > _span(center, pk.ref[todo[grow]]), np.inf,
+                                     reach[todo[grow]])
+        todo = todo[grow]
+    if len(todo):
+        raise RuntimeError("scan: the time windows did not settle")  # unreachable: a reach of inf is final
+    if parts:
+        pt, po, pc2, plo = (np.concatenate([p[i] for p in parts]) for i in range(4))
+    else:
+        pt, po, pc2, plo = empty, empty, np.zeros(0), np.zeros(0)
+    return _finish(tube, obstacles, N, pt, po, pc2, plo, c2min, dmin, targ, near_flag, near, counts)
