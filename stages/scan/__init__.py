@@ -52,7 +52,7 @@ from ..tube import TubeResult
 from . import kernels as _k
 from .crosscheck import OsqpProjector, _box_c2_numpy  # noqa: F401  (cross-checks, not in __all__)
 from .kernels import TOL_REL  # noqa: F401
-from .pack import REG_REL, PackedObstacles, _packed, pack_obstacles, regularize_cov
+from .pack import REG_REL, PackedObstacles, _packed, pack_obstacles, pack_prisms, regularize_cov, select
 
 __all__ = [
     "REG_REL",
@@ -285,6 +285,7 @@ def scan_tube_dense(tube: TubeResult, obstacles: ObstacleSet) -> ScanResult:
                    np.ones(N, dtype=bool), np.inf, (n_ex, n_cl, n_fb, n_unc, n_dfb))
 
 
+_DEBUG = False
 _BLOCK = 64  # checked times per block of the candidate query
 _TIME_CELL = 50.0  # [m] grid cell of the index over the tube's centres
 
@@ -301,29 +302,52 @@ def _blocks(center: np.ndarray, radius: np.ndarray) -> tuple[np.ndarray, np.ndar
     return bc, br * (1.0 + 1e-9) + 1e-6
 
 
-def _time_lists(tindex, ref: np.ndarray, reach: np.ndarray, M: int) -> tuple[np.ndarray, np.ndarray]:
-    """CSR (toff (K+1,), tidx) of the checked times whose centre lies within reach_k [m] of ref_k
-    (a superset: the index pads), ascending per obstacle; reach_k = inf: every time."""
-    K = len(ref)
-    fin = np.isfinite(reach)
-    counts = np.zeros(K, dtype=np.int64)
-    parts_o, parts_t = [], []
-    if fin.any():
-        q = np.flatnonzero(fin)
-        pairs = tindex.spheres(ref[q], reach[q])
-        parts_o.append(q[pairs[:, 0]])
-        parts_t.append(pairs[:, 1])
-    if (~fin).any():
-        q = np.flatnonzero(~fin)
-        parts_o.append(np.repeat(q, M))
-        parts_t.append(np.tile(np.arange(M, dtype=np.int64), len(q)))
-    o = np.concatenate(parts_o) if parts_o else np.zeros(0, dtype=np.int64)
-    t = np.concatenate(parts_t) if parts_t else np.zeros(0, dtype=np.int64)
-    order = np.lexsort((t, o))
-    o, t = o[order], t[order]
-    counts = np.bincount(o, minlength=K)
-    toff = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-    return toff, np.ascontiguousarray(t, dtype=np.int64)
+@dataclass(frozen=True)
+class _TimeGrid:
+    """A 2-D grid of the tube's centres (x-y cells of side `cell` [m]; keys ix * stride + iy)."""
+
+    keys: np.ndarray
+    start: np.ndarray
+    items: np.ndarray
+    x0: float
+    y0: float
+    cell: float
+    stride: int
+
+    @staticmethod
+    def build(center: np.ndarray, cell: float) -> "_TimeGrid":
+        x0, y0 = float(center[:, 0].min()), float(center[:, 1].min())
+        ix = np.floor((center[:, 0] - x0) / cell).astype(np.int64)
+        iy = np.floor((center[:, 1] - y0) / cell).astype(np.int64)
+        stride = int(iy.max()) + 2
+        key = ix * stride + iy
+        order = np.argsort(key, kind="stable")
+        keys, first = np.unique(key[order], return_index=True)
+        return _TimeGrid(keys=keys, start=np.append(first, len(key)).astype(np.int64), items=order.astype(np.int64),
+                         x0=x0, y0=y0, cell=float(cell), stride=stride)
+
+    def within(self, center: np.ndarray, ref: np.ndarray, reach: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """CSR (toff (K+1,), tidx) of the checked times whose centre lies within reach_k [m] of ref_k,
+        ascending per obstacle; reach_k = inf: every time."""
+        M, K = len(center), len(ref)
+        fin = np.isfinite(reach)
+        if fin.all():
+            return _k._times_within(self.keys, self.start, self.items, self.x0, self.y0, self.cell, self.stride,
+                                    center, np.ascontiguousarray(ref), np.ascontiguousarray(reach))
+        cnt = np.where(fin, 0, M)
+        if fin.any():
+            q = np.flatnonzero(fin)
+            toff_f, tidx_f = _k._times_within(self.keys, self.start, self.items, self.x0, self.y0, self.cell,
+                                              self.stride, center, np.ascontiguousarray(ref[q]),
+                                              np.ascontiguousarray(reach[q]))
+            cnt[q] = np.diff(toff_f)
+        toff = np.concatenate([[0], np.cumsum(cnt)]).astype(np.int64)
+        tidx = np.empty(int(toff[-1]), dtype=np.int64)
+        for j, k in enumerate(np.flatnonzero(fin)):
+            tidx[toff[k]:toff[k + 1]] = tidx_f[toff_f[j]:toff_f[j + 1]]
+        for k in np.flatnonzero(~fin):
+            tidx[toff[k]:toff[k + 1]] = np.arange(M)
+        return toff, tidx
 
 
 def _span(center: np.ndarray, ref: np.ndarray) -> np.ndarray:
@@ -333,43 +357,25 @@ def _span(center: np.ndarray, ref: np.ndarray) -> np.ndarray:
     return np.linalg.norm(ref - mid, axis=1) + 0.5 * float(np.linalg.norm(hi - lo)) + 1.0
 
 
-def _subpack(pk: PackedObstacles, idx: np.ndarray) -> PackedObstacles:
-    """The packing of the obstacles idx (local indices of pk), its tables re-sliced (no repacking)."""
-    def rows(off, arr):
-        cnt = off[idx + 1] - off[idx]
-        sel = np.repeat(off[idx], cnt) + (np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt))
-        return np.ascontiguousarray(arr[sel]), np.concatenate([[0], np.cumsum(cnt)]).astype(np.int64)
-
-    A, foff = rows(pk.foff, pk.A)
-    b, _ = rows(pk.foff, pk.b)
-    fsets, fsoff = rows(pk.fsoff, pk.fsets)
-    fsize, _ = rows(pk.fsoff, pk.fsize)
-    asets, asoff = rows(pk.asoff, pk.asets)
-    asize, _ = rows(pk.asoff, pk.asize)
-    take = {f: np.ascontiguousarray(getattr(pk, f)[idx]) for f in
-            ("ref", "rho", "cheb", "isbox", "lbk", "lbb", "zlo", "zhi", "cyaw", "syaw", "half")}
-    return PackedObstacles(n=len(idx), A=A, b=b, foff=foff, fsets=fsets, fsize=fsize, fsoff=fsoff, asets=asets,
-                           asize=asize, asoff=asoff, max_faces=int(np.max(np.diff(foff), initial=0)), **take)
-
-
 def scan_tube(tube: TubeResult, obstacles: ObstacleSet, near: float = NEAR) -> ScanResult:
     """Scan the checked ellipsoids of `tube` against the obstacles (sphere prefilter, certified c*^2,
     clearance), touching only the obstacles within `near` [m] of the tube and, for each of them,
     only the checked times that can matter.
 
     Candidates come from the spatial index (`spatial.obstacle_index`): blocks of the tube's
-    bounding spheres, grown by `near`, give the obstacles that may come near; for each, an index
-    over the tube's centres gives the times whose centre lies within a reach rho_o + R_max + near
-    of its bounding-sphere centre, enlarged until the times left out provably change nothing:
-    (i) they are more than `near` away and apart from the bounding sphere; (ii) their cheap bound
-    of c*^2, c2 ((D - rho)/R_max)^2 >= the smallest c*^2 at a time the spheres meet, so the exact
-    minimum never looks at them; (iii) their cheap clearance bound lba >= alpha_o D - beta_o - R_max
-    (a face-distance bound: alpha = 1/sqrt 3, beta = the largest half size for a box) exceeds the
-    first clearance upper bound, so the clearance never looks at them. Then the kernel does, on
+    bounding spheres, grown by `near`, give the obstacles that may come near; for each, a grid
+    over the tube's centres gives the times whose centre lies within a horizontal reach
+    rho_o + R_max + near of its bounding-sphere centre, enlarged until the times left out (horizontal
+    distance r_xy > reach, so the 3-D distance D > reach too) provably change nothing: (i) they
+    are more than `near` away and apart from the bounding sphere; (ii) their cheap bound of c*^2,
+    c2 ((D - rho)/R_max)^2, is >= the smallest c*^2 at a time the spheres meet, so the exact
+    minimum never looks at them; (iii) their cheap clearance bound lba >= alpha_o r_xy - beta_o - R_max
+    (box: max(|x'| - hx, |y'| - hy) >= r_xy / sqrt 2 - max(hx, hy); polygon: kappa2 r_xy - B_xy)
+    exceeds the first clearance upper bound, so the clearance never looks at them. Then the kernel does, on
     those times, exactly what the reference scan (`scan_tube_dense`) does on all of them: the
     results are bit-identical on every near obstacle (tested). near = inf: every obstacle and time.
     Memory: O(M + pairs examined), never (M x N)."""
-    from ..spatial import GridIndex, obstacle_index
+    from ..spatial import obstacle_index
 
     center = np.ascontiguousarray(tube.center, dtype=float)
     cov = np.ascontiguousarray(tube.cov, dtype=float)
@@ -391,18 +397,17 @@ def scan_tube(tube: TubeResult, obstacles: ObstacleSet, near: float = NEAR) -> S
     if len(cand) == N:
         pk = _packed(obstacles)
     else:
-        pk = pack_obstacles(tuple(obstacles.prisms[i] for i in cand))
+        pk = pack_prisms(obstacles.prisms[i] for i in cand)
     K = len(cand)
     R_max = float(radius.max())
     rho1 = pk.rho * (1.0 + 1e-12) + 1e-12
     scale = 1.0 + np.max(np.abs(pk.ref), axis=1) + pk.rho + R_max
     margin = 1e-7 * scale
-    # clearance bound lba >= alpha D - beta - R (see the docstring)
-    hz = np.maximum(pk.zhi, -pk.zlo)
-    alpha = np.where(pk.isbox, 1.0 / np.sqrt(3.0), pk.lbk / (1.0 + pk.lbk)) * (1.0 - 1e-9)
-    beta = np.where(pk.isbox, np.max(pk.half, axis=1), (pk.lbb + pk.lbk * hz) / (1.0 + pk.lbk))
+    # clearance bound lba >= alpha r_xy - beta - R (see the docstring)
+    alpha = np.where(pk.isbox, 1.0 / np.sqrt(2.0), pk.lbk) * (1.0 - 1e-9)
+    beta = np.where(pk.isbox, np.max(pk.half[:, :2], axis=1), pk.lbb)
     reach = rho1 + R_max + near + margin
-    tindex = GridIndex.build(center, center, cell=_TIME_CELL) if np.isfinite(near) else None
+    tindex = _TimeGrid.build(center, _TIME_CELL) if np.isfinite(near) else None
     parts: list = []
     c2min = np.full(N, np.inf)
     dmin = np.full(N, np.inf)
@@ -413,8 +418,9 @@ def scan_tube(tube: TubeResult, obstacles: ObstacleSet, near: float = NEAR) -> S
     for _ in range(64):
         if len(todo) == 0:
             break
-        sub = _subpack(pk, todo) if len(todo) < K else pk
-        toff, tidx = (_time_lists(tindex, sub.ref, reach[todo], M) if tindex is not None
+        sub = select(pk, todo) if len(todo) < K else pk
+        if _DEBUG: print("pass", len(todo))
+        toff, tidx = (tindex.within(center, sub.ref, reach[todo]) if tindex is not None
                       else (np.arange(len(todo) + 1, dtype=np.int64) * M, np.tile(np.arange(M, dtype=np.int64), len(todo))))
         (pc2, plo, nr, best0, cmin, dm, tg, ufirst, lbamin, *cnt) = _k._scan_sparse_kernel(
             center, cov, radius, c2, float(near), sub.max_faces, sub.ref, sub.rho, sub.cheb,

@@ -991,3 +991,47 @@ def _scan_sparse_kernel(
         targ[o] = bt
     return (c2star, c2low, near, best0, c2min, dmin, targ, ufirst, lbamin,
             n_exact, n_clear, n_fb, n_unc, n_dfb)
+
+
+@numba.njit(cache=True)
+def _times_within(keys, start, items, x0, y0, cell, stride, center, ref, reach):
+    """CSR (toff (K+1,), tidx) of the checked times t with |center[t] - ref[k]|_xy <= reach[k] [m] (horizontal
+    distance), ascending
+    per obstacle k, from a grid of the tube's centres: cell side `cell` [m], origin (x0, y0), occupied
+    cell keys ix * stride + iy ascending, `items[start[c]:start[c+1]]` the times in cell c."""
+    K = ref.shape[0]
+    C = keys.shape[0]
+    gx1 = keys[C - 1] // stride
+    counts = np.zeros(K, dtype=np.int64)
+    for pas in range(2):
+        if pas == 1:
+            toff = np.zeros(K + 1, dtype=np.int64)
+            for k in range(K):
+                toff[k + 1] = toff[k] + counts[k]
+            tidx = np.empty(toff[K], dtype=np.int64)
+        for k in range(K):
+            r = reach[k]
+            ix0 = max(int(np.floor((ref[k, 0] - r - x0) / cell)) - 1, 0)
+            ix1 = min(int(np.floor((ref[k, 0] + r - x0) / cell)) + 1, gx1)
+            iy0 = max(int(np.floor((ref[k, 1] - r - y0) / cell)) - 1, 0)
+            iy1 = min(int(np.floor((ref[k, 1] + r - y0) / cell)) + 1, stride - 2)
+            n = 0
+            for ix in range(ix0, ix1 + 1):
+                if iy1 < iy0:
+                    break
+                lo = np.searchsorted(keys, ix * stride + iy0)
+                hi = np.searchsorted(keys, ix * stride + iy1, side="right")
+                for ci in range(lo, hi):
+                    for q in range(start[ci], start[ci + 1]):
+                        t = items[q]
+                        dx = center[t, 0] - ref[k, 0]
+                        dy = center[t, 1] - ref[k, 1]
+                        if np.sqrt(dx * dx + dy * dy) <= r:
+                            if pas == 1:
+                                tidx[toff[k] + n] = t
+                            n += 1
+            if pas == 0:
+                counts[k] = n
+            else:
+                tidx[toff[k]:toff[k + 1]] = np.sort(tidx[toff[k]:toff[k + 1]])
+    return toff, tidx

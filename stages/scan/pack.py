@@ -155,3 +155,104 @@ def _packed(obstacles: ObstacleSet | Prism) -> PackedObstacles:
     _PACK_CACHE[key] = (ref, packed)
     return packed
 
+
+
+_PER_OBSTACLE = ("ref", "rho", "cheb", "isbox", "lbk", "lbb", "zlo", "zhi", "cyaw", "syaw", "half")
+
+
+def _concat(pieces: list[PackedObstacles]) -> PackedObstacles:
+    """The packings one after the other (tables are local to each obstacle: only offsets shift)."""
+    def offs(name):
+        d = np.concatenate([np.diff(getattr(p, name)) for p in pieces])
+        return np.concatenate([[0], np.cumsum(d)]).astype(np.int64)
+
+    cat = {f: np.ascontiguousarray(np.concatenate([getattr(p, f) for p in pieces])) for f in
+           _PER_OBSTACLE + ("A", "b", "fsets", "fsize", "asets", "asize")}
+    return PackedObstacles(n=sum(p.n for p in pieces), foff=offs("foff"), fsoff=offs("fsoff"), asoff=offs("asoff"),
+                           max_faces=max((p.max_faces for p in pieces), default=0), **cat)
+
+
+def select(pk: PackedObstacles, idx) -> PackedObstacles:
+    """The packing of the obstacles idx (indices into pk, any order), tables re-sliced (no repacking)."""
+    idx = np.asarray(idx, dtype=np.int64)
+
+    def rows(off, arr):
+        cnt = off[idx + 1] - off[idx]
+        sel = np.repeat(off[idx], cnt) + (np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt))
+        return np.ascontiguousarray(arr[sel]), np.concatenate([[0], np.cumsum(cnt)]).astype(np.int64)
+
+    A, foff = rows(pk.foff, pk.A)
+    b, _ = rows(pk.foff, pk.b)
+    fsets, fsoff = rows(pk.fsoff, pk.fsets)
+    fsize, _ = rows(pk.fsoff, pk.fsize)
+    asets, asoff = rows(pk.asoff, pk.asets)
+    asize, _ = rows(pk.asoff, pk.asize)
+    take = {f: np.ascontiguousarray(getattr(pk, f)[idx]) for f in _PER_OBSTACLE}
+    return PackedObstacles(n=len(idx), A=A, b=b, foff=foff, fsets=fsets, fsize=fsize, fsoff=fsoff, asets=asets,
+                           asize=asize, asoff=asoff, max_faces=int(np.max(np.diff(foff), initial=0)), **take)
+
+
+def _pack_boxes(boxes) -> PackedObstacles:
+    """`pack_obstacles` of box prisms in bulk: the same floating-point operations, element by element,
+    as `Prism.halfspaces`, `bounding_sphere`, `chebyshev_radius`, `face_tables` and `pack_obstacles`
+    (bit-identical, tested), without a Python call per box."""
+    from ..geometry import _true_faces
+
+    G = len(boxes)
+    V = np.stack([p.footprint for p in boxes])                       # (G,4,2)
+    zmin = np.array([p.z_min for p in boxes], dtype=float)
+    zmax = np.array([p.z_max for p in boxes], dtype=float)
+    e = np.roll(V, -1, axis=1) - V
+    ln = np.hypot(e[..., 0], e[..., 1])
+    nrm = np.stack([e[..., 1] / ln, -e[..., 0] / ln], axis=2)       # polygon_halfplanes
+    bside = nrm[..., 0] * V[..., 0] + nrm[..., 1] * V[..., 1]
+    A = np.zeros((G, 6, 3))
+    A[:, :4, :2] = nrm
+    A[:, 4, 2] = 1.0
+    A[:, 5, 2] = -1.0
+    b = np.concatenate([bside, zmax[:, None], -zmin[:, None]], axis=1)
+    c2 = V.mean(axis=1)                                              # bounding_sphere
+    r2 = np.max(np.linalg.norm(V - c2[:, None, :], axis=2), axis=1)
+    hz = 0.5 * (zmax - zmin)
+    ref = np.column_stack([c2, 0.5 * (zmax + zmin)])
+    rho = np.hypot(r2, hz)
+    bl = np.stack([A[g] @ ref[g] for g in range(G)])                 # the same matmul as pack_obstacles
+    bl = b - bl
+    half = np.stack([p.box_half for p in boxes])
+    cheb = np.minimum(np.minimum(hz, half[:, 0]), half[:, 1])        # chebyshev_radius (box)
+    nn = A[:, :-2, :2]                                               # _kappa2
+    cosang = np.clip(np.sum(nn * np.roll(nn, -1, axis=1), axis=2), -1.0, 1.0)
+    lbk = np.cos(0.5 * np.max(np.arccos(cosang), axis=1))
+    yaw = np.array([p.box_yaw for p in boxes], dtype=float)
+    f, _ = _true_faces(4)
+    fs = np.ascontiguousarray(np.tile(f, (G, 1)))
+    fsz = np.tile(_sizes(f), G)
+    off6 = np.arange(G + 1, dtype=np.int64) * 6
+    offf = np.arange(G + 1, dtype=np.int64) * len(f)
+    return PackedObstacles(
+        n=G, ref=ref, rho=rho, cheb=cheb, isbox=np.ones(G, dtype=np.bool_), lbk=lbk, lbb=np.max(bl[:, :-2], axis=1),
+        zlo=zmin - ref[:, 2], zhi=zmax - ref[:, 2], cyaw=np.cos(yaw), syaw=np.sin(yaw), half=half,
+        A=np.ascontiguousarray(A.reshape(-1, 3)), b=np.ascontiguousarray(bl.reshape(-1)), foff=off6,
+        fsets=fs, fsize=fsz, fsoff=offf, asets=fs.copy(), asize=fsz.copy(), asoff=offf.copy(), max_faces=6,
+    )
+
+
+def pack_prisms(prisms) -> PackedObstacles:
+    """`pack_obstacles(prisms)` (bit-identical), boxes in bulk and every other prism through its
+    cached single packing (`_packed(prism)`): fast for a subset of a large city."""
+    prisms = tuple(prisms)
+    if not prisms:
+        return pack_obstacles(())
+    isb = np.array([p.is_box and len(p.footprint) == 4 for p in prisms])
+    pieces, order = [], []
+    bi = np.flatnonzero(isb)
+    if len(bi):
+        pieces.append(_pack_boxes([prisms[i] for i in bi]))
+        order.append(bi)
+    for i in np.flatnonzero(~isb):
+        pieces.append(_packed(prisms[i]))
+        order.append(np.array([i]))
+    big = _concat(pieces)
+    pos = np.empty(len(prisms), dtype=np.int64)
+    pos[np.concatenate(order)] = np.arange(len(prisms))
+    return select(big, pos)
