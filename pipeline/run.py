@@ -176,7 +176,7 @@ def _replan(prep: PreparedRun, ev, declared_tube, scale: float):
     band = float(declared_tube.semi_axes.max(initial=0.0)) * float(np.sqrt(scale))
     try:
         return replan(replan_problem(prep), evaluator, trajectory_builder(prep), prep.obstacles,
-                      vertical_half_band=band)
+                      vertical_half_band=band, declared_xy=waypoints_3d(prep.scenario)[:, :2])
     except ValueError as exc:
         raise StageError("replan", str(exc)) from None
 

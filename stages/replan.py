@@ -23,6 +23,7 @@ semi-axis enter the 2-D planner; the verification scans all of them.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Callable, Protocol
@@ -51,6 +52,10 @@ class ReplanSettings:
     is smaller than the candidate's path offset near its obstacle (`path_offsets`: how far the nominal
     departs from the planned polyline there, fillets or blends plus tracking error). tracking_bound [m]: the largest nominal
     tracking error |r - r_des| accepted for the final plan (reported in `ReplanResult.info`).
+    corridor [m]: the planning corridor's half-width around the declared plan (`corridor_for`):
+    the planner samples in the declared plan's bounding box grown by it (within the bounds) and
+    sees only the obstacles near that box; it doubles while no path is found, up to the bounds.
+    250 m holds every bundled scenario's bounds, so there the corridor is the bounds themselves.
     outer_iterations = 12 is the value the scenario schema always had (every stored reference was
     recorded through the schema); the 8 that ReplanProblem and the README carried was never used by
     a run.
@@ -67,6 +72,7 @@ class ReplanSettings:
     buffer_tol: float = 0.1
     shrink_factor: float = 0.5
     tracking_bound: float = 5.0
+    corridor: float = 250.0
 
     def __post_init__(self):
         if self.algorithm not in PLANNER_NAMES:
@@ -74,8 +80,9 @@ class ReplanSettings:
         if not (self.outer_iterations >= 1 and self.n_max >= 1 and self.n_conv >= 1):
             raise ValueError("outer_iterations, n_max and n_conv must be >= 1")
         if not (self.initial_buffer >= 0 and self.tol > 0 and self.step > 0 and self.buffer_tol >= 0
-                and 0 < self.shrink_factor <= 1 and self.tracking_bound > 0):
-            raise ValueError("initial_buffer >= 0, tol > 0, step > 0, buffer_tol >= 0, 0 < shrink_factor <= 1")
+                and 0 < self.shrink_factor <= 1 and self.tracking_bound > 0 and self.corridor > 0):
+            raise ValueError("initial_buffer >= 0, tol > 0, step > 0, buffer_tol >= 0, 0 < shrink_factor <= 1, "
+                             "corridor > 0")
 
 
 DEFAULTS = ReplanSettings()
@@ -251,19 +258,84 @@ def _footprint_holds(footprint: np.ndarray, point) -> bool:
 
 def relevant_obstacles(obstacles: ObstacleSet, altitude: float, half_band: float) -> np.ndarray:
     """Indices of obstacles whose [z_min, z_max] meets [altitude - half_band, altitude + half_band]."""
-    return np.array([i for i, pr in enumerate(obstacles.prisms)
-                     if pr.z_max >= altitude - half_band and pr.z_min <= altitude + half_band], dtype=int)
+    zlo, zhi = _z_extents(obstacles)
+    return np.flatnonzero((zhi >= altitude - half_band) & (zlo <= altitude + half_band)).astype(int)
+
+
+def _z_extents(obstacles: ObstacleSet) -> tuple[np.ndarray, np.ndarray]:
+    prisms = obstacles.prisms
+    return (np.fromiter((pr.z_min for pr in prisms), dtype=float, count=len(prisms)),
+            np.fromiter((pr.z_max for pr in prisms), dtype=float, count=len(prisms)))
+
+
+@dataclass(frozen=True)
+class Corridor:
+    """Where the 2-D planner works: sampling bounds ((x_min, x_max), (y_min, y_max)) [m] and the
+    obstacles it may meet there (indices into the scenario's obstacles, ascending). whole: the
+    bounds are the problem's own and every obstacle is a candidate (the corridor covers them)."""
+
+    bounds: tuple[tuple[float, float], tuple[float, float]]
+    candidates: np.ndarray | None
+    width: float
+    whole: bool
+
+
+def corridor_for(p: ReplanProblem, declared_xy, obstacles: ObstacleSet, width: float, margin: float) -> Corridor:
+    """The planning corridor of half-width `width` [m] around the declared 2-D plan `declared_xy`
+    (P,2) [m]: the plan's bounding box grown by `width`, clipped to p.bounds; candidates are the
+    obstacles whose footprint's bounding box meets that box grown by `margin` [m] (the tube's
+    reach beyond the sampled path), found through the spatial index. When the box is the whole
+    of p.bounds the corridor is `whole`: every obstacle is a candidate, as without a corridor."""
+    from .spatial import obstacle_index
+
+    xy = np.asarray(declared_xy, float).reshape(-1, 2)
+    (x0, x1), (y0, y1) = p.bounds
+    lo = np.maximum(xy.min(axis=0) - width, (x0, y0))
+    hi = np.minimum(xy.max(axis=0) + width, (x1, y1))
+    if lo[0] <= x0 and lo[1] <= y0 and hi[0] >= x1 and hi[1] >= y1:
+        return Corridor(bounds=p.bounds, candidates=None, width=float(width), whole=True)
+    bounds = ((float(lo[0]), float(hi[0])), (float(lo[1]), float(hi[1])))
+    idx = obstacle_index(obstacles).boxes
+    cand = np.unique(idx.segments_2d(lo[None], hi[None], margin)[:, 1]) if len(obstacles) else np.zeros(0, int)
+    return Corridor(bounds=bounds, candidates=cand.astype(int), width=float(width), whole=False)
 
 
 def replan(p: ReplanProblem, evaluator: Evaluator, build: Callable[[np.ndarray], DesiredTrajectory],
-           obstacles: ObstacleSet, vertical_half_band: float) -> ReplanResult:
+           obstacles: ObstacleSet, vertical_half_band: float, declared_xy=None) -> ReplanResult:
     """Algorithm 3. `evaluator` propagates and scans a desired trajectory (`evaluate.PlanEvaluator`),
     `build` turns a 2-D path into one (`LevelTrajectoryBuilder`), `obstacles` are ALL the scenario's
     obstacles, `vertical_half_band` [m] the tube's vertical semi-axis (from the declared plan's
-    tube), used to decide which obstacles exist at the flight altitude."""
+    tube), used to decide which obstacles exist at the flight altitude. declared_xy (P,2) [m]: the
+    declared plan, around which the planning corridor is laid (`corridor_for`; default: the
+    segment start-goal). While the planner finds no path inside the corridor, its width doubles
+    and Algorithm 3 starts again there (until the corridor is the whole of p.bounds); the result
+    is that of the last corridor, and `info["corridors"]` lists the widths tried [m]."""
+    t_start = time.perf_counter()
+    cfg = p.settings
+    xy = np.vstack([p.start, p.goal]) if declared_xy is None else np.asarray(declared_xy, float)
+    margin = 2.0 * float(vertical_half_band) + cfg.initial_buffer + cfg.buffer_margin
+    width = cfg.corridor
+    tried = []
+    while True:
+        cor = corridor_for(p, xy, obstacles, width, margin)
+        tried.append(cor.width if not cor.whole else float("inf"))
+        res = _replan_in(p, cor, evaluator, build, obstacles, vertical_half_band)
+        if cor.whole or not res.reason.startswith("no path"):
+            break
+        width *= 2.0
+    res.info["corridors"] = tried
+    res.info["corridor_bounds"] = [list(b) for b in cor.bounds]
+    return dataclasses.replace(res, seconds=time.perf_counter() - t_start)
+
+
+def _replan_in(p: ReplanProblem, cor: Corridor, evaluator: Evaluator, build: Callable[[np.ndarray], DesiredTrajectory],
+               obstacles: ObstacleSet, vertical_half_band: float) -> ReplanResult:
+    """Algorithm 3 inside one corridor (see `replan`)."""
     t_start = time.perf_counter()
     cfg = p.settings
     idx = relevant_obstacles(obstacles, p.altitude, vertical_half_band)
+    if cor.candidates is not None:
+        idx = idx[np.isin(idx, cor.candidates)]
     # A building that enters the planner only through the tube's vertical extent (its roof just below
     # the altitude, or its base just above) and whose footprint holds the start or goal cannot be
     # planned around in 2-D: leave it to the final 3-D re-check against every obstacle, which
@@ -273,7 +345,7 @@ def replan(p: ReplanProblem, evaluator: Evaluator, build: Callable[[np.ndarray],
                             or _footprint_holds(obstacles.prisms[i].footprint, p.goal))], dtype=int)
     prisms: tuple[Prism, ...] = tuple(obstacles.prisms[i] for i in idx)
     planner_set = ObstacleSet(prisms=prisms)
-    (x0, x1), (y0, y1) = p.bounds
+    (x0, x1), (y0, y1) = cor.bounds
     planner = make_planner(cfg.algorithm, p.start, p.goal, ((x0, y0), (x1, y1)), [pr.footprint for pr in prisms],
                            np.zeros(len(prisms)), seed=p.seed, step=cfg.step)
     # an obstacle near the start or goal cannot take the full initial buffer (it would swallow them)
