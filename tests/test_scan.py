@@ -366,8 +366,14 @@ def _tube_past(obstacles_center, n=120, seed=0, scale=1.0):
 def test_scan_tube_matches_per_pair_functions():
     obs = ObstacleSet(prisms=(BOX, ROT_BOX, PENTA, TRI, HEPTA, Prism.box("far", (300, 300), (5, 5), 0, 5)))
     tube = _tube_past(np.zeros(3), scale=4.0)
-    res = scan_tube(tube, obs)
+    near = scan_tube(tube, obs)  # default: per-obstacle results within NEAR = 150 m of the tube
+    res = scan_tube(tube, obs, near=np.inf)  # every obstacle
     assert res.c2star.shape == (len(tube), len(obs))
+    assert near.near.tolist() == [True] * 5 + [False] and res.near.all()
+    assert near.clearance[-1] == np.inf and np.isnan(near.clearance_t[-1]) and near.min_ratio[-1] == np.inf
+    for f in ("clearance", "clearance_t", "min_ratio", "first_violation_t", "last_violation_t"):
+        np.testing.assert_array_equal(getattr(near, f)[:5], getattr(res, f)[:5])
+    np.testing.assert_array_equal(near.c2star, res.c2star)
     for o, p in enumerate(obs.prisms):
         e = mahalanobis_to_prism(tube.center, tube.cov, p)
         lo = mahalanobis_bounds(tube.center, tube.cov, p)[0]
