@@ -298,6 +298,43 @@ def _obstacle_arrays(obstacles: ObstacleSet, pos_nominal: np.ndarray, block: int
     return face_A, face_b, offsets, np.ascontiguousarray(lb), lb.min(axis=1)
 
 
+REACH_FACTOR = 2.0  # obstacles within REACH_FACTOR x the divergence radius (+ REACH_SLACK) of the nominal
+REACH_SLACK = 10.0  # [m]
+
+
+def reachable_obstacles(obstacles: ObstacleSet, pos_nominal: np.ndarray, div_r2: np.ndarray,
+                        substeps: int, block: int = LB_BLOCK) -> np.ndarray | None:
+    """Indices (ascending) of the obstacles a run that has not diverged can enter, or None (all of
+    them: no finite divergence radius, or every obstacle qualifies).
+
+    A run is stopped (diverged) as soon as its position is farther than r(t_k) = sqrt(div_r2[k])
+    [m] from the nominal at an output time t_k, so until it is stopped it stays within r of the
+    nominal at every output time; between two output times it would have to move more than
+    (REACH_FACTOR - 1) r + REACH_SLACK beyond that within one output interval (a ~10-sigma
+    excursion in a tenth of a second at the default 10-sigma divergence radius) to reach an
+    obstacle farther than REACH_FACTOR r + REACH_SLACK from the nominal. Those obstacles are left
+    out of the collision test (their count is 0). Per block of `block` fine steps: the nominal
+    positions' bounding sphere grown by REACH_FACTOR x the largest r of the output times the block
+    touches + REACH_SLACK, queried in the spatial index (`spatial.obstacle_index`)."""
+    n_obs = len(obstacles)
+    if n_obs == 0 or not np.all(np.isfinite(div_r2)):
+        return None
+    from .spatial import obstacle_index
+
+    n_pts = pos_nominal.shape[0]
+    n_blocks = (n_pts + block - 1) // block
+    pad = n_blocks * block - n_pts
+    pts = np.concatenate([pos_nominal, np.repeat(pos_nominal[-1:], pad, axis=0)]).reshape(n_blocks, block, 3)
+    center = pts.mean(axis=1)
+    radius = np.sqrt(((pts - center[:, None, :]) ** 2).sum(axis=2).max(axis=1))
+    r_div = np.sqrt(div_r2)
+    k0 = np.minimum(np.arange(n_blocks) * block // substeps, len(r_div) - 1)
+    k1 = np.minimum(((np.arange(n_blocks) + 1) * block - 1) // substeps + 1, len(r_div) - 1)
+    win = np.array([r_div[a:b + 1].max() for a, b in zip(k0.tolist(), k1.tolist())])
+    sel = obstacle_index(obstacles).boxes.near_points_any(center, radius + REACH_FACTOR * win + REACH_SLACK)
+    return None if len(sel) == n_obs else sel
+
+
 def initial_sqrt(P0: np.ndarray) -> np.ndarray:
     """S with S S^T = P0 for a symmetric PSD (possibly singular) P0: V diag(sqrt(max(lambda, 0)))."""
     P0 = np.asarray(P0, float)
@@ -405,12 +442,14 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
     params = np.ascontiguousarray(params, float)
     S0 = initial_sqrt(P0)
     pos_idx = np.asarray(model.position_index, np.int64)
-    face_A, face_b, obs_off, lb, lb_min = _obstacle_arrays(obstacles, x_fine[:, pos_idx])
-    n_obs = len(obstacles)
     keep = int(min(max(keep_samples, 0), runs))
     samples = np.zeros((keep, K + 1, 3))
     ntri = n * (n + 1) // 2
     div_r2, rule = divergence_radius2(lc, K, diverge_sigma)
+    sel = reachable_obstacles(obstacles, x_fine[:, pos_idx], div_r2, g.lc_substeps)
+    kernel_obstacles = obstacles if sel is None else ObstacleSet(prisms=tuple(obstacles.prisms[i] for i in sel))
+    face_A, face_b, obs_off, lb, lb_min = _obstacle_arrays(kernel_obstacles, x_fine[:, pos_idx])
+    n_obs = len(kernel_obstacles)
 
     n_chunks = -(-runs // CHUNK_RUNS)
     if batch_chunks is None:
@@ -471,7 +510,11 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
     var = np.diagonal(cov, axis1=1, axis2=2)
     var_se = np.sqrt(np.maximum(m4 - var * var * (Nc - 3.0) / (Nc - 1.0), 0.0) / Nc)
     mean = x_fine[:: g.lc_substeps] + m
-    count = TC
+    if sel is None:
+        count = TC
+    else:  # the obstacles no run can reach were never entered
+        count = np.zeros(len(obstacles), np.int64)
+        count[sel] = TC
     frac = count / runs
     lo, hi = wilson_interval(count, runs)
     return MCResult(t=nominal.t.copy(), mean=mean, cov=cov, var_se=var_se, kurtosis=kurt, n_valid=TV,

@@ -10,7 +10,9 @@ tree, a corner cut differently by the blend), and a damped shrink stops the buff
 oscillating around the touching size. A buffer that grows deletes the tree nodes and edges
 it swallows (CleanupNodes) and the tree regrows until the stranded branches reconnect or are
 pruned (Regrow). The loop stops when the tube is clear of every true obstacle and no buffer moved
-by more than `buffer_tol`, or after M outer iterations. The final plan's tube is re-scanned
+by more than `buffer_tol`, or when the tube is clear and the path is exactly the previous
+iteration's after two successive shrink-only buffer updates (the planner's path moves in jumps: shrinking further only
+cycles between a clear path and a too-close shortcut), or after M outer iterations. The final plan's tube is re-scanned
 against every obstacle in 3-D, and reported UNSAFE if it is not clear: never otherwise.
 
 Seams: the planner is any `planner.Planner` (`settings.algorithm`: informed RRT* or the exact
@@ -86,6 +88,7 @@ class ReplanSettings:
 
 
 DEFAULTS = ReplanSettings()
+STALL_ITERATIONS = 2  # successive shrink-only updates that left a clear path unchanged: converged
 
 
 @dataclass(frozen=True)
@@ -359,6 +362,8 @@ def _replan_in(p: ReplanProblem, cor: Corridor, evaluator: Evaluator, build: Cal
     best_safe_len = np.inf
     best_safe_m = last_m = 0
     offsets: dict[int, float] = {}
+    prev_path: np.ndarray | None = None
+    stalled = 0
     for m in range(1, cfg.outer_iterations + 1):
         t0 = time.perf_counter()
         rep = planner.solve(inner)
@@ -394,6 +399,18 @@ def _replan_in(p: ReplanProblem, cor: Corridor, evaluator: Evaluator, build: Cal
         if check.scan.safe and np.all(moved <= cfg.buffer_tol):
             reason = "converged: tube clear and buffers settled"
             break
+        # The planner's best path moves in jumps, not continuously with the buffers: when a shrink
+        # leaves the path exactly as it was, the clearances stay the same and the damped shrink goes
+        # on by the same step every iteration (not geometrically) until the tree finds a shortcut
+        # that is too close, then grows back: a limit cycle (the 1,600-building city). A clear tube
+        # whose path STALL_ITERATIONS successive shrink-only updates left unchanged is a fixed point.
+        same = prev_path is not None and np.array_equal(np.asarray(path, dtype=float), prev_path)
+        stalled = stalled + 1 if same and check.scan.safe and np.all(new_buffers <= buffers + cfg.buffer_tol) else 0
+        if stalled >= STALL_ITERATIONS:
+            reason = (f"converged: tube clear and the path unchanged by {STALL_ITERATIONS} successive buffer "
+                      "updates (shrinks only)")
+            break
+        prev_path = np.array(path, dtype=float)
         if m == cfg.outer_iterations:
             break
         planner.set_buffers(new_buffers)
