@@ -260,8 +260,91 @@ def scale_rows(quick: bool = False) -> list[dict]:
     return out
 
 
+_GRID_CHILD = r"""
+import json, os, resource, sys, time
+from pathlib import Path
+sys.path.insert(0, {root!r})
+from bench.citygen import write_city
+from sutm.pipeline.run import RunOptions, prepare, run
+from sutm.pipeline.scenario import load_scenario
+
+def go(nx, ny, length, runs, replan, out):
+    Path(out).mkdir(parents=True, exist_ok=True)
+    path = write_city(Path(out) / "city.yaml", nx, ny, flight_length=length, runs=runs, replan=replan)
+    t0 = time.perf_counter()
+    s, text = load_scenario(path)
+    prep = prepare(s, text, str(path))
+    t_load = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    summary = run(prep, RunOptions(out_dir=Path(out) / "run", figures=False))
+    return summary, t_load, time.perf_counter() - t0, prep
+
+tmp = sys.argv[1]
+cfg = json.loads(sys.argv[2])
+go(8, 8, 240.0, 64, True, os.path.join(tmp, "warm"))   # numba cache load, first-call costs
+rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+summary, t_load, t_run, prep = go(cfg["nx"], cfg["ny"], cfg["length"], cfg["runs"], cfg["replan"], os.path.join(tmp, "big"))
+rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+print(json.dumps({{"stage_seconds": summary["stage_seconds"], "load_s": t_load, "run_s": t_run,
+                  "rss_before_kb": rss0, "rss_after_kb": rss1, "mcap_bytes": os.path.getsize(summary["mcap"]),
+                  "verdict": summary["verdict"], "obstacles": len(prep.obstacles), "n_fine": prep.grid.n_fine,
+                  "replan": summary.get("replan", {{}}).get("reason"),
+                  "outer_iterations": summary.get("replan", {{}}).get("outer_iterations")}}))
+"""
+
+
+def grid_city_run(nx: int, ny: int, length: float, runs: int = 1000, replan: bool = True,
+                  timeout: float = 3600.0) -> dict:
+    """One whole run of a bench/citygen.py grid city as a user would (write the YAML, load,
+    validate, prepare, every stage, recording) in a fresh child process after a small warm-up run
+    of the same kind; stage seconds from the summary, peak RSS of the child (ru_maxrss)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = {"nx": nx, "ny": ny, "length": length, "runs": runs, "replan": replan}
+        proc = subprocess.run([sys.executable, "-c", _GRID_CHILD.format(root=str(ROOT)), tmp, json.dumps(cfg)],
+                              capture_output=True, text=True, cwd=str(ROOT), timeout=timeout)
+        if proc.returncode != 0:
+            raise RuntimeError(f"grid city run failed (exit {proc.returncode}): {proc.stderr.strip()[-2000:]}")
+        return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def city_scale_rows(quick: bool = False) -> list[dict]:
+    """Issue 19's rows: the grid city at 1,000 (32 x 32), 10,000 (100 x 100) and 100,000
+    (316 x 316) buildings, the same density and street flight (1.9 km, 6 km, 10 km: across the
+    city), one replanning event (the pushed building), 1,000 MC runs; then the 100,000-building
+    city with flights of 2.5 and 5 km (flight-length scaling). Targets on the 100,000 / 10 km row:
+    whole run <= 30 s, peak RSS <= 2 GB, scan <= 0.5 s, replan <= 5 s; scan and replan within 2x
+    across sizes at equal flight length are read from the 2.5 km rows."""
+    import os
+
+    load = os.getloadavg()[0]
+    cases = [(32, 32, 1920.0), (100, 100, 1920.0), (316, 316, 1920.0), (316, 316, 5000.0), (316, 316, 10_000.0)]
+    if quick:
+        cases = [(32, 32, 1920.0), (100, 100, 1920.0)]
+    out = []
+    for nx, ny, length in cases:
+        d = grid_city_run(nx, ny, length, runs=200 if quick else 1000)
+        st = d["stage_seconds"]
+        total = d["load_s"] + d["run_s"]
+        replan = sum(v for k, v in st.items() if k.startswith("replan"))
+        peak = d["rss_after_kb"] / 1024.0
+        label = f"grid city {d['obstacles']:,} buildings, {length / 1000:.1f} km flight"
+        big = nx * ny >= 90_000 and length >= 10_000.0
+        common = dict(load_avg_start=load, verdict=d["verdict"], replan_reason=d["replan"],
+                      outer_iterations=d["outer_iterations"], stage_seconds=st, load_s=d["load_s"],
+                      mcap_mb=d["mcap_bytes"] / 2**20, peak_rss_mb=peak)
+        out.append(row(f"{label}: whole run (load, validate, stages, recording)", total, "s",
+                       "<= 30 s" if big else "", (total <= 30.0) if big else None, **common))
+        out.append(row(f"{label}: scan (declared plan)", st.get("tube+scan", float("nan")), "s",
+                       "<= 0.5 s" if big else "", (st.get("tube+scan", 1e9) <= 0.5) if big else None))
+        out.append(row(f"{label}: replan (all rounds)", replan, "s", "<= 5 s" if big else "",
+                       (replan <= 5.0) if big else None))
+        out.append(row(f"{label}: peak RSS", peak, "MB", "<= 2048 MB" if big else "", (peak <= 2048.0) if big else None))
+    return out
+
+
 def run(quick: bool = False) -> list[dict]:
     out = scale_rows(quick)
+    out.extend(city_scale_rows(quick))
     out.extend(large_run(quick))
     return out
 

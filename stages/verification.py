@@ -79,22 +79,43 @@ class Verification:
         return self.verdict.verdict
 
 
+RICE_CHUNK = 64  # obstacles per batch of the Rice bound when more are near the tube
+
+
 def rice_figure(model: VehicleModel, params: np.ndarray, nominal: NominalResult, lc: LCResult, tube: TubeResult,
-                obstacles: ObstacleSet) -> EntryBound | None:
+                obstacles: ObstacleSet, near: np.ndarray | None = None) -> EntryBound | None:
     """LC's Rice entry bound on the checked instants of `tube` (None without obstacles).
+
+    near (N,) bool (`ScanResult.near`): only those obstacles are bounded (and named in the result);
+    the others stay farther than the scan's near distance (150 m) from the tube's bounding spheres,
+    where the Gaussian crossing densities vanish, and are left out so the work and the (times x
+    obstacles) rate table follow the flight, not the city. None: every obstacle.
 
     The velocity moments come from the position rows J of the state Jacobian at the nominal
     (Cov(r, r') = P J^T, Cov(r') = J P J^T); the mean velocity is the nominal's central difference."""
     if len(obstacles) == 0:
         return None
+    if near is not None and not np.all(near):
+        obstacles = ObstacleSet(prisms=tuple(obstacles.prisms[i] for i in np.flatnonzero(near)))
+        if len(obstacles) == 0:
+            return None
     idx = np.asarray(tube.index, int)
     pos_rows = list(model.position_index)
     J = np.array([model.jacobians(nominal.x[i], nominal.ref[i], params)[0][pos_rows] for i in idx])
     pos = nominal.x[:, pos_rows]
     vel = np.gradient(pos, nominal.t, axis=0)[idx] if len(nominal.t) > 1 else np.zeros((len(idx), 3))
     cpv, cvv = velocity_moments(lc.P[idx], J, model.position_index)
-    return rice_entry_bound(tube.t, tube.center, tube.cov, vel, cpv, cvv, obstacle_halfspaces(obstacles.prisms),
-                            obstacles.names)
+    hs = obstacle_halfspaces(obstacles.prisms)
+    if len(hs) <= RICE_CHUNK:
+        return rice_entry_bound(tube.t, tube.center, tube.cov, vel, cpv, cvv, hs, obstacles.names)
+    # many obstacles near a long flight: bounded temporaries (times x RICE_CHUNK x faces); every
+    # obstacle's bound is computed on its own, so chunks only split the batch
+    parts = [rice_entry_bound(tube.t, tube.center, tube.cov, vel, cpv, cvv, hs[a:a + RICE_CHUNK],
+                              obstacles.names[a:a + RICE_CHUNK]) for a in range(0, len(hs), RICE_CHUNK)]
+    per = np.concatenate([q.per_obstacle for q in parts])
+    return EntryBound(per_obstacle=per, any=float(min(per.sum(), 1.0)),
+                      initial=np.concatenate([q.initial for q in parts]),
+                      rate=np.concatenate([q.rate for q in parts], axis=1), obstacle_names=tuple(obstacles.names))
 
 
 def evidence(scan: ScanResult, budget: float, plan: str, mc: MCResult | None = None,
@@ -127,7 +148,7 @@ def verify_flight(model: VehicleModel, params: np.ndarray, P0: np.ndarray, nomin
     comparison = compare_with_lc(mc, lc) if mc is not None else None
     ev = evidence(scan, budget, plan, mc, comparison)
     verdict = decide_verdict(ev)
-    rice = rice_figure(model, params, nominal, lc, tube, obstacles)
+    rice = rice_figure(model, params, nominal, lc, tube, obstacles, near=getattr(scan, "near", None))
     return Verification(plan=plan, verdict=verdict, evidence=ev, mc=mc, comparison=comparison, mc_reused=reused,
                         rice=rice)
 
