@@ -461,7 +461,18 @@ def replanned_scenario_yaml(prep: PreparedRun, result) -> str:
     """The scenario with its plan replaced by the repaired one: runnable with `sutm run`."""
     import yaml
 
-    data = yaml.safe_load(prep.yaml_text)
+    data, block, placeholder = None, None, None
+    if len(prep.obstacles) > 1000:  # a large city: re-read all but the obstacle lines, keep those verbatim
+        from .scenario.fast import set_aside_obstacles
+
+        sp = set_aside_obstacles(prep.yaml_text)
+        if sp is not None:
+            rest, block, placeholder = sp
+            data = yaml.safe_load(rest)
+            if not isinstance(data, dict) or data.get("obstacles") != placeholder:
+                data = block = None
+    if data is None:
+        data = yaml.safe_load(prep.yaml_text)
     wp = result.final.waypoints
     data["name"] = f"{prep.scenario.name}_replanned"
     data["plan"] = {k: v for k, v in data["plan"].items()
@@ -475,4 +486,10 @@ def replanned_scenario_yaml(prep: PreparedRun, result) -> str:
                                                       - result.final.desired.corner_times[0]))
     header = (f"# Replanned by sutm from {prep.source}: {result.reason}; tube "
               f"{'clear' if result.safe else 'NOT clear'}; length {result.length:.2f} m.\n")
-    return header + yaml.safe_dump(data, sort_keys=False)
+    text = yaml.safe_dump(data, sort_keys=False)
+    if block is not None:
+        key = f"obstacles: {placeholder}\n"
+        if text.count(key) != 1:
+            raise RuntimeError("replanned scenario: the obstacle placeholder was not written once")
+        text = text.replace(key, "obstacles:\n" + "\n".join(block) + "\n")
+    return header + text

@@ -155,3 +155,35 @@ def _columns(groups: list[dict], names: list[str]) -> tuple[ObstacleTable | None
     tab = ObstacleTable(names=names, has_box=has_box, has_poly=~has_box, center=center, size=size, yaw=yaw,
                         vstart=np.cumsum(count) - count, vcount=count, vertices=vertices, base=base, top=top)
     return tab, nodes
+
+
+def set_aside_obstacles(text: str) -> tuple[str, list[str], str] | None:
+    """(rest, item lines, placeholder) of an already validated scenario text whose top-level
+    `obstacles:` block is one flow mapping per line (`- {...}`, blank and comment lines allowed),
+    or None. rest is the text without those lines and with the key's value a placeholder scalar: a
+    writer can re-read the small rest with yaml, change it, dump it and put the item lines back
+    verbatim under `obstacles:` (the same YAML), without decoding 100,000 buildings again."""
+    lines = text.split("\n")
+    k = next((i for i, ln in enumerate(lines) if ln.startswith("obstacles:") and _KEY_LINE.fullmatch(ln)), None)
+    if k is None:
+        return None
+    items: list[int] = []
+    j = k + 1
+    while j < len(lines):
+        ln = lines[j]
+        if ln.startswith(" ") or ln.startswith("-") or ln == "" or ln.startswith("#"):
+            s = ln.strip()
+            if s.startswith("- {") and s.endswith("}"):
+                items.append(j)
+            elif not _SKIP_LINE.fullmatch(ln):
+                return None
+            j += 1
+            continue
+        break
+    placeholder = "sutm_obstacles_" + secrets.token_hex(12)
+    if not items or placeholder in text:
+        return None
+    block = [lines[i] for i in items]
+    drop = set(items)
+    out = [("obstacles: " + placeholder) if i == k else ln for i, ln in enumerate(lines) if i not in drop]
+    return "\n".join(out), block, placeholder
