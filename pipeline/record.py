@@ -14,6 +14,7 @@ Data topics (JSON, schema names `sutm.*`):
                       times, thinned like /tf on long flights (K' <= FOXGLOVE_MAX_STEPS; the
                       statistics of all runs are /sutm/mc/stats at every output time)
   /sutm/mc/summary    once: runs, seed, per-channel deviation from LC with CI, collision fractions
+                      (above LARGE_CITY buildings only those some run entered)
   /sutm/tube          blocks of checked times: t, center (k, 3) [m], semi_axes (k, 3) [m],
                       quat_wxyz (k, 4), cov (k, 9) [m^2], violating (k,) (against any obstacle)
   /sutm/scan          once: c2, beta, safe, per obstacle name, min_ratio (c*^2/c^2), clearance [m],
@@ -35,7 +36,8 @@ Planner clock: outer iterations are not events of the flight. /sutm/replan/itera
 order is the iteration number m (a field, and the topic name /scene/replan/mNN). /sutm/replan/result
 is logged at the end of the flight.
 Scene topics (Foxglove schemas, frame "world", z up):
-  /scene/obstacles    foxglove.SceneUpdate: buildings (triangles), tinted by the verdict's plan
+  /scene/obstacles    foxglove.SceneUpdate: buildings (triangles; above LARGE_CITY = 2,000 buildings
+                      only those near a scanned plan, `ScanResult.near`), tinted by the verdict's plan
                       (violated red; violated only by the declared plan orange), with metadata:
                       name, verdict, clearance [m], min_ratio, first/last violation [s] of the
                       plan the verdict is about, the declared plan's when it was replanned, and
@@ -68,6 +70,7 @@ from .mcap_io import RunWriter
 # schemas of the sutm.* names come from the run-file contract (runfile.SCHEMAS) via RunWriter
 
 BLOCK = 1000                 # samples per message of a time series
+LARGE_CITY = 2000            # above this many buildings, per-building scene entities only near the flight
 FOXGLOVE_MAX_STEPS = 3000    # per-time Foxglove messages per frame and topic, at most
 
 BUILDING_RGBA = (0.55, 0.58, 0.63, 1.0)
@@ -180,7 +183,8 @@ def mc_summary(mcr, comparison) -> dict:
         "collisions": [{"obstacle": name, "count": int(mcr.collision_count[i]),
                         "fraction": float(mcr.collision_fraction[i]),
                         "wilson95": [float(mcr.wilson_low[i]), float(mcr.wilson_high[i])]}
-                       for i, name in enumerate(mcr.obstacle_names)],
+                       for i, name in enumerate(mcr.obstacle_names)
+                       if len(mcr.obstacle_names) <= LARGE_CITY or mcr.collision_count[i] > 0],
     }
 
 
@@ -344,7 +348,14 @@ def obstacles_scene(w: RunWriter, prep, out) -> None:
     mc = getattr(out, "mc", None)
     frac = ({n: float(f) for n, f in zip(mc.obstacle_names, mc.collision_fraction)} if mc is not None else {})
     ents, colors = [], []
-    for p in prep.obstacles.prisms:
+    prisms = prep.obstacles.prisms
+    if len(prisms) > LARGE_CITY:  # only the buildings near a scanned plan (the viewer reads /sutm/scenario)
+        keep = np.zeros(len(prisms), bool)
+        for sc in (scan, out.scan):
+            if sc is not None:
+                keep[_near(sc)] = True
+        prisms = tuple(prisms[i] for i in np.flatnonzero(keep))
+    for p in prisms:
         m, dm = meta.get(p.name, {}), declared.get(p.name, {})
         colors.append(VIOLATED_RGBA if m.get("verdict") == "violated" else
                       DECLARED_VIOLATED_RGBA if dm.get("declared_verdict") == "violated" else BUILDING_RGBA)
@@ -352,7 +363,7 @@ def obstacles_scene(w: RunWriter, prep, out) -> None:
         if p.name in frac:
             pairs["mc_collision_fraction"] = frac[p.name]
         ents.append(fg.entity(0.0, f"building/{p.name}", fg.metadata(**pairs)))
-    tris = fg.prisms_triangles([(p.footprint, p.z_min, p.z_max) for p in prep.obstacles.prisms], colors)
+    tris = fg.prisms_triangles([(p.footprint, p.z_min, p.z_max) for p in prisms], colors)
     for e, tri in zip(ents, tris):
         e["triangles"] = [tri]
     w.write("/scene/obstacles", 0.0, fg.scene_update(ents), "foxglove.SceneUpdate")

@@ -79,7 +79,7 @@ class Verification:
         return self.verdict.verdict
 
 
-RICE_CHUNK = 64  # obstacles per batch of the Rice bound when more are near the tube
+RICE_CHUNK = 64  # above this many obstacles near the tube, the Rice bound goes by time windows
 
 
 def rice_figure(model: VehicleModel, params: np.ndarray, nominal: NominalResult, lc: LCResult, tube: TubeResult,
@@ -108,14 +108,57 @@ def rice_figure(model: VehicleModel, params: np.ndarray, nominal: NominalResult,
     hs = obstacle_halfspaces(obstacles.prisms)
     if len(hs) <= RICE_CHUNK:
         return rice_entry_bound(tube.t, tube.center, tube.cov, vel, cpv, cvv, hs, obstacles.names)
-    # many obstacles near a long flight: bounded temporaries (times x RICE_CHUNK x faces); every
-    # obstacle's bound is computed on its own, so chunks only split the batch
-    parts = [rice_entry_bound(tube.t, tube.center, tube.cov, vel, cpv, cvv, hs[a:a + RICE_CHUNK],
-                              obstacles.names[a:a + RICE_CHUNK]) for a in range(0, len(hs), RICE_CHUNK)]
-    per = np.concatenate([q.per_obstacle for q in parts])
-    return EntryBound(per_obstacle=per, any=float(min(per.sum(), 1.0)),
-                      initial=np.concatenate([q.initial for q in parts]),
-                      rate=np.concatenate([q.rate for q in parts], axis=1), obstacle_names=tuple(obstacles.names))
+    return _rice_windowed(tube, vel, cpv, cvv, hs, obstacles)
+
+
+RICE_BATCH = 16  # obstacles per windowed batch
+RICE_FAR_SIGMA = 40.0  # beyond this many sigma (+ RICE_FAR_SLACK) an obstacle's crossing density underflows to 0
+RICE_FAR_SLACK = 10.0  # [m]
+
+
+def _rice_windowed(tube: TubeResult, vel, cpv, cvv, hs, obstacles: ObstacleSet) -> EntryBound:
+    """The Rice bound of many obstacles near a long flight: obstacles in batches of RICE_BATCH
+    (ordered by their time of closest approach), each batch on the checked times where one of them
+    is within RICE_FAR_SIGMA sigma_max(t) + RICE_FAR_SLACK of its bounding sphere (plus one time on
+    either side; from t_0 when that includes the start). Elsewhere every Gaussian density is below
+    exp(-800), i.e. 0 in float64, so the rate there is 0 (the rate table holds 0) and the bound is
+    the full-flight one up to rounding of the sums (not bit for bit: used above RICE_CHUNK
+    obstacles only). Temporaries: window x RICE_CHUNK x faces, not times x obstacles x faces."""
+    from .spatial import obstacle_spheres
+
+    M, K = len(tube.t), len(hs)
+    c, r = obstacle_spheres(obstacles)
+    sig = np.sqrt(np.maximum(np.linalg.eigvalsh(0.5 * (tube.cov + np.swapaxes(tube.cov, 1, 2)))[:, -1], 0.0))
+    reach = RICE_FAR_SIGMA * sig + RICE_FAR_SLACK
+    near_t = np.zeros((K, 2), dtype=np.int64)
+    when = np.zeros(K)
+    for a in range(0, K, 256):
+        gap = np.linalg.norm(tube.center[:, None, :] - c[None, a:a + 256], axis=2) - r[None, a:a + 256]
+        close = gap <= reach[:, None]
+        when[a:a + 256] = np.argmin(gap, axis=0)
+        any_ = close.any(axis=0)
+        first = np.where(any_, np.argmax(close, axis=0), M)
+        last = np.where(any_, M - 1 - np.argmax(close[::-1], axis=0), -1)
+        near_t[a:a + 256] = np.column_stack([first, last])
+    order = np.argsort(when, kind="stable")
+    per = np.zeros(K)
+    init = np.zeros(K)
+    rate = np.zeros((M, K))
+    for a in range(0, K, RICE_BATCH):
+        ids = order[a:a + RICE_BATCH]
+        lo, hi = int(near_t[ids, 0].min()), int(near_t[ids, 1].max())
+        if hi < lo:
+            continue  # never within reach: every density is 0
+        lo = 0 if lo <= 1 else lo - 1
+        hi = min(hi + 1, M - 1)
+        w = slice(lo, hi + 1)
+        q = rice_entry_bound(tube.t[w], tube.center[w], tube.cov[w], vel[w], cpv[w], cvv[w], [hs[i] for i in ids],
+                             [obstacles.names[i] for i in ids])
+        per[ids] = q.per_obstacle
+        init[ids] = q.initial if lo == 0 else 0.0
+        rate[w, ids] = q.rate
+    return EntryBound(per_obstacle=per, any=float(min(per.sum(), 1.0)), initial=init, rate=rate,
+                      obstacle_names=tuple(obstacles.names))
 
 
 def evidence(scan: ScanResult, budget: float, plan: str, mc: MCResult | None = None,

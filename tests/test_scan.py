@@ -516,3 +516,65 @@ def test_wide_random_cross_check_osqp():
         for i in range(20):
             lo, hi = bisect_clearance(m[i], S[i], p, C2)
             assert lo - 1e-12 <= d[i] <= hi + 1e-12
+
+
+# ---------------------------------------------------------------- index-driven scan (issue 19)
+
+def _city_tube(seed, n=400, extent=900.0, n_obs=150):
+    """A random city of `extent` m and a tube flying through it with growing covariance: many
+    buildings far from the tube, some near, some hit."""
+    rng = np.random.default_rng(seed)
+    city = random_city(rng, n=n_obs, extent=extent)
+    t = np.linspace(0, 120, n)
+    way = rng.uniform(0.3 * extent, 0.7 * extent, (4, 2))
+    s = np.linspace(0, 3, n)
+    xy = np.c_[np.interp(s, np.arange(4), way[:, 0]), np.interp(s, np.arange(4), way[:, 1])]
+    mean = np.c_[xy, 20 + 10 * np.sin(s * 2)]
+    cov = random_covs(rng, n, 0.2, 2.0) * (np.linspace(0.0, 3.0, n) ** 2)[:, None, None]
+    return city, compute_tube(t, mean, cov, 0.999)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_index_scan_is_bit_identical_to_the_all_pairs_reference(seed):
+    from sutm.stages.scan import NEAR, scan_tube_dense
+    from sutm.stages.scan.pack import pack_obstacles
+
+    city, tube = _city_tube(seed)
+    ref = scan_tube_dense(tube, city)  # every (time, obstacle) pair, O(M N)
+    res = scan_tube(tube, city)
+    allp = scan_tube(tube, city, near=np.inf)
+    # independent of the index: near = bounding spheres within NEAR of some ellipsoid's sphere
+    pk = pack_obstacles(city)
+    R = np.sqrt(np.max(tube.semi_axes, axis=1) ** 2 + tube.c2 * 1e-12 * np.maximum(np.trace(tube.cov, axis1=1, axis2=2), 1))
+    gap = (np.linalg.norm(tube.center[:, None] - pk.ref[None], axis=2) - R[:, None] - pk.rho[None]).min(axis=0)
+    np.testing.assert_array_equal(res.near, gap <= NEAR + 1e-9)
+    assert 0 < res.near.sum() < len(city)  # both kinds occur
+    for f in ("clearance", "clearance_t", "min_ratio", "first_violation_t", "last_violation_t"):
+        np.testing.assert_array_equal(getattr(res, f)[res.near], getattr(ref, f)[res.near])
+        np.testing.assert_array_equal(getattr(allp, f), getattr(ref, f))
+    far = ~res.near
+    assert np.all(res.clearance[far] == np.inf) and np.all(np.isnan(res.clearance_t[far]))
+    assert np.all(ref.clearance[far] > 0) and np.all(ref.min_ratio[far] == np.inf)
+    for r in (res, allp):
+        np.testing.assert_array_equal(r.c2star, ref.c2star)
+        np.testing.assert_array_equal(r.c2star_lower, ref.c2star_lower)
+        np.testing.assert_array_equal(r.violating, ref.violation.any(axis=1))
+        assert r.safe == ref.safe
+    assert not ref.safe  # the tube does hit something
+    assert res.n_clearance < ref.n_clearance  # far obstacles cost nothing
+
+
+def test_pack_prisms_is_bit_identical_to_pack_obstacles():
+    import dataclasses
+
+    from sutm.stages.scan.pack import pack_obstacles, pack_prisms, select
+
+    city = random_city(np.random.default_rng(5), n=80)
+    a, b = pack_obstacles(city), pack_prisms(city.prisms)
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        assert np.array_equal(x, y) and np.asarray(x).dtype == np.asarray(y).dtype, f.name
+    idx = [7, 3, 40]
+    c, d = select(a, idx), pack_obstacles(tuple(city.prisms[i] for i in idx))
+    for f in dataclasses.fields(c):
+        assert np.array_equal(getattr(c, f.name), getattr(d, f.name)), f.name

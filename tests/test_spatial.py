@@ -227,3 +227,73 @@ def test_ellipsoid_bounding_radii_contain_the_ellipsoids():
         surface = (V @ (np.sqrt(c2 * w)[:, None] * u.T)).T        # points with Mahalanobis^2 = c2
         assert np.all(np.linalg.norm(surface, axis=1) <= r[k] * (1 + 1e-12))
         assert r[k] == pytest.approx(np.sqrt(c2 * w[-1]))
+
+
+# ---------------------------------------------------------------- shared index, MC selection (issue 19)
+
+def _grid(n=12, pitch=60.0, seed=0):
+    rng = np.random.default_rng(seed)
+    prisms = []
+    for i in range(n):
+        for j in range(n):
+            c = np.array([i * pitch, j * pitch])
+            if (i + j) % 5 == 0:
+                ang = np.linspace(0, 2 * np.pi, 6, endpoint=False) + rng.uniform(0, 1)
+                prisms.append(Prism.polygon(f"p{i}_{j}", c + 15 * np.c_[np.cos(ang), np.sin(ang)], 0.0, 50.0))
+            else:
+                prisms.append(Prism.box(f"b{i}_{j}", c, rng.uniform(20, 36, 2), 0.0, rng.uniform(18, 120),
+                                        rng.uniform(0, 1.4) if (i + j) % 3 == 0 else 0.0))
+    return ObstacleSet(prisms=tuple(prisms))
+
+
+def test_obstacle_spheres_and_the_sphere_index_superset():
+    from sutm.stages.spatial import obstacle_index, obstacle_spheres
+
+    city = _grid()
+    c, r = obstacle_spheres(city)
+    for k, p in enumerate(city.prisms):
+        c0, r0 = p.bounding_sphere()
+        np.testing.assert_allclose(c[k], c0, rtol=0, atol=1e-9)
+        assert abs(r[k] - r0) <= 1e-9
+    oi = obstacle_index(city)
+    assert obstacle_index(city) is oi  # cached per set
+    rng = np.random.default_rng(1)
+    q = np.c_[rng.uniform(-100, 800, (300, 2)), rng.uniform(0, 150, 300)]
+    rad = rng.uniform(0, 80, 300)
+    got = oi.spheres.spheres(q, rad)
+    exact = np.linalg.norm(q[:, None] - c[None], axis=2) <= rad[:, None] + r[None]
+    have = np.zeros_like(exact)
+    have[got[:, 0], got[:, 1]] = True
+    assert np.all(have[exact])  # every obstacle whose bounding sphere the ball meets
+
+
+def test_monte_carlo_obstacle_selection_changes_no_count():
+    """Far copies of a city are left out of the MC's collision test; the counts are those of a run
+    that tests every obstacle (run_monte_carlo with the selection disabled)."""
+    import dataclasses
+
+    import sutm.stages.mc as mc_mod
+    from bench.common import prepared
+    from sutm.pipeline.run import plan_evaluator
+
+    prep = prepared("city.yaml")
+    far = [dataclasses.replace(p, name=p.name + "_far", footprint=p.footprint + 5000.0,
+                               box_center=None if p.box_center is None else p.box_center + [5000.0, 5000.0, 0.0])
+           for p in prep.obstacles.prisms]
+    obs = ObstacleSet(prisms=prep.obstacles.prisms + tuple(far))
+    ev = plan_evaluator(prep)
+    nom = ev.simulate(prep.desired, prep.grid)
+    lc = ev.propagate(nom)
+    sel = mc_mod.reachable_obstacles(obs, nom.x_fine[:, :3], mc_mod.divergence_radius2(lc, nom.grid.n_out)[0],
+                                     nom.grid.lc_substeps)
+    assert sel is not None and set(sel.tolist()) <= set(range(len(prep.obstacles))) and len(sel) > 0
+    a = mc_mod.run_monte_carlo(prep.model, prep.params, nom, prep.P0, obs, 256, 7, 0, lc=lc)
+    orig = mc_mod.reachable_obstacles
+    try:
+        mc_mod.reachable_obstacles = lambda *args, **kw: None
+        b = mc_mod.run_monte_carlo(prep.model, prep.params, nom, prep.P0, obs, 256, 7, 0, lc=lc)
+    finally:
+        mc_mod.reachable_obstacles = orig
+    np.testing.assert_array_equal(a.collision_count, b.collision_count)
+    assert a.any_collision_count == b.any_collision_count and a.collision_count.sum() > 0
+    np.testing.assert_array_equal(a.cov, b.cov)
