@@ -196,7 +196,8 @@ def path_offsets(check: "FlightCheck", path2d, footprints, buffers) -> np.ndarra
     poly = np.column_stack([np.asarray(path2d, float), np.zeros(len(path2d))])
     dev = distance_to_polyline(np.column_stack([pos, np.zeros(len(pos))]), poly)
     out = np.zeros(len(footprints))
-    for i, fp in enumerate(footprints):
+    for i in _offset_candidates(pos, footprints, buffers, float(dev.max(initial=0.0))):
+        fp = footprints[i]
         v = np.asarray(fp, float)
         e = np.roll(v, -1, axis=0) - v
         n = np.stack([e[:, 1], -e[:, 0]], axis=1)
@@ -207,6 +208,37 @@ def path_offsets(check: "FlightCheck", path2d, footprints, buffers) -> np.ndarra
         if np.any(near):
             out[i] = float(dev[near].max())
     return out
+
+
+def _offset_candidates(pos: np.ndarray, footprints, buffers, dev_max: float) -> np.ndarray:
+    """Indices of the footprints `path_offsets` must examine; for every other one no point of the
+    nominal `pos` (P,2) comes within buffer_i + dev_max of it in half-plane distance (its offset is
+    0). The half-plane distance max_k(n_k.p - c_k) of a point outside a convex polygon is >=
+    kappa times its Euclidean distance, kappa = cos(largest exterior angle / 2), and the Euclidean
+    distance is >= the distance to the footprint's bounding box: so a footprint whose box stays
+    farther than (buffer_i + dev_max) / kappa_i from every point is skipped (grid index query)."""
+    from .spatial import GridIndex
+
+    n = len(footprints)
+    if n <= 64 or len(pos) == 0:
+        return np.arange(n)
+    lo = np.array([np.min(np.asarray(f, float), axis=0) for f in footprints])
+    hi = np.array([np.max(np.asarray(f, float), axis=0) for f in footprints])
+    kappa = np.empty(n)
+    for i, f in enumerate(footprints):
+        v = np.asarray(f, float)
+        e = np.roll(v, -1, axis=0) - v
+        t = e / np.linalg.norm(e, axis=1, keepdims=True)
+        turn = np.arccos(np.clip(np.sum(t * np.roll(t, -1, axis=0), axis=1), -1.0, 1.0))  # exterior angles
+        kappa[i] = np.cos(0.5 * float(turn.max()))
+    reach = (np.asarray(buffers, float) + dev_max) / np.maximum(kappa, 1e-9) * (1.0 + 1e-9) + 1e-6
+    z = np.zeros((n, 1))
+    index = GridIndex.build(np.hstack([lo, z]), np.hstack([hi, z]))
+    pts = np.column_stack([pos, np.zeros(len(pos))])
+    pairs = index.spheres(pts, float(reach.max()))  # (point, footprint), then the per-footprint reach
+    d = np.maximum(np.maximum(lo[pairs[:, 1]] - pos[pairs[:, 0]], pos[pairs[:, 0]] - hi[pairs[:, 1]]), 0.0)
+    ok = np.hypot(d[:, 0], d[:, 1]) <= reach[pairs[:, 1]]
+    return np.unique(pairs[ok, 1])
 
 
 def tracking_error(check: "FlightCheck") -> float:
