@@ -331,3 +331,64 @@ def test_start_above_a_low_roof_inside_the_tube_band_is_not_a_fault(tmp_path):
     summary = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert summary["verdict"] in ("UNSAFE", "UNVERIFIED")
     assert summary["declared_plan_verdict"] == "UNSAFE"
+
+
+# ---------------------------------------------------------------- planning corridor (issue 19)
+
+def _corridor_problem(width, bounds=((-250.0, 250.0), (-600.0, 600.0))):
+    cfg = ReplanSettings(algorithm="visibility_graph", initial_buffer=10.0, step=60.0, corridor=width)
+    return ReplanProblem(start=np.array([-200.0, 0.0]), goal=np.array([200.0, 0.0]), altitude=30.0,
+                         bounds=bounds, settings=cfg, seed=3)
+
+
+def test_corridor_bounds_and_candidates():
+    far = [Prism.box(f"far{k}", (0.0, 300.0 + 40.0 * k), (20.0, 20.0), 0.0, 100.0) for k in range(5)]
+    obs = fake_obstacles(far)
+    p = _corridor_problem(80.0)
+    cor = replan_mod.corridor_for(p, np.array([[-200.0, 0.0], [200.0, 0.0]]), obs, 80.0, margin=5.0)
+    assert not cor.whole and cor.bounds == ((-250.0, 250.0), (-80.0, 80.0))  # clipped to the bounds in x
+    names = {obs.prisms[i].name for i in cor.candidates}
+    assert names == {n for n, _, _ in FAKE_BOXES}  # the street's buildings, none of the far ones
+    # brute force: exactly the footprints whose bounding box meets the corridor grown by the margin
+    for i, pr in enumerate(obs.prisms):
+        lo, hi = pr.footprint.min(axis=0), pr.footprint.max(axis=0)
+        meets = np.all(lo <= np.array([250.0, 85.0])) and np.all(hi >= np.array([-250.0, -85.0]))
+        assert meets == (i in set(cor.candidates.tolist()))
+    whole = replan_mod.corridor_for(p, np.array([[-200.0, 0.0], [200.0, 0.0]]), obs, 700.0, margin=5.0)
+    assert whole.whole and whole.bounds == p.bounds and whole.candidates is None
+
+
+def test_replan_grows_the_corridor_until_a_path_exists():
+    """A wall across the street, 260 m long: no path in the 40 m corridor, nor in the 80 m one;
+    the 160 m one goes round its end. The planner never sees the far buildings."""
+    wall = Prism.box("wall", (0.0, 0.0), (20.0, 260.0), 0.0, 100.0)
+    far = [Prism.box(f"far{k}", (0.0, 450.0 + 30.0 * k), (10.0, 10.0), 0.0, 100.0) for k in range(3)]
+    obs = ObstacleSet(prisms=(wall, *far))
+    ev = FakeEvaluator(radius=3.0)
+    res = replan_mod.replan(_corridor_problem(40.0), ev, FAKE_BUILD, obs, vertical_half_band=2.0)
+    assert res.info["corridors"] == [40.0, 80.0, 160.0]
+    assert res.safe and res.reason.startswith("converged"), res.reason
+    assert [obs.prisms[i].name for i in res.planner_obstacles] == ["wall"]
+    (x0, x1), (y0, y1) = res.info["corridor_bounds"]
+    path = res.iterations[-1].path
+    assert np.all((path[:, 0] >= x0) & (path[:, 0] <= x1) & (path[:, 1] >= y0) & (path[:, 1] <= y1))
+    assert np.abs(path[:, 1]).max() > 130.0  # round the wall's end
+    assert len(res.final.scan.names) == len(obs)  # the final check saw every building
+
+
+def test_replan_outer_loop_stops_when_shrinks_leave_the_path_unchanged():
+    """The limit cycle of issue 19: the path does not move while the buffers shrink by a constant
+    step each iteration (the clearances stay at 0.56 m, more than the margin, so the damped shrink
+    never falls below buffer_tol and the old rule never settles). Two shrink-only updates that leave
+    a clear tube's path unchanged end the loop."""
+    obs = ObstacleSet(prisms=(Prism.box("north", (0.0, 80.0), (60.0, 40.0), 0.0, 100.0),
+                              Prism.box("south", (0.0, -80.0), (60.0, 40.0), 0.0, 100.0)))
+    ev = FakeEvaluator(radius=3.0, script=lambda call, d: np.full(len(d), 0.56))
+    res = fake_replan(ev, "visibility_graph", obstacles=obs)
+    assert res.safe and res.reason == ("converged: tube clear and the path unchanged by 2 successive buffer "
+                                       "updates (shrinks only)"), res.reason
+    assert len(res.iterations) == 3
+    paths = [it.path for it in res.iterations]
+    assert np.array_equal(paths[0], paths[1]) and np.array_equal(paths[1], paths[2])
+    moved = np.abs(res.iterations[2].buffers - res.iterations[1].buffers)
+    assert np.all(moved > ReplanSettings().buffer_tol)  # the old rule alone would go on to the limit

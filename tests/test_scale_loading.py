@@ -212,3 +212,35 @@ def test_clearly_convex_implies_the_one_by_one_checks_pass(V):
         assert sc._self_intersection(V) is None
         assert convexity_problem(V) is None
         assert not np.any(np.linalg.norm(np.roll(V, -1, axis=0) - V, axis=1) == 0)
+
+
+# ---------------------------------------------------------------- replanned scenario of a large city (issue 19)
+
+def test_replanned_scenario_of_a_large_city_keeps_the_obstacle_lines(tmp_path):
+    """Above 1,000 buildings the replanned YAML re-reads only the rest of the file and writes the
+    obstacle lines back verbatim: the result loads to the same buildings and the new plan."""
+    from types import SimpleNamespace
+
+    import yaml
+
+    sys.path.insert(0, str(ROOT))
+    from bench.citygen import street_y, write_city
+    from sutm.pipeline.run import prepare, replanned_scenario_yaml
+
+    path = write_city(tmp_path / "city.yaml", 32, 32)
+    s, text = load_scenario(path)
+    prep = prepare(s, text, str(path))
+    y = street_y(32)
+    wp = np.array([[-30.0, y, 40.0], [900.0, y + 2.0, 40.0], [1890.0, y, 40.0]])
+    result = SimpleNamespace(final=SimpleNamespace(waypoints=wp, desired=SimpleNamespace(corner_times=np.array([0.0, 150.0, 320.0]))),
+                             reason="converged", safe=True, length=1920.0)
+    out = replanned_scenario_yaml(prep, result)
+    lines = set(out.split("\n"))
+    assert all(ln in lines for ln in text.split("\n") if ln.lstrip().startswith("- {name: "))  # verbatim
+    (tmp_path / "r.yaml").write_text(out)
+    s2, text2 = load_scenario(tmp_path / "r.yaml")
+    assert isinstance(s2.obstacles, ObstacleTable) and s2.obstacles == s.obstacles
+    assert s2.name == s.name + "_replanned" and s2.plan.waypoints == [[-30.0, y], [900.0, y + 2.0], [1890.0, y]]
+    full = yaml.safe_load(out)  # the general reader agrees
+    assert len(full["obstacles"]) == 32 * 32 and full["plan"]["altitude"] == 40.0
+    assert fast.set_aside_obstacles("name: x\nobstacles:\n  - name: a\n    top: 3\n") is None  # block style: declined
