@@ -342,8 +342,73 @@ def city_scale_rows(quick: bool = False) -> list[dict]:
     return out
 
 
+def scan_replan_sweep(quick: bool = False) -> list[dict]:
+    """The scan and the replanner on the grid city's declared plan (stages only, in this process):
+    1,000 / 10,000 / 100,000 buildings at the same density with the same 1.9 km street flight
+    (flat across sizes: within 2x), then the 100,000-building city with 2.5, 5 and 10 km flights
+    (at most linear in the length). Scan: `PlanEvaluator.scan` of the declared tube, median of 3
+    (index built and cached by a first call, as in a run); before: the all-pairs reference scan
+    (`scan.scan_tube_dense`, O(M N) memory) where it fits (<= 1,600 buildings). Replan: Algorithm
+    3 as the run calls it (`pipeline.run._replan`), once, with its outer iterations."""
+    import os
+    import time
+
+    from bench.citygen import write_city
+    from bench.common import median_seconds
+    from sutm.pipeline.run import _replan, plan_evaluator, prepare
+    from sutm.pipeline.scenario import load_scenario
+    from sutm.stages.scan import scan_tube_dense
+
+    cases = [(32, 32, 1920.0), (100, 100, 1920.0), (316, 316, 1920.0), (316, 316, 5000.0), (316, 316, 10_000.0)]
+    if quick:
+        cases = cases[:2]
+    out = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for nx, ny, length in cases:
+            load = os.getloadavg()[0]
+            path = write_city(Path(tmp) / f"c{nx}_{int(length)}.yaml", nx, ny, flight_length=length)
+            s, text = load_scenario(path)
+            prep = prepare(s, text, str(path))
+            ev = plan_evaluator(prep)
+            nom = ev.simulate(prep.desired, prep.grid)
+            lcr = ev.propagate(nom)
+            tube = ev.tube(nom, lcr)
+            t0 = time.perf_counter()
+            scan = ev.scan(tube, prep.obstacles)
+            first = time.perf_counter() - t0
+            t_scan = median_seconds(lambda: ev.scan(tube, prep.obstacles), repeats=3, warmup=0)
+            extra = {}
+            if nx * ny <= 1600:
+                extra["before_all_pairs_s"] = median_seconds(lambda: scan_tube_dense(tube, prep.obstacles), 1, 0)
+                extra["speedup"] = extra["before_all_pairs_s"] / t_scan
+            t0 = time.perf_counter()
+            res = _replan(prep, ev, tube, 1.0)
+            t_rep = time.perf_counter() - t0
+            label = f"sweep {len(prep.obstacles):,} buildings, {length / 1000:.1f} km"
+            out.append(row(f"{label}: scan", t_scan, "s", "<= 0.5 s" if length >= 10_000 else "",
+                           (t_scan <= 0.5) if length >= 10_000 else None, first_call_s=first, checked_times=len(tube.t),
+                           near=int(scan.near.sum()), pairs=len(scan.pair_t), load_avg=load, **extra))
+            out.append(row(f"{label}: replan", t_rep, "s", "<= 5 s" if length >= 10_000 else "",
+                           (t_rep <= 5.0) if length >= 10_000 else None, outer_iterations=len(res.iterations),
+                           reason=res.reason, safe=res.safe, planner_obstacles=len(res.planner_obstacles),
+                           corridors=res.info.get("corridors"), load_avg=load))
+    sizes = [r for r in out if "1.9 km" in r["name"]]
+    for what in ("scan", "replan"):
+        v = [r["value"] for r in sizes if r["name"].endswith(what)]
+        if len(v) > 1:
+            out.append(row(f"sweep: {what} at 1.9 km, largest / smallest across 1k-100k buildings", max(v) / min(v), "x",
+                           "<= 2", max(v) / min(v) <= 2.0))
+        lens = [r for r in out if r["name"].startswith("sweep 99,856") and r["name"].endswith(what)]
+        if len(lens) >= 2:
+            per_km = [r["value"] / float(r["name"].split(", ")[1].split(" km")[0]) for r in lens]
+            out.append(row(f"sweep: {what} per km at 100k buildings, longest / shortest flight", per_km[-1] / per_km[0],
+                           "x", "<= ~1 (linear)", per_km[-1] / per_km[0] <= 1.5, per_km=per_km))
+    return out
+
+
 def run(quick: bool = False) -> list[dict]:
     out = scale_rows(quick)
+    out.extend(scan_replan_sweep(quick))
     out.extend(city_scale_rows(quick))
     out.extend(large_run(quick))
     return out
