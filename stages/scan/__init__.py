@@ -285,7 +285,6 @@ def scan_tube_dense(tube: TubeResult, obstacles: ObstacleSet) -> ScanResult:
                    np.ones(N, dtype=bool), np.inf, (n_ex, n_cl, n_fb, n_unc, n_dfb))
 
 
-_DEBUG = False
 _BLOCK = 64  # checked times per block of the candidate query
 _TIME_CELL = 50.0  # [m] grid cell of the index over the tube's centres
 
@@ -419,7 +418,6 @@ def scan_tube(tube: TubeResult, obstacles: ObstacleSet, near: float = NEAR) -> S
         if len(todo) == 0:
             break
         sub = select(pk, todo) if len(todo) < K else pk
-        if _DEBUG: print("pass", len(todo))
         toff, tidx = (tindex.within(center, sub.ref, reach[todo]) if tindex is not None
                       else (np.arange(len(todo) + 1, dtype=np.int64) * M, np.tile(np.arange(M, dtype=np.int64), len(todo))))
         (pc2, plo, nr, best0, cmin, dm, tg, ufirst, lbamin, *cnt) = _k._scan_sparse_kernel(
