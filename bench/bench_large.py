@@ -260,8 +260,156 @@ def scale_rows(quick: bool = False) -> list[dict]:
     return out
 
 
+_GRID_CHILD = r"""
+import json, os, resource, sys, time
+from pathlib import Path
+sys.path.insert(0, {root!r})
+from bench.citygen import write_city
+from sutm.pipeline.run import RunOptions, prepare, run
+from sutm.pipeline.scenario import load_scenario
+
+def go(nx, ny, length, runs, replan, out):
+    Path(out).mkdir(parents=True, exist_ok=True)
+    path = write_city(Path(out) / "city.yaml", nx, ny, flight_length=length, runs=runs, replan=replan)
+    t0 = time.perf_counter()
+    s, text = load_scenario(path)
+    prep = prepare(s, text, str(path))
+    t_load = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    summary = run(prep, RunOptions(out_dir=Path(out) / "run", figures=False))
+    return summary, t_load, time.perf_counter() - t0, prep
+
+tmp = sys.argv[1]
+cfg = json.loads(sys.argv[2])
+go(8, 8, 240.0, 64, True, os.path.join(tmp, "warm"))   # numba cache load, first-call costs
+rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+summary, t_load, t_run, prep = go(cfg["nx"], cfg["ny"], cfg["length"], cfg["runs"], cfg["replan"], os.path.join(tmp, "big"))
+rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+print(json.dumps({{"stage_seconds": summary["stage_seconds"], "load_s": t_load, "run_s": t_run,
+                  "rss_before_kb": rss0, "rss_after_kb": rss1, "mcap_bytes": os.path.getsize(summary["mcap"]),
+                  "verdict": summary["verdict"], "obstacles": len(prep.obstacles), "n_fine": prep.grid.n_fine,
+                  "replan": summary.get("replan", {{}}).get("reason"),
+                  "outer_iterations": summary.get("replan", {{}}).get("outer_iterations")}}))
+"""
+
+
+def grid_city_run(nx: int, ny: int, length: float, runs: int = 1000, replan: bool = True,
+                  timeout: float = 3600.0) -> dict:
+    """One whole run of a bench/citygen.py grid city as a user would (write the YAML, load,
+    validate, prepare, every stage, recording) in a fresh child process after a small warm-up run
+    of the same kind; stage seconds from the summary, peak RSS of the child (ru_maxrss)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = {"nx": nx, "ny": ny, "length": length, "runs": runs, "replan": replan}
+        proc = subprocess.run([sys.executable, "-c", _GRID_CHILD.format(root=str(ROOT)), tmp, json.dumps(cfg)],
+                              capture_output=True, text=True, cwd=str(ROOT), timeout=timeout)
+        if proc.returncode != 0:
+            raise RuntimeError(f"grid city run failed (exit {proc.returncode}): {proc.stderr.strip()[-2000:]}")
+        return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def city_scale_rows(quick: bool = False) -> list[dict]:
+    """Issue 19's rows: the grid city at 1,000 (32 x 32), 10,000 (100 x 100) and 100,000
+    (316 x 316) buildings, the same density and street flight (1.9 km, 6 km, 10 km: across the
+    city), one replanning event (the pushed building), 1,000 MC runs; then the 100,000-building
+    city with flights of 2.5 and 5 km (flight-length scaling). Targets on the 100,000 / 10 km row:
+    whole run <= 30 s, peak RSS <= 2 GB, scan <= 0.5 s, replan <= 5 s; scan and replan within 2x
+    across sizes at equal flight length are read from the 2.5 km rows."""
+    import os
+
+    load = os.getloadavg()[0]
+    cases = [(32, 32, 1920.0), (100, 100, 1920.0), (316, 316, 1920.0), (316, 316, 5000.0), (316, 316, 10_000.0)]
+    if quick:
+        cases = [(32, 32, 1920.0), (100, 100, 1920.0)]
+    out = []
+    for nx, ny, length in cases:
+        d = grid_city_run(nx, ny, length, runs=200 if quick else 1000)
+        st = d["stage_seconds"]
+        total = d["load_s"] + d["run_s"]
+        replan = sum(v for k, v in st.items() if k.startswith("replan"))
+        peak = d["rss_after_kb"] / 1024.0
+        label = f"grid city {d['obstacles']:,} buildings, {length / 1000:.1f} km flight"
+        big = nx * ny >= 90_000 and length >= 10_000.0
+        common = dict(load_avg_start=load, verdict=d["verdict"], replan_reason=d["replan"],
+                      outer_iterations=d["outer_iterations"], stage_seconds=st, load_s=d["load_s"],
+                      mcap_mb=d["mcap_bytes"] / 2**20, peak_rss_mb=peak)
+        out.append(row(f"{label}: whole run (load, validate, stages, recording)", total, "s",
+                       "<= 30 s" if big else "", (total <= 30.0) if big else None, **common))
+        out.append(row(f"{label}: scan (declared plan)", st.get("tube+scan", float("nan")), "s",
+                       "<= 0.5 s" if big else "", (st.get("tube+scan", 1e9) <= 0.5) if big else None))
+        out.append(row(f"{label}: replan (all rounds)", replan, "s", "<= 5 s" if big else "",
+                       (replan <= 5.0) if big else None))
+        out.append(row(f"{label}: peak RSS", peak, "MB", "<= 2048 MB" if big else "", (peak <= 2048.0) if big else None))
+    return out
+
+
+def scan_replan_sweep(quick: bool = False) -> list[dict]:
+    """The scan and the replanner on the grid city's declared plan (stages only, in this process):
+    1,000 / 10,000 / 100,000 buildings at the same density with the same 1.9 km street flight
+    (flat across sizes: within 2x), then the 100,000-building city with 2.5, 5 and 10 km flights
+    (at most linear in the length). Scan: `PlanEvaluator.scan` of the declared tube, median of 3
+    (index built and cached by a first call, as in a run); before: the all-pairs reference scan
+    (`scan.scan_tube_dense`, O(M N) memory) where it fits (<= 1,600 buildings). Replan: Algorithm
+    3 as the run calls it (`pipeline.run._replan`), once, with its outer iterations."""
+    import os
+    import time
+
+    from bench.citygen import write_city
+    from bench.common import median_seconds
+    from sutm.pipeline.run import _replan, plan_evaluator, prepare
+    from sutm.pipeline.scenario import load_scenario
+    from sutm.stages.scan import scan_tube_dense
+
+    cases = [(32, 32, 1920.0), (100, 100, 1920.0), (316, 316, 1920.0), (316, 316, 5000.0), (316, 316, 10_000.0)]
+    if quick:
+        cases = cases[:2]
+    out = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for nx, ny, length in cases:
+            load = os.getloadavg()[0]
+            path = write_city(Path(tmp) / f"c{nx}_{int(length)}.yaml", nx, ny, flight_length=length)
+            s, text = load_scenario(path)
+            prep = prepare(s, text, str(path))
+            ev = plan_evaluator(prep)
+            nom = ev.simulate(prep.desired, prep.grid)
+            lcr = ev.propagate(nom)
+            tube = ev.tube(nom, lcr)
+            t0 = time.perf_counter()
+            scan = ev.scan(tube, prep.obstacles)
+            first = time.perf_counter() - t0
+            t_scan = median_seconds(lambda: ev.scan(tube, prep.obstacles), repeats=3, warmup=0)
+            extra = {}
+            if nx * ny <= 1600:
+                extra["before_all_pairs_s"] = median_seconds(lambda: scan_tube_dense(tube, prep.obstacles), 1, 0)
+                extra["speedup"] = extra["before_all_pairs_s"] / t_scan
+            t0 = time.perf_counter()
+            res = _replan(prep, ev, tube, 1.0)
+            t_rep = time.perf_counter() - t0
+            label = f"sweep {len(prep.obstacles):,} buildings, {length / 1000:.1f} km"
+            out.append(row(f"{label}: scan", t_scan, "s", "<= 0.5 s" if length >= 10_000 else "",
+                           (t_scan <= 0.5) if length >= 10_000 else None, first_call_s=first, checked_times=len(tube.t),
+                           near=int(scan.near.sum()), pairs=len(scan.pair_t), load_avg=load, **extra))
+            out.append(row(f"{label}: replan", t_rep, "s", "<= 5 s" if length >= 10_000 else "",
+                           (t_rep <= 5.0) if length >= 10_000 else None, outer_iterations=len(res.iterations),
+                           reason=res.reason, safe=res.safe, planner_obstacles=len(res.planner_obstacles),
+                           corridors=res.info.get("corridors"), load_avg=load))
+    sizes = [r for r in out if "1.9 km" in r["name"]]
+    for what in ("scan", "replan"):
+        v = [r["value"] for r in sizes if r["name"].endswith(what)]
+        if len(v) > 1:
+            out.append(row(f"sweep: {what} at 1.9 km, largest / smallest across 1k-100k buildings", max(v) / min(v), "x",
+                           "<= 2", max(v) / min(v) <= 2.0))
+        lens = [r for r in out if r["name"].startswith("sweep 99,856") and r["name"].endswith(what)]
+        if len(lens) >= 2:
+            per_km = [r["value"] / float(r["name"].split(", ")[1].split(" km")[0]) for r in lens]
+            out.append(row(f"sweep: {what} per km at 100k buildings, longest / shortest flight", per_km[-1] / per_km[0],
+                           "x", "<= ~1 (linear)", per_km[-1] / per_km[0] <= 1.5, per_km=per_km))
+    return out
+
+
 def run(quick: bool = False) -> list[dict]:
     out = scale_rows(quick)
+    out.extend(scan_replan_sweep(quick))
+    out.extend(city_scale_rows(quick))
     out.extend(large_run(quick))
     return out
 

@@ -14,10 +14,12 @@ Data topics (JSON, schema names `sutm.*`):
                       times, thinned like /tf on long flights (K' <= FOXGLOVE_MAX_STEPS; the
                       statistics of all runs are /sutm/mc/stats at every output time)
   /sutm/mc/summary    once: runs, seed, per-channel deviation from LC with CI, collision fractions
+                      (above LARGE_CITY buildings only those some run entered)
   /sutm/tube          blocks of checked times: t, center (k, 3) [m], semi_axes (k, 3) [m],
                       quat_wxyz (k, 4), cov (k, 9) [m^2], violating (k,) (against any obstacle)
   /sutm/scan          once: c2, beta, safe, per obstacle name, min_ratio (c*^2/c^2), clearance [m],
-                      clearance_t, first/last violation time [s] (null if none)
+                      clearance_t, first/last violation time [s] (null if none): only the obstacles
+                      near the tube (`ScanResult.near`, within 150 m; every bundled scenario's all)
   /sutm/replan/iteration  per outer iteration m: buffers [m], path (P,2), cost [m], tree edges
                       (E,2,2), tube center/semi_axes/quat, clearance [m]
   /sutm/replan/result once: final waypoints (P,3), length [m], verdict, iterations, stop reason
@@ -34,7 +36,8 @@ Planner clock: outer iterations are not events of the flight. /sutm/replan/itera
 order is the iteration number m (a field, and the topic name /scene/replan/mNN). /sutm/replan/result
 is logged at the end of the flight.
 Scene topics (Foxglove schemas, frame "world", z up):
-  /scene/obstacles    foxglove.SceneUpdate: buildings (triangles), tinted by the verdict's plan
+  /scene/obstacles    foxglove.SceneUpdate: buildings (triangles; above LARGE_CITY = 2,000 buildings
+                      only those near a scanned plan, `ScanResult.near`), tinted by the verdict's plan
                       (violated red; violated only by the declared plan orange), with metadata:
                       name, verdict, clearance [m], min_ratio, first/last violation [s] of the
                       plan the verdict is about, the declared plan's when it was replanned, and
@@ -67,6 +70,7 @@ from .mcap_io import RunWriter
 # schemas of the sutm.* names come from the run-file contract (runfile.SCHEMAS) via RunWriter
 
 BLOCK = 1000                 # samples per message of a time series
+LARGE_CITY = 2000            # above this many buildings, per-building scene entities only near the flight
 FOXGLOVE_MAX_STEPS = 3000    # per-time Foxglove messages per frame and topic, at most
 
 BUILDING_RGBA = (0.55, 0.58, 0.63, 1.0)
@@ -179,12 +183,23 @@ def mc_summary(mcr, comparison) -> dict:
         "collisions": [{"obstacle": name, "count": int(mcr.collision_count[i]),
                         "fraction": float(mcr.collision_fraction[i]),
                         "wilson95": [float(mcr.wilson_low[i]), float(mcr.wilson_high[i])]}
-                       for i, name in enumerate(mcr.obstacle_names)],
+                       for i, name in enumerate(mcr.obstacle_names)
+                       if len(mcr.obstacle_names) <= LARGE_CITY or mcr.collision_count[i] > 0],
     }
 
 
 def _violating(tube, scan) -> np.ndarray:
+    """(M,) bool: the checked ellipsoid violates some obstacle (from the scan's pairs, no (M,N) array)."""
+    v = getattr(scan, "violating", None)
+    if v is not None:
+        return np.asarray(v, bool)
     return scan.violation.any(axis=1) if scan.violation.size else np.zeros(len(tube.t), bool)
+
+
+def _near(scan) -> np.ndarray:
+    """Indices of the obstacles the scan has per-obstacle results for (all, for a scan without `near`)."""
+    near = getattr(scan, "near", None)
+    return np.arange(len(scan.names)) if near is None else np.flatnonzero(near)
 
 
 def tube_and_scan(w: RunWriter, prep, tube, scan, topic_suffix: str = "") -> None:
@@ -204,7 +219,7 @@ def scan_payload(scan) -> dict:
         {"name": n, "min_ratio": float(scan.min_ratio[i]), "clearance": float(scan.clearance[i]),
          "clearance_t": float(scan.clearance_t[i]),
          "first_violation_t": float(scan.first_violation_t[i]), "last_violation_t": float(scan.last_violation_t[i])}
-        for i, n in enumerate(scan.names)]}
+        for i, n in ((int(i), scan.names[i]) for i in _near(scan))]}
 
 
 def replan(w: RunWriter, prep, result) -> None:
@@ -312,7 +327,8 @@ def _current_ellipsoid(w: RunWriter, tube, scan) -> None:
 def _scan_meta(scan, prefix: str) -> dict[str, dict]:
     """Per obstacle name: metadata pairs of one plan's scan."""
     out = {}
-    for i, n in enumerate(scan.names):
+    for i in _near(scan).tolist():
+        n = scan.names[i]
         fv, lv = float(scan.first_violation_t[i]), float(scan.last_violation_t[i])
         d = {f"{prefix}verdict": "violated" if math.isfinite(fv) else "clear",
              f"{prefix}clearance_m": float(scan.clearance[i]), f"{prefix}min_ratio": float(scan.min_ratio[i])}
@@ -332,7 +348,14 @@ def obstacles_scene(w: RunWriter, prep, out) -> None:
     mc = getattr(out, "mc", None)
     frac = ({n: float(f) for n, f in zip(mc.obstacle_names, mc.collision_fraction)} if mc is not None else {})
     ents, colors = [], []
-    for p in prep.obstacles.prisms:
+    prisms = prep.obstacles.prisms
+    if len(prisms) > LARGE_CITY:  # only the buildings near a scanned plan (the viewer reads /sutm/scenario)
+        keep = np.zeros(len(prisms), bool)
+        for sc in (scan, out.scan):
+            if sc is not None:
+                keep[_near(sc)] = True
+        prisms = tuple(prisms[i] for i in np.flatnonzero(keep))
+    for p in prisms:
         m, dm = meta.get(p.name, {}), declared.get(p.name, {})
         colors.append(VIOLATED_RGBA if m.get("verdict") == "violated" else
                       DECLARED_VIOLATED_RGBA if dm.get("declared_verdict") == "violated" else BUILDING_RGBA)
@@ -340,7 +363,7 @@ def obstacles_scene(w: RunWriter, prep, out) -> None:
         if p.name in frac:
             pairs["mc_collision_fraction"] = frac[p.name]
         ents.append(fg.entity(0.0, f"building/{p.name}", fg.metadata(**pairs)))
-    tris = fg.prisms_triangles([(p.footprint, p.z_min, p.z_max) for p in prep.obstacles.prisms], colors)
+    tris = fg.prisms_triangles([(p.footprint, p.z_min, p.z_max) for p in prisms], colors)
     for e, tri in zip(ents, tris):
         e["triangles"] = [tri]
     w.write("/scene/obstacles", 0.0, fg.scene_update(ents), "foxglove.SceneUpdate")
