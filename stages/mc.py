@@ -37,7 +37,9 @@ Collision check: at every fine step (and at t = 0) each run's position is tested
 obstacle it has not yet entered; "inside" means all halfspaces A z <= b hold (closed prism).
 Pruning: l_j(i) = max_k (a_k . p_nom(i) - b_k) is a lower bound of the Euclidean distance of the
 nominal position from obstacle j (unit outward normals), so a run whose position deviation
-|d_pos| < l_j(i) cannot be inside j; with l_min(i) = min_j l_j(i) most steps cost one comparison.
+|d_pos| < l_j(i) cannot be inside j; with l_min(i) = min_j l_j(i) most steps cost one comparison,
+and the others visit the obstacles in ascending order of l_j and stop at the first one out of
+reach (so a step near a few buildings of a large city costs those few).
 The fraction of runs that ever entered each obstacle gets a Wilson 95 % score interval.
 
 Whole flight, any building: a run that entered at least one obstacle at some fine step counts once
@@ -82,15 +84,21 @@ DIVERGE_FLOOR = 0.1  # [m]
 # ---------------------------------------------------------------------------------------------
 
 @nb.njit(cache=True, inline="always")
-def _check_collisions(px, py, pz, dd, lb_row, face_A, face_b, obs_off, hit, prune):
-    """Mark in `hit` every obstacle that the position (px, py, pz) lies in (|d_pos|^2 = dd)."""
-    for j in range(hit.shape[0]):
+def _check_collisions(px, py, pz, dd, lb_row, order_row, face_A, face_b, obs_off, hit, prune):
+    """Mark in `hit` every obstacle that the position (px, py, pz) lies in (|d_pos|^2 = dd).
+
+    With `prune`, the obstacles are visited in the block's ascending order of their distance lower
+    bound l (`order_row`, `lb_row` sorted alike): once l > 0 and |d_pos| < l, this obstacle and every
+    later one (larger l) provably cannot contain the position, so the loop stops -- a step costs
+    the obstacles that are near, not all of them."""
+    for q in range(order_row.shape[0]):
+        if prune:
+            l = lb_row[q]
+            if l > 0.0 and dd < l * l:
+                break
+        j = order_row[q]
         if hit[j]:
             continue
-        if prune:
-            l = lb_row[j]
-            if l > 0.0 and dd < l * l:
-                continue
         inside = True
         for f in range(obs_off[j], obs_off[j + 1]):
             if face_A[f, 0] * px + face_A[f, 1] * py + face_A[f, 2] * pz > face_b[f]:
@@ -133,7 +141,7 @@ def _accumulate(DT, cnt, s1, s2, s3, s4):
 @nb.njit(cache=True, parallel=True)
 def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first_chunk, n_chunks,
                     chunk_runs, runs_total, pos_idx, n_noise, ki, wi, fi, face_A, face_b, obs_off, nom_lb,
-                    nom_lb_min, lb_block, prune, div_r2, samples, S1, S2, S3, S4, n_valid, coll, coll_any,
+                    lb_order, nom_lb_min, lb_block, prune, div_r2, samples, S1, S2, S3, S4, n_valid, coll, coll_any,
                     n_div):
     """Integrate chunks first_chunk .. first_chunk + n_chunks - 1 (in parallel).
 
@@ -183,7 +191,7 @@ def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first
                 dy = X[q, i1] - x_fine[0, i1]
                 dz = X[q, i2] - x_fine[0, i2]
                 _check_collisions(X[q, i0], X[q, i1], X[q, i2], dx * dx + dy * dy + dz * dz, nom_lb[0],
-                                  face_A, face_b, obs_off, hit[q], prune)
+                                  lb_order[0], face_A, face_b, obs_off, hit[q], prune)
         for k in range(K + 1):
             if k > 0:
                 for q in range(nr):
@@ -213,8 +221,8 @@ def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first
                             lb_i = (i + 1) // lb_block
                             lm = nom_lb_min[lb_i]
                             if (not prune) or lm <= 0.0 or dd >= lm * lm:
-                                _check_collisions(x[i0], x[i1], x[i2], dd, nom_lb[lb_i], face_A,
-                                                  face_b, obs_off, hit[q], prune)
+                                _check_collisions(x[i0], x[i1], x[i2], dd, nom_lb[lb_i], lb_order[lb_i],
+                                                  face_A, face_b, obs_off, hit[q], prune)
             io = k * substeps
             cnt = 0
             for q in range(nr):
@@ -450,6 +458,10 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
     kernel_obstacles = obstacles if sel is None else ObstacleSet(prisms=tuple(obstacles.prisms[i] for i in sel))
     face_A, face_b, obs_off, lb, lb_min = _obstacle_arrays(kernel_obstacles, x_fine[:, pos_idx])
     n_obs = len(kernel_obstacles)
+    # per block, the obstacles in ascending order of their lower bound (`_check_collisions` stops at
+    # the first one the run's deviation provably cannot reach); a stable sort keeps ties in index order
+    lb_order = np.ascontiguousarray(np.argsort(lb, axis=1, kind="stable").astype(np.int32))
+    lb_sorted = np.ascontiguousarray(np.take_along_axis(lb, lb_order, axis=1))
 
     n_chunks = -(-runs // CHUNK_RUNS)
     if batch_chunks is None:
@@ -480,7 +492,7 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
         with nb.parallel_chunksize(1):
             mc_batch_kernel(model.tag, params, x_fine, ref_fine, g.lc_substeps, g.dt, S0, seed_u,
                             first, nc, CHUNK_RUNS, runs, pos_idx, model.n_noise, ZIG_KI, ZIG_WI, ZIG_FI, face_A, face_b,
-                            obs_off, lb, lb_min, LB_BLOCK, prune, div_r2, samples, B1, B2, B3, B4, BV, BC,
+                            obs_off, lb_sorted, lb_order, lb_min, LB_BLOCK, prune, div_r2, samples, B1, B2, B3, B4, BV, BC,
                             BA, BD)
         _add_in_order(T1, B1, nc)
         _add_in_order(T2, B2, nc)
