@@ -88,10 +88,82 @@ def segments(t: np.ndarray, centre: np.ndarray, max_s: float, max_m: float) -> l
     return out
 
 
+def _hull_candidates(flat: np.ndarray, starts: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """(P,) bool: the points of each group (flat[starts[g]:starts[g] + sizes[g]]) that may be convex
+    hull vertices of their group. Akl-Toussaint: a point strictly inside the polygon of the group's
+    extreme points in 8 directions (at more than 1e-9 of the coordinates' magnitude from every edge)
+    is strictly inside the hull, so dropping it leaves the hull unchanged."""
+    D = np.array([[1, 0], [1, 1], [0, 1], [-1, 1], [-1, 0], [-1, -1], [0, -1], [1, -1]], float)
+    keep = np.ones(len(flat), bool)
+    for s0, n in zip(starts.tolist(), sizes.tolist()):
+        q = flat[s0:s0 + n]
+        if n <= 8:
+            continue
+        ext = q[np.argmax(q @ D.T, axis=0)]  # (8,2), counter-clockwise around the hull
+        e1 = np.roll(ext, -1, axis=0)
+        ex, ey = e1[:, 0] - ext[:, 0], e1[:, 1] - ext[:, 1]
+        L = np.hypot(ex, ey)
+        live = L > 0
+        if not live.any():
+            continue
+        ext, ex, ey, L = ext[live], ex[live], ey[live], L[live]
+        cr = ex[None] * (q[:, 1:2] - ext[None, :, 1]) - ey[None] * (q[:, 0:1] - ext[None, :, 0])
+        tol = 1e-9 * (1.0 + float(np.abs(q).max()))
+        keep[s0:s0 + n] = ~np.all(cr > tol * L[None], axis=1)
+    return keep
+
+
 def tube_volumes(t, centre, cov, c: float, cfg: VolumeConfig = VolumeConfig(), margin: float | None = None,
                  max_s: float | None = None, max_m: float | None = None) -> TubeVolumes:
     """The volumes of a tube at ellipsoid scale c (see the module docstring); margin, max_s, max_m
-    default to cfg's."""
+    default to cfg's. All segments in one vectorized pass (points that cannot be hull vertices
+    dropped first, `_hull_candidates`); identical to `tube_volumes_reference` (tested)."""
+    import shapely
+
+    t = np.asarray(t, float)
+    centre = np.asarray(centre, float)
+    cov = 0.5 * (np.asarray(cov, float) + np.swapaxes(np.asarray(cov, float), 1, 2))
+    margin = cfg.margin_m if margin is None else float(margin)
+    max_s = cfg.max_segment_s if max_s is None else float(max_s)
+    max_m = cfg.max_segment_m if max_m is None else float(max_m)
+    n = len(t)
+    if n == 0:
+        z = np.zeros(0)
+        return TubeVolumes(z, z, z, z, [], np.zeros((0, 2), np.int64))
+    k = cfg.sides
+    Sxy = cov[:, :2, :2] + np.eye(2) * 1e-12 * max(1.0, float(np.abs(cov).max()))
+    L = np.linalg.cholesky(Sxy)
+    ang = 2 * np.pi * (np.arange(k) + 0.5) / k
+    unit = np.column_stack([np.cos(ang), np.sin(ang)]) / math.cos(math.pi / k)      # (k,2)
+    pts = centre[:, None, :2] + c * np.einsum("nij,kj->nki", L, unit)               # (n,k,2)
+    vhalf = c * np.sqrt(np.maximum(cov[:, 2, 2], 0.0))
+    vel = np.gradient(centre, t, axis=0) if n > 1 else np.zeros_like(centre)
+    speed = np.linalg.norm(vel[:, :2], axis=1)
+    along = np.where(speed[:, None] > 1e-9, vel[:, :2] / np.maximum(speed, 1e-9)[:, None], 0.0)
+    sig_along = np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", along, cov[:, :2, :2], along), 0.0))
+    pad = np.minimum(c * sig_along / np.maximum(speed, cfg.v_min), cfg.max_time_pad_s)
+    seg = np.array(segments(t, centre, max_s, max_m), np.int64).reshape(-1, 2)
+    a, b = seg[:, 0], seg[:, 1]
+    cnt = b - a + 1
+    inst = np.concatenate([np.arange(x, y + 1) for x, y in seg.tolist()])
+    first = np.concatenate([[0], np.cumsum(cnt)[:-1]])
+    flat = pts[inst].reshape(-1, 2)
+    owner = np.repeat(np.arange(len(seg)), cnt * k)
+    keep = _hull_candidates(flat, first * k, cnt * k)
+    hull = shapely.convex_hull(shapely.multipoints(flat[keep], indices=owner[keep]))
+    hull = shapely.segmentize(shapely.buffer(hull, margin, join_style="mitre"), cfg.max_edge_m)
+    xy, ix = shapely.get_coordinates(shapely.get_exterior_ring(hull), return_index=True)
+    polys = [np.asarray(p[:-1]) for p in np.split(xy, np.flatnonzero(np.diff(ix)) + 1)]
+    zl = np.minimum.reduceat(centre[inst, 2] - vhalf[inst], first) - margin
+    zh = np.maximum.reduceat(centre[inst, 2] + vhalf[inst], first) + margin
+    p = np.maximum.reduceat(pad[inst], first) + cfg.clock_margin_s
+    return TubeVolumes(t[a] - p, t[b] + p, zl, zh, polys, seg)
+
+
+def tube_volumes_reference(t, centre, cov, c: float, cfg: VolumeConfig = VolumeConfig(), margin: float | None = None,
+                 max_s: float | None = None, max_m: float | None = None) -> TubeVolumes:
+    """`tube_volumes` one segment at a time, every polygon vertex handed to the convex hull: the
+    plain construction, kept as the reference the fast one is tested against (identical output)."""
     import shapely
 
     t = np.asarray(t, float)

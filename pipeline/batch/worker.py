@@ -57,6 +57,9 @@ class _BaseContext:
     obstacles: object           # its ObstacleSet
     halfspaces: list
     evaluator: object           # PlanEvaluator of the base's vehicle, grid, beta, check interval
+    risk: object = None         # stages.risk.ObstacleRiskTables of the obstacles (fast path)
+    faces: tuple = ()           # (A (F,3), b (F,), first face of each obstacle (O,)) stacked (fast path)
+    subsets: dict = dataclasses.field(default_factory=dict)  # obstacle index tuple -> ObstacleSet (LRU)
 
 
 def _context(spec: PlanSpec, bases: dict[str, BaseScenario]) -> _BaseContext:
@@ -201,9 +204,19 @@ def _make_context(s, label: str) -> _BaseContext:
     from ..scenario import prepare
     from sutm.stages.risk import obstacle_halfspaces
 
+    from sutm.stages.risk import risk_tables
+
     prep = prepare(s, "", label)
-    return _BaseContext(scenario=s, obstacles=prep.obstacles, halfspaces=obstacle_halfspaces(prep.obstacles.prisms),
-                        evaluator=plan_evaluator(prep))
+    hs = obstacle_halfspaces(prep.obstacles.prisms)
+    if hs:
+        A = np.concatenate([a for a, _ in hs])
+        b = np.concatenate([bb for _, bb in hs])
+        first = np.cumsum([0] + [len(bb) for _, bb in hs[:-1]]).astype(np.int64)
+        faces = (A, b, first)
+    else:
+        faces = ()
+    return _BaseContext(scenario=s, obstacles=prep.obstacles, halfspaces=hs, evaluator=plan_evaluator(prep),
+                        risk=risk_tables(prep.obstacles.prisms), faces=faces)
 
 
 def _intent(s, spec: PlanSpec, tube) -> dict | None:
@@ -225,7 +238,8 @@ def _intent(s, spec: PlanSpec, tube) -> dict | None:
     return build_intent(tube.t, tube.center, tube.cov, tube.beta, s.origin.frame, t0, sutm=info)
 
 
-def _row(spec: PlanSpec, s, desired, scan, bound, mc, seed: int) -> dict:
+def _row(spec: PlanSpec, s, desired, scan, bound, mc, seed: int, names=None) -> dict:
+    """The result row; `names` are the obstacles of `bound` (default: the scan's, the same set)."""
     from sutm.stages.verdict import VerdictEvidence, decide_verdict, tube_violations
 
     clear = np.where(np.isfinite(scan.clearance), scan.clearance, np.inf)
@@ -238,6 +252,7 @@ def _row(spec: PlanSpec, s, desired, scan, bound, mc, seed: int) -> dict:
                          mc_obstacle_counts=tuple(int(c) for c in mc.collision_count) if mc is not None else (),
                          mc_diverged=int(mc.n_diverged) if mc is not None else 0)
     v = decide_verdict(ev)
+    names = scan.names if names is None else names
     o = int(np.argmax(bound.per_obstacle)) if len(bound.per_obstacle) else -1
     wp = np.asarray(desired.corner_times)
     return {
@@ -250,8 +265,9 @@ def _row(spec: PlanSpec, s, desired, scan, bound, mc, seed: int) -> dict:
         "critical_t_s": float(scan.clearance_t[k]) if found else None,
         "violations": [{"obstacle": x.obstacle, "first_t_s": x.t_first, "last_t_s": x.t_last} for x in viol],
         "lc_risk": {"entry_bound_any": float(bound.any),
-                    "entry_bound_max_obstacle": scan.names[o] if o >= 0 and bound.per_obstacle[o] > 0 else None,
+                    "entry_bound_max_obstacle": names[o] if o >= 0 and bound.per_obstacle[o] > 0 else None,
                     "entry_bound_max": float(bound.per_obstacle[o]) if o >= 0 else 0.0,
+                    "far_bound": float(np.sum(getattr(bound, "far", 0.0))),
                     "kind": "Rice whole-flight entry bound for a Gaussian process with LC's moments "
                             "(a screening figure: LC can underestimate the variance)"},
         "duration_s": float(wp[-1] - wp[0]),
@@ -268,10 +284,11 @@ def screen_chunk(task: ChunkTask) -> tuple[int, list[dict], list, dict]:
     import os
     import resource
 
+    from .fast import screen_plans
+
     bases = {b.key: b for b in task.bases}
     rows, extras = [], []
-    for spec in task.plans:
-        r, v, intent = screen_plan(spec, bases, task.options)
+    for r, v, intent in screen_plans(list(task.plans), bases, task.options):
         rows.append(r)
         extras.append(None if v is None else (v.as_row(), intent))
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
