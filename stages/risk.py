@@ -398,12 +398,15 @@ def prism_surface_areas(prisms) -> np.ndarray:
     return out
 
 
-def far_entry_rate_bound(center, cov, vel_mean, cov_pv, cov_vv, lo, hi, area) -> np.ndarray:
+def far_entry_rate_bound(center, cov, vel_mean, cov_pv, cov_vv, lo, hi, area, distance=None) -> np.ndarray:
     """(M, O) upper bound [1/s] of each building's entry rate per instant (the cheap bound in the
     section comment); +inf where it does not apply (d < 1, singular or non-finite moments).
 
     center (M,3) [m], cov (M,3,3) [m^2], vel_mean (M,3) [m/s], cov_pv (M,3,3) [m^2/s], cov_vv (M,3,3)
-    [m^2/s^2]; lo, hi (O,3) [m] the buildings' axis-aligned bounding boxes; area (O,) [m^2]."""
+    [m^2/s^2]; lo, hi (O,3) [m] the buildings' axis-aligned bounding boxes; area (O,) [m^2];
+    distance (M, O) [m], optional: a lower bound of the distance from each centre to each building
+    used instead of the distance to its bounding box (e.g. max_k (a_k.m - b_k) over its unit-normal
+    faces, which is <= the distance since a_k.z <= b_k on the building)."""
     m = np.asarray(center, float)
     S = np.asarray(cov, float)
     S = 0.5 * (S + np.swapaxes(S, 1, 2))
@@ -431,8 +434,14 @@ def far_entry_rate_bound(center, cov, vel_mean, cov_pv, cov_vv, lo, hi, area) ->
     kappa = np.sqrt(np.maximum(k2, 0.0))
     a = np.linalg.norm(np.asarray(vel_mean, float), axis=1) + np.sqrt(np.maximum(np.trace(W, axis1=1, axis2=2), 0.0))
     pref = (2 * math.pi) ** -1.5 / np.sqrt(det)
-    gap = np.maximum(np.maximum(lo[None] - m[:, None], m[:, None] - hi[None]), 0.0)  # (M,O,3)
-    d = np.sqrt(np.sum(gap * gap, axis=2)) / np.sqrt(lam_safe[:, 2])[:, None]
+    if distance is None:
+        gap = np.maximum(np.maximum(lo[None] - m[:, None], m[:, None] - hi[None]), 0.0)  # (M,O,3)
+        dist = np.sqrt(np.sum(gap * gap, axis=2))
+    else:
+        dist = np.maximum(np.asarray(distance, float), 0.0)
+        if dist.shape != (M, O):
+            raise ValueError(f"distance must have shape {(M, O)}, got {dist.shape}")
+    d = dist / np.sqrt(lam_safe[:, 2])[:, None]
     with np.errstate(over="ignore", invalid="ignore"):
         out = area[None] * pref[:, None] * (a[:, None] + kappa[:, None] * d) * np.exp(-0.5 * d * d)
     bad = ~ok[:, None] | (d < 1.0) | ~np.isfinite(out)
@@ -536,9 +545,10 @@ class NearEntryBound:
 
 
 def rice_entry_bound_near(t, center, cov, vel_mean, cov_pv, cov_vv, tables: ObstacleRiskTables,
-                          obstacle_names=None, rate_eps: float = RATE_EPS) -> NearEntryBound:
+                          obstacle_names=None, rate_eps: float = RATE_EPS, distance=None) -> NearEntryBound:
     """`rice_entry_bound` with the exact per-face terms only at the pairs whose cheap bound exceeds
-    rate_eps [1/s] (see the section comment); same inputs, plus the obstacle tables."""
+    rate_eps [1/s] (see the section comment); same inputs, plus the obstacle tables and optionally
+    distance (M, O) [m], lower bounds of the centre-building distances (`far_entry_rate_bound`)."""
     t = np.asarray(t, float)
     m = np.asarray(center, float)
     S = np.asarray(cov, float)
@@ -562,7 +572,7 @@ def rice_entry_bound_near(t, center, cov, vel_mean, cov_pv, cov_vv, tables: Obst
     S = 0.5 * (S + np.swapaxes(S, 1, 2))
     W = 0.5 * (W + np.swapaxes(W, 1, 2))
     p0 = instant_probability(m[:1], S[:1], hs)[0] if M else np.zeros(O)
-    cheap = far_entry_rate_bound(m, S, v, C, W, tables.lo, tables.hi, tables.area)
+    cheap = far_entry_rate_bound(m, S, v, C, W, tables.lo, tables.hi, tables.area, distance)
     exact = ~(cheap <= rate_eps)
     rate = np.where(exact, 0.0, cheap)
     n_exact = int(exact.sum())

@@ -150,7 +150,9 @@ def tube_volumes(t, centre, cov, c: float, cfg: VolumeConfig = VolumeConfig(), m
     flat = pts[inst].reshape(-1, 2)
     owner = np.repeat(np.arange(len(seg)), cnt * k)
     keep = _hull_candidates(flat, first * k, cnt * k)
-    hull = shapely.convex_hull(shapely.multipoints(flat[keep], indices=owner[keep]))
+    # a linestring through a group's points has the same hull as their multipoint, at a fraction of
+    # the construction cost (one geometry, not one per point); every group keeps >= 2 points
+    hull = shapely.convex_hull(shapely.linestrings(flat[keep], indices=owner[keep]))
     hull = shapely.segmentize(shapely.buffer(hull, margin, join_style="mitre"), cfg.max_edge_m)
     xy, ix = shapely.get_coordinates(shapely.get_exterior_ring(hull), return_index=True)
     polys = [np.asarray(p[:-1]) for p in np.split(xy, np.flatnonzero(np.diff(ix)) + 1)]

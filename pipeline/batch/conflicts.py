@@ -51,6 +51,7 @@ def volume_table(items: list[tuple[str, float, dict]]) -> VolumeTable:
     bbox = np.zeros((0, 4))
     if polys:
         sizes = np.fromiter((len(p) for p in polys), np.int64, len(polys))
+        # one pass over every number (measured faster than one array per polygon or per plan)
         flat = itertools.chain.from_iterable(itertools.chain.from_iterable(polys))  # x0, y0, x1, ...
         xy = np.fromiter(flat, float, 2 * int(sizes.sum())).reshape(-1, 2)
         starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
@@ -78,13 +79,16 @@ def find_conflicts(tab: VolumeTable, max_pairs: int = 5_000_000) -> list[Conflic
 
     if len(tab.t0) == 0:
         return []
-    geoms = None
+    geoms = np.full(len(tab.t0), None, dtype=object)  # built only for volumes that are candidates
+    sizes = np.fromiter((len(p) for p in tab.polygons), np.int64, len(tab.polygons))
     hits_i, hits_j = [], []
     for i, j in candidate_pairs(tab.plan, tab.t0, tab.t1, tab.z_lo, tab.z_hi, tab.bbox, max_pairs=max_pairs):
-        if geoms is None:
-            sizes = np.fromiter((len(p) for p in tab.polygons), np.int64, len(tab.polygons))
-            rings = shapely.linearrings(np.concatenate(tab.polygons), indices=np.repeat(np.arange(len(sizes)), sizes))
-            geoms = shapely.polygons(rings)  # (linearrings closes each ring)
+        need = np.unique(np.concatenate([i, j]))
+        need = need[shapely.is_missing(geoms[need])]
+        if len(need):
+            coords = np.concatenate([tab.polygons[k] for k in need])
+            rings = shapely.linearrings(coords, indices=np.repeat(np.arange(len(need)), sizes[need]))
+            geoms[need] = shapely.polygons(rings)  # (linearrings closes each ring)
         exact = shapely.intersects(geoms[i], geoms[j])
         hits_i.append(i[exact])
         hits_j.append(j[exact])

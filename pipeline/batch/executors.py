@@ -1,6 +1,6 @@
 """Two executors behind one interface: `run_tasks(fn, tasks) -> iterator of results`.
 
-`LocalExecutor` runs worker processes on this machine (spawned, one numba thread each, so
+`LocalExecutor` runs worker processes on this machine (spawned, one numba and BLAS thread each, so
 `--workers` processes use that many cores); `DaskExecutor` sends the same tasks to an existing
 Dask distributed cluster (`dask scheduler`, then `dask worker tcp://HOST:8786` on each machine).
 Tasks are chunks of plans (tens to hundreds), never one plan per task.
@@ -23,8 +23,17 @@ from concurrent.futures.process import BrokenProcessPool
 from typing import Callable, Iterator
 
 
+# One thread per worker process for every thread pool a worker may start: numba's, and the BLAS
+# under numpy (OpenBLAS' own threads turn each small matrix product of the per-plan screening into a
+# thread hand-off; on a loaded 2-core machine that was 40x slower, measured). The BLAS reads these at
+# import, so they are set in the parent before the spawn; Dask's nanny sets the same three by
+# default (distributed.nanny.pre-spawn-environ).
+WORKER_ENV = {"NUMBA_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
 def _init_worker() -> None:
-    os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+    for k, v in WORKER_ENV.items():
+        os.environ.setdefault(k, v)
 
 
 class LocalExecutor:
@@ -43,13 +52,13 @@ class LocalExecutor:
     def _pool(self) -> ProcessPoolExecutor:
         import multiprocessing as mp
 
-        os.environ["NUMBA_NUM_THREADS"] = "1"  # inherited by the spawned workers (read at their numba import)
+        os.environ.update(WORKER_ENV)  # inherited by the spawned workers (read at their numba / numpy import)
         return ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"),
                                    initializer=_init_worker)
 
     def run_tasks(self, fn: Callable, tasks: list, split: Callable, on_lost: Callable) -> Iterator:
         """Yield fn(task) for every task (in completion order); see the module docstring."""
-        saved = os.environ.get("NUMBA_NUM_THREADS")
+        saved = {k: os.environ.get(k) for k in WORKER_ENV}
         pending = deque((t, False) for t in tasks)  # (task, suspect): suspects run one at a time
         try:
             while pending:
@@ -88,10 +97,11 @@ class LocalExecutor:
                 else:  # the culprit is one of these: run each alone next
                     pending.extendleft((t, True) for t, _ in reversed(lost))
         finally:
-            if saved is None:
-                os.environ.pop("NUMBA_NUM_THREADS", None)
-            else:
-                os.environ["NUMBA_NUM_THREADS"] = saved
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
 
 
 class DaskExecutor:

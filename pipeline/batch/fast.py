@@ -51,14 +51,21 @@ def eligible(spec: PlanSpec, opts) -> bool:
     return spec.base is not None and int(opts.mc_runs) < 2
 
 
-def clearance_lower_bounds(ctx, center: np.ndarray, radius: np.ndarray) -> np.ndarray:
-    """(O,) lower bound [m] of each building's signed clearance over the checked ellipsoids:
-    min_t (max_k (a_k.m_t - b_k) - r_t), centres (M,3) [m], bounding radii (M,) [m]."""
+def face_separation(ctx, center: np.ndarray) -> np.ndarray:
+    """(O, M) max_k (a_k.m_t - b_k) [m] over each building's unit-normal faces: a lower bound of
+    the distance from centre m_t to the building (a_k.z <= b_k on it), <= 0 inside."""
     if not ctx.faces:
-        return np.zeros(0)
+        return np.zeros((0, len(center)))
     A, b, first = ctx.faces
-    g = center @ A.T - b  # (M, F)
-    return np.min(np.maximum.reduceat(g, first, axis=1) - radius[:, None], axis=0)
+    g = A @ center.T - b[:, None]  # (F, M)
+    return np.maximum.reduceat(g, first, axis=0)
+
+
+def clearance_lower_bounds(sep: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """(O,) lower bound [m] of each building's signed clearance over the checked ellipsoids,
+    min_t (sep[o, t] - r_t): every point z of ellipsoid t is within r_t of m_t, so
+    max_k (a_k.z - b_k) >= max_k (a_k.m_t - b_k) - r_t. sep (O, M) from `face_separation`."""
+    return np.min(sep - radius[None, :], axis=1) if sep.size else np.zeros(len(sep))
 
 
 def _subset(ctx, idx: np.ndarray):
@@ -75,9 +82,10 @@ def _subset(ctx, idx: np.ndarray):
     return s
 
 
-def scan_near(ev, tube, ctx):
+def scan_near(ev, tube, ctx, sep: np.ndarray | None = None):
     """The certified scan of `tube` against the buildings that can matter (see the module
-    docstring): (ScanResult over the scanned subset, their indices in ctx.obstacles)."""
+    docstring): (ScanResult over the scanned subset, their indices in ctx.obstacles). sep: the
+    tube's `face_separation` if already computed."""
     from sutm.stages.scan import REG_REL
 
     M = len(tube.t)
@@ -87,7 +95,7 @@ def scan_near(ev, tube, ctx):
     tr = np.trace(tube.cov, axis1=1, axis2=2)
     radius = np.sqrt(np.max(tube.semi_axes, axis=1) ** 2 + tube.c2 * REG_REL * np.maximum(tr, 1.0))
     radius = radius * (1.0 + 1e-9) + 1e-9
-    lb = clearance_lower_bounds(ctx, tube.center, radius)
+    lb = clearance_lower_bounds(face_separation(ctx, tube.center) if sep is None else sep, radius)
     chosen = np.flatnonzero(lb <= SCAN_FIRST_M)
     while True:
         if len(chosen) == 0:  # nothing within SCAN_FIRST_M: scan the nearest by bound
@@ -141,10 +149,12 @@ def _propagate_group(ev, desired: list, P0s: list, nominal_step: str):
     return out
 
 
-def screen_plans(specs: list[PlanSpec], bases: dict[str, BaseScenario], opts, nominal_step: str = "screening"):
-    """(row, volumes or None, intent or None) per plan, in order. Never raises for a bad plan."""
+def screen_plans(specs: list[PlanSpec], bases: dict[str, BaseScenario], opts, nominal_step: str | None = None):
+    """(row, volumes or None, intent or None) per plan, in order. Never raises for a bad plan.
+    nominal_step: "exact" or "screening" (default: opts.nominal_step)."""
     from . import worker as W
 
+    nominal_step = getattr(opts, "nominal_step", "exact") if nominal_step is None else nominal_step
     if nominal_step not in NOMINAL_STEPS:
         raise ValueError(f"nominal_step must be one of {NOMINAL_STEPS} (got {nominal_step!r})")
     results: list = [None] * len(specs)
@@ -225,9 +235,11 @@ def _finish(spec, ctx, s, desired, prop, opts, elapsed_before: float):
                                 check_every=ev.check_every)
         except ValueError as exc:
             raise NumericalFault("tube", float("nan"), str(exc)) from None
-        scan, _chosen = scan_near(ev, tube, ctx)
+        sep = face_separation(ctx, tube.center)
+        scan, _chosen = scan_near(ev, tube, ctx, sep)
         vel, cpv, cvv = _moments(ev.model, ev.params, t_out, x_out, ref_out, P, np.asarray(tube.index))
-        bound = rice_entry_bound_near(tube.t, tube.center, tube.cov, vel, cpv, cvv, ctx.risk, ctx.obstacles.names)
+        bound = rice_entry_bound_near(tube.t, tube.center, tube.cov, vel, cpv, cvv, ctx.risk, ctx.obstacles.names,
+                                      distance=sep.T)
         vols = tube_volumes(tube.t, tube.center, tube.cov, float(np.sqrt(tube.c2)))
         intent = W._intent(s, spec, tube) if opts.intents else None
     except NumericalFault as exc:

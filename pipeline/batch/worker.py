@@ -41,6 +41,7 @@ class ScreenOptions:
     mc_runs: int = 0
     seed: int = 0
     intents: bool = True
+    nominal_step: str = "exact"  # the batched nominal's RK4 step (pipeline/batch/fast.py): "exact" or "screening"
 
 
 @dataclass(frozen=True)
