@@ -49,6 +49,7 @@ class BatchReport:
     rate: float = 0.0
     steady_rate: float = 0.0          # plans/s after the first task returned (worker start-up excluded)
     worker_peak_rss_mb: dict = field(default_factory=dict)  # pid -> peak resident memory [MiB]
+    worker_first_rss_mb: dict = field(default_factory=dict)  # pid -> peak resident memory after its first task [MiB]
     executor: str = ""
     restarts: int = 0
     conflicts: int = 0
@@ -121,6 +122,7 @@ def run_batch(paths: list[Path], options: BatchOptions, base: Path | None = None
             if stats:
                 pid = str(stats["pid"])
                 rep.worker_peak_rss_mb[pid] = max(rep.worker_peak_rss_mb.get(pid, 0.0), stats["peak_rss_mb"])
+                rep.worker_first_rss_mb.setdefault(pid, stats["peak_rss_mb"])
             if progress is not None:
                 progress(rep.done, len(todo), time.perf_counter() - t0)
     finally:

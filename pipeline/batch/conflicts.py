@@ -37,7 +37,7 @@ class VolumeTable:
 
 def volume_table(items: list[tuple[str, float, dict]]) -> VolumeTable:
     """items: (plan id, start time [s], volumes row with t0, t1, z_lo, z_hi, polygons)."""
-    ids, plan, t0, t1, zl, zh, polys = [], [], [], [], [], [], []
+    ids, plan, t0, t1, zl, zh, sizes, xys = [], [], [], [], [], [], [], []
     for k, (pid, start, v) in enumerate(items):
         ids.append(pid)
         n = len(v["t0"])
@@ -46,14 +46,22 @@ def volume_table(items: list[tuple[str, float, dict]]) -> VolumeTable:
         t1.append(np.asarray(v["t1"], float) + start)
         zl.append(np.asarray(v["z_lo"], float))
         zh.append(np.asarray(v["z_hi"], float))
-        polys.extend(v["polygons"])
+        pv = v["polygons"]
+        if not len(pv):
+            continue
+        sz = np.fromiter(map(len, pv), np.int64, len(pv))
+        sizes.append(sz)
+        if isinstance(pv[0], np.ndarray):  # rows of this run: arrays
+            xys.append(np.concatenate(pv).reshape(-1, 2))
+        else:  # rows read back from volumes.jsonl: lists; one pass over the numbers (measured fastest)
+            flat = itertools.chain.from_iterable(itertools.chain.from_iterable(pv))  # x0, y0, x1, ...
+            xys.append(np.fromiter(flat, float, 2 * int(sz.sum())).reshape(-1, 2))
     cat = (lambda a: np.concatenate(a) if a else np.zeros(0))
     bbox = np.zeros((0, 4))
-    if polys:
-        sizes = np.fromiter((len(p) for p in polys), np.int64, len(polys))
-        # one pass over every number (measured faster than one array per polygon or per plan)
-        flat = itertools.chain.from_iterable(itertools.chain.from_iterable(polys))  # x0, y0, x1, ...
-        xy = np.fromiter(flat, float, 2 * int(sizes.sum())).reshape(-1, 2)
+    polys: list = []
+    if sizes:
+        sizes = np.concatenate(sizes)
+        xy = np.concatenate(xys)
         starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
         bbox = np.column_stack([np.minimum.reduceat(xy[:, 0], starts), np.minimum.reduceat(xy[:, 1], starts),
                                 np.maximum.reduceat(xy[:, 0], starts), np.maximum.reduceat(xy[:, 1], starts)])

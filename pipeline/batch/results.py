@@ -23,6 +23,8 @@ def _clean(obj):
     if isinstance(obj, (np.floating, np.integer)):
         return _clean(obj.item())
     if isinstance(obj, np.ndarray):
+        if obj.dtype.kind in "fiub" and (obj.dtype.kind != "f" or bool(np.isfinite(obj).all())):
+            return obj.tolist()  # plain finite numbers: no per-element pass (volumes rows are mostly these)
         return _clean(obj.tolist())
     if isinstance(obj, dict):
         return {k: _clean(v) for k, v in obj.items()}
