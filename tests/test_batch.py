@@ -364,3 +364,125 @@ def test_tube_volumes_overlap_and_contain_the_tube():
     polys = [shapely.Polygon(p) for p in v.polygons]
     assert all(polys[i].intersects(polys[i + 1]) for i in range(len(polys) - 1))
     assert np.all(v.z_lo <= 40 - np.sqrt(16.2662 * 0.2)) and np.all(v.z_hi >= 40 + np.sqrt(16.2662 * 0.2))
+
+
+# --- the fast path (pipeline/batch/fast.py) against the reference path ------------------------------
+
+def _fast_vs_reference_plans():
+    plans = _day(24, seed=11)
+    plans.append({"id": "declared", "waypoints": [[-180.0, 0.0], [180.0, 0.0]], "speed": 6.0})  # UNSAFE (b23)
+    plans.append({"id": "high", "waypoints": [[-180.0, 60.0], [180.0, 60.0]], "speed": 7.0, "altitude": 150.0})
+    plans.append({"id": "bad", "waypoints": [[-180.0, 0.0], [180.0, 0.0]], "speed": -6.0})  # ERROR (input)
+    return plans
+
+
+def _strip(row):
+    r = dict(row)
+    r.pop("seconds", None)
+    risk = dict(r.pop("lc_risk", None) or {})
+    return r, risk
+
+
+@pytest.mark.parametrize("step", ["exact", "screening"])
+def test_fast_path_equals_reference_path(tmp_path, step):
+    """The task-batched path gives the reference path's rows: with the exact nominal step every
+    field (volumes too) is identical and the LC risk figure equal to round-off plus the reported
+    far-pair bound; with the screening step the verdicts, violations and critical buildings are the
+    same and the clearances within 1e-4 m. The sample holds UNSAFE, UNVERIFIED and ERROR plans and one
+    above every roof (no building near: the adaptive scan must still find the critical one)."""
+    from sutm.pipeline.batch.fast import screen_plans
+
+    inp = read_inputs([_jsonl(tmp_path, _fast_vs_reference_plans())], CITY)
+    opts = ScreenOptions(nominal_step=step)
+    ref = [screen_plan(p, inp.bases, opts) for p in inp.plans]
+    got = screen_plans(list(inp.plans), inp.bases, opts)
+    verdicts = {}
+    for (ra, va, _), (rb, vb, _) in zip(ref, got):
+        a, risk_a = _strip(ra)
+        b, risk_b = _strip(rb)
+        verdicts[a["verdict"]] = verdicts.get(a["verdict"], 0) + 1
+        if a["verdict"] == "ERROR":
+            assert a == b and va is None and vb is None
+            continue
+        assert risk_b["far_bound"] <= 1e-15 and risk_a["far_bound"] == 0.0
+        assert risk_b["entry_bound_any"] == pytest.approx(risk_a["entry_bound_any"], rel=1e-9 if step == "exact" else 1e-2,
+                                                          abs=1e-14)
+        if risk_a["entry_bound_max"] > 1e-12:
+            assert risk_b["entry_bound_max_obstacle"] == risk_a["entry_bound_max_obstacle"]
+        if step == "exact":
+            assert a == b, a["id"]
+            for x, y in zip(va.as_row()[:4], vb.as_row()[:4]):
+                assert np.array_equal(x, y)
+            assert all(np.array_equal(p, q) for p, q in zip(va.polygons, vb.polygons))
+        else:
+            for k in ("verdict", "critical_obstacle", "verdict_reasons"):
+                if k != "verdict_reasons" or a["verdict"] != "UNSAFE":  # UNSAFE reasons quote the metres
+                    assert a[k] == b[k], (a["id"], k)
+            assert [v["obstacle"] for v in a["violations"]] == [v["obstacle"] for v in b["violations"]]
+            assert abs(a["min_clearance_m"] - b["min_clearance_m"]) <= 1e-4
+    assert verdicts.get("UNSAFE", 0) >= 1 and verdicts.get("UNVERIFIED", 0) >= 10 and verdicts.get("ERROR") == 1
+    declared = next(r for r, _, _ in got if r["id"] == "declared")
+    assert declared["verdict"] == "UNSAFE" and declared["critical_obstacle"] == "b23"
+
+
+def test_clearance_lower_bounds_never_exceed_the_scan():
+    """The bound that decides which buildings the fast scan skips is below the certified clearance
+    of the full scan for every building, on random tubes through the city (independent: the scan)."""
+    from sutm.pipeline.batch import worker as W
+    from sutm.pipeline.batch.fast import clearance_lower_bounds, face_separation, scan_near
+    from sutm.stages.scan import REG_REL
+    from sutm.stages.tube import compute_tube
+
+    plans = [{"id": "x", "waypoints": [[-180.0, 0.0], [180.0, 0.0]], "speed": 6.0}]
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        inp = read_inputs([_jsonl(Path(d), plans)], CITY)
+        ctx = W._context(inp.plans[0], inp.bases)
+    ev = ctx.evaluator
+    rng = np.random.default_rng(3)
+    for trial in range(12):
+        n = 60
+        t = np.arange(n) * 0.5
+        a, b = rng.uniform(-200, 200, 3), rng.uniform(-200, 200, 3)
+        a[2], b[2] = rng.uniform(5, 130, 2)
+        centre = a + (b - a) * np.linspace(0, 1, n)[:, None]
+        G = rng.normal(0, rng.uniform(0.2, 2.0), (n, 3, 3))
+        tube = compute_tube(t, centre, G @ np.swapaxes(G, 1, 2), 0.999)
+        full = ev.scan(tube, ctx.obstacles)
+        tr = np.trace(tube.cov, axis1=1, axis2=2)
+        r = np.sqrt(np.max(tube.semi_axes, axis=1) ** 2 + tube.c2 * REG_REL * np.maximum(tr, 1.0))
+        lb = clearance_lower_bounds(face_separation(ctx, tube.center), r)
+        fin = np.isfinite(full.clearance)
+        assert np.all(lb[fin] <= full.clearance[fin] + 1e-9)
+        sub, chosen = scan_near(ev, tube, ctx)
+        names = [ctx.obstacles.names[i] for i in chosen]
+        k_full = int(np.nanargmin(np.where(fin, full.clearance, np.inf)))
+        k_sub = int(np.nanargmin(np.where(np.isfinite(sub.clearance), sub.clearance, np.inf)))
+        assert names[k_sub] == full.names[k_full] and sub.clearance[k_sub] == full.clearance[k_full]
+        assert sub.safe == full.safe
+        viol = {full.names[i] for i in np.flatnonzero(full.violation.any(axis=0))}
+        assert viol == {names[i] for i in np.flatnonzero(sub.violation.any(axis=0))}
+
+
+def test_tube_volumes_equal_the_reference_construction():
+    """The vectorized construction (hull candidates pruned, one shapely pass) gives the reference's
+    volumes bit for bit, a single instant and a zero initial covariance included."""
+    from sutm.stages.volumes import tube_volumes_reference
+
+    rng = np.random.default_rng(8)
+    c = np.sqrt(16.2662)
+    for trial in range(25):
+        n = [1, 2, 3, 50, 300][trial % 5]
+        t = np.cumsum(rng.uniform(0.05, 0.3, n))
+        centre = np.column_stack([np.cumsum(rng.normal(1, 1, n)), np.cumsum(rng.normal(0, 1, n)),
+                                  40 + rng.normal(0, 0.2, n)])
+        L = rng.normal(0, rng.uniform(0.05, 2), (n, 3, 3))
+        cov = L @ np.swapaxes(L, 1, 2)
+        if trial % 2:
+            cov[0] = 0.0
+        va, vb = tube_volumes_reference(t, centre, cov, c), tube_volumes(t, centre, cov, c)
+        for x, y in zip(va.as_row()[:4], vb.as_row()[:4]):
+            assert np.array_equal(x, y)
+        assert np.array_equal(va.index, vb.index) and len(va.polygons) == len(vb.polygons)
+        assert all(np.array_equal(p, q) for p, q in zip(va.polygons, vb.polygons))

@@ -232,3 +232,108 @@ def test_city_declared_plan_lc_bounds_against_monte_carlo():
     V = float(np.linalg.norm(nom.x[:, 3:6] - np.asarray(s.wind.mean), axis=1).mean())
     win = lc_risk(tube.t, tube.center, tube.cov, hs, decorrelation_window(L, V), names)
     assert win.windowed[b23] < k / runs < rice.per_obstacle[b23]
+
+
+# --- the fast Rice bound: exact terms only near buildings, a proven bound elsewhere ----------------
+
+from sutm.stages.risk import (far_entry_rate_bound, prism_surface_areas, rice_entry_bound_near,  # noqa: E402
+                              risk_tables)
+
+
+def _joint(rng, scale_z=1.0, scale_v=1.0):
+    G = rng.normal(size=(6, 6))
+    J = G @ G.T / 6 + 0.05 * np.eye(6)
+    D = np.diag([scale_z] * 3 + [scale_v] * 3)
+    J = D @ J @ D
+    return J[:3, :3], J[:3, 3:], J[3:, 3:]
+
+
+def _true_entry_rate(m, S, vbar, C, W, prism, n=48):
+    """Belyaev's surface form of the Rice formula by Gauss-Legendre quadrature over each face of a
+    box: int_dB E[(v . n_in)^+ | z] p(z) dS, the Gaussian conditionals of (z, v) evaluated directly."""
+    from scipy.stats import multivariate_normal, norm
+
+    Si = np.linalg.inv(S)
+    Wc = W - C.T @ Si @ C
+    x, w = np.polynomial.legendre.leggauss(n)
+    lo = np.r_[prism.footprint.min(axis=0), prism.z_min]
+    hi = np.r_[prism.footprint.max(axis=0), prism.z_max]
+    total = 0.0
+    for ax in range(3):
+        for side, val in ((-1.0, lo[ax]), (1.0, hi[ax])):
+            u, v = [k for k in range(3) if k != ax]
+            au = 0.5 * (hi[u] - lo[u]) * x + 0.5 * (hi[u] + lo[u])
+            av = 0.5 * (hi[v] - lo[v]) * x + 0.5 * (hi[v] + lo[v])
+            U, V = np.meshgrid(au, av, indexing="ij")
+            Z = np.zeros(U.shape + (3,))
+            Z[..., ax], Z[..., u], Z[..., v] = val, U, V
+            n_in = np.zeros(3)
+            n_in[ax] = -side
+            mu = (vbar + (Z - m) @ Si @ C) @ n_in
+            sd = math.sqrt(max(n_in @ Wc @ n_in, 0.0))
+            eplus = sd * norm.pdf(mu / sd) + mu * norm.cdf(mu / sd)
+            p = multivariate_normal(m, S).pdf(Z)
+            jac = 0.25 * (hi[u] - lo[u]) * (hi[v] - lo[v])
+            total += jac * np.einsum("i,j,ij->", w, w, eplus * p)
+    return total
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_far_entry_rate_bound_bounds_the_true_entry_rate(seed):
+    """The cheap bound is >= the entry rate integrated over the surface independently (quadrature of
+    the Gaussian conditionals), at separations from just past d = 1 to far; +inf below d = 1."""
+    rng = np.random.default_rng(seed)
+    S, C, W = _joint(rng, 1.0, 2.0)
+    vbar = rng.normal(0, 2, 3)
+    lmax = np.linalg.eigvalsh(S)[-1]
+    box = Prism.box("b", (0.0, 0.0), (6.0, 4.0), 0.0, 5.0)
+    lo = np.r_[box.footprint.min(axis=0), box.z_min]
+    hi = np.r_[box.footprint.max(axis=0), box.z_max]
+    area = prism_surface_areas([box])
+    assert area[0] == pytest.approx(2 * 24 + 20 * 5)
+    checked = 0
+    for d in (1.2, 2.0, 3.0, 5.0, 8.0):
+        m = np.array([hi[0] + d * math.sqrt(lmax), 0.3, 2.0])  # d = dist / sqrt(lambda_max)
+        bound = far_entry_rate_bound(m[None], S[None], vbar[None], C[None], W[None], lo[None], hi[None], area)[0, 0]
+        truth = _true_entry_rate(m, S, vbar, C, W, box)
+        assert np.isfinite(bound) and bound >= truth, (d, bound, truth)
+        checked += truth > 1e-12
+    assert checked >= 2  # not only vacuous comparisons
+    m = np.array([hi[0] + 0.5 * math.sqrt(lmax), 0.0, 2.0])
+    assert far_entry_rate_bound(m[None], S[None], vbar[None], C[None], W[None], lo[None], hi[None], area)[0, 0] == np.inf
+
+
+def test_rice_entry_bound_near_equals_the_full_bound():
+    """A flight past a row of buildings (near ones, far ones, one it flies through): the fast bound
+    equals `rice_entry_bound` on the buildings that matter, to round-off; the far pairs add at most
+    rate_eps x duration each and are reported; rate_eps = 0 skips only pairs whose bound is 0."""
+    rng = np.random.default_rng(4)
+    M = 400
+    t = np.linspace(0.0, 60.0, M)
+    m = np.column_stack([-150 + 5.0 * t, 2.0 * np.sin(t / 7), np.full(M, 30.0)])
+    S = np.empty((M, 3, 3))
+    C = np.empty((M, 3, 3))
+    W = np.empty((M, 3, 3))
+    for i in range(M):
+        S[i], C[i], W[i] = _joint(rng, 0.4 + 0.01 * i, 0.8)
+    v = np.tile([5.0, 0.0, 0.0], (M, 1))
+    prisms = [Prism.box(f"b{k}", (-150 + 40 * k, 12.0 + 30 * (k % 3)), (20, 12), 0.0, 60.0, yaw=0.1 * k)
+              for k in range(8)]
+    prisms.append(Prism.polygon("tower", [[60, -8], [70, -3], [68, 6], [58, 4]], 0.0, 80.0))
+    prisms.append(Prism.box("through", (0.0, 0.0), (4, 4), 0.0, 31.0))
+    hs = obstacle_halfspaces(prisms)
+    full = rice_entry_bound(t, m, S, v, C, W, hs)
+    tabs = risk_tables(prisms)
+    fast = rice_entry_bound_near(t, m, S, v, C, W, tabs)
+    assert 0 < fast.n_exact < fast.n_pairs
+    assert np.all(fast.far <= 1e-18 * 60.0 + 1e-300)
+    big = full.per_obstacle > 1e-6
+    assert big.sum() >= 2
+    # relative agreement where the figure is not negligible, and within 1e-14 absolute everywhere (the
+    # far pairs' exact terms, dropped, are below 1e-18/s x 60 s; the cheap bound takes their place)
+    assert np.allclose(fast.per_obstacle[big], full.per_obstacle[big], rtol=1e-12, atol=0)
+    assert np.all(np.abs(fast.per_obstacle - full.per_obstacle) <= 1e-14 + 1e-12 * full.per_obstacle)
+    assert fast.any == pytest.approx(full.any, rel=1e-12, abs=1e-15)
+    exact = rice_entry_bound_near(t, m, S, v, C, W, tabs, rate_eps=0.0)  # skips only pairs whose bound underflows to 0
+    assert fast.n_exact < exact.n_exact <= exact.n_pairs and np.all(exact.far == 0.0)
+    assert np.all(np.abs(exact.per_obstacle - full.per_obstacle) <= 1e-14 + 1e-12 * full.per_obstacle)
