@@ -61,3 +61,13 @@ def test_scenario_naming_a_fifo_geojson_fails_fast(tmp_path):
     assert res.returncode == 2, res.stderr
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and "buildings.geojson" in lines[0] and "got a FIFO" in lines[0], res.stderr
+
+
+@fifo_only
+def test_batch_plan_list_fifo_fails_fast(tmp_path):
+    os.mkfifo(tmp_path / "plans.jsonl")
+    res = _sutm("batch", "plans.jsonl", "--base", str(ROOT / "scenarios" / "city.yaml"), "--out", "out",
+                cwd=tmp_path)
+    assert res.returncode == 2, res.stderr
+    assert "plans.jsonl" in res.stderr and "got a FIFO" in res.stderr, res.stderr
+    assert not (tmp_path / "out" / "results.jsonl").exists()

@@ -21,6 +21,7 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..files import InputFileError, open_regular
 from ..scenario import ScenarioError, read_yaml as _read_yaml
 
 MAX_JSONL_BYTES = 512 * 2**20   # a JSON-lines file of plans [bytes]
@@ -97,14 +98,15 @@ def _base(path: Path) -> BaseScenario:
 def _jsonl(path: Path, base: BaseScenario, out: BatchInputs, seen: set[str]) -> None:
     label = str(path)
     try:
-        size = path.stat().st_size
-        if size > MAX_JSONL_BYTES:
-            raise BatchInputError(label, "(file)", f"expected at most {MAX_JSONL_BYTES // 2**20} MB (got {size:,} bytes)")
-        fh = open(path, "rb")
-    except OSError as exc:
-        raise BatchInputError(label, "(file)", f"cannot read: {exc.strerror or exc}") from None
+        fh = open_regular(path, MAX_JSONL_BYTES)  # a FIFO or device is refused, never opened
+    except InputFileError as exc:
+        raise BatchInputError(label, "(file)", str(exc)) from None
+    read = 0
     with fh:
         for lineno, raw in enumerate(fh, start=1):
+            read += len(raw)
+            if read > MAX_JSONL_BYTES:  # the file grew past its stat size
+                raise BatchInputError(label, "(file)", f"expected at most {MAX_JSONL_BYTES // 2**20} MB")
             where = f"line {lineno}"
             if len(raw) > MAX_LINE_BYTES:
                 raise BatchInputError(label, where, f"expected a line of at most {MAX_LINE_BYTES:,} bytes")
