@@ -69,7 +69,7 @@ class PlanEvaluator:
         if self.propagation not in PROPAGATION_METHODS:
             raise ValueError(f"propagation must be one of {', '.join(PROPAGATION_METHODS)} (got {self.propagation!r})")
         if self.propagation == "sigma_point":
-            self.sigma_point.weights(self.model.n_state)  # raises on a rule with a negative weight
+            self.sigma_point.weights(len(self.sigma_point.states(self.model)))  # raises on a bad rule
 
     def grid_for(self, desired: DesiredTrajectory) -> TimeGrid:
         """The smallest grid covering the trajectory's duration."""

@@ -52,6 +52,7 @@ the quadrotor in gusts the mean drag differs from the drag of the mean and the t
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numba as nb
@@ -68,30 +69,80 @@ from .nominal import NominalResult
 SCALAR_CUBIC = model_tag(-1)
 
 
+MAX_SPREAD = 3.0  # default cap on the spread [standard deviations]
+
+
 @dataclass(frozen=True)
 class SigmaPointSettings:
-    """Sigma-point rule: spread alpha sqrt(n + kappa), centre weight 1 - n / (alpha^2 (n + kappa)).
+    """Sigma-point rule on the d states f is nonlinear in (`nonlinear_states`): spread
+    s = min(alpha sqrt(d + kappa), max_spread) standard deviations, weights 1 / (2 s^2) on the 2d
+    points m +- s Sz_c and 1 - d / s^2 on the mean.
 
-    Defaults alpha = 1, kappa = 0: the cubature rule (2n points at +- sqrt(n) columns of sqrt(P),
-    equal weights 1/2n), positive weights for both vehicles. rank_tol: pivots of the scaled
-    (correlation) matrix below it end the square root (directions treated as exactly known).
+    Defaults alpha = 1, kappa = 0, max_spread = 3: the cubature rule on that subspace (2d points
+    at +- sqrt(d) sigma, equal weights 1/2d, centre 0) where sqrt(d) <= 3 (quadrotor: d = 6,
+    +- 2.45 sigma); for larger d (fixed-wing: d = 13, sqrt(13) = 3.6) the points are held at 3 sigma
+    and the centre takes the (negative) remainder 1 - d/9, so the average never samples f where a
+    Gaussian has < 0.3 % of its mass and the models' limits (bank, lift, acceleration) dominate.
+    alpha^2 (d + kappa) >= d is required (the uncapped rule's weights >= 0); max_spread in [sqrt(3), 10].
+    subspace=False spreads the points over all n states (the plain cubature rule, for comparison).
+    rank_tol: pivots of the scaled (correlation) matrix below it end the square root (directions
+    treated as exactly known).
     """
 
     alpha: float = 1.0
     kappa: float = 0.0
+    max_spread: float = MAX_SPREAD
     rank_tol: float = 1e-12
+    subspace: bool = True
 
-    def weights(self, n: int) -> tuple[float, float, float]:
-        """(spread s, centre weight w0, point weight wi) for n states; raises on a negative weight."""
+    def weights(self, d: int) -> tuple[float, float, float]:
+        """(spread s, centre weight w0, point weight wi) for a d-dimensional rule."""
         if not (np.isfinite(self.alpha) and np.isfinite(self.kappa) and self.alpha > 0):
             raise ValueError(f"sigma-point alpha must be finite and > 0 (got {self.alpha}), kappa finite")
-        s2 = self.alpha ** 2 * (n + self.kappa)
-        if s2 < n * (1.0 - 1e-12):
-            raise ValueError(f"sigma-point weights must be >= 0: need alpha^2 (n + kappa) >= n = {n} "
+        s2 = self.alpha ** 2 * (d + self.kappa)
+        if s2 < d * (1.0 - 1e-12):
+            raise ValueError(f"sigma-point weights must be >= 0: need alpha^2 (n + kappa) >= n = {d} "
                              f"(got {s2:.6g})")
+        if not (np.sqrt(3.0) - 1e-12 <= self.max_spread <= 10.0):
+            raise ValueError(f"sigma-point max_spread must be in [sqrt(3), 10] standard deviations (got {self.max_spread})")
         if not (0.0 < self.rank_tol < 1e-3):
             raise ValueError(f"sigma-point rank_tol must be in (0, 1e-3) (got {self.rank_tol})")
-        return float(np.sqrt(s2)), float(max(1.0 - n / s2, 0.0)), float(0.5 / s2)
+        s2 = min(s2, self.max_spread ** 2)
+        w0 = 1.0 - d / s2
+        return float(np.sqrt(s2)), float(w0 if abs(w0) > 1e-12 else 0.0), float(0.5 / s2)
+
+    def states(self, model: VehicleModel) -> np.ndarray:
+        """Indices of the states the points are spread over (int64)."""
+        idx = nonlinear_states(model) if self.subspace else tuple(range(model.n_state))
+        return np.asarray(idx, np.int64)
+
+
+@functools.lru_cache(maxsize=None)
+def nonlinear_states(model: VehicleModel, trials: int = 64, seed: int = 0) -> tuple[int, ...]:
+    """The states X_j that df/dX or df/dn depend on, found on `trials` random operating points of
+    the model's envelope (`model.example`): X_j is moved by (1 + |X_j|) x U(0.1, 1) and any bit of
+    A = df/dX or B = df/dn that changes marks it. A state none of them depends on enters f affinely
+    with constant coefficients (f = a(X_nl) + M X_lin, since every second derivative involving it
+    is zero), so the Gaussian expectations of f, df/dX and B B^T need the points only along the
+    others: quadrotor (vx, vy, vz, eta_x, eta_y, eta_z) (positions enter only through the linear
+    controller), fixed-wing all but the thrust T."""
+    rng = np.random.default_rng(seed)
+    n = model.n_state
+    dep = np.zeros(n, bool)
+    for _ in range(trials):
+        x, ref, p = model.example(rng)
+        A0, B0 = model.jacobians(x, ref, p)
+        for j in np.flatnonzero(~dep):
+            x2 = x.copy()
+            x2[j] += (1.0 + abs(x[j])) * rng.uniform(0.1, 1.0) * rng.choice((-1.0, 1.0))
+            A1, B1 = model.jacobians(x2, ref, p)
+            if not (np.array_equal(A1, A0) and np.array_equal(B1, B0)):
+                dep[j] = True
+        if dep.all():
+            break
+    if not dep.any():  # a linear model: one direction is enough (and exact)
+        dep[0] = True
+    return tuple(int(j) for j in np.flatnonzero(dep))
 
 
 @dataclass(frozen=True)
@@ -185,28 +236,42 @@ def psd_sqrt(P, tol, S, d, perm):
 
 
 @nb.njit(cache=True)
-def _moments(model_id, m, P, ref, p, s, w0, wi, tol, fbar, Abar, Qbar, S, d, perm, X, xdot, A, Bn,
-             zero_n, work, rows):
-    """E[f], E[df/dX], E[B_n B_n^T] over the sigma points of N(m, P), into fbar, Abar, Qbar."""
+def _moments(model_id, m, P, ref, p, s, w0, wi, nl, tol, fbar, Abar, Qbar, Pz, S, d, perm, X, xdot, A, Bn,
+             zero_n, work, rows, Bs, Bbar):
+    """E[f], E[df/dX], E[B_n B_n^T] over the sigma points of N(m, P) on the nonlinear states nl,
+    into fbar, Abar, Qbar.
+
+    Points: m, and m +- s Sz_c on the states nl (Sz Sz^T = P[nl, nl]; the other states, which f is
+    affine in with constant coefficients, stay at their mean: their spread cannot change E[f] or
+    E[df/dX]). Weights w0 on m, wi on the others (w0 < 0 when the spread is capped below sqrt(d)).
+    E[B B^T] = E[B] E[B]^T + Cov(B), E[B] by the rule and Cov(B) as the positively weighted sum
+    of (B_q - E[B])(B_q - E[B])^T (the centre's weight clipped at 0): PSD for any weights, exact
+    for B affine in X (constant for the quadrotor). Bs (2d+1, n, nq), Bbar (n, nq): scratch."""
     n = m.shape[0]
     nq = Bn.shape[1]
-    psd_sqrt(P, tol, S, d, perm)
+    nd = nl.shape[0]
+    for a in range(nd):
+        for b in range(nd):
+            Pz[a, b] = P[nl[a], nl[b]]
+    psd_sqrt(Pz, tol, S, d, perm)
     for i in range(n):
         fbar[i] = 0.0
         for j in range(n):
             Abar[i, j] = 0.0
             Qbar[i, j] = 0.0
+        for k in range(nq):
+            Bbar[i, k] = 0.0
     # rank of S: trailing zero columns give points on the mean (their weight goes to the centre)
     rank = 0
-    for c in range(n):
+    for c in range(nd):
         nz = False
-        for i in range(n):
+        for i in range(nd):
             if S[i, c] != 0.0:
                 nz = True
                 break
         if nz:
             rank = c + 1
-    wc = w0 + 2.0 * wi * (n - rank)
+    wc = w0 + 2.0 * wi * (nd - rank)
     n_pts = 2 * rank + 1
     for q in range(n_pts):
         if q == 0:
@@ -220,26 +285,52 @@ def _moments(model_id, m, P, ref, p, s, w0, wi, tol, fbar, Abar, Qbar, S, d, per
             c = (q - 1) // 2
             sg = s if (q - 1) % 2 == 0 else -s
             for i in range(n):
-                X[i] = m[i] + sg * S[i, c]
+                X[i] = m[i]
+            for a in range(nd):
+                X[nl[a]] += sg * S[a, c]
         _eval_jac(model_id, X, ref, zero_n, p, xdot, A, Bn, work)
-        nr = 0  # rows of B_n that the noise reaches (3 of 9 for the quadrotor)
         for i in range(n):
             fbar[i] += w * xdot[i]
             for j in range(n):
                 Abar[i, j] += w * A[i, j]
             for k in range(nq):
-                if Bn[i, k] != 0.0:
-                    rows[nr] = i
-                    nr += 1
+                Bs[q, i, k] = Bn[i, k]
+                Bbar[i, k] += w * Bn[i, k]
+    nr = 0  # rows of B_n the noise reaches at some point (3 of 9 for the quadrotor)
+    for i in range(n):
+        hit = False
+        for q in range(n_pts):
+            if q == 0 and wc == 0.0:
+                continue
+            for k in range(nq):
+                if Bs[q, i, k] != 0.0:
+                    hit = True
                     break
+            if hit:
+                break
+        if hit:
+            rows[nr] = i
+            nr += 1
+    for q in range(n_pts):
+        w = (wc if wc > 0.0 else 0.0) if q == 0 else wi
+        if w == 0.0:
+            continue
         for a in range(nr):
             i = rows[a]
             for b in range(a, nr):
                 j = rows[b]
                 acc = 0.0
                 for k in range(nq):
-                    acc += Bn[i, k] * Bn[j, k]
+                    acc += (Bs[q, i, k] - Bbar[i, k]) * (Bs[q, j, k] - Bbar[j, k])
                 Qbar[i, j] += w * acc
+    for a in range(nr):
+        i = rows[a]
+        for b in range(a, nr):
+            j = rows[b]
+            acc = 0.0
+            for k in range(nq):
+                acc += Bbar[i, k] * Bbar[j, k]
+            Qbar[i, j] += acc
     for i in range(n):
         for j in range(i + 1, n):
             Qbar[j, i] = Qbar[i, j]
@@ -290,7 +381,7 @@ def _lyap_stage(A, Q, P, P_in, c, h, out):
 
 
 @nb.njit(cache=True)
-def sp_plan_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, tol, pos_idx, n_noise, work_rows, work_cols,
+def sp_plan_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, nl, tol, pos_idx, n_noise, work_rows, work_cols,
                    m_out, P_out, full):
     """Sigma-point propagation of one plan from (m0, P0) with r_des at the half steps (2K+1, 9);
     m_out (K+1, n), P_out (K+1, n, n) if full else (K+1, 3, 3). Allocation-free inside the loop."""
@@ -315,9 +406,13 @@ def sp_plan_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, tol, pos_idx, n_
     Q1 = np.empty((n, n))
     Q2 = np.empty((n, n))
     Q3 = np.empty((n, n))
-    S = np.empty((n, n))
-    d = np.empty(n)
-    perm = np.empty(n, np.int64)
+    nd = nl.shape[0]
+    Pz = np.empty((nd, nd))
+    S = np.empty((nd, nd))
+    d = np.empty(nd)
+    perm = np.empty(nd, np.int64)
+    Bs = np.empty((2 * nd + 1, n, nq))
+    Bbar = np.empty((n, nq))
     rows = np.empty(n, np.int64)
     X = np.empty(n)
     xdot = np.empty(n)
@@ -347,16 +442,19 @@ def sp_plan_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, tol, pos_idx, n_
         r1 = ref_half[2 * k + 1]
         r2 = ref_half[2 * k + 2]
         # Kutta's third-order stages of the joint (m, P) system at t, t + h/2, t + h
-        _moments(model_id, m, P, r0, p, s, w0, wi, tol, f1, A1, Q1, S, d, perm, X, xdot, A, Bn, zero_n, work, rows)
+        _moments(model_id, m, P, r0, p, s, w0, wi, nl, tol, f1, A1, Q1, Pz, S, d, perm, X, xdot, A, Bn, zero_n,
+                 work, rows, Bs, Bbar)
         for i in range(n):
             ms[i] = m[i] + 0.5 * h * f1[i]
         _lyap_stage(A1, Q1, P, P, 0.5, h, Ps)
-        _moments(model_id, ms, Ps, r1, p, s, w0, wi, tol, f2, A2, Q2, S, d, perm, X, xdot, A, Bn, zero_n, work, rows)
+        _moments(model_id, ms, Ps, r1, p, s, w0, wi, nl, tol, f2, A2, Q2, Pz, S, d, perm, X, xdot, A, Bn, zero_n,
+                 work, rows, Bs, Bbar)
         for i in range(n):
             ms[i] = m[i] - h * f1[i] + 2.0 * h * f2[i]
         _lyap_stage(A1, Q1, P, P, -1.0, h, Pn)
         _lyap_stage(A2, Q2, Ps, Pn, 2.0, h, M)
-        _moments(model_id, ms, M, r2, p, s, w0, wi, tol, f3, A3, Q3, S, d, perm, X, xdot, A, Bn, zero_n, work, rows)
+        _moments(model_id, ms, M, r2, p, s, w0, wi, nl, tol, f3, A3, Q3, Pz, S, d, perm, X, xdot, A, Bn, zero_n,
+                 work, rows, Bs, Bbar)
         for i in range(n):
             m[i] += h / 6.0 * (f1[i] + 4.0 * f2[i] + f3[i])
         # RK4 transition matrix of Phi' = A(t) Phi with A sampled at t, t + h/2, t + h (as LC):
@@ -391,10 +489,10 @@ def sp_plan_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, tol, pos_idx, n_
 
 
 @nb.njit(cache=True, parallel=True)
-def sp_batch_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, tol, pos_idx, n_noise, work_rows, work_cols,
+def sp_batch_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, nl, tol, pos_idx, n_noise, work_rows, work_cols,
                     m_out, P_out, full):
     for b in nb.prange(m0.shape[0]):
-        sp_plan_kernel(model_id, m0[b], ref_half[b], p[b], P0[b], h, s, w0, wi, tol, pos_idx, n_noise, work_rows,
+        sp_plan_kernel(model_id, m0[b], ref_half[b], p[b], P0[b], h, s, w0, wi, nl, tol, pos_idx, n_noise, work_rows,
                        work_cols, m_out[b], P_out[b], full)
 
 
@@ -420,13 +518,14 @@ def propagate_sigma_point(model: VehicleModel, params: np.ndarray, nominal: Nomi
     g = nominal.grid
     n = model.n_state
     P0 = _check_P0(P0, n)
-    s, w0, wi = settings.weights(n)
+    nl = settings.states(model)
+    s, w0, wi = settings.weights(len(nl))
     half = g.lc_substeps // 2
     ref_half = np.ascontiguousarray(nominal.ref_fine[::half], float)
     m = np.empty((g.n_out + 1, n))
     P = np.empty((g.n_out + 1, n, n))
     sp_plan_kernel(model.tag, np.ascontiguousarray(nominal.x_fine[0], float), ref_half,
-                   np.ascontiguousarray(params, float), P0, g.lc_dt, s, w0, wi, settings.rank_tol,
+                   np.ascontiguousarray(params, float), P0, g.lc_dt, s, w0, wi, nl, settings.rank_tol,
                    np.asarray(model.position_index, np.int64), model.n_noise, *model.jac_work_shape, m, P, True)
     return SigmaPointResult(t=nominal.t, x=m, P=P, position_index=model.position_index)
 
@@ -445,11 +544,12 @@ def propagate_sigma_point_batch(model: VehicleModel, params: np.ndarray, x0: np.
     K = (mh - 1) // 2
     n = model.n_state
     P0 = _check_P0(P0, n)
-    s, w0, wi = settings.weights(n)
+    nl = settings.states(model)
+    s, w0, wi = settings.weights(len(nl))
     m = np.empty((B, K + 1, n))
     P = np.empty((B, K + 1, 3, 3) if position_only else (B, K + 1, n, n))
     sp_batch_kernel(model.tag, np.ascontiguousarray(x0, float), ref_half, np.ascontiguousarray(params, float),
-                    P0, lc_dt, s, w0, wi, settings.rank_tol, np.asarray(model.position_index, np.int64),
+                    P0, lc_dt, s, w0, wi, nl, settings.rank_tol, np.asarray(model.position_index, np.int64),
                     model.n_noise, *model.jac_work_shape, m, P, not position_only)
     return m, P
 

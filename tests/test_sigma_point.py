@@ -68,11 +68,18 @@ def test_psd_sqrt_survives_round_off_negatives():
     assert np.abs(S @ S.T - np.clip(P, None, None)).max() <= 1e-9 * np.abs(P).max()
 
 
-def test_weights_default_cubature_and_rejection_of_negative_weights():
+def test_weights_default_cubature_capped_at_three_sigma_and_rejection_of_bad_rules():
+    # d = 6 (the quadrotor's nonlinear states): the cubature rule, +- sqrt(6) sigma, weights 1/12
+    s, w0, wi = SigmaPointSettings().weights(6)
+    assert s == pytest.approx(np.sqrt(6)) and w0 == 0.0 and wi == pytest.approx(1 / 12)
+    # d = 13 (the fixed-wing's): held at 3 sigma, the centre takes 1 - 13/9 < 0; moments 0, 1 exact
+    s, w0, wi = SigmaPointSettings().weights(13)
+    assert s == 3.0 and w0 == pytest.approx(1 - 13 / 9) and w0 + 2 * 13 * wi == pytest.approx(1.0)
+    assert 2 * wi * s * s == pytest.approx(1.0)  # unit variance along every axis
     for n in (9, 14):
-        s, w0, wi = SigmaPointSettings().weights(n)
+        s, w0, wi = SigmaPointSettings(max_spread=10.0).weights(n)
         assert s == pytest.approx(np.sqrt(n)) and w0 == 0.0 and wi == pytest.approx(1 / (2 * n))
-        s, w0, wi = SigmaPointSettings(kappa=2.0).weights(n)
+        s, w0, wi = SigmaPointSettings(kappa=2.0, max_spread=10.0).weights(n)
         assert w0 > 0 and w0 + 2 * n * wi == pytest.approx(1.0)
         with pytest.raises(ValueError, match="weights must be >= 0"):
             SigmaPointSettings(alpha=1e-3).weights(n)
@@ -80,6 +87,24 @@ def test_weights_default_cubature_and_rejection_of_negative_weights():
         SigmaPointSettings(alpha=float("nan")).weights(9)
     with pytest.raises(ValueError):
         SigmaPointSettings(rank_tol=0.0).weights(9)
+    with pytest.raises(ValueError, match="max_spread"):
+        SigmaPointSettings(max_spread=1.0).weights(9)
+
+
+def test_nonlinear_states_are_the_ones_the_jacobians_depend_on():
+    """Quadrotor: positions enter f only through the linear controller (constant columns of A);
+    fixed-wing: everything but the thrust (the guidance rotates the position error by psi_des)."""
+    assert spm.nonlinear_states(QUADROTOR_MODEL) == (3, 4, 5, 6, 7, 8)
+    assert spm.nonlinear_states(fixedwing.MODEL) == tuple(i for i in range(14) if i != 6)
+    # the claim behind it: df/dX does not change when a linear state moves, anywhere
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        x, ref, p = QUADROTOR_MODEL.example(rng)
+        A0, _ = QUADROTOR_MODEL.jacobians(x, ref, p)
+        x2 = x.copy()
+        x2[:3] += rng.normal(0, 50, 3)
+        assert np.array_equal(QUADROTOR_MODEL.jacobians(x2, ref, p)[0], A0)
+    assert np.array_equal(SigmaPointSettings(subspace=False).states(QUADROTOR_MODEL), np.arange(9))
 
 
 # ------------------------------------------------------------------------------------------
@@ -92,7 +117,7 @@ def _run_scalar(a, b, c, m0, P0, h, K):
     Po = np.empty((K + 1, 1, 1))
     s, w0, wi = SigmaPointSettings().weights(1)
     spm.sp_plan_kernel(spm.SCALAR_CUBIC, np.array([m0]), ref, np.array([a, b, c]), np.array([[P0]]), h,
-                       s, w0, wi, 1e-12, np.zeros(3, np.int64), 1, 1, 1, mo, Po, True)
+                       s, w0, wi, np.zeros(1, np.int64), 1e-12, np.zeros(3, np.int64), 1, 1, 1, mo, Po, True)
     return mo[:, 0], Po[:, 0, 0]
 
 
@@ -118,6 +143,48 @@ def test_scalar_cubic_matches_gaussian_closure_moment_odes(a, b, c, m0, P0):
     e1 = np.abs(P - ref.y[1]).max() + np.abs(m - ref.y[0]).max()
     e2 = np.abs(P2[::2] - ref.y[1]).max() + np.abs(m2[::2] - ref.y[0]).max()
     assert e2 <= e1 / 6 + 1e-13
+
+
+def _rule_moments(model, m, P, ref, p, settings=SigmaPointSettings()):
+    n, nq = model.n_state, model.n_noise
+    nl = settings.states(model)
+    d = len(nl)
+    s, w0, wi = settings.weights(d)
+    out = np.zeros(n), np.zeros((n, n)), np.zeros((n, n))
+    spm._moments(model.tag, m, P, ref, p, s, w0, wi, nl, 1e-12, *out, np.empty((d, d)), np.empty((d, d)),
+                 np.empty(d), np.empty(d, np.int64), np.empty(n), np.empty(n), np.empty((n, n)), np.empty((n, nq)),
+                 np.zeros(nq), model.work(), np.empty(n, np.int64), np.empty((2 * d + 1, n, nq)), np.empty((n, nq)))
+    return out
+
+
+def test_fixedwing_moments_against_gaussian_sampling_with_psd_noise():
+    """At a point of paper_fixedwing's flight (w0 = 1 - 13/9 < 0, B state-dependent): E[f],
+    E[df/dX] and E[B B^T] of the rule against 40,000 samples of N(m, P); E[B B^T] PSD."""
+    prep = prepared("paper_fixedwing.yaml")
+    nom = simulate_nominal(prep.model, prep.params, prep.desired, prep.grid)
+    sp = propagate_sigma_point(prep.model, prep.params, nom, prep.P0)
+    k = 150
+    m, P = sp.x[k].copy(), sp.P[k].copy()
+    ref = nom.ref_fine[k * prep.grid.lc_substeps]
+    f, A, Q = _rule_moments(prep.model, m, P, ref, prep.params)
+    rng = np.random.default_rng(0)
+    w, V = np.linalg.eigh(P)
+    Z = rng.standard_normal((20_000, 14))
+    X = m + np.concatenate([Z, -Z]) @ (V * np.sqrt(np.maximum(w, 0))).T
+    F, AA, QQ = [], [], []
+    for x in X:
+        F.append(prep.model.f(x, ref, np.zeros(3), prep.params))
+        a, b = prep.model.jacobians(x, ref, prep.params)
+        AA.append(a)
+        QQ.append(b @ b.T)
+    Fm, Am, Qm = np.mean(F, 0), np.mean(AA, 0), np.mean(QQ, 0)
+    sd = np.sqrt(np.diag(P))
+    # in the units of the covariance flow: (E[A] P)_ij / sqrt(P_ii P_jj)
+    flow, flow_ref = A @ P / np.outer(sd, sd).clip(1e-300), Am @ P / np.outer(sd, sd).clip(1e-300)
+    assert np.abs(flow - flow_ref).max() <= 0.05 * np.abs(flow_ref).max()
+    assert np.abs(f - Fm).max() <= 0.02 * np.abs(Fm).max()
+    assert np.abs(Q - Qm).max() <= 0.02 * np.abs(Qm).max()
+    assert np.linalg.eigvalsh(Q).min() >= -1e-12 * np.abs(Q).max()
 
 
 def test_linear_quadrotor_equals_lc_and_mean_stays_nominal():
@@ -266,39 +333,36 @@ def test_city_sigma_point_within_8_percent_of_mc_where_lc_is_not():
 
 
 @pytest.mark.slow
-def test_paper_quadrotor_sigma_point_against_mc():
-    """Measured (10k runs, seed 1): x within 8 % (after the CI) everywhere; y and z within 8 %
-    until 20 s. Beyond, y stays 10-15 % below the MC in cruise and 20 % at the final hover (z 12 %
-    in the last 0.2 s): the limit of a Gaussian closure, not of the sigma-point rule (E[df/dX] from
-    the cubature matches a 20,000-sample average over N(m, P) to ~2 %). The gust gain |V_q| of the
-    drag fluctuates with the slow x-gust (L = 100 m), so v_y is a Gaussian scale mixture and its
-    variance carries E[|V_q|^2] where a Gaussian closure keeps only (E|V_q|)^2. LC: 25-160 %."""
+def test_paper_quadrotor_sigma_point_within_8_percent_of_mc():
+    """Issue 20's done-when (10k runs, seed 1): every position variance within 8 % of the MC beyond
+    its 95 % CI for t >= 2 s. Measured: x 2.7 %, y 7.9 %, z 7.8 % (max |dev| 7.2 / 12.3 / 11.9 %,
+    y in cruise, z at the final hover); LC 93 / 150 / 30 %. With the points over all 9 states (the
+    previous rule, +- 3 sigma) y was 15 %: the position directions add nothing to E[f], E[df/dX]
+    (f is affine in them) and only pushed the points out to where |V_q| changes sign. What is left
+    is the Gaussian closure: with exact Gaussian expectations (a 729-point Gauss-Hermite product on
+    the 6 nonlinear states) the excess is x 2.7 %, y 5.6 %, z 8.9 % (README)."""
     r = _compare("paper_quadrotor.yaml")
     t, ex = _excess(r["sigma_point"])
     _, ex_lc = _excess(r["linear"])
-    assert np.nanmax(ex[:, 0]) <= 0.08
-    early = t < 20.0
-    assert np.nanmax(ex[early]) <= 0.08
-    assert np.nanmax(ex) <= 0.16
+    assert np.nanmax(ex) <= 0.08, np.nanmax(ex, axis=0)
+    assert np.all(np.nanmax(ex_lc, axis=0) > 0.25)  # LC fails all three, so the test can fail
     sp_max = r["sigma_point"].max_abs_dev[:3]
     lc_max = r["linear"].max_abs_dev[:3]
     assert np.all(sp_max <= 0.4 * lc_max), (sp_max, lc_max)
 
 
 @pytest.mark.slow
-def test_paper_fixedwing_sigma_point_close_to_mc():
-    """The fixed-wing is nearly linear on the scale of its gusts. Since the outer loop's acceleration
-    limit (anti-windup, g tan mu_max with a smooth knee at half of it) acts mildly in
-    paper_fixedwing's turns, both methods sit a little further from the MC than before: measured
-    excess over the MC's CI, LC 5.5 %, sigma-point 7.6 % (max |dev| 8.9 % / 10.7 %, on x near the
-    18.7 s turn, where the points at +-sqrt(14) sigma feel the bank, lift and acceleration limits).
-    Issue 20's "no worse than LC, <= 5 %" is not met there; this pins the measured level."""
+def test_paper_fixedwing_sigma_point_no_worse_than_lc():
+    """Issue 20: on the fixed-wing the sigma point is no worse than LC, <= 5 % beyond the MC's CI.
+    Measured (10k runs): max excess LC 5.5 % (y), sigma point 4.7 % (y; x 4.1 %). With the
+    uncapped cubature rule (points at +- sqrt(13) = 3.6 sigma, where the bank, lift and acceleration
+    limits act) x was 6.8 %; with points over all 14 states at +- sqrt(14) sigma 7.6 %."""
     r = _compare("paper_fixedwing.yaml")
     _, ex_sp = _excess(r["sigma_point"])
     _, ex_lc = _excess(r["linear"])
-    assert np.nanmax(ex_lc) <= 0.07
-    assert np.nanmax(ex_sp) <= 0.09
-    assert np.nanmax(r["sigma_point"].max_abs_dev[:3]) <= 0.12
+    assert np.nanmax(ex_sp) <= 0.05, np.nanmax(ex_sp, axis=0)
+    assert np.nanmax(ex_sp) <= np.nanmax(ex_lc)
+    assert np.nanmax(r["sigma_point"].max_abs_dev[:3]) <= np.nanmax(r["linear"].max_abs_dev[:3])
 
 
 # ------------------------------------------------------------------------------------------
