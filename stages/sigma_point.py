@@ -367,15 +367,14 @@ def _congruence(F, M, tmp, out, scale, accumulate):
 
 
 @nb.njit(cache=True, inline="always")
-def _lyap_stage(A, Q, P, P_in, c, h, out):
-    """out = P_in + c h (A P + P A^T + Q)."""
+def _lyap_stage(A, Q, P, P_in, c, h, T, out):
+    """out = P_in + c h (A P + P A^T + Q), with T = A P (scratch): one n^3 product in row order
+    (contiguous inner loop, zeros of A skipped), then the symmetric sum."""
     n = P.shape[0]
+    _matmul(A, P, T)
     for i in range(n):
         for j in range(i, n):
-            acc = Q[i, j]
-            for k in range(n):
-                acc += A[i, k] * P[k, j] + P[i, k] * A[j, k]
-            v = P_in[i, j] + c * h * acc
+            v = P_in[i, j] + c * h * (T[i, j] + T[j, i] + Q[i, j])
             out[i, j] = v
             out[j, i] = v
 
@@ -446,13 +445,13 @@ def sp_plan_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, nl, tol, pos_idx
                  work, rows, Bs, Bbar)
         for i in range(n):
             ms[i] = m[i] + 0.5 * h * f1[i]
-        _lyap_stage(A1, Q1, P, P, 0.5, h, Ps)
+        _lyap_stage(A1, Q1, P, P, 0.5, h, T, Ps)
         _moments(model_id, ms, Ps, r1, p, s, w0, wi, nl, tol, f2, A2, Q2, Pz, S, d, perm, X, xdot, A, Bn, zero_n,
                  work, rows, Bs, Bbar)
         for i in range(n):
             ms[i] = m[i] - h * f1[i] + 2.0 * h * f2[i]
-        _lyap_stage(A1, Q1, P, P, -1.0, h, Pn)
-        _lyap_stage(A2, Q2, Ps, Pn, 2.0, h, M)
+        _lyap_stage(A1, Q1, P, P, -1.0, h, T, Pn)
+        _lyap_stage(A2, Q2, Ps, Pn, 2.0, h, T, M)
         _moments(model_id, ms, M, r2, p, s, w0, wi, nl, tol, f3, A3, Q3, Pz, S, d, perm, X, xdot, A, Bn, zero_n,
                  work, rows, Bs, Bbar)
         for i in range(n):
