@@ -31,7 +31,10 @@ from sutm.stages.tube import beta_c2
 from .mcap_io import create_exclusive
 
 LC_COLOR = "#1f4e9c"
+SP_COLOR = "#2a8f3c"
 MC_COLOR = "#d0481b"
+METHOD_LABELS = {"linear": "LC", "sigma_point": "sigma point"}
+METHOD_COLORS = {"linear": LC_COLOR, "sigma_point": SP_COLOR}
 SAMPLE_COLOR = "#9a9a9a"
 
 
@@ -43,10 +46,11 @@ def _sq(unit: str) -> str:
 
 def plot_mc_vs_lc(path_png, nominal: NominalResult, lc: LCResult, mc: MCResult, comparison: MCvsLC,
                   title: str, dpi: int = 100, show_samples: int = 10, *, beta: float = 0.999,
-                  units: dict[str, str] | None = None) -> Path:
+                  units: dict[str, str] | None = None, methods: dict | None = None) -> Path:
     """Write the MC-vs-LC figure (`mc_vs_lc_figure`) to the new file `path_png` (O_EXCL, no
     symlinks) and return its path."""
-    fig = mc_vs_lc_figure(nominal, lc, mc, comparison, title, dpi, show_samples, beta=beta, units=units)
+    fig = mc_vs_lc_figure(nominal, lc, mc, comparison, title, dpi, show_samples, beta=beta, units=units,
+                          methods=methods)
     path = Path(path_png)
     path.parent.mkdir(parents=True, exist_ok=True)
     f = create_exclusive(path)  # a new name in the run's private staging directory
@@ -61,7 +65,7 @@ def plot_mc_vs_lc(path_png, nominal: NominalResult, lc: LCResult, mc: MCResult, 
 
 def mc_vs_lc_figure(nominal: NominalResult, lc: LCResult, mc: MCResult, comparison: MCvsLC, title: str,
                     dpi: int = 100, show_samples: int = 10, *, beta: float = 0.999,
-                    units: dict[str, str] | None = None) -> Figure:
+                    units: dict[str, str] | None = None, methods: dict | None = None) -> Figure:
     """The MC-vs-LC figure of one plan (an Agg-backed matplotlib Figure).
 
     Rows: the compared channels (`comparison.channels`; positions first). Columns: mean [unit]
@@ -69,7 +73,18 @@ def mc_vs_lc_figure(nominal: NominalResult, lc: LCResult, mc: MCResult, comparis
     +- c*sigma, c^2 = chi-square_3 quantile of `beta`), variance [unit^2], relative variance
     deviation [%]. `units` maps a state name to its unit (positions default to m). Times before
     comparison.settle_time are shaded in the deviation column (excluded from the maxima).
+
+    methods (`pipeline.run.propagation_comparison`: {"selected", "results": {method: result},
+    "linear": MCvsLC, "sigma_point": MCvsLC}) draws both propagations: the selected one as the
+    primary curve (its tube band; a sigma-point mean and band centred on its propagated mean, as
+    its tube is) and the other one beside it in the mean, variance and deviation columns. Without
+    it, `lc` and `comparison` are drawn as LC.
     """
+    curves = [("sigma_point" if _is_sp(lc) else "linear", lc, comparison)]
+    if methods is not None:
+        sel = methods["selected"]
+        curves = [(m, methods["results"][m], methods[m]) for m in (sel, *[k for k in METHOD_LABELS if k != sel])]
+        lc, comparison = curves[0][1], curves[0][2]
     t = mc.t
     pos = list(mc.position_index)
     pos_names = [mc.state_names[i] for i in pos]
@@ -102,10 +117,16 @@ def mc_vs_lc_figure(nominal: NominalResult, lc: LCResult, mc: MCResult, comparis
                 ax.plot(t, S[s, :, col], color=SAMPLE_COLOR, lw=0.5, alpha=0.6,
                         label=f"MC sample runs ({S.shape[0]})" if s == 0 else None, zorder=1)
             sd = np.sqrt(np.maximum(lc.P[:, i, i], 0.0))
-            ax.fill_between(lc.t, nominal.x[:, i] - c * sd, nominal.x[:, i] + c * sd, color=LC_COLOR, alpha=0.15,
-                            lw=0, label=f"scanned tube extent, nominal $\\pm c\\sigma$ ($\\beta$ = {beta:g}, "
+            centre = _mean_of(lc, nominal)[:, i]
+            where = "propagated mean" if _is_sp(lc) else "nominal"
+            ax.fill_between(lc.t, centre - c * sd, centre + c * sd, color=METHOD_COLORS[curves[0][0]], alpha=0.15,
+                            lw=0, label=f"scanned tube extent, {where} $\\pm c\\sigma$ ($\\beta$ = {beta:g}, "
                                         f"c = {c:.2f})", zorder=2)
-        ax.plot(nominal.t, nominal.x[:, i], color=LC_COLOR, lw=1.8, label="LC (nominal)", zorder=3)
+        for j, (m, res, _) in enumerate(curves):
+            mean = _mean_of(res, nominal)[:, i]
+            ax.plot(res.t, mean, color=METHOD_COLORS[m], lw=1.8 if j == 0 else 1.4, ls="-" if j == 0 else "-.",
+                    label=f"{METHOD_LABELS[m]} ({'propagated mean' if _is_sp(res) else 'nominal'})",
+                    zorder=3)
         ax.plot(t, mc.mean[:, i], color=MC_COLOR, lw=1.4, ls="--", label=f"MC mean (N = {n:,})", zorder=4)
         ax.set_ylabel(f"{name}{ulab}")
         ax.set_title(f"{name}: mean" + (" and scanned tube extent" if is_pos else ""), fontsize=10, y=1.0, pad=4)
@@ -115,7 +136,9 @@ def mc_vs_lc_figure(nominal: NominalResult, lc: LCResult, mc: MCResult, comparis
         half = WILSON_Z * mc.var_se[:, i]
         ax.fill_between(t, np.maximum(mc_var - half, 0.0), mc_var + half, color=MC_COLOR, alpha=0.22, lw=0,
                         label="MC 95 % band")
-        ax.plot(lc.t, lc.P[:, i, i], color=LC_COLOR, lw=1.8, label="LC")
+        for j, (m, res, _) in enumerate(curves):
+            ax.plot(res.t, res.P[:, i, i], color=METHOD_COLORS[m], lw=1.8 if j == 0 else 1.4,
+                    ls="-" if j == 0 else "-.", label=METHOD_LABELS[m])
         ax.plot(t, mc_var, color=MC_COLOR, lw=1.2, ls="--", label="MC")
         ax.set_ylabel(f"$\\sigma^2$ {_sq(u)}".rstrip() if u else "$\\sigma^2$")
         ax.set_title(f"{name}: variance", fontsize=10, y=1.0, pad=4)
@@ -126,7 +149,11 @@ def mc_vs_lc_figure(nominal: NominalResult, lc: LCResult, mc: MCResult, comparis
         rel = 100.0 * comparison.rel_dev[:, k]
         ci = 100.0 * comparison.ci_half[:, k]
         ax.fill_between(t, -ci, ci, color=MC_COLOR, alpha=0.18, lw=0, label="MC 95 % band around 0")
-        ax.plot(t, rel, color="k", lw=1.1, label="(MC - LC) / LC")
+        lab = METHOD_LABELS[curves[0][0]]
+        ax.plot(t, rel, color="k", lw=1.1, label=f"(MC - {lab}) / {lab}")
+        for m, _, cmp in curves[1:]:
+            ax.plot(t, 100.0 * cmp.rel_dev[:, cmp.channels.index(name)], color=METHOD_COLORS[m], lw=1.3, ls="-.",
+                    label=f"(MC - {METHOD_LABELS[m]}) / {METHOD_LABELS[m]}")
         ax.axhline(0.0, color=LC_COLOR, lw=0.8)
         if comparison.settle_time > t[0]:
             ax.axvspan(t[0], comparison.settle_time, color="0.85", alpha=0.6, lw=0, label="excluded (settling)")
@@ -135,8 +162,14 @@ def mc_vs_lc_figure(nominal: NominalResult, lc: LCResult, mc: MCResult, comparis
             j = int(np.argmin(np.abs(t - tm)))
             ax.plot([tm], [rel[j]], "o", ms=5, mfc="none", mec="k", label="max |dev|")
             inside = "inside" if comparison.inside_ci_at_max[k] else "outside"
-            ax.set_title(f"{name}: max |dev| {100 * m:.1f} % at {tm:.1f} s ({inside} band)", fontsize=10,
-                         y=1.0, pad=4)
+            if len(curves) > 1:  # both methods: their maxima side by side (times in the legend's marker)
+                other = "".join(f", {METHOD_LABELS[mm]} {_pct(cc.max_abs_dev[cc.channels.index(name)])}"
+                                for mm, _, cc in curves[1:])
+                ax.set_title(f"{name}: max |dev| {lab} {100 * m:.1f} % ({tm:.1f} s){other}", fontsize=10,
+                             y=1.0, pad=4)
+            else:
+                ax.set_title(f"{name}: max |dev| {100 * m:.1f} % at {tm:.1f} s ({inside} band)", fontsize=10,
+                             y=1.0, pad=4)
         else:
             ax.set_title(f"{name}: variance deviation", fontsize=10, y=1.0, pad=4)
         use = np.isfinite(rel) & (t >= comparison.settle_time)
@@ -157,6 +190,20 @@ def mc_vs_lc_figure(nominal: NominalResult, lc: LCResult, mc: MCResult, comparis
                    bbox_to_anchor=(_column_centre(axs[-1, col]), legend_top))
     fig.suptitle(title, fontsize=13, y=1 - 0.25 / height)
     return fig
+
+
+def _is_sp(res) -> bool:
+    return getattr(res, "x", None) is not None
+
+
+def _mean_of(res, nominal: NominalResult) -> np.ndarray:
+    """The mean a propagation's tube is centred on: a sigma-point result's propagated mean `x`,
+    else the nominal."""
+    return res.x if _is_sp(res) else nominal.x
+
+
+def _pct(v) -> str:
+    return f"{100 * float(v):.1f} %" if np.isfinite(v) else "n/a"
 
 
 def _column_centre(ax) -> float:
@@ -186,14 +233,20 @@ def write_figures(outset, name: str, model, out, beta: float) -> dict[str, str]:
     keys = {}
     if out.mc is not None:
         png = f"{name}_mc_vs_lc.png"
+        methods = getattr(out, "methods", None)
+        what = "LC and sigma point" if methods is not None else "LC"
         plot_mc_vs_lc(outset.staged(png), out.nominal, out.lc, out.mc, out.mc_comparison,
-                      f"{name}, declared plan: LC vs Monte Carlo ({out.mc.runs:,} runs)", beta=beta, units=units)
+                      f"{name}, declared plan: {what} vs Monte Carlo ({out.mc.runs:,} runs)", beta=beta, units=units,
+                      methods=methods)
         keys["mc_figure"] = str(outset.final(png))
     triple = final_plan_triple(out)
     if triple is not None:
         nominal, lc, mc = triple
         png = f"{name}_replanned_mc_vs_lc.png"
+        methods = getattr(out, "verification_methods", None)
+        what = "LC and sigma point" if methods is not None else "LC"
         plot_mc_vs_lc(outset.staged(png), nominal, lc, mc, compare_with_lc(mc, lc, nominal_mean=nominal.x),
-                      f"{name}, replanned plan: LC vs Monte Carlo ({mc.runs:,} runs)", beta=beta, units=units)
+                      f"{name}, replanned plan: {what} vs Monte Carlo ({mc.runs:,} runs)", beta=beta, units=units,
+                      methods=methods)
         keys["mc_figure_replanned"] = str(outset.final(png))
     return keys

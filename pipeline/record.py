@@ -161,6 +161,42 @@ def mc(w: RunWriter, prep, mcr, comparison) -> None:
     w.write("/scene/mc_samples", 0.0, fg.scene_update(ents), "foxglove.SceneUpdate")
 
 
+def propagation_comparison_payload(prep, methods: dict, plan: str) -> dict:
+    """Both propagations against one Monte Carlo as plain JSON (summary.json and
+    /sutm/mc/propagation_comparison): per compared channel (positions, then velocity-like) the
+    max over t >= settle_time of |MC var - var| / var [1] of LC (`linear`) and of the sigma point,
+    the time [s] and the MC's 95 % half-width there [1], and the excess over that half-width
+    (max over t of |dev| - CI) [1]."""
+    units = dict(zip(prep.model.state_names, prep.model.state_units))
+    pos = [prep.model.state_names[i] for i in prep.model.position_index]
+    rows = []
+    for i, r in enumerate(methods["table"]):
+        row = {"channel": r["channel"], "kind": "position" if r["channel"] in pos else "velocity",
+               "unit": units.get(r["channel"], "")}
+        for m in ("linear", "sigma_point"):
+            c = methods[m]
+            use = c.t >= c.settle_time - 1e-9
+            ex = (np.abs(c.rel_dev) - c.ci_half)[use, i]
+            row[f"{m}_max_abs_rel_dev"] = _num(r[f"{m}_max_abs_rel_dev"])
+            row[f"{m}_t_s"] = _num(r[f"{m}_t_s"])
+            row[f"{m}_ci95_half"] = _num(r[f"{m}_ci95_half"])
+            row[f"{m}_excess_over_ci"] = _num(np.nanmax(ex) if np.isfinite(ex).any() else np.nan)
+        rows.append(row)
+    return {"plan": plan, "selected": methods["selected"], "settle_time_s": float(methods["linear"].settle_time),
+            "runs": int(methods["runs"]),
+            "channels": rows}
+
+
+def _num(v) -> float | None:
+    v = float(v)
+    return v if np.isfinite(v) else None
+
+
+def propagation_comparison(w: RunWriter, t: float, payload: dict) -> None:
+    """`propagation_comparison_payload` on /sutm/mc/propagation_comparison (log time: the plan's end)."""
+    w.write("/sutm/mc/propagation_comparison", float(t), payload, "sutm.PropagationComparison")
+
+
 def verification(w: RunWriter, t: float, payload: dict) -> None:
     """One verification round (or, with final: true, the run's verdict) on /sutm/verification."""
     w.write("/sutm/verification", float(t), payload, "sutm.Verification")

@@ -100,6 +100,22 @@ def _mc_rows(mc: dict, plan: str) -> list[list[str]]:
     return rows
 
 
+def _propagation_row(pc) -> list[str] | None:
+    """One row: each method's worst position-variance deviation from the MC (max |dev|, t >= settle)."""
+    if not isinstance(pc, dict) or not pc.get("channels"):
+        return None
+    parts = []
+    for m, label in (("linear", "LC"), ("sigma_point", "sigma point")):
+        ch = [c for c in pc["channels"] if c.get("kind") == "position" and _finite(c.get(f"{m}_max_abs_rel_dev"))]
+        if ch:
+            w = max(ch, key=lambda c: c[f"{m}_max_abs_rel_dev"])
+            sel = " (selected)" if pc.get("selected") == m else ""
+            parts.append(f"{label}{sel} {100 * w[f'{m}_max_abs_rel_dev']:.1f} % in {w['channel']}")
+    if not parts:
+        return None
+    return [f"MC vs propagation, position var. ({one_line(pc.get('plan', ''), 20)})", "; ".join(parts)]
+
+
 def _replanned(summary: dict) -> bool:
     rp = summary.get("replan")
     return (bool(rp) and bool(rp.get("waypoints"))) or "scan_replanned" in summary
@@ -149,6 +165,10 @@ def report_lines(summary: dict) -> list[list[str]]:
     mc = summary.get("monte_carlo")
     if mc:
         rows += _mc_rows(mc, "declared")
+    for key in ("propagation_comparison", "propagation_comparison_replanned"):
+        row = _propagation_row(summary.get(key))
+        if row:
+            rows.append(row)
     status, detail = _plan_findings(summary.get("scan"))
     declared = summary.get("declared_plan_verdict") or (summary.get("verdict") if not summary.get("replan") else None)
     if declared is None and summary.get("scan"):

@@ -64,6 +64,10 @@ class RunOutputs:
     replan: object | None = None
     verification: object | None = None
     verification_mc: object | None = None  # the replanned plan's own Monte Carlo (on its output grid)
+    # both propagations against one Monte Carlo (`propagation_comparison`): the declared plan's
+    # and, with verification_mc, the replanned plan's
+    methods: object | None = None
+    verification_methods: object | None = None
     extra: dict = field(default_factory=dict)
     stage_seconds: dict = field(default_factory=dict)
 
@@ -131,6 +135,9 @@ def _run_stages(prep: PreparedRun, writer: RunWriter, options: RunOptions, out: 
         out.mc, out.mc_comparison = mcr, comparison
         record.mc(writer, prep, mcr, comparison)
         out.extra["monte_carlo"] = record.mc_summary(mcr, comparison)
+        out.methods = propagation_comparison(ev, nominal, lc, mcr)
+        out.extra["propagation_comparison"] = record.propagation_comparison_payload(prep, out.methods, "declared")
+        record.propagation_comparison(writer, float(mcr.t[-1]), out.extra["propagation_comparison"])
 
     hook.start("tube+scan")
     t0 = time.perf_counter()
@@ -159,6 +166,26 @@ def _run_stages(prep: PreparedRun, writer: RunWriter, options: RunOptions, out: 
         record.replan(writer, prep, out.replan)
     record.flight_scene(writer, prep, out)
     return out
+
+
+def propagation_comparison(ev: PlanEvaluator, nominal: NominalResult, selected, mcr) -> dict:
+    """Both propagations of one plan against its Monte Carlo, side by side: the selected one
+    (`selected`, the evaluator's) and the other, computed here with the same evaluator settings
+    (a few ms beside a Monte Carlo's seconds, so the comparison is always there).
+    `sigma_point.compare_methods`'s dict plus "results" {method: LCResult/SigmaPointResult},
+    "selected" (the evaluator's method) and "runs"."""
+    from sutm.stages.sigma_point import SigmaPointResult, compare_methods
+
+    other = "linear" if ev.propagation == "sigma_point" else "sigma_point"
+    alt = dataclasses.replace(ev, propagation=other).propagate(nominal)
+    results = {ev.propagation: selected, other: alt}
+    if not isinstance(results["sigma_point"], SigmaPointResult):
+        raise StageError("lc", "the sigma-point comparison got a linear result")
+    r = compare_methods(mcr, results["linear"], results["sigma_point"], nominal.x)
+    r["results"] = results
+    r["selected"] = ev.propagation
+    r["runs"] = int(mcr.runs)
+    return r
 
 
 def mc_runs(prep: PreparedRun, options: RunOptions) -> int:
@@ -265,6 +292,12 @@ def verify_stages(prep: PreparedRun, ev: PlanEvaluator, writer: RunWriter, optio
     if best is not None and best.mc is not None and best_result is not None and best_result.final is not None \
             and not best.mc_reused:
         out.verification_mc = best.mc  # the replanned plan's own Monte Carlo (its figure)
+        f = best_result.final
+        if best.mc.t.shape == f.lc.t.shape:
+            out.verification_methods = propagation_comparison(ev, f.nominal, f.lc, best.mc)
+            out.extra["propagation_comparison_replanned"] = record.propagation_comparison_payload(
+                prep, out.verification_methods, "replanned")
+            record.propagation_comparison(writer, float(best.mc.t[-1]), out.extra["propagation_comparison_replanned"])
     from .summary import verification_summary
 
     out.extra.update(verification_summary(best, rounds, stop))

@@ -51,10 +51,12 @@ TOPIC_SCAN_FINAL = "/sutm/scan_final"
 TOPIC_SUMMARY = "/sutm/summary"
 TOPIC_ERROR = "/sutm/error"
 TOPIC_VERIFICATION = "/sutm/verification"
+TOPIC_MC_PROPAGATION = "/sutm/mc/propagation_comparison"
 DATA_TOPICS = (
     TOPIC_SCENARIO, TOPIC_NOMINAL, TOPIC_LC, TOPIC_MC_STATS, TOPIC_MC_SAMPLES, TOPIC_MC_SUMMARY,
     TOPIC_TUBE, TOPIC_SCAN, TOPIC_SUMMARY, TOPIC_REPLAN_ITERATION, TOPIC_REPLAN_RESULT,
     TOPIC_TUBE_FINAL, TOPIC_NOMINAL_FINAL, TOPIC_SCAN_FINAL, TOPIC_ERROR, TOPIC_VERIFICATION,
+    TOPIC_MC_PROPAGATION,
 )
 SCENE_TOPICS = ("/scene/obstacles", "/scene/paths", "/scene/tube", "/scene/mc_samples", "/scene/replan",
                 "/scene/tube_final", "/scene/paths_final", "/scene/ellipsoid", "/tf", "/vehicle/pose")
@@ -144,6 +146,22 @@ SCHEMAS: dict[str, dict] = {
         collisions=_a("per obstacle runs entering it", _o(
             "sutm.Collision", "", obstacle={"type": "string"}, count={"type": "integer"},
             fraction=_n("fraction of runs [1]"), wilson95=_a("Wilson 95 % interval [1]")))),
+    "sutm.PropagationComparison": _o(
+        "sutm.PropagationComparison", "LC (linear) and sigma-point variances against one Monte Carlo, side by "
+        "side (one message per plan with a Monte Carlo; log time: the plan's end)",
+        plan={"type": "string", "description": "declared or replanned"},
+        selected={"type": "string", "description": "the scenario's propagation.method (linear or sigma_point)"},
+        settle_time_s=_n("only t >= this enters the maxima [s]"), runs={"type": "integer"},
+        channels=_a("per compared channel (positions, then velocity-like)", _o(
+            "sutm.PropagationChannel", "", channel={"type": "string"},
+            kind={"type": "string", "description": "position or velocity"},
+            unit={"type": "string", "description": "the channel's unit (variances in its square)"},
+            **{f"{m}_{k}": {**_NULLNUM, "description": f"{label}: {d}"}
+               for m, label in (("linear", "LC"), ("sigma_point", "sigma point"))
+               for k, d in (("max_abs_rel_dev", "max over t of |MC var - var| / var [1]"),
+                            ("t_s", "time of the max [s]"),
+                            ("ci95_half", "MC's 95 % half-width of the relative deviation there [1]"),
+                            ("excess_over_ci", "max over t of |rel. dev.| - 95 % half-width [1]"))}))),
     "sutm.TubeSample": _o("sutm.TubeSample", "beta-ellipsoid at one checked time", **_TUBE_PROPS),
     "sutm.NominalSeries": _o(
         "sutm.NominalSeries", "noise-free state at k output times (a block of the series)",

@@ -127,3 +127,41 @@ def test_a_run_carrying_the_replanned_plans_monte_carlo_writes_and_lists_its_fig
     assert summary["mc_figure_replanned"] == str(png) and png.read_bytes()[:8] == PNG
     assert (tmp_path / "o" / "city_mc_vs_lc.png").read_bytes()[:8] == PNG
     assert any(ln.endswith(str(png)) for ln in report.table(summary).splitlines())
+
+
+@pytest.mark.parametrize("selected", ["linear", "sigma_point"])
+def test_both_propagations_are_drawn_beside_the_monte_carlo(triple, selected):
+    """With the run's two-method comparison (`run.propagation_comparison`) every row shows LC and the
+    sigma point in the mean, variance and deviation columns; the band is the selected method's
+    tube (centred on the sigma point's propagated mean when that is selected)."""
+    from dataclasses import replace
+
+    from sutm.pipeline.run import plan_evaluator, propagation_comparison
+    from sutm.stages.sigma_point import SigmaPointResult
+
+    prep, nominal, lc, res, cmp = triple
+    ev = replace(plan_evaluator(prep), propagation=selected)
+    methods = propagation_comparison(ev, nominal, ev.propagate(nominal), res)
+    assert methods["selected"] == selected and isinstance(methods["results"]["sigma_point"], SigmaPointResult)
+    sel = methods["results"][selected]
+    fig = figures.mc_vs_lc_figure(nominal, sel, res, methods[selected], "test", methods=methods)
+    axes = fig.get_axes()
+    labels = {"linear": "LC", "sigma_point": "sigma point"}
+    for row, i in enumerate(res.position_index):
+        var_ax, dev_ax = axes[3 * row + 1], axes[3 * row + 2]
+        for m, lab in labels.items():
+            line = [ln for ln in var_ax.get_lines() if ln.get_label() == lab]
+            assert len(line) == 1
+            assert np.array_equal(line[0].get_ydata(), methods["results"][m].P[:, i, i])
+            dev = [ln for ln in dev_ax.get_lines() if ln.get_label() == f"(MC - {lab}) / {lab}"]
+            assert len(dev) == 1
+            k = methods[m].channels.index(res.state_names[i])
+            np.testing.assert_array_equal(dev[0].get_ydata(), 100.0 * methods[m].rel_dev[:, k])
+        assert "LC" in dev_ax.get_title() and "sigma point" in dev_ax.get_title()
+        band = [c for c in axes[3 * row].collections if "scanned tube extent" in str(c.get_label())][0]
+        y = band.get_paths()[0].vertices[:, 1]
+        centre = sel.x[:, i] if selected == "sigma_point" else nominal.x[:, i]
+        sd = np.sqrt(np.maximum(sel.P[:, i, i], 0.0))
+        c = np.sqrt(beta_c2(0.999, 3))
+        assert y.max() == pytest.approx(np.max(centre + c * sd), rel=1e-9)
+        assert ("propagated mean" in band.get_label()) == (selected == "sigma_point")

@@ -426,3 +426,47 @@ def test_evaluator_selects_sigma_point_and_centres_the_tube_on_the_propagated_me
     with pytest.raises(ValueError, match="weights"):
         PlanEvaluator(prep.model, prep.params, prep.P0, 0.01, 10, 0.999, propagation="sigma_point",
                       sigma_point=SigmaPointSettings(alpha=0.5))
+
+
+# ------------------------------------------------------------------------------------------
+# both methods against the run's Monte Carlo: summary.json and the MCAP (issue 20)
+# ------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("method", ["linear", "sigma_point"])
+def test_run_reports_both_propagations_against_its_monte_carlo(tmp_path, method):
+    """Whichever method the scenario selects, the run computes the other too and writes one table:
+    summary.json `propagation_comparison` == the MCAP's /sutm/mc/propagation_comparison ==
+    compare_methods on the same Monte Carlo (recomputed here from the stages)."""
+    import json
+
+    from sutm.pipeline import report, runfile
+    from sutm.pipeline import run as run_module
+    from sutm.pipeline.scenario import load_scenario
+    from sutm.stages.mc import run_monte_carlo
+
+    path = ROOT / "scenarios" / "paper_quadrotor.yaml"
+    s, text = load_scenario(path, {"monte_carlo.runs": 200, "propagation.method": method})
+    prep = run_module.prepare(s, text, str(path))
+    summary = run_module.run(prep, run_module.RunOptions(out_dir=tmp_path, figures=False))
+    pc = summary["propagation_comparison"]
+    assert pc["selected"] == method and pc["plan"] == "declared" and pc["runs"] == 200
+    assert json.loads((tmp_path / "summary.json").read_text())["propagation_comparison"] == pc
+    msgs = runfile.read_run(tmp_path / "paper_quadrotor.mcap").topics[runfile.TOPIC_MC_PROPAGATION]
+    assert len(msgs) == 1 and json.loads(msgs[0][1]) == pc
+    # the same numbers from the stages
+    nom = simulate_nominal(prep.model, prep.params, prep.desired, prep.grid)
+    lc = propagate_covariance(prep.model, prep.params, nom, prep.P0)
+    sp = propagate_sigma_point(prep.model, prep.params, nom, prep.P0)
+    mc = run_monte_carlo(prep.model, prep.params, nom, prep.P0, prep.obstacles, 200, prep.seed,
+                         s.monte_carlo.keep_samples, lc=lc if method == "linear" else sp)
+    ref = compare_methods(mc, lc, sp, nom.x)["table"]
+    assert [c["channel"] for c in pc["channels"]] == ["x", "y", "z", "vx", "vy", "vz"]
+    assert [c["kind"] for c in pc["channels"]] == ["position"] * 3 + ["velocity"] * 3
+    for row, r in zip(pc["channels"], ref):
+        for m in ("linear", "sigma_point"):
+            assert row[f"{m}_max_abs_rel_dev"] == pytest.approx(r[f"{m}_max_abs_rel_dev"], rel=1e-12)
+            assert row[f"{m}_excess_over_ci"] <= row[f"{m}_max_abs_rel_dev"]
+    # LC's optimism on this quadrotor shows in the table (so the two columns are not one)
+    assert pc["channels"][1]["linear_max_abs_rel_dev"] > 2 * pc["channels"][1]["sigma_point_max_abs_rel_dev"]
+    assert any(r[0].startswith("MC vs propagation") and "sigma point" in r[1] and "LC" in r[1]
+               for r in report.report_lines(summary))
