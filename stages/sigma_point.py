@@ -104,7 +104,8 @@ class SigmaPointSettings:
             raise ValueError(f"sigma-point weights must be >= 0: need alpha^2 (n + kappa) >= n = {d} "
                              f"(got {s2:.6g})")
         if not (np.sqrt(3.0) - 1e-12 <= self.max_spread <= 10.0):
-            raise ValueError(f"sigma-point max_spread must be in [sqrt(3), 10] standard deviations (got {self.max_spread})")
+            raise ValueError(f"sigma-point max_spread must be in [sqrt(3), 10] standard deviations "
+                             f"(got {self.max_spread})")
         if not (0.0 < self.rank_tol < 1e-3):
             raise ValueError(f"sigma-point rank_tol must be in (0, 1e-3) (got {self.rank_tol})")
         s2 = min(s2, self.max_spread ** 2)
@@ -143,6 +144,23 @@ def nonlinear_states(model: VehicleModel, trials: int = 64, seed: int = 0) -> tu
     if not dep.any():  # a linear model: one direction is enough (and exact)
         dep[0] = True
     return tuple(int(j) for j in np.flatnonzero(dep))
+
+
+@functools.lru_cache(maxsize=None)
+def noise_depends_on_state(model: VehicleModel, trials: int = 64, seed: int = 1) -> bool:
+    """Whether B = df/dn changes with X (same random-perturbation test as `nonlinear_states`).
+    When it does not (the quadrotor: the noise drives the gust filters directly), E[B B^T] is
+    B B^T at any point and `_moments` skips its accumulation."""
+    rng = np.random.default_rng(seed)
+    for _ in range(trials):
+        x, ref, p = model.example(rng)
+        _, B0 = model.jacobians(x, ref, p)
+        for j in range(model.n_state):
+            x2 = x.copy()
+            x2[j] += (1.0 + abs(x[j])) * rng.uniform(0.1, 1.0) * rng.choice((-1.0, 1.0))
+            if not np.array_equal(model.jacobians(x2, ref, p)[1], B0):
+                return True
+    return False
 
 
 @dataclass(frozen=True)
@@ -236,8 +254,8 @@ def psd_sqrt(P, tol, S, d, perm):
 
 
 @nb.njit(cache=True)
-def _moments(model_id, m, P, ref, p, s, w0, wi, nl, tol, fbar, Abar, Qbar, Pz, S, d, perm, X, xdot, A, Bn,
-             zero_n, work, rows, Bs, Bbar):
+def _moments(model_id, m, P, ref, p, s, w0, wi, nl, b_state, tol, fbar, Abar, Qbar, Pz, S, d, perm, X, xdot,
+             A, Bn, zero_n, work, rows, Bs, Bbar):
     """E[f], E[df/dX], E[B_n B_n^T] over the sigma points of N(m, P) on the nonlinear states nl,
     into fbar, Abar, Qbar.
 
@@ -293,9 +311,20 @@ def _moments(model_id, m, P, ref, p, s, w0, wi, nl, tol, fbar, Abar, Qbar, Pz, S
             fbar[i] += w * xdot[i]
             for j in range(n):
                 Abar[i, j] += w * A[i, j]
-            for k in range(nq):
-                Bs[q, i, k] = Bn[i, k]
-                Bbar[i, k] += w * Bn[i, k]
+        if b_state:
+            for i in range(n):
+                for k in range(nq):
+                    Bs[q, i, k] = Bn[i, k]
+                    Bbar[i, k] += w * Bn[i, k]
+    if not b_state:  # E[B B^T] = B B^T (B the same at every point)
+        for i in range(n):
+            for j in range(i, n):
+                acc = 0.0
+                for k in range(nq):
+                    acc += Bn[i, k] * Bn[j, k]
+                Qbar[i, j] = acc
+                Qbar[j, i] = acc
+        return
     nr = 0  # rows of B_n the noise reaches at some point (3 of 9 for the quadrotor)
     for i in range(n):
         hit = False
@@ -380,8 +409,8 @@ def _lyap_stage(A, Q, P, P_in, c, h, T, out):
 
 
 @nb.njit(cache=True)
-def sp_plan_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, nl, tol, pos_idx, n_noise, work_rows, work_cols,
-                   m_out, P_out, full):
+def sp_plan_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, nl, b_state, tol, pos_idx, n_noise, work_rows,
+                   work_cols, m_out, P_out, full):
     """Sigma-point propagation of one plan from (m0, P0) with r_des at the half steps (2K+1, 9);
     m_out (K+1, n), P_out (K+1, n, n) if full else (K+1, 3, 3). Allocation-free inside the loop."""
     n = m0.shape[0]
@@ -441,19 +470,19 @@ def sp_plan_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, nl, tol, pos_idx
         r1 = ref_half[2 * k + 1]
         r2 = ref_half[2 * k + 2]
         # Kutta's third-order stages of the joint (m, P) system at t, t + h/2, t + h
-        _moments(model_id, m, P, r0, p, s, w0, wi, nl, tol, f1, A1, Q1, Pz, S, d, perm, X, xdot, A, Bn, zero_n,
-                 work, rows, Bs, Bbar)
+        _moments(model_id, m, P, r0, p, s, w0, wi, nl, b_state, tol, f1, A1, Q1, Pz, S, d, perm, X, xdot, A, Bn,
+                 zero_n, work, rows, Bs, Bbar)
         for i in range(n):
             ms[i] = m[i] + 0.5 * h * f1[i]
         _lyap_stage(A1, Q1, P, P, 0.5, h, T, Ps)
-        _moments(model_id, ms, Ps, r1, p, s, w0, wi, nl, tol, f2, A2, Q2, Pz, S, d, perm, X, xdot, A, Bn, zero_n,
-                 work, rows, Bs, Bbar)
+        _moments(model_id, ms, Ps, r1, p, s, w0, wi, nl, b_state, tol, f2, A2, Q2, Pz, S, d, perm, X, xdot, A, Bn,
+                 zero_n, work, rows, Bs, Bbar)
         for i in range(n):
             ms[i] = m[i] - h * f1[i] + 2.0 * h * f2[i]
         _lyap_stage(A1, Q1, P, P, -1.0, h, T, Pn)
         _lyap_stage(A2, Q2, Ps, Pn, 2.0, h, T, M)
-        _moments(model_id, ms, M, r2, p, s, w0, wi, nl, tol, f3, A3, Q3, Pz, S, d, perm, X, xdot, A, Bn, zero_n,
-                 work, rows, Bs, Bbar)
+        _moments(model_id, ms, M, r2, p, s, w0, wi, nl, b_state, tol, f3, A3, Q3, Pz, S, d, perm, X, xdot, A, Bn,
+                 zero_n, work, rows, Bs, Bbar)
         for i in range(n):
             m[i] += h / 6.0 * (f1[i] + 4.0 * f2[i] + f3[i])
         # RK4 transition matrix of Phi' = A(t) Phi with A sampled at t, t + h/2, t + h (as LC):
@@ -488,11 +517,11 @@ def sp_plan_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, nl, tol, pos_idx
 
 
 @nb.njit(cache=True, parallel=True)
-def sp_batch_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, nl, tol, pos_idx, n_noise, work_rows, work_cols,
-                    m_out, P_out, full):
+def sp_batch_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, nl, b_state, tol, pos_idx, n_noise, work_rows,
+                    work_cols, m_out, P_out, full):
     for b in nb.prange(m0.shape[0]):
-        sp_plan_kernel(model_id, m0[b], ref_half[b], p[b], P0[b], h, s, w0, wi, nl, tol, pos_idx, n_noise, work_rows,
-                       work_cols, m_out[b], P_out[b], full)
+        sp_plan_kernel(model_id, m0[b], ref_half[b], p[b], P0[b], h, s, w0, wi, nl, b_state, tol, pos_idx, n_noise,
+                       work_rows, work_cols, m_out[b], P_out[b], full)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -524,7 +553,8 @@ def propagate_sigma_point(model: VehicleModel, params: np.ndarray, nominal: Nomi
     m = np.empty((g.n_out + 1, n))
     P = np.empty((g.n_out + 1, n, n))
     sp_plan_kernel(model.tag, np.ascontiguousarray(nominal.x_fine[0], float), ref_half,
-                   np.ascontiguousarray(params, float), P0, g.lc_dt, s, w0, wi, nl, settings.rank_tol,
+                   np.ascontiguousarray(params, float), P0, g.lc_dt, s, w0, wi, nl, noise_depends_on_state(model),
+                   settings.rank_tol,
                    np.asarray(model.position_index, np.int64), model.n_noise, *model.jac_work_shape, m, P, True)
     return SigmaPointResult(t=nominal.t, x=m, P=P, position_index=model.position_index)
 
@@ -548,7 +578,8 @@ def propagate_sigma_point_batch(model: VehicleModel, params: np.ndarray, x0: np.
     m = np.empty((B, K + 1, n))
     P = np.empty((B, K + 1, 3, 3) if position_only else (B, K + 1, n, n))
     sp_batch_kernel(model.tag, np.ascontiguousarray(x0, float), ref_half, np.ascontiguousarray(params, float),
-                    P0, lc_dt, s, w0, wi, nl, settings.rank_tol, np.asarray(model.position_index, np.int64),
+                    P0, lc_dt, s, w0, wi, nl, noise_depends_on_state(model), settings.rank_tol,
+                    np.asarray(model.position_index, np.int64),
                     model.n_noise, *model.jac_work_shape, m, P, not position_only)
     return m, P
 

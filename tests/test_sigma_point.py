@@ -105,6 +105,16 @@ def test_nonlinear_states_are_the_ones_the_jacobians_depend_on():
         x2[:3] += rng.normal(0, 50, 3)
         assert np.array_equal(QUADROTOR_MODEL.jacobians(x2, ref, p)[0], A0)
     assert np.array_equal(SigmaPointSettings(subspace=False).states(QUADROTOR_MODEL), np.arange(9))
+    # the quadrotor's noise drives the gust filters directly (B constant), the fixed-wing's is rotated
+    assert not spm.noise_depends_on_state(QUADROTOR_MODEL) and spm.noise_depends_on_state(fixedwing.MODEL)
+    rng = np.random.default_rng(4)
+    x, ref, p = QUADROTOR_MODEL.example(rng)
+    G = rng.standard_normal((9, 9))
+    P = G @ G.T * 0.3
+    f1, A1, Q1 = _rule_moments(QUADROTOR_MODEL, x, P, ref, p, b_state=True)
+    f0, A0, Q0 = _rule_moments(QUADROTOR_MODEL, x, P, ref, p, b_state=False)
+    assert np.array_equal(f1, f0) and np.array_equal(A1, A0) and np.allclose(Q1, Q0, rtol=0, atol=1e-14)
+    assert np.array_equal(Q0, QUADROTOR_MODEL.jacobians(x, ref, p)[1] @ QUADROTOR_MODEL.jacobians(x, ref, p)[1].T)
 
 
 # ------------------------------------------------------------------------------------------
@@ -117,7 +127,7 @@ def _run_scalar(a, b, c, m0, P0, h, K):
     Po = np.empty((K + 1, 1, 1))
     s, w0, wi = SigmaPointSettings().weights(1)
     spm.sp_plan_kernel(spm.SCALAR_CUBIC, np.array([m0]), ref, np.array([a, b, c]), np.array([[P0]]), h,
-                       s, w0, wi, np.zeros(1, np.int64), 1e-12, np.zeros(3, np.int64), 1, 1, 1, mo, Po, True)
+                       s, w0, wi, np.zeros(1, np.int64), False, 1e-12, np.zeros(3, np.int64), 1, 1, 1, mo, Po, True)
     return mo[:, 0], Po[:, 0, 0]
 
 
@@ -145,13 +155,13 @@ def test_scalar_cubic_matches_gaussian_closure_moment_odes(a, b, c, m0, P0):
     assert e2 <= e1 / 6 + 1e-13
 
 
-def _rule_moments(model, m, P, ref, p, settings=SigmaPointSettings()):
+def _rule_moments(model, m, P, ref, p, settings=SigmaPointSettings(), b_state=True):
     n, nq = model.n_state, model.n_noise
     nl = settings.states(model)
     d = len(nl)
     s, w0, wi = settings.weights(d)
     out = np.zeros(n), np.zeros((n, n)), np.zeros((n, n))
-    spm._moments(model.tag, m, P, ref, p, s, w0, wi, nl, 1e-12, *out, np.empty((d, d)), np.empty((d, d)),
+    spm._moments(model.tag, m, P, ref, p, s, w0, wi, nl, b_state, 1e-12, *out, np.empty((d, d)), np.empty((d, d)),
                  np.empty(d), np.empty(d, np.int64), np.empty(n), np.empty(n), np.empty((n, n)), np.empty((n, nq)),
                  np.zeros(nq), model.work(), np.empty(n, np.int64), np.empty((2 * d + 1, n, nq)), np.empty((n, nq)))
     return out
