@@ -8,23 +8,35 @@ Here the mean m(t) and covariance P(t) of X are propagated together under a Gaus
 
 the controller's reference r_des(t) (the nominal's `ref`) being the input. For a Gaussian X,
 E[f(X)(X - m)^T] = E[df/dX] P (Stein's lemma), so this is the exact moment equation of the
-Gaussian closure; only the expectations are approximated, by a sigma-point rule over the 2n + 1
-points m, m +- s S_j of N(m, P) (S S^T = P). This reuses the analytic Jacobians of the models
-(statistical linearization). Not the regression form E[f (X - m)^T] over the same points (f only,
-5-20x cheaper per point): a degree-3 rule is exact for E[df/dX] when f has degree <= 4 but for
-E[f (X - m)^T] only when f has degree <= 2 (on x' = -b x^3 the regression form's P' is off by
-2 b P^2). Not the unscented transform of the flow either: its regression of the propagated
-points needs P^-1 and is undefined where P is singular. Cost: 2n Jacobians per stage, three
-stages per step (the fixed-wing's Jacobian, ~2-3 us, is the whole cost of that vehicle).
+Gaussian closure; only the expectations are approximated, by a sigma-point rule over the points
+m, m +- s Sz_c of N(m, P) spread along the d states f is nonlinear in (`nonlinear_states`; Sz
+Sz^T = P[nl, nl]; the other states stay at their mean: f is affine in them with constant
+coefficients, so their spread cannot change E[f] or E[df/dX], and spreading over them only
+pushed the points out: +- 3 sigma at n = 9 instead of +- 2.45 sigma at d = 6 for the quadrotor,
+measured 15 % -> 8 % on y against the Monte Carlo, README). This reuses the analytic Jacobians of
+the models (statistical linearization). Not the regression form E[f (X - m)^T] over the same
+points (f only, 5-20x cheaper per point): a degree-3 rule is exact for E[df/dX] when f has
+degree <= 4 but for E[f (X - m)^T] only when f has degree <= 2 (on x' = -b x^3 the regression
+form's P' is off by 2 b P^2). Not the unscented transform of the flow either (the points pushed
+through each RK4 step and recombined, plus Q_d): measured 26-32 % off the quadrotor's Monte Carlo
+where this method is 3-8 % (README). Not a fifth-degree rule (2 d^2 + 1 points, negative weights
+for d > 4): 12x the cost, no better (z 9.0 % vs 7.8 %). What is left is the closure itself: with
+exact Gaussian expectations the quadrotor is 2.7 / 5.6 / 8.9 % off beyond the MC's CI. Cost: 2d
+Jacobians per stage (+ the centre when its weight is not 0), three stages per step; for the
+fixed-wing (1.1 us per Jacobian) they are 70 % of the time.
 
-Rule: spread s = alpha sqrt(n + kappa), weights w_0 = 1 - n / s^2 on m and 1 / (2 s^2) on the
-others (alpha^2 (n + kappa) >= n keeps every weight >= 0). The default alpha = 1, kappa = 0 is the
-third-degree spherical-radial cubature rule (w_0 = 0, 2n points at +- sqrt(n) S_j, weights 1/2n):
-exact for polynomials of degree 3 in X, positive weights for every n. The standard alpha = 1e-3
-would put a weight of about -1e6 on the centre point at n = 9 or 14, so an expectation of a
-non-polynomial f (|v| v drag, asin) can come out with the wrong sign. beta of the unscented
-transform does not enter: it only weights the centre when a covariance is rebuilt from
-propagated points, which this method never does.
+Rule: spread s = min(alpha sqrt(d + kappa), max_spread), weights w_0 = 1 - d / s^2 on m and
+1 / (2 s^2) on the others (alpha^2 (d + kappa) >= d is required). The default alpha = 1,
+kappa = 0 is the third-degree spherical-radial cubature rule (w_0 = 0, 2d points at +- sqrt(d) Sz_c,
+weights 1/2d): exact for polynomials of degree 3 in X, positive weights. max_spread = 3 holds the
+fixed-wing's (d = 13, sqrt(13) = 3.6) at 3 sigma, w_0 = 1 - 13/9: there the uncapped points
+sampled the bank, lift and acceleration limits (x 6.8 % off the MC vs 4.1 %). The standard
+alpha = 1e-3 would put a weight of about -1e6 on the centre point at n = 9 or 14, so an
+expectation of a non-polynomial f (|v| v drag, asin) can come out with the wrong sign. beta of
+the unscented transform does not enter: it only weights the centre when a covariance is rebuilt
+from propagated points, which this method never does. E[B B^T] = E[B] E[B]^T + Cov(B), the
+covariance with positive weights only: PSD whatever w_0, exact for B affine in X; B B^T at one
+point when B does not depend on X (`noise_depends_on_state`, the quadrotor).
 
 Square root: pivoted Cholesky of the diagonally scaled (correlation) matrix, stopping at pivots
 below rank_tol: unit-free, allocation-free, and a singular P (P0 = 0, gust filters started at
@@ -35,7 +47,11 @@ Time stepping: at the output step h = lc_dt with r_des at t, t + h/2, t + h (the
 steps), Kutta's third-order stages of the joint (m, P) system give three sets of moments
 (A_1, Q_1 at t; A_2, Q_2 at t + h/2; A_3, Q_3 at t + h); the mean takes Kutta's combination
 m+ = m + h/6 (f_1 + 4 f_2 + f_3). Three stages, not RK4's four, because the sigma-point moments
-(2n Jacobians) are the whole cost. The covariance update is written in a positivity-preserving form,
+(2d Jacobians) are the whole cost; not two: a Heun step measured 9 % discretization error on the
+fixed-wing (Kutta's: 0.3 %, both against lc_dt/5). Reusing the end-point moments as the next
+step's first stage (2 Jacobian stages + f alone at Kutta's third) was measured 17 % faster on the
+fixed-wing, but it breaks Kutta's order conditions (second order; the scalar closure test fails).
+The covariance update is written in a positivity-preserving form,
 
     P+ = Phi P Phi^T + h/6 (Phi Q_1 Phi^T + 4 Psi Q_2 Psi^T + Q_3),
 
