@@ -176,6 +176,11 @@ def mc_vs_lc_figure(nominal: NominalResult, lc: LCResult, mc: MCResult, comparis
         if np.any(use):
             lo = min(float(np.min(rel[use])), float(np.min(-ci[use])), -1.0)
             hi = max(float(np.max(rel[use])), float(np.max(ci[use])), 1.0)
+            for _, _, cmp in curves[1:]:  # the other method's curve on the same scale
+                o = 100.0 * cmp.rel_dev[:, cmp.channels.index(name)]
+                ok = np.isfinite(o) & (t >= comparison.settle_time)
+                if np.any(ok):
+                    lo, hi = min(lo, float(np.min(o[ok]))), max(hi, float(np.max(o[ok])))
             pad = 0.08 * (hi - lo)
             ax.set_ylim(lo - pad, hi + pad)
         ax.set_ylabel("dev. [%]")

@@ -165,3 +165,10 @@ def test_both_propagations_are_drawn_beside_the_monte_carlo(triple, selected):
         c = np.sqrt(beta_c2(0.999, 3))
         assert y.max() == pytest.approx(np.max(centre + c * sd), rel=1e-9)
         assert ("propagated mean" in band.get_label()) == (selected == "sigma_point")
+        # the other method's deviation is on the panel's scale too
+        lo, hi = dev_ax.get_ylim()
+        for m in labels:
+            k = methods[m].channels.index(res.state_names[i])
+            d = 100.0 * methods[m].rel_dev[:, k]
+            d = d[np.isfinite(d) & (res.t >= methods[m].settle_time)]
+            assert lo <= d.min() and d.max() <= hi
