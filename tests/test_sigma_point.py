@@ -480,3 +480,26 @@ def test_run_reports_both_propagations_against_its_monte_carlo(tmp_path, method)
     assert pc["channels"][1]["linear_max_abs_rel_dev"] > 2 * pc["channels"][1]["sigma_point_max_abs_rel_dev"]
     assert any(r[0].startswith("MC vs propagation") and "sigma point" in r[1] and "LC" in r[1]
                for r in report.report_lines(summary))
+
+
+def test_city_run_compares_both_methods_on_the_repaired_plan_too(tmp_path):
+    """city with sigma_point selected: the declared plan's MC and the repaired plan's verification
+    MC each get the side-by-side table (summary and two messages on the topic, plan named)."""
+    import json
+
+    from sutm.pipeline import runfile
+    from sutm.pipeline import run as run_module
+    from sutm.pipeline.scenario import load_scenario
+
+    path = ROOT / "scenarios" / "city.yaml"
+    s, text = load_scenario(path, {"monte_carlo.runs": 200, "propagation.method": "sigma_point"})
+    summary = run_module.run(run_module.prepare(s, text, str(path)),
+                             run_module.RunOptions(out_dir=tmp_path, figures=False))
+    a, b = summary["propagation_comparison"], summary["propagation_comparison_replanned"]
+    assert (a["plan"], b["plan"]) == ("declared", "replanned") and a["selected"] == b["selected"] == "sigma_point"
+    msgs = runfile.read_run(tmp_path / "city.mcap").topics[runfile.TOPIC_MC_PROPAGATION]
+    assert [json.loads(m[1]) for m in msgs] == [a, b]
+    # LC's y optimism on the city plan (24 % at 10k runs) against the sigma point's few per cent
+    for pc in (a, b):
+        y = pc["channels"][1]
+        assert y["channel"] == "y" and y["linear_max_abs_rel_dev"] > y["sigma_point_max_abs_rel_dev"]
