@@ -295,6 +295,7 @@ def _moments(model_id, m, P, ref, p, s, w0, wi, nl, b_state, tol, fbar, Abar, Qb
             Qbar[i, j] = 0.0
         for k in range(nq):
             Bbar[i, k] = 0.0
+        rows[i] = 0
     # rank of S: trailing zero columns give points on the mean (their weight goes to the centre)
     rank = 0
     for c in range(nd):
@@ -330,8 +331,11 @@ def _moments(model_id, m, P, ref, p, s, w0, wi, nl, b_state, tol, fbar, Abar, Qb
         if b_state:
             for i in range(n):
                 for k in range(nq):
-                    Bs[q, i, k] = Bn[i, k]
-                    Bbar[i, k] += w * Bn[i, k]
+                    b = Bn[i, k]
+                    Bs[q, i, k] = b
+                    Bbar[i, k] += w * b
+                    if b != 0.0:
+                        rows[i] = 1
     if not b_state:  # E[B B^T] = B B^T (B the same at every point)
         for i in range(n):
             for j in range(i, n):
@@ -341,19 +345,9 @@ def _moments(model_id, m, P, ref, p, s, w0, wi, nl, b_state, tol, fbar, Abar, Qb
                 Qbar[i, j] = acc
                 Qbar[j, i] = acc
         return
-    nr = 0  # rows of B_n the noise reaches at some point (3 of 9 for the quadrotor)
+    nr = 0  # rows of B_n the noise reaches at some point (marked 1 in rows above), compacted
     for i in range(n):
-        hit = False
-        for q in range(n_pts):
-            if q == 0 and wc == 0.0:
-                continue
-            for k in range(nq):
-                if Bs[q, i, k] != 0.0:
-                    hit = True
-                    break
-            if hit:
-                break
-        if hit:
+        if rows[i] != 0:
             rows[nr] = i
             nr += 1
     for q in range(n_pts):
