@@ -587,10 +587,13 @@ def propagate_sigma_point_batch(model: VehicleModel, params: np.ndarray, x0: np.
     s, w0, wi = settings.weights(len(nl))
     m = np.empty((B, K + 1, n))
     P = np.empty((B, K + 1, 3, 3) if position_only else (B, K + 1, n, n))
-    sp_batch_kernel(model.tag, np.ascontiguousarray(x0, float), ref_half, np.ascontiguousarray(params, float),
-                    P0, lc_dt, s, w0, wi, nl, noise_depends_on_state(model), settings.rank_tol,
-                    np.asarray(model.position_index, np.int64),
-                    model.n_noise, *model.jac_work_shape, m, P, not position_only)
+    # one plan at a time per thread (dynamic schedule): a thread slowed by another process does
+    # not hold back a static share of the plans; each plan writes only its own slots
+    with nb.parallel_chunksize(1):
+        sp_batch_kernel(model.tag, np.ascontiguousarray(x0, float), ref_half, np.ascontiguousarray(params, float),
+                        P0, lc_dt, s, w0, wi, nl, noise_depends_on_state(model), settings.rank_tol,
+                        np.asarray(model.position_index, np.int64),
+                        model.n_noise, *model.jac_work_shape, m, P, not position_only)
     return m, P
 
 
