@@ -8,23 +8,35 @@ Here the mean m(t) and covariance P(t) of X are propagated together under a Gaus
 
 the controller's reference r_des(t) (the nominal's `ref`) being the input. For a Gaussian X,
 E[f(X)(X - m)^T] = E[df/dX] P (Stein's lemma), so this is the exact moment equation of the
-Gaussian closure; only the expectations are approximated, by a sigma-point rule over the 2n + 1
-points m, m +- s S_j of N(m, P) (S S^T = P). This reuses the analytic Jacobians of the models
-(statistical linearization). Not the regression form E[f (X - m)^T] over the same points (f only,
-5-20x cheaper per point): a degree-3 rule is exact for E[df/dX] when f has degree <= 4 but for
-E[f (X - m)^T] only when f has degree <= 2 (on x' = -b x^3 the regression form's P' is off by
-2 b P^2). Not the unscented transform of the flow either: its regression of the propagated
-points needs P^-1 and is undefined where P is singular. Cost: 2n Jacobians per stage, three
-stages per step (the fixed-wing's Jacobian, ~2-3 us, is the whole cost of that vehicle).
+Gaussian closure; only the expectations are approximated, by a sigma-point rule over the points
+m, m +- s Sz_c of N(m, P) spread along the d states f is nonlinear in (`nonlinear_states`; Sz
+Sz^T = P[nl, nl]; the other states stay at their mean: f is affine in them with constant
+coefficients, so their spread cannot change E[f] or E[df/dX], and spreading over them only
+pushed the points out: +- 3 sigma at n = 9 instead of +- 2.45 sigma at d = 6 for the quadrotor,
+measured 15 % -> 8 % on y against the Monte Carlo, README). This reuses the analytic Jacobians of
+the models (statistical linearization). Not the regression form E[f (X - m)^T] over the same
+points (f only, 5-20x cheaper per point): a degree-3 rule is exact for E[df/dX] when f has
+degree <= 4 but for E[f (X - m)^T] only when f has degree <= 2 (on x' = -b x^3 the regression
+form's P' is off by 2 b P^2). Not the unscented transform of the flow either (the points pushed
+through each RK4 step and recombined, plus Q_d): measured 26-32 % off the quadrotor's Monte Carlo
+where this method is 3-8 % (README). Not a fifth-degree rule (2 d^2 + 1 points, negative weights
+for d > 4): 12x the cost, no better (z 9.0 % vs 7.8 %). What is left is the closure itself: with
+exact Gaussian expectations the quadrotor is 2.7 / 5.6 / 8.9 % off beyond the MC's CI. Cost: 2d
+Jacobians per stage (+ the centre when its weight is not 0), three stages per step; for the
+fixed-wing (1.1 us per Jacobian) they are 70 % of the time.
 
-Rule: spread s = alpha sqrt(n + kappa), weights w_0 = 1 - n / s^2 on m and 1 / (2 s^2) on the
-others (alpha^2 (n + kappa) >= n keeps every weight >= 0). The default alpha = 1, kappa = 0 is the
-third-degree spherical-radial cubature rule (w_0 = 0, 2n points at +- sqrt(n) S_j, weights 1/2n):
-exact for polynomials of degree 3 in X, positive weights for every n. The standard alpha = 1e-3
-would put a weight of about -1e6 on the centre point at n = 9 or 14, so an expectation of a
-non-polynomial f (|v| v drag, asin) can come out with the wrong sign. beta of the unscented
-transform does not enter: it only weights the centre when a covariance is rebuilt from
-propagated points, which this method never does.
+Rule: spread s = min(alpha sqrt(d + kappa), max_spread), weights w_0 = 1 - d / s^2 on m and
+1 / (2 s^2) on the others (alpha^2 (d + kappa) >= d is required). The default alpha = 1,
+kappa = 0 is the third-degree spherical-radial cubature rule (w_0 = 0, 2d points at +- sqrt(d) Sz_c,
+weights 1/2d): exact for polynomials of degree 3 in X, positive weights. max_spread = 3 holds the
+fixed-wing's (d = 13, sqrt(13) = 3.6) at 3 sigma, w_0 = 1 - 13/9: there the uncapped points
+sampled the bank, lift and acceleration limits (x 6.8 % off the MC vs 4.1 %). The standard
+alpha = 1e-3 would put a weight of about -1e6 on the centre point at n = 9 or 14, so an
+expectation of a non-polynomial f (|v| v drag, asin) can come out with the wrong sign. beta of
+the unscented transform does not enter: it only weights the centre when a covariance is rebuilt
+from propagated points, which this method never does. E[B B^T] = E[B] E[B]^T + Cov(B), the
+covariance with positive weights only: PSD whatever w_0, exact for B affine in X; B B^T at one
+point when B does not depend on X (`noise_depends_on_state`, the quadrotor).
 
 Square root: pivoted Cholesky of the diagonally scaled (correlation) matrix, stopping at pivots
 below rank_tol: unit-free, allocation-free, and a singular P (P0 = 0, gust filters started at
@@ -35,7 +47,11 @@ Time stepping: at the output step h = lc_dt with r_des at t, t + h/2, t + h (the
 steps), Kutta's third-order stages of the joint (m, P) system give three sets of moments
 (A_1, Q_1 at t; A_2, Q_2 at t + h/2; A_3, Q_3 at t + h); the mean takes Kutta's combination
 m+ = m + h/6 (f_1 + 4 f_2 + f_3). Three stages, not RK4's four, because the sigma-point moments
-(2n Jacobians) are the whole cost. The covariance update is written in a positivity-preserving form,
+(2d Jacobians) are the whole cost; not two: a Heun step measured 9 % discretization error on the
+fixed-wing (Kutta's: 0.3 %, both against lc_dt/5). Reusing the end-point moments as the next
+step's first stage (2 Jacobian stages + f alone at Kutta's third) was measured 17 % faster on the
+fixed-wing, but it breaks Kutta's order conditions (second order; the scalar closure test fails).
+The covariance update is written in a positivity-preserving form,
 
     P+ = Phi P Phi^T + h/6 (Phi Q_1 Phi^T + 4 Psi Q_2 Psi^T + Q_3),
 
@@ -52,6 +68,7 @@ the quadrotor in gusts the mean drag differs from the drag of the mean and the t
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numba as nb
@@ -68,30 +85,98 @@ from .nominal import NominalResult
 SCALAR_CUBIC = model_tag(-1)
 
 
+MAX_SPREAD = 3.0  # default cap on the spread [standard deviations]
+
+
 @dataclass(frozen=True)
 class SigmaPointSettings:
-    """Sigma-point rule: spread alpha sqrt(n + kappa), centre weight 1 - n / (alpha^2 (n + kappa)).
+    """Sigma-point rule on the d states f is nonlinear in (`nonlinear_states`): spread
+    s = min(alpha sqrt(d + kappa), max_spread) standard deviations, weights 1 / (2 s^2) on the 2d
+    points m +- s Sz_c and 1 - d / s^2 on the mean.
 
-    Defaults alpha = 1, kappa = 0: the cubature rule (2n points at +- sqrt(n) columns of sqrt(P),
-    equal weights 1/2n), positive weights for both vehicles. rank_tol: pivots of the scaled
-    (correlation) matrix below it end the square root (directions treated as exactly known).
+    Defaults alpha = 1, kappa = 0, max_spread = 3: the cubature rule on that subspace (2d points
+    at +- sqrt(d) sigma, equal weights 1/2d, centre 0) where sqrt(d) <= 3 (quadrotor: d = 6,
+    +- 2.45 sigma); for larger d (fixed-wing: d = 13, sqrt(13) = 3.6) the points are held at 3 sigma
+    and the centre takes the (negative) remainder 1 - d/9, so the average never samples f where a
+    Gaussian has < 0.3 % of its mass and the models' limits (bank, lift, acceleration) dominate.
+    alpha^2 (d + kappa) >= d is required (the uncapped rule's weights >= 0); max_spread in [sqrt(3), 10].
+    subspace=False spreads the points over all n states (the plain cubature rule, for comparison).
+    rank_tol: pivots of the scaled (correlation) matrix below it end the square root (directions
+    treated as exactly known).
     """
 
     alpha: float = 1.0
     kappa: float = 0.0
+    max_spread: float = MAX_SPREAD
     rank_tol: float = 1e-12
+    subspace: bool = True
 
-    def weights(self, n: int) -> tuple[float, float, float]:
-        """(spread s, centre weight w0, point weight wi) for n states; raises on a negative weight."""
+    def weights(self, d: int) -> tuple[float, float, float]:
+        """(spread s, centre weight w0, point weight wi) for a d-dimensional rule."""
         if not (np.isfinite(self.alpha) and np.isfinite(self.kappa) and self.alpha > 0):
             raise ValueError(f"sigma-point alpha must be finite and > 0 (got {self.alpha}), kappa finite")
-        s2 = self.alpha ** 2 * (n + self.kappa)
-        if s2 < n * (1.0 - 1e-12):
-            raise ValueError(f"sigma-point weights must be >= 0: need alpha^2 (n + kappa) >= n = {n} "
+        s2 = self.alpha ** 2 * (d + self.kappa)
+        if s2 < d * (1.0 - 1e-12):
+            raise ValueError(f"sigma-point weights must be >= 0: need alpha^2 (n + kappa) >= n = {d} "
                              f"(got {s2:.6g})")
+        if not (np.sqrt(3.0) - 1e-12 <= self.max_spread <= 10.0):
+            raise ValueError(f"sigma-point max_spread must be in [sqrt(3), 10] standard deviations "
+                             f"(got {self.max_spread})")
         if not (0.0 < self.rank_tol < 1e-3):
             raise ValueError(f"sigma-point rank_tol must be in (0, 1e-3) (got {self.rank_tol})")
-        return float(np.sqrt(s2)), float(max(1.0 - n / s2, 0.0)), float(0.5 / s2)
+        s2 = min(s2, self.max_spread ** 2)
+        w0 = 1.0 - d / s2
+        return float(np.sqrt(s2)), float(w0 if abs(w0) > 1e-12 else 0.0), float(0.5 / s2)
+
+    def states(self, model: VehicleModel) -> np.ndarray:
+        """Indices of the states the points are spread over (int64)."""
+        idx = nonlinear_states(model) if self.subspace else tuple(range(model.n_state))
+        return np.asarray(idx, np.int64)
+
+
+@functools.lru_cache(maxsize=None)
+def nonlinear_states(model: VehicleModel, trials: int = 64, seed: int = 0) -> tuple[int, ...]:
+    """The states X_j that df/dX or df/dn depend on, found on `trials` random operating points of
+    the model's envelope (`model.example`): X_j is moved by (1 + |X_j|) x U(0.1, 1) and any bit of
+    A = df/dX or B = df/dn that changes marks it. A state none of them depends on enters f affinely
+    with constant coefficients (f = a(X_nl) + M X_lin, since every second derivative involving it
+    is zero), so the Gaussian expectations of f, df/dX and B B^T need the points only along the
+    others: quadrotor (vx, vy, vz, eta_x, eta_y, eta_z) (positions enter only through the linear
+    controller), fixed-wing all but the thrust T."""
+    rng = np.random.default_rng(seed)
+    n = model.n_state
+    dep = np.zeros(n, bool)
+    for _ in range(trials):
+        x, ref, p = model.example(rng)
+        A0, B0 = model.jacobians(x, ref, p)
+        for j in np.flatnonzero(~dep):
+            x2 = x.copy()
+            x2[j] += (1.0 + abs(x[j])) * rng.uniform(0.1, 1.0) * rng.choice((-1.0, 1.0))
+            A1, B1 = model.jacobians(x2, ref, p)
+            if not (np.array_equal(A1, A0) and np.array_equal(B1, B0)):
+                dep[j] = True
+        if dep.all():
+            break
+    if not dep.any():  # a linear model: one direction is enough (and exact)
+        dep[0] = True
+    return tuple(int(j) for j in np.flatnonzero(dep))
+
+
+@functools.lru_cache(maxsize=None)
+def noise_depends_on_state(model: VehicleModel, trials: int = 64, seed: int = 1) -> bool:
+    """Whether B = df/dn changes with X (same random-perturbation test as `nonlinear_states`).
+    When it does not (the quadrotor: the noise drives the gust filters directly), E[B B^T] is
+    B B^T at any point and `_moments` skips its accumulation."""
+    rng = np.random.default_rng(seed)
+    for _ in range(trials):
+        x, ref, p = model.example(rng)
+        _, B0 = model.jacobians(x, ref, p)
+        for j in range(model.n_state):
+            x2 = x.copy()
+            x2[j] += (1.0 + abs(x[j])) * rng.uniform(0.1, 1.0) * rng.choice((-1.0, 1.0))
+            if not np.array_equal(model.jacobians(x2, ref, p)[1], B0):
+                return True
+    return False
 
 
 @dataclass(frozen=True)
@@ -185,28 +270,43 @@ def psd_sqrt(P, tol, S, d, perm):
 
 
 @nb.njit(cache=True)
-def _moments(model_id, m, P, ref, p, s, w0, wi, tol, fbar, Abar, Qbar, S, d, perm, X, xdot, A, Bn,
-             zero_n, work, rows):
-    """E[f], E[df/dX], E[B_n B_n^T] over the sigma points of N(m, P), into fbar, Abar, Qbar."""
+def _moments(model_id, m, P, ref, p, s, w0, wi, nl, b_state, tol, fbar, Abar, Qbar, Pz, S, d, perm, X, xdot,
+             A, Bn, zero_n, work, rows, Bs, Bbar):
+    """E[f], E[df/dX], E[B_n B_n^T] over the sigma points of N(m, P) on the nonlinear states nl,
+    into fbar, Abar, Qbar.
+
+    Points: m, and m +- s Sz_c on the states nl (Sz Sz^T = P[nl, nl]; the other states, which f is
+    affine in with constant coefficients, stay at their mean: their spread cannot change E[f] or
+    E[df/dX]). Weights w0 on m, wi on the others (w0 < 0 when the spread is capped below sqrt(d)).
+    E[B B^T] = E[B] E[B]^T + Cov(B), E[B] by the rule and Cov(B) as the positively weighted sum
+    of (B_q - E[B])(B_q - E[B])^T (the centre's weight clipped at 0): PSD for any weights, exact
+    for B affine in X (constant for the quadrotor). Bs (2d+1, n, nq), Bbar (n, nq): scratch."""
     n = m.shape[0]
     nq = Bn.shape[1]
-    psd_sqrt(P, tol, S, d, perm)
+    nd = nl.shape[0]
+    for a in range(nd):
+        for b in range(nd):
+            Pz[a, b] = P[nl[a], nl[b]]
+    psd_sqrt(Pz, tol, S, d, perm)
     for i in range(n):
         fbar[i] = 0.0
         for j in range(n):
             Abar[i, j] = 0.0
             Qbar[i, j] = 0.0
+        for k in range(nq):
+            Bbar[i, k] = 0.0
+        rows[i] = 0
     # rank of S: trailing zero columns give points on the mean (their weight goes to the centre)
     rank = 0
-    for c in range(n):
+    for c in range(nd):
         nz = False
-        for i in range(n):
+        for i in range(nd):
             if S[i, c] != 0.0:
                 nz = True
                 break
         if nz:
             rank = c + 1
-    wc = w0 + 2.0 * wi * (n - rank)
+    wc = w0 + 2.0 * wi * (nd - rank)
     n_pts = 2 * rank + 1
     for q in range(n_pts):
         if q == 0:
@@ -220,26 +320,56 @@ def _moments(model_id, m, P, ref, p, s, w0, wi, tol, fbar, Abar, Qbar, S, d, per
             c = (q - 1) // 2
             sg = s if (q - 1) % 2 == 0 else -s
             for i in range(n):
-                X[i] = m[i] + sg * S[i, c]
+                X[i] = m[i]
+            for a in range(nd):
+                X[nl[a]] += sg * S[a, c]
         _eval_jac(model_id, X, ref, zero_n, p, xdot, A, Bn, work)
-        nr = 0  # rows of B_n that the noise reaches (3 of 9 for the quadrotor)
         for i in range(n):
             fbar[i] += w * xdot[i]
             for j in range(n):
                 Abar[i, j] += w * A[i, j]
-            for k in range(nq):
-                if Bn[i, k] != 0.0:
-                    rows[nr] = i
-                    nr += 1
-                    break
+        if b_state:
+            for i in range(n):
+                for k in range(nq):
+                    b = Bn[i, k]
+                    Bs[q, i, k] = b
+                    Bbar[i, k] += w * b
+                    if b != 0.0:
+                        rows[i] = 1
+    if not b_state:  # E[B B^T] = B B^T (B the same at every point)
+        for i in range(n):
+            for j in range(i, n):
+                acc = 0.0
+                for k in range(nq):
+                    acc += Bn[i, k] * Bn[j, k]
+                Qbar[i, j] = acc
+                Qbar[j, i] = acc
+        return
+    nr = 0  # rows of B_n the noise reaches at some point (marked 1 in rows above), compacted
+    for i in range(n):
+        if rows[i] != 0:
+            rows[nr] = i
+            nr += 1
+    for q in range(n_pts):
+        w = (wc if wc > 0.0 else 0.0) if q == 0 else wi
+        if w == 0.0:
+            continue
         for a in range(nr):
             i = rows[a]
             for b in range(a, nr):
                 j = rows[b]
                 acc = 0.0
                 for k in range(nq):
-                    acc += Bn[i, k] * Bn[j, k]
+                    acc += (Bs[q, i, k] - Bbar[i, k]) * (Bs[q, j, k] - Bbar[j, k])
                 Qbar[i, j] += w * acc
+    for a in range(nr):
+        i = rows[a]
+        for b in range(a, nr):
+            j = rows[b]
+            acc = 0.0
+            for k in range(nq):
+                acc += Bbar[i, k] * Bbar[j, k]
+            Qbar[i, j] += acc
     for i in range(n):
         for j in range(i + 1, n):
             Qbar[j, i] = Qbar[i, j]
@@ -276,22 +406,21 @@ def _congruence(F, M, tmp, out, scale, accumulate):
 
 
 @nb.njit(cache=True, inline="always")
-def _lyap_stage(A, Q, P, P_in, c, h, out):
-    """out = P_in + c h (A P + P A^T + Q)."""
+def _lyap_stage(A, Q, P, P_in, c, h, T, out):
+    """out = P_in + c h (A P + P A^T + Q), with T = A P (scratch): one n^3 product in row order
+    (contiguous inner loop, zeros of A skipped), then the symmetric sum."""
     n = P.shape[0]
+    _matmul(A, P, T)
     for i in range(n):
         for j in range(i, n):
-            acc = Q[i, j]
-            for k in range(n):
-                acc += A[i, k] * P[k, j] + P[i, k] * A[j, k]
-            v = P_in[i, j] + c * h * acc
+            v = P_in[i, j] + c * h * (T[i, j] + T[j, i] + Q[i, j])
             out[i, j] = v
             out[j, i] = v
 
 
 @nb.njit(cache=True)
-def sp_plan_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, tol, pos_idx, n_noise, work_rows, work_cols,
-                   m_out, P_out, full):
+def sp_plan_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, nl, b_state, tol, pos_idx, n_noise, work_rows,
+                   work_cols, m_out, P_out, full):
     """Sigma-point propagation of one plan from (m0, P0) with r_des at the half steps (2K+1, 9);
     m_out (K+1, n), P_out (K+1, n, n) if full else (K+1, 3, 3). Allocation-free inside the loop."""
     n = m0.shape[0]
@@ -315,9 +444,13 @@ def sp_plan_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, tol, pos_idx, n_
     Q1 = np.empty((n, n))
     Q2 = np.empty((n, n))
     Q3 = np.empty((n, n))
-    S = np.empty((n, n))
-    d = np.empty(n)
-    perm = np.empty(n, np.int64)
+    nd = nl.shape[0]
+    Pz = np.empty((nd, nd))
+    S = np.empty((nd, nd))
+    d = np.empty(nd)
+    perm = np.empty(nd, np.int64)
+    Bs = np.empty((2 * nd + 1, n, nq))
+    Bbar = np.empty((n, nq))
     rows = np.empty(n, np.int64)
     X = np.empty(n)
     xdot = np.empty(n)
@@ -347,16 +480,19 @@ def sp_plan_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, tol, pos_idx, n_
         r1 = ref_half[2 * k + 1]
         r2 = ref_half[2 * k + 2]
         # Kutta's third-order stages of the joint (m, P) system at t, t + h/2, t + h
-        _moments(model_id, m, P, r0, p, s, w0, wi, tol, f1, A1, Q1, S, d, perm, X, xdot, A, Bn, zero_n, work, rows)
+        _moments(model_id, m, P, r0, p, s, w0, wi, nl, b_state, tol, f1, A1, Q1, Pz, S, d, perm, X, xdot, A, Bn,
+                 zero_n, work, rows, Bs, Bbar)
         for i in range(n):
             ms[i] = m[i] + 0.5 * h * f1[i]
-        _lyap_stage(A1, Q1, P, P, 0.5, h, Ps)
-        _moments(model_id, ms, Ps, r1, p, s, w0, wi, tol, f2, A2, Q2, S, d, perm, X, xdot, A, Bn, zero_n, work, rows)
+        _lyap_stage(A1, Q1, P, P, 0.5, h, T, Ps)
+        _moments(model_id, ms, Ps, r1, p, s, w0, wi, nl, b_state, tol, f2, A2, Q2, Pz, S, d, perm, X, xdot, A, Bn,
+                 zero_n, work, rows, Bs, Bbar)
         for i in range(n):
             ms[i] = m[i] - h * f1[i] + 2.0 * h * f2[i]
-        _lyap_stage(A1, Q1, P, P, -1.0, h, Pn)
-        _lyap_stage(A2, Q2, Ps, Pn, 2.0, h, M)
-        _moments(model_id, ms, M, r2, p, s, w0, wi, tol, f3, A3, Q3, S, d, perm, X, xdot, A, Bn, zero_n, work, rows)
+        _lyap_stage(A1, Q1, P, P, -1.0, h, T, Pn)
+        _lyap_stage(A2, Q2, Ps, Pn, 2.0, h, T, M)
+        _moments(model_id, ms, M, r2, p, s, w0, wi, nl, b_state, tol, f3, A3, Q3, Pz, S, d, perm, X, xdot, A, Bn,
+                 zero_n, work, rows, Bs, Bbar)
         for i in range(n):
             m[i] += h / 6.0 * (f1[i] + 4.0 * f2[i] + f3[i])
         # RK4 transition matrix of Phi' = A(t) Phi with A sampled at t, t + h/2, t + h (as LC):
@@ -391,11 +527,11 @@ def sp_plan_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, tol, pos_idx, n_
 
 
 @nb.njit(cache=True, parallel=True)
-def sp_batch_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, tol, pos_idx, n_noise, work_rows, work_cols,
-                    m_out, P_out, full):
+def sp_batch_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, nl, b_state, tol, pos_idx, n_noise, work_rows,
+                    work_cols, m_out, P_out, full):
     for b in nb.prange(m0.shape[0]):
-        sp_plan_kernel(model_id, m0[b], ref_half[b], p[b], P0[b], h, s, w0, wi, tol, pos_idx, n_noise, work_rows,
-                       work_cols, m_out[b], P_out[b], full)
+        sp_plan_kernel(model_id, m0[b], ref_half[b], p[b], P0[b], h, s, w0, wi, nl, b_state, tol, pos_idx, n_noise,
+                       work_rows, work_cols, m_out[b], P_out[b], full)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -420,13 +556,15 @@ def propagate_sigma_point(model: VehicleModel, params: np.ndarray, nominal: Nomi
     g = nominal.grid
     n = model.n_state
     P0 = _check_P0(P0, n)
-    s, w0, wi = settings.weights(n)
+    nl = settings.states(model)
+    s, w0, wi = settings.weights(len(nl))
     half = g.lc_substeps // 2
     ref_half = np.ascontiguousarray(nominal.ref_fine[::half], float)
     m = np.empty((g.n_out + 1, n))
     P = np.empty((g.n_out + 1, n, n))
     sp_plan_kernel(model.tag, np.ascontiguousarray(nominal.x_fine[0], float), ref_half,
-                   np.ascontiguousarray(params, float), P0, g.lc_dt, s, w0, wi, settings.rank_tol,
+                   np.ascontiguousarray(params, float), P0, g.lc_dt, s, w0, wi, nl, noise_depends_on_state(model),
+                   settings.rank_tol,
                    np.asarray(model.position_index, np.int64), model.n_noise, *model.jac_work_shape, m, P, True)
     return SigmaPointResult(t=nominal.t, x=m, P=P, position_index=model.position_index)
 
@@ -445,12 +583,17 @@ def propagate_sigma_point_batch(model: VehicleModel, params: np.ndarray, x0: np.
     K = (mh - 1) // 2
     n = model.n_state
     P0 = _check_P0(P0, n)
-    s, w0, wi = settings.weights(n)
+    nl = settings.states(model)
+    s, w0, wi = settings.weights(len(nl))
     m = np.empty((B, K + 1, n))
     P = np.empty((B, K + 1, 3, 3) if position_only else (B, K + 1, n, n))
-    sp_batch_kernel(model.tag, np.ascontiguousarray(x0, float), ref_half, np.ascontiguousarray(params, float),
-                    P0, lc_dt, s, w0, wi, settings.rank_tol, np.asarray(model.position_index, np.int64),
-                    model.n_noise, *model.jac_work_shape, m, P, not position_only)
+    # one plan at a time per thread (dynamic schedule): a thread slowed by another process does
+    # not hold back a static share of the plans; each plan writes only its own slots
+    with nb.parallel_chunksize(1):
+        sp_batch_kernel(model.tag, np.ascontiguousarray(x0, float), ref_half, np.ascontiguousarray(params, float),
+                        P0, lc_dt, s, w0, wi, nl, noise_depends_on_state(model), settings.rank_tol,
+                        np.asarray(model.position_index, np.int64),
+                        model.n_noise, *model.jac_work_shape, m, P, not position_only)
     return m, P
 
 
