@@ -34,7 +34,8 @@ DECLARED_PLAN = ["/sutm/nominal", "/sutm/lc", "/sutm/tube", "/sutm/scan", "/scen
 # the scene of the plan the verdict is about (the replanned one, which depends on the seed) and the
 # buildings annotated with its clearances and the Monte Carlo fractions (format 3)
 VERDICT_PLAN = ["/tf", "/vehicle/pose", "/scene/ellipsoid", "/scene/obstacles"]
-MC = ["/sutm/mc/stats", "/sutm/mc/samples", "/sutm/mc/summary", "/scene/mc_samples", "/sutm/verification"]
+MC = ["/sutm/mc/stats", "/sutm/mc/samples", "/sutm/mc/summary", "/scene/mc_samples", "/sutm/verification",
+      "/sutm/mc/propagation_comparison"]  # LC and sigma point against this Monte Carlo
 REPLAN = ["/sutm/replan/iteration", "/sutm/replan/result", "/scene/replan", "/sutm/nominal_final",
           "/sutm/tube_final", "/sutm/scan_final", "/scene/tube_final", "/scene/paths_final"]
 RECORDS_SEED = ["/sutm/scenario", "/sutm/summary", "metadata:scenario"]
@@ -94,7 +95,8 @@ def test_other_seed_changes_only_the_monte_carlo(quad):
     assert result.different["metadata:scenario"].shown[0].path == "metadata:scenario.seed"
     for d in result.different["/sutm/summary"].shown:
         assert d.path == "/sutm/summary[0].seed" or d.path.startswith(
-            ("/sutm/summary[0].monte_carlo.", "/sutm/summary[0].verification", "/sutm/summary[0].verdict_reasons")), d.path
+            ("/sutm/summary[0].monte_carlo.", "/sutm/summary[0].verification", "/sutm/summary[0].verdict_reasons",
+             "/sutm/summary[0].propagation_comparison")), d.path
 
 
 def test_fresh_process_same_numbers(three, tmp_path):
