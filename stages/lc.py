@@ -20,10 +20,10 @@ import math
 
 import numba as nb
 import numpy as np
-from numba.core import cgutils, types
-from numba.extending import intrinsic
 
 from .models import VehicleModel, model_eval
+from .scratch import pad as _pad, unmanaged_f as _unmanaged_f, unmanaged_f1 as _unmanaged_f1
+from .scratch import unmanaged_i as _unmanaged_i, unmanaged_i1 as _unmanaged_i1
 from .nominal import NominalResult
 
 # Cholesky factor L (lower) of the Gram matrix W = [[4, 2, -1], [2, 16, 2], [-1, 2, 4]] / 30 of the
@@ -261,48 +261,6 @@ def _lc_step(A0, c0, n0, B0, A1, c1, n1, B1, A2, c2, n2, B2, P, h, split, Phi, P
             P[j, i] = v
 
 
-@intrinsic
-def _voidptr(typingctx, addr):
-    """The integer address `addr` as a void pointer (for `nb.carray`)."""
-    if not isinstance(addr, types.Integer):
-        return None
-
-    def codegen(context, builder, signature, args):
-        return builder.inttoptr(args[0], cgutils.voidptr_t)
-    return types.voidptr(addr), codegen
-
-
-@nb.njit(cache=True)
-def _pad(size):
-    """size rounded up to 8 elements (64-byte aligned views)."""
-    return (size + 7) // 8 * 8
-
-
-@nb.njit(cache=True)
-def _unmanaged_f(block, offset, rows, cols):
-    """(rows, cols) float64 view of block[offset:] without a meminfo: passing it to a compiled
-    function costs no atomic reference count. The caller keeps `block` alive while it is used."""
-    return nb.carray(_voidptr(block.ctypes.data + 8 * offset), (rows, cols), np.float64)
-
-
-@nb.njit(cache=True)
-def _unmanaged_i(block, offset, rows, cols):
-    """(rows, cols) int32 view of block[offset:] without a meminfo (see `_unmanaged_f`)."""
-    return nb.carray(_voidptr(block.ctypes.data + 4 * offset), (rows, cols), np.int32)
-
-
-@nb.njit(cache=True)
-def _unmanaged_f1(block, offset, size):
-    """(size,) float64 view of block[offset:] without a meminfo (see `_unmanaged_f`)."""
-    return nb.carray(_voidptr(block.ctypes.data + 8 * offset), (size,), np.float64)
-
-
-@nb.njit(cache=True)
-def _unmanaged_i1(block, offset, size):
-    """(size,) int32 view of block[offset:] without a meminfo (see `_unmanaged_f`)."""
-    return nb.carray(_voidptr(block.ctypes.data + 4 * offset), (size,), np.int32)
-
-
 @nb.njit(cache=True)
 def _sample(x_half, ref_half, i, xs, rs):
     """xs, rs = x_half[i], ref_half[i] by element (no view, so no reference count)."""
@@ -324,7 +282,7 @@ def lc_plan_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, n_noise, work_
     nr = ref_half.shape[1]
     np_ = p.shape[0]
     # Every array the per-step helpers take is a view of one float block and one int32 block
-    # without a meminfo (`_unmanaged_f`): a compiled call increments and decrements the
+    # without a meminfo (`stages/scratch.py`): a compiled call increments and decrements the
     # reference count of each managed array it is passed (two atomic operations each), and the
     # helpers take ~100 arrays per step -- measured a third of the quadrotor LC's time. `fblock`
     # and `iblock` stay alive for the whole kernel. The parameters, P and the nominal samples are

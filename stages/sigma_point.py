@@ -80,6 +80,7 @@ from numba.extending import overload
 from .lc import LCResult
 from .models import VehicleModel, model_eval, model_tag
 from .nominal import NominalResult
+from .scratch import pad, unmanaged_f, unmanaged_f1, unmanaged_f3, unmanaged_l1
 
 # tag of the built-in 1-state test model x' = -a x - b x^3 + c n (the Gaussian-closure oracle)
 SCALAR_CUBIC = model_tag(-1)
@@ -426,45 +427,80 @@ def sp_plan_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, nl, b_state, tol
     n = m0.shape[0]
     K = (ref_half.shape[0] - 1) // 2
     nq = n_noise
-    m = m0.copy()
-    P = P0.copy()
+    nd = nl.shape[0]
+    nr = ref_half.shape[1]
+    npar = p.shape[0]
+    # Scratch, state, parameters, the sigma-point state indices and the reference samples are
+    # views of one block without a meminfo (`stages/scratch.py`): each step passes ~20 arrays to
+    # each of 3 moment evaluations and 8 to each of their ~40 Jacobian calls, and a managed array
+    # costs two atomic reference-count updates per call.
+    nn = pad(n * n)
+    fblock = np.empty(22 * nn + 12 * pad(n) + 2 * pad(nd * nd) + pad(nd) + pad((2 * nd + 1) * n * nq)
+                      + 3 * pad(n * nq) + pad(nq) + pad(work_rows * work_cols) + 3 * pad(nr) + pad(npar))
+    lblock = np.empty(pad(nd) + pad(n) + pad(nd), np.int64)
+    o = 0
+    P = unmanaged_f(fblock, o, n, n)
+    Ps = unmanaged_f(fblock, o + nn, n, n)
+    A1 = unmanaged_f(fblock, o + 2 * nn, n, n)
+    A2 = unmanaged_f(fblock, o + 3 * nn, n, n)
+    A3 = unmanaged_f(fblock, o + 4 * nn, n, n)
+    Q1 = unmanaged_f(fblock, o + 5 * nn, n, n)
+    Q2 = unmanaged_f(fblock, o + 6 * nn, n, n)
+    Q3 = unmanaged_f(fblock, o + 7 * nn, n, n)
+    A = unmanaged_f(fblock, o + 8 * nn, n, n)
+    K2 = unmanaged_f(fblock, o + 9 * nn, n, n)
+    K3 = unmanaged_f(fblock, o + 10 * nn, n, n)
+    T = unmanaged_f(fblock, o + 11 * nn, n, n)
+    Phi = unmanaged_f(fblock, o + 12 * nn, n, n)
+    Psi = unmanaged_f(fblock, o + 13 * nn, n, n)
+    M = unmanaged_f(fblock, o + 14 * nn, n, n)
+    Pn = unmanaged_f(fblock, o + 15 * nn, n, n)
+    o += 22 * nn
+    m = unmanaged_f1(fblock, o, n)
+    ms = unmanaged_f1(fblock, o + pad(n), n)
+    f1 = unmanaged_f1(fblock, o + 2 * pad(n), n)
+    f2 = unmanaged_f1(fblock, o + 3 * pad(n), n)
+    f3 = unmanaged_f1(fblock, o + 4 * pad(n), n)
+    X = unmanaged_f1(fblock, o + 5 * pad(n), n)
+    xdot = unmanaged_f1(fblock, o + 6 * pad(n), n)
+    o += 12 * pad(n)
+    Pz = unmanaged_f(fblock, o, nd, nd)
+    S = unmanaged_f(fblock, o + pad(nd * nd), nd, nd)
+    o += 2 * pad(nd * nd)
+    d = unmanaged_f1(fblock, o, nd)
+    o += pad(nd)
+    Bs = unmanaged_f3(fblock, o, 2 * nd + 1, n, nq)
+    o += pad((2 * nd + 1) * n * nq)
+    Bbar = unmanaged_f(fblock, o, n, nq)
+    Bn = unmanaged_f(fblock, o + pad(n * nq), n, nq)
+    o += 3 * pad(n * nq)
+    zero_n = unmanaged_f1(fblock, o, nq)
+    o += pad(nq)
+    work = unmanaged_f(fblock, o, work_rows, work_cols)
+    o += pad(work_rows * work_cols)
+    r0 = unmanaged_f1(fblock, o, nr)
+    r1 = unmanaged_f1(fblock, o + pad(nr), nr)
+    r2 = unmanaged_f1(fblock, o + 2 * pad(nr), nr)
+    o += 3 * pad(nr)
+    pu = unmanaged_f1(fblock, o, npar)
+    perm = unmanaged_l1(lblock, 0, nd)
+    rows = unmanaged_l1(lblock, pad(nd), n)
+    nlu = unmanaged_l1(lblock, pad(nd) + pad(n), nd)
+    for i in range(nd):
+        nlu[i] = nl[i]
+    for i in range(npar):
+        pu[i] = p[i]
+    for i in range(nq):
+        zero_n[i] = 0.0
+    for i in range(n):
+        m[i] = m0[i]
+        for j in range(n):
+            P[i, j] = P0[i, j]
     for i in range(n):
         for j in range(i + 1, n):
             v = 0.5 * (P[i, j] + P[j, i])
             P[i, j] = v
             P[j, i] = v
-    ms = np.empty(n)
-    Ps = np.empty((n, n))
-    f1 = np.empty(n)
-    f2 = np.empty(n)
-    f3 = np.empty(n)
-    A1 = np.empty((n, n))
-    A2 = np.empty((n, n))
-    A3 = np.empty((n, n))
-    Q1 = np.empty((n, n))
-    Q2 = np.empty((n, n))
-    Q3 = np.empty((n, n))
-    nd = nl.shape[0]
-    Pz = np.empty((nd, nd))
-    S = np.empty((nd, nd))
-    d = np.empty(nd)
-    perm = np.empty(nd, np.int64)
-    Bs = np.empty((2 * nd + 1, n, nq))
-    Bbar = np.empty((n, nq))
-    rows = np.empty(n, np.int64)
-    X = np.empty(n)
-    xdot = np.empty(n)
-    A = np.empty((n, n))
-    Bn = np.empty((n, nq))
-    zero_n = np.zeros(nq)
-    work = np.empty((work_rows, work_cols))
-    K2 = np.empty((n, n))
-    K3 = np.empty((n, n))
-    T = np.empty((n, n))
-    Phi = np.empty((n, n))
-    Psi = np.empty((n, n))
-    M = np.empty((n, n))
-    Pn = np.empty((n, n))
     for k in range(K + 1):
         for i in range(n):
             m_out[k, i] = m[i]
@@ -476,22 +512,23 @@ def sp_plan_kernel(model_id, m0, ref_half, p, P0, h, s, w0, wi, nl, b_state, tol
                     P_out[k, a, b] = P[pos_idx[a], pos_idx[b]]
         if k == K:
             break
-        r0 = ref_half[2 * k]
-        r1 = ref_half[2 * k + 1]
-        r2 = ref_half[2 * k + 2]
+        for j in range(nr):  # by element: no view, so no reference count
+            r0[j] = ref_half[2 * k, j]
+            r1[j] = ref_half[2 * k + 1, j]
+            r2[j] = ref_half[2 * k + 2, j]
         # Kutta's third-order stages of the joint (m, P) system at t, t + h/2, t + h
-        _moments(model_id, m, P, r0, p, s, w0, wi, nl, b_state, tol, f1, A1, Q1, Pz, S, d, perm, X, xdot, A, Bn,
+        _moments(model_id, m, P, r0, pu, s, w0, wi, nlu, b_state, tol, f1, A1, Q1, Pz, S, d, perm, X, xdot, A, Bn,
                  zero_n, work, rows, Bs, Bbar)
         for i in range(n):
             ms[i] = m[i] + 0.5 * h * f1[i]
         _lyap_stage(A1, Q1, P, P, 0.5, h, T, Ps)
-        _moments(model_id, ms, Ps, r1, p, s, w0, wi, nl, b_state, tol, f2, A2, Q2, Pz, S, d, perm, X, xdot, A, Bn,
+        _moments(model_id, ms, Ps, r1, pu, s, w0, wi, nlu, b_state, tol, f2, A2, Q2, Pz, S, d, perm, X, xdot, A, Bn,
                  zero_n, work, rows, Bs, Bbar)
         for i in range(n):
             ms[i] = m[i] - h * f1[i] + 2.0 * h * f2[i]
         _lyap_stage(A1, Q1, P, P, -1.0, h, T, Pn)
         _lyap_stage(A2, Q2, Ps, Pn, 2.0, h, T, M)
-        _moments(model_id, ms, M, r2, p, s, w0, wi, nl, b_state, tol, f3, A3, Q3, Pz, S, d, perm, X, xdot, A, Bn,
+        _moments(model_id, ms, M, r2, pu, s, w0, wi, nlu, b_state, tol, f3, A3, Q3, Pz, S, d, perm, X, xdot, A, Bn,
                  zero_n, work, rows, Bs, Bbar)
         for i in range(n):
             m[i] += h / 6.0 * (f1[i] + 4.0 * f2[i] + f3[i])
