@@ -4,6 +4,7 @@ SIGTERM raises `Terminated` and SIGINT KeyboardInterrupt from the first instruct
 signal during the ~1 s of importing numba/scipy exits 130 with one line like one during a run.
 """
 
+import os
 import signal
 import sys
 
@@ -27,8 +28,14 @@ def main(argv=None) -> None:
 
         code = cli_main(argv)
     except (KeyboardInterrupt, Terminated):
+        # the run's own cleanup (staged outputs discarded) has run while the exception unwound;
+        # leave without the interpreter's finalization: an interrupt that landed inside an import
+        # leaves CPython's "unhandled KeyboardInterrupt" flag set, and at exit it then re-kills
+        # itself with SIGINT (exit status -2 instead of 130) though the exception was handled
         sys.stderr.write(INTERRUPTED + "\n")
-        code = 130
+        sys.stderr.flush()
+        sys.stdout.flush()
+        os._exit(130)
     sys.exit(code)
 
 
