@@ -349,12 +349,16 @@ def test_scene_of_real_replanned_run(replan_run, server):
         crit = app.view.critical
         assert crit is not None and crit["clearance"] < 0
         assert "UNSAFE" in app.story_md.content and crit["name"] in app.story_md.content
-        # the declared tube: every drawn ellipsoid in one of two batched meshes, the violating ones vermillion
+        # the declared tube: its clear stretches as translucent envelopes (one per run of clear
+        # samples), every violating ellipsoid in one opaque batched mesh, vermillion
         tube_nodes = app.layers["tube"].per_plan["declared"]
         idx, _, _ = _tube_instances(run.tube, 1e-3)
-        assert sum(_instances(n) for n in tube_nodes) == len(idx)
         red = [n for n in tube_nodes if n.name.endswith("/violating")]
-        assert red and _instances(red[0]) == int(run.tube.violating[idx].sum())
+        assert len(red) == 1 and _instances(red[0]) == int(run.tube.violating.sum()) > 0
+        clear = [n for n in tube_nodes if "/clear_" in n.name]
+        assert len(clear) == len(geo.runs(~run.tube.violating)) >= 1
+        assert all(n.opacity == 0.25 and n.side == "front" for n in clear)
+        assert len(tube_nodes) == len(clear) + 1
         # per-instance colours bypass three.js's sRGB conversion: sent linear, shown as vermillion
         assert tuple(np.asarray(red[0].batched_colors).reshape(-1, 3)[0]) == _linear_rgb(VIOLATING)
         assert _linear_rgb((255, 255, 255)) == (255, 255, 255) and _linear_rgb((213, 94, 0)) == (170, 29, 0)
@@ -745,6 +749,43 @@ def test_far_mesh_triangle_budget():
     finally:
         A.FAR_WALL_TRIANGLES, A.FAR_TRIANGLES = old
         server.stop()
+
+
+def test_tube_envelope():
+    """The swept envelope is a closed, outward-facing surface whose ring at each centre is the
+    ellipsoid's outline seen along the path (support function checked against scipy's rotation)."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(3)
+    n, sides = 40, 12
+    t = np.linspace(0.0, 6.0, n)
+    c = np.column_stack([5.0 * t, 3.0 * np.sin(t), 40.0 + 0.5 * t])
+    axes = 0.3 + np.abs(rng.normal(1.0, 0.3, (n, 3)))
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    v, f = geo.tube_envelope(c, axes, q, sides=sides)
+    assert v.shape == (n * sides + 2, 3) and f.shape == (2 * (n - 1) * sides + 2 * sides, 3)
+    edges = {tuple(e) for e in np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])}
+    assert len(edges) == 3 * len(f) and all((b, a) in edges for a, b in edges)  # closed, consistent
+    tri = v[f].astype(float)
+    assert np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() > 0  # outward
+    R = Rotation.from_quat(q, scalar_first=True).as_matrix()
+    tan = np.gradient(c, axis=0)
+    tan /= np.linalg.norm(tan, axis=1, keepdims=True)
+    rings = v[: n * sides].reshape(n, sides, 3).astype(float) - c[:, None, :]
+    for k in range(n):
+        assert np.allclose(rings[k] @ tan[k], 0.0, atol=1e-4)  # in the plane normal to the path
+        cov = R[k] @ np.diag(axes[k] ** 2) @ R[k].T
+        for _ in range(5):
+            w = rng.normal(size=3)
+            w -= tan[k] * (w @ tan[k])
+            w /= np.linalg.norm(w)
+            h = math.sqrt(w @ cov @ w)  # the ellipsoid's extent along w
+            reach = np.max(rings[k] @ w)
+            assert h * math.cos(math.pi / sides) - 1e-4 <= reach <= h + 1e-4
+    assert geo.tube_envelope(c[:1], axes[:1], q[:1])[1].shape == (0, 3)
+    assert geo.runs(np.array([1, 1, 0, 1, 0, 0, 1], bool)) == [(0, 2), (3, 4), (6, 7)]
+    assert geo.runs(np.zeros(3, bool)) == []
 
 
 def test_mesh_and_line_helpers():

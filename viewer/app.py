@@ -56,15 +56,20 @@ SPEEDS = ("0.25x", "0.5x", "1x", "2x", "4x", "8x", "16x")
 # icosahedron when the default-visible tubes would exceed TUBE_TRIANGLE_BUDGET.
 MAX_TUBE_INSTANCES = 250
 TUBE_TRIANGLE_BUDGET = 20_000
+TUBE_SIDES = 12  # ring vertices of the tube's swept envelope
 # Fat-line segments are the costliest primitive in software WebGL (27k segments: ~2 fps); long
 # polylines are strided to these budgets (endpoints kept).
 MAX_LINE_SEGMENTS = 3000
 # Lighting: viser's default is an HDRI environment map (PMREM-filtered on the client) plus a
 # directional light with three shadow cascades, i.e. three extra scene passes per frame. Neither
 # adds anything to flat-shaded prisms, and in software WebGL they dominate the frame; "light" is
-# viser's two directional lights without shadows plus an ambient term. SUTM_VIEWER_LIGHTING=viser
-# restores viser's default (for comparisons).
-LIGHTING = os.environ.get("SUTM_VIEWER_LIGHTING", "light")
+# viser's two directional lights without shadows plus an ambient term. Every light is evaluated
+# for every shaded pixel, and viser's second light shines from below (on bottom faces nobody
+# sees), so "sun" keeps only viser's main light (same direction and intensity, SUN_DIRECTION
+# in the z-up world) plus the ambient term: the same look for half the per-pixel lighting.
+# SUTM_VIEWER_LIGHTING=light (viser's two lights) or viser (its default) for comparisons.
+LIGHTING = os.environ.get("SUTM_VIEWER_LIGHTING", "sun")
+SUN_DIRECTION = (-0.2, 0.2, 1.0)  # towards the light; viser's default key light, z up
 SLOW_HZ = 4.0  # time read-out, slider and marker size during playback (full rate when paused)
 PLOT_HZ = 2.0  # the σ(t) cursor during playback: each move re-sends and redraws the whole plot
 MAX_SAMPLE_SEGMENTS = 6000
@@ -193,15 +198,18 @@ class ViewerApp:
         box = story_box(run, self.views[0])
         framed = span if box is None else min(span, 2.0 * float(np.linalg.norm(box[1] - box[0])))
         self.marker_radius = max(0.4, 0.01 * framed)
-        n_inst = sum(min(len(tb), MAX_TUBE_INSTANCES) for tb in (run.tube, run.tube_final) if tb is not None)
+        n_inst = sum(int(tb.violating.sum()) for tb in (run.tube, run.tube_final) if tb is not None)  # ellipsoids drawn
         self._unit_sphere = geo.icosphere(1 if n_inst * 80 <= TUBE_TRIANGLE_BUDGET else 0)
 
         t0 = time.perf_counter()
         self.scene.set_up_direction("+z")
         if LIGHTING != "viser":
             self.scene.configure_environment_map(None)
-            self.scene.configure_default_lights(enabled=True, cast_shadow=False)
+            self.scene.configure_default_lights(enabled=LIGHTING == "light", cast_shadow=False)
             self.scene.add_light_ambient("/light/ambient", intensity=1.2)
+            if LIGHTING == "sun":
+                self.scene.add_light_directional("/light/sun", intensity=3.0,
+                                                 position=tuple(1000.0 * np.asarray(SUN_DIRECTION)))
         self.gui.configure_theme(control_width="medium", show_logo=False, show_share_button=False,
                                  brand_color=(0, 114, 178))
         self.gui.main_panel.dock_right()
@@ -494,25 +502,42 @@ class ViewerApp:
         return self._segments(name, seg, color, thickness)
 
     def _tube_nodes(self, name: str, tube: Tube, color) -> list:
-        """The tube as two batched meshes (clear, violating), one colour and opacity each.
+        """The tube: its clear stretches as swept envelopes (`geo.tube_envelope`, one translucent
+        surface each), its violating ellipsoids as one opaque batched mesh.
 
-        Per-instance opacities make three.js render batched meshes at well under 1 fps in
-        software WebGL (measured: 900 instances 0.3 fps vs 24 fps with one opacity), so
-        violating ellipsoids go into their own mesh instead.
+        Hundreds of overlapping translucent ellipsoids blend each pixel many times over: in
+        software WebGL that overdraw was the largest share of a playback frame. An envelope is
+        drawn front side only, so a pixel blends about once. The violating ellipsoids stay
+        ellipsoids (they are what the story points at); one colour per batched mesh, since
+        per-instance opacities make three.js render them at well under 1 fps in software WebGL.
+        Each clear stretch reaches one sample into the violating ones next to it (no gap).
         """
-        idx, scales, quats = _tube_instances(tube, min_scale=1e-3)
-        v, f = self._unit_sphere
+        ok = np.all(np.isfinite(tube.center), axis=1) & np.all(np.isfinite(tube.semi_axes), axis=1) \
+            & np.all(np.isfinite(tube.quat_wxyz), axis=1) & np.all(tube.semi_axes > 0, axis=1)
         nodes = []
-        for kind, sel, rgb, opacity in (("clear", ~tube.violating[idx], color, 0.25),
-                                        ("violating", tube.violating[idx], VIOLATING, 1.0)):
-            if not np.any(sel):
+        n = len(tube)
+        for a, b in geo.runs(ok & ~tube.violating):
+            a, b = max(0, a - 1), min(n, b + 1)
+            while a < b and not ok[a]:
+                a += 1
+            while b > a and not ok[b - 1]:
+                b -= 1
+            if b - a < 2:
                 continue
+            v, f = geo.tube_envelope(tube.center[a:b], np.maximum(tube.semi_axes[a:b], 1e-3), tube.quat_wxyz[a:b],
+                                     sides=TUBE_SIDES)
+            nodes.append(self.scene.add_mesh_simple(
+                f"{name}/clear_{len(nodes)}", v, f, color=color, opacity=0.25, flat_shading=True, material=MATERIAL,
+                side="front", cast_shadow=False, receive_shadow=False))
+        idx, scales, quats = _tube_instances(tube, min_scale=1e-3)
+        sel = tube.violating[idx]
+        if np.any(sel):
+            v, f = self._unit_sphere
             nodes.append(self.scene.add_batched_meshes_simple(
-                f"{name}/{kind}", v, f, batched_wxyzs=quats[sel].astype(np.float32),
+                f"{name}/violating", v, f, batched_wxyzs=quats[sel].astype(np.float32),
                 batched_positions=tube.center[idx][sel].astype(np.float32),
-                batched_scales=scales[sel].astype(np.float32), batched_colors=_linear_rgb(rgb), opacity=opacity,
-                lod="off",
-                material=MATERIAL, cast_shadow=False, receive_shadow=False))
+                batched_scales=scales[sel].astype(np.float32), batched_colors=_linear_rgb(VIOLATING), opacity=1.0,
+                lod="off", material=MATERIAL, cast_shadow=False, receive_shadow=False))
         return nodes
 
     # ---------------------------------------------------------------- plans
@@ -1036,7 +1061,7 @@ def serve_app(mcap_path: str | Path, host: str = "127.0.0.1", port: int = 8080,
     server = viser.ViserServer(host=host, port=port, label=f"sutm · {run.name}", verbose=verbose)
     if LIGHTING != "viser":  # in the state every tab receives first, before its own view's messages
         server.scene.configure_environment_map(None)
-        server.scene.configure_default_lights(enabled=True, cast_shadow=False)
+        server.scene.configure_default_lights(enabled=LIGHTING == "light", cast_shadow=False)
     try:
         service = ViewerService(server, run)
     except BaseException:

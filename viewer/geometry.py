@@ -260,3 +260,80 @@ def grid_segments(center, size, cell: float, section_every: int, z: float, cell_
             segs.append([[a[0], a[1], z], [b[0], b[1], z]])
             cols.append([section_rgb if k % section_every == 0 else cell_rgb] * 2)
     return np.asarray(segs, np.float32).reshape(-1, 2, 3), np.asarray(cols, np.uint8).reshape(-1, 2, 3)
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (N, 3, 3) of unit quaternions (N, 4) in (w, x, y, z) order."""
+    q = np.asarray(q, float)
+    q = q / np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-12)
+    w, x, y, z = q.T
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], axis=1)
+
+
+def tube_envelope(center: np.ndarray, semi_axes: np.ndarray, quat_wxyz: np.ndarray,
+                  sides: int = 12) -> tuple[np.ndarray, np.ndarray]:
+    """One closed surface around a run of ellipsoids (centres (N, 3) [m] along a path, semi-axes
+    (N, 3) [m] in the body frame, body-to-world rotations (N, 4) wxyz): at each centre, a ring that
+    is the ellipsoid's outline projected on the plane normal to the path (the boundary of the
+    ellipsoid's shadow along the path, so the surface contains each ellipsoid's section there),
+    consecutive rings joined, the two ends closed by cones reaching the end ellipsoids' extent
+    along the path. Outward-facing triangles (counter-clockwise seen from outside), so drawn
+    front side only it covers each pixel about once, where N overlapping ellipsoids cover it up to
+    N times. Returns (vertices (V, 3) float32, faces (F, 3) uint32); empty for N < 2."""
+    c = np.asarray(center, float)
+    n = len(c)
+    if n < 2:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint32)
+    R = quat_to_matrix(quat_wxyz)
+    a2 = np.asarray(semi_axes, float) ** 2
+    cov = np.einsum("nij,nj,nkj->nik", R, a2, R)  # shape matrices: x^T cov^-1 x <= 1
+    tan = np.gradient(c, axis=0)
+    norm = np.linalg.norm(tan, axis=1)
+    for k in range(n):  # a vehicle hovering in place: keep the previous direction
+        if norm[k] < 1e-9:
+            tan[k] = tan[k - 1] if k else np.array([1.0, 0.0, 0.0])
+            norm[k] = np.linalg.norm(tan[k])
+    tan /= norm[:, None]
+    # ring frames by parallel transport (no twist between consecutive rings)
+    u = np.zeros((n, 3))
+    ref = np.array([0.0, 0.0, 1.0]) if abs(tan[0, 2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    prev = ref - tan[0] * (ref @ tan[0])
+    for k in range(n):
+        w = prev - tan[k] * (prev @ tan[k])
+        if np.linalg.norm(w) < 1e-6:
+            w = np.cross(tan[k], [1.0, 0.0, 0.0] if abs(tan[k, 0]) < 0.9 else [0.0, 1.0, 0.0])
+        u[k] = prev = w / np.linalg.norm(w)
+    v = np.cross(tan, u)
+    B = np.stack([u, v], axis=2)                         # (n, 3, 2)
+    S = np.einsum("nji,njk,nkl->nil", B, cov, B)         # projected outline, 2x2
+    lam, V = np.linalg.eigh(S)
+    E = np.einsum("nij,nj,nkj->nik", V, np.sqrt(np.maximum(lam, 0.0)), V)
+    th = 2 * np.pi * np.arange(sides) / sides
+    circle = np.stack([np.cos(th), np.sin(th)])          # (2, sides)
+    rings = c[:, None, :] + np.einsum("nij,njk,ks->nsi", B, E, circle)
+    reach = np.sqrt(np.einsum("ni,nij,nj->n", tan, cov, tan))  # extent along the path
+    tips = np.stack([c[0] - reach[0] * tan[0], c[-1] + reach[-1] * tan[-1]])
+    verts = np.concatenate([rings.reshape(-1, 3), tips])
+    k = np.arange(n - 1)[:, None] * sides
+    j = np.arange(sides)[None, :]
+    a, b = k + j, k + (j + 1) % sides                    # ring k
+    a2_, b2_ = a + sides, b + sides                      # ring k + 1
+    # (u, v, tan) is right-handed and the ring runs counter-clockwise about tan: this order
+    # faces outward
+    side = np.concatenate([np.stack([a, b, b2_], -1).reshape(-1, 3), np.stack([a, b2_, a2_], -1).reshape(-1, 3)])
+    t0, t1 = n * sides, n * sides + 1
+    first = np.stack([np.full(sides, t0), (j[0] + 1) % sides, j[0]], -1)
+    last = np.stack([np.full(sides, t1), (n - 1) * sides + j[0], (n - 1) * sides + (j[0] + 1) % sides], -1)
+    faces = np.concatenate([side, first, last])
+    return verts.astype(np.float32), faces.astype(np.uint32)
+
+
+def runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """Maximal runs [start, stop) of True in a boolean array."""
+    m = np.concatenate([[False], np.asarray(mask, bool), [False]])
+    d = np.flatnonzero(np.diff(m.astype(np.int8)))
+    return list(zip(d[::2].tolist(), d[1::2].tolist()))
+
