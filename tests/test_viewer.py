@@ -708,6 +708,9 @@ def test_large_city_level_of_detail(tmp_path):
                 counts[side] = nodes - labels
                 # the camera and marker sizes follow the flight, not the whole city
                 assert app.marker_radius < 15.0
+                # the tube envelopes stay within their ring budget however long the flight
+                env = [n for ns in app.layers["tube"].per_plan.values() for n in ns if "/clear_" in n.name]
+                assert env and all(len(np.asarray(n.faces)) <= 2 * A.TUBE_SIDES * (A.MAX_TUBE_RINGS + 2) for n in env)
                 # a click on a far building's roof picks it
                 k = len(run.obstacles) - 1
                 o = run.obstacles[k]

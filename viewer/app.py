@@ -57,6 +57,7 @@ SPEEDS = ("0.25x", "0.5x", "1x", "2x", "4x", "8x", "16x")
 MAX_TUBE_INSTANCES = 250
 TUBE_TRIANGLE_BUDGET = 20_000
 TUBE_SIDES = 12  # ring vertices of the tube's swept envelope
+MAX_TUBE_RINGS = 400  # rings per tube envelope (strided beyond: a 9,901-sample tube is 237k triangles)
 # Fat-line segments are the costliest primitive in software WebGL (27k segments: ~2 fps); long
 # polylines are strided to these budgets (endpoints kept).
 MAX_LINE_SEGMENTS = 3000
@@ -510,12 +511,14 @@ class ViewerApp:
         drawn front side only, so a pixel blends about once. The violating ellipsoids stay
         ellipsoids (they are what the story points at); one colour per batched mesh, since
         per-instance opacities make three.js render them at well under 1 fps in software WebGL.
-        Each clear stretch reaches one sample into the violating ones next to it (no gap).
+        Each clear stretch reaches one sample into the violating ones next to it (no gap); rings
+        strided to MAX_TUBE_RINGS per tube.
         """
         ok = np.all(np.isfinite(tube.center), axis=1) & np.all(np.isfinite(tube.semi_axes), axis=1) \
             & np.all(np.isfinite(tube.quat_wxyz), axis=1) & np.all(tube.semi_axes > 0, axis=1)
         nodes = []
         n = len(tube)
+        stride = max(1, int(math.ceil(n / MAX_TUBE_RINGS)))
         for a, b in geo.runs(ok & ~tube.violating):
             a, b = max(0, a - 1), min(n, b + 1)
             while a < b and not ok[a]:
@@ -524,7 +527,8 @@ class ViewerApp:
                 b -= 1
             if b - a < 2:
                 continue
-            v, f = geo.tube_envelope(tube.center[a:b], np.maximum(tube.semi_axes[a:b], 1e-3), tube.quat_wxyz[a:b],
+            k = a + geo.stride_index(b - a, stride)
+            v, f = geo.tube_envelope(tube.center[k], np.maximum(tube.semi_axes[k], 1e-3), tube.quat_wxyz[k],
                                      sides=TUBE_SIDES)
             nodes.append(self.scene.add_mesh_simple(
                 f"{name}/clear_{len(nodes)}", v, f, color=color, opacity=0.25, flat_shading=True, material=MATERIAL,
