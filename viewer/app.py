@@ -15,8 +15,8 @@ changes scene, tint and panel together. Click a building for its figures. Colour
 
 Scene (z up): ground grid, buildings, per outer planner iteration the buffered footprints, the
 RRT tree (off by default) and the best path; desired and nominal trajectories of the plan shown;
-kept Monte Carlo samples (off by default); the β-ellipsoid tube (batched meshes of a low-poly
-unit icosphere; violating ellipsoids in their own mesh); start and goal; the vehicle, kept at a
+kept Monte Carlo samples (off by default); the β-ellipsoid tube (its clear stretches as translucent
+swept envelopes, its violating ellipsoids as one opaque batched mesh of a low-poly icosphere); start and goal; the vehicle, kept at a
 constant size on screen, with its current ellipsoid.
 """
 
