@@ -22,8 +22,7 @@ import numba as nb
 import numpy as np
 
 from .models import VehicleModel, model_eval
-from .scratch import pad as _pad, unmanaged_f as _unmanaged_f, unmanaged_f1 as _unmanaged_f1
-from .scratch import unmanaged_i as _unmanaged_i, unmanaged_i1 as _unmanaged_i1
+from .scratch import pad as _pad, unmanaged
 from .nominal import NominalResult
 
 # Cholesky factor L (lower) of the Gram matrix W = [[4, 2, -1], [2, 16, 2], [-1, 2, 4]] / 30 of the
@@ -293,41 +292,41 @@ def lc_plan_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, n_noise, work_
                       + 3 * _pad(n) + 2 * _pad(nr) + _pad(m) + _pad(np_))
     iblock = np.empty(4 * nn + 4 * _pad(n), dtype=np.int32)
     fo = 0
-    P = _unmanaged_f(fblock, fo, n, n)
-    A0 = _unmanaged_f(fblock, fo + nn, n, n)
-    A1 = _unmanaged_f(fblock, fo + 2 * nn, n, n)
-    A2 = _unmanaged_f(fblock, fo + 3 * nn, n, n)
-    Phi = _unmanaged_f(fblock, fo + 4 * nn, n, n)
-    Phi1 = _unmanaged_f(fblock, fo + 5 * nn, n, n)
-    Phi2 = _unmanaged_f(fblock, fo + 6 * nn, n, n)
-    Kb = _unmanaged_f(fblock, fo + 7 * nn, n, n)
-    T = _unmanaged_f(fblock, fo + 8 * nn, n, n)
-    M = _unmanaged_f(fblock, fo + 9 * nn, n, n)
-    Aq = _unmanaged_f(fblock, fo + 10 * nn, n, n)
-    Q = _unmanaged_f(fblock, fo + 11 * nn, n, n)
+    P = unmanaged(fblock, fo, (n, n))
+    A0 = unmanaged(fblock, fo + nn, (n, n))
+    A1 = unmanaged(fblock, fo + 2 * nn, (n, n))
+    A2 = unmanaged(fblock, fo + 3 * nn, (n, n))
+    Phi = unmanaged(fblock, fo + 4 * nn, (n, n))
+    Phi1 = unmanaged(fblock, fo + 5 * nn, (n, n))
+    Phi2 = unmanaged(fblock, fo + 6 * nn, (n, n))
+    Kb = unmanaged(fblock, fo + 7 * nn, (n, n))
+    T = unmanaged(fblock, fo + 8 * nn, (n, n))
+    M = unmanaged(fblock, fo + 9 * nn, (n, n))
+    Aq = unmanaged(fblock, fo + 10 * nn, (n, n))
+    Q = unmanaged(fblock, fo + 11 * nn, (n, n))
     fo += 12 * nn
-    B0 = _unmanaged_f(fblock, fo, n, m)
-    B1 = _unmanaged_f(fblock, fo + nm, n, m)
-    B2 = _unmanaged_f(fblock, fo + 2 * nm, n, m)
-    G0 = _unmanaged_f(fblock, fo + 3 * nm, n, m)
-    G1 = _unmanaged_f(fblock, fo + 4 * nm, n, m)
-    Z = _unmanaged_f(fblock, fo + 5 * nm, n, m)
-    L1 = _unmanaged_f(fblock, fo + 6 * nm, n, m)
+    B0 = unmanaged(fblock, fo, (n, m))
+    B1 = unmanaged(fblock, fo + nm, (n, m))
+    B2 = unmanaged(fblock, fo + 2 * nm, (n, m))
+    G0 = unmanaged(fblock, fo + 3 * nm, (n, m))
+    G1 = unmanaged(fblock, fo + 4 * nm, (n, m))
+    Z = unmanaged(fblock, fo + 5 * nm, (n, m))
+    L1 = unmanaged(fblock, fo + 6 * nm, (n, m))
     fo += 7 * nm
-    FT = _unmanaged_f(fblock, fo, 3 * m, n)
+    FT = unmanaged(fblock, fo, (3 * m, n))
     fo += _pad(3 * m * n)
-    work = _unmanaged_f(fblock, fo, work_rows, work_cols)
+    work = unmanaged(fblock, fo, (work_rows, work_cols))
     fo += _pad(work_rows * work_cols)
-    xdot = _unmanaged_f1(fblock, fo, n)
-    xs1 = _unmanaged_f1(fblock, fo + _pad(n), n)
-    xs2 = _unmanaged_f1(fblock, fo + 2 * _pad(n), n)
+    xdot = unmanaged(fblock, fo, (n,))
+    xs1 = unmanaged(fblock, fo + _pad(n), (n,))
+    xs2 = unmanaged(fblock, fo + 2 * _pad(n), (n,))
     fo += 3 * _pad(n)
-    rs1 = _unmanaged_f1(fblock, fo, nr)
-    rs2 = _unmanaged_f1(fblock, fo + _pad(nr), nr)
+    rs1 = unmanaged(fblock, fo, (nr,))
+    rs2 = unmanaged(fblock, fo + _pad(nr), (nr,))
     fo += 2 * _pad(nr)
-    zero_n = _unmanaged_f1(fblock, fo, m)
+    zero_n = unmanaged(fblock, fo, (m,))
     fo += _pad(m)
-    pu = _unmanaged_f1(fblock, fo, np_)
+    pu = unmanaged(fblock, fo, (np_,))
     for i in range(m):
         zero_n[i] = 0.0
     for i in range(np_):
@@ -335,14 +334,14 @@ def lc_plan_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, n_noise, work_
     for i in range(n):
         for j in range(n):
             P[i, j] = P0[i, j]
-    c0 = _unmanaged_i(iblock, 0, n, n)
-    c1 = _unmanaged_i(iblock, nn, n, n)
-    c2 = _unmanaged_i(iblock, 2 * nn, n, n)
-    cq = _unmanaged_i(iblock, 3 * nn, n, n)
-    n0 = _unmanaged_i1(iblock, 4 * nn, n)
-    n1 = _unmanaged_i1(iblock, 4 * nn + _pad(n), n)
-    n2 = _unmanaged_i1(iblock, 4 * nn + 2 * _pad(n), n)
-    nq = _unmanaged_i1(iblock, 4 * nn + 3 * _pad(n), n)
+    c0 = unmanaged(iblock, 0, (n, n))
+    c1 = unmanaged(iblock, nn, (n, n))
+    c2 = unmanaged(iblock, 2 * nn, (n, n))
+    cq = unmanaged(iblock, 3 * nn, (n, n))
+    n0 = unmanaged(iblock, 4 * nn, (n,))
+    n1 = unmanaged(iblock, 4 * nn + _pad(n), (n,))
+    n2 = unmanaged(iblock, 4 * nn + 2 * _pad(n), (n,))
+    nq = unmanaged(iblock, 4 * nn + 3 * _pad(n), (n,))
     _sample(x_half, ref_half, 0, xs2, rs2)
     r0 = _linearize_at(model_id, xs2, rs2, pu, A0, B0, c0, n0, xdot, zero_n, work)
     for k in range(K + 1):

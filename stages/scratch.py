@@ -34,36 +34,7 @@ def pad(size):
 
 
 @nb.njit(cache=True)
-def unmanaged_f(block, offset, rows, cols):
-    """(rows, cols) float64 view of the float64 block at element `offset`, without a meminfo."""
-    return nb.carray(_voidptr(block.ctypes.data + 8 * offset), (rows, cols), np.float64)
-
-
-@nb.njit(cache=True)
-def unmanaged_f1(block, offset, size):
-    """(size,) float64 view of the float64 block at element `offset`, without a meminfo."""
-    return nb.carray(_voidptr(block.ctypes.data + 8 * offset), (size,), np.float64)
-
-
-@nb.njit(cache=True)
-def unmanaged_f3(block, offset, d0, d1, d2):
-    """(d0, d1, d2) float64 view of the float64 block at element `offset`, without a meminfo."""
-    return nb.carray(_voidptr(block.ctypes.data + 8 * offset), (d0, d1, d2), np.float64)
-
-
-@nb.njit(cache=True)
-def unmanaged_i(block, offset, rows, cols):
-    """(rows, cols) int32 view of the int32 block at element `offset`, without a meminfo."""
-    return nb.carray(_voidptr(block.ctypes.data + 4 * offset), (rows, cols), np.int32)
-
-
-@nb.njit(cache=True)
-def unmanaged_i1(block, offset, size):
-    """(size,) int32 view of the int32 block at element `offset`, without a meminfo."""
-    return nb.carray(_voidptr(block.ctypes.data + 4 * offset), (size,), np.int32)
-
-
-@nb.njit(cache=True)
-def unmanaged_l1(block, offset, size):
-    """(size,) int64 view of the int64 block at element `offset`, without a meminfo."""
-    return nb.carray(_voidptr(block.ctypes.data + 8 * offset), (size,), np.int64)
+def unmanaged(block, offset, shape):
+    """A C-contiguous view of `shape` (a tuple) on the 1-D `block` from element `offset`, with the
+    block's dtype and without a meminfo."""
+    return nb.carray(_voidptr(block.ctypes.data + block.itemsize * offset), shape, block.dtype)
