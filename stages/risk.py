@@ -270,6 +270,29 @@ def _neg_part_moments(mu: np.ndarray, sd: np.ndarray) -> tuple[np.ndarray, np.nd
     return np.maximum(e1, 0.0), np.maximum(e2, 0.0)
 
 
+def _moment_inputs(t, center, cov, vel_mean, cov_pv, cov_vv):
+    """The Rice bounds' inputs as float arrays, shape- and finiteness-checked (ValueError), the two
+    covariances symmetrized: (t, m, S, v, C, W, M)."""
+    t = np.asarray(t, float)
+    m = np.asarray(center, float)
+    S = np.asarray(cov, float)
+    v = np.asarray(vel_mean, float)
+    C = np.asarray(cov_pv, float)
+    W = np.asarray(cov_vv, float)
+    M = len(t)
+    for name, arr, shp in (("center", m, (M, 3)), ("cov", S, (M, 3, 3)), ("vel_mean", v, (M, 3)),
+                           ("cov_pv", C, (M, 3, 3)), ("cov_vv", W, (M, 3, 3))):
+        if arr.shape != shp:
+            raise ValueError(f"{name} must have shape {shp}, got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"{name} must be finite")
+    if t.ndim != 1 or np.any(np.diff(t) < 0) or not np.all(np.isfinite(t)):
+        raise ValueError("t must be a finite, non-decreasing 1-D array")
+    S = 0.5 * (S + np.swapaxes(S, 1, 2))
+    W = 0.5 * (W + np.swapaxes(W, 1, 2))
+    return t, m, S, v, C, W, M
+
+
 @dataclass(frozen=True)
 class EntryBound:
     """Rice-formula upper bound of P(ever inside) over the flight: per_obstacle (O,), any (union over
@@ -291,25 +314,9 @@ def rice_entry_bound(t, center, cov, vel_mean, cov_pv, cov_vv, halfspaces, obsta
     variance along their normal contribute no crossing density (a deterministic coordinate crosses
     only if the mean does, which the initial term and the mean's own clearance show).
     """
-    t = np.asarray(t, float)
-    m = np.asarray(center, float)
-    S = np.asarray(cov, float)
-    v = np.asarray(vel_mean, float)
-    C = np.asarray(cov_pv, float)
-    W = np.asarray(cov_vv, float)
-    M = len(t)
-    for name, arr, shp in (("center", m, (M, 3)), ("cov", S, (M, 3, 3)), ("vel_mean", v, (M, 3)),
-                           ("cov_pv", C, (M, 3, 3)), ("cov_vv", W, (M, 3, 3))):
-        if arr.shape != shp:
-            raise ValueError(f"{name} must have shape {shp}, got {arr.shape}")
-        if not np.all(np.isfinite(arr)):
-            raise ValueError(f"{name} must be finite")
-    if t.ndim != 1 or np.any(np.diff(t) < 0) or not np.all(np.isfinite(t)):
-        raise ValueError("t must be a finite, non-decreasing 1-D array")
+    t, m, S, v, C, W, M = _moment_inputs(t, center, cov, vel_mean, cov_pv, cov_vv)
     O = len(halfspaces)
     names = tuple(obstacle_names) if obstacle_names is not None else tuple(f"obstacle{i}" for i in range(O))
-    S = 0.5 * (S + np.swapaxes(S, 1, 2))
-    W = 0.5 * (W + np.swapaxes(W, 1, 2))
     rate = np.zeros((M, O))
     p0 = instant_probability(m[:1], S[:1], halfspaces)[0] if M else np.zeros(O)
     groups: dict[int, list[int]] = {}
@@ -528,17 +535,11 @@ def risk_tables(prisms) -> ObstacleRiskTables:
 
 
 @dataclass(frozen=True)
-class NearEntryBound:
-    """`rice_entry_bound_near`'s result: the EntryBound fields (per_obstacle, any, initial, rate
-    (M,O) [1/s] with the cheap bound at the pairs not computed exactly, obstacle_names) plus
-    far (O,) the part of per_obstacle that comes from those pairs (<= rate_eps * duration each),
-    n_exact (pairs computed exactly) and n_pairs (M * O)."""
+class NearEntryBound(EntryBound):
+    """`rice_entry_bound_near`'s result: an EntryBound (its rate (M,O) [1/s] holds the cheap bound
+    at the pairs not computed exactly) plus far (O,) the part of per_obstacle that comes from those
+    pairs (<= rate_eps * duration each), n_exact (pairs computed exactly) and n_pairs (M * O)."""
 
-    per_obstacle: np.ndarray
-    any: float
-    initial: np.ndarray
-    rate: np.ndarray
-    obstacle_names: tuple[str, ...]
     far: np.ndarray
     n_exact: int
     n_pairs: int
@@ -549,28 +550,12 @@ def rice_entry_bound_near(t, center, cov, vel_mean, cov_pv, cov_vv, tables: Obst
     """`rice_entry_bound` with the exact per-face terms only at the pairs whose cheap bound exceeds
     rate_eps [1/s] (see the section comment); same inputs, plus the obstacle tables and optionally
     distance (M, O) [m], lower bounds of the centre-building distances (`far_entry_rate_bound`)."""
-    t = np.asarray(t, float)
-    m = np.asarray(center, float)
-    S = np.asarray(cov, float)
-    v = np.asarray(vel_mean, float)
-    C = np.asarray(cov_pv, float)
-    W = np.asarray(cov_vv, float)
-    M = len(t)
-    for name, arr, shp in (("center", m, (M, 3)), ("cov", S, (M, 3, 3)), ("vel_mean", v, (M, 3)),
-                           ("cov_pv", C, (M, 3, 3)), ("cov_vv", W, (M, 3, 3))):
-        if arr.shape != shp:
-            raise ValueError(f"{name} must have shape {shp}, got {arr.shape}")
-        if not np.all(np.isfinite(arr)):
-            raise ValueError(f"{name} must be finite")
-    if t.ndim != 1 or np.any(np.diff(t) < 0) or not np.all(np.isfinite(t)):
-        raise ValueError("t must be a finite, non-decreasing 1-D array")
+    t, m, S, v, C, W, M = _moment_inputs(t, center, cov, vel_mean, cov_pv, cov_vv)
     if not (rate_eps >= 0.0 and math.isfinite(rate_eps)):
         raise ValueError(f"rate_eps must be finite and >= 0, got {rate_eps}")
     hs = tables.halfspaces
     O = len(hs)
     names = tuple(obstacle_names) if obstacle_names is not None else tuple(f"obstacle{i}" for i in range(O))
-    S = 0.5 * (S + np.swapaxes(S, 1, 2))
-    W = 0.5 * (W + np.swapaxes(W, 1, 2))
     p0 = instant_probability(m[:1], S[:1], hs)[0] if M else np.zeros(O)
     cheap = far_entry_rate_bound(m, S, v, C, W, tables.lo, tables.hi, tables.area, distance)
     exact = ~(cheap <= rate_eps)
