@@ -113,13 +113,10 @@ def _hull_candidates(flat: np.ndarray, starts: np.ndarray, sizes: np.ndarray) ->
     return keep
 
 
-def tube_volumes(t, centre, cov, c: float, cfg: VolumeConfig = VolumeConfig(), margin: float | None = None,
-                 max_s: float | None = None, max_m: float | None = None) -> TubeVolumes:
-    """The volumes of a tube at ellipsoid scale c (see the module docstring); margin, max_s, max_m
-    default to cfg's. All segments in one vectorized pass (points that cannot be hull vertices
-    dropped first, `_hull_candidates`); identical to `tube_volumes_reference` (tested)."""
-    import shapely
-
+def _instants(t, centre, cov, c, cfg, margin, max_s, max_m):
+    """Per instant, what both constructions need: (t, centre, margin, max_s, max_m, pts (n,k,2) the
+    k-gon circumscribing the horizontal ellipse at scale c [m], vhalf (n,) its vertical half-height
+    [m], pad (n,) the along-track time pad [s]); None for an empty tube."""
     t = np.asarray(t, float)
     centre = np.asarray(centre, float)
     cov = 0.5 * (np.asarray(cov, float) + np.swapaxes(np.asarray(cov, float), 1, 2))
@@ -128,8 +125,7 @@ def tube_volumes(t, centre, cov, c: float, cfg: VolumeConfig = VolumeConfig(), m
     max_m = cfg.max_segment_m if max_m is None else float(max_m)
     n = len(t)
     if n == 0:
-        z = np.zeros(0)
-        return TubeVolumes(z, z, z, z, [], np.zeros((0, 2), np.int64))
+        return None
     k = cfg.sides
     Sxy = cov[:, :2, :2] + np.eye(2) * 1e-12 * max(1.0, float(np.abs(cov).max()))
     L = np.linalg.cholesky(Sxy)
@@ -142,6 +138,26 @@ def tube_volumes(t, centre, cov, c: float, cfg: VolumeConfig = VolumeConfig(), m
     along = np.where(speed[:, None] > 1e-9, vel[:, :2] / np.maximum(speed, 1e-9)[:, None], 0.0)
     sig_along = np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", along, cov[:, :2, :2], along), 0.0))
     pad = np.minimum(c * sig_along / np.maximum(speed, cfg.v_min), cfg.max_time_pad_s)
+    return t, centre, margin, max_s, max_m, pts, vhalf, pad
+
+
+def _empty_volumes() -> TubeVolumes:
+    z = np.zeros(0)
+    return TubeVolumes(z, z, z, z, [], np.zeros((0, 2), np.int64))
+
+
+def tube_volumes(t, centre, cov, c: float, cfg: VolumeConfig = VolumeConfig(), margin: float | None = None,
+                 max_s: float | None = None, max_m: float | None = None) -> TubeVolumes:
+    """The volumes of a tube at ellipsoid scale c (see the module docstring); margin, max_s, max_m
+    default to cfg's. All segments in one vectorized pass (points that cannot be hull vertices
+    dropped first, `_hull_candidates`); identical to `tube_volumes_reference` (tested)."""
+    import shapely
+
+    prepared = _instants(t, centre, cov, c, cfg, margin, max_s, max_m)
+    if prepared is None:
+        return _empty_volumes()
+    t, centre, margin, max_s, max_m, pts, vhalf, pad = prepared
+    k = cfg.sides
     seg = np.array(segments(t, centre, max_s, max_m), np.int64).reshape(-1, 2)
     a, b = seg[:, 0], seg[:, 1]
     cnt = b - a + 1
@@ -168,28 +184,11 @@ def tube_volumes_reference(t, centre, cov, c: float, cfg: VolumeConfig = VolumeC
     plain construction, kept as the reference the fast one is tested against (identical output)."""
     import shapely
 
-    t = np.asarray(t, float)
-    centre = np.asarray(centre, float)
-    cov = 0.5 * (np.asarray(cov, float) + np.swapaxes(np.asarray(cov, float), 1, 2))
-    margin = cfg.margin_m if margin is None else float(margin)
-    max_s = cfg.max_segment_s if max_s is None else float(max_s)
-    max_m = cfg.max_segment_m if max_m is None else float(max_m)
-    n = len(t)
-    if n == 0:
-        z = np.zeros(0)
-        return TubeVolumes(z, z, z, z, [], np.zeros((0, 2), np.int64))
+    prepared = _instants(t, centre, cov, c, cfg, margin, max_s, max_m)
+    if prepared is None:
+        return _empty_volumes()
+    t, centre, margin, max_s, max_m, pts, vhalf, pad = prepared
     k = cfg.sides
-    Sxy = cov[:, :2, :2] + np.eye(2) * 1e-12 * max(1.0, float(np.abs(cov).max()))
-    L = np.linalg.cholesky(Sxy)
-    ang = 2 * np.pi * (np.arange(k) + 0.5) / k
-    unit = np.column_stack([np.cos(ang), np.sin(ang)]) / math.cos(math.pi / k)      # (k,2)
-    pts = centre[:, None, :2] + c * np.einsum("nij,kj->nki", L, unit)               # (n,k,2)
-    vhalf = c * np.sqrt(np.maximum(cov[:, 2, 2], 0.0))
-    vel = np.gradient(centre, t, axis=0) if n > 1 else np.zeros_like(centre)
-    speed = np.linalg.norm(vel[:, :2], axis=1)
-    along = np.where(speed[:, None] > 1e-9, vel[:, :2] / np.maximum(speed, 1e-9)[:, None], 0.0)
-    sig_along = np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", along, cov[:, :2, :2], along), 0.0))
-    pad = np.minimum(c * sig_along / np.maximum(speed, cfg.v_min), cfg.max_time_pad_s)
     t0, t1, zl, zh, polys, idx = [], [], [], [], [], []
     for a, b in segments(t, centre, max_s, max_m):
         hull = shapely.multipoints(pts[a:b + 1].reshape(-1, 2)).convex_hull.buffer(margin, join_style="mitre")
