@@ -56,6 +56,7 @@ class VerdictEvidence:
     mc_diverged: int = 0
     variance_ratio: dict = field(default_factory=dict)
     error: str | None = None
+    propagation: str = "LC"  # the propagation the tube and variance_ratio come from ("LC", "sigma point")
 
 
 @dataclass(frozen=True)
@@ -176,7 +177,8 @@ def decide_verdict(e: VerdictEvidence) -> Verdict:
                                 f"{_pct(lower)} does not; {tail}"))
     for c, (r, u) in e.variance_ratio.items():
         if float(u) > LC_OPTIMISTIC_RATIO:
-            reasons.append(("lc_optimistic", f"LC underestimates the {c} variance: MC/LC = {float(r):.3g} "
+            lab = e.propagation
+            reasons.append(("lc_optimistic", f"{lab} underestimates the {c} variance: MC/{lab} = {float(r):.3g} "
                             f"(95 % upper limit {float(u):.3g} > {LC_OPTIMISTIC_RATIO})"))
     assert verdict in VERDICTS
     return Verdict(verdict, tuple(reasons), ver)

@@ -162,7 +162,7 @@ def _rice_windowed(tube: TubeResult, vel, cpv, cvv, hs, obstacles: ObstacleSet) 
 
 
 def evidence(scan: ScanResult, budget: float, plan: str, mc: MCResult | None = None,
-             comparison: MCvsLC | None = None) -> VerdictEvidence:
+             comparison: MCvsLC | None = None, propagation: str = "LC") -> VerdictEvidence:
     """The verdict's evidence from a scan (against every obstacle) and, if run, the Monte Carlo."""
     viol = tube_violations(scan.names, scan.first_violation_t, scan.last_violation_t)
     if mc is None:
@@ -175,7 +175,7 @@ def evidence(scan: ScanResult, budget: float, plan: str, mc: MCResult | None = N
                            mc_ran=True, mc_runs=int(mc.runs), mc_any_count=int(mc.any_collision_count),
                            mc_obstacle_names=tuple(mc.obstacle_names),
                            mc_obstacle_counts=tuple(int(c) for c in mc.collision_count),
-                           mc_diverged=int(mc.diverged_runs), variance_ratio=ratio)
+                           mc_diverged=int(mc.diverged_runs), variance_ratio=ratio, propagation=propagation)
 
 
 def verify_flight(model: VehicleModel, params: np.ndarray, P0: np.ndarray, nominal: NominalResult, lc: LCResult,
@@ -189,7 +189,10 @@ def verify_flight(model: VehicleModel, params: np.ndarray, P0: np.ndarray, nomin
     if mc is None and runs >= 2:
         mc = run_monte_carlo(model, params, nominal, P0, obstacles, runs, seed, keep_samples, progress, lc=lc)
     comparison = compare_with_lc(mc, lc) if mc is not None else None
-    ev = evidence(scan, budget, plan, mc, comparison)
+    from .sigma_point import SigmaPointResult  # the tube's propagation, named in the verdict's reasons
+
+    ev = evidence(scan, budget, plan, mc, comparison,
+                  propagation="sigma point" if isinstance(lc, SigmaPointResult) else "LC")
     verdict = decide_verdict(ev)
     rice = rice_figure(model, params, nominal, lc, tube, obstacles, near=getattr(scan, "near", None))
     return Verification(plan=plan, verdict=verdict, evidence=ev, mc=mc, comparison=comparison, mc_reused=reused,

@@ -137,3 +137,15 @@ def test_adapters_from_stage_arrays():
     assert r["y"] == pytest.approx((1.4, 1.43)) and r["x"] == pytest.approx((1.1, 1.13))
     d = decide_verdict(ev(True, 10000, variance_ratio=r))
     assert d.verdict == "SAFE" and d.codes.count("lc_optimistic") == 2
+
+
+def test_optimism_reason_names_the_selected_propagation():
+    """A sigma-point tube whose variance the MC exceeds is reported as the sigma point's optimism, not LC's."""
+    from sutm.stages.verdict import VerdictEvidence, decide_verdict
+
+    common = dict(tube_clear=True, budget=1e-3, plan="declared", mc_ran=True, mc_runs=10_000, mc_any_count=0,
+                  variance_ratio={"y": (1.3, 1.4)})
+    lc = dict(decide_verdict(VerdictEvidence(**common)).reasons)["lc_optimistic"]
+    sp = dict(decide_verdict(VerdictEvidence(**common, propagation="sigma point")).reasons)["lc_optimistic"]
+    assert lc.startswith("LC underestimates the y variance: MC/LC = 1.3")
+    assert sp.startswith("sigma point underestimates the y variance: MC/sigma point = 1.3")
