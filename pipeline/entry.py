@@ -28,11 +28,16 @@ def main(argv=None) -> None:
 
         code = cli_main(argv)
     except (KeyboardInterrupt, Terminated):
-        # the run's own cleanup (staged outputs discarded) has run while the exception unwound;
-        # leave without the interpreter's finalization: an interrupt that landed inside an import
-        # leaves CPython's "unhandled KeyboardInterrupt" flag set, and at exit it then re-kills
-        # itself with SIGINT (exit status -2 instead of 130) though the exception was handled
         sys.stderr.write(INTERRUPTED + "\n")
+        code = 130
+    except SystemExit as exc:  # the CLI's own exits, its interrupted one (130) included
+        code = exc.code
+    if code == 130:
+        # interrupted: the run's cleanup (staged outputs discarded) and its one-line message are
+        # done. Leave without the interpreter's finalization: an interrupt that landed inside code
+        # CPython ran through PyRun_* (seen: a numba/llvmlite cache callback) leaves its
+        # "unhandled KeyboardInterrupt" flag set even though the exception was handled, and at
+        # exit CPython then re-kills itself with SIGINT (status -2 instead of 130)
         sys.stderr.flush()
         sys.stdout.flush()
         os._exit(130)
