@@ -247,6 +247,29 @@ def test_local_worker_killed_mid_batch_gives_identical_results(tmp_path):
     assert _rows(tmp_path / "k" / "results.jsonl") == _rows(tmp_path / "ref" / "results.jsonl")
 
 
+def test_local_executor_survives_a_worker_killed_at_any_moment():
+    """A worker killed mid-stream loses no task and yields every result exactly once: once with the
+    pool noticed broken before the generator resumes (the next submit is the first to see it; that
+    submit used to raise BrokenProcessPool out of the batch) and once racing the next wait."""
+    from sutm.pipeline.batch.executors import LocalExecutor
+    from tests._executor_tasks import FakeTask, lost_fake, run_fake, split_fake
+
+    tasks = [FakeTask((2 * i, 2 * i + 1), 0.01) for i in range(120)]
+    want = sorted(run_fake(FakeTask(t.plans, 0.0)) for t in tasks)
+    for kill_after, settle in ((10, 0.5), (40, 0.0)):
+        ex = LocalExecutor(2)
+        got, killed = [], []
+        for res in ex.run_tasks(run_fake, tasks, split_fake, lost_fake):
+            got.append(res)
+            if len(got) == kill_after:
+                kids = [k for k in _children(os.getpid()) if "spawn" in Path(f"/proc/{k}/cmdline").read_text()]
+                os.kill(max(kids), signal.SIGKILL)
+                killed.append(max(kids))
+                time.sleep(settle)
+        assert killed and ex.restarts >= 1
+        assert sorted(got) == want
+
+
 @pytest.mark.slow
 def test_dask_cluster_matches_embedded_and_survives_a_killed_worker(tmp_path):
     distributed = pytest.importorskip("distributed")

@@ -70,8 +70,16 @@ class LocalExecutor:
                         isolating = bool(pending) and pending[0][1]
                         limit = 1 if isolating else 2 * self.workers
                         while pending and len(inflight) < limit and pending[0][1] == isolating:
-                            t, sus = pending.popleft()
-                            inflight[pool.submit(fn, t)] = (t, sus)
+                            t, sus = pending[0]
+                            try:  # a worker that died since the last wait breaks the pool: submit raises
+                                fut = pool.submit(fn, t)
+                            except BrokenProcessPool:
+                                broken = True
+                                break
+                            pending.popleft()
+                            inflight[fut] = (t, sus)
+                        if broken:
+                            break
                         done, _ = wait(inflight, return_when=FIRST_COMPLETED)
                         for f in done:
                             t, sus = inflight.pop(f)
