@@ -118,3 +118,51 @@ def test_fixed_wing_trim_is_an_equilibrium_of_the_longitudinal_and_speed_loops()
     xdot = FIXED_WING_MODEL.f(x, ref, np.zeros(3), p)
     assert np.allclose(xdot[3:9], 0.0, atol=1e-12)
     assert np.allclose(xdot[:3], [V * np.cos(psi), V * np.sin(psi), 0.0])
+
+
+def _full_width_fixed_wing():
+    """The fixed-wing `evaluate` as plain Python with every gradient over all 17 columns (bands
+    [0, 17)): the same arithmetic without the banding, the oracle of the band test below."""
+    import types
+
+    ns = dict(vars(fixedwing))
+    ns["GRAD_LO"] = (0,) * fixedwing.N_SLOT
+    ns["GRAD_HI"] = (17,) * fixedwing.N_SLOT
+    for name in ("_s1", "_s2", "_s3", "_a3", "evaluate"):
+        ns[name] = types.FunctionType(getattr(fixedwing, name).py_func.__code__, ns, name)
+    return ns["evaluate"]
+
+
+def test_fixed_wing_gradient_bands_hold_every_structural_nonzero():
+    """The banded forward mode (each intermediate's gradient over its column band) equals the
+    full-width one exactly, and no intermediate of the full-width one has a nonzero outside its
+    band, over states that reach every branch: clipped gamma_des argument, saturated bank and
+    lateral commands, the airspeed band, the V floor and mean wind."""
+    full = _full_width_fixed_wing()
+    rng = np.random.default_rng(42)
+    lo, hi = np.array(fixedwing.GRAD_LO), np.array(fixedwing.GRAD_HI)
+    outside = np.arange(17)[None, :]
+    outside = (outside < lo[:, None]) | (outside >= hi[:, None])
+    for trial in range(300):
+        p = fw_params(mean_wind=tuple(rng.normal(0, 4, 3)))
+        x = random_fw_state(rng)
+        ref = random_fw_ref(rng, x)
+        kind = trial % 5
+        if kind == 1:
+            x[2] = ref[2] + rng.choice([-1, 1]) * rng.uniform(50, 500)  # gamma_des argument clipped
+        elif kind == 2:
+            x[8] = x[4] + rng.choice([-1, 1]) * rng.uniform(0.5, 3.0)  # bank saturated
+        elif kind == 3:
+            ref[6:8] = rng.normal(0, 30, 2)  # lateral acceleration commands saturated
+            x[7] = x[3] + rng.normal(0, 10)  # V_des out of its band
+        elif kind == 4:
+            x[3] = rng.uniform(0.05, 3.0)  # near the airspeed floor
+        n = rng.normal(0, 1, 3)
+        G = np.full((fixedwing.N_SLOT, 17), np.nan)
+        A, B = np.zeros((14, 14)), np.zeros((14, 3))
+        xd = np.zeros(14)
+        full(x, ref, n, p, xd, True, A, B, G)
+        bad = np.nonzero(((G != 0.0) & outside).any(axis=1))[0]
+        assert bad.size == 0, f"gradient rows {bad.tolist()} have nonzeros outside their band"
+        Ab, Bb = FIXED_WING_MODEL.jacobians(x, ref, p, n)
+        assert np.array_equal(Ab, A) and np.array_equal(Bb, B)

@@ -94,6 +94,40 @@ AIRSPEED_BAND = 0.3
  S_CLB, S_CL, S_L, S_D, S_TB, S_TD, S_WDI, S_WDN, S_WDL, S_NUMG, S_NUMP, S_DEN,
  S_R0, S_R1, S_CPD, S_SPD, S_NV, S_NP, S_DEN2) = range(17, 17 + 70)
 N_SLOT = 17 + 70
+# Column band [lo, hi) of each intermediate's gradient (its structural nonzeros in [X, n] lie inside;
+# e.g. the Dryden rates depend on V and their own channel only). Forward mode runs each slot's
+# update over its band instead of all 17 columns (the fixed-wing Jacobian 1.07 -> 0.71 us, measured
+# in one process; bit-identical A, B): the gradients average 6 of 17 columns. G is zeroed per call,
+# so a wider consumer reads exact zeros outside a source's band. tests/test_models.py checks every
+# band against the sampled structure of the gradients over states that reach every branch.
+_BANDS = {  # slot: (first column, last column + 1)
+    S_VT: (I_V, I_V + 1), S_AU: (I_V, I_V + 1), S_CU: (I_V, I_V + 1),
+    S_EUD: (I_V, I_N0 + 1), S_WU: (I_V, I_EU + 1), S_WUD: (I_V, I_N0 + 1),
+    S_AV: (I_V, I_V + 1), S_CV1: (I_V, I_V + 1), S_CV2: (I_V, I_V + 1),
+    S_EV1D: (I_V, I_N1 + 1), S_WV: (I_V, I_EV2 + 1), S_WVD: (I_V, I_N1 + 1),
+    S_AW: (I_V, I_V + 1), S_CW1: (I_V, I_V + 1), S_CW2: (I_V, I_V + 1),
+    S_EW1D: (I_V, I_N2 + 1), S_WW: (I_V, I_EW2 + 1), S_WWD: (I_V, I_N2 + 1),
+    S_MU: (I_PSI, I_PSID + 1), S_CM: (I_PSI, I_PSID + 1), S_SM: (I_PSI, I_PSID + 1),
+    S_CG: (I_GAM, I_GAM + 1), S_SG: (I_GAM, I_GAM + 1), S_CP: (I_PSI, I_PSI + 1),
+    S_SP: (I_PSI, I_PSI + 1), S_ID0: (I_PSI, I_GAM + 1), S_ID1: (I_PSI, I_GAM + 1),
+    S_ID2: (I_GAM, I_GAM + 1), S_EL0: (I_PSI, I_PSI + 1), S_EL1: (I_PSI, I_PSI + 1),
+    S_EN0: (I_PSI, I_GAM + 1), S_EN1: (I_PSI, I_GAM + 1), S_EN2: (I_GAM, I_GAM + 1),
+    S_LAT0: (I_PSI, I_PSID + 1), S_LAT1: (I_PSI, I_PSID + 1), S_LAT2: (I_PSI, I_PSID + 1),
+    S_NRM0: (I_PSI, I_PSID + 1), S_NRM1: (I_PSI, I_PSID + 1), S_NRM2: (I_PSI, I_PSID + 1),
+    S_WG0: (I_V, I_EW2 + 1), S_WG1: (I_V, I_EW2 + 1), S_WG2: (I_V, I_EW2 + 1),
+    S_WGD0: (I_V, I_N2 + 1), S_WGD1: (I_V, I_N2 + 1), S_WGD2: (I_V, I_N2 + 1),
+    S_VEL0: (I_V, I_EW2 + 1), S_VEL1: (I_V, I_EW2 + 1), S_VEL2: (I_V, I_EW2 + 1),
+    S_Q: (I_V, I_V + 1), S_ARG: (I_Z, I_V + 1), S_GAMD: (I_Z, I_V + 1),
+    S_CLB: (I_V, I_GAM + 1), S_CL: (I_Z, I_GAM + 1), S_L: (I_Z, I_GAM + 1),
+    S_D: (I_Z, I_GAM + 1), S_TB: (I_V, I_GAM + 1), S_TD: (I_V, I_VD + 1),
+    S_WDI: (I_V, I_N2 + 1), S_WDN: (I_V, I_N2 + 1), S_WDL: (I_V, I_N2 + 1),
+    S_NUMG: (I_Z, I_PSID + 1), S_NUMP: (I_Z, I_N2 + 1), S_DEN: (I_V, I_GAM + 1),
+    S_R0: (I_X, I_EW2 + 1), S_R1: (I_Y, I_EW2 + 1), S_CPD: (I_PSID, I_PSID + 1),
+    S_SPD: (I_PSID, I_PSID + 1), S_NV: (I_X, I_EW2 + 1), S_NP: (I_X, I_EW2 + 1),
+    S_DEN2: (I_GAM, I_VD + 1),
+}
+GRAD_LO = tuple([k for k in range(17)] + [_BANDS[s][0] for s in range(17, N_SLOT)])
+GRAD_HI = tuple([k + 1 for k in range(17)] + [_BANDS[s][1] for s in range(17, N_SLOT)])
 
 
 def pack_params(mass, air_density, wing_area, cd0, k_induced, kappa_mu, kappa_cl, kappa_t1,
@@ -186,37 +220,39 @@ def initial_state(ref0: np.ndarray, p: np.ndarray) -> np.ndarray:
 
 @nb.njit(cache=True, inline="always")
 def _s1(G, d, a, i):
-    for k in range(17):
-        G[d, k] = a * G[i, k]
+    for k in range(GRAD_LO[d], GRAD_HI[d]):
+        G[d * 17 + k] = a * G[i * 17 + k]
 
 
 @nb.njit(cache=True, inline="always")
 def _s2(G, d, a, i, b, j):
-    for k in range(17):
-        G[d, k] = a * G[i, k] + b * G[j, k]
+    for k in range(GRAD_LO[d], GRAD_HI[d]):
+        G[d * 17 + k] = a * G[i * 17 + k] + b * G[j * 17 + k]
 
 
 @nb.njit(cache=True, inline="always")
 def _s3(G, d, a, i, b, j, c, l):
-    for k in range(17):
-        G[d, k] = a * G[i, k] + b * G[j, k] + c * G[l, k]
+    for k in range(GRAD_LO[d], GRAD_HI[d]):
+        G[d * 17 + k] = a * G[i * 17 + k] + b * G[j * 17 + k] + c * G[l * 17 + k]
 
 
 @nb.njit(cache=True, inline="always")
 def _a3(G, d, a, i, b, j, c, l):
-    for k in range(17):
-        G[d, k] += a * G[i, k] + b * G[j, k] + c * G[l, k]
+    for k in range(GRAD_LO[d], GRAD_HI[d]):
+        G[d * 17 + k] += a * G[i * 17 + k] + b * G[j * 17 + k] + c * G[l * 17 + k]
 
 
 # error_model="numpy": a division by zero gives inf/NaN (caught by the stages' finiteness checks and
 # the Monte Carlo's divergence test) instead of raising; without the exception paths the Monte
 # Carlo's f is ~1/3 cheaper (issue 18)
 @nb.njit(cache=True, error_model="numpy")
-def evaluate(x, ref, n, p, xdot, want_jac, A, B, G):
+def evaluate(x, ref, n, p, xdot, want_jac, A, B, work):
     """xdot = f(x, ref, n); if want_jac also A = df/dx and B = df/dn (f is affine in n).
 
-    G is caller-provided scratch of shape (N_SLOT, 17) for the gradients of the intermediates
-    (its first 17 rows are (re)set to the identity here; every other row is written before read).
+    `work` is caller-provided scratch of shape (N_SLOT, 17) for the gradients of the intermediates
+    (row s: d(slot s)/d[X, n]; the first 17 rows are the identity). It is zeroed here and used as
+    one flat row-major block G[s * 17 + k], so every offset is a compile-time constant (rows provably
+    apart: the updates vectorize; 7 % of the Jacobian, bit-identical).
     """
     m = p[P_M]
     im = p[P_IM]
@@ -342,9 +378,11 @@ def evaluate(x, ref, n, p, xdot, want_jac, A, B, G):
     if not want_jac:
         return
 
+    G = work.reshape(work.size)
+    for i in range(N_SLOT * 17):
+        G[i] = 0.0
     for i in range(17):
-        for k in range(17):
-            G[i, k] = 1.0 if i == k else 0.0
+        G[i * 17 + i] = 1.0
     _s1(G, S_VT, V / vt, I_V)
     _s1(G, S_AU, p[P_ILU], S_VT)
     _s1(G, S_CU, cu / (2.0 * au), S_AU)
@@ -442,18 +480,18 @@ def evaluate(x, ref, n, p, xdot, want_jac, A, B, G):
 
     # rows of [A B]
     for k in range(17):
-        r0 = G[S_VEL0, k]
-        r1 = G[S_VEL1, k]
-        r2 = G[S_VEL2, k]
-        r3 = (G[I_T, k] - G[S_D, k]) / m - g * G[S_SG, k] - G[S_WDI, k]
-        r4 = G[S_NUMP, k] / den - nump / (den * den) * G[S_DEN, k]
-        r5 = (G[S_NUMG, k] / (m * V) - numg / (m * V * V) * G[I_V, k]
-              - G[S_WDN, k] / V + wdn / (V * V) * G[I_V, k])
-        r6 = p[P_KT1] * (G[S_TD, k] - G[I_T, k])
-        r7 = dnv * G[S_NV, k] / cg - nvs / (cg * cg) * G[S_CG, k] - p[P_KAWV] * (1.0 - ddev) * G[I_VD, k]
-        r8 = dnp * G[S_NP, k] / den2 - nps / (den2 * den2) * G[S_DEN2, k]
+        r0 = G[S_VEL0 * 17 + k]
+        r1 = G[S_VEL1 * 17 + k]
+        r2 = G[S_VEL2 * 17 + k]
+        r3 = (G[I_T * 17 + k] - G[S_D * 17 + k]) / m - g * G[S_SG * 17 + k] - G[S_WDI * 17 + k]
+        r4 = G[S_NUMP * 17 + k] / den - nump / (den * den) * G[S_DEN * 17 + k]
+        r5 = (G[S_NUMG * 17 + k] / (m * V) - numg / (m * V * V) * G[I_V * 17 + k]
+              - G[S_WDN * 17 + k] / V + wdn / (V * V) * G[I_V * 17 + k])
+        r6 = p[P_KT1] * (G[S_TD * 17 + k] - G[I_T * 17 + k])
+        r7 = dnv * G[S_NV * 17 + k] / cg - nvs / (cg * cg) * G[S_CG * 17 + k] - p[P_KAWV] * (1.0 - ddev) * G[I_VD * 17 + k]
+        r8 = dnp * G[S_NP * 17 + k] / den2 - nps / (den2 * den2) * G[S_DEN2 * 17 + k]
         if kmu > 0.0:
-            r8 -= kaw * (1.0 - dmu) * (G[I_PSID, k] - G[I_PSI, k])
+            r8 -= kaw * (1.0 - dmu) * (G[I_PSID * 17 + k] - G[I_PSI * 17 + k])
         M = A if k < 14 else B
         c = k if k < 14 else k - 14
         M[0, c] = r0
@@ -465,11 +503,11 @@ def evaluate(x, ref, n, p, xdot, want_jac, A, B, G):
         M[6, c] = r6
         M[7, c] = r7
         M[8, c] = r8
-        M[9, c] = G[S_EUD, k]
-        M[10, c] = G[S_EV1D, k]
-        M[11, c] = G[I_EV1, k]
-        M[12, c] = G[S_EW1D, k]
-        M[13, c] = G[I_EW1, k]
+        M[9, c] = G[S_EUD * 17 + k]
+        M[10, c] = G[S_EV1D * 17 + k]
+        M[11, c] = G[I_EV1 * 17 + k]
+        M[12, c] = G[S_EW1D * 17 + k]
+        M[13, c] = G[I_EW1 * 17 + k]
 
 
 def gust_output(x: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
