@@ -52,12 +52,12 @@ class LCResult:
 
 
 @nb.njit(cache=True)
-def _linearize_at(model_id, x, ref, p, A, Bn, nz_cols, nz_count, xdot, zero_n, work):
+def _linearize_at(model_id, x, ref, p, A, Bn, nz_cols, nz_count, xdot, zero_n, work, nt):
     """A = df/dX, B_n = df/dn and the nonzero columns of each row of A, into caller buffers.
 
     Returns a rate indicator [1/s]: max_i (|a_ii| + sum_j sqrt|a_ij a_ji|), a Gershgorin-type
     bound on the fast modes that does not depend on the states' units (diagonal scaling)."""
-    n = A.shape[0]
+    n = len(nt)
     model_eval(model_id, x, ref, zero_n, p, xdot, True, A, Bn, work)
     rate = 0.0
     for r in range(n):
@@ -80,14 +80,15 @@ def _linearize_at(model_id, x, ref, p, A, Bn, nz_cols, nz_count, xdot, zero_n, w
 
 
 @nb.njit(cache=True)
-def _sp_mul(A, nz_cols, nz_count, X, out):
+def _sp_mul(A, nz_cols, nz_count, X, out, rt, ct):
     """out = A X (X (n, m)) using the nonzero columns of each row of A; out must not alias X.
 
     Row-axpy order (out[i, :] += A[i, k] X[k, :] over the nonzero k in order): the innermost loop
     runs along contiguous rows, so LLVM vectorizes it without reassociating any sum (each
-    out[i, j] still accumulates its terms in the order of k)."""
-    m = X.shape[1]
-    for i in range(A.shape[0]):
+    out[i, j] still accumulates its terms in the order of k). rt, ct: size tags of out's rows and
+    columns (see `lc_plan_kernel`)."""
+    m = len(ct)
+    for i in range(len(rt)):
         c = nz_count[i]
         for j in range(m):
             out[i, j] = 0.0
@@ -99,29 +100,16 @@ def _sp_mul(A, nz_cols, nz_count, X, out):
 
 
 @nb.njit(cache=True)
-def _mul(A, X, out):
-    """out = A X, dense (A (n, n), X (n, m); out must not alias X); row-axpy order as `_sp_mul`."""
-    m = X.shape[1]
-    for i in range(A.shape[0]):
-        for j in range(m):
-            out[i, j] = 0.0
-        for k in range(A.shape[1]):
-            a = A[i, k]
-            for j in range(m):
-                out[i, j] += a * X[k, j]
-
-
-@nb.njit(cache=True)
-def _mul_sparse_right(A, B, out):
+def _mul_sparse_right(A, B, out, nt, mt):
     """out = A B with B (n, m) mostly zero (B_n: the noise enters a few states): the zero entries
-    of B are skipped; out must not alias A or B."""
-    n = A.shape[0]
-    m = B.shape[1]
+    of B are skipped; out must not alias A or B. nt, mt: size tags of n and m."""
+    n = len(nt)
+    m = len(mt)
     for i in range(n):
         for j in range(m):
             out[i, j] = 0.0
     for j in range(m):
-        for k in range(B.shape[0]):
+        for k in range(n):
             b = B[k, j]
             if b != 0.0:
                 for i in range(n):
@@ -129,11 +117,11 @@ def _mul_sparse_right(A, B, out):
 
 
 @nb.njit(cache=True)
-def _nz_pattern(A, cols, count):
-    """cols[r, :count[r]] = the nonzero columns of row r of A."""
-    for r in range(A.shape[0]):
+def _nz_pattern(A, cols, count, nt):
+    """cols[r, :count[r]] = the nonzero columns of row r of A (n, n), n = len(nt)."""
+    for r in range(len(nt)):
         c = 0
-        for k in range(A.shape[1]):
+        for k in range(len(nt)):
             if A[r, k] != 0.0:
                 cols[r, c] = k
                 c += 1
@@ -141,38 +129,38 @@ def _nz_pattern(A, cols, count):
 
 
 @nb.njit(cache=True)
-def _rk4_transition(Aa, ca, na, Am, cm, nm, Ab, cb, nbb, dt, Phi, K, T):
+def _rk4_transition(Aa, ca, na, Am, cm, nm, Ab, cb, nbb, dt, Phi, K, T, nt):
     """Phi = classical RK4 of X' = A X, X(0) = I, over dt with A = Aa, Am, Ab at the start, the
     middle and the end: I + dt/6 (K1 + 2 K2 + 2 K3 + K4), K1 = Aa, K2 = Am (I + dt/2 K1),
     K3 = Am (I + dt/2 K2), K4 = Ab (I + dt K3)."""
-    n = Phi.shape[0]
-    _sp_mul(Am, cm, nm, Aa, T)
+    n = len(nt)
+    _sp_mul(Am, cm, nm, Aa, T, nt, nt)
     for i in range(n):
         for j in range(n):
             K[i, j] = Am[i, j] + 0.5 * dt * T[i, j]
             Phi[i, j] = Aa[i, j] + 2.0 * K[i, j]
-    _sp_mul(Am, cm, nm, K, T)
+    _sp_mul(Am, cm, nm, K, T, nt, nt)
     for i in range(n):
         for j in range(n):
             K[i, j] = Am[i, j] + 0.5 * dt * T[i, j]
             Phi[i, j] += 2.0 * K[i, j]
-    _sp_mul(Ab, cb, nbb, K, T)
+    _sp_mul(Ab, cb, nbb, K, T, nt, nt)
     for i in range(n):
         for j in range(n):
             Phi[i, j] = (1.0 if i == j else 0.0) + dt / 6.0 * (Phi[i, j] + Ab[i, j] + dt * T[i, j])
 
 
 @nb.njit(cache=True)
-def _interp(A0, A1, A2, l0, l1, l2, out):
+def _interp(A0, A1, A2, l0, l1, l2, out, nt):
     """out = l0 A0 + l1 A1 + l2 A2 (Lagrange interpolation weights)."""
-    for i in range(out.shape[0]):
-        for j in range(out.shape[1]):
+    for i in range(len(nt)):
+        for j in range(len(nt)):
             out[i, j] = l0 * A0[i, j] + l1 * A1[i, j] + l2 * A2[i, j]
 
 
 @nb.njit(cache=True)
 def _lc_step(A0, c0, n0, B0, A1, c1, n1, B1, A2, c2, n2, B2, P, h, split, Phi, Phi1, Phi2, K, T, M, Aq, cq,
-             nq, G0, G1, Z, L1, Q, FT):
+             nq, G0, G1, Z, L1, Q, FT, nt, mt):
     """P <- Phi P Phi^T + Q_d over one step h (in place); see the module docstring.
 
     Phi: classical RK4 of X' = A X over the step with A at t, t + h/2, t + h (A0, A1, A2); if
@@ -186,43 +174,43 @@ def _lc_step(A0, c0, n0, B0, A1, c1, n1, B1, A2, c2, n2, B2, P, h, split, Phi, P
     W = L L^T. Phi P Phi^T is a congruence and Q_d a Gram matrix, so P stays symmetric positive
     semidefinite up to rounding.
     """
-    n = P.shape[0]
-    m = B0.shape[1]
+    n = len(nt)
+    m = len(mt)
     if split:
-        _interp(A0, A1, A2, 0.375, 0.75, -0.125, Aq)  # A(t + h/4)
-        _nz_pattern(Aq, cq, nq)
-        _rk4_transition(A0, c0, n0, Aq, cq, nq, A1, c1, n1, 0.5 * h, Phi1, K, T)
-        _interp(A0, A1, A2, -0.125, 0.75, 0.375, Aq)  # A(t + 3h/4)
-        _nz_pattern(Aq, cq, nq)
-        _rk4_transition(A1, c1, n1, Aq, cq, nq, A2, c2, n2, 0.5 * h, Phi2, K, T)
-        _nz_pattern(Phi2, cq, nq)
-        _sp_mul(Phi2, cq, nq, Phi1, Phi)
-        _mul_sparse_right(Phi2, B1, G1)
+        _interp(A0, A1, A2, 0.375, 0.75, -0.125, Aq, nt)  # A(t + h/4)
+        _nz_pattern(Aq, cq, nq, nt)
+        _rk4_transition(A0, c0, n0, Aq, cq, nq, A1, c1, n1, 0.5 * h, Phi1, K, T, nt)
+        _interp(A0, A1, A2, -0.125, 0.75, 0.375, Aq, nt)  # A(t + 3h/4)
+        _nz_pattern(Aq, cq, nq, nt)
+        _rk4_transition(A1, c1, n1, Aq, cq, nq, A2, c2, n2, 0.5 * h, Phi2, K, T, nt)
+        _nz_pattern(Phi2, cq, nq, nt)
+        _sp_mul(Phi2, cq, nq, Phi1, Phi, nt, nt)
+        _mul_sparse_right(Phi2, B1, G1, nt, mt)
     else:
-        _rk4_transition(A0, c0, n0, A1, c1, n1, A2, c2, n2, h, Phi, K, T)
+        _rk4_transition(A0, c0, n0, A1, c1, n1, A2, c2, n2, h, Phi, K, T, nt)
         # G1 = Phi(t+h, t+h/2) B1: RK4 of Y' = A Y with step h/2 (A(t + 3h/4) interpolated)
-        _interp(A0, A1, A2, -0.125, 0.75, 0.375, Aq)
-        _nz_pattern(Aq, cq, nq)
-        _sp_mul(A1, c1, n1, B1, L1)
+        _interp(A0, A1, A2, -0.125, 0.75, 0.375, Aq, nt)
+        _nz_pattern(Aq, cq, nq, nt)
+        _sp_mul(A1, c1, n1, B1, L1, nt, mt)
         for i in range(n):
             for r in range(m):
                 G1[i, r] = B1[i, r] + h / 12.0 * L1[i, r]
                 Z[i, r] = B1[i, r] + 0.25 * h * L1[i, r]
-        _sp_mul(Aq, cq, nq, Z, L1)
+        _sp_mul(Aq, cq, nq, Z, L1, nt, mt)
         for i in range(n):
             for r in range(m):
                 G1[i, r] += h / 6.0 * L1[i, r]
                 Z[i, r] = B1[i, r] + 0.25 * h * L1[i, r]
-        _sp_mul(Aq, cq, nq, Z, L1)
+        _sp_mul(Aq, cq, nq, Z, L1, nt, mt)
         for i in range(n):
             for r in range(m):
                 G1[i, r] += h / 6.0 * L1[i, r]
                 Z[i, r] = B1[i, r] + 0.5 * h * L1[i, r]
-        _sp_mul(A2, c2, n2, Z, L1)
+        _sp_mul(A2, c2, n2, Z, L1, nt, mt)
         for i in range(n):
             for r in range(m):
                 G1[i, r] += h / 12.0 * L1[i, r]
-    _mul_sparse_right(Phi, B0, G0)
+    _mul_sparse_right(Phi, B0, G0, nt, mt)
     # Q_d = h F F^T with F = [G0 G1 B2] (L x I), W = L L^T (Cholesky): a Gram matrix, accumulated
     # as the outer products of F's columns over their nonzero entries (the noise drives a few
     # states: the quadrotor's F has 3 nonzeros per column). FT[c, :] is column c of F.
@@ -247,8 +235,8 @@ def _lc_step(A0, c0, n0, B0, A1, c1, n1, B1, A2, c2, n2, B2, P, h, split, Phi, P
     # M = Phi P; then P = M Phi^T (upper triangle, mirrored) + Q_d, both over the nonzero columns
     # of Phi's rows (decoupled channels and the gust filters leave Phi sparse: 33 of 81 entries for
     # the quadrotor, 135 of 196 for the fixed-wing). Skipping exact zeros changes no sum.
-    _nz_pattern(Phi, cq, nq)
-    _sp_mul(Phi, cq, nq, P, M)
+    _nz_pattern(Phi, cq, nq, nt)
+    _sp_mul(Phi, cq, nq, P, M, nt, nt)
     for i in range(n):
         for j in range(i, n):
             acc = 0.0
@@ -270,13 +258,21 @@ def _sample(x_half, ref_half, i, xs, rs):
 
 
 @nb.njit(cache=True)
-def lc_plan_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, n_noise, work_rows, work_cols, P_out, full):
+def lc_plan_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, nt, mt, work_rows, work_cols, P_out, full):
     """P+ = Phi P Phi^T + Q_d per output step h for one plan (`_lc_step`), with A, B_n linearized
     at the half-step samples (2K+1) as the recursion reaches them (t, t + h/2, t + h; the end one
     is the next start), into preallocated buffers: allocation-free inside the loop, nothing grows
-    with the flight length. n_noise and the Jacobian scratch shape come from the model."""
-    n = P0.shape[0]
-    m = n_noise
+    with the flight length. The Jacobian scratch shape comes from the model.
+
+    nt, mt: size tags, tuples of n_state and n_noise zeros (`size_tags`). Their lengths are part
+    of the numba type, so every helper is compiled for its model's sizes: loops of constant trip
+    count that LLVM unrolls and vectorizes without runtime checks (measured in one process: the
+    quadrotor LC x1.9, bit-identical). One kernel per model and cache entry, as the model tag
+    already implies."""
+    n = len(nt)
+    m = len(mt)
+    if P0.shape[0] != n or P0.shape[1] != n or x_half.shape[1] != n:
+        raise ValueError("lc_plan_kernel: P0 and the states must have the model's n_state")
     K = (x_half.shape[0] - 1) // 2
     nr = ref_half.shape[1]
     np_ = p.shape[0]
@@ -343,7 +339,7 @@ def lc_plan_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, n_noise, work_
     n2 = unmanaged(iblock, 4 * nn + 2 * _pad(n), (n,))
     nq = unmanaged(iblock, 4 * nn + 3 * _pad(n), (n,))
     _sample(x_half, ref_half, 0, xs2, rs2)
-    r0 = _linearize_at(model_id, xs2, rs2, pu, A0, B0, c0, n0, xdot, zero_n, work)
+    r0 = _linearize_at(model_id, xs2, rs2, pu, A0, B0, c0, n0, xdot, zero_n, work, nt)
     for k in range(K + 1):
         if full:
             for a in range(n):
@@ -358,11 +354,11 @@ def lc_plan_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, n_noise, work_
         i0 = 2 * k
         _sample(x_half, ref_half, i0 + 1, xs1, rs1)
         _sample(x_half, ref_half, i0 + 2, xs2, rs2)
-        r1 = _linearize_at(model_id, xs1, rs1, pu, A1, B1, c1, n1, xdot, zero_n, work)
-        r2 = _linearize_at(model_id, xs2, rs2, pu, A2, B2, c2, n2, xdot, zero_n, work)
+        r1 = _linearize_at(model_id, xs1, rs1, pu, A1, B1, c1, n1, xdot, zero_n, work, nt)
+        r2 = _linearize_at(model_id, xs2, rs2, pu, A2, B2, c2, n2, xdot, zero_n, work, nt)
         split = h * max(r0, r1, r2) > SPLIT_RATE
         _lc_step(A0, c0, n0, B0, A1, c1, n1, B1, A2, c2, n2, B2, P, h, split, Phi, Phi1, Phi2, Kb, T, M, Aq,
-                 cq, nq, G0, G1, Z, L1, Q, FT)
+                 cq, nq, G0, G1, Z, L1, Q, FT, nt, mt)
         r0 = r2
         A0, A2 = A2, A0
         B0, B2 = B2, B0
@@ -371,10 +367,15 @@ def lc_plan_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, n_noise, work_
 
 
 @nb.njit(cache=True, parallel=True)
-def lc_batch_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, n_noise, work_rows, work_cols, P_out, full):
+def lc_batch_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, nt, mt, work_rows, work_cols, P_out, full):
     for b in nb.prange(x_half.shape[0]):
-        lc_plan_kernel(model_id, x_half[b], ref_half[b], p[b], P0[b], h, pos_idx, n_noise, work_rows,
+        lc_plan_kernel(model_id, x_half[b], ref_half[b], p[b], P0[b], h, pos_idx, nt, mt, work_rows,
                        work_cols, P_out[b], full)
+
+
+def size_tags(model: VehicleModel) -> tuple[tuple, tuple]:
+    """(n_state zeros, n_noise zeros): the LC kernels' size tags (their lengths are compile-time)."""
+    return (0,) * model.n_state, (0,) * model.n_noise
 
 
 def propagate_covariance(model: VehicleModel, params: np.ndarray, nominal: NominalResult,
@@ -388,7 +389,7 @@ def propagate_covariance(model: VehicleModel, params: np.ndarray, nominal: Nomin
     P = np.empty((g.n_out + 1, n, n))
     lc_plan_kernel(model.tag, x_half, ref_half, np.ascontiguousarray(params, float),
                    np.ascontiguousarray(P0, float), g.lc_dt, np.asarray(model.position_index, np.int64),
-                   model.n_noise, *model.jac_work_shape, P, True)
+                   *size_tags(model), *model.jac_work_shape, P, True)
     return LCResult(t=nominal.t, P=P, position_index=model.position_index)
 
 
@@ -406,7 +407,7 @@ def propagate_covariance_batch(model: VehicleModel, params: np.ndarray, x_half: 
     P = np.empty(shape)
     lc_batch_kernel(model.tag, np.ascontiguousarray(x_half), np.ascontiguousarray(ref_half),
                     np.ascontiguousarray(params, float), np.ascontiguousarray(P0, float), lc_dt,
-                    np.asarray(model.position_index, np.int64), model.n_noise, *model.jac_work_shape, P,
+                    np.asarray(model.position_index, np.int64), *size_tags(model), *model.jac_work_shape, P,
                     not position_only)
     return P
 
