@@ -51,7 +51,7 @@ class LCResult:
         return self.P[:, i[:, None], i[None, :]]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def _linearize_at(model_id, x, ref, p, A, Bn, nz_cols, nz_count, xdot, zero_n, work, nt):
     """A = df/dX, B_n = df/dn and the nonzero columns of each row of A, into caller buffers.
 
@@ -158,10 +158,16 @@ def _interp(A0, A1, A2, l0, l1, l2, out, nt):
             out[i, j] = l0 * A0[i, j] + l1 * A1[i, j] + l2 * A2[i, j]
 
 
-@nb.njit(cache=True)
-def _lc_step(A0, c0, n0, B0, A1, c1, n1, B1, A2, c2, n2, B2, P, h, split, Phi, Phi1, Phi2, K, T, M, Aq, cq,
-             nq, G0, G1, Z, L1, Q, FT, nt, mt):
+@nb.njit(cache=True, inline="always")
+def _lc_step(A0, c0, n0, B0, A1, c1, n1, B1, A2, c2, n2, B2, P, h, split, sq_scratch, cq, nq, nm_scratch, FT,
+             nt, mt):
     """P <- Phi P Phi^T + Q_d over one step h (in place); see the module docstring.
+
+    sq_scratch = (Phi, Phi1, Phi2, K, T, M, Aq, Q) (n, n) and nm_scratch = (G0, G1, Z, L1) (n, m):
+    grouped so the call stays under CPython's 30-argument limit of a plain call (above it the
+    call compiles as f(*args), which numba's inliner refuses). Inlined into the kernel with the
+    per-sample helpers: a compiled call passes every array as its struct fields (~250 scalars
+    here), measured 12 % of the quadrotor LC; inlining these three adds no compile time.
 
     Phi: classical RK4 of X' = A X over the step with A at t, t + h/2, t + h (A0, A1, A2); if
     `split` (fast modes, h * rate > SPLIT_RATE), the product of two RK4 half steps with A at t,
@@ -174,6 +180,8 @@ def _lc_step(A0, c0, n0, B0, A1, c1, n1, B1, A2, c2, n2, B2, P, h, split, Phi, P
     W = L L^T. Phi P Phi^T is a congruence and Q_d a Gram matrix, so P stays symmetric positive
     semidefinite up to rounding.
     """
+    Phi, Phi1, Phi2, K, T, M, Aq, Q = sq_scratch
+    G0, G1, Z, L1 = nm_scratch
     n = len(nt)
     m = len(mt)
     if split:
@@ -248,7 +256,7 @@ def _lc_step(A0, c0, n0, B0, A1, c1, n1, B1, A2, c2, n2, B2, P, h, split, Phi, P
             P[j, i] = v
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def _sample(x_half, ref_half, i, xs, rs):
     """xs, rs = x_half[i], ref_half[i] by element (no view, so no reference count)."""
     for j in range(xs.shape[0]):
@@ -309,6 +317,8 @@ def lc_plan_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, nt, mt, work_r
     Z = unmanaged(fblock, fo + 5 * nm, (n, m))
     L1 = unmanaged(fblock, fo + 6 * nm, (n, m))
     fo += 7 * nm
+    sq_scratch = (Phi, Phi1, Phi2, Kb, T, M, Aq, Q)
+    nm_scratch = (G0, G1, Z, L1)
     FT = unmanaged(fblock, fo, (3 * m, n))
     fo += _pad(3 * m * n)
     work = unmanaged(fblock, fo, (work_rows, work_cols))
@@ -357,8 +367,8 @@ def lc_plan_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, nt, mt, work_r
         r1 = _linearize_at(model_id, xs1, rs1, pu, A1, B1, c1, n1, xdot, zero_n, work, nt)
         r2 = _linearize_at(model_id, xs2, rs2, pu, A2, B2, c2, n2, xdot, zero_n, work, nt)
         split = h * max(r0, r1, r2) > SPLIT_RATE
-        _lc_step(A0, c0, n0, B0, A1, c1, n1, B1, A2, c2, n2, B2, P, h, split, Phi, Phi1, Phi2, Kb, T, M, Aq,
-                 cq, nq, G0, G1, Z, L1, Q, FT, nt, mt)
+        _lc_step(A0, c0, n0, B0, A1, c1, n1, B1, A2, c2, n2, B2, P, h, split, sq_scratch, cq, nq, nm_scratch,
+                 FT, nt, mt)
         r0 = r2
         A0, A2 = A2, A0
         B0, B2 = B2, B0
