@@ -31,6 +31,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 
 
@@ -88,18 +89,81 @@ def segments(t: np.ndarray, centre: np.ndarray, max_s: float, max_m: float) -> l
     return out
 
 
+_DIRECTIONS = np.array([[1, 0], [1, 1], [0, 1], [-1, 1], [-1, 0], [-1, -1], [0, -1], [1, -1]], float)
+
+
+@nb.njit(cache=True)
+def _hull_candidates_kernel(flat, starts, sizes, D, keep):
+    """keep[p] = False for the points strictly inside their group's 8-direction extreme polygon
+    (`_hull_candidates`), one pass per group without temporaries."""
+    ext = np.empty((8, 2))
+    ex = np.empty(8)
+    ey = np.empty(8)
+    L = np.empty(8)
+    for g in range(starts.shape[0]):
+        s0 = starts[g]
+        n = sizes[g]
+        if n <= 8:
+            continue
+        mag = 0.0
+        for d in range(8):  # the first point of largest projection (np.argmax's choice)
+            best = -np.inf
+            arg = s0
+            for q in range(s0, s0 + n):
+                v = flat[q, 0] * D[d, 0] + flat[q, 1] * D[d, 1]
+                if v > best:
+                    best = v
+                    arg = q
+            ext[d, 0] = flat[arg, 0]
+            ext[d, 1] = flat[arg, 1]
+        nlive = 0
+        for d in range(8):
+            e = (d + 1) % 8
+            ex[nlive] = ext[e, 0] - ext[d, 0]
+            ey[nlive] = ext[e, 1] - ext[d, 1]
+            L[nlive] = math.hypot(ex[nlive], ey[nlive])
+            if L[nlive] > 0:  # edges between distinct extreme points only
+                ext[nlive, 0] = ext[d, 0]
+                ext[nlive, 1] = ext[d, 1]
+                nlive += 1
+        if nlive == 0:
+            continue
+        for q in range(s0, s0 + n):
+            mag = max(mag, abs(flat[q, 0]), abs(flat[q, 1]))
+        tol = 1e-9 * (1.0 + mag)
+        for q in range(s0, s0 + n):
+            inside = True
+            for d in range(nlive):
+                cr = ex[d] * (flat[q, 1] - ext[d, 1]) - ey[d] * (flat[q, 0] - ext[d, 0])
+                if not cr > tol * L[d]:
+                    inside = False
+                    break
+            if inside:
+                keep[q] = False
+
+
 def _hull_candidates(flat: np.ndarray, starts: np.ndarray, sizes: np.ndarray) -> np.ndarray:
     """(P,) bool: the points of each group (flat[starts[g]:starts[g] + sizes[g]]) that may be convex
     hull vertices of their group. Akl-Toussaint: a point strictly inside the polygon of the group's
     extreme points in 8 directions (at more than 1e-9 of the coordinates' magnitude from every edge)
-    is strictly inside the hull, so dropping it leaves the hull unchanged."""
-    D = np.array([[1, 0], [1, 1], [0, 1], [-1, 1], [-1, 0], [-1, -1], [0, -1], [1, -1]], float)
+    is strictly inside the hull, so dropping it leaves the hull unchanged. Groups of <= 8 points keep
+    all. Compiled (the per-group numpy form, `_hull_candidates_loop`, kept as its test oracle, cost
+    ~10 numpy calls and (n, 8) temporaries per segment)."""
     keep = np.ones(len(flat), bool)
-    for s0, n in zip(starts.tolist(), sizes.tolist()):
+    if len(flat):
+        _hull_candidates_kernel(np.ascontiguousarray(flat, float), np.asarray(starts, np.int64),
+                                np.asarray(sizes, np.int64), _DIRECTIONS, keep)
+    return keep
+
+
+def _hull_candidates_loop(flat: np.ndarray, starts: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """`_hull_candidates` one group at a time: the plain form, kept as its test oracle."""
+    keep = np.ones(len(flat), bool)
+    for s0, n in zip(np.asarray(starts).tolist(), np.asarray(sizes).tolist()):
         q = flat[s0:s0 + n]
         if n <= 8:
             continue
-        ext = q[np.argmax(q @ D.T, axis=0)]  # (8,2), counter-clockwise around the hull
+        ext = q[np.argmax(q @ _DIRECTIONS.T, axis=0)]  # (8,2), counter-clockwise around the hull
         e1 = np.roll(ext, -1, axis=0)
         ex, ey = e1[:, 0] - ext[:, 0], e1[:, 1] - ext[:, 1]
         L = np.hypot(ex, ey)

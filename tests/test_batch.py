@@ -509,3 +509,22 @@ def test_tube_volumes_equal_the_reference_construction():
             assert np.array_equal(x, y)
         assert np.array_equal(va.index, vb.index) and len(va.polygons) == len(vb.polygons)
         assert all(np.array_equal(p, q) for p, q in zip(va.polygons, vb.polygons))
+
+
+def test_hull_candidates_vectorized_equal_the_per_group_loop():
+    """The hull-candidate pruning vectorized over groups keeps exactly the points the per-group
+    loop keeps: groups of 0-8 points, ties in the extreme directions (rounded coordinates), all
+    points equal (no live edge), coordinates up to 1e4 m away."""
+    from sutm.stages.volumes import _hull_candidates, _hull_candidates_loop
+
+    rng = np.random.default_rng(3)
+    for trial in range(300):
+        G = int(rng.integers(1, 40))
+        sizes = rng.integers(0, 60, G) * rng.integers(0, 2, G) + rng.integers(1, 5, G) * 16 * rng.integers(0, 2, G)
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        flat = rng.normal(0, 1, (int(sizes.sum()), 2)) * rng.uniform(1e-3, 1e4) + rng.normal(0, 1e4)
+        if trial % 7 == 0:
+            flat = np.round(flat, 0)
+        if trial % 11 == 0 and len(flat):
+            flat[:] = flat[0]
+        assert np.array_equal(_hull_candidates(flat, starts, sizes), _hull_candidates_loop(flat, starts, sizes))
