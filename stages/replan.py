@@ -222,15 +222,18 @@ def _offset_candidates(pos: np.ndarray, footprints, buffers, dev_max: float) -> 
     n = len(footprints)
     if n <= 64 or len(pos) == 0:
         return np.arange(n)
-    lo = np.array([np.min(np.asarray(f, float), axis=0) for f in footprints])
-    hi = np.array([np.max(np.asarray(f, float), axis=0) for f in footprints])
-    kappa = np.empty(n)
-    for i, f in enumerate(footprints):
-        v = np.asarray(f, float)
-        e = np.roll(v, -1, axis=0) - v
-        t = e / np.linalg.norm(e, axis=1, keepdims=True)
-        turn = np.arccos(np.clip(np.sum(t * np.roll(t, -1, axis=0), axis=1), -1.0, 1.0))  # exterior angles
-        kappa[i] = np.cos(0.5 * float(turn.max()))
+    # every footprint at once (one concatenation; per polygon, vertex k's successor wraps to its first)
+    counts = np.array([len(f) for f in footprints])
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    V = np.concatenate([np.asarray(f, float) for f in footprints])
+    nxt = np.arange(len(V)) + 1
+    nxt[first + counts - 1] = first
+    lo = np.minimum.reduceat(V, first, axis=0)
+    hi = np.maximum.reduceat(V, first, axis=0)
+    e = V[nxt] - V
+    t = e / np.linalg.norm(e, axis=1, keepdims=True)
+    turn = np.arccos(np.clip(np.sum(t * t[nxt], axis=1), -1.0, 1.0))  # exterior angles
+    kappa = np.cos(0.5 * np.maximum.reduceat(turn, first))
     reach = (np.asarray(buffers, float) + dev_max) / np.maximum(kappa, 1e-9) * (1.0 + 1e-9) + 1e-6
     z = np.zeros((n, 1))
     index = GridIndex.build(np.hstack([lo, z]), np.hstack([hi, z]))

@@ -34,6 +34,7 @@ import math
 from dataclasses import dataclass
 from typing import Callable
 
+import numba as nb
 import numpy as np
 
 from .evaluate import FlightCheck, PlanEvaluator
@@ -111,6 +112,40 @@ def rice_figure(model: VehicleModel, params: np.ndarray, nominal: NominalResult,
     return _rice_windowed(tube, vel, cpv, cvv, hs, obstacles)
 
 
+@nb.njit(cache=True)
+def _near_windows(center, c, r, reach):
+    """Per obstacle k (sphere c_k, r_k): the first and last checked time t with gap(t, k) =
+    |center_t - c_k| - r_k <= reach_t [m] ((M, -1) if none), and the time of the smallest gap
+    (the first, as np.argmin picks). One pass over times x obstacles without temporaries (the
+    numpy form built (times, 256, 3) blocks: 2 s of a 10 km flight's verification); the gap is
+    sqrt((dx^2 + dy^2) + dz^2) - r, numpy's norm over 3 components, so the windows are the same."""
+    M = center.shape[0]
+    K = c.shape[0]
+    near_t = np.empty((K, 2), dtype=np.int64)
+    when = np.empty(K)
+    for k in range(K):
+        first = M
+        last = -1
+        best = np.inf
+        arg = 0
+        for t in range(M):
+            dx = center[t, 0] - c[k, 0]
+            dy = center[t, 1] - c[k, 1]
+            dz = center[t, 2] - c[k, 2]
+            gap = math.sqrt(dx * dx + dy * dy + dz * dz) - r[k]
+            if gap < best:
+                best = gap
+                arg = t
+            if gap <= reach[t]:
+                if first == M:
+                    first = t
+                last = t
+        near_t[k, 0] = first
+        near_t[k, 1] = last
+        when[k] = arg
+    return near_t, when
+
+
 RICE_BATCH = 16  # obstacles per windowed batch
 RICE_FAR_SIGMA = 40.0  # beyond this many sigma (+ RICE_FAR_SLACK) an obstacle's crossing density underflows to 0
 RICE_FAR_SLACK = 10.0  # [m]
@@ -120,26 +155,19 @@ def _rice_windowed(tube: TubeResult, vel, cpv, cvv, hs, obstacles: ObstacleSet) 
     """The Rice bound of many obstacles near a long flight: obstacles in batches of RICE_BATCH
     (ordered by their time of closest approach), each batch on the checked times where one of them
     is within RICE_FAR_SIGMA sigma_max(t) + RICE_FAR_SLACK of its bounding sphere (plus one time on
-    either side; from t_0 when that includes the start). Elsewhere every Gaussian density is below
-    exp(-800), i.e. 0 in float64, so the rate there is 0 (the rate table holds 0) and the bound is
-    the full-flight one up to rounding of the sums (not bit for bit: used above RICE_CHUNK
-    obstacles only). Temporaries: window x RICE_CHUNK x faces, not times x obstacles x faces."""
+    either side; from t_0 when that includes the start). Elsewhere the terms are negligible (the
+    Gaussian densities are below exp(-800); what the whole-flight bound adds there was measured
+    below 1e-200 per obstacle, tests/test_verification.py), so the rate there is 0 (the rate table
+    holds 0) and the bound is the full-flight one up to that and rounding of the sums (not bit for
+    bit: used above RICE_CHUNK obstacles only). Temporaries: window x RICE_CHUNK x faces, not times x obstacles x faces."""
     from .spatial import obstacle_spheres
 
     M, K = len(tube.t), len(hs)
     c, r = obstacle_spheres(obstacles)
     sig = np.sqrt(np.maximum(np.linalg.eigvalsh(0.5 * (tube.cov + np.swapaxes(tube.cov, 1, 2)))[:, -1], 0.0))
     reach = RICE_FAR_SIGMA * sig + RICE_FAR_SLACK
-    near_t = np.zeros((K, 2), dtype=np.int64)
-    when = np.zeros(K)
-    for a in range(0, K, 256):
-        gap = np.linalg.norm(tube.center[:, None, :] - c[None, a:a + 256], axis=2) - r[None, a:a + 256]
-        close = gap <= reach[:, None]
-        when[a:a + 256] = np.argmin(gap, axis=0)
-        any_ = close.any(axis=0)
-        first = np.where(any_, np.argmax(close, axis=0), M)
-        last = np.where(any_, M - 1 - np.argmax(close[::-1], axis=0), -1)
-        near_t[a:a + 256] = np.column_stack([first, last])
+    near_t, when = _near_windows(np.ascontiguousarray(tube.center, float), np.ascontiguousarray(c, float),
+                                 np.ascontiguousarray(r, float), np.ascontiguousarray(reach, float))
     order = np.argsort(when, kind="stable")
     per = np.zeros(K)
     init = np.zeros(K)

@@ -234,3 +234,33 @@ def test_city_fw_matrix_runs_without_fault_and_tracks_within_bound(tmp_path, spe
         nom = simulate_nominal(prep.model, prep.params, prep.desired, prep.grid)
         err = np.linalg.norm(nom.x_fine[:, :3] - nom.ref_fine[:, :3], axis=1).max()
         assert err <= DEFAULTS.tracking_bound, err
+
+
+def test_offset_candidates_hold_every_footprint_the_nominal_comes_near():
+    """Above 64 footprints `path_offsets` examines only the grid-index candidates: every footprint
+    some nominal point comes within buffer + dev_max of (half-plane distance, brute force over all
+    footprints, either winding) is among them."""
+    from sutm.stages.replan import _offset_candidates
+
+    rng = np.random.default_rng(12)
+    for trial in range(10):
+        n = int(rng.integers(65, 300))
+        fps = []
+        for _ in range(n):
+            k = int(rng.integers(3, 9))
+            c, r = rng.uniform(-800, 800, 2), rng.uniform(5, 25)
+            ang = np.sort(rng.uniform(0, 2 * np.pi, k))
+            v = c + r * np.column_stack([np.cos(ang), np.sin(ang)])
+            fps.append(v if trial % 2 else v[::-1])
+        pos = np.column_stack([np.linspace(-800, 800, 400), rng.normal(0, 40, 400)])
+        buffers = rng.uniform(0, 10, n)
+        dev_max = float(rng.uniform(0, 5))
+        cand = set(_offset_candidates(pos, fps, buffers, dev_max).tolist())
+        for i, v in enumerate(fps):
+            e = np.roll(v, -1, axis=0) - v
+            nrm = np.stack([e[:, 1], -e[:, 0]], axis=1)
+            nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+            nrm *= np.sign(np.sum(nrm * (v - v.mean(axis=0)), axis=1, keepdims=True))
+            dist = np.max(pos @ nrm.T - np.sum(nrm * v, axis=1), axis=1)
+            if np.any(dist <= buffers[i] + dev_max):
+                assert i in cand, (trial, i)

@@ -242,3 +242,57 @@ def test_city_ends_safe_and_verified(tmp_path):
     assert s["declared_plan_verdict"] == "UNSAFE"
     assert s["verdict"] == "SAFE", (s["verdict_reasons"], s["verification_rounds"])
     _assert_safe_is_backed(s, VERIFY_RUNS)
+
+
+def test_rice_near_windows_equal_the_numpy_form():
+    """The compiled near-window pass of the windowed Rice bound gives the numpy form's first / last
+    near time and closest time per obstacle exactly (ties and never-near obstacles included)."""
+    from sutm.stages.verification import _near_windows
+
+    rng = np.random.default_rng(4)
+    for trial in range(20):
+        M, K = int(rng.integers(1, 400)), int(rng.integers(1, 300))
+        center = np.cumsum(rng.normal(0, 3, (M, 3)), axis=0)
+        if trial % 4 == 0:
+            center = np.round(center)  # ties in the closest time
+        c = rng.uniform(center.min(0) - 100, center.max(0) + 100, (K, 3))
+        r = rng.uniform(1, 30, K)
+        reach = rng.uniform(0, 60, M)
+        gap = np.linalg.norm(center[:, None, :] - c[None], axis=2) - r[None]
+        close = gap <= reach[:, None]
+        any_ = close.any(axis=0)
+        first = np.where(any_, np.argmax(close, axis=0), M)
+        last = np.where(any_, M - 1 - np.argmax(close[::-1], axis=0), -1)
+        near_t, when = _near_windows(center, c, r, reach)
+        assert np.array_equal(near_t, np.column_stack([first, last]))
+        assert np.array_equal(when, np.argmin(gap, axis=0).astype(float))
+
+
+def test_windowed_rice_bound_equals_the_full_bound():
+    """Above RICE_CHUNK obstacles the Rice bound goes by time windows around each obstacle batch;
+    it equals the whole-flight `rice_entry_bound` to round-off (outside the windows every density
+    is below ~1e-200), here with 90 buildings along a 60 s flight, a few of them close."""
+    from types import SimpleNamespace
+
+    from sutm.stages.geometry import ObstacleSet, Prism
+    from sutm.stages.risk import obstacle_halfspaces, rice_entry_bound
+    from sutm.stages.verification import RICE_CHUNK, _rice_windowed
+
+    rng = np.random.default_rng(6)
+    M = 600
+    t = np.linspace(0.0, 60.0, M)
+    m = np.column_stack([-150 + 5.0 * t, 2.0 * np.sin(t / 7), np.full(M, 30.0)])
+    S = np.array([np.diag([0.5, 0.5, 0.2]) * (1 + 0.01 * i) for i in range(M)])
+    C = 0.1 * S
+    W = np.array([np.diag([0.6, 0.6, 0.3])] * M)
+    v = np.tile([5.0, 0.0, 0.0], (M, 1))
+    prisms = [Prism.box(f"b{k}", (-160 + 5.0 * k, (7.0 if k % 9 == 0 else 40.0) * (1 if k % 2 else -1)),
+                        (3.0, 4.0), 0.0, 60.0, yaw=0.05 * k) for k in range(90)]
+    assert len(prisms) > RICE_CHUNK
+    hs = obstacle_halfspaces(prisms)
+    obstacles = ObstacleSet(prisms=tuple(prisms))
+    full = rice_entry_bound(t, m, S, v, C, W, hs, obstacles.names)
+    win = _rice_windowed(SimpleNamespace(t=t, center=m, cov=S), v, C, W, hs, obstacles)
+    assert full.per_obstacle.max() > 1e-6  # some buildings matter
+    assert np.all(np.abs(win.per_obstacle - full.per_obstacle) <= 1e-150 + 1e-12 * full.per_obstacle)
+    assert win.any == pytest.approx(full.any, rel=1e-12, abs=1e-150)
