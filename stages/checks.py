@@ -11,6 +11,9 @@ tiny regularisation).
 
 from __future__ import annotations
 
+import math
+
+import numba as nb
 import numpy as np
 
 PSD_REL_TOL = 1e-9  # smallest eigenvalue may be >= -PSD_REL_TOL * max |eigenvalue| (rounding level)
@@ -79,19 +82,46 @@ def check_psd(stage: str, t: np.ndarray, P: np.ndarray, what: str = "the covaria
 
 
 def _psd_fast_pass(S: np.ndarray, rel_tol: float) -> bool:
-    """True if every symmetric S[k] certainly passes `psd_violation` (about 7x cheaper than eigvalsh
-    on 9x9 batches). Sound: diag(S) <= lambda_max, so a Cholesky factor of S + rel_tol*max(diag)*I
-    proves lambda_min > -rel_tol*max(diag) >= -rel_tol*max|eigenvalue|; a symmetric matrix with a
-    zero diagonal is PSD only if it is zero. False means: decide exactly with eigvalsh."""
-    d = np.diagonal(S, axis1=-2, axis2=-1).max(axis=-1)
-    zero = d <= 0.0
-    if np.any(zero) and (np.any(d < 0.0) or np.any(S[zero] != 0.0)):
-        return False
-    rest = S[~zero]
-    if not len(rest):
-        return True
-    try:
-        np.linalg.cholesky(rest + (rel_tol * d[~zero])[:, None, None] * np.eye(S.shape[-1]))
-    except np.linalg.LinAlgError:
-        return False
+    """True if every symmetric S[k] certainly passes `psd_violation` (compiled: ~40x cheaper than
+    the batched LAPACK Cholesky it replaces, which was 40 % of a 10 km plan's evaluation). Sound:
+    diag(S) <= lambda_max, so a Cholesky factor of S + rel_tol*max(diag)*I proves lambda_min >
+    -rel_tol*max(diag) >= -rel_tol*max|eigenvalue|; a symmetric matrix with a zero diagonal is PSD
+    only if it is zero. False means: decide exactly with eigvalsh."""
+    S = np.ascontiguousarray(S, dtype=float)
+    if S.ndim != 3 or S.shape[1] != S.shape[2]:
+        raise ValueError("expected a stack of square matrices (N, n, n)")
+    return bool(_psd_fast_kernel(S, float(rel_tol)))
+
+
+@nb.njit(cache=True)
+def _psd_fast_kernel(S, rel_tol):
+    """`_psd_fast_pass` per matrix: the zero-diagonal rule, then an unpivoted Cholesky of
+    S + rel_tol max(diag) I in a scratch (lower triangle, row by row); False at the first
+    non-positive (or NaN) pivot."""
+    N, n, _ = S.shape
+    L = np.empty((n, n))
+    for k in range(N):
+        d = -np.inf
+        for i in range(n):
+            d = max(d, S[k, i, i])
+        if not d > 0.0:
+            if d < 0.0 or d != d:
+                return False
+            for i in range(n):
+                for j in range(n):
+                    if S[k, i, j] != 0.0:
+                        return False
+            continue
+        shift = rel_tol * d
+        for i in range(n):
+            for j in range(i + 1):
+                acc = S[k, i, j] + (shift if i == j else 0.0)
+                for q in range(j):
+                    acc -= L[i, q] * L[j, q]
+                if i == j:
+                    if not acc > 0.0:
+                        return False
+                    L[i, i] = math.sqrt(acc)
+                else:
+                    L[i, j] = acc / L[j, j]
     return True

@@ -278,9 +278,53 @@ def _turns(p: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.arccos(c), [0.0]])
 
 
-def distance_to_polyline(points: np.ndarray, poly: np.ndarray, block: int = 1 << 20) -> np.ndarray:
-    """Distance [m] of each point (M,3) to the polyline poly (N,3), vectorized over segments
-    (points processed in blocks so that block ~ points x segments stays bounded)."""
+def distance_to_polyline(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """Distance [m] of each point (M,3) to the polyline poly (N,3): per point the minimum over the
+    segments of the distance to the segment's closest point a + s (b - a), s = clip((p - a).(b - a)
+    / |b - a|^2, 0, 1) (a point polyline: the distance to that point). Compiled, one pass over
+    points x segments without temporaries (the numpy form, kept as `_distance_to_polyline_numpy`
+    for the tests, built (points, segments, 3) blocks: 0.14 s per 10 km replanning candidate)."""
+    points = np.ascontiguousarray(points, dtype=float)
+    poly = np.ascontiguousarray(poly, dtype=float)
+    if poly.ndim != 2 or points.ndim != 2 or poly.shape[1] != points.shape[1] or len(poly) == 0:
+        raise ValueError("expected points (M, k) and a polyline (N >= 1, k)")
+    out = np.empty(len(points))
+    _distance_to_polyline_kernel(points, poly, out)
+    return out
+
+
+@nb.njit(cache=True)
+def _distance_to_polyline_kernel(points, poly, out):
+    M, k = points.shape
+    S = poly.shape[0] - 1
+    for m in range(M):
+        best = np.inf
+        if S == 0:
+            acc = 0.0
+            for c in range(k):
+                d = points[m, c] - poly[0, c]
+                acc += d * d
+            best = acc
+        for s in range(S):
+            L2 = 0.0
+            dot = 0.0
+            for c in range(k):
+                ab = poly[s + 1, c] - poly[s, c]
+                L2 += ab * ab
+                dot += (points[m, c] - poly[s, c]) * ab
+            u = dot / max(L2, 1e-300)
+            u = min(max(u, 0.0), 1.0)
+            acc = 0.0
+            for c in range(k):
+                d = points[m, c] - (poly[s, c] + u * (poly[s + 1, c] - poly[s, c]))
+                acc += d * d
+            if acc < best:
+                best = acc
+        out[m] = np.sqrt(best)
+
+
+def _distance_to_polyline_numpy(points: np.ndarray, poly: np.ndarray, block: int = 1 << 20) -> np.ndarray:
+    """`distance_to_polyline` in numpy, vectorized over segments (the tests' oracle)."""
     points = np.asarray(points, float)
     a, b = poly[:-1], poly[1:]
     ab = b - a

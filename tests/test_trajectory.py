@@ -237,3 +237,23 @@ def test_filleted_path_survives_hostile_polylines(wp):
 def test_filleted_path_rejects_a_turn_back_onto_the_start():
     with pytest.raises(ValueError, match="waypoint 1 cannot be merged"):
         build_filleted_trajectory(np.array([[0.0, 0, 0], [100, 0, 0], [0, 0, 0]]), 18.0, 57.0)
+
+
+def test_distance_to_polyline_equals_the_numpy_form():
+    """The compiled point-to-polyline distance against its numpy form (vectorized over segments):
+    random 2-D and 3-D polylines, repeated vertices, a single-point polyline."""
+    from sutm.stages.trajectory import _distance_to_polyline_numpy
+
+    rng = np.random.default_rng(9)
+    for trial in range(100):
+        N, M = int(rng.integers(2, 40)), int(rng.integers(1, 300))
+        poly = np.cumsum(rng.normal(0, 50, (N, 3)), axis=0)
+        if trial % 3 == 0:
+            poly[:, 2] = 0.0
+        if trial % 5 == 0:
+            poly[1] = poly[0]
+        pts = poly.mean(axis=0) + rng.normal(0, 100, (M, 3))
+        np.testing.assert_allclose(distance_to_polyline(pts, poly), _distance_to_polyline_numpy(pts, poly),
+                                   rtol=1e-12, atol=1e-12)
+    p = np.array([[1.0, 2.0, 3.0]])
+    assert distance_to_polyline(np.array([[4.0, 6.0, 3.0]]), p)[0] == pytest.approx(5.0)
