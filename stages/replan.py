@@ -399,7 +399,6 @@ def _replan_in(p: ReplanProblem, cor: Corridor, evaluator: Evaluator, build: Cal
     offsets: dict[int, float] = {}
     prev_path: np.ndarray | None = None
     stalled = 0
-    bad_buffer = np.full(len(prisms), -np.inf)  # per obstacle, the largest buffer its tube came too close at [m]
     for m in range(1, cfg.outer_iterations + 1):
         t0 = time.perf_counter()
         rep = planner.solve(inner)
@@ -430,13 +429,6 @@ def _replan_in(p: ReplanProblem, cor: Corridor, evaluator: Evaluator, build: Cal
         off = (path_offsets(check, path, [pr.footprint for pr in prisms], buffers)
                if getattr(check, "nominal", None) is not None else np.zeros(len(prisms)))
         offsets[m] = float(off.max(initial=0.0))
-        # A shrink never goes below halfway to the largest buffer at which this obstacle's tube was
-        # too close (bisection between a known-bad and a known-good buffer): an undamped return to a
-        # bad buffer is a limit cycle (grow, clear, shrink, touch, ...).
-        too_close = d < cfg.buffer_margin
-        bad_buffer[too_close] = np.maximum(bad_buffer[too_close], buffers[too_close])
-        shrink = step < 0.0
-        step[shrink] = np.maximum(step[shrink], 0.5 * (bad_buffer[shrink] - buffers[shrink]))
         new_buffers = np.clip(np.maximum(buffers + step, off), 0.0, planner.max_buffers())
         moved = np.abs(new_buffers - buffers)
         if check.scan.safe and np.all(moved <= cfg.buffer_tol):

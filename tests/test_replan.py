@@ -239,14 +239,9 @@ def fake_replan(evaluator, algorithm="visibility_graph", obstacles=None, **setti
     return replan_mod.replan(p, evaluator, FAKE_BUILD, obstacles or fake_obstacles(), vertical_half_band=2.0)
 
 
-def expected_next(buffers, d, cfg, bad=None):
-    """Algorithm 3's buffer update: grow by margin - d, shrink by shrink_factor of it, but never
-    below halfway to `bad` (per obstacle, the largest buffer at which its tube came too close)."""
+def expected_next(buffers, d, cfg):
     step = cfg.buffer_margin - d
-    step = np.where(step < 0.0, cfg.shrink_factor * step, step)
-    if bad is not None:
-        step = np.where(step < 0.0, np.maximum(step, 0.5 * (bad - buffers)), step)
-    return buffers + step
+    return buffers + np.where(step < 0.0, cfg.shrink_factor * step, step)
 
 
 @pytest.mark.parametrize("algorithm", ["visibility_graph", "rrt_star"])
@@ -256,17 +251,12 @@ def test_fake_evaluator_buffer_updates_and_convergence(algorithm):
     cfg = ReplanSettings()
     assert res.safe and res.reason.startswith("converged"), res.reason
     assert ev.calls == len(res.iterations) and ev.rescans == 1
-    bad = np.full(len(res.iterations[0].buffers), -np.inf)
     for a, b in zip(res.iterations[:-1], res.iterations[1:]):
-        close = a.clearance < cfg.buffer_margin
-        bad[close] = np.maximum(bad[close], a.buffers[close])
-        want = np.clip(expected_next(a.buffers, a.clearance, cfg, bad), 0.0, None)
+        want = np.clip(expected_next(a.buffers, a.clearance, cfg), 0.0, None)
         np.testing.assert_allclose(b.buffers, want, atol=1e-9)
     last = res.iterations[-1]
     assert np.all(last.clearance >= 0.0)
-    close = last.clearance < cfg.buffer_margin
-    bad[close] = np.maximum(bad[close], last.buffers[close])
-    assert np.all(np.abs(np.clip(expected_next(last.buffers, last.clearance, cfg, bad), 0, None) - last.buffers)
+    assert np.all(np.abs(np.clip(expected_next(last.buffers, last.clearance, cfg), 0, None) - last.buffers)
                   <= cfg.buffer_tol)
     assert np.any(last.buffers > 0) and np.any(last.clearance < 1.0)  # it had to go around something
     if algorithm == "visibility_graph":
@@ -278,55 +268,6 @@ def test_fake_evaluator_buffer_updates_and_convergence(algorithm):
         _, opt = visibility_graph_shortest_path((-200, 0), (200, 0), [p.footprint for p in fake_obstacles().prisms],
                                                 last.buffers, ((-250, -150), (250, 150)))
         assert res.length == pytest.approx(opt, rel=1e-9)
-
-
-def test_a_shrink_stops_halfway_to_the_last_buffer_that_was_too_close():
-    """The limit cycle of a path that jumps: with the buffer of 'middle' below 6 m the (scripted)
-    tube touches it, above it is 5 m clear. A plain damped shrink returns to a touching buffer and
-    grows back, forever; with the bisection towards the last touching buffer the shrinks halve
-    and the buffers settle (converged, safe)."""
-    state = {}
-
-    def script(call, d):
-        d = d.copy()
-        m = state["names"].index("middle")
-        b = state["buffers"][m] if "buffers" in state else 10.0
-        d[m] = -0.3 if b < 6.0 else 5.0
-        return d
-
-    ev = FakeEvaluator(radius=3.0, script=script)
-    orig = ev.evaluate
-
-    def evaluate(desired, obstacles):
-        state["names"] = list(obstacles.names)
-        return orig(desired, obstacles)
-
-    ev.evaluate = evaluate
-    real_set = replan_mod.make_planner
-
-    def make_planner(*a, **k):
-        pl = real_set(*a, **k)
-        inner = pl.set_buffers
-
-        def set_buffers(b):
-            state["buffers"] = np.asarray(b, float).copy()
-            return inner(b)
-        pl.set_buffers = set_buffers
-        return pl
-
-    replan_mod.make_planner = make_planner
-    try:
-        res = fake_replan(ev, "visibility_graph", outer_iterations=20)
-    finally:
-        replan_mod.make_planner = real_set
-    assert res.safe and res.reason.startswith("converged"), res.reason
-    m = [n for n in res.iterations[0].check.scan.names].index("middle")
-    b = np.array([it.buffers[m] for it in res.iterations])
-    touched = b < 6.0
-    first_touch = int(np.argmax(touched))
-    cleared = first_touch + int(np.argmax(~touched[first_touch:]))  # grown clear again
-    assert touched.any() and not touched[cleared:].any(), b  # once clear again, never back to a touching buffer
-    assert len(res.iterations) <= 12, b
 
 
 def test_fake_evaluator_falls_back_to_the_shortest_clear_plan():
