@@ -69,9 +69,9 @@ def check_psd(stage: str, t: np.ndarray, P: np.ndarray, what: str = "the covaria
     P = np.asarray(P, dtype=float)
     if P.shape[0] == 0:
         return
+    if P.ndim == 3 and P.shape[1] == P.shape[2] and bool(_psd_fast_kernel(np.ascontiguousarray(P), float(rel_tol))):
+        return  # the kernel symmetrizes as it reads: no (N, n, n) temporaries on the common path
     S = 0.5 * (P + np.swapaxes(P, -1, -2))
-    if _psd_fast_pass(S, rel_tol):
-        return
     w = np.linalg.eigvalsh(S)
     bad = psd_violation(w, rel_tol)
     if bad.any():
@@ -95,9 +95,9 @@ def _psd_fast_pass(S: np.ndarray, rel_tol: float) -> bool:
 
 @nb.njit(cache=True)
 def _psd_fast_kernel(S, rel_tol):
-    """`_psd_fast_pass` per matrix: the zero-diagonal rule, then an unpivoted Cholesky of
-    S + rel_tol max(diag) I in a scratch (lower triangle, row by row); False at the first
-    non-positive (or NaN) pivot."""
+    """`_psd_fast_pass` per matrix of the symmetric part (S + S^T)/2 (formed as read; S itself when
+    symmetric): the zero-diagonal rule, then an unpivoted Cholesky of it + rel_tol max(diag) I in a
+    scratch (lower triangle, row by row); False at the first non-positive (or NaN) pivot."""
     N, n, _ = S.shape
     L = np.empty((n, n))
     for k in range(N):
@@ -109,13 +109,13 @@ def _psd_fast_kernel(S, rel_tol):
                 return False
             for i in range(n):
                 for j in range(n):
-                    if S[k, i, j] != 0.0:
+                    if 0.5 * (S[k, i, j] + S[k, j, i]) != 0.0:
                         return False
             continue
         shift = rel_tol * d
         for i in range(n):
             for j in range(i + 1):
-                acc = S[k, i, j] + (shift if i == j else 0.0)
+                acc = 0.5 * (S[k, i, j] + S[k, j, i]) + (shift if i == j else 0.0)
                 for q in range(j):
                     acc -= L[i, q] * L[j, q]
                 if i == j:
