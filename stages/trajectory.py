@@ -318,8 +318,10 @@ def _distance_to_polyline_kernel(points, poly, out):
             for c in range(k):
                 d = points[m, c] - (poly[s, c] + u * (poly[s + 1, c] - poly[s, c]))
                 acc += d * d
-            if acc < best:
+            if acc < best or acc != acc:  # a NaN stays NaN, as numpy's min would give
                 best = acc
+                if acc != acc:
+                    break
         out[m] = np.sqrt(best)
 
 

@@ -257,3 +257,5 @@ def test_distance_to_polyline_equals_the_numpy_form():
                                    rtol=1e-12, atol=1e-12)
     p = np.array([[1.0, 2.0, 3.0]])
     assert distance_to_polyline(np.array([[4.0, 6.0, 3.0]]), p)[0] == pytest.approx(5.0)
+    bad = np.array([[np.nan, 0.0, 0.0], [1.0, 1.0, 0.0]])
+    assert np.isnan(distance_to_polyline(bad, np.array([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0]]))[0])
