@@ -15,7 +15,7 @@ from scipy.optimize import nnls
 
 from sutm.stages.geometry import Prism
 from sutm.stages.scan import clearance_to_prism, mahalanobis_bounds, mahalanobis_to_prism, pack_obstacles, regularize_cov
-from sutm.stages.scan import kernels as K
+from sutm.stages.scan import certify as K
 from sutm.stages.tube import beta_c2
 
 C2 = beta_c2(0.999)

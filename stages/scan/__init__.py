@@ -29,10 +29,11 @@ Certified (issue 13): every exact c*^2 is a bracket [lower, upper] from a primal
 dual-feasible multiplier vector (weak duality), checked in the kernel with tolerances scaled to
 the problem; unclosed gaps fall back to a dual ascent and are counted; the verdict and `c2star`
 use the LOWER bound. Every clearance d is checked against the certified c*^2 of P(d) and found
-again by bisection if that fails, so d is never optimistic. Details in `kernels.py`.
+again by bisection if that fails, so d is never optimistic. Details in `certify.py`.
 
-Package layout: `pack.py` (packing on top of `geometry.pack_halfspaces`), `kernels.py` (numba),
-this module (public API), `crosscheck.py` (the numpy box method and the OSQP oracle -- cross-checks
+Package layout: `pack.py` (packing on top of `geometry.pack_halfspaces`), the numba kernels in
+`faces.py` (face enumeration), `certify.py` (certificates, per-pair kernels) and `kernels.py` (tube
+scans), this module (public API), `crosscheck.py` (the numpy box method and the OSQP oracle -- cross-checks
 for tests and benchmarks, not part of `__all__`).
 
 Regularisation: every covariance is used as Sigma + eps*I with eps = 1e-12 * max(trace Sigma, 1) m^2,
@@ -49,6 +50,7 @@ import numpy as np
 
 from ..geometry import ObstacleSet, Prism
 from ..tube import TubeResult
+from . import certify as _cert
 from . import kernels as _k
 from .crosscheck import OsqpProjector, _box_c2_numpy  # noqa: F401  (cross-checks, not in __all__)
 from .kernels import TOL_REL  # noqa: F401
@@ -84,7 +86,7 @@ def mahalanobis_bounds(center, cov, prism: Prism) -> tuple[np.ndarray, np.ndarra
     """
     center, cov = _as_batch(center, cov)
     pk = _packed(prism)
-    return _k._pairs_c2_kernel(
+    return _cert._pairs_c2_kernel(
         center, cov, np.zeros(len(center), dtype=np.int64), pk.max_faces,
         pk.ref, pk.rho, pk.A, pk.b, pk.foff, pk.fsets, pk.fsize, pk.fsoff,
     )  # fmt: skip
@@ -123,7 +125,7 @@ def clearance_to_prism(center, cov, prism: Prism, c2: float, return_fallbacks: b
     if not c2 > 0.0:
         raise ValueError("c2 must be positive")
     pk = _packed(prism)
-    d, fb = _k._pairs_clearance_kernel(
+    d, fb = _cert._pairs_clearance_kernel(
         center, cov, np.zeros(len(center), dtype=np.int64), float(c2), pk.max_faces,
         pk.ref, pk.rho, pk.cheb, pk.A, pk.b, pk.foff, pk.fsets, pk.fsize, pk.fsoff, pk.asets, pk.asize, pk.asoff,
     )  # fmt: skip
