@@ -19,6 +19,7 @@ from sutm.stages.planner import (
     visibility_graph_shortest_path,
 )
 from sutm.stages.planner import _kernels as K
+from sutm.stages.planner import _tree as T
 
 START = np.array([-200.0, 0.0])
 GOAL = np.array([200.0, 0.0])
@@ -177,17 +178,17 @@ def test_kernel_nearest_and_near_match_brute_force():
     p.run(1500)
     X, par, cost = p.tree()
     lox, loy = BOUNDS[0]
-    h, nx, ny = p._fstate[K.F_H], p._istate[K.I_NX], p._istate[K.I_NY]
+    h, nx, ny = p._fstate[T.F_H], p._istate[T.I_NX], p._istate[T.I_NY]
     out_i = np.zeros(len(X), np.int64)
     out_d2 = np.zeros(len(X))
     for q in rng.uniform(BOUNDS[0], BOUNDS[1], (300, 2)):
-        i, d2 = K._nearest(q[0], q[1], p._X, p._cost, p._ghead, p._gnext, lox, loy, h, nx, ny)
+        i, d2 = T._nearest(q[0], q[1], p._X, p._cost, p._ghead, p._gnext, lox, loy, h, nx, ny)
         d2_all = np.sum((X - q) ** 2, axis=1)
         d2_all[~np.isfinite(cost)] = np.inf
         d2_all[1] = np.inf  # the goal is not in the grid
         assert d2 == pytest.approx(d2_all.min(), abs=1e-9)
         r = rng.uniform(1, 60)
-        k = K._near(q[0], q[1], r, p._X, p._ghead, p._gnext, lox, loy, h, nx, ny, out_i, out_d2)
+        k = T._near(q[0], q[1], r, p._X, p._ghead, p._gnext, lox, loy, h, nx, ny, out_i, out_d2)
         want = set(np.nonzero(np.sum((X - q) ** 2, axis=1) <= r * r)[0]) - {1}
         assert set(out_i[:k].tolist()) == want
 

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import _kernels as K
+from . import _tree as T
 from .geometry2d import ObstacleField, seg_collides_nb
 from .interface import SolveReport, Termination
 
@@ -33,13 +34,13 @@ _BIG = 1 << 62
 
 
 def _param_floats(start, goal, lo, hi) -> np.ndarray:
-    pf = np.zeros(K.P_SIZE)
-    pf[K.P_LOX], pf[K.P_LOY] = lo
-    pf[K.P_HIX], pf[K.P_HIY] = hi
-    pf[K.P_SX], pf[K.P_SY] = start
-    pf[K.P_GX], pf[K.P_GY] = goal
-    pf[K.P_DEADLINE] = np.inf
-    pf[K.P_TOL] = -1.0
+    pf = np.zeros(T.P_SIZE)
+    pf[T.P_LOX], pf[T.P_LOY] = lo
+    pf[T.P_HIX], pf[T.P_HIY] = hi
+    pf[T.P_SX], pf[T.P_SY] = start
+    pf[T.P_GX], pf[T.P_GY] = goal
+    pf[T.P_DEADLINE] = np.inf
+    pf[T.P_TOL] = -1.0
     return pf
 
 
@@ -156,8 +157,8 @@ class RegrowReport:
     c_best: float
 
 
-_STATUS = {K.S_ITER: "max_iter", K.S_TIME: "time", K.S_CONV: "converged",
-           K.S_NOSTRANDED: "reconnected", K.S_ADOPTED: "adopted"}
+_STATUS = {T.S_ITER: "max_iter", T.S_TIME: "time", T.S_CONV: "converged",
+           T.S_NOSTRANDED: "reconnected", T.S_ADOPTED: "adopted"}
 
 
 class InformedRRTStar:
@@ -206,37 +207,37 @@ class InformedRRTStar:
             raise ValueError("gamma_factor must be > 0")
 
         pf = _param_floats(self.start, self.goal, lo, hi)
-        pf[K.P_STEP] = self.step
-        pf[K.P_GOALBIAS] = float(goal_bias)
-        pf[K.P_GOALR] = float(goal_connect_radius)
-        pf[K.P_GAMMAF] = float(gamma_factor)
-        pf[K.P_PRUNEFRAC] = float(prune_threshold)
-        pf[K.P_STRBIAS] = float(stranded_bias)
-        pf[K.P_GRIDF] = float(grid_factor)
+        pf[T.P_STEP] = self.step
+        pf[T.P_GOALBIAS] = float(goal_bias)
+        pf[T.P_GOALR] = float(goal_connect_radius)
+        pf[T.P_GAMMAF] = float(gamma_factor)
+        pf[T.P_PRUNEFRAC] = float(prune_threshold)
+        pf[T.P_STRBIAS] = float(stranded_bias)
+        pf[T.P_GRIDF] = float(grid_factor)
         self._pf = pf
-        self._pi = np.zeros(K.Q_SIZE, dtype=np.int64)
-        self._pi[K.Q_INFORMED] = int(bool(informed))
-        self._pi[K.Q_PRUNE] = int(bool(prune))
-        self._pi[K.Q_NCONV] = 1
-        self._pi[K.Q_MAXCELLS] = K.MAX_CELLS
+        self._pi = np.zeros(T.Q_SIZE, dtype=np.int64)
+        self._pi[T.Q_INFORMED] = int(bool(informed))
+        self._pi[T.Q_PRUNE] = int(bool(prune))
+        self._pi[T.Q_NCONV] = 1
+        self._pi[T.Q_MAXCELLS] = T.MAX_CELLS
         if radius_measure not in ("free", "informed"):
             raise ValueError("radius_measure must be 'free' or 'informed'")
-        self._pi[K.Q_RINFORMED] = int(radius_measure == "informed")
+        self._pi[T.Q_RINFORMED] = int(radius_measure == "informed")
         self._update_obstacles()
 
         cap = max(int(capacity), 16)
         self._alloc(cap)
-        self._ghead = np.empty(K.MAX_CELLS, dtype=np.int64)
-        self._istate = np.zeros(K.I_SIZE, dtype=np.int64)
-        self._fstate = np.zeros(K.F_SIZE)
-        self._fstate[K.F_CPRUNE] = np.inf
-        self._fstate[K.F_CREC] = np.inf
+        self._ghead = np.empty(T.MAX_CELLS, dtype=np.int64)
+        self._istate = np.zeros(T.I_SIZE, dtype=np.int64)
+        self._fstate = np.zeros(T.F_SIZE)
+        self._fstate[T.F_CPRUNE] = np.inf
+        self._fstate[T.F_CREC] = np.inf
         self._X[0] = self.start
         self._X[1] = self.goal
         self._cost[0] = 0.0
-        self._istate[K.I_N] = 2
+        self._istate[T.I_N] = 2
         self._try_root_goal()
-        K.grid_rebuild_nb(self._X, self._ghead, self._gnext, self._istate, self._fstate, self._pf, self.step)
+        T.grid_rebuild_nb(self._X, self._ghead, self._gnext, self._istate, self._fstate, self._pf, self.step)
         self._hist = np.zeros((256, 3))
         self._ring = np.zeros(1)
         self._elapsed = time.perf_counter() - t0
@@ -263,7 +264,7 @@ class InformedRRTStar:
         area = self.space.area
         blocked = self.field.blocked_area(self.space.lo, self.space.hi)
         self.free_measure = max(area - blocked, 0.05 * area)
-        self._pf[K.P_MUFREE] = self.free_measure
+        self._pf[T.P_MUFREE] = self.free_measure
 
     def _try_root_goal(self):
         """The root is a node too: give the goal the direct edge start->goal if it is free and better."""
@@ -306,7 +307,7 @@ class InformedRRTStar:
         self._strand = np.zeros(cap, dtype=np.int64)
 
     def _grow_capacity(self):
-        n = self._istate[K.I_N]
+        n = self._istate[T.I_N]
         old = (self._X, self._parent, self._cost, self._elen, self._chead, self._snext, self._sprev,
                self._gnext)
         self._alloc(2 * self._X.shape[0])
@@ -316,13 +317,13 @@ class InformedRRTStar:
 
     def _kernel(self, max_iter, mode, deadline, tol, nconv, kstart):
         pf, pi = self._pf, self._pi
-        pi[K.Q_MAXITER] = max_iter
-        pi[K.Q_MODE] = mode
-        pi[K.Q_NCONV] = max(nconv, 1)
-        pi[K.Q_KSTART] = kstart
-        pf[K.P_DEADLINE] = deadline
-        pf[K.P_TOL] = tol
-        pf[K.P_TOFF] = self._elapsed - self._t_call
+        pi[T.Q_MAXITER] = max_iter
+        pi[T.Q_MODE] = mode
+        pi[T.Q_NCONV] = max(nconv, 1)
+        pi[T.Q_KSTART] = kstart
+        pf[T.P_DEADLINE] = deadline
+        pf[T.P_TOL] = tol
+        pf[T.P_TOFF] = self._elapsed - self._t_call
         return K.grow_nb(
             self.rng, pf, pi, self._istate, self._fstate,
             self._X, self._parent, self._cost, self._elen, self._chead, self._snext, self._sprev,
@@ -342,17 +343,17 @@ class InformedRRTStar:
             if n_conv < 1:
                 raise ValueError("n_conv must be >= 1")
             self._ring = np.full(n_conv, np.inf)
-            self._fstate[K.F_DELTA] = np.inf
+            self._fstate[T.F_DELTA] = np.inf
         done = 0
-        status = K.S_ITER
+        status = T.S_ITER
         while remaining > 0:
             status, it = self._kernel(remaining, mode, deadline, float(tol) if use_tol else -1.0,
                                       n_conv if use_tol else 1, done)
             done += it
             remaining -= it
-            if status == K.S_FULL:
+            if status == T.S_FULL:
                 self._grow_capacity()
-            elif status == K.S_HFULL:
+            elif status == T.S_HFULL:
                 self._hist = np.concatenate([self._hist, np.zeros_like(self._hist)])
             else:
                 break
@@ -372,7 +373,7 @@ class InformedRRTStar:
         if max_iter is None and time_budget is None:
             max_iter = _BIG
         status, done = self._drive(max_iter, time_budget, 0, tol, n_conv)
-        delta = float(self._fstate[K.F_DELTA]) if tol is not None else float("nan")
+        delta = float(self._fstate[T.F_DELTA]) if tol is not None else float("nan")
         return RunReport(done, _STATUS.get(status, str(status)), self.c_best, delta)
 
     def solve(self, stop: Termination) -> SolveReport:
@@ -405,31 +406,31 @@ class InformedRRTStar:
             est = self.field.edge_start
             rows = np.concatenate([np.arange(est[i], est[i + 1]) for i in gi])
             sub_est = np.concatenate([[0], np.cumsum(np.diff(est)[gi])]).astype(np.int64)
-            deleted, cut = K.cleanup_nb(
+            deleted, cut = T.cleanup_nb(
                 self._X, self._parent, self._cost, self._elen, self._chead, self._snext, self._sprev,
                 self._ghead, self._gnext, self._istate, self._fstate, self._pf, self._stack,
                 np.ascontiguousarray(self._nrm[rows]), np.ascontiguousarray(self._off[rows]),
                 sub_est, np.ascontiguousarray(self._box[gi]),
             )
-            self._fstate[K.F_CPRUNE] = np.inf  # prune again against the (possibly new) c_best
+            self._fstate[T.F_CPRUNE] = np.inf  # prune again against the (possibly new) c_best
         else:
             self._try_root_goal()  # shrinking may have freed the straight line
         self._elapsed += time.perf_counter() - t
-        if self.c_best != self._fstate[K.F_CREC]:
+        if self.c_best != self._fstate[T.F_CREC]:
             self._record()
-        n = self._istate[K.I_N]
+        n = self._istate[T.I_N]
         par = self._parent[:n]
         branches = int(np.sum((par[2:] < 0) & ~np.isfinite(self._cost[2:n])))
-        return CleanupReport(grown, int(deleted), int(cut), int(self._istate[K.I_NSTR]), branches,
+        return CleanupReport(grown, int(deleted), int(cut), int(self._istate[T.I_NSTR]), branches,
                              c_before, self.c_best)
 
     def _record(self):
-        hn = self._istate[K.I_HN]
+        hn = self._istate[T.I_HN]
         if hn >= len(self._hist) - 1:
             self._hist = np.concatenate([self._hist, np.zeros_like(self._hist)])
-        self._hist[hn] = (self._istate[K.I_ITER], self._elapsed, self.c_best)
-        self._istate[K.I_HN] = hn + 1
-        self._fstate[K.F_CREC] = self.c_best
+        self._hist[hn] = (self._istate[T.I_ITER], self._elapsed, self.c_best)
+        self._istate[T.I_HN] = hn + 1
+        self._fstate[T.F_CREC] = self.c_best
 
     def regrow(self, max_iter=None, *, time_budget=None, until="all") -> RegrowReport:
         """Regrow (Algorithm 3 line 22): grow the root tree (informed RRT*, with a bias toward
@@ -441,25 +442,25 @@ class InformedRRTStar:
         deleted (the goal is never deleted; it then waits, unconnected, for `run`)."""
         if until not in ("all", "any"):
             raise ValueError("until must be 'all' or 'any'")
-        n_str0 = int(self._istate[K.I_NSTR])
-        ad0 = int(self._istate[K.I_NADOPT])
-        rc0 = int(self._istate[K.I_NRECON])
+        n_str0 = int(self._istate[T.I_NSTR])
+        ad0 = int(self._istate[T.I_NADOPT])
+        rc0 = int(self._istate[T.I_NRECON])
         if n_str0 == 0:
             return RegrowReport(0, "nothing stranded", 0, 0, 0, self.goal_connected, self.c_best)
         if max_iter is None and time_budget is None:
             max_iter = 20000
         status, done = self._drive(max_iter, time_budget, 1 if until == "all" else 2)
-        left = int(self._istate[K.I_NSTR])
+        left = int(self._istate[T.I_NSTR])
         pruned = 0
         if left:
             t = time.perf_counter()
-            pruned = int(K.drop_stranded_nb(
+            pruned = int(T.drop_stranded_nb(
                 self._X, self._parent, self._cost, self._elen, self._chead, self._snext, self._sprev,
                 self._ghead, self._gnext, self._istate, self._fstate, self._pf, self._stack))
             self._elapsed += time.perf_counter() - t
         # (stranded nodes removed by informed pruning during regrowth are neither reconnected nor pruned here)
-        reconnected = int(self._istate[K.I_NRECON]) - rc0
-        return RegrowReport(done, _STATUS.get(status, str(status)), int(self._istate[K.I_NADOPT]) - ad0,
+        reconnected = int(self._istate[T.I_NRECON]) - rc0
+        return RegrowReport(done, _STATUS.get(status, str(status)), int(self._istate[T.I_NADOPT]) - ad0,
                             reconnected, pruned, self.goal_connected, self.c_best)
 
     # -- queries ----------------------------------------------------------------------------
@@ -478,7 +479,7 @@ class InformedRRTStar:
 
     @property
     def iterations(self) -> int:
-        return int(self._istate[K.I_ITER])
+        return int(self._istate[T.I_ITER])
 
     @property
     def elapsed(self) -> float:
@@ -486,11 +487,11 @@ class InformedRRTStar:
 
     @property
     def n_nodes(self) -> int:
-        return int(self._istate[K.I_N])
+        return int(self._istate[T.I_N])
 
     @property
     def n_stranded(self) -> int:
-        return int(self._istate[K.I_NSTR])
+        return int(self._istate[T.I_NSTR])
 
     @property
     def buffers(self) -> np.ndarray:
@@ -498,19 +499,19 @@ class InformedRRTStar:
 
     @property
     def history(self) -> np.ndarray:
-        return self._hist[: self._istate[K.I_HN]].copy()
+        return self._hist[: self._istate[T.I_HN]].copy()
 
     @property
     def stats(self) -> dict:
         s = self._istate
-        return {"nodes": int(s[K.I_N]), "stranded": int(s[K.I_NSTR]), "iterations": int(s[K.I_ITER]),
-                "prunes": int(s[K.I_NPRUNE]), "rewires": int(s[K.I_NREWIRE]),
-                "adoptions": int(s[K.I_NADOPT]), "grid_rebuilds": int(s[K.I_NREBUILD]),
-                "reconnected": int(s[K.I_NRECON]), "propagated": int(s[K.I_NPROP]), "grid_cell": float(self._fstate[K.F_H])}
+        return {"nodes": int(s[T.I_N]), "stranded": int(s[T.I_NSTR]), "iterations": int(s[T.I_ITER]),
+                "prunes": int(s[T.I_NPRUNE]), "rewires": int(s[T.I_NREWIRE]),
+                "adoptions": int(s[T.I_NADOPT]), "grid_rebuilds": int(s[T.I_NREBUILD]),
+                "reconnected": int(s[T.I_NRECON]), "propagated": int(s[T.I_NPROP]), "grid_cell": float(self._fstate[T.F_H])}
 
     def tree(self):
         """(nodes (M,2), parents (M,), costs (M,)) copies; node 0 start, node 1 goal."""
-        n = self._istate[K.I_N]
+        n = self._istate[T.I_N]
         return self._X[:n].copy(), self._parent[:n].copy(), self._cost[:n].copy()
 
     def tree_edges(self) -> np.ndarray:
@@ -520,7 +521,7 @@ class InformedRRTStar:
         return np.stack([X[par[c]], X[c]], axis=1)
 
     def stranded_nodes(self) -> np.ndarray:
-        n = self._istate[K.I_N]
+        n = self._istate[T.I_N]
         return np.nonzero(~np.isfinite(self._cost[:n]) & (np.arange(n) >= 2))[0]
 
     def best_path(self):
@@ -561,7 +562,7 @@ class InformedRRTStar:
 
     def check(self, tol=1e-9) -> list[str]:
         """Internal consistency problems (empty list if none): costs, child lists, grid, collisions."""
-        n = self._istate[K.I_N]
+        n = self._istate[T.I_N]
         X, par, cost, elen = self._X[:n], self._parent[:n], self._cost[:n], self._elen[:n]
         out = []
         if par[0] != -1 or cost[0] != 0:
@@ -596,7 +597,7 @@ class InformedRRTStar:
                     out.append(f"elen of {i}")
             elif np.isfinite(cost[i]):
                 out.append(f"node {i} unconnected but finite cost")
-        if int(np.sum(~conn[2:])) != self._istate[K.I_NSTR]:
+        if int(np.sum(~conn[2:])) != self._istate[T.I_NSTR]:
             out.append("stranded count")
         if self.field.points_inside(X).any():
             out.append("node inside a buffered obstacle")
@@ -605,7 +606,7 @@ class InformedRRTStar:
             out.append("edge crosses a buffered obstacle")
         # grid: every node except the goal exactly once, in its cell
         seen = np.zeros(n, int)
-        nx, ny, h = self._istate[K.I_NX], self._istate[K.I_NY], self._fstate[K.F_H]
+        nx, ny, h = self._istate[T.I_NX], self._istate[T.I_NY], self._fstate[T.F_H]
         for cell in range(nx * ny):
             i = self._ghead[cell]
             while i >= 0:
