@@ -12,13 +12,15 @@ from scipy.integrate import solve_ivp
 
 from sutm.pipeline.run import prepare
 from sutm.pipeline.scenario import load_scenario
+from sutm.stages import sigma_kernels as spk
 from sutm.stages import sigma_point as spm
 from sutm.stages.geometry import ObstacleSet
 from sutm.stages.lc import propagate_covariance
 from sutm.stages.models import QUADROTOR_MODEL, fixedwing, quadrotor
 from sutm.stages.nominal import TimeGrid, simulate_nominal, simulate_nominal_batch
+from sutm.stages.sigma_kernels import psd_sqrt
 from sutm.stages.sigma_point import (SigmaPointSettings, compare_methods, propagate_sigma_point,
-                                     propagate_sigma_point_batch, psd_sqrt)
+                                     propagate_sigma_point_batch)
 from sutm.stages.trajectory import build_desired_trajectory
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -126,7 +128,7 @@ def _run_scalar(a, b, c, m0, P0, h, K):
     mo = np.empty((K + 1, 1))
     Po = np.empty((K + 1, 1, 1))
     s, w0, wi = SigmaPointSettings().weights(1)
-    spm.sp_plan_kernel(spm.SCALAR_CUBIC, np.array([m0]), ref, np.array([a, b, c]), np.array([[P0]]), h,
+    spk.sp_plan_kernel(spk.SCALAR_CUBIC, np.array([m0]), ref, np.array([a, b, c]), np.array([[P0]]), h,
                        s, w0, wi, np.zeros(1, np.int64), False, 1e-12, np.zeros(3, np.int64), 1, 1, 1, mo, Po, True)
     return mo[:, 0], Po[:, 0, 0]
 
@@ -161,7 +163,7 @@ def _rule_moments(model, m, P, ref, p, settings=SigmaPointSettings(), b_state=Tr
     d = len(nl)
     s, w0, wi = settings.weights(d)
     out = np.zeros(n), np.zeros((n, n)), np.zeros((n, n))
-    spm._moments(model.tag, m, P, ref, p, s, w0, wi, nl, b_state, 1e-12, *out, np.empty((d, d)), np.empty((d, d)),
+    spk._moments(model.tag, m, P, ref, p, s, w0, wi, nl, b_state, 1e-12, *out, np.empty((d, d)), np.empty((d, d)),
                  np.empty(d), np.empty(d, np.int64), np.empty(n), np.empty(n), np.empty((n, n)), np.empty((n, nq)),
                  np.zeros(nq), model.work(), np.empty(n, np.int64), np.empty((2 * d + 1, n, nq)), np.empty((n, nq)))
     return out
