@@ -4,7 +4,7 @@ Compiled kernels are cached by numba on disk. numba keys a cached kernel on its 
 file only, so a kernel that inlines a model from another file would survive an edit of that
 model. To rule that out, the cache lives in a directory named by a hash of the source files
 whose compiled functions other files' kernels call (models/, trajectory.py, geometry.py,
-scratch.py, planner/, scan/faces.py, scan/certify.py), set here before any kernel is defined: editing one of them starts a fresh cache;
+scratch.py, rng.py, planner/, scan/faces.py, scan/certify.py), set here before any kernel is defined: editing one of them starts a fresh cache;
 numba itself invalidates a kernel when its own file changes. Override with SUTM_CACHE_DIR.
 """
 
@@ -19,8 +19,8 @@ def _configure_numba_cache() -> None:
     here = Path(__file__).resolve().parent
     digest = hashlib.sha256()
     shared = sorted(here.glob("models/*.py")) + sorted(here.glob("planner/*.py")) + [
-        here / "trajectory.py", here / "geometry.py", here / "scratch.py", here / "scan" / "faces.py",
-        here / "scan" / "certify.py"]
+        here / "trajectory.py", here / "geometry.py", here / "scratch.py", here / "rng.py",
+        here / "scan" / "faces.py", here / "scan" / "certify.py"]
     for path in shared:
         digest.update(str(path.relative_to(here)).encode())
         digest.update(path.read_bytes())

@@ -68,210 +68,15 @@ import numpy as np
 
 from .geometry import ObstacleSet, pack_halfspaces
 from .lc import LCResult
-from .models import VehicleModel, model_eval_inline
+from .models import VehicleModel
 from .nominal import NominalResult
-from .rng import ZIG_FI, ZIG_KI, ZIG_WI, fill_normals, seed_state, stream_key
+from .mc_kernels import DIVERGED, _add_in_order, mc_batch_kernel
+from .rng import ZIG_FI, ZIG_KI, ZIG_WI
 
 CHUNK_RUNS = 64  # runs per chunk: the unit of parallel work; fixes the summation order
 WILSON_Z = 1.959963984540054  # two-sided 95 %
-DIVERGED = 1e30  # a run whose deviation from the nominal exceeds this (any unit) has diverged
 DIVERGE_SIGMA = 10.0  # k: a position farther than k sqrt(trace Sigma_LC) + DIVERGE_FLOOR from the nominal has diverged
 DIVERGE_FLOOR = 0.1  # [m]
-
-
-# ---------------------------------------------------------------------------------------------
-# The Monte Carlo kernel
-# ---------------------------------------------------------------------------------------------
-
-@nb.njit(cache=True, inline="always")
-def _check_collisions(px, py, pz, dd, lb_row, order_row, face_A, face_b, obs_off, hit, prune):
-    """Mark in `hit` every obstacle that the position (px, py, pz) lies in (|d_pos|^2 = dd).
-
-    With `prune`, the obstacles are visited in the block's ascending order of their distance lower
-    bound l (`order_row`, `lb_row` sorted alike): once l > 0 and |d_pos| < l, this obstacle and every
-    later one (larger l) provably cannot contain the position, so the loop stops -- a step costs
-    the obstacles that are near, not all of them."""
-    for q in range(order_row.shape[0]):
-        if prune:
-            l = lb_row[q]
-            if l > 0.0 and dd < l * l:
-                break
-        j = order_row[q]
-        if hit[j]:
-            continue
-        inside = True
-        for f in range(obs_off[j], obs_off[j + 1]):
-            if face_A[f, 0] * px + face_A[f, 1] * py + face_A[f, 2] * pz > face_b[f]:
-                inside = False
-                break
-        if inside:
-            hit[j] = True
-
-
-@nb.njit(cache=True, fastmath={"reassoc", "contract"})
-def _accumulate(DT, cnt, s1, s2, s3, s4):
-    """s1 += sum_q d_q, s2 += upper triangle of sum_q d_q d_q^T (row by row), s3 += sum_q d_q^3,
-    s4 += sum_q d_q^4 over the first cnt columns of DT (n, nr). Reassociation lets LLVM vectorize
-    these sums over runs; the order is fixed by the compiled code, so results stay reproducible."""
-    n = DT.shape[0]
-    t = 0
-    for a in range(n):
-        da = DT[a]
-        acc1 = 0.0
-        acc3 = 0.0
-        acc4 = 0.0
-        for q in range(cnt):
-            v = da[q]
-            v2 = v * v
-            acc1 += v
-            acc3 += v2 * v
-            acc4 += v2 * v2
-        s1[a] += acc1
-        s3[a] += acc3
-        s4[a] += acc4
-        for b in range(a, n):
-            db = DT[b]
-            acc = 0.0
-            for q in range(cnt):
-                acc += da[q] * db[q]
-            s2[t] += acc
-            t += 1
-
-
-@nb.njit(cache=True, parallel=True)
-def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first_chunk, n_chunks,
-                    chunk_runs, runs_total, pos_idx, n_noise, ki, wi, fi, face_A, face_b, obs_off, nom_lb,
-                    lb_order, nom_lb_min, lb_block, prune, div_r2, samples, S1, S2, S3, S4, n_valid, coll, coll_any,
-                    n_div):
-    """Integrate chunks first_chunk .. first_chunk + n_chunks - 1 (in parallel).
-
-    Per chunk c (local index) writes S1[c] (K+1, n), S2[c] (K+1, n(n+1)/2) upper triangle row by
-    row, S3[c], S4[c] (K+1, n) sums of d, d d^T, d^3, d^4; n_valid[c] (K+1,) contributing runs;
-    coll[c] (N_obs,) runs that entered each obstacle; coll_any[c] runs that entered any obstacle;
-    n_div[c] runs that diverged (non-finite, or |d_pos|^2 > div_r2[k] at output time k [m^2]);
-    samples[r] (K+1, 3) for runs r < len(samples).
-    All output arrays must be zero on entry. Within a chunk the time loop is outside the run loop:
-    consecutive model evaluations are then independent, so the CPU overlaps their (long) latency
-    chains instead of waiting for each step of one run.
-    """
-    n = x_fine.shape[1]
-    nw = n_noise
-    K = (x_fine.shape[0] - 1) // substeps
-    n_obs = obs_off.shape[0] - 1
-    keep = samples.shape[0]
-    inv_sqrt_dt = 1.0 / math.sqrt(dt)
-    i0, i1, i2 = pos_idx[0], pos_idx[1], pos_idx[2]
-    nz = substeps * nw
-    for c in nb.prange(n_chunks):
-        chunk = first_chunk + c
-        r_begin = chunk * chunk_runs
-        nr = min(r_begin + chunk_runs, runs_total) - r_begin
-        X = np.empty((nr, n))
-        Z = np.empty((nr, max(n, nz)))
-        ST = np.empty((nr, 4), np.uint64)
-        hit = np.zeros((nr, max(n_obs, 1)), np.bool_)
-        alive = np.ones(nr, np.bool_)
-        DT = np.empty((n, nr))  # deviations of the chunk's runs at the current output time
-        x = np.empty(n)
-        xdot = np.empty(n)
-        d = np.empty(n)
-        nn = np.empty(nw)
-        dummy = np.empty((1, 1))
-        for q in range(nr):
-            seed_state(stream_key(seed, np.uint64(r_begin + q)), ST[q])
-            # initial state x_nom(0) + S0 z
-            fill_normals(ST[q], Z[q], 0, n, ki, wi, fi)
-            for a in range(n):
-                acc = x_fine[0, a]
-                for b in range(n):
-                    acc += S0[a, b] * Z[q, b]
-                X[q, a] = acc
-            if n_obs > 0:
-                dx = X[q, i0] - x_fine[0, i0]
-                dy = X[q, i1] - x_fine[0, i1]
-                dz = X[q, i2] - x_fine[0, i2]
-                _check_collisions(X[q, i0], X[q, i1], X[q, i2], dx * dx + dy * dy + dz * dz, nom_lb[0],
-                                  lb_order[0], face_A, face_b, obs_off, hit[q], prune)
-        for k in range(K + 1):
-            if k > 0:
-                for q in range(nr):
-                    if alive[q]:
-                        fill_normals(ST[q], Z[q], 0, nz, ki, wi, fi)
-                base = (k - 1) * substeps
-                for s in range(substeps):
-                    i = base + s
-                    ref = ref_fine[i]
-                    for q in range(nr):
-                        if not alive[q]:
-                            continue
-                        # copy in/out instead of a view X[q]: no per-step array-struct overhead
-                        for a in range(n):
-                            x[a] = X[q, a]
-                        for j in range(nw):
-                            nn[j] = Z[q, s * nw + j] * inv_sqrt_dt
-                        model_eval_inline(model_id, x, ref, nn, p, xdot, False, dummy, dummy, dummy)
-                        for a in range(n):
-                            x[a] += dt * xdot[a]
-                            X[q, a] = x[a]
-                        if n_obs > 0:
-                            dx = x[i0] - x_fine[i + 1, i0]
-                            dy = x[i1] - x_fine[i + 1, i1]
-                            dz = x[i2] - x_fine[i + 1, i2]
-                            dd = dx * dx + dy * dy + dz * dz
-                            lb_i = (i + 1) // lb_block
-                            lm = nom_lb_min[lb_i]
-                            if (not prune) or lm <= 0.0 or dd >= lm * lm:
-                                _check_collisions(x[i0], x[i1], x[i2], dd, nom_lb[lb_i], lb_order[lb_i],
-                                                  face_A, face_b, obs_off, hit[q], prune)
-            io = k * substeps
-            cnt = 0
-            for q in range(nr):
-                if not alive[q]:
-                    continue
-                r = r_begin + q
-                finite = True
-                for a in range(n):
-                    d[a] = X[q, a] - x_fine[io, a]
-                    if not abs(d[a]) <= DIVERGED:  # also catches NaN
-                        finite = False
-                if finite and not (d[i0] * d[i0] + d[i1] * d[i1] + d[i2] * d[i2] <= div_r2[k]):
-                    finite = False
-                if not finite:
-                    alive[q] = False
-                    n_div[c] += 1
-                    if r < keep:
-                        for kk in range(k, K + 1):
-                            samples[r, kk, 0] = np.nan
-                            samples[r, kk, 1] = np.nan
-                            samples[r, kk, 2] = np.nan
-                    continue
-                n_valid[c, k] += 1
-                for a in range(n):
-                    DT[a, cnt] = d[a]
-                cnt += 1
-                if r < keep:
-                    samples[r, k, 0] = X[q, i0]
-                    samples[r, k, 1] = X[q, i1]
-                    samples[r, k, 2] = X[q, i2]
-            _accumulate(DT, cnt, S1[c, k], S2[c, k], S3[c, k], S4[c, k])
-        for q in range(nr):
-            any_hit = False
-            for j in range(n_obs):
-                if hit[q, j]:
-                    coll[c, j] += 1
-                    any_hit = True
-            if any_hit:
-                coll_any[c] += 1
-
-
-@nb.njit(cache=True)
-def _add_in_order(total, parts, n_parts):
-    """total += parts[0] + parts[1] + ... (sequentially, so the rounding is batch-independent)."""
-    flat_t = total.reshape(-1)
-    for c in range(n_parts):
-        flat_p = parts[c].reshape(-1)
-        for i in range(flat_t.shape[0]):
-            flat_t[i] += flat_p[i]
 
 
 LB_BLOCK = 50  # fine steps per distance-lower-bound block
@@ -458,7 +263,7 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
     kernel_obstacles = obstacles if sel is None else ObstacleSet(prisms=tuple(obstacles.prisms[i] for i in sel))
     face_A, face_b, obs_off, lb, lb_min = _obstacle_arrays(kernel_obstacles, x_fine[:, pos_idx])
     n_obs = len(kernel_obstacles)
-    # per block, the obstacles in ascending order of their lower bound (`_check_collisions` stops at
+    # per block, the obstacles in ascending order of their lower bound (`mc_kernels._check_collisions` stops at
     # the first one the run's deviation provably cannot reach); a stable sort keeps ties in index order
     lb_order = np.ascontiguousarray(np.argsort(lb, axis=1, kind="stable").astype(np.int32))
     lb_sorted = np.ascontiguousarray(np.take_along_axis(lb, lb_order, axis=1))
