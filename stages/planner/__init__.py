@@ -16,17 +16,8 @@ Public API:
 
 from .geometry2d import ObstacleField, buffered_polygon, polygon_halfspaces
 from .interface import PLANNER_NAMES, Planner, SolveReport, Termination, make_planner, path_length
-from .rrtstar import (
-    CleanupReport,
-    InformedRRTStar,
-    PlanResult,
-    RegrowReport,
-    RunReport,
-    SamplingSpace,
-    ellipse_axes,
-    plan,
-    sample_informed,
-)
+from .informed import CleanupReport, PlanResult, RegrowReport, RunReport, SamplingSpace, ellipse_axes, sample_informed
+from .rrtstar import InformedRRTStar, plan
 from .shortcut import shortcut_path
 from .visgraph import VisibilityGraphPlanner, visibility_graph_shortest_path
 
