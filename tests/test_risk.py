@@ -236,8 +236,8 @@ def test_city_declared_plan_lc_bounds_against_monte_carlo():
 
 # --- the fast Rice bound: exact terms only near buildings, a proven bound elsewhere ----------------
 
-from sutm.stages.risk import (far_entry_rate_bound, prism_surface_areas, rice_entry_bound_near,  # noqa: E402
-                              risk_tables)
+from sutm.stages.risk_near import (far_entry_rate_bound, prism_surface_areas, rice_entry_bound_near,  # noqa: E402
+                                   risk_tables)
 
 
 def _joint(rng, scale_z=1.0, scale_v=1.0):

@@ -21,7 +21,7 @@ fraction of the cost. What changes, and why it does not change a row where it ma
   can be the critical one. A building left out is >= 2 m clear at every instant: it can neither
   violate nor be the critical building, so verdict, violations, critical building and clearance are
   those of the full scan.
-* **The Rice LC risk bound** by `stages.risk.rice_entry_bound_near`: exact per-face terms where a
+* **The Rice LC risk bound** by `stages.risk_near.rice_entry_bound_near`: exact per-face terms where a
   cheap bound of a building's entry rate exceeds 1e-18 /s, the cheap bound elsewhere (reported in
   the row as `lc_risk.far_bound`, <= 1e-18 /s x the flight per building).
 * No per-plan object churn beyond the rows: the base scenario, obstacle tables and subsets of
@@ -214,7 +214,7 @@ def _prepare(spec, bases, opts):
 def _finish(spec, ctx, s, desired, prop, opts, elapsed_before: float):
     """Checks, tube, scan, risk, volumes and the row of one propagated plan."""
     from sutm.stages.checks import LC_FULL_REL_TOL, PSD_REL_TOL, NumericalFault, check_finite, check_psd
-    from sutm.stages.risk import rice_entry_bound_near
+    from sutm.stages.risk_near import rice_entry_bound_near
     from sutm.stages.tube import compute_tube
     from sutm.stages.volumes import tube_volumes
     from . import worker as W

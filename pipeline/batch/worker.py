@@ -58,7 +58,7 @@ class _BaseContext:
     obstacles: object           # its ObstacleSet
     halfspaces: list
     evaluator: object           # PlanEvaluator of the base's vehicle, grid, beta, check interval
-    risk: object = None         # stages.risk.ObstacleRiskTables of the obstacles (fast path)
+    risk: object = None         # stages.risk_near.ObstacleRiskTables of the obstacles (fast path)
     faces: tuple = ()           # (A (F,3), b (F,), first face of each obstacle (O,)) stacked (fast path)
     subsets: dict = dataclasses.field(default_factory=dict)  # obstacle index tuple -> ObstacleSet (LRU)
 
@@ -205,7 +205,7 @@ def _make_context(s, label: str) -> _BaseContext:
     from ..scenario import prepare
     from sutm.stages.risk import obstacle_halfspaces
 
-    from sutm.stages.risk import risk_tables
+    from sutm.stages.risk_near import risk_tables
 
     prep = prepare(s, "", label)
     hs = obstacle_halfspaces(prep.obstacles.prisms)
