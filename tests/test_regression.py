@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from sutm.pipeline import diff as sdiff
+from sutm.pipeline import diff_values as sdv
 from sutm.pipeline.diff import diff_command, diff_runs, read_run
 from sutm.pipeline.mcap_io import RunWriter
 
@@ -300,10 +301,10 @@ def test_metadata_numbers_compared_as_numbers():
     """Foxglove KeyValuePair values holding numbers as text follow the numeric tolerance."""
     sink_tol = sdiff.Tolerance(1e-9, 1e-9)
     td = sdiff.TopicDiff("/scene/x", 1, 1, sink_tol)
-    sink = sdiff._Sink(td, 5)
+    sink = sdv._Sink(td, 5)
     kv = lambda v: {"key": "clearance_m", "value": v}  # noqa: E731
-    sdiff._compare(kv("3.070028383415173"), kv("3.070028383416169"), sink_tol, "m", [], sink)
+    sdv._compare(kv("3.070028383415173"), kv("3.070028383416169"), sink_tol, "m", [], sink)
     assert td.n_differences == 0
-    sdiff._compare(kv("3.07"), kv("3.08"), sink_tol, "m", [], sink)
-    sdiff._compare(kv("violated"), kv("clear"), sink_tol, "m", [], sink)
+    sdv._compare(kv("3.07"), kv("3.08"), sink_tol, "m", [], sink)
+    sdv._compare(kv("violated"), kv("clear"), sink_tol, "m", [], sink)
     assert td.n_differences == 2
