@@ -82,8 +82,10 @@ def check_psd(stage: str, t: np.ndarray, P: np.ndarray, what: str = "the covaria
 
 
 def _psd_fast_pass(S: np.ndarray, rel_tol: float) -> bool:
-    """True if every symmetric S[k] certainly passes `psd_violation` (compiled: ~40x cheaper than
-    the batched LAPACK Cholesky it replaces, which was 40 % of a 10 km plan's evaluation). Sound:
+    """True if every symmetric S[k] certainly passes `psd_violation` (compiled: on 16,700 9x9
+    matrices 2.7 ms against 13.5 ms for the batched LAPACK Cholesky it replaces; with the
+    symmetrization folded in, check_psd went 42 -> ~3 ms, it had been ~40 % of a 10 km plan's
+    evaluation). Sound:
     diag(S) <= lambda_max, so a Cholesky factor of S + rel_tol*max(diag)*I proves lambda_min >
     -rel_tol*max(diag) >= -rel_tol*max|eigenvalue|; a symmetric matrix with a zero diagonal is PSD
     only if it is zero. False means: decide exactly with eigvalsh."""

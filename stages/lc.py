@@ -275,7 +275,7 @@ def lc_plan_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, nt, mt, work_r
     nt, mt: size tags, tuples of n_state and n_noise zeros (`size_tags`). Their lengths are part
     of the numba type, so every helper is compiled for its model's sizes: loops of constant trip
     count that LLVM unrolls and vectorizes without runtime checks (measured in one process: the
-    quadrotor LC x1.9, bit-identical). One kernel per model and cache entry, as the model tag
+    quadrotor LC x1.55, bit-identical). One kernel per model and cache entry, as the model tag
     already implies."""
     n = len(nt)
     m = len(mt)

@@ -283,7 +283,8 @@ def distance_to_polyline(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
     segments of the distance to the segment's closest point a + s (b - a), s = clip((p - a).(b - a)
     / |b - a|^2, 0, 1) (a point polyline: the distance to that point). Compiled, one pass over
     points x segments without temporaries (the numpy form, kept as `_distance_to_polyline_numpy`
-    for the tests, built (points, segments, 3) blocks: 0.14 s per 10 km replanning candidate)."""
+    for the tests, built (points, segments, 3) blocks: `python -m bench kernels` times both, 3.8 vs 52 ms on
+    16,700 points x 39 segments)."""
     points = np.ascontiguousarray(points, dtype=float)
     poly = np.ascontiguousarray(poly, dtype=float)
     if poly.ndim != 2 or points.ndim != 2 or poly.shape[1] != points.shape[1] or len(poly) == 0:
