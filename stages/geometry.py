@@ -14,6 +14,7 @@ docs/adding-an-obstacle-type.md.
 from __future__ import annotations
 
 import functools
+import weakref
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
@@ -409,3 +410,29 @@ def pack_halfspaces(obstacles) -> PackedHalfspaces:
         kinds=tuple(o.kind for o in obs),
         obstacles=obs,
     )
+
+
+class IdentityCache:
+    """Values derived from frozen objects (an `ObstacleSet`, a `Prism`), cached by the object's
+    identity and dropped when it is collected (weak reference). The objects' arrays must not be
+    mutated in place afterwards. Objects that cannot be weakly referenced are not cached."""
+
+    def __init__(self):
+        self._entries: dict[int, tuple[weakref.ref, object]] = {}
+
+    def get(self, obj, build):
+        """build(obj), computed once per live object."""
+        key = id(obj)
+        hit = self._entries.get(key)
+        if hit is not None and hit[0]() is obj:
+            return hit[1]
+        value = build(obj)
+        try:
+            ref = weakref.ref(obj, lambda _r, k=key, d=self._entries: d.pop(k, None))
+        except TypeError:
+            return value
+        self._entries[key] = (ref, value)
+        return value
+
+    def __len__(self) -> int:
+        return len(self._entries)

@@ -38,6 +38,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .geometry import IdentityCache
+
 _MARGIN = 1e-9  # of a cell: widens each query's cell range against rounding
 _CHUNK_BUDGET = 2_000_000  # candidate work per chunk of queries (bounds a query's memory)
 
@@ -365,24 +367,16 @@ class ObstacleIndex:
         return self.boxes.n
 
 
-_INDEX_CACHE: dict = {}
+def _build_index(obstacles) -> ObstacleIndex:
+    lo, hi = obstacle_boxes(obstacles)
+    c, r = obstacle_spheres(obstacles)
+    s = (r * (1.0 + 1e-9) + 1e-6)[:, None]
+    return ObstacleIndex(boxes=GridIndex.build(lo, hi), spheres=GridIndex.build(c - s, c + s), centre=c, radius=r)
+
+
+_INDEX_CACHE = IdentityCache()
 
 
 def obstacle_index(obstacles) -> ObstacleIndex:
     """`ObstacleIndex` of an `ObstacleSet`, cached by object identity (the set is frozen)."""
-    import weakref
-
-    key = id(obstacles)
-    hit = _INDEX_CACHE.get(key)
-    if hit is not None and hit[0]() is obstacles:
-        return hit[1]
-    lo, hi = obstacle_boxes(obstacles)
-    c, r = obstacle_spheres(obstacles)
-    s = (r * (1.0 + 1e-9) + 1e-6)[:, None]
-    idx = ObstacleIndex(boxes=GridIndex.build(lo, hi), spheres=GridIndex.build(c - s, c + s), centre=c, radius=r)
-    try:
-        ref = weakref.ref(obstacles, lambda _r, k=key: _INDEX_CACHE.pop(k, None))
-    except TypeError:
-        return idx
-    _INDEX_CACHE[key] = (ref, idx)
-    return idx
+    return _INDEX_CACHE.get(obstacles, _build_index)

@@ -297,3 +297,27 @@ def test_monte_carlo_obstacle_selection_changes_no_count():
     np.testing.assert_array_equal(a.collision_count, b.collision_count)
     assert a.any_collision_count == b.any_collision_count and a.collision_count.sum() > 0
     np.testing.assert_array_equal(a.cov, b.cov)
+
+
+def test_identity_cache_builds_once_per_live_object_and_forgets_dead_ones():
+    """The obstacle-set caches (packing, spatial index): one build per live object, a new build for
+    a new object with equal contents, the entry gone when the object is collected."""
+    import gc
+
+    from sutm.stages.geometry import IdentityCache, ObstacleSet, Prism
+
+    cache, calls = IdentityCache(), []
+
+    def build(o):
+        calls.append(o)
+        return len(o.prisms)
+
+    a = ObstacleSet(prisms=(Prism.box("a", (0.0, 0.0), (2.0, 2.0), 0.0, 5.0),))
+    assert cache.get(a, build) == 1 and cache.get(a, build) == 1 and len(calls) == 1
+    b = ObstacleSet(prisms=a.prisms)
+    cache.get(b, build)
+    assert len(calls) == 2 and len(cache) == 2
+    del a, b
+    calls.clear()
+    gc.collect()
+    assert len(cache) == 0

@@ -6,12 +6,11 @@ tables of the face enumeration and the constants of the cheap clearance lower bo
 
 from __future__ import annotations
 
-import weakref
 from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import ObstacleSet, Prism, pack_halfspaces
+from ..geometry import IdentityCache, ObstacleSet, Prism, pack_halfspaces
 
 
 def _kappa2(A: np.ndarray) -> float:
@@ -135,25 +134,13 @@ def regularize_cov(cov: np.ndarray) -> np.ndarray:
     return S + eps[..., None, None] * np.eye(3)
 
 
-_PACK_CACHE: dict[int, tuple[weakref.ref, PackedObstacles]] = {}
+_PACK_CACHE = IdentityCache()
 
 
 def _packed(obstacles: ObstacleSet | Prism) -> PackedObstacles:
-    """pack_obstacles of an ObstacleSet or a single Prism, cached by object identity.
-
-    Both are frozen; the cache assumes their arrays are not mutated in place afterwards.
-    """
-    key = id(obstacles)
-    hit = _PACK_CACHE.get(key)
-    if hit is not None and hit[0]() is obstacles:
-        return hit[1]
-    packed = pack_obstacles((obstacles,) if isinstance(obstacles, Prism) else obstacles)
-    try:
-        ref = weakref.ref(obstacles, lambda _r, k=key: _PACK_CACHE.pop(k, None))
-    except TypeError:
-        return packed
-    _PACK_CACHE[key] = (ref, packed)
-    return packed
+    """pack_obstacles of an ObstacleSet or a single Prism, cached by object identity
+    (`geometry.IdentityCache`: both are frozen)."""
+    return _PACK_CACHE.get(obstacles, lambda o: pack_obstacles((o,) if isinstance(o, Prism) else o))
 
 
 
