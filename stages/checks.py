@@ -81,25 +81,15 @@ def check_psd(stage: str, t: np.ndarray, P: np.ndarray, what: str = "the covaria
                              f"largest {np.abs(w[k]).max():.3e})")
 
 
-def _psd_fast_pass(S: np.ndarray, rel_tol: float) -> bool:
-    """True if every symmetric S[k] certainly passes `psd_violation` (compiled: on 16,700 9x9
-    matrices 2.7 ms against 13.5 ms for the batched LAPACK Cholesky it replaces; with the
-    symmetrization folded in, check_psd went 42 -> ~3 ms, it had been ~40 % of a 10 km plan's
-    evaluation). Sound:
-    diag(S) <= lambda_max, so a Cholesky factor of S + rel_tol*max(diag)*I proves lambda_min >
-    -rel_tol*max(diag) >= -rel_tol*max|eigenvalue|; a symmetric matrix with a zero diagonal is PSD
-    only if it is zero. False means: decide exactly with eigvalsh."""
-    S = np.ascontiguousarray(S, dtype=float)
-    if S.ndim != 3 or S.shape[1] != S.shape[2]:
-        raise ValueError("expected a stack of square matrices (N, n, n)")
-    return bool(_psd_fast_kernel(S, float(rel_tol)))
-
-
 @nb.njit(cache=True)
 def _psd_fast_kernel(S, rel_tol):
-    """`_psd_fast_pass` per matrix of the symmetric part (S + S^T)/2 (formed as read; S itself when
-    symmetric): the zero-diagonal rule, then an unpivoted Cholesky of it + rel_tol max(diag) I in a
-    scratch (lower triangle, row by row); False at the first non-positive (or NaN) pivot."""
+    """True if the symmetric part (S + S^T)/2 of every S[k] (formed as read) certainly passes
+    `psd_violation`; False means: decide exactly with eigvalsh. Sound: diag <= lambda_max, so a
+    Cholesky factor of the matrix + rel_tol*max(diag)*I proves lambda_min > -rel_tol*max(diag) >=
+    -rel_tol*max|eigenvalue|; a symmetric matrix with a zero diagonal is PSD only if it is zero.
+    Unpivoted Cholesky in a scratch (lower triangle, row by row), False at the first non-positive
+    (or NaN) pivot. `python -m bench kernels` times it against the batched LAPACK form it replaced
+    (16,700 9x9 matrices: 3.0 vs 13.2 ms; check_psd had been ~40 % of a 10 km plan's evaluation)."""
     N, n, _ = S.shape
     L = np.empty((n, n))
     for k in range(N):
