@@ -61,7 +61,7 @@ def _fail(code: int, message: str) -> None:
 
 def _guard(fn):
     """Turn expected failures into one-line messages and exit codes (SUTM_DEBUG=1 shows tracebacks)."""
-    from .entry import INTERRUPTED, Terminated
+    from .entry import Terminated, received_signal
     from .output_set import OutputDirError, OutputWriteError
     from .run import StageError
     from .runfile import RunFileError
@@ -80,13 +80,22 @@ def _guard(fn):
     except OutputWriteError as exc:
         _fail(1, f"error: {exc}")
     except (KeyboardInterrupt, Terminated):
-        if _committed:
-            _fail(130, f"interrupted after the run's output was committed to {one_line(_committed[-1], 300)}")
-        _fail(130, INTERRUPTED[len("sutm: "):])
+        _interrupted()
     except Exception as exc:  # noqa: BLE001 - last-resort guard for users
+        if received_signal():  # a library swallowed the interrupt and raised its own error
+            _interrupted()
         if os.environ.get("SUTM_DEBUG"):
             raise
         _fail(1, f"internal error: {type(exc).__name__}: {one_line(exc)} (set SUTM_DEBUG=1 for a traceback)")
+
+
+def _interrupted():
+    """Exit 130 with the one line saying what an interrupt left (the run cleans up on the way out)."""
+    from .entry import INTERRUPTED
+
+    if _committed:
+        _fail(130, f"interrupted after the run's output was committed to {one_line(_committed[-1], 300)}")
+    _fail(130, INTERRUPTED[len("sutm: "):])
 
 
 def _overrides(seed: Optional[str], mc_runs: Optional[str]) -> dict[str, tuple[str, int]]:

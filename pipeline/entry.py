@@ -13,8 +13,24 @@ class Terminated(BaseException):
     """Raised from the SIGTERM handler so that cleanup (discarding staged files) runs."""
 
 
+_RECEIVED: list[int] = []  # the termination signals this process got (SIGINT, SIGTERM)
+
+
+def received_signal() -> bool:
+    """Whether SIGINT or SIGTERM arrived. An exception of another type raised after that is the
+    interrupt's doing when a library swallowed the KeyboardInterrupt and raised its own error
+    instead (seen: matplotlib's C code turning it into "ValueError: Invalid bounding box")."""
+    return bool(_RECEIVED)
+
+
 def _on_sigterm(signum, frame):
+    _RECEIVED.append(signum)
     raise Terminated()
+
+
+def _on_sigint(signum, frame):
+    _RECEIVED.append(signum)
+    raise KeyboardInterrupt
 
 
 INTERRUPTED = "sutm: interrupted; no output file was written or changed"
@@ -22,7 +38,7 @@ INTERRUPTED = "sutm: interrupted; no output file was written or changed"
 
 def main(argv=None) -> None:
     signal.signal(signal.SIGTERM, _on_sigterm)
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGINT, _on_sigint)
     try:
         from .cli import main as cli_main
 

@@ -300,3 +300,34 @@ def test_sutm_schemas_name_their_fields(good_run):
             if schema.name != "sutm.Summary":
                 assert set(json.loads(message.data)) <= set(props), (channel.topic, set(json.loads(message.data)) - set(props))
     assert {"/sutm/scenario", "/sutm/nominal", "/sutm/lc", "/sutm/mc/stats", "/sutm/tube", "/sutm/scan"} <= seen
+
+
+def test_an_interrupt_a_library_turned_into_another_error_still_exits_130():
+    """A SIGINT whose KeyboardInterrupt a library swallows and replaces by its own exception (the
+    suite saw matplotlib's C code raise "ValueError: Invalid bounding box") is reported as the
+    interrupt it is: exit 130 with the interrupted line, not an internal error (exit 1)."""
+    import typer
+
+    from sutm.pipeline import cli, entry
+
+    old = signal.getsignal(signal.SIGINT)
+    signal.signal(signal.SIGINT, entry._on_sigint)
+
+    def run_into_a_masking_library():
+        try:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(1.0)  # the handler raises KeyboardInterrupt here
+        except KeyboardInterrupt:
+            raise ValueError("Invalid bounding box") from None
+
+    try:
+        with pytest.raises(typer.Exit) as info:
+            cli._guard(run_into_a_masking_library)
+        assert info.value.exit_code == 130
+        with pytest.raises(typer.Exit) as plain:  # without a signal the same error is an internal error
+            entry._RECEIVED.clear()
+            cli._guard(lambda: (_ for _ in ()).throw(ValueError("Invalid bounding box")))
+        assert plain.value.exit_code == 1
+    finally:
+        signal.signal(signal.SIGINT, old)
+        entry._RECEIVED.clear()
