@@ -377,10 +377,14 @@ def lc_plan_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, nt, mt, work_r
 
 
 @nb.njit(cache=True, parallel=True)
-def lc_batch_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, nt, mt, work_rows, work_cols, P_out, full):
+def lc_batch_kernel(model_id, x_half, ref_half, p, P0, h, pos_idx, nt, mt, work_rows, work_cols, P_out, full,
+                    n_keep):
+    """lc_plan_kernel per plan (parallel over plans), plan b over its first n_keep[b] half-step rows
+    (K_b = (n_keep[b] - 1) / 2 LC steps: its own flight, bit-identical to a padded run's prefix)."""
     for b in nb.prange(x_half.shape[0]):
-        lc_plan_kernel(model_id, x_half[b], ref_half[b], p[b], P0[b], h, pos_idx, nt, mt, work_rows,
-                       work_cols, P_out[b], full)
+        m = n_keep[b]
+        lc_plan_kernel(model_id, x_half[b, :m], ref_half[b, :m], p[b], P0[b], h, pos_idx, nt, mt, work_rows,
+                       work_cols, P_out[b, :(m - 1) // 2 + 1], full)
 
 
 def size_tags(model: VehicleModel) -> tuple[tuple, tuple]:
@@ -405,20 +409,25 @@ def propagate_covariance(model: VehicleModel, params: np.ndarray, nominal: Nomin
 
 def propagate_covariance_batch(model: VehicleModel, params: np.ndarray, x_half: np.ndarray,
                                ref_half: np.ndarray, P0: np.ndarray, lc_dt: float,
-                               position_only: bool = True) -> np.ndarray:
+                               position_only: bool = True, n_out: np.ndarray | None = None) -> np.ndarray:
     """LC for many plans at once (parallel over plans), from `simulate_nominal_batch` output.
 
     params (B, n_param), x_half (B, 2K+1, n) and ref_half (B, 2K+1, n_ref) at the LC half steps,
     P0 (B, n, n) -> P (B, K+1, 3, 3) position covariances [m^2] if position_only else (B, K+1, n, n).
+    n_out (B,) ints <= K: plan b runs its own n_out[b] steps (rows 0..n_out[b] of P filled, the
+    same as a full-length run's; the rest NaN), as simulate_nominal_batch's n_out.
     """
+    from .nominal import _half_rows
+
     B, m, n = x_half.shape
     K = (m - 1) // 2
+    n_keep = _half_rows(n_out, B, K)
     shape = (B, K + 1, 3, 3) if position_only else (B, K + 1, n, n)
-    P = np.empty(shape)
+    P = np.full(shape, np.nan) if n_out is not None else np.empty(shape)
     lc_batch_kernel(model.tag, np.ascontiguousarray(x_half), np.ascontiguousarray(ref_half),
                     np.ascontiguousarray(params, float), np.ascontiguousarray(P0, float), lc_dt,
                     np.asarray(model.position_index, np.int64), *size_tags(model), *model.jac_work_shape, P,
-                    not position_only)
+                    not position_only, n_keep)
     return P
 
 

@@ -119,11 +119,14 @@ def rk4_nominal_kernel(model_id, x0, traj_start, traj_vb, traj_ct, traj_dv, traj
 
 @nb.njit(cache=True, parallel=True)
 def rk4_nominal_batch_kernel(model_id, x0, ts, tvb, tct, tdv, tw, tn, dt, p, keep_every, n_noise, x_out,
-                             ref_out):
-    """Batched rk4_nominal_kernel over a leading plan axis (parallel over plans)."""
+                             ref_out, n_keep):
+    """Batched rk4_nominal_kernel over a leading plan axis (parallel over plans); plan b fills only
+    its first n_keep[b] output rows (its own flight: the recursion is causal, so this prefix is
+    what the padded run would give, without integrating the padding)."""
     for b in nb.prange(x0.shape[0]):
+        m = n_keep[b]
         rk4_nominal_kernel(model_id, x0[b], ts[b], tvb[b], tct[b], tdv[b], tw[b], tn[b], dt, p[b],
-                           keep_every, n_noise, x_out[b], ref_out[b])
+                           keep_every, n_noise, x_out[b, :m], ref_out[b, :m])
 
 
 def _traj_args(d: DesiredTrajectory):
@@ -144,11 +147,16 @@ def simulate_nominal(model: VehicleModel, params: np.ndarray, desired: DesiredTr
 
 
 def simulate_nominal_batch(model: VehicleModel, params: np.ndarray, desired: list[DesiredTrajectory],
-                           grid: TimeGrid, x0: np.ndarray, step: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+                           grid: TimeGrid, x0: np.ndarray, step: float | None = None,
+                           n_out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Batched nominal for B plans on one grid: params (B, n_param), x0 (B, n_state).
 
     Returns (x, ref) sampled at the LC half steps only, (B, 2K+1, n_state) and (B, 2K+1, n_ref): what
     `propagate_covariance_batch` needs, without materializing B fine-grid trajectories.
+
+    n_out (B,) ints <= grid.n_out: plan b is integrated over its own n_out[b] LC steps only (rows
+    0..2 n_out[b] filled, bit-identical to the same rows of a full-length run; the rest NaN), so a
+    group of plans of different durations costs the sum of their lengths, not B x the longest.
 
     step [s]: the RK4 step; None (default) is grid.dt, i.e. exactly the single-plan nominal. For
     screening many plans a coarser step that divides lc_dt / 2 (e.g. lc_dt / 2 itself) is 5x
@@ -167,9 +175,20 @@ def simulate_nominal_batch(model: VehicleModel, params: np.ndarray, desired: lis
         if not (step > 0 and keep >= 1 and abs(keep * step - half_dt) <= 1e-9 * half_dt):
             raise ValueError(f"nominal step must divide lc_dt / 2 = {half_dt:g} s (got {step!r})")
         h = half_dt / keep
-    x_half = np.empty((B, 2 * grid.n_out + 1, model.n_state))
-    ref_half = np.empty((B, 2 * grid.n_out + 1, model.n_ref))
+    n_keep = _half_rows(n_out, B, grid.n_out)
+    x_half = np.full((B, 2 * grid.n_out + 1, model.n_state), np.nan)
+    ref_half = np.full((B, 2 * grid.n_out + 1, model.n_ref), np.nan)
     rk4_nominal_batch_kernel(model.tag, np.ascontiguousarray(x0, float), *pack_trajectories(desired),
                              h, np.ascontiguousarray(params, float), keep, model.n_noise, x_half,
-                             ref_half)
+                             ref_half, n_keep)
     return x_half, ref_half
+
+
+def _half_rows(n_out, B: int, n_max: int) -> np.ndarray:
+    """(B,) int64 half-step rows 2 n_out + 1 per plan, n_out checked in 0..n_max (default: all n_max)."""
+    if n_out is None:
+        return np.full(B, 2 * n_max + 1, np.int64)
+    n = np.asarray(n_out)
+    if n.shape != (B,) or not np.issubdtype(n.dtype, np.integer) or np.any(n < 0) or np.any(n > n_max):
+        raise ValueError(f"n_out must be {B} integers in 0..{n_max}")
+    return 2 * n.astype(np.int64) + 1

@@ -103,6 +103,21 @@ def test_batched_lc_equals_plan_by_plan(quad_prep):
         assert np.array_equal(P_full[b], lc.P)
         assert np.array_equal(P_pos[b], lc.position_cov)
 
+    # ragged lengths: each plan integrated over its own n_out steps only gives the same rows,
+    # bit for bit, and NaN beyond them (never stale memory a caller could mistake for a flight)
+    n_out = np.array([grid.n_out, 0, 1, grid.n_out // 3, grid.n_out - 1])
+    xr, rr = simulate_nominal_batch(m, np.array(params), desired, grid, np.array(x0s), n_out=n_out)
+    Pr = propagate_covariance_batch(m, np.array(params), xr, rr, np.array(P0s), grid.lc_dt,
+                                    position_only=False, n_out=n_out)
+    for b, k in enumerate(n_out):
+        assert np.array_equal(xr[b, :2 * k + 1], x_half[b, :2 * k + 1])
+        assert np.array_equal(rr[b, :2 * k + 1], ref_half[b, :2 * k + 1])
+        assert np.array_equal(Pr[b, :k + 1], P_full[b, :k + 1])
+        assert np.all(np.isnan(xr[b, 2 * k + 1:])) and np.all(np.isnan(Pr[b, k + 1:]))
+    for bad in (n_out[:4], n_out + 1, -n_out, n_out.astype(float)):
+        with pytest.raises(ValueError, match="n_out"):
+            simulate_nominal_batch(m, np.array(params), desired, grid, np.array(x0s), n_out=bad)
+
 
 def test_coarse_batched_nominal_leaves_lc_within_1e_6(quad_prep):
     """The screening option `step = lc_dt / 2` of simulate_nominal_batch (RK4 at the LC half step

@@ -7,7 +7,8 @@ fraction of the cost. What changes, and why it does not change a row where it ma
 
 * **Nominal + LC batched over the plans of a task** (`simulate_nominal_batch`,
   `propagate_covariance_batch`, one numba call each). The plans are padded to the longest grid of
-  the group; RK4 and the LC recursion are causal, so each plan's prefix is its own flight. The
+  the group, and each plan is integrated over its own length only (`n_out`): RK4 and the LC
+  recursion are causal, so each plan's prefix is its own flight. The
   nominal's RK4 step is `nominal_step` (default "screening": lc_dt / 2, the documented screening
   step of `simulate_nominal_batch`; its effect on the tube is orders of magnitude below LC's own
   error -- tests/test_batch.py measures the clearance difference against the reference path;
@@ -140,8 +141,10 @@ def _propagate_group(ev, desired: list, P0s: list, nominal_step: str):
     x0 = np.array([model.initial_state(d.sample(np.array([0.0]))[0], params) for d in desired])
     pp = np.repeat(params[None], B, axis=0)
     step = 0.5 * g.lc_dt if nominal_step == "screening" else None
-    xh, rh = simulate_nominal_batch(model, pp, desired, g, x0, step=step)
-    P = propagate_covariance_batch(model, pp, xh, rh, np.array(P0s, float), g.lc_dt, position_only=False)
+    n_out = np.array([gb.n_out for gb in grids], np.int64)
+    xh, rh = simulate_nominal_batch(model, pp, desired, g, x0, step=step, n_out=n_out)
+    P = propagate_covariance_batch(model, pp, xh, rh, np.array(P0s, float), g.lc_dt, position_only=False,
+                                   n_out=n_out)
     out = []
     for b, gb in enumerate(grids):
         K = gb.n_out
