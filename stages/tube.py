@@ -8,6 +8,7 @@ Units: metres, seconds; covariances in m^2.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,7 +19,12 @@ from .checks import PSD_REL_TOL, psd_violation
 
 def beta_c2(beta: float, dof: int = 3) -> float:
     """c^2 such that a chi-square(dof) variable is <= c^2 with probability beta (16.2662 for 0.999, 3)."""
-    beta = float(beta)
+    return _beta_c2(float(beta), dof)
+
+
+@functools.lru_cache(maxsize=256)
+def _beta_c2(beta: float, dof) -> float:
+    """beta_c2, memoized (scipy's ppf costs ~0.2 ms a call, paid per plan by batch screening)."""
     if not 0.0 < beta < 1.0:
         raise ValueError(f"beta must lie in (0, 1), got {beta}")
     if int(dof) != dof or dof < 1:
@@ -32,9 +38,10 @@ class TubeResult:
 
     t (M,) [s]; center (M,3) [m]; cov (M,3,3) [m^2] symmetrised position covariance (PSD: see
     compute_tube); semi_axes (M,3) [m] = c*sqrt(eigenvalues), ascending; rotation (M,3,3) eigenvector columns
-    (det +1), so the ellipsoid is center + rotation @ diag(semi_axes) @ unit ball; quat_wxyz (M,4)
-    the same rotation as a unit quaternion (w >= 0); c2 = c^2; beta; index (M,) the sample
-    indices of the input trajectory that were kept.
+    (det +1), so the ellipsoid is center + rotation @ diag(semi_axes) @ unit ball; c2 = c^2; beta;
+    index (M,) the sample indices of the input trajectory that were kept. quat_wxyz (M,4): the
+    rotation as a unit quaternion (w >= 0), computed on first use (only the recording and the
+    viewer need it; batch screening never does).
     """
 
     t: np.ndarray
@@ -42,13 +49,16 @@ class TubeResult:
     cov: np.ndarray
     semi_axes: np.ndarray
     rotation: np.ndarray
-    quat_wxyz: np.ndarray
     c2: float
     beta: float
     index: np.ndarray
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
+
+    @functools.cached_property
+    def quat_wxyz(self) -> np.ndarray:
+        return rotation_to_quat_wxyz(self.rotation)
 
 
 def rotation_to_quat_wxyz(R: np.ndarray) -> np.ndarray:
@@ -136,7 +146,6 @@ def compute_tube(
         cov=S,
         semi_axes=semi,
         rotation=V,
-        quat_wxyz=rotation_to_quat_wxyz(V),
         c2=c2,
         beta=float(beta),
         index=idx,

@@ -142,6 +142,70 @@ def _hull_candidates_kernel(flat, starts, sizes, D, keep):
                 keep[q] = False
 
 
+@nb.njit(cache=True)
+def _hull_chain_kernel(flat, starts, sizes, keep):
+    """keep[p] = False for the kept points of each group that Andrew's monotone chain shows are no
+    hull vertex: p lies more than tol = 1e-9 (1 + |coordinates|) metres on the inner side of a chord
+    p0 -> c between two points of the group before and after it in (x, y) order, in the lower chain
+    and again in the upper chain. Such a point is above a chord of the lower hull and below one of
+    the upper hull, so it is no vertex; points within tol of a chord (near-collinear, rounding)
+    stay. The survivors are a superset of the group's hull vertices (tested against shapely)."""
+    for g in range(starts.shape[0]):
+        s0 = starts[g]
+        n = sizes[g]
+        m = 0
+        mag = 0.0
+        for q in range(s0, s0 + n):
+            if keep[q]:
+                m += 1
+                mag = max(mag, abs(flat[q, 0]), abs(flat[q, 1]))
+        if m <= 3:
+            continue
+        tol = 1e-9 * (1.0 + mag)
+        idx = np.empty(m, np.int64)
+        xs = np.empty(m)
+        j = 0
+        for q in range(s0, s0 + n):
+            if keep[q]:
+                idx[j] = q
+                xs[j] = flat[q, 0]
+                j += 1
+        order = idx[np.argsort(xs, kind="mergesort")]
+        for a in range(1, m):  # ties in x ordered by y (insertion sort within runs of equal x)
+            v = order[a]
+            b = a - 1
+            while b >= 0 and flat[order[b], 0] == flat[v, 0] and flat[order[b], 1] > flat[v, 1]:
+                order[b + 1] = order[b]
+                b -= 1
+            order[b + 1] = v
+        survives = np.zeros(n, np.bool_)
+        stack = np.empty(m, np.int64)
+        for sign in (1.0, -1.0):  # the lower chain (left turns), then the upper chain (right turns)
+            top = 0
+            for a in range(m):
+                c = order[a]
+                while top >= 2:
+                    p0 = stack[top - 2]
+                    p1 = stack[top - 1]
+                    ux = flat[p1, 0] - flat[p0, 0]
+                    uy = flat[p1, 1] - flat[p0, 1]
+                    wx = flat[c, 0] - flat[p0, 0]
+                    wy = flat[c, 1] - flat[p0, 1]
+                    # sign * (u x w) = |w| x (signed distance of p1 from the chord, > 0 on the hull's side)
+                    if sign * (ux * wy - uy * wx) < -tol * math.hypot(wx, wy):
+                        top -= 1
+                    else:
+                        break
+                stack[top] = c
+                top += 1
+            for a in range(top):
+                survives[stack[a] - s0] = True
+        for a in range(m):
+            q = order[a]
+            if not survives[q - s0]:
+                keep[q] = False
+
+
 def _hull_candidates(flat: np.ndarray, starts: np.ndarray, sizes: np.ndarray) -> np.ndarray:
     """(P,) bool: the points of each group (flat[starts[g]:starts[g] + sizes[g]]) that may be convex
     hull vertices of their group. Akl-Toussaint: a point strictly inside the polygon of the group's
@@ -153,6 +217,19 @@ def _hull_candidates(flat: np.ndarray, starts: np.ndarray, sizes: np.ndarray) ->
     if len(flat):
         _hull_candidates_kernel(np.ascontiguousarray(flat, float), np.asarray(starts, np.int64),
                                 np.asarray(sizes, np.int64), _DIRECTIONS, keep)
+    return keep
+
+
+def _hull_superset(flat: np.ndarray, starts: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """(P,) bool: a superset of each group's convex hull vertices, small enough that the convex
+    hull itself (GEOS) costs little: `_hull_candidates` (O(n) octagon test), then the monotone
+    chain over its survivors (`_hull_chain_kernel`). On the city's tubes 21 % of the polygon
+    vertices pass the octagon test and ~5 % the chain. The hull of the survivors is the hull of
+    the group (it contains every vertex and lies inside the group's hull)."""
+    keep = _hull_candidates(flat, starts, sizes)
+    if len(flat):
+        _hull_chain_kernel(np.ascontiguousarray(flat, float), np.asarray(starts, np.int64),
+                           np.asarray(sizes, np.int64), keep)
     return keep
 
 
@@ -195,7 +272,9 @@ def _instants(t, centre, cov, c, cfg, margin, max_s, max_m):
     L = np.linalg.cholesky(Sxy)
     ang = 2 * np.pi * (np.arange(k) + 0.5) / k
     unit = np.column_stack([np.cos(ang), np.sin(ang)]) / math.cos(math.pi / k)      # (k,2)
-    pts = centre[:, None, :2] + c * np.einsum("nij,kj->nki", L, unit)               # (n,k,2)
+    # (n,k,2) = centre + c L u_k: the two products summed in einsum("nij,kj->nki")'s order (identical
+    # values), written out because einsum's generic loop cost 0.8 ms on a 490-instant tube (x3.5)
+    pts = centre[:, None, :2] + c * (L[:, None, :, 0] * unit[None, :, None, 0] + L[:, None, :, 1] * unit[None, :, None, 1])
     vhalf = c * np.sqrt(np.maximum(cov[:, 2, 2], 0.0))
     vel = np.gradient(centre, t, axis=0) if n > 1 else np.zeros_like(centre)
     speed = np.linalg.norm(vel[:, :2], axis=1)
@@ -214,7 +293,7 @@ def tube_volumes(t, centre, cov, c: float, cfg: VolumeConfig = VolumeConfig(), m
                  max_s: float | None = None, max_m: float | None = None) -> TubeVolumes:
     """The volumes of a tube at ellipsoid scale c (see the module docstring); margin, max_s, max_m
     default to cfg's. All segments in one vectorized pass (points that cannot be hull vertices
-    dropped first, `_hull_candidates`); identical to `tube_volumes_reference` (tested)."""
+    dropped first, `_hull_superset`); identical to `tube_volumes_reference` (tested)."""
     import shapely
 
     prepared = _instants(t, centre, cov, c, cfg, margin, max_s, max_m)
@@ -229,7 +308,7 @@ def tube_volumes(t, centre, cov, c: float, cfg: VolumeConfig = VolumeConfig(), m
     first = np.concatenate([[0], np.cumsum(cnt)[:-1]])
     flat = pts[inst].reshape(-1, 2)
     owner = np.repeat(np.arange(len(seg)), cnt * k)
-    keep = _hull_candidates(flat, first * k, cnt * k)
+    keep = _hull_superset(flat, first * k, cnt * k)
     # a linestring through a group's points has the same hull as their multipoint, at a fraction of
     # the construction cost (one geometry, not one per point); every group keeps >= 2 points
     hull = shapely.convex_hull(shapely.linestrings(flat[keep], indices=owner[keep]))

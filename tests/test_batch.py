@@ -452,7 +452,7 @@ def test_clearance_lower_bounds_never_exceed_the_scan():
     """The bound that decides which buildings the fast scan skips is below the certified clearance
     of the full scan for every building, on random tubes through the city (independent: the scan)."""
     from sutm.pipeline.batch import worker as W
-    from sutm.pipeline.batch.fast import clearance_lower_bounds, face_separation, scan_near
+    from sutm.pipeline.batch.fast import clearance_bounds, scan_near
     from sutm.stages.scan import REG_REL
     from sutm.stages.tube import compute_tube
 
@@ -475,9 +475,16 @@ def test_clearance_lower_bounds_never_exceed_the_scan():
         full = ev.scan(tube, ctx.obstacles)
         tr = np.trace(tube.cov, axis1=1, axis2=2)
         r = np.sqrt(np.max(tube.semi_axes, axis=1) ** 2 + tube.c2 * REG_REL * np.maximum(tr, 1.0))
-        lb = clearance_lower_bounds(face_separation(ctx, tube.center), r)
+        A, b = np.concatenate([a for a, _ in ctx.halfspaces]), np.concatenate([bb for _, bb in ctx.halfspaces])
+        first = np.cumsum([0] + [len(bb) for _, bb in ctx.halfspaces[:-1]])
+        face_sep = np.maximum.reduceat(A @ tube.center.T - b[:, None], first, axis=0)  # (O, M), numpy
+        lb = np.min(face_sep - r[None, :], axis=1)  # the bounding-ball bound
         fin = np.isfinite(full.clearance)
         assert np.all(lb[fin] <= full.clearance[fin] + 1e-9)
+        # the support-function bound the fast path uses: below the clearance, above the ball bound
+        sep, lb2 = clearance_bounds(tube, ctx)
+        assert np.all(lb2[fin] <= full.clearance[fin] + 1e-9) and np.all(lb2 >= lb - 1e-9)
+        assert np.allclose(sep.T, face_sep, rtol=0, atol=1e-9)
         sub, chosen = scan_near(ev, tube, ctx)
         names = [ctx.obstacles.names[i] for i in chosen]
         k_full = int(np.nanargmin(np.where(fin, full.clearance, np.inf)))

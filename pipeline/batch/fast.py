@@ -15,9 +15,9 @@ fraction of the cost. What changes, and why it does not change a row where it ma
   "exact": the scenario's dt, bit-identical to the reference).
 * **The scan only against buildings that can matter.** For every building a certain lower bound of
   its signed clearance over the flight is cheap: with unit face normals a_k, every point z of the
-  checked ellipsoid lies in the ball of radius r_t (its largest semi-axis, as the scan's own sphere
-  prefilter) around the centre m_t, so max_k (a_k.z - b_k) >= max_k (a_k.m_t - b_k) - r_t. The
-  certified scan runs on the buildings whose bound is <= 2 m, then on any whose bound is below the
+  checked ellipsoid E_t satisfies a_k.z >= a_k.m_t - c sqrt(a_k^T S_t a_k) (its support function),
+  so max_k (a_k.z - b_k) >= max_k (a_k.m_t - b_k - c sqrt(a_k^T S_t a_k)) (`stages.scan.bounds`,
+  one compiled pass; S_t with the scan's regularization). The certified scan runs on the buildings whose bound is <= 2 m, then on any whose bound is below the
   smallest clearance found so far (plus a 1e-6 m rounding allowance), until no building left out
   can be the critical one. A building left out is >= 2 m clear at every instant: it can neither
   violate nor be the critical building, so verdict, violations, critical building and clearance are
@@ -52,21 +52,18 @@ def eligible(spec: PlanSpec, opts) -> bool:
     return spec.base is not None and int(opts.mc_runs) < 2
 
 
-def face_separation(ctx, center: np.ndarray) -> np.ndarray:
-    """(O, M) max_k (a_k.m_t - b_k) [m] over each building's unit-normal faces: a lower bound of
-    the distance from centre m_t to the building (a_k.z <= b_k on it), <= 0 inside."""
-    if not ctx.faces:
-        return np.zeros((0, len(center)))
-    A, b, first = ctx.faces
-    g = A @ center.T - b[:, None]  # (F, M)
-    return np.maximum.reduceat(g, first, axis=0)
+def clearance_bounds(tube, ctx):
+    """(sep (M, O), lb (O,)) [m] of `tube` against ctx's buildings: sep[t, o] a lower bound of the
+    distance from centre t to building o, lb[o] a lower bound of its signed clearance from the
+    ellipsoids the scan checks (the support-function bound of `stages.scan.bounds`, with the scan's
+    own regularization)."""
+    from sutm.stages.scan import REG_REL
+    from sutm.stages.scan.bounds import tube_bounds
 
-
-def clearance_lower_bounds(sep: np.ndarray, radius: np.ndarray) -> np.ndarray:
-    """(O,) lower bound [m] of each building's signed clearance over the checked ellipsoids,
-    min_t (sep[o, t] - r_t): every point z of ellipsoid t is within r_t of m_t, so
-    max_k (a_k.z - b_k) >= max_k (a_k.m_t - b_k) - r_t. sep (O, M) from `face_separation`."""
-    return np.min(sep - radius[None, :], axis=1) if sep.size else np.zeros(len(sep))
+    tr = np.trace(tube.cov, axis1=1, axis2=2)
+    reg = REG_REL * np.maximum(tr, 1.0)
+    radius = np.sqrt(np.max(tube.semi_axes, axis=1) ** 2 + tube.c2 * reg) * (1.0 + 1e-9) + 1e-9
+    return tube_bounds(tube.center, tube.cov, tube.c2, reg, radius, ctx.prism_tables)
 
 
 def _subset(ctx, idx: np.ndarray):
@@ -83,20 +80,16 @@ def _subset(ctx, idx: np.ndarray):
     return s
 
 
-def scan_near(ev, tube, ctx, sep: np.ndarray | None = None):
+def scan_near(ev, tube, ctx, lb: np.ndarray | None = None):
     """The certified scan of `tube` against the buildings that can matter (see the module
-    docstring): (ScanResult over the scanned subset, their indices in ctx.obstacles). sep: the
-    tube's `face_separation` if already computed."""
-    from sutm.stages.scan import REG_REL
-
+    docstring): (ScanResult over the scanned subset, their indices in ctx.obstacles). lb: the
+    tube's clearance lower bounds (`clearance_bounds`), if already computed."""
     M = len(tube.t)
     O = len(ctx.obstacles)
     if O == 0 or M == 0:
         return ev.scan(tube, ctx.obstacles), np.arange(O)
-    tr = np.trace(tube.cov, axis1=1, axis2=2)
-    radius = np.sqrt(np.max(tube.semi_axes, axis=1) ** 2 + tube.c2 * REG_REL * np.maximum(tr, 1.0))
-    radius = radius * (1.0 + 1e-9) + 1e-9
-    lb = clearance_lower_bounds(face_separation(ctx, tube.center) if sep is None else sep, radius)
+    if lb is None:
+        lb = clearance_bounds(tube, ctx)[1]
     chosen = np.flatnonzero(lb <= SCAN_FIRST_M)
     while True:
         if len(chosen) == 0:  # nothing within SCAN_FIRST_M: scan the nearest by bound
@@ -238,11 +231,11 @@ def _finish(spec, ctx, s, desired, prop, opts, elapsed_before: float):
                                 check_every=ev.check_every)
         except ValueError as exc:
             raise NumericalFault("tube", float("nan"), str(exc)) from None
-        sep = face_separation(ctx, tube.center)
-        scan, _chosen = scan_near(ev, tube, ctx, sep)
+        sep, lb = clearance_bounds(tube, ctx)
+        scan, _chosen = scan_near(ev, tube, ctx, lb)
         vel, cpv, cvv = _moments(ev.model, ev.params, t_out, x_out, ref_out, P, np.asarray(tube.index))
         bound = rice_entry_bound_near(tube.t, tube.center, tube.cov, vel, cpv, cvv, ctx.risk, ctx.obstacles.names,
-                                      distance=sep.T)
+                                      distance=sep)
         vols = tube_volumes(tube.t, tube.center, tube.cov, float(np.sqrt(tube.c2)))
         intent = W._intent(s, spec, tube) if opts.intents else None
     except NumericalFault as exc:

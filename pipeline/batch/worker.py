@@ -59,7 +59,7 @@ class _BaseContext:
     halfspaces: list
     evaluator: object           # PlanEvaluator of the base's vehicle, grid, beta, check interval
     risk: object = None         # stages.risk_near.ObstacleRiskTables of the obstacles (fast path)
-    faces: tuple = ()           # (A (F,3), b (F,), first face of each obstacle (O,)) stacked (fast path)
+    prism_tables: object = None  # stages.scan.bounds.PrismTables of the obstacles (fast path)
     subsets: dict = dataclasses.field(default_factory=dict)  # obstacle index tuple -> ObstacleSet (LRU)
 
 
@@ -206,18 +206,12 @@ def _make_context(s, label: str) -> _BaseContext:
     from sutm.stages.risk import obstacle_halfspaces
 
     from sutm.stages.risk_near import risk_tables
+    from sutm.stages.scan.bounds import prism_tables
 
     prep = prepare(s, "", label)
     hs = obstacle_halfspaces(prep.obstacles.prisms)
-    if hs:
-        A = np.concatenate([a for a, _ in hs])
-        b = np.concatenate([bb for _, bb in hs])
-        first = np.cumsum([0] + [len(bb) for _, bb in hs[:-1]]).astype(np.int64)
-        faces = (A, b, first)
-    else:
-        faces = ()
     return _BaseContext(scenario=s, obstacles=prep.obstacles, halfspaces=hs, evaluator=plan_evaluator(prep),
-                        risk=risk_tables(prep.obstacles.prisms), faces=faces)
+                        risk=risk_tables(prep.obstacles.prisms), prism_tables=prism_tables(prep.obstacles.prisms))
 
 
 def _intent(s, spec: PlanSpec, tube) -> dict | None:
