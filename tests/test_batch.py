@@ -535,3 +535,36 @@ def test_hull_candidates_vectorized_equal_the_per_group_loop():
         if trial % 11 == 0 and len(flat):
             flat[:] = flat[0]
         assert np.array_equal(_hull_candidates(flat, starts, sizes), _hull_candidates_loop(flat, starts, sizes))
+
+
+def test_hull_superset_keeps_every_hull_vertex():
+    """The monotone-chain pass after the octagon test keeps every convex hull vertex of each group
+    (GEOS's hull of all points, independent), on random groups, rounded coordinates (ties in x and
+    collinear runs), all points equal, points on a line, and far-away coordinates; and it drops
+    points strictly inside (it is no weaker than the octagon test alone)."""
+    import shapely
+
+    from sutm.stages.volumes import _hull_candidates, _hull_superset
+
+    rng = np.random.default_rng(5)
+    for trial in range(300):
+        G = int(rng.integers(1, 12))
+        sizes = rng.integers(1, 80, G)
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        flat = rng.normal(0, 1, (int(sizes.sum()), 2)) * rng.uniform(1e-3, 1e3) + rng.normal(0, 1e4)
+        if trial % 5 == 0:
+            flat = np.round(flat, 0)
+        if trial % 13 == 0:
+            flat[:] = flat[0]
+        if trial % 17 == 0:  # collinear
+            flat[:, 1] = 3.0 * flat[:, 0] - 7.0
+        keep = _hull_superset(flat, starts, sizes)
+        assert np.all(keep <= _hull_candidates(flat, starts, sizes))
+        for s0, n in zip(starts, sizes):
+            q = flat[s0:s0 + n]
+            hull = shapely.convex_hull(shapely.multipoints(q))
+            verts = {tuple(v) for v in shapely.get_coordinates(hull)}
+            kept = {tuple(v) for v in q[keep[s0:s0 + n]]}
+            assert verts <= kept, (trial, verts - kept)
+            # and the hull of what is kept is the hull of the group
+            assert shapely.equals_exact(shapely.convex_hull(shapely.multipoints(q[keep[s0:s0 + n]])), hull, 0.0)
