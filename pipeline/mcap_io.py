@@ -22,6 +22,7 @@ import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from . import foxglove
+from .jsonenc import encode
 from .runfile import FORMAT_RECORD, FORMAT_VERSION, LIBRARY, PROFILE, SCHEMAS
 
 def _clean(obj):
@@ -44,25 +45,8 @@ def _clean(obj):
     return obj
 
 
-def _enc_hook(obj):
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"cannot encode {type(obj).__name__} as JSON")
-
-
-# msgspec writes the shortest round-trip repr of every float (the values decode to the same
-# doubles as json.dumps would write) and non-finite floats as null, like _clean; about 8x faster
-# than json.dumps(_clean(...)) on numeric arrays. `Raw` embeds pre-encoded JSON (pipeline/foxglove.py).
-_ENCODER = msgspec.json.Encoder(enc_hook=_enc_hook)
+# `Raw` embeds pre-encoded JSON (pipeline/foxglove.py); `encode` is pipeline/jsonenc.py's.
 Raw = msgspec.Raw
-
-
-def encode(obj) -> bytes:
-    return _ENCODER.encode(obj)
 
 
 def create_exclusive(path: Path, mode: int = 0o666):

@@ -137,15 +137,29 @@ def instant_probability(center: np.ndarray, cov: np.ndarray, halfspaces, block: 
     if not (np.all(np.isfinite(m)) and np.all(np.isfinite(S))):
         raise ValueError("tube inputs must be finite")
     O = len(halfspaces)
-    out = np.zeros((M, O))
     if O == 0 or M == 0:
-        return out
+        return np.zeros((M, O))
+    return stacked_instant_probability(m, S, *stack_halfspaces(halfspaces), block)
+
+
+def stack_halfspaces(halfspaces) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(A (F,3), b (F,), starts (O,)) of a list of (A (K,3), b (K,)): the faces of every obstacle
+    stacked, obstacle o's from starts[o] (ValueError if an obstacle has no face or A and b disagree)."""
     A = np.concatenate([np.asarray(a, float).reshape(-1, 3) for a, _ in halfspaces])
     b = np.concatenate([np.asarray(bb, float).reshape(-1) for _, bb in halfspaces])
     sizes = np.array([np.asarray(bb).size for _, bb in halfspaces])
     if len(A) != len(b) or np.any(sizes < 1):
         raise ValueError("every obstacle needs A (K,3) and b (K,) with K >= 1")
-    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    return A, b, np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+
+
+def stacked_instant_probability(m: np.ndarray, S: np.ndarray, A: np.ndarray, b: np.ndarray, starts: np.ndarray,
+                                block: int = 2048) -> np.ndarray:
+    """`instant_probability` on checked inputs and faces already stacked (`stack_halfspaces`)."""
+    M, O = len(m), len(starts)
+    out = np.zeros((M, O))
+    if O == 0 or M == 0:
+        return out
     S = 0.5 * (S + np.swapaxes(S, 1, 2))
     for i0 in range(0, M, block):
         i1 = min(M, i0 + block)

@@ -9,11 +9,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 from scipy.special import ndtr
 
-from .risk import (FLUX_FLOOR, EntryBound, _moment_inputs, _neg_part_moments, instant_probability,
-                   obstacle_halfspaces, rice_entry_bound)
+from .risk import (FLUX_FLOOR, EntryBound, _moment_inputs, _neg_part_moments, obstacle_halfspaces,
+                   rice_entry_bound, stack_halfspaces, stacked_instant_probability)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -88,7 +89,7 @@ def far_entry_rate_bound(center, cov, vel_mean, cov_pv, cov_vv, lo, hi, area, di
     adj[:, 0, 1] = adj[:, 1, 0] = s02 * s12 - s01 * s22
     adj[:, 0, 2] = adj[:, 2, 0] = s01 * s12 - s02 * s11
     adj[:, 1, 2] = adj[:, 2, 1] = s01 * s02 - s00 * s12
-    k2 = np.einsum("mia,mij,mja->m", C, adj, C) / det
+    k2 = np.sum(C * (adj @ C), axis=(1, 2)) / det  # tr(C^T adj C)
     kappa = np.sqrt(np.maximum(k2, 0.0))
     a = np.linalg.norm(np.asarray(vel_mean, float), axis=1) + np.sqrt(np.maximum(np.trace(W, axis1=1, axis2=2), 0.0))
     pref = (2 * math.pi) ** -1.5 / np.sqrt(det)
@@ -99,11 +100,25 @@ def far_entry_rate_bound(center, cov, vel_mean, cov_pv, cov_vv, lo, hi, area, di
         dist = np.maximum(np.asarray(distance, float), 0.0)
         if dist.shape != (M, O):
             raise ValueError(f"distance must have shape {(M, O)}, got {dist.shape}")
-    d = dist / np.sqrt(lam_safe[:, 2])[:, None]
-    with np.errstate(over="ignore", invalid="ignore"):
-        out = area[None] * pref[:, None] * (a[:, None] + kappa[:, None] * d) * np.exp(-0.5 * d * d)
-    bad = ~ok[:, None] | (d < 1.0) | ~np.isfinite(out)
-    return np.where(bad, np.inf, out)
+    out = np.empty((M, O))
+    _far_bound_kernel(np.ascontiguousarray(dist), np.sqrt(lam_safe[:, 2]), np.asarray(area, float), pref, a,
+                      kappa, ok, out)
+    return out
+
+
+@nb.njit(cache=True)
+def _far_bound_kernel(dist, sqrt_lmax, area, pref, a, kappa, ok, out):
+    """out[t, o] = area_o pref_t (a_t + kappa_t d) exp(-d^2 / 2), d = dist[t, o] / sqrt_lmax_t; +inf
+    where ok_t is False, d < 1 or the value is not finite (the (M, O) part of far_entry_rate_bound,
+    one pass without (M, O) temporaries)."""
+    M, O = dist.shape
+    for t in range(M):
+        for o in range(O):
+            d = dist[t, o] / sqrt_lmax[t]
+            h = -0.5 * d * d
+            # exp underflows to exactly 0 below -745.2: skip the call (most pairs of a city are far)
+            v = area[o] * pref[t] * (a[t] + kappa[t] * d) * (math.exp(h) if h > -746.0 else 0.0)
+            out[t, o] = v if (ok[t] and d >= 1.0 and math.isfinite(v)) else np.inf
 
 
 def _stack_faces(halfspaces):
@@ -167,6 +182,7 @@ class ObstacleRiskTables:
     area: np.ndarray
     face_count: np.ndarray  # (O,) faces of each obstacle (its key in `faces`)
     group_pos: np.ndarray   # (O,) its row in that group's stacked A, b
+    stacked: tuple = ()     # `risk.stack_halfspaces` of the halfspaces (empty without obstacles)
 
 
 def risk_tables(prisms) -> ObstacleRiskTables:
@@ -182,7 +198,8 @@ def risk_tables(prisms) -> ObstacleRiskTables:
     for F, (members, _, _) in faces.items():
         fc[members] = F
         gp[members] = np.arange(len(members))
-    return ObstacleRiskTables(hs, faces, lo, hi, prism_surface_areas(prisms), fc, gp)
+    return ObstacleRiskTables(hs, faces, lo, hi, prism_surface_areas(prisms), fc, gp,
+                              stack_halfspaces(hs) if hs else ())
 
 
 @dataclass(frozen=True)
@@ -207,7 +224,7 @@ def rice_entry_bound_near(t, center, cov, vel_mean, cov_pv, cov_vv, tables: Obst
     hs = tables.halfspaces
     O = len(hs)
     names = tuple(obstacle_names) if obstacle_names is not None else tuple(f"obstacle{i}" for i in range(O))
-    p0 = instant_probability(m[:1], S[:1], hs)[0] if M else np.zeros(O)
+    p0 = stacked_instant_probability(m[:1], S[:1], *tables.stacked)[0] if M and O else np.zeros(O)
     cheap = far_entry_rate_bound(m, S, v, C, W, tables.lo, tables.hi, tables.area, distance)
     exact = ~(cheap <= rate_eps)
     rate = np.where(exact, 0.0, cheap)

@@ -16,21 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-
-def _clean(obj):
-    if isinstance(obj, float):
-        return obj if np.isfinite(obj) else None
-    if isinstance(obj, (np.floating, np.integer)):
-        return _clean(obj.item())
-    if isinstance(obj, np.ndarray):
-        if obj.dtype.kind in "fiub" and (obj.dtype.kind != "f" or bool(np.isfinite(obj).all())):
-            return obj.tolist()  # plain finite numbers: no per-element pass (volumes rows are mostly these)
-        return _clean(obj.tolist())
-    if isinstance(obj, dict):
-        return {k: _clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
-    return obj
+from ..jsonenc import encode
 
 
 class AppendLog:
@@ -67,7 +53,9 @@ class AppendLog:
     def append(self, rows: list[dict]) -> None:
         if not rows:
             return
-        buf = b"".join(json.dumps(_clean(r), separators=(",", ":"), allow_nan=False).encode() + b"\n" for r in rows)
+        # msgspec (pipeline/jsonenc.py): a volumes row is ~16 kB of numbers, and json.dumps cost the
+        # parent ~0.8 ms of CPU per plan, taken from the workers when there are as many as cores
+        buf = b"".join(encode(r) + b"\n" for r in rows)
         n = os.write(self.fd, buf)
         if n != len(buf):
             raise OSError(f"short write to {self.path} ({n} of {len(buf)} bytes)")
