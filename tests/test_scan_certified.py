@@ -69,7 +69,11 @@ def test_issue13_false_safe_rotated_box_extreme_conditioning():
     Sr = regularize_cov(S[None])[0]
     _, _, z = ldp_c2(A, b - A @ c, m - c, Sr, point=True)
     z = z + c
-    z_in = z + 1e-7 * (c - z) / np.linalg.norm(c - z)
+    # a convex combination with the centre: every face's value becomes (1 - t)(a.z - b) - t h_k, h_k
+    # the half-width, so a point on (or within the LDP's 1e-8 relative feasibility of) the surface
+    # moves strictly inside whatever face it sits on (a fixed 1e-7 m step towards the centre did not
+    # clear a face nearly parallel to that direction once the LDP's rounding changed)
+    z_in = z + 1e-6 * (c - z)
     assert box.contains(z_in[None])[0] and np.all(A @ z_in < b)
     assert (z_in - m) @ np.linalg.solve(Sr, z_in - m) < C2
 

@@ -63,11 +63,16 @@ class _Null(io.TextIOBase):
         return len(s)
 
 
+RETRY_ITER_FACTOR = 20  # an unconverged QP is solved once more, from where it stopped, with this many times max_iter
+
+
 class OsqpProjector:
     """QP (7) for one prism with OSQP, set up once; `solve` updates q and P per ellipsoid.
 
     Coordinates relative to the prism's bounding-sphere centre; the objective is scaled by
-    3/trace(Sigma^{-1}) (same minimiser). eps_abs = eps_rel = eps, polishing on. Centres inside the
+    3/trace(Sigma^{-1}) (same minimiser). eps_abs = eps_rel = eps, polishing on; a QP that stops
+    unconverged is continued (warm) with RETRY_ITER_FACTOR x max_iter before it counts as unsolved
+    (NaN): seen on a 24-gon, Sigma of condition 44, 5,645 c^2 away. Centres inside the
     prism return 0 without a solve. OSQP writes polishing notes to Python's sys.stdout; `solve`
     swallows them by redirecting sys.stdout for the duration of the call (not thread-safe).
     """
@@ -89,6 +94,7 @@ class OsqpProjector:
             shape=(3, 3),
         )
         Ad = sp.csc_matrix(A)
+        self.max_iter = int(max_iter)
         self._solver = osqp.OSQP()
         with redirect_stdout(_Null()):
             self._solver.setup(
@@ -121,6 +127,10 @@ class OsqpProjector:
                 Ps = 2.0 * s * Q[i]
                 self._solver.update(q=-Ps @ ml[i], Px=Ps[rows, cols])
                 res = self._solver.solve(raise_error=False)
+                if res.info.status_val != 1:  # ADMM can need more iterations (ill-conditioned Sigma, far)
+                    self._solver.update_settings(max_iter=self.max_iter * RETRY_ITER_FACTOR)
+                    res = self._solver.solve(raise_error=False)
+                    self._solver.update_settings(max_iter=self.max_iter)
                 if res.info.status_val != 1 or res.x is None or not np.all(np.isfinite(res.x)):
                     ok[i] = False
                     c2[i] = np.nan
