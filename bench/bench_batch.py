@@ -10,7 +10,8 @@ loads the compiled kernels, excluded). The single-process rows run the worker's 
 environment (one numba and one BLAS thread), beside the reference path (`worker.screen_plan`, one
 plan at a time through PlanEvaluator.evaluate) on the same plans. The 10,000-plan batch (2 workers,
 conflicts included) gives the workers' peak resident memory and the conflict time of a real batch;
-`SUTM_BENCH_BATCH_PLANS` (default 2000) sizes the scaling runs, `SUTM_BENCH_BATCH_BIG` (default
+A batch with `--mc-runs 1000` (16 plans with --quick, else 60; whole-batch rate, worker start
+included) reports what verification costs per plan. `SUTM_BENCH_BATCH_PLANS` (default 2000) sizes the scaling runs, `SUTM_BENCH_BATCH_BIG` (default
 10000, 0 to skip) the big one.
 """
 
@@ -117,6 +118,15 @@ def run(quick: bool = False) -> list[dict]:
         out.append(row("batch scaling efficiency, 2 vs 1 workers", 100 * eff, "%", ">= 80 %", eff >= 0.8,
                        one_worker_plans_per_s=reps[1].steady_rate, two_workers_plans_per_s=r2.steady_rate,
                        load_average_1=loads[1], load_average_2=loads[2]))
+        # with a Monte Carlo per plan (--mc-runs 1000): verdicts that can be SAFE, at this rate
+        n_mc = 16 if quick else 60
+        mc_plans = _write(_day(n_mc, seed=3), tmp / "day_mc.jsonl")
+        lm = os.getloadavg()[0]
+        rm = run_batch([mc_plans], BatchOptions(out_dir=tmp / "mc", workers=2, mc_runs=1000, conflicts=False),
+                       base=base)
+        out.append(row("batch with --mc-runs 1000, 2 local workers", rm.rate, "plans/s", "reported", None,
+                       plans=rm.done, steady_plans_per_s=rm.steady_rate, verdicts=rm.counts, seconds=rm.seconds,
+                       load_average=lm))
         if n_big:
             big = _write(_day(n_big, seed=7), tmp / "day_big.jsonl")
             lb = os.getloadavg()[0]

@@ -42,6 +42,7 @@ from .geometry import IdentityCache
 
 _MARGIN = 1e-9  # of a cell: widens each query's cell range against rounding
 _CHUNK_BUDGET = 2_000_000  # candidate work per chunk of queries (bounds a query's memory)
+DENSE_PAIRS = 4096  # (point, obstacle) pairs up to which near_points_any tests every pair directly
 
 
 def _expand_ranges(start: np.ndarray, count: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -211,8 +212,18 @@ class GridIndex:
         return self.spheres(points, r)
 
     def near_points_any(self, points, r) -> np.ndarray:
-        """Sorted unique obstacle indices within r [m] of at least one of the points (P,3)."""
-        return np.unique(self.spheres(points, r)[:, 1])
+        """Sorted unique obstacle indices within r [m] of at least one of the points (P,3).
+        Few (point, obstacle) pairs (<= DENSE_PAIRS, e.g. a scan of a handful of buildings): every
+        pair tested directly with `spheres`' predicate, without the grid (same result)."""
+        c = np.asarray(points, dtype=float).reshape(-1, 3)
+        if len(c) * len(self.lo) > DENSE_PAIRS:
+            return np.unique(self.spheres(points, r)[:, 1])
+        rr = np.broadcast_to(np.asarray(r, dtype=float), (len(c),))
+        if np.any(~np.isfinite(c)) or np.any(~(rr >= 0)) or np.any(~np.isfinite(rr)):
+            raise ValueError("expected finite centres and finite radii >= 0")
+        d = np.maximum(np.maximum(self.lo[None] - c[:, None], c[:, None] - self.hi[None]), 0.0)  # (P, N, 3)
+        d2 = d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]
+        return np.flatnonzero(np.any(d2 <= (rr * rr)[:, None], axis=0)).astype(np.int64)
 
     def segments_2d(self, a, b, r) -> np.ndarray:
         """(K,2) pairs (segment, obstacle), sorted: the obstacle's padded 2-D AABB meets the

@@ -321,3 +321,22 @@ def test_identity_cache_builds_once_per_live_object_and_forgets_dead_ones():
     calls.clear()
     gc.collect()
     assert len(cache) == 0
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_near_points_any_dense_path_equals_the_grid_path(seed):
+    """Few (point, obstacle) pairs take the direct test (spatial.DENSE_PAIRS): the same obstacles as
+    the grid query, radii 0 and points exactly on a padded box's face included."""
+    from sutm.stages import spatial
+
+    rng = np.random.default_rng(100 + seed)
+    obs = random_city(rng, int(rng.integers(1, 12)))
+    ix = index_obstacles(obs)
+    c, r = _queries(rng, int(rng.integers(1, 60)), 600.0)
+    c[: min(3, len(c)), :2] = ix.hi[0, :2] + np.r_[r[0], 0.0][: 2]  # on the face, at distance r (or inside)
+    assert len(c) * ix.n <= spatial.DENSE_PAIRS
+    got = ix.near_points_any(c, r)
+    assert np.array_equal(got, np.unique(ix.spheres(c, r)[:, 1]))
+    assert np.array_equal(got, np.unique(brute_spheres(ix, c, r)[:, 1]))
+    with pytest.raises(ValueError):
+        ix.near_points_any(c, -1.0)
