@@ -176,11 +176,12 @@ def simulate_nominal_batch(model: VehicleModel, params: np.ndarray, desired: lis
             raise ValueError(f"nominal step must divide lc_dt / 2 = {half_dt:g} s (got {step!r})")
         h = half_dt / keep
     n_keep = _half_rows(n_out, B, grid.n_out)
-    x_half = np.full((B, 2 * grid.n_out + 1, model.n_state), np.nan)
-    ref_half = np.full((B, 2 * grid.n_out + 1, model.n_ref), np.nan)
+    x_half = np.empty((B, 2 * grid.n_out + 1, model.n_state))
+    ref_half = np.empty((B, 2 * grid.n_out + 1, model.n_ref))
     rk4_nominal_batch_kernel(model.tag, np.ascontiguousarray(x0, float), *pack_trajectories(desired),
                              h, np.ascontiguousarray(params, float), keep, model.n_noise, x_half,
                              ref_half, n_keep)
+    _nan_tails(n_keep, x_half, ref_half)
     return x_half, ref_half
 
 
@@ -192,3 +193,11 @@ def _half_rows(n_out, B: int, n_max: int) -> np.ndarray:
     if n.shape != (B,) or not np.issubdtype(n.dtype, np.integer) or np.any(n < 0) or np.any(n > n_max):
         raise ValueError(f"n_out must be {B} integers in 0..{n_max}")
     return 2 * n.astype(np.int64) + 1
+
+
+def _nan_tails(n_rows: np.ndarray, *arrays: np.ndarray) -> None:
+    """arrays[k][b, n_rows[b]:] = NaN: the rows past each plan's end (never stale memory)."""
+    for b, m in enumerate(np.asarray(n_rows).tolist()):
+        for a in arrays:
+            if m < a.shape[1]:
+                a[b, m:] = np.nan

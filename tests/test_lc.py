@@ -113,7 +113,7 @@ def test_batched_lc_equals_plan_by_plan(quad_prep):
         assert np.array_equal(xr[b, :2 * k + 1], x_half[b, :2 * k + 1])
         assert np.array_equal(rr[b, :2 * k + 1], ref_half[b, :2 * k + 1])
         assert np.array_equal(Pr[b, :k + 1], P_full[b, :k + 1])
-        assert np.all(np.isnan(xr[b, 2 * k + 1:])) and np.all(np.isnan(Pr[b, k + 1:]))
+        assert np.all(np.isnan(xr[b, 2 * k + 1:])) and np.all(np.isnan(rr[b, 2 * k + 1:])) and np.all(np.isnan(Pr[b, k + 1:]))
     for bad in (n_out[:4], n_out + 1, -n_out, n_out.astype(float)):
         with pytest.raises(ValueError, match="n_out"):
             simulate_nominal_batch(m, np.array(params), desired, grid, np.array(x0s), n_out=bad)

@@ -169,6 +169,9 @@ def screen_plans(specs: list[PlanSpec], bases: dict[str, BaseScenario], opts, no
             continue
         pending.setdefault(id(ctx), []).append((k, spec) + got)
     for group in pending.values():
+        # longest first, so each batched call holds plans of similar length (less padding to allocate;
+        # every plan's rows are its own flight whatever the grouping, so the results do not change)
+        group.sort(key=lambda p: -p[4].t_end + p[4].t_start)
         for g0 in range(0, len(group), GROUP):
             part = group[g0:g0 + GROUP]
             ctx = part[0][2]
