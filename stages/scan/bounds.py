@@ -52,13 +52,38 @@ def prism_tables(prisms) -> PrismTables:
 
 
 @nb.njit(cache=True)
+def _support_gap(A, b, f0, f1, center, cov, reg, c2, t):
+    """max_k (a_k.m_t - b_k - c sqrt(a_k^T S_t a_k)) over faces f0..f1-1 (the support term rounded up)."""
+    x = center[t, 0]
+    y = center[t, 1]
+    z = center[t, 2]
+    best = -np.inf
+    for k in range(f0, f1):
+        a0 = A[k, 0]
+        a1 = A[k, 1]
+        a2 = A[k, 2]
+        q = (a0 * (cov[t, 0, 0] * a0 + cov[t, 0, 1] * a1 + cov[t, 0, 2] * a2)
+             + a1 * (cov[t, 1, 0] * a0 + cov[t, 1, 1] * a1 + cov[t, 1, 2] * a2)
+             + a2 * (cov[t, 2, 0] * a0 + cov[t, 2, 1] * a1 + cov[t, 2, 2] * a2))
+        h = math.sqrt(c2 * (max(q, 0.0) + reg[t])) * (1.0 + 1e-9) + 1e-9
+        g = a0 * x + a1 * y + a2 * z - b[k] - h
+        if g > best:
+            best = g
+    return best
+
+
+@nb.njit(cache=True)
 def _bounds_kernel(A, b, face_first, face_count, center, cov, reg, c2, radius, sep, lb):
+    """Per building: sep at every instant (one pass), then the support bound first at the instant
+    of the smallest ball bound sep - r_t, then only where sep - r_t (a lower bound of the support
+    bound, r_t >= the support term) is below the smallest support bound found so far."""
     O = face_first.shape[0]
     M = center.shape[0]
     for o in range(O):
-        lbo = np.inf
         f0 = face_first[o]
         f1 = f0 + face_count[o]
+        best_ball = np.inf
+        t_best = 0
         for t in range(M):
             x = center[t, 0]
             y = center[t, 1]
@@ -69,22 +94,15 @@ def _bounds_kernel(A, b, face_first, face_count, center, cov, reg, c2, radius, s
                 if g > s:
                     s = g
             sep[t, o] = s
-            if s - radius[t] >= lbo:  # the support bound is >= the ball bound: cannot lower lb
-                continue
-            best = -np.inf
-            for k in range(f0, f1):
-                a0 = A[k, 0]
-                a1 = A[k, 1]
-                a2 = A[k, 2]
-                q = (a0 * (cov[t, 0, 0] * a0 + cov[t, 0, 1] * a1 + cov[t, 0, 2] * a2)
-                     + a1 * (cov[t, 1, 0] * a0 + cov[t, 1, 1] * a1 + cov[t, 1, 2] * a2)
-                     + a2 * (cov[t, 2, 0] * a0 + cov[t, 2, 1] * a1 + cov[t, 2, 2] * a2))
-                h = math.sqrt(c2 * (max(q, 0.0) + reg[t])) * (1.0 + 1e-9) + 1e-9
-                g = a0 * x + a1 * y + a2 * z - b[k] - h
-                if g > best:
-                    best = g
-            if best < lbo:
-                lbo = best
+            if s - radius[t] < best_ball:
+                best_ball = s - radius[t]
+                t_best = t
+        lbo = _support_gap(A, b, f0, f1, center, cov, reg, c2, t_best)
+        for t in range(M):
+            if t != t_best and sep[t, o] - radius[t] < lbo:
+                g = _support_gap(A, b, f0, f1, center, cov, reg, c2, t)
+                if g < lbo:
+                    lbo = g
         lb[o] = lbo
 
 
