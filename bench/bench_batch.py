@@ -89,7 +89,7 @@ def run(quick: bool = False) -> list[dict]:
     from sutm.pipeline.batch.inputs import read_inputs
 
     base = ROOT / "scenarios" / "city.yaml"
-    n = 300 if quick else int(os.environ.get("SUTM_BENCH_BATCH_PLANS", "2000"))
+    n = 1000 if quick else int(os.environ.get("SUTM_BENCH_BATCH_PLANS", "2000"))
     n_big = 0 if quick else int(os.environ.get("SUTM_BENCH_BATCH_BIG", "10000"))
     out = []
     with tempfile.TemporaryDirectory() as tmp:
