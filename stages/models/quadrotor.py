@@ -80,12 +80,17 @@ def evaluate(x, ref, n, p, xdot, want_jac, A, B, G):
     vf = p[P_VFLOOR]
     va = (x[3] - p[P_WM], x[4] - p[P_WM + 1], x[5] - p[P_WM + 2])
     vt = math.sqrt(va[0] * va[0] + va[1] * va[1] + va[2] * va[2] + vf * vf)
-    c = (p[P_SIG] * math.sqrt(2.0 * vt / p[P_LEN]),
-         p[P_SIG + 1] * math.sqrt(2.0 * vt / p[P_LEN + 1]),
-         p[P_SIG + 2] * math.sqrt(2.0 * vt / p[P_LEN + 2]))
-    vq = (x[3] - p[P_WM] - c[0] * x[6],
-          x[4] - p[P_WM + 1] - c[1] * x[7],
-          x[5] - p[P_WM + 2] - c[2] * x[8])
+    if want_jac or x[6] != 0.0 or x[7] != 0.0 or x[8] != 0.0:
+        c = (p[P_SIG] * math.sqrt(2.0 * vt / p[P_LEN]),
+             p[P_SIG + 1] * math.sqrt(2.0 * vt / p[P_LEN + 1]),
+             p[P_SIG + 2] * math.sqrt(2.0 * vt / p[P_LEN + 2]))
+        vq = (x[3] - p[P_WM] - c[0] * x[6],
+              x[4] - p[P_WM + 1] - c[1] * x[7],
+              x[5] - p[P_WM + 2] - c[2] * x[8])
+    else:  # no gust state (every stage of the noise-free nominal): c_i eta_i = +-0 exactly, so vq = va
+        # bit for bit without the three square roots and divisions of c (a third of f's cost)
+        c = (0.0, 0.0, 0.0)
+        vq = (va[0], va[1], va[2])
     nq = math.sqrt(vq[0] * vq[0] + vq[1] * vq[1] + vq[2] * vq[2])
     for i in range(3):
         e = x[i] - ref[i]
