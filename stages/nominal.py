@@ -104,7 +104,8 @@ def rk4_nominal_kernel(model_id, x0, traj_start, traj_vb, traj_ct, traj_dv, traj
                 for j in range(nx):
                     xs[j] = x[j] + c * kst[s - 1, j]
             ri = 0 if s == 0 else (2 if s == 3 else 1)
-            model_eval_inline(model_id, xs, rr[ri], zero_n, p, kst[s], False, dummy, dummy, dummy)
+            # want_jac=None: no Jacobian, noise-free (a model may skip its gust terms when the gust state is 0)
+            model_eval_inline(model_id, xs, rr[ri], zero_n, p, kst[s], None, dummy, dummy, dummy)
         for j in range(nx):
             x[j] += dt / 6.0 * (kst[0, j] + 2.0 * kst[1, j] + 2.0 * kst[2, j] + kst[3, j])
         for j in range(nref):

@@ -71,7 +71,8 @@ def initial_state(ref0: np.ndarray, p: np.ndarray) -> np.ndarray:
 
 @nb.njit(cache=True, inline="always")
 def evaluate(x, ref, n, p, xdot, want_jac, A, B, G):
-    """xdot = f(x, ref, n); if want_jac also A = df/dx and B = df/dn (f is affine in n).
+    """xdot = f(x, ref, n); if want_jac also A = df/dx and B = df/dn (f is affine in n); want_jac
+    None: no Jacobian, and the caller integrates the noise-free nominal (see the gust gains below).
     G (scratch, any shape) is unused: the quadrotor Jacobian is closed-form.
 
     Allocation-free (tuples, not arrays) because Monte Carlo calls it ~1e8 times per run.
@@ -80,17 +81,19 @@ def evaluate(x, ref, n, p, xdot, want_jac, A, B, G):
     vf = p[P_VFLOOR]
     va = (x[3] - p[P_WM], x[4] - p[P_WM + 1], x[5] - p[P_WM + 2])
     vt = math.sqrt(va[0] * va[0] + va[1] * va[1] + va[2] * va[2] + vf * vf)
-    if want_jac or x[6] != 0.0 or x[7] != 0.0 or x[8] != 0.0:
-        c = (p[P_SIG] * math.sqrt(2.0 * vt / p[P_LEN]),
-             p[P_SIG + 1] * math.sqrt(2.0 * vt / p[P_LEN + 1]),
-             p[P_SIG + 2] * math.sqrt(2.0 * vt / p[P_LEN + 2]))
-        vq = (x[3] - p[P_WM] - c[0] * x[6],
-              x[4] - p[P_WM + 1] - c[1] * x[7],
-              x[5] - p[P_WM + 2] - c[2] * x[8])
-    else:  # no gust state (every stage of the noise-free nominal): c_i eta_i = +-0 exactly, so vq = va
-        # bit for bit without the three square roots and divisions of c (a third of f's cost)
-        c = (0.0, 0.0, 0.0)
-        vq = (va[0], va[1], va[2])
+    if want_jac is None and x[6] == 0.0 and x[7] == 0.0 and x[8] == 0.0:
+        # the noise-free nominal (it passes want_jac=None; a compile-time branch, pruned from every
+        # other caller, the Monte Carlo included) with no gust state: c_i eta_i = +-0 whatever c_i,
+        # so vq = va bit for bit without the three square roots and divisions of the gust gains
+        c0 = c1 = c2 = 0.0
+    else:
+        c0 = p[P_SIG] * math.sqrt(2.0 * vt / p[P_LEN])
+        c1 = p[P_SIG + 1] * math.sqrt(2.0 * vt / p[P_LEN + 1])
+        c2 = p[P_SIG + 2] * math.sqrt(2.0 * vt / p[P_LEN + 2])
+    c = (c0, c1, c2)
+    vq = (x[3] - p[P_WM] - c0 * x[6],
+          x[4] - p[P_WM + 1] - c1 * x[7],
+          x[5] - p[P_WM + 2] - c2 * x[8])
     nq = math.sqrt(vq[0] * vq[0] + vq[1] * vq[1] + vq[2] * vq[2])
     for i in range(3):
         e = x[i] - ref[i]
