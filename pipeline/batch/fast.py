@@ -111,9 +111,11 @@ def _moments(model, params, t_out, x_out, ref_out, P_full, idx):
 
     P = P_full[idx]
     if model.velocity_index is not None:
-        J = np.zeros((len(idx), 3, model.n_state))
-        J[:, [0, 1, 2], list(model.velocity_index)] = 1.0
-        vel = x_out[idx][:, list(model.velocity_index)]
+        # J is the selector of the velocity states: P J^T and J P J^T are those blocks of P, exactly
+        # (each entry one product by 1.0 plus products by 0.0 of finite numbers), without the products
+        pi, vi = np.asarray(model.position_index), np.asarray(model.velocity_index)
+        vel = x_out[idx][:, vi]
+        return vel, P[:, pi[:, None], vi[None, :]], P[:, vi[:, None], vi[None, :]]
     else:
         J = np.array([model.jacobians(x_out[i], ref_out[i], params)[0][list(model.position_index)] for i in idx])
         vel = np.gradient(x_out[:, list(model.position_index)], t_out, axis=0)[idx]
