@@ -267,15 +267,20 @@ def _check_trap(d):
     if exc.field == "planner.initial_buffer":
         assert "expected at most" in exc.message and " m from " in exc.message, exc
         # justified: some endpoint lies in the planner's grown footprint of a building at the altitude
-        assert any(base <= alt <= top and in_convex(p, buffered_polygon(V, buf), tol=1e-5)
+        assert any(base <= alt <= top and in_convex(p, buffered_polygon(V, buf), tol=_AT_MARGIN)
                    for p in s_pts for _, V, base, top in obs), exc
     else:
         assert "outside every obstacle" in exc.message and "distance" in exc.message, exc
         p = s_pts[0 if exc.field.endswith("[0]") else 1]
-        assert any(base - 1e-5 <= alt <= top + 1e-5 and in_convex(p, V, tol=1e-5)
+        assert any(base - _AT_MARGIN <= alt <= top + _AT_MARGIN and in_convex(p, V, tol=_AT_MARGIN)
                    for _, V, base, top in obs), exc
 
 
+# The validator rejects an endpoint within ENDPOINT_MARGIN (1e-5 m) of a building; this oracle
+# recomputes that distance its own way, so at exactly the margin the two round differently (a start
+# drawn 1e-5 m from a rotated box's wall: the validator's distance 1e-05 m, the oracle's a few ulps
+# above). The oracle's tolerance is the margin plus a rounding allowance far below any distance drawn.
+_AT_MARGIN = 1e-5 + 1e-9
 _SETTINGS = dict(deadline=None, suppress_health_check=[HealthCheck.too_slow])  # first example loads kernels
 
 
