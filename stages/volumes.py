@@ -223,8 +223,9 @@ def _hull_candidates(flat: np.ndarray, starts: np.ndarray, sizes: np.ndarray) ->
 def _hull_superset(flat: np.ndarray, starts: np.ndarray, sizes: np.ndarray) -> np.ndarray:
     """(P,) bool: a superset of each group's convex hull vertices, small enough that the convex
     hull itself (GEOS) costs little: `_hull_candidates` (O(n) octagon test), then the monotone
-    chain over its survivors (`_hull_chain_kernel`). On the city's tubes 21 % of the polygon
-    vertices pass the octagon test and ~5 % the chain. The hull of the survivors is the hull of
+    chain over its survivors (`_hull_chain_kernel`). On one city tube (measured once, outside
+    the repository's benchmarks) 21 % of the polygon vertices passed the octagon test and ~5 % the
+    chain. The hull of the survivors is the hull of
     the group (it contains every vertex and lies inside the group's hull)."""
     keep = _hull_candidates(flat, starts, sizes)
     if len(flat):
@@ -273,7 +274,8 @@ def _instants(t, centre, cov, c, cfg, margin, max_s, max_m):
     ang = 2 * np.pi * (np.arange(k) + 0.5) / k
     unit = np.column_stack([np.cos(ang), np.sin(ang)]) / math.cos(math.pi / k)      # (k,2)
     # (n,k,2) = centre + c L u_k: the two products summed in einsum("nij,kj->nki")'s order (identical
-    # values), written out because einsum's generic loop cost 0.8 ms on a 490-instant tube (x3.5)
+    # values), written out because einsum's generic loop was ~3.5x slower (0.83 against 0.23 ms on one
+    # 490-instant city tube, measured once; no benchmark row reproduces it)
     pts = centre[:, None, :2] + c * (L[:, None, :, 0] * unit[None, :, None, 0] + L[:, None, :, 1] * unit[None, :, None, 1])
     vhalf = c * np.sqrt(np.maximum(cov[:, 2, 2], 0.0))
     vel = np.gradient(centre, t, axis=0) if n > 1 else np.zeros_like(centre)

@@ -6,18 +6,19 @@ critical building and clearance, same LC risk figure up to a proven, reported re
 fraction of the cost. What changes, and why it does not change a row where it matters for safety:
 
 * **Nominal + LC batched over the plans of a task** (`simulate_nominal_batch`,
-  `propagate_covariance_batch`, one numba call each). The plans are padded to the longest grid of
-  the group, and each plan is integrated over its own length only (`n_out`): RK4 and the LC
-  recursion are causal, so each plan's prefix is its own flight. The
-  nominal's RK4 step is `nominal_step` (default "screening": lc_dt / 2, the documented screening
-  step of `simulate_nominal_batch`; its effect on the tube is orders of magnitude below LC's own
-  error -- tests/test_batch.py measures the clearance difference against the reference path;
-  "exact": the scenario's dt, bit-identical to the reference).
+  `propagate_covariance_batch`, one numba call each). The output arrays of a group have the
+  longest plan's length, but each plan is integrated over its own length only (`n_out`; the
+  rows after it are NaN): RK4 and the LC recursion are causal, so those rows are its own flight.
+  The nominal's RK4 step is `nominal_step` (default "exact": the scenario's dt, bit-identical to
+  the reference; "screening": lc_dt / 2, the documented screening step of
+  `simulate_nominal_batch`, whose effect on the tube is orders of magnitude below LC's own error --
+  tests/test_batch.py measures the clearance difference against the reference path).
 * **The scan only against buildings that can matter.** For every building a certain lower bound of
   its signed clearance over the flight is cheap: with unit face normals a_k, every point z of the
   checked ellipsoid E_t satisfies a_k.z >= a_k.m_t - c sqrt(a_k^T S_t a_k) (its support function),
   so max_k (a_k.z - b_k) >= max_k (a_k.m_t - b_k - c sqrt(a_k^T S_t a_k)) (`stages.scan.bounds`,
-  one compiled pass; S_t with the scan's regularization). The certified scan runs on the buildings whose bound is <= 2 m, then on any whose bound is below the
+  one compiled pass; S_t with the scan's regularization). The certified scan runs on the
+  buildings whose bound is <= 2 m, then on any whose bound is below the
   smallest clearance found so far (plus a 1e-6 m rounding allowance), until no building left out
   can be the critical one. A building left out is >= 2 m clear at every instant: it can neither
   violate nor be the critical building, so verdict, violations, critical building and clearance are

@@ -11,8 +11,8 @@ gives per building o:
   support function of the ellipsoid), and dist(z, building) >= max_k (a_k.z - b_k), so
   min_{z in E_t} max_k (a_k.z - b_k) >= max_k min_{z in E_t} (a_k.z - b_k). Tighter than the
   bounding-ball bound sep - r_t (r_t the largest semi-axis) wherever the ellipsoid is thin
-  towards the building: on the city's day of plans 1.0 building per plan has lb below the
-  smallest clearance against 1.8 with the ball bound.
+  towards the building (on 200 plans of the city's day, measured once with a script outside the
+  repository: 1.0 building per plan has lb below the smallest clearance, 1.8 with the ball bound).
 The support term is rounded up (x (1 + 1e-9) + 1e-9 m). Units: metres. Frame: local, z up.
 """
 
