@@ -417,11 +417,11 @@ def propagate_covariance_batch(model: VehicleModel, params: np.ndarray, x_half: 
     n_out (B,) ints <= K: plan b runs its own n_out[b] steps (rows 0..n_out[b] of P filled, the
     same as a full-length run's; the rest NaN), as simulate_nominal_batch's n_out.
     """
-    from .nominal import _half_rows, _nan_tails
+    from .nominal import half_step_rows, nan_tails
 
     B, m, n = x_half.shape
     K = (m - 1) // 2
-    n_keep = _half_rows(n_out, B, K)
+    n_keep = half_step_rows(n_out, B, K)
     shape = (B, K + 1, 3, 3) if position_only else (B, K + 1, n, n)
     P = np.empty(shape)
     lc_batch_kernel(model.tag, np.ascontiguousarray(x_half), np.ascontiguousarray(ref_half),
@@ -429,7 +429,7 @@ def propagate_covariance_batch(model: VehicleModel, params: np.ndarray, x_half: 
                     np.asarray(model.position_index, np.int64), *size_tags(model), *model.jac_work_shape, P,
                     not position_only, n_keep)
     if n_out is not None:
-        _nan_tails((n_keep - 1) // 2 + 1, P)
+        nan_tails((n_keep - 1) // 2 + 1, P)
     return P
 
 

@@ -176,18 +176,20 @@ def simulate_nominal_batch(model: VehicleModel, params: np.ndarray, desired: lis
         if not (step > 0 and keep >= 1 and abs(keep * step - half_dt) <= 1e-9 * half_dt):
             raise ValueError(f"nominal step must divide lc_dt / 2 = {half_dt:g} s (got {step!r})")
         h = half_dt / keep
-    n_keep = _half_rows(n_out, B, grid.n_out)
+    n_keep = half_step_rows(n_out, B, grid.n_out)
     x_half = np.empty((B, 2 * grid.n_out + 1, model.n_state))
     ref_half = np.empty((B, 2 * grid.n_out + 1, model.n_ref))
     rk4_nominal_batch_kernel(model.tag, np.ascontiguousarray(x0, float), *pack_trajectories(desired),
                              h, np.ascontiguousarray(params, float), keep, model.n_noise, x_half,
                              ref_half, n_keep)
-    _nan_tails(n_keep, x_half, ref_half)
+    nan_tails(n_keep, x_half, ref_half)
     return x_half, ref_half
 
 
-def _half_rows(n_out, B: int, n_max: int) -> np.ndarray:
-    """(B,) int64 half-step rows 2 n_out + 1 per plan, n_out checked in 0..n_max (default: all n_max)."""
+def half_step_rows(n_out, B: int, n_max: int) -> np.ndarray:
+    """(B,) int64 half-step rows 2 n_out + 1 per plan, n_out checked in 0..n_max (default: all n_max).
+    Part of the ragged batch layout that `simulate_nominal_batch` and `lc.propagate_covariance_batch`
+    share (plan b's rows past its own end are NaN, `nan_tails`)."""
     if n_out is None:
         return np.full(B, 2 * n_max + 1, np.int64)
     n = np.asarray(n_out)
@@ -196,7 +198,7 @@ def _half_rows(n_out, B: int, n_max: int) -> np.ndarray:
     return 2 * n.astype(np.int64) + 1
 
 
-def _nan_tails(n_rows: np.ndarray, *arrays: np.ndarray) -> None:
+def nan_tails(n_rows: np.ndarray, *arrays: np.ndarray) -> None:
     """arrays[k][b, n_rows[b]:] = NaN: the rows past each plan's end (never stale memory)."""
     for b, m in enumerate(np.asarray(n_rows).tolist()):
         for a in arrays:

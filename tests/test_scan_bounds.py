@@ -1,12 +1,15 @@
 """stages.scan.bounds against independent computations: numpy face products, the support
 function written out, and the certified scan's clearance (the bound never exceeds it)."""
 
+import dataclasses
+
 import numpy as np
 import shapely
 
 from sutm.stages.geometry import ObstacleSet, Prism
 from sutm.stages.scan import REG_REL, scan_tube
-from sutm.stages.scan.bounds import prism_tables, tube_bounds
+from sutm.stages.risk import stack_halfspaces
+from sutm.stages.scan.bounds import tube_bounds, tube_radius
 from sutm.stages.tube import compute_tube
 
 
@@ -29,7 +32,7 @@ def test_bounds_equal_the_formulas_and_never_exceed_the_scan():
     rng = np.random.default_rng(11)
     for trial in range(15):
         prisms = _prisms(rng, 7)
-        tab = prism_tables(prisms)
+        tab = stack_halfspaces([p.halfspaces() for p in prisms])
         M = 40
         t = np.arange(M) * 0.2
         a, b = rng.uniform(-70, 70, 3), rng.uniform(-70, 70, 3)
@@ -39,7 +42,8 @@ def test_bounds_equal_the_formulas_and_never_exceed_the_scan():
         tube = compute_tube(t, centre, G @ np.swapaxes(G, 1, 2), 0.999)
         reg = REG_REL * np.maximum(np.trace(tube.cov, axis1=1, axis2=2), 1.0)
         radius = np.sqrt(tube.semi_axes[:, 2] ** 2 + tube.c2 * reg) * (1 + 1e-9) + 1e-9
-        sep, lb = tube_bounds(tube.center, tube.cov, tube.c2, reg, radius, tab)
+        assert np.allclose(tube_radius(tube), np.sqrt(tube.semi_axes[:, 2] ** 2 + tube.c2 * reg), rtol=1e-15, atol=0)
+        sep, lb = tube_bounds(tube, *tab)
         full = scan_tube(tube, ObstacleSet(prisms=tuple(prisms)))
         for o, p in enumerate(prisms):
             A, bb = p.halfspaces()
@@ -55,9 +59,12 @@ def test_bounds_equal_the_formulas_and_never_exceed_the_scan():
 
 
 def test_bounds_empty_inputs():
-    tab = prism_tables([])
-    sep, lb = tube_bounds(np.zeros((3, 3)), np.zeros((3, 3, 3)), 16.0, np.zeros(3), np.zeros(3), tab)
+    box = Prism.box("a", (0, 0), (2, 2), 0, 5)
+    A, b, starts = stack_halfspaces([box.halfspaces()])
+    tube = compute_tube(np.arange(3.0), np.zeros((3, 3)), np.tile(np.eye(3), (3, 1, 1)), 0.999)
+    sep, lb = tube_bounds(tube, A, b, starts[:0])
     assert sep.shape == (3, 0) and lb.shape == (0,)
-    tab = prism_tables([Prism.box("a", (0, 0), (2, 2), 0, 5)])
-    sep, lb = tube_bounds(np.zeros((0, 3)), np.zeros((0, 3, 3)), 16.0, np.zeros(0), np.zeros(0), tab)
+    empty = dataclasses.replace(tube, t=tube.t[:0], index=tube.index[:0], center=tube.center[:0], cov=tube.cov[:0],
+                                semi_axes=tube.semi_axes[:0], rotation=tube.rotation[:0])
+    sep, lb = tube_bounds(empty, A, b, starts)
     assert sep.shape == (0, 1) and np.isinf(lb).all()

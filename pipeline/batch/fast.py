@@ -54,17 +54,14 @@ def eligible(spec: PlanSpec, opts) -> bool:
 
 
 def clearance_bounds(tube, ctx):
-    """(sep (M, O), lb (O,)) [m] of `tube` against ctx's buildings: sep[t, o] a lower bound of the
-    distance from centre t to building o, lb[o] a lower bound of its signed clearance from the
-    ellipsoids the scan checks (the support-function bound of `stages.scan.bounds`, with the scan's
-    own regularization)."""
-    from sutm.stages.scan import REG_REL
+    """(sep (M, O), lb (O,)) [m] of `tube` against ctx's buildings (`stages.scan.bounds.tube_bounds`
+    on the faces ctx.risk has stacked): sep[t, o] a lower bound of the distance from centre t to
+    building o, lb[o] a lower bound of its signed clearance from the ellipsoids the scan checks."""
     from sutm.stages.scan.bounds import tube_bounds
 
-    tr = np.trace(tube.cov, axis1=1, axis2=2)
-    reg = REG_REL * np.maximum(tr, 1.0)
-    radius = np.sqrt(np.max(tube.semi_axes, axis=1) ** 2 + tube.c2 * reg) * (1.0 + 1e-9) + 1e-9
-    return tube_bounds(tube.center, tube.cov, tube.c2, reg, radius, ctx.prism_tables)
+    if not ctx.risk.stacked:  # no buildings
+        return np.empty((len(tube.t), 0)), np.empty(0)
+    return tube_bounds(tube, *ctx.risk.stacked)
 
 
 def _subset(ctx, idx: np.ndarray):

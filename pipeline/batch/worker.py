@@ -59,7 +59,6 @@ class _BaseContext:
     halfspaces: list
     evaluator: object           # PlanEvaluator of the base's vehicle, grid, beta, check interval
     risk: object = None         # stages.risk_near.ObstacleRiskTables of the obstacles (fast path)
-    prism_tables: object = None  # stages.scan.bounds.PrismTables of the obstacles (fast path)
     subsets: dict = dataclasses.field(default_factory=dict)  # obstacle index tuple -> ObstacleSet (LRU)
 
 
@@ -204,14 +203,12 @@ def _make_context(s, label: str) -> _BaseContext:
     from ..run import plan_evaluator
     from ..scenario import prepare
     from sutm.stages.risk import obstacle_halfspaces
-
     from sutm.stages.risk_near import risk_tables
-    from sutm.stages.scan.bounds import prism_tables
 
     prep = prepare(s, "", label)
     hs = obstacle_halfspaces(prep.obstacles.prisms)
     return _BaseContext(scenario=s, obstacles=prep.obstacles, halfspaces=hs, evaluator=plan_evaluator(prep),
-                        risk=risk_tables(prep.obstacles.prisms), prism_tables=prism_tables(prep.obstacles.prisms))
+                        risk=risk_tables(prep.obstacles.prisms))
 
 
 def _intent(s, spec: PlanSpec, tube) -> dict | None:

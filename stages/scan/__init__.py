@@ -54,6 +54,7 @@ from . import certify as _cert
 from . import kernels as _k
 from .crosscheck import OsqpProjector, _box_c2_numpy  # noqa: F401  (cross-checks, not in __all__)
 from .kernels import TOL_REL  # noqa: F401
+from .bounds import tube_radius
 from .pack import REG_REL, PackedObstacles, _packed, pack_obstacles, pack_prisms, regularize_cov, select
 
 __all__ = [
@@ -254,16 +255,6 @@ def _finish(tube: TubeResult, obstacles: ObstacleSet, N: int, pt, po, pc2, plo, 
     )
 
 
-def _tube_radius(tube: TubeResult) -> np.ndarray:
-    """(M,) radius [m] of each checked ellipsoid's bounding sphere (regularised covariance)."""
-    M = len(tube.t)
-    if not M:
-        return np.zeros(0)
-    tr = np.trace(tube.cov, axis1=1, axis2=2)
-    eps = REG_REL * np.maximum(tr, 1.0)
-    return np.sqrt(np.max(tube.semi_axes, axis=1) ** 2 + tube.c2 * eps)
-
-
 def scan_tube_dense(tube: TubeResult, obstacles: ObstacleSet) -> ScanResult:
     """The reference scan: every checked ellipsoid against every obstacle (O(M N) time and memory;
     `_scan_kernel`), every obstacle near. `scan_tube` must agree with it bit for bit on the near
@@ -272,7 +263,7 @@ def scan_tube_dense(tube: TubeResult, obstacles: ObstacleSet) -> ScanResult:
     center = np.ascontiguousarray(tube.center, dtype=float)
     cov = np.ascontiguousarray(tube.cov, dtype=float)
     M, N = len(center), pk.n
-    radius = _tube_radius(tube)
+    radius = tube_radius(tube)
     if N == 0 or M == 0:
         e = np.zeros(0, dtype=np.int64)
         return _finish(tube, obstacles, N, e, e, np.zeros(0), np.zeros(0), np.full(N, np.inf), np.full(N, np.inf),
@@ -383,7 +374,7 @@ def scan_tube(tube: TubeResult, obstacles: ObstacleSet, near: float = NEAR) -> S
     M, N = len(center), len(obstacles)
     if not near >= 0:
         raise ValueError(f"near must be >= 0 (got {near})")
-    radius = _tube_radius(tube)
+    radius = tube_radius(tube)
     empty = np.zeros(0, dtype=np.int64)
     if N == 0 or M == 0:
         return _finish(tube, obstacles, N, empty, empty, np.zeros(0), np.zeros(0), np.full(N, np.inf),

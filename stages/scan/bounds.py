@@ -19,36 +19,11 @@ The support term is rounded up (x (1 + 1e-9) + 1e-9 m). Units: metres. Frame: lo
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numba as nb
 import numpy as np
 
-
-@dataclass(frozen=True)
-class PrismTables:
-    """The stacked unit-normal faces of an obstacle set: A (F,3), b (F,) [m], face_first (O,),
-    face_count (O,)."""
-
-    A: np.ndarray
-    b: np.ndarray
-    face_first: np.ndarray
-    face_count: np.ndarray
-
-    def __len__(self) -> int:
-        return int(self.face_first.shape[0])
-
-
-def prism_tables(prisms) -> PrismTables:
-    """PrismTables of a sequence of geometry.Prism (Prism.halfspaces: rows unit normals)."""
-    hs = [p.halfspaces() for p in prisms]
-    count = np.array([len(bb) for _, bb in hs], np.int64)
-    return PrismTables(
-        A=np.ascontiguousarray(np.concatenate([a for a, _ in hs]) if hs else np.zeros((0, 3)), float),
-        b=np.ascontiguousarray(np.concatenate([bb for _, bb in hs]) if hs else np.zeros(0), float),
-        face_first=(np.concatenate([[0], np.cumsum(count)[:-1]]) if hs else np.zeros(0)).astype(np.int64),
-        face_count=count,
-    )
+from .pack import regularization
 
 
 @nb.njit(cache=True)
@@ -73,15 +48,15 @@ def _support_gap(A, b, f0, f1, center, cov, reg, c2, t):
 
 
 @nb.njit(cache=True)
-def _bounds_kernel(A, b, face_first, face_count, center, cov, reg, c2, radius, sep, lb):
+def _bounds_kernel(A, b, starts, center, cov, reg, c2, radius, sep, lb):
     """Per building: sep at every instant (one pass), then the support bound first at the instant
     of the smallest ball bound sep - r_t, then only where sep - r_t (a lower bound of the support
     bound, r_t >= the support term) is below the smallest support bound found so far."""
-    O = face_first.shape[0]
+    O = starts.shape[0]
     M = center.shape[0]
     for o in range(O):
-        f0 = face_first[o]
-        f1 = f0 + face_count[o]
+        f0 = starts[o]
+        f1 = starts[o + 1] if o + 1 < O else A.shape[0]
         best_ball = np.inf
         t_best = 0
         for t in range(M):
@@ -106,17 +81,27 @@ def _bounds_kernel(A, b, face_first, face_count, center, cov, reg, c2, radius, s
         lb[o] = lbo
 
 
-def tube_bounds(center: np.ndarray, cov: np.ndarray, c2: float, reg: np.ndarray, radius: np.ndarray,
-                tables: PrismTables):
-    """(sep (M, O), lb (O,)) [m] of the module docstring. center (M,3) [m], cov (M,3,3) [m^2]
-    symmetric PSD, c2 the ellipsoid scale c^2, reg (M,) [m^2] the regularization added to cov's
-    diagonal, radius (M,) [m] a ball around each centre containing its ellipsoid (prunes times)."""
-    center = np.ascontiguousarray(center, float)
-    M, O = len(center), len(tables)
+def tube_radius(tube) -> np.ndarray:
+    """(M,) radius [m] of each checked ellipsoid's bounding sphere (regularized covariance) of a
+    tube.TubeResult: sqrt(largest semi-axis^2 + c^2 eps)."""
+    if not len(tube.t):
+        return np.zeros(0)
+    return np.sqrt(np.max(tube.semi_axes, axis=1) ** 2 + tube.c2 * regularization(tube.cov))
+
+
+def tube_bounds(tube, A: np.ndarray, b: np.ndarray, starts: np.ndarray):
+    """(sep (M, O), lb (O,)) [m] of the module docstring for a tube.TubeResult against obstacles
+    whose unit-normal faces a_k.z <= b_k are stacked as `risk.stack_halfspaces` gives them: A (F,3),
+    b (F,), obstacle o's faces from starts[o] (O,). The scan's own regularization and bounding
+    spheres (rounded up), so lb never exceeds the certified scan's clearance."""
+    center = np.ascontiguousarray(tube.center, float)
+    starts = np.ascontiguousarray(starts, np.int64)
+    M, O = len(center), len(starts)
     sep = np.empty((M, O))
     lb = np.full(O, np.inf)
     if M and O:
-        _bounds_kernel(tables.A, tables.b, tables.face_first, tables.face_count, center,
-                       np.ascontiguousarray(cov, float), np.ascontiguousarray(reg, float), float(c2),
-                       np.ascontiguousarray(radius, float), sep, lb)
+        cov = np.ascontiguousarray(tube.cov, float)
+        radius = tube_radius(tube) * (1.0 + 1e-9) + 1e-9
+        _bounds_kernel(np.ascontiguousarray(A, float), np.ascontiguousarray(b, float), starts, center, cov,
+                       regularization(cov), float(tube.c2), radius, sep, lb)
     return sep, lb

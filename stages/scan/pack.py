@@ -125,13 +125,17 @@ def pack_obstacles(obstacles) -> PackedObstacles:
 REG_REL = 1e-12  # covariance regularisation: Sigma + REG_REL * max(trace, 1 m^2) * I
 
 
+def regularization(cov: np.ndarray) -> np.ndarray:
+    """(...,) [m^2] the scan's regularization eps = REG_REL max(trace, 1 m^2) of each 3x3 covariance
+    (the checked ellipsoid uses Sigma + eps I)."""
+    return REG_REL * np.maximum(np.trace(np.asarray(cov, float), axis1=-2, axis2=-1), 1.0)
+
+
 def regularize_cov(cov: np.ndarray) -> np.ndarray:
     """(N,3,3) symmetrised Sigma + eps*I, eps = 1e-12*max(trace, 1) [m^2] per matrix."""
     S = np.asarray(cov, dtype=float)
     S = 0.5 * (S + np.swapaxes(S, -1, -2))
-    tr = np.trace(S, axis1=-2, axis2=-1)
-    eps = REG_REL * np.maximum(tr, 1.0)
-    return S + eps[..., None, None] * np.eye(3)
+    return S + regularization(S)[..., None, None] * np.eye(3)
 
 
 _PACK_CACHE = IdentityCache()
