@@ -417,6 +417,8 @@ def test_scene_of_real_replanned_run(replan_run, server):
 
 
 def test_ray_pick_against_brute_force():
+    import matplotlib.path as mp
+
     from sutm.viewer.mcap_reader import Obstacle
     from sutm.viewer.story import ray_pick
 
@@ -432,20 +434,14 @@ def test_ray_pick_against_brute_force():
         d = rng.normal(size=3)
         d[2] = -abs(d[2]) - 0.2
         hit = ray_pick(obst, o, d)
-        # brute force: march along the ray
+        # brute force: march along the ray in 1 cm steps; the first step inside any obstacle (lowest
+        # index among those containing it), each obstacle's containment by matplotlib's point-in-polygon
         ts = np.linspace(0, 600, 60001)
         pts = o + ts[:, None] * (d / np.linalg.norm(d))
-        first = None
-        for t, p in zip(ts, pts):
-            for i, ob in enumerate(obst):
-                if ob.z_min <= p[2] <= ob.z_max:
-                    import matplotlib.path as mp
-
-                    if mp.Path(ob.footprint).contains_point(p[:2]):
-                        first = (i, t)
-                        break
-            if first:
-                break
+        inside = np.stack([(ob.z_min <= pts[:, 2]) & (pts[:, 2] <= ob.z_max)
+                           & mp.Path(ob.footprint).contains_points(pts[:, :2]) for ob in obst], axis=1)
+        rows = np.flatnonzero(inside.any(axis=1))
+        first = (int(np.argmax(inside[rows[0]])), float(ts[rows[0]])) if len(rows) else None
         if first is None:
             assert hit is None or hit[1] > 599
         else:
