@@ -276,7 +276,7 @@ def test_deep_mutations_are_accepted_or_named(scratch, case):
 
 
 @pytest.mark.slow
-@slow(8000)
+@slow(5000)  # ~120 s of CI (8,000 took 197 s); hypothesis draws new cases every run
 @given(mutated(max_mutations=8))
 def test_deep_mutations_slow(scratch, case):
     _prop_mutations(case, scratch)
