@@ -255,6 +255,31 @@ def _hull_candidates_loop(flat: np.ndarray, starts: np.ndarray, sizes: np.ndarra
     return keep
 
 
+@nb.njit(cache=True)
+def _instants_kernel(centre, cov, L, vel, unit, c, v_min, max_pad, pts, vhalf, pad):
+    """Per instant i: pts[i, j] = centre_xy + c L_i u_j (the k-gon, each coordinate the two products
+    summed in that order, as the numpy form centre + c (L[..., 0] u_0 + L[..., 1] u_1) does), vhalf[i]
+    = c sqrt(S_zz), pad[i] = min(c sigma_along / max(|v_xy|, v_min), max_pad) with sigma_along^2 =
+    a^T S_xy a, a the horizontal unit velocity (0 below 1e-9 m/s). One pass, no (n, k, 2, 2)
+    temporaries (the numpy form took ~0.3 ms of a 490-instant city tube)."""
+    for i in range(centre.shape[0]):
+        for j in range(unit.shape[0]):
+            for r in range(2):
+                pts[i, j, r] = centre[i, r] + c * (L[i, r, 0] * unit[j, 0] + L[i, r, 1] * unit[j, 1])
+        vhalf[i] = c * math.sqrt(max(cov[i, 2, 2], 0.0))
+        vx = vel[i, 0]
+        vy = vel[i, 1]
+        speed = math.sqrt(vx * vx + vy * vy)
+        if speed > 1e-9:
+            ax = vx / speed
+            ay = vy / speed
+        else:
+            ax = 0.0
+            ay = 0.0
+        q = ax * (cov[i, 0, 0] * ax + cov[i, 0, 1] * ay) + ay * (cov[i, 1, 0] * ax + cov[i, 1, 1] * ay)
+        pad[i] = min(c * math.sqrt(max(q, 0.0)) / max(speed, v_min), max_pad)
+
+
 def _instants(t, centre, cov, c, cfg, margin, max_s, max_m):
     """Per instant, what both constructions need: (t, centre, margin, max_s, max_m, pts (n,k,2) the
     k-gon circumscribing the horizontal ellipse at scale c [m], vhalf (n,) its vertical half-height
@@ -273,16 +298,13 @@ def _instants(t, centre, cov, c, cfg, margin, max_s, max_m):
     L = np.linalg.cholesky(Sxy)
     ang = 2 * np.pi * (np.arange(k) + 0.5) / k
     unit = np.column_stack([np.cos(ang), np.sin(ang)]) / math.cos(math.pi / k)      # (k,2)
-    # (n,k,2) = centre + c L u_k: the two products summed in einsum("nij,kj->nki")'s order (identical
-    # values), written out because einsum's generic loop was ~3.5x slower (0.83 against 0.23 ms on one
-    # 490-instant city tube, measured once; no benchmark row reproduces it)
-    pts = centre[:, None, :2] + c * (L[:, None, :, 0] * unit[None, :, None, 0] + L[:, None, :, 1] * unit[None, :, None, 1])
-    vhalf = c * np.sqrt(np.maximum(cov[:, 2, 2], 0.0))
     vel = np.gradient(centre, t, axis=0) if n > 1 else np.zeros_like(centre)
-    speed = np.linalg.norm(vel[:, :2], axis=1)
-    along = np.where(speed[:, None] > 1e-9, vel[:, :2] / np.maximum(speed, 1e-9)[:, None], 0.0)
-    sig_along = np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", along, cov[:, :2, :2], along), 0.0))
-    pad = np.minimum(c * sig_along / np.maximum(speed, cfg.v_min), cfg.max_time_pad_s)
+    pts = np.empty((n, k, 2))
+    vhalf = np.empty(n)
+    pad = np.empty(n)
+    _instants_kernel(np.ascontiguousarray(centre), np.ascontiguousarray(cov), np.ascontiguousarray(L),
+                     np.ascontiguousarray(vel), unit, float(c), float(cfg.v_min), float(cfg.max_time_pad_s),
+                     pts, vhalf, pad)
     return t, centre, margin, max_s, max_m, pts, vhalf, pad
 
 

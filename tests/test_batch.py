@@ -518,6 +518,46 @@ def test_tube_volumes_equal_the_reference_construction():
         assert all(np.array_equal(p, q) for p, q in zip(va.polygons, vb.polygons))
 
 
+def test_volume_instants_kernel_equals_the_numpy_form():
+    """The compiled per-instant k-gons, half-heights and time pads equal the numpy broadcasting form
+    they replaced: the k-gon vertices bit for bit, the pads to round-off (einsum's order), on random
+    tubes with a standing start (zero speed), a zero covariance and far-away coordinates."""
+    import math
+
+    from sutm.stages.volumes import VolumeConfig, _instants
+
+    rng = np.random.default_rng(12)
+    cfg = VolumeConfig()
+    for trial in range(30):
+        n = int(rng.integers(1, 200))
+        t = np.cumsum(rng.uniform(0.05, 0.3, n))
+        centre = np.column_stack([np.cumsum(rng.normal(1, 1, n)), np.cumsum(rng.normal(0, 1, n)),
+                                  40 + rng.normal(0, 0.2, n)]) + rng.normal(0, 1e4) * (trial % 3 == 0)
+        if n > 2 and trial % 2:
+            centre[1] = centre[0]  # zero speed at the start
+        L = rng.normal(0, rng.uniform(0.05, 2), (n, 3, 3))
+        cov = L @ np.swapaxes(L, 1, 2)
+        if trial % 4 == 1:
+            cov[0] = 0.0
+        c = float(rng.uniform(1, 5))
+        _, _, _, _, _, pts, vhalf, pad = _instants(t, centre, cov, c, cfg, None, None, None)
+        S = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+        Lxy = np.linalg.cholesky(S[:, :2, :2] + np.eye(2) * 1e-12 * max(1.0, float(np.abs(S).max())))
+        k = cfg.sides
+        ang = 2 * np.pi * (np.arange(k) + 0.5) / k
+        unit = np.column_stack([np.cos(ang), np.sin(ang)]) / math.cos(math.pi / k)
+        want = centre[:, None, :2] + c * (Lxy[:, None, :, 0] * unit[None, :, None, 0]
+                                          + Lxy[:, None, :, 1] * unit[None, :, None, 1])
+        assert np.array_equal(pts, want)
+        assert np.array_equal(vhalf, c * np.sqrt(np.maximum(S[:, 2, 2], 0.0)))
+        vel = np.gradient(centre, t, axis=0) if n > 1 else np.zeros_like(centre)
+        speed = np.linalg.norm(vel[:, :2], axis=1)
+        along = np.where(speed[:, None] > 1e-9, vel[:, :2] / np.maximum(speed, 1e-9)[:, None], 0.0)
+        sig = np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", along, S[:, :2, :2], along), 0.0))
+        assert np.allclose(pad, np.minimum(c * sig / np.maximum(speed, cfg.v_min), cfg.max_time_pad_s),
+                           rtol=1e-12, atol=1e-300)
+
+
 def test_hull_candidates_vectorized_equal_the_per_group_loop():
     """The hull-candidate pruning vectorized over groups keeps exactly the points the per-group
     loop keeps: groups of 0-8 points, ties in the extreme directions (rounded coordinates), all
