@@ -337,3 +337,61 @@ def test_rice_entry_bound_near_equals_the_full_bound():
     exact = rice_entry_bound_near(t, m, S, v, C, W, tabs, rate_eps=0.0)  # skips only pairs whose bound underflows to 0
     assert fast.n_exact < exact.n_exact <= exact.n_pairs and np.all(exact.far == 0.0)
     assert np.all(np.abs(exact.per_obstacle - full.per_obstacle) <= 1e-14 + 1e-12 * full.per_obstacle)
+
+
+def test_compiled_pair_rate_equals_the_numpy_form():
+    """The compiled per-pair Rice rate (`_pair_rate`, what rice_entry_bound_near runs) equals the
+    vectorized numpy form to round-off: near pairs (the conditional face probabilities computed),
+    far ones (cut off by FLUX_FLOOR), a degenerate covariance along a face, 5- to 12-face prisms."""
+    from scipy.special import ndtr
+
+    from sutm.stages.risk_near import _ndtr, _pair_rate, _rice_rate_pairs
+
+    x = np.concatenate([np.linspace(-40, 40, 2001), [-np.inf, np.inf, 0.0, -0.70710678, 0.70710678]])
+    # libm against cephes: ~5e-14 relative in the far tails; scipy flushes subnormals to 0
+    assert np.allclose([_ndtr(v) for v in x], ndtr(x), rtol=1e-12, atol=1e-300)
+    rng = np.random.default_rng(21)
+    checked_near = 0
+    for trial in range(200):
+        F = [5, 6, 8, 12][trial % 4] if trial % 5 else 6
+        if trial % 5:
+            ang = np.sort(rng.uniform(0, 2 * np.pi, F - 2))
+            fp = rng.uniform(-20, 20, 2) + rng.uniform(2, 15) * np.stack([np.cos(ang), np.sin(ang)], 1)
+            prism = Prism.polygon("p", fp, 0.0, float(rng.uniform(5, 60)))
+        else:
+            prism = Prism.box("b", (0, 0), (10, 6), 0.0, 30.0)
+        A, b = prism.halfspaces()
+        S, C, W = _joint(rng, rng.uniform(0.1, 3), rng.uniform(0.1, 3))
+        if trial % 17 == 0:  # singular along x
+            S = np.diag([0.0, S[1, 1], S[2, 2]])
+            C[0] = 0.0
+        m = rng.normal(0, 1, 3) * rng.choice([2.0, 10.0, 60.0]) + np.r_[0, 0, 15]
+        v = rng.normal(0, 3, 3)
+        want = _rice_rate_pairs(m[None], S[None], v[None], C[None], W[None], A[None], b[None])[0]
+        s = np.empty((6, len(b)))
+        got = _pair_rate(m, S, v, C, W, np.ascontiguousarray(A), np.ascontiguousarray(b), 0, len(b), *s)
+        # below ~1e-150 /s the two differ by more than round-off of the result: E[X^-] = sd phi(r) - mu
+        # Phi(-r) cancels at large r, where libm's erfc and cephes' differ by ~5e-14 relative
+        assert abs(got - want) <= 1e-11 * want + 1e-150, (trial, got, want)
+        checked_near += want > 1e-6
+    assert checked_near > 20
+
+
+def test_instant_terms_equal_their_definitions():
+    """sqrt(lambda_max), the Gaussian density prefactor, |vbar| + sqrt(tr W) and kappa = sqrt(tr(C^T
+    S^-1 C)) of the compiled per-instant pass against numpy's eigvalsh, det and inv."""
+    from sutm.stages.risk_near import _instant_terms
+
+    rng = np.random.default_rng(5)
+    S, C, W = map(np.array, zip(*[_joint(rng, rng.uniform(0.1, 3), rng.uniform(0.1, 3)) for _ in range(50)]))
+    v = rng.normal(0, 3, (50, 3))
+    S[7] = np.diag([0.0, 1.0, 2.0])  # not positive definite: ok False
+    sl, pref, a, kappa, ok = _instant_terms(S, C, W, v)
+    lam = np.linalg.eigvalsh(S)
+    good = lam[:, 0] > 0
+    assert np.array_equal(ok, good) and not ok[7]
+    assert np.allclose(sl[good], np.sqrt(lam[good, 2]), rtol=1e-14)
+    assert np.allclose(pref[good], (2 * np.pi) ** -1.5 / np.sqrt(np.linalg.det(S[good])), rtol=1e-12)
+    assert np.allclose(a, np.linalg.norm(v, axis=1) + np.sqrt(np.trace(W, axis1=1, axis2=2)), rtol=1e-14)
+    k2 = np.einsum("nji,njk,nki->n", C[good], np.linalg.inv(S[good]), C[good])
+    assert np.allclose(kappa[good], np.sqrt(k2), rtol=1e-10)
