@@ -7,7 +7,9 @@ clearance d_i of every obstacle (how far it may grow before the beta-tube touche
 buffer is updated b_i <- b_i - d_i + margin when it must grow (d_i < margin), and relaxed by only
 `shrink_factor` of that step when it may shrink: the path moves between outer iterations (a new
 tree, a corner cut differently by the blend), and a damped shrink stops the buffers from
-oscillating around the touching size. A buffer that grows deletes the tree nodes and edges
+oscillating around the touching size. When the same path comes back unsafe (a growth that did not
+reach it: the path passes that obstacle farther out than its buffer), the growing buffers are grown
+from the path's own distance to the obstacle instead. A buffer that grows deletes the tree nodes and edges
 it swallows (CleanupNodes) and the tree regrows until the stranded branches reconnect or are
 pruned (Regrow). The loop stops when the tube is clear of every true obstacle and no buffer moved
 by more than `buffer_tol`, or when the tube is clear and the path is exactly the previous
@@ -244,6 +246,15 @@ def _offset_candidates(pos: np.ndarray, footprints, buffers, dev_max: float) -> 
     return np.unique(pairs[ok, 1])
 
 
+def _polyline_distances(path2d, footprints) -> np.ndarray:
+    """(K,) Euclidean distance [m] from the 2-D polyline path2d (P,2) to each footprint (K_i,2)
+    (0 where they meet; GEOS)."""
+    import shapely
+
+    line = shapely.linestrings(np.asarray(path2d, float))
+    return np.asarray(shapely.distance(shapely.polygons([np.asarray(f, float) for f in footprints]), line), float)
+
+
 def tracking_error(check: "FlightCheck") -> float:
     """Largest distance [m] between the nominal and its desired position over the flight (fine grid)."""
     nom = check.nominal
@@ -430,6 +441,17 @@ def _replan_in(p: ReplanProblem, cor: Corridor, evaluator: Evaluator, build: Cal
                if getattr(check, "nominal", None) is not None else np.zeros(len(prisms)))
         offsets[m] = float(off.max(initial=0.0))
         new_buffers = np.clip(np.maximum(buffers + step, off), 0.0, planner.max_buffers())
+        same = prev_path is not None and np.array_equal(np.asarray(path, dtype=float), prev_path)
+        if same and not check.scan.safe:
+            # The update b - d + margin assumes the path runs along the buffer's edge. Where it passes
+            # farther out (a corner the flown trajectory cuts towards the building, a tree that found
+            # no shorter way), the grown buffer does not reach the path: the same path comes back,
+            # as unsafe, every iteration (the 10 km city ran into the outer limit so). Grow those
+            # buffers from the path's own distance instead, so the path has to move.
+            grow = np.flatnonzero(step > 0.0)
+            if len(grow):
+                reach = _polyline_distances(path, [prisms[i].footprint for i in grow]) + step[grow]
+                new_buffers[grow] = np.minimum(np.maximum(new_buffers[grow], reach), planner.max_buffers()[grow])
         moved = np.abs(new_buffers - buffers)
         if check.scan.safe and np.all(moved <= cfg.buffer_tol):
             reason = "converged: tube clear and buffers settled"
@@ -439,7 +461,6 @@ def _replan_in(p: ReplanProblem, cor: Corridor, evaluator: Evaluator, build: Cal
         # on by the same step every iteration (not geometrically) until the tree finds a shortcut
         # that is too close, then grows back: a limit cycle (the 1,600-building city). A clear tube
         # whose path STALL_ITERATIONS successive shrink-only updates left unchanged is a fixed point.
-        same = prev_path is not None and np.array_equal(np.asarray(path, dtype=float), prev_path)
         stalled = stalled + 1 if same and check.scan.safe and np.all(new_buffers <= buffers + cfg.buffer_tol) else 0
         if stalled >= STALL_ITERATIONS:
             reason = (f"converged: tube clear and the path unchanged by {STALL_ITERATIONS} successive buffer "

@@ -392,3 +392,32 @@ def test_replan_outer_loop_stops_when_shrinks_leave_the_path_unchanged():
     assert np.array_equal(paths[0], paths[1]) and np.array_equal(paths[1], paths[2])
     moved = np.abs(res.iterations[2].buffers - res.iterations[1].buffers)
     assert np.all(moved > ReplanSettings().buffer_tol)  # the old rule alone would go on to the limit
+
+
+def test_a_growth_that_leaves_an_unsafe_path_unchanged_is_grown_from_the_path():
+    """Issue 19's wasted iterations: the tube keeps touching a tower that the planned path passes
+    farther out than the tower's buffer (its course is set by the wall's buffer), so b - d + margin
+    does not reach the path and the same unsafe path came back every iteration. Once the same unsafe
+    path repeats, the growing buffers are grown from the path's own distance (+ the step): the next
+    path has to move, and no unsafe path is planned three times in a row."""
+    from sutm.stages.replan import _polyline_distances
+
+    obs = ObstacleSet(prisms=(Prism.box("wall", (0.0, -20.0), (20.0, 120.0), 0.0, 100.0),
+                              Prism.box("tower", (0.0, 75.0), (10.0, 10.0), 0.0, 100.0)))
+    # the tower is reported 0.5 m inside the tube whatever the path (a cut corner, a gust-wide tube);
+    # the wall exactly at the margin, so its buffer and the path stay put while the tower's grows
+    ev = FakeEvaluator(radius=3.0, script=lambda call, d: np.array([ReplanSettings().buffer_margin, -0.5]))
+    res = fake_replan(ev, "visibility_graph", obstacles=obs, outer_iterations=8)
+    its = res.iterations
+    cfg = ReplanSettings()
+    p0 = _polyline_distances(its[0].path, [obs.prisms[1].footprint])[0]
+    assert p0 > its[0].buffers[1] + cfg.buffer_margin + 0.5  # the path is not tight on the tower's buffer
+    repeats = 0
+    for a, b, c in zip(its, its[1:], its[2:]):
+        if np.array_equal(a.path, b.path):
+            repeats += 1
+            reach = _polyline_distances(b.path, [obs.prisms[1].footprint])[0] + cfg.buffer_margin + 0.5
+            assert c.buffers[1] >= min(reach, 1e300) - 1e-9
+            assert not np.array_equal(b.path, c.path)
+    assert repeats >= 1
+    assert not res.safe  # never clear: honestly UNSAFE at the limit
