@@ -271,16 +271,19 @@ def offset_polygon(vertices: np.ndarray, d: float) -> np.ndarray | None:
     return offset_halfplanes(n, b + d, d >= 0.0, scale=max(float(np.ptp(v[:, 0])), float(np.ptp(v[:, 1])), 1.0))
 
 
-def offset_halfplanes(n: np.ndarray, b: np.ndarray, keep_edges: bool, scale: float = 1.0) -> np.ndarray | None:
+def offset_halfplanes(n: np.ndarray, b: np.ndarray, keep_edges: bool, scale: float = 1.0,
+                      prev: np.ndarray | None = None) -> np.ndarray | None:
     """Vertices of the convex polygon {z : n_k . z <= b_k} (unit normals (K,2) in CCW edge order).
 
     keep_edges (an outward offset of a convex polygon): vertex k is the intersection of lines k-1
-    and k (Cramer's rule). Otherwise edges may vanish: the feasible pairwise intersections,
-    ordered by angle, or None if empty/degenerate. `scale` [m] sets the feasibility tolerance.
+    and k (Cramer's rule); `prev` (K,) optionally names line k's predecessor, so many polygons'
+    edges stacked in one array are offset in one call (each predecessor within its own polygon).
+    Otherwise edges may vanish: the feasible pairwise intersections, ordered by angle, or None if
+    empty/degenerate. `scale` [m] sets the feasibility tolerance.
     """
     K = len(n)
     if keep_edges:
-        j = np.roll(np.arange(K), 1)
+        j = np.roll(np.arange(K), 1) if prev is None else prev
         det = n[j, 0] * n[:, 1] - n[j, 1] * n[:, 0]
         x = (b[j] * n[:, 1] - n[j, 1] * b) / det
         y = (n[j, 0] * b - b[j] * n[:, 0]) / det

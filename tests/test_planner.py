@@ -616,3 +616,26 @@ def test_visibility_graph_planner_buffers_tree_and_no_path():
     q = VisibilityGraphPlanner(START, GOAL, BOUNDS, wall, 1.0)
     rep = q.solve()
     assert rep.reason == "no path" and q.best_path() is None and not np.isfinite(q.cost)
+
+
+def test_obstacle_field_offsets_every_polygon_as_the_per_polygon_offset():
+    """ObstacleField offsets all its polygons in one call; each polygon's vertices and box equal
+    `geometry.offset_halfplanes` of that polygon alone, bit for bit (random convex 3- to 8-gons,
+    random buffers, a buffer of 0, after a second set_buffers)."""
+    from sutm.stages.geometry import offset_halfplanes
+    from sutm.stages.planner.geometry2d import ObstacleField
+
+    rng = np.random.default_rng(0)
+    fps = []
+    for _ in range(200):
+        ang = np.sort(rng.uniform(0, 2 * np.pi, int(rng.integers(3, 9))))
+        fps.append(rng.uniform(-500, 500, 2) + rng.uniform(2, 20) * np.c_[np.cos(ang), np.sin(ang)])
+    field = ObstacleField(fps, 0.0)
+    for buffers in (rng.uniform(0, 10, len(fps)), np.where(rng.uniform(size=len(fps)) < 0.5, 0.0, 3.0)):
+        field.set_buffers(buffers)
+        e = field.edge_start
+        for i in range(field.n_obstacles):
+            p = offset_halfplanes(field.normals[e[i]:e[i + 1]], field.offsets[e[i]:e[i + 1]], True)
+            assert np.array_equal(p, field.buffered_vertices[e[i]:e[i + 1]])
+            assert np.array_equal([p[:, 0].min(), p[:, 0].max(), p[:, 1].min(), p[:, 1].max()], field.boxes[i])
+    assert ObstacleField([], 0.0).boxes.shape == (0, 4)

@@ -82,6 +82,11 @@ class ObstacleField:
         self.vertices = V
         self.footprints = [V[a:b] for a, b in zip(starts[:-1], starts[1:])]
         self.edge_owner = np.repeat(np.arange(len(fps)), np.diff(self.edge_start))
+        # each edge's predecessor within its own polygon (edge k-1, the first edge's is the last):
+        # the mitred offset vertex k is where the offset lines of edges k-1 and k meet
+        prev = np.arange(len(V), dtype=np.int64) - 1
+        prev[self.edge_start[:-1]] = self.edge_start[1:] - 1
+        self._prev_edge = prev
         self.eps = float(eps)
         self.set_buffers(buffers)
 
@@ -95,12 +100,18 @@ class ObstacleField:
             raise ValueError("buffers must be finite and >= 0")
         self.buffers = b
         self.offsets = self.base_offsets + b[self.edge_owner]
+        # every polygon's offset vertices in one call (each edge's predecessor within its polygon),
+        # not a call per obstacle (1,177 per outer iteration of a 10 km city replan: 1.0 s of 7)
+        self.buffered_vertices = np.ascontiguousarray(offset_halfplanes(self.normals, self.offsets, True,
+                                                                        prev=self._prev_edge))
+        x, y = self.buffered_vertices[:, 0], self.buffered_vertices[:, 1]
         # boxes: xmin, xmax, ymin, ymax of the buffered polygons
-        e = self.edge_start
-        parts = [offset_halfplanes(self.normals[e[i]:e[i + 1]], self.offsets[e[i]:e[i + 1]], True)
-                 for i in range(self.n_obstacles)]
-        self.buffered_vertices = np.ascontiguousarray(np.concatenate(parts)) if parts else np.zeros((0, 2))
-        self.boxes = np.array([[p[:, 0].min(), p[:, 0].max(), p[:, 1].min(), p[:, 1].max()] for p in parts]).reshape(-1, 4)
+        e = self.edge_start[:-1]
+        if self.n_obstacles:
+            self.boxes = np.column_stack([np.minimum.reduceat(x, e), np.maximum.reduceat(x, e),
+                                          np.minimum.reduceat(y, e), np.maximum.reduceat(y, e)])
+        else:
+            self.boxes = np.zeros((0, 4))
 
     def buffered_polygons(self) -> list[np.ndarray]:
         """The buffered obstacles (K_i,2), CCW, vertex k offset from footprint vertex k."""
