@@ -395,7 +395,7 @@ def _replan_in(p: ReplanProblem, cor: Corridor, evaluator: Evaluator, build: Cal
     prisms: tuple[Prism, ...] = tuple(obstacles.prisms[i] for i in idx)
     planner_set = ObstacleSet(prisms=prisms)
     (x0, x1), (y0, y1) = cor.bounds
-    planner = make_planner(cfg.algorithm, p.start, p.goal, ((x0, y0), (x1, y1)), [pr.footprint for pr in prisms],
+    planner = make_planner(cfg.algorithm, p.start, p.goal, ((x0, y0), (x1, y1)), list(prisms),
                            np.zeros(len(prisms)), seed=p.seed, step=cfg.step)
     # an obstacle near the start or goal cannot take the full initial buffer (it would swallow them)
     buffers = np.minimum(cfg.initial_buffer, planner.max_buffers())

@@ -24,18 +24,28 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from ..geometry import convexity_problem, offset_halfplanes, orient_ccw, polygon_halfplanes
+from ..geometry import IdentityCache, Prism, convexity_problem, offset_halfplanes, orient_ccw, polygon_halfplanes
+
+_CHECKED = IdentityCache()  # a Prism's validated counter-clockwise footprint (Prisms are frozen)
 
 
-def _as_footprint(fp, what: str = "obstacle footprint") -> np.ndarray:
-    """A footprint as a float (K,2) counter-clockwise array; accepts arrays or objects with .footprint.
-
-    Validated by the one convexity validator, `sutm.stages.geometry.convexity_problem`."""
+def _checked_footprint(fp, what: str) -> np.ndarray:
     v = np.asarray(getattr(fp, "footprint", fp), dtype=float)
     problem = convexity_problem(v)
     if problem is not None:
         raise ValueError(f"{what} {problem}")
     return np.ascontiguousarray(orient_ccw(v))
+
+
+def _as_footprint(fp, what: str = "obstacle footprint") -> np.ndarray:
+    """A footprint as a float (K,2) counter-clockwise array; accepts arrays or objects with .footprint.
+
+    Validated by the one convexity validator, `sutm.stages.geometry.convexity_problem`; for a
+    `geometry.Prism` once per Prism (a replan builds a planner per corridor and per Monte Carlo
+    round over the same buildings: 1,177 checks were 0.6 s of a 10 km city replan)."""
+    if isinstance(fp, Prism):
+        return _CHECKED.get(fp, lambda p: _checked_footprint(p, what))
+    return _checked_footprint(fp, what)
 
 
 def polygon_halfspaces(footprint) -> tuple[np.ndarray, np.ndarray]:
