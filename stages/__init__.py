@@ -3,8 +3,9 @@
 Compiled kernels are cached by numba on disk. numba keys a cached kernel on its own source
 file only, so a kernel that inlines a model from another file would survive an edit of that
 model. To rule that out, the cache lives in a directory named by a hash of the source files
-whose compiled functions other files' kernels call (models/, trajectory.py, geometry.py,
-scratch.py, rng.py, planner/, scan/faces.py, scan/certify.py), set here before any kernel is defined: editing one of them starts a fresh cache;
+whose compiled functions or constants other files' kernels use (models/, trajectory.py, geometry.py,
+scratch.py, rng.py, planner/, scan/faces.py, scan/certify.py, risk.py: numba freezes a global's value
+into the kernel), set here before any kernel is defined: editing one of them starts a fresh cache;
 numba itself invalidates a kernel when its own file changes. Override with SUTM_CACHE_DIR.
 """
 
@@ -20,7 +21,7 @@ def _configure_numba_cache() -> None:
     digest = hashlib.sha256()
     shared = sorted(here.glob("models/*.py")) + sorted(here.glob("planner/*.py")) + [
         here / "trajectory.py", here / "geometry.py", here / "scratch.py", here / "rng.py",
-        here / "scan" / "faces.py", here / "scan" / "certify.py"]
+        here / "scan" / "faces.py", here / "scan" / "certify.py", here / "risk.py"]
     for path in shared:
         digest.update(str(path.relative_to(here)).encode())
         digest.update(path.read_bytes())
