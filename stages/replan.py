@@ -14,9 +14,7 @@ it swallows (CleanupNodes) and the tree regrows until the stranded branches reco
 pruned (Regrow). The loop stops when the tube is clear of every true obstacle and no buffer moved
 by more than `buffer_tol`, or when the tube is clear and the path is exactly the previous
 iteration's after two successive shrink-only buffer updates (the planner's path moves in jumps: shrinking further only
-cycles between a clear path and a too-close shortcut), or when PATIENCE outer iterations in a row found no
-shorter clear plan than the best one (a limit cycle between topologically different paths: that
-best plan is returned), or after M outer iterations. The final plan's tube is re-scanned
+cycles between a clear path and a too-close shortcut), or after M outer iterations. The final plan's tube is re-scanned
 against every obstacle in 3-D, and reported UNSAFE if it is not clear: never otherwise.
 
 Seams: the planner is any `planner.Planner` (`settings.algorithm`: informed RRT* or the exact
@@ -93,7 +91,6 @@ class ReplanSettings:
 
 DEFAULTS = ReplanSettings()
 STALL_ITERATIONS = 2  # successive shrink-only updates that left a clear path unchanged: converged
-PATIENCE = 4  # outer iterations without a shorter clear plan than the best one: stop with the best
 
 
 @dataclass(frozen=True)
@@ -470,13 +467,6 @@ def _replan_in(p: ReplanProblem, cor: Corridor, evaluator: Evaluator, build: Cal
                       "updates (shrinks only)")
             break
         prev_path = np.array(path, dtype=float)
-        # A limit cycle between topologically different paths (a buffer grown on one path shrinks
-        # once the path has left its obstacle, which reopens the shortcut it had closed: the 10 km
-        # city) never settles; once PATIENCE iterations in a row found no shorter clear plan than the
-        # best one, more of them are the same cycle again: stop with that plan.
-        if best_safe is not None and m - best_safe_m >= PATIENCE:
-            reason = f"stopped: no shorter clear plan in {PATIENCE} outer iterations"
-            break
         if m == cfg.outer_iterations:
             break
         planner.set_buffers(new_buffers)
@@ -488,10 +478,7 @@ def _replan_in(p: ReplanProblem, cor: Corridor, evaluator: Evaluator, build: Cal
     safe = False
     length = float("inf")
     chosen, chosen_m = last_check, last_m
-    if reason.startswith("stopped"):
-        chosen, chosen_m = best_safe, best_safe_m
-        reason += f" (the plan of iteration {best_safe_m})"
-    elif last_check is not None and not last_check.scan.safe and best_safe is not None:
+    if last_check is not None and not last_check.scan.safe and best_safe is not None:
         chosen, chosen_m = best_safe, best_safe_m  # the last path touched an obstacle: fall back to the shortest clear one
         reason += "; returning the shortest clear plan of an earlier iteration"
     if chosen is not None:
@@ -499,7 +486,7 @@ def _replan_in(p: ReplanProblem, cor: Corridor, evaluator: Evaluator, build: Cal
         final = evaluator.rescan(chosen, obstacles)
         safe = bool(final.scan.safe)
         length = path_length(final.waypoints[:, :2])
-        if not safe and reason.startswith(("converged", "stopped")):
+        if not safe and reason.startswith("converged"):
             reason = "tube touches an obstacle outside the planner's altitude band"
     info: dict = {"tracking_bound_m": cfg.tracking_bound,
                   "path_offset_m": [offsets.get(it.m, float("nan")) for it in iterations]}

@@ -421,25 +421,3 @@ def test_a_growth_that_leaves_an_unsafe_path_unchanged_is_grown_from_the_path():
             assert not np.array_equal(b.path, c.path)
     assert repeats >= 1
     assert not res.safe  # never clear: honestly UNSAFE at the limit
-
-
-def test_replan_stops_when_patience_iterations_find_no_shorter_clear_plan():
-    """A loop that keeps failing after its one clear plan (the 10 km city's limit cycle between
-    topologically different paths, never settling) stops PATIENCE iterations after its best clear
-    plan and returns that plan (re-scanned), instead of running on to the outer limit."""
-    from sutm.stages.replan import PATIENCE
-
-    ev = FakeEvaluator(script=lambda call, d: np.full_like(d, 5.0) if call == 1 else np.full_like(d, -0.5))
-    res = fake_replan(ev, outer_iterations=12)
-    assert len(res.iterations) == 1 + PATIENCE < 12
-    assert res.reason == f"stopped: no shorter clear plan in {PATIENCE} outer iterations (the plan of iteration 1)"
-    assert res.chosen_iteration == 1 and res.safe and ev.rescans == 1
-    np.testing.assert_array_equal(res.final.waypoints, res.iterations[0].check.waypoints)
-    # a later clear plan that is shorter restarts the count
-    ev = FakeEvaluator(script=lambda call, d: np.full_like(d, 5.0) if call in (1, 4) else np.full_like(d, -0.5))
-    res = fake_replan(ev, outer_iterations=12)
-    lengths = {it.m: it.cost for it in res.iterations if it.check.scan.safe}
-    if lengths[4] < lengths[1]:
-        assert len(res.iterations) == 4 + PATIENCE and res.chosen_iteration == 4
-    else:
-        assert len(res.iterations) == 1 + PATIENCE and res.chosen_iteration == 1
