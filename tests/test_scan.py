@@ -578,3 +578,33 @@ def test_pack_prisms_is_bit_identical_to_pack_obstacles():
     c, d = select(a, idx), pack_obstacles(tuple(city.prisms[i] for i in idx))
     for f in dataclasses.fields(c):
         assert np.array_equal(getattr(c, f.name), getattr(d, f.name)), f.name
+
+
+def test_small_obstacle_sets_skip_the_index_with_the_same_result(monkeypatch):
+    """With at most SMALL_SET obstacles every one is a candidate (no index query): every field of
+    the result equals the indexed path's, bit for bit, on subsets mixing near, hit and far buildings."""
+    import dataclasses
+
+    import sutm.stages.scan as scan_mod
+    from sutm.stages.geometry import ObstacleSet
+
+    rng = np.random.default_rng(9)
+    small = scan_mod.SMALL_SET
+    kinds = set()
+    for seed in (0, 1):
+        city, tube = _city_tube(seed)
+        for trial in range(12):
+            k = int(rng.integers(1, small + 1))
+            sub = ObstacleSet(prisms=tuple(city.prisms[i] for i in rng.choice(len(city), k, replace=False)))
+            fast = scan_tube(tube, sub)
+            monkeypatch.setattr(scan_mod, "SMALL_SET", 0)
+            indexed = scan_tube(tube, sub)
+            monkeypatch.setattr(scan_mod, "SMALL_SET", small)
+            kinds |= {"near" if n else "far" for n in fast.near} | ({"hit"} if not fast.safe else set())
+            for f in dataclasses.fields(fast):
+                a, b = getattr(fast, f.name), getattr(indexed, f.name)
+                if isinstance(a, np.ndarray):
+                    np.testing.assert_array_equal(a, b, err_msg=f.name)
+                else:
+                    assert a == b, f.name
+    assert kinds == {"near", "far", "hit"}

@@ -138,6 +138,8 @@ def clearance_to_prism(center, cov, prism: Prism, c2: float, return_fallbacks: b
 # --------------------------------------------------------------------------------------------
 
 
+SMALL_SET = 8  # at most this many obstacles: every one is a candidate (no index query; the kernel
+# finds the far ones far, as it does for a candidate the index returns: the same result, tested)
 NEAR = 150.0  # [m] per-obstacle results for obstacles whose bounding sphere comes this close to the tube's
 
 
@@ -380,7 +382,7 @@ def scan_tube(tube: TubeResult, obstacles: ObstacleSet, near: float = NEAR) -> S
         return _finish(tube, obstacles, N, empty, empty, np.zeros(0), np.zeros(0), np.full(N, np.inf),
                        np.full(N, np.inf), np.full(N, -1), np.zeros(N, dtype=bool), near, (0, 0, 0, 0, 0))
     c2 = float(tube.c2)
-    if np.isfinite(near):
+    if np.isfinite(near) and N > SMALL_SET:
         oi = obstacle_index(obstacles)
         bc, br = _blocks(center, radius)
         cand = oi.spheres.near_points_any(bc, br + near)
