@@ -1,8 +1,9 @@
 """Fleet screening (`sutm batch`): throughput, scaling over local workers, conflict check, memory.
 
 Plans: a day of deliveries across the bundled city (scripts/make_day.py), screened against
-scenarios/city.yaml (nominal + LC + tube + scan + the Rice LC risk bound + conflict volumes per
-plan, no Monte Carlo). The rows record the machine's load average: on the shared 2-core machine
+scenarios/city.yaml: the issue's screening stages (nominal + LC + tube + scan + the Rice LC risk
+bound, no Monte Carlo; `sutm batch --no-conflicts`), and beside them the default `sutm batch`, which
+also builds every plan's space-time volumes for the fleet conflict check. The rows record the machine's load average: on the shared 2-core machine
 the absolute rates are lower bounds, the ratios (2 vs 1 workers, fast vs reference path) are what
 to compare. Worker rates are in steady state (after the first task returned: worker start-up, which
 loads the compiled kernels, excluded). The single-process rows run the worker's own function
@@ -53,15 +54,16 @@ def single_process(plans_path: str, base: str, n_fast: int, n_ref: int) -> dict:
     inp = read_inputs([Path(plans_path)], Path(base))
     plans = inp.plans
     out = {}
-    for step in ("exact", "screening"):
-        opts = ScreenOptions(nominal_step=step)
+    for key, step, volumes in (("exact", "exact", False), ("screening", "screening", False),
+                               ("exact_volumes", "exact", True)):
+        opts = ScreenOptions(nominal_step=step, volumes=volumes)
         screen_plans(plans[:20], inp.bases, opts)  # warm: kernels, base context
         todo = plans[20:20 + n_fast]
         t0, c0 = time.perf_counter(), time.process_time()
         for k in range(0, len(todo), 100):
             screen_plans(todo[k:k + 100], inp.bases, opts)
-        out[step] = len(todo) / (time.perf_counter() - t0)
-        out[step + "_cpu_ms_per_plan"] = (time.process_time() - c0) / len(todo) * 1e3
+        out[key] = len(todo) / (time.perf_counter() - t0)
+        out[key + "_cpu_ms_per_plan"] = (time.process_time() - c0) / len(todo) * 1e3
     opts = ScreenOptions()
     todo = plans[20:20 + n_ref]
     screen_plan(todo[0], inp.bases, opts)
@@ -102,6 +104,8 @@ def run(quick: bool = False) -> list[dict]:
                        reference_path_plans_per_s=sp["reference"], speedup_vs_reference=sp["exact"] / sp["reference"],
                        cpu_ms_per_plan=sp["exact_cpu_ms_per_plan"],
                        reference_cpu_ms_per_plan=sp["reference_cpu_ms_per_plan"], load_average=load))
+        out.append(row("batch screening + conflict volumes, one process", sp["exact_volumes"], "plans/s", "", None,
+                       cpu_ms_per_plan=sp["exact_volumes_cpu_ms_per_plan"], load_average=load))
         out.append(row("batch screening, one process, screening nominal step (lc_dt/2)", sp["screening"], "plans/s",
                        "", None, cpu_ms_per_plan=sp["screening_cpu_ms_per_plan"], load_average=load))
         reps = {}
@@ -114,6 +118,11 @@ def run(quick: bool = False) -> list[dict]:
         out.append(row("batch screening, 2 local workers, steady state", r2.steady_rate, "plans/s", ">= 200",
                        r2.steady_rate >= 200, whole_batch_plans_per_s=r2.rate, plans=r2.done,
                        single_process_plans_per_s=sp["exact"], load_average=loads[2]))
+        lv = os.getloadavg()[0]
+        rv = run_batch([small], BatchOptions(out_dir=tmp / "w2v", workers=2, conflicts=True), base=base)
+        out.append(row("batch screening + conflict volumes (default `sutm batch`), 2 workers, steady", rv.steady_rate,
+                       "plans/s", "reported", None, whole_batch_plans_per_s=rv.rate, plans=rv.done,
+                       conflicts=rv.conflicts, conflict_seconds=rv.conflict_seconds, load_average=lv))
         eff = reps[2].steady_rate / (2 * reps[1].steady_rate)
         out.append(row("batch scaling efficiency, 2 vs 1 workers", 100 * eff, "%", ">= 80 %", eff >= 0.8,
                        one_worker_plans_per_s=reps[1].steady_rate, two_workers_plans_per_s=r2.steady_rate,
@@ -147,7 +156,7 @@ def run(quick: bool = False) -> list[dict]:
         # fleet conflicts over 10,000 plans: the volumes of the screened plans, replicated in time
         from sutm.pipeline.batch.conflicts import find_conflicts, volume_table
 
-        vols = [json.loads(line) for line in (tmp / "w2" / "volumes.jsonl").read_text().splitlines()]
+        vols = [json.loads(line) for line in (tmp / "w2v" / "volumes.jsonl").read_text().splitlines()]
         starts = {p.id: p.start_time for p in read_inputs([small], base).plans}
         items, k = [], 0
         rng = np.random.default_rng(1)

@@ -194,6 +194,27 @@ def test_batch_resume_and_torn_line(tmp_path):
     assert json.loads((out / "batch.json").read_text())["total"] == 12
 
 
+def test_no_conflicts_builds_no_volumes_and_a_later_check_names_the_plans_left_out(tmp_path):
+    """--no-conflicts skips the volumes (only the conflict check reads them): the rows are the same
+    as with them, volumes.jsonl holds nothing; a later run with the check into the same DIR skips
+    every plan, checks none of them and says how many it left out (never a silent "0 conflicts")."""
+    from sutm.pipeline.batch.report import summary_lines
+
+    plans = _day(8, seed=5)
+    src = _jsonl(tmp_path, plans)
+    with_vol = run_batch([src], BatchOptions(out_dir=tmp_path / "a", workers=1), base=CITY)
+    out = tmp_path / "b"
+    rep = run_batch([src], BatchOptions(out_dir=out, workers=1, conflicts=False), base=CITY)
+    assert rep.done == 8 and rep.conflicts_file == ""
+    assert _rows(out / "results.jsonl") == _rows(tmp_path / "a" / "results.jsonl")  # timings aside
+    assert (tmp_path / "a" / "volumes.jsonl").read_text().strip() and not (out / "volumes.jsonl").read_text().strip()
+    screened = sum(1 for r in _rows(out / "results.jsonl").values() if r["verdict"] != "ERROR")
+    assert with_vol.conflicts_missing == 0 and screened >= 1
+    rep2 = run_batch([src], BatchOptions(out_dir=out, workers=1), base=CITY)
+    assert rep2.skipped == 8 and rep2.conflicts == 0 and rep2.conflicts_missing == screened
+    assert any(f"{screened} plans screened with --no-conflicts" in line for line in summary_lines(rep2))
+
+
 def test_batch_cli_summary_and_exit_codes(tmp_path):
     src = _jsonl(tmp_path, _day(6, seed=5))
     out = tmp_path / "o"

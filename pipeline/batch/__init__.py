@@ -57,6 +57,7 @@ class BatchReport:
     worst: list = field(default_factory=list)
     results: str = ""
     conflicts_file: str = ""
+    conflicts_missing: int = 0  # screened plans without volumes (an earlier --no-conflicts run): not checked
 
 
 def _chunks(plans: list[PlanSpec], inputs: BatchInputs, size: int, opts: ScreenOptions) -> list[ChunkTask]:
@@ -98,7 +99,7 @@ def run_batch(paths: list[Path], options: BatchOptions, base: Path | None = None
     rep.skipped = rep.total - len(todo)
     workers = options.workers or os.cpu_count() or 1
     size = options.chunk or max(10, min(200, -(-len(todo) // (8 * workers)) if todo else 10))
-    sopts = ScreenOptions(mc_runs=int(options.mc_runs), seed=int(options.seed))
+    sopts = ScreenOptions(mc_runs=int(options.mc_runs), seed=int(options.seed), volumes=bool(options.conflicts))
     tasks = _chunks(todo, inputs, size, sopts)
     if options.scheduler:
         from .executors import DaskExecutor
@@ -113,7 +114,7 @@ def run_batch(paths: list[Path], options: BatchOptions, base: Path | None = None
     t_first, n_first = None, 0
     try:
         for _index, rows, extras, stats in ex.run_tasks(screen_chunk, tasks, _split, _lost):
-            volumes.append([volumes_row(r["id"], e[0]) for r, e in zip(rows, extras) if e is not None])
+            volumes.append([volumes_row(r["id"], e[0]) for r, e in zip(rows, extras) if e is not None and e[0] is not None])
             _write_intents(out, rows, extras)
             results.append(rows)
             rep.done += len(rows)
@@ -142,22 +143,28 @@ def run_batch(paths: list[Path], options: BatchOptions, base: Path | None = None
                   "critical_obstacle": r["critical_obstacle"]} for r in ranked[:5]]
     if options.conflicts:
         tc = time.perf_counter()
-        rep.conflicts = write_conflicts(out, inputs, results.rows, volumes.rows)
+        rep.conflicts, rep.conflicts_missing = write_conflicts(out, inputs, results.rows, volumes.rows)
         rep.conflict_seconds = time.perf_counter() - tc
         rep.conflicts_file = str(out / "conflicts.jsonl")
     _write_json_atomic(out / "batch.json", rep.__dict__)
     return rep
 
 
-def write_conflicts(out: Path, inputs: BatchInputs, rows: dict, vol_rows: dict) -> int:
-    """Fleet conflicts among the plans that have volumes; DIR/conflicts.jsonl written atomically."""
+def write_conflicts(out: Path, inputs: BatchInputs, rows: dict, vol_rows: dict) -> tuple[int, int]:
+    """Fleet conflicts among the plans that have volumes; DIR/conflicts.jsonl written atomically.
+    Returns (conflicting pairs, screened plans without volumes: rows an earlier --no-conflicts run
+    into the same DIR wrote, left out of the check)."""
     from .conflicts import find_conflicts, volume_table
 
     items = []
+    missing = 0
     for p in inputs.plans:
         v = vol_rows.get(p.id)
-        if v is not None and rows.get(p.id, {}).get("verdict") != "ERROR":
+        screened = p.id in rows and rows[p.id].get("verdict") != "ERROR"
+        if v is not None and screened:
             items.append((p.id, float(p.start_time or 0.0), v))
+        elif screened:
+            missing += 1
     tab = volume_table(items)
     found = find_conflicts(tab)
     first_of_plan = {}
@@ -172,7 +179,7 @@ def write_conflicts(out: Path, inputs: BatchInputs, rows: dict, vol_rows: dict) 
                                                    ib - first_of_plan[int(tab.plan[ib])]],
                                  "z_overlap_m": list(c.z_overlap_m), "overlap_area_m2": c.overlap_area_m2}))
     _write_text_atomic(out / "conflicts.jsonl", "".join(line + "\n" for line in lines))
-    return len(found)
+    return len(found), missing
 
 
 def _write_intents(out: Path, rows: list[dict], extras: list) -> None:

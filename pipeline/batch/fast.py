@@ -239,7 +239,7 @@ def _finish(spec, ctx, s, desired, prop, opts, elapsed_before: float):
         vel, cpv, cvv = _moments(ev.model, ev.params, t_out, x_out, ref_out, P, np.asarray(tube.index))
         bound = rice_entry_bound_near(tube.t, tube.center, tube.cov, vel, cpv, cvv, ctx.risk, ctx.obstacles.names,
                                       distance=sep)
-        vols = tube_volumes(tube.t, tube.center, tube.cov, float(np.sqrt(tube.c2)))
+        vols = tube_volumes(tube.t, tube.center, tube.cov, float(np.sqrt(tube.c2))) if opts.volumes else None
         intent = W._intent(s, spec, tube) if opts.intents else None
     except NumericalFault as exc:
         return W._error_row(spec, exc.stage, exc.message, elapsed_before + time.perf_counter() - t1, exc.t), None, None

@@ -50,5 +50,8 @@ def summary_lines(rep) -> list[str]:
             lines.append(f"    {w['id']:<16} {w['verdict']:<10} {w['min_clearance_m']:+8.2f} m  {w['critical_obstacle']}")
     if rep.conflicts_file:
         lines.append(f"  fleet conflicts: {rep.conflicts} pairs of plans ({rep.conflict_seconds:.2f} s) -> {rep.conflicts_file}")
+        if rep.conflicts_missing:
+            lines.append(f"  not in the conflict check: {rep.conflicts_missing} plans screened with --no-conflicts "
+                         "(no volumes); screen them into a fresh --out to include them")
     lines.append(f"  results: {rep.results}")
     return lines

@@ -36,11 +36,13 @@ _CONTEXTS: dict[tuple, "_BaseContext"] = {}  # per process: (base key, vehicle o
 class ScreenOptions:
     """mc_runs: Monte Carlo runs per plan (0: screening only); seed: batch seed (each plan's seed
     derives from it and the plan id); intents: build the F3548 intent of plans whose base has an
-    origin."""
+    origin; volumes: build each plan's space-time volumes (what the fleet conflict check reads; off
+    with --no-conflicts)."""
 
     mc_runs: int = 0
     seed: int = 0
     intents: bool = True
+    volumes: bool = True
     nominal_step: str = "exact"  # the batched nominal's RK4 step (pipeline/batch/fast.py): "exact" or "screening"
 
 
@@ -187,7 +189,8 @@ def screen_plan(spec: PlanSpec, bases: dict[str, BaseScenario], opts: ScreenOpti
             check_finite("mc", mc.t, mc.cov, "the Monte Carlo covariance")
         from sutm.stages.volumes import tube_volumes
 
-        vols = tube_volumes(check.tube.t, check.tube.center, check.tube.cov, float(np.sqrt(check.tube.c2)))
+        vols = (tube_volumes(check.tube.t, check.tube.center, check.tube.cov, float(np.sqrt(check.tube.c2)))
+                if opts.volumes else None)
         intent = _intent(s, spec, check.tube) if opts.intents else None
     except NumericalFault as exc:
         return _error_row(spec, exc.stage, exc.message, time.perf_counter() - t_start, exc.t), None, None
@@ -271,8 +274,8 @@ def _row(spec: PlanSpec, s, desired, scan, bound, mc, seed: int, names=None) -> 
 
 
 def screen_chunk(task: ChunkTask) -> tuple[int, list[dict], list, dict]:
-    """Screen every plan of a task: (task index, rows, (volumes, intent) per row (None for ERROR
-    rows), worker stats {pid, peak_rss_mb})."""
+    """Screen every plan of a task: (task index, rows, (volumes or None, intent or None) per row
+    (None for ERROR rows), worker stats {pid, peak_rss_mb})."""
     import os
     import resource
 
@@ -282,6 +285,6 @@ def screen_chunk(task: ChunkTask) -> tuple[int, list[dict], list, dict]:
     rows, extras = [], []
     for r, v, intent in screen_plans(list(task.plans), bases, task.options):
         rows.append(r)
-        extras.append(None if v is None else (v.as_row(), intent))
+        extras.append(None if v is None and intent is None else (None if v is None else v.as_row(), intent))
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
     return task.index, rows, extras, {"pid": os.getpid(), "peak_rss_mb": peak}
