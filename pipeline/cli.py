@@ -254,7 +254,7 @@ def batch(
     mc_runs: int = typer.Option(0, "--mc-runs", min=0, max=10_000_000, metavar="N", help="Monte Carlo runs per plan (0: screening)"),
     seed: int = typer.Option(0, "--seed", min=0, max=2**63 - 1, metavar="N", help="batch seed (plan seeds derive from it and the id)"),
     chunk: Optional[int] = typer.Option(None, "--chunk", min=1, max=100_000, metavar="N", help="plans per task"),
-    no_conflicts: bool = typer.Option(False, "--no-conflicts", help="skip the fleet conflict check"),
+    no_conflicts: bool = typer.Option(False, "--no-conflicts", help="skip the fleet conflict check and the per-plan volumes it reads"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress or summary"),
 ) -> None:
     """Screen many plans (nominal, LC, tube, scan; --mc-runs adds the Monte Carlo) and check fleet conflicts."""
