@@ -306,7 +306,6 @@ def test_dask_cluster_matches_embedded_and_survives_a_killed_worker(tmp_path):
         # kill one worker process mid-batch: the scheduler reschedules its tasks; results identical
         client = distributed.Client(cluster.scheduler_address, set_as_default=False)
         pids = client.run(os.getpid)
-        victim = sorted(pids.values())[0]
         done = []
 
         def killer():
@@ -314,8 +313,13 @@ def test_dask_cluster_matches_embedded_and_survives_a_killed_worker(tmp_path):
             f = tmp_path / "dask2" / "results.jsonl"
             while time.time() < deadline:
                 if f.exists() and f.read_text().count("\n") >= 40:
-                    os.kill(victim, signal.SIGKILL)
-                    done.append(victim)
+                    for victim in sorted(pids.values()):  # one that is still alive (a worker the nanny
+                        try:                             # restarted has a new pid)
+                            os.kill(victim, signal.SIGKILL)
+                        except ProcessLookupError:
+                            continue
+                        done.append(victim)
+                        return
                     return
                 time.sleep(0.05)
 

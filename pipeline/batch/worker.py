@@ -279,8 +279,14 @@ def screen_chunk(task: ChunkTask) -> tuple[int, list[dict], list, dict]:
     import os
     import resource
 
+    import numba
+
     from .fast import screen_plans
 
+    # one numba thread per task, as the local workers have (WORKER_ENV): a Dask worker runs
+    # threads_per_worker tasks at once, and numba's own pool on top of them oversubscribes the cores
+    # (the batched nominal and LC are parallel over plans; thread count never changes a result)
+    numba.set_num_threads(1)
     bases = {b.key: b for b in task.bases}
     rows, extras = [], []
     for r, v, intent in screen_plans(list(task.plans), bases, task.options):
