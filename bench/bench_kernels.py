@@ -1,7 +1,9 @@
 """Per-call costs of the small compiled kernels of round 4, each beside the form it replaced (same run):
 the vehicle Jacobians, the PSD fast pass of `check_psd`, the point-to-polyline distance of the
 replanner's path offsets and the hull-candidate pruning of the conflict volumes. Inputs sized like
-a 10 km flight (16,700 output steps; a 300 s tube of 3,000 instants)."""
+a 10 km flight (16,700 output steps; a 300 s tube of 3,000 instants). Round 6's rows: the batch's
+Rice near bound, volumes and small-set scan per city-day plan, and the planner's buffered polygons
+in one call (`_round6_rows`)."""
 
 from __future__ import annotations
 
@@ -98,8 +100,75 @@ def _hull_rows(quick: bool) -> list[dict]:
             row("  the per-segment numpy form (same run)", old * 1e3, "ms")]
 
 
+def _round6_rows(quick: bool) -> list[dict]:
+    """Round 6's batch and replan pieces, on city-day tubes (the batch's own fast path) and on a
+    1,177-polygon planner field: the Rice near bound, the volumes, the scan of a small building set
+    with and without the index query (same run), and the planner's buffered polygons in one call
+    against one offset call per polygon (same run)."""
+    import sutm.stages.scan as scan_mod
+    from bench.bench_batch import _day, _write
+    from sutm.pipeline.batch import fast as F
+    from sutm.pipeline.batch.inputs import read_inputs
+    from sutm.pipeline.batch.worker import ScreenOptions, _context
+    from sutm.stages.geometry import offset_halfplanes
+    from sutm.stages.planner.geometry2d import ObstacleField
+    from sutm.stages.risk_near import rice_entry_bound_near
+    from sutm.stages.tube import compute_tube
+    from sutm.stages.volumes import tube_volumes
+    import tempfile
+    from pathlib import Path
+
+    from bench.common import ROOT
+
+    n = 40 if quick else 200
+    with tempfile.TemporaryDirectory() as tmp:
+        inp = read_inputs([_write(_day(n), Path(tmp) / "day.jsonl")], ROOT / "scenarios" / "city.yaml")
+    prep = [F._prepare(sp, inp.bases, ScreenOptions()) for sp in inp.plans]
+    ctx = prep[0][0]
+    ev = ctx.evaluator
+    props = []
+    for g in range(0, n, 32):
+        part = prep[g:g + 32]
+        props += F._propagate_group(ev, [q[2] for q in part], [q[3] for q in part], "exact")
+    pi = np.asarray(ev.model.position_index)
+    tubes = [compute_tube(t, x[:, pi], P[:, pi[:, None], pi[None, :]], ev.beta, check_every=ev.check_every)
+             for t, x, _, P in props]
+    bnd = [F.clearance_bounds(tb, ctx) for tb in tubes]
+    mom = [F._moments(ev.model, ev.params, *pr, np.asarray(tb.index)) for pr, tb in zip(props, tubes)]
+    reps = 3 if quick else 5
+    rice = median_seconds(lambda: [rice_entry_bound_near(tb.t, tb.center, tb.cov, *m, ctx.risk, ctx.obstacles.names,
+                                                         distance=b[0]) for tb, m, b in zip(tubes, mom, bnd)], reps)
+    vol = median_seconds(lambda: [tube_volumes(tb.t, tb.center, tb.cov, float(np.sqrt(tb.c2))) for tb in tubes], reps)
+    scans = {}
+    small = scan_mod.SMALL_SET
+    try:
+        for k in (small, 0):
+            scan_mod.SMALL_SET = k
+            scans[k] = median_seconds(lambda: [F.scan_near(ev, tb, ctx, b[1]) for tb, b in zip(tubes, bnd)], reps)
+    finally:
+        scan_mod.SMALL_SET = small
+    rng = np.random.default_rng(2)
+    fps = []
+    for _ in range(1177):
+        ang = np.sort(rng.uniform(0, 2 * np.pi, int(rng.integers(4, 9))))
+        fps.append(rng.uniform(-5000, 5000, 2) + rng.uniform(5, 20) * np.c_[np.cos(ang), np.sin(ang)])
+    field = ObstacleField(fps, 1.0)
+    bufs = rng.uniform(0, 5, len(fps))
+    e = field.edge_start
+    one = median_seconds(lambda: field.set_buffers(bufs), reps)
+    per = median_seconds(lambda: [offset_halfplanes(field.normals[e[i]:e[i + 1]], field.offsets[e[i]:e[i + 1]], True)
+                                  for i in range(field.n_obstacles)], reps)
+    return [row(f"Rice near bound per city-day plan ({n} plans, compiled pass)", rice / n * 1e3, "ms"),
+            row("tube volumes per city-day plan", vol / n * 1e3, "ms"),
+            row("batch scan of ~1 building per plan, index query skipped (<= SMALL_SET)", scans[small] / n * 1e3, "ms",
+                speedup=scans[0] / scans[small]),
+            row("  with the index query (same run)", scans[0] / n * 1e3, "ms"),
+            row("planner set_buffers, 1,177 polygons in one offset call", one * 1e3, "ms", speedup=per / one),
+            row("  one offset call per polygon (same run)", per * 1e3, "ms")]
+
+
 def run(quick: bool = False) -> list[dict]:
     t0 = time.perf_counter()
-    out = _jacobian_rows(quick) + _psd_rows(quick) + _polyline_rows(quick) + _hull_rows(quick)
+    out = _jacobian_rows(quick) + _psd_rows(quick) + _polyline_rows(quick) + _hull_rows(quick) + _round6_rows(quick)
     out[0]["bench_seconds"] = time.perf_counter() - t0
     return out
