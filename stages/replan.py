@@ -9,7 +9,9 @@ buffer is updated b_i <- b_i - d_i + margin when it must grow (d_i < margin), an
 tree, a corner cut differently by the blend), and a damped shrink stops the buffers from
 oscillating around the touching size. When the same path comes back unsafe (a growth that did not
 reach it: the path passes that obstacle farther out than its buffer), the growing buffers are grown
-from the path's own distance to the obstacle instead. A buffer that grows deletes the tree nodes and edges
+from the path's own distance to the obstacle instead. A buffer released by a shrink while the path
+went round its obstacle another way (clearance larger than the buffer), that must then grow again,
+keeps its earlier growth as a floor: otherwise the loop cycles between routes. A buffer that grows deletes the tree nodes and edges
 it swallows (CleanupNodes) and the tree regrows until the stranded branches reconnect or are
 pruned (Regrow). The loop stops when the tube is clear of every true obstacle and no buffer moved
 by more than `buffer_tol`, or when the tube is clear and the path is exactly the previous
@@ -410,6 +412,10 @@ def _replan_in(p: ReplanProblem, cor: Corridor, evaluator: Evaluator, build: Cal
     offsets: dict[int, float] = {}
     prev_path: np.ndarray | None = None
     stalled = 0
+    grown_to = np.zeros(len(prisms))  # the largest buffer a growth has given each obstacle [m]
+    floors = np.zeros(len(prisms))  # buffers no shrink may go below (set on a regrowth, see below) [m]
+    released = np.zeros(len(prisms), bool)  # grown, then shrunk while the path went round it another way
+    floored: list[list[int]] = []  # per outer iteration, the obstacles whose floor was set there
     for m in range(1, cfg.outer_iterations + 1):
         t0 = time.perf_counter()
         rep = planner.solve(inner)
@@ -452,6 +458,22 @@ def _replan_in(p: ReplanProblem, cor: Corridor, evaluator: Evaluator, build: Cal
             if len(grow):
                 reach = _polyline_distances(path, [prisms[i].footprint for i in grow]) + step[grow]
                 new_buffers[grow] = np.minimum(np.maximum(new_buffers[grow], reach), planner.max_buffers()[grow])
+        # A regrowth after a release: obstacle i's buffer was grown, then shrunk at an iteration whose
+        # path passed i farther out than the buffer itself (d_i > b_i: the tube would have cleared i with
+        # no buffer at all, so the path had gone round i another way and its clearance there says
+        # nothing about the size i needs), and now the tube needs i grown again. Left alone, the
+        # released buffer reopens the shortcut that touched i, the next path takes it, i grows again,
+        # and the loop cycles between topologically different paths until the outer limit (the 10 km
+        # city street). From such a regrowth on, i's buffer never shrinks below its earlier growth.
+        # A damped shrink along a path that still runs by i (d_i <= b_i) is no release: convergence
+        # onto the touching size goes on as before.
+        regrow = (step > 0.0) & released & (buffers < grown_to - cfg.buffer_tol)
+        floors[regrow] = np.maximum(floors[regrow], grown_to[regrow])
+        released &= ~regrow
+        floored.append([int(i) for i in np.flatnonzero(regrow)])
+        new_buffers = np.minimum(np.maximum(new_buffers, floors), planner.max_buffers())
+        released |= (step < 0.0) & (grown_to > 0.0) & (d > buffers) & (new_buffers < buffers)
+        grown_to = np.maximum(grown_to, np.where(step > 0.0, new_buffers, 0.0))
         moved = np.abs(new_buffers - buffers)
         if check.scan.safe and np.all(moved <= cfg.buffer_tol):
             reason = "converged: tube clear and buffers settled"
@@ -489,7 +511,8 @@ def _replan_in(p: ReplanProblem, cor: Corridor, evaluator: Evaluator, build: Cal
         if not safe and reason.startswith("converged"):
             reason = "tube touches an obstacle outside the planner's altitude band"
     info: dict = {"tracking_bound_m": cfg.tracking_bound,
-                  "path_offset_m": [offsets.get(it.m, float("nan")) for it in iterations]}
+                  "path_offset_m": [offsets.get(it.m, float("nan")) for it in iterations],
+                  "buffer_floors": {int(m): [int(idx[i]) for i in f] for m, f in enumerate(floored, 1) if f}}
     if final is not None and getattr(final, "nominal", None) is not None:
         err = tracking_error(final)
         info["max_tracking_error_m"] = err

@@ -233,7 +233,8 @@ def fake_obstacles(extra=()):
 
 
 def fake_replan(evaluator, algorithm="visibility_graph", obstacles=None, **settings):
-    cfg = ReplanSettings(algorithm=algorithm, initial_buffer=10.0, step=60.0, **settings)
+    settings = {"initial_buffer": 10.0, **settings}
+    cfg = ReplanSettings(algorithm=algorithm, step=60.0, **settings)
     p = ReplanProblem(start=np.array([-200.0, 0.0]), goal=np.array([200.0, 0.0]), altitude=30.0,
                       bounds=((-250.0, 250.0), (-150.0, 150.0)), settings=cfg, seed=3)
     return replan_mod.replan(p, evaluator, FAKE_BUILD, obstacles or fake_obstacles(), vertical_half_band=2.0)
@@ -421,3 +422,31 @@ def test_a_growth_that_leaves_an_unsafe_path_unchanged_is_grown_from_the_path():
             assert not np.array_equal(b.path, c.path)
     assert repeats >= 1
     assert not res.safe  # never clear: honestly UNSAFE at the limit
+
+
+def test_a_buffer_released_by_another_route_is_not_released_again_after_a_regrowth():
+    """Issue 19's limit cycle between topologically different paths (the 10 km city street): the
+    south route touches tower S, S grows; the north route is now shorter and touches tower T, while
+    S, which that route passes far out (d_S > b_S), shrinks back to 0; so the south route returns
+    and touches S again, and so on: without the rule every path is unsafe to the outer limit, and
+    the plan is honestly UNSAFE (checked when the rule was written). With the rule, a buffer
+    that needs to grow again after such a release keeps its earlier growth as a floor: the loop
+    settles on a clear route within a few iterations."""
+    obs = ObstacleSet(prisms=(Prism.box("centre", (0.0, 0.0), (80.0, 40.0), 0.0, 100.0),
+                              Prism.box("T", (0.0, 23.0), (10.0, 6.0), 0.0, 100.0),
+                              Prism.box("S", (0.0, -23.5), (10.0, 7.0), 0.0, 100.0)))
+    ev = FakeEvaluator(radius=3.0)
+    res = fake_replan(ev, "visibility_graph", obstacles=obs, initial_buffer=0.0)
+    its = res.iterations
+    assert res.safe and res.reason.startswith("converged"), res.reason
+    assert len(its) <= 7
+    north = [bool(np.max(it.path[:, 1]) > 10.0) for it in its]
+    assert north[:4] == [False, True, False, True]  # the cycle starts as described (south first)
+    assert not any(it.check.scan.safe for it in its[:4])
+    floors = res.info["buffer_floors"]
+    assert sorted(j for f in floors.values() for j in f) == [1, 2]  # T and S, each floored once
+    cfg = ReplanSettings()
+    for it, nxt in zip(its, its[1:]):  # once floored, never below the floor
+        for m, f in floors.items():
+            if it.m >= m:
+                assert np.all(nxt.buffers[f] >= 3.0 + cfg.buffer_margin - 1e-9)
