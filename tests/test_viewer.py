@@ -325,12 +325,8 @@ def server():
     s.stop()
 
 
-def _instances(node) -> int:
-    return len(np.asarray(node.batched_positions))
-
-
 def test_scene_of_real_replanned_run(replan_run, server):
-    from sutm.viewer.app import VIOLATING, ViewerApp, _linear_rgb, _tube_instances
+    from sutm.viewer.app import VIOLATING, ViewerApp
 
     run = load_run(replan_run[0])
     t0 = time.perf_counter()
@@ -350,18 +346,32 @@ def test_scene_of_real_replanned_run(replan_run, server):
         assert crit is not None and crit["clearance"] < 0
         assert "UNSAFE" in app.story_md.content and crit["name"] in app.story_md.content
         # the declared tube: its clear stretches as translucent envelopes (one per run of clear
-        # samples), every violating ellipsoid in one opaque batched mesh, vermillion
+        # samples), each run of violating samples as an opaque vermillion envelope; all drawn unlit
+        # with their flat lighting baked per face (GLB, KHR_materials_unlit)
         tube_nodes = app.layers["tube"].per_plan["declared"]
-        idx, _, _ = _tube_instances(run.tube, 1e-3)
-        red = [n for n in tube_nodes if n.name.endswith("/violating")]
-        assert len(red) == 1 and _instances(red[0]) == int(run.tube.violating.sum()) > 0
+        red = [n for n in tube_nodes if "/violating_" in n.name]
+        assert len(red) == len(geo.runs(run.tube.violating)) >= 1
         clear = [n for n in tube_nodes if "/clear_" in n.name]
         assert len(clear) == len(geo.runs(~run.tube.violating)) >= 1
-        assert all(n.opacity == 0.25 and n.side == "front" for n in clear)
-        assert len(tube_nodes) == len(clear) + 1
-        # per-instance colours bypass three.js's sRGB conversion: sent linear, shown as vermillion
-        assert tuple(np.asarray(red[0].batched_colors).reshape(-1, 3)[0]) == _linear_rgb(VIOLATING)
-        assert _linear_rgb((255, 255, 255)) == (255, 255, 255) and _linear_rgb((213, 94, 0)) == (170, 29, 0)
+        assert len(tube_nodes) == len(clear) + len(red)
+        from sutm.viewer.glb import read_glb, srgb_to_linear
+
+        for n in clear + red:
+            gltf, binary = read_glb(bytes(n.glb_data))
+            mat = gltf["materials"][0]
+            assert "KHR_materials_unlit" in mat["extensions"] and mat["doubleSided"] is False
+            if n in clear:
+                assert mat["alphaMode"] == "BLEND" and mat["pbrMetallicRoughness"]["baseColorFactor"][3] == 0.25
+            else:
+                assert mat["alphaMode"] == "OPAQUE"
+                acc = gltf["accessors"][1]
+                view = gltf["bufferViews"][acc["bufferView"]]
+                col = np.frombuffer(binary, np.uint8, view["byteLength"], view["byteOffset"]).reshape(-1, 4)[:, :3] / 255.0
+                base = srgb_to_linear(VIOLATING)
+                ratio = col[:, base > 0] / base[base > 0]  # every face: vermillion times its light factor
+                assert np.allclose(ratio, ratio[:, :1], atol=0.05) and ratio.min() > 0.3
+                assert np.all(col[:, base == 0] == 0)
+        assert app.triangles[red[0].name] > 0
         assert all(n.visible for n in tube_nodes)
         assert not any(n.visible for n in app.layers["tube"].per_plan["final"])
         hit = [n for n in app.layers["buildings"].per_plan["declared"] if n.name.endswith("/violated")]
@@ -706,7 +716,7 @@ def test_large_city_level_of_detail(tmp_path):
                 assert app.marker_radius < 15.0
                 # the tube envelopes stay within their ring budget however long the flight
                 env = [n for ns in app.layers["tube"].per_plan.values() for n in ns if "/clear_" in n.name]
-                assert env and all(len(np.asarray(n.faces)) <= 2 * A.TUBE_SIDES * (A.MAX_TUBE_RINGS + 2) for n in env)
+                assert env and all(app.triangles[n.name] <= 2 * A.TUBE_SIDES * (A.MAX_TUBE_RINGS + 2) for n in env)
                 # a click on a far building's roof picks it
                 k = len(run.obstacles) - 1
                 o = run.obstacles[k]
@@ -740,7 +750,7 @@ def test_far_mesh_triangle_budget():
         app = A.ViewerApp(server, run)
         try:
             far = app.layers["buildings"].nodes[0]
-            assert len(far.faces) == 14_000  # boxes: 10 triangles with walls (no bottom), 2 as a roof
+            assert app.triangles[far.name] == 14_000  # boxes: 10 triangles with walls (no bottom), 2 as a roof
             assert app.far_drawn == 10_000 // 10 and app.far_roofs == 4_000 // 2 and app.far_dropped > 0
             assert app.far_drawn + app.far_roofs + app.far_dropped == (~app.near).sum()
         finally:
@@ -835,3 +845,47 @@ def test_mesh_and_line_helpers():
     xs = sorted(set(np.round(seg[seg[:, 0, 0] == seg[:, 1, 0]][:, 0, 0], 6)))
     assert xs == list(np.arange(-15.0, 25.1, 5.0))
     assert np.all(col[np.isclose(seg[:, 0, 0] % 25.0, 0) & (seg[:, 0, 0] == seg[:, 1, 0])] == 9)
+
+
+def test_flat_lit_glb_is_a_valid_glb_with_the_baked_face_colours():
+    """viewer/glb.py against an independent reader (trimesh's glTF loader) and by hand: positions
+    are the faces' vertices in order, every face's colour is its linear base colour times
+    ambient + diffuse max(0, n.l), the unlit extension is declared, chunks are 4-byte aligned."""
+    import io
+
+    import trimesh
+
+    from sutm.viewer.glb import face_shade, flat_lit_glb, read_glb, srgb_to_linear
+
+    v, f = geo.extrude_many([np.array([[0.0, 0.0], [4.0, 0.0], [4.0, 3.0], [0.0, 3.0]])], [0.0], [10.0])
+    light = (-0.5, 0.35, 1.0)
+    data = flat_lit_glb(v, f, (150, 158, 172), light, ambient=0.4, diffuse=0.5, opacity=1.0)
+    assert len(data) % 4 == 0
+    gltf, binary = read_glb(data)
+    assert gltf["extensionsUsed"] == ["KHR_materials_unlit"] and gltf["materials"][0]["alphaMode"] == "OPAQUE"
+    assert gltf["buffers"][0]["byteLength"] <= len(binary)
+    mesh = trimesh.load(io.BytesIO(data), file_type="glb", force="mesh", process=False)
+    np.testing.assert_allclose(mesh.vertices, np.asarray(v, np.float32)[np.asarray(f).reshape(-1)], atol=1e-6)
+    # shade by hand: a roof (normal +z) and the four walls of the box
+    l = np.asarray(light) / np.linalg.norm(light)
+    want = {(0, 0, 1): 0.4 + 0.5 * l[2], (-1, 0, 0): 0.4 + 0.5 * max(-l[0], 0), (1, 0, 0): 0.4 + 0.5 * max(l[0], 0),
+            (0, 1, 0): 0.4 + 0.5 * max(l[1], 0), (0, -1, 0): 0.4 + 0.5 * max(-l[1], 0), (0, 0, -1): 0.4}
+    shade = face_shade(v, f, light, 0.4, 0.5)
+    tri = np.asarray(v)[np.asarray(f)]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n = np.round(n / np.linalg.norm(n, axis=1, keepdims=True)).astype(int)
+    for k in range(len(f)):
+        assert shade[k] == pytest.approx(want[tuple(n[k])]), tuple(n[k])
+    acc = gltf["accessors"][gltf["meshes"][0]["primitives"][0]["attributes"]["COLOR_0"]]
+    view = gltf["bufferViews"][acc["bufferView"]]
+    assert acc["componentType"] == 5121 and acc["normalized"] and acc["type"] == "VEC4"
+    col = np.frombuffer(binary, np.uint8, view["byteLength"], view["byteOffset"]).reshape(-1, 4)[:, :3].reshape(-1, 3, 3)
+    assert np.all(col == col[:, :1])  # flat: one colour per face
+    expect = np.round(255 * np.clip(srgb_to_linear((150, 158, 172)) * shade[:, None], 0, 1))
+    np.testing.assert_array_equal(col[:, 0], expect)
+    # translucent: alpha-blended; bad faces refused
+    gltf, _ = read_glb(flat_lit_glb(v, f, (0, 114, 178), light, opacity=0.25))
+    assert gltf["materials"][0]["alphaMode"] == "BLEND"
+    assert gltf["materials"][0]["pbrMetallicRoughness"]["baseColorFactor"][3] == 0.25
+    with pytest.raises(ValueError):
+        flat_lit_glb(v, np.array([[0, 1, len(v)]]), (1, 2, 3), light)

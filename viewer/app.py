@@ -41,6 +41,7 @@ import viser
 from . import geometry as geo
 from .mcap_reader import RunData, Trajectory, Tube, ViewerError, _one_line, load_run
 
+from .glb import flat_lit_glb
 from .story import (BUFFER, BUILDING, BUILDING_HIT, CURRENT, DESIRED, GOAL, NOMINAL, PLANNER_PATH, REPAIRED,
                     SAMPLES, START, TREE, TUBE, VEHICLE, VIOLATING, PlanView, _aabbs, hex_color, near_buildings,
                     plan_views, ray_pick, scene_bounds, story_box, verification)
@@ -51,11 +52,9 @@ CAMERA_FOV = math.radians(50.0)  # vertical; viser's 75 deg default distorts the
 TABLE_ROWS = 8  # obstacles listed in the panel, closest first
 SPEEDS = ("0.25x", "0.5x", "1x", "2x", "4x", "8x", "16x")
 # Software WebGL (SwiftShader: headless CI, machines without a GPU) falls off a cliff above ~150k
-# triangles (measured: 3 batched meshes of 900 80-face icospheres ~2 fps, 20-face ones ~30 fps), so
-# each tube is strided to MAX_TUBE_INSTANCES (violating ellipsoids kept) and the unit sphere is an
-# icosahedron when the default-visible tubes would exceed TUBE_TRIANGLE_BUDGET.
-MAX_TUBE_INSTANCES = 250
-TUBE_TRIANGLE_BUDGET = 20_000
+# triangles (measured: 3 batched meshes of 900 80-face icospheres ~2 fps, 20-face ones ~30 fps):
+# tubes are swept envelopes strided to MAX_TUBE_RINGS rings, never one mesh per ellipsoid.
+TUBE_OPACITY = 0.25  # the clear stretches' envelope
 TUBE_SIDES = 12  # ring vertices of the tube's swept envelope
 MAX_TUBE_RINGS = 400  # rings per tube envelope (strided beyond: a 9,901-sample tube is 237k triangles)
 # Fat-line segments are the costliest primitive in software WebGL (27k segments: ~2 fps); long
@@ -71,6 +70,19 @@ MAX_LINE_SEGMENTS = 3000
 # SUTM_VIEWER_LIGHTING=light (viser's two lights) or viser (its default) for comparisons.
 LIGHTING = os.environ.get("SUTM_VIEWER_LIGHTING", "sun")
 SUN_DIRECTION = (-0.2, 0.2, 1.0)  # towards the light; viser's default key light, z up
+# Buildings and tube envelopes are drawn unlit with their flat lighting evaluated per face
+# (`_flat_lit`, `viewer/glb.py`): in the browser test's software WebGL the buildings cost a lit
+# page 18.6 -> 23.6 fps (no buildings at all: 25.6; medians of 3, same page). The bake's key light
+# has more horizontal reach than the scene's sun, so walls of different orientation differ; roofs
+# show about the legend's colour. SUTM_VIEWER_BAKED=0 draws them lit, as before (comparisons).
+BAKED_LIGHT = os.environ.get("SUTM_VIEWER_BAKED", "1") != "0"
+BAKE_LIGHT_DIRECTION = (-0.5, 0.35, 1.0)  # towards the light, z up
+BAKE_AMBIENT, BAKE_DIFFUSE = 0.40, 0.50
+# The ground grid as unlit quads 1/GRID_LINE_FRACTION of the grid's size wide (1-px screen-space
+# lines cost 3-5 ms of a frame there, about 1/5 of the remaining frame), at the lines' old colours
+# (unlit colours show ~1.25x brighter through three.js's output transform, hence the level).
+GRID_LINE_FRACTION = 1500.0
+GRID_LEVEL = 0.8
 SLOW_HZ = 4.0  # time read-out, slider and marker size during playback (full rate when paused)
 PLOT_HZ = 2.0  # the σ(t) cursor during playback: each move re-sends and redraws the whole plot
 MAX_SAMPLE_SEGMENTS = 6000
@@ -129,31 +141,6 @@ def _fmt(x, unit: str = "", digits: int = 2) -> str:
     return f"{x:.{digits}f}{unit}"
 
 
-def _linear_rgb(rgb) -> tuple:
-    """sRGB 0-255 -> the linear 0-255 values viser's batched meshes expect: their per-instance
-    colours skip three.js's colour-space conversion, so vermillion (213, 94, 0) passed as is
-    shows as an orange-yellow next to the legend's swatch."""
-    c = np.asarray(rgb, float) / 255.0
-    lin = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
-    return tuple(int(round(255 * v)) for v in lin)
-
-
-def _tube_instances(tube: Tube, min_scale: float, limit: int = MAX_TUBE_INSTANCES):
-    """Strided instance indices (violating ones always kept), scales and unit quaternions."""
-    n = len(tube)
-    stride = max(1, int(math.ceil(n / limit)))
-    keep = np.zeros(n, bool)
-    keep[::stride] = True
-    keep |= tube.violating
-    ok = np.all(np.isfinite(tube.center), axis=1) & np.all(np.isfinite(tube.semi_axes), axis=1) \
-        & np.all(np.isfinite(tube.quat_wxyz), axis=1)
-    idx = np.flatnonzero(keep & ok)
-    scales = np.maximum(tube.semi_axes[idx], min_scale)
-    q = tube.quat_wxyz[idx]
-    quats = q / np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-12)
-    return idx, scales, quats
-
-
 class ViewerApp:
     """Scene, GUI and playback of one run for one viewer target.
 
@@ -188,6 +175,7 @@ class ViewerApp:
         self.seek = None
         self._seeking = False  # set while set_step writes the seek box / slider (not a request)
 
+        self.triangles: dict[str, int] = {}  # triangles per flat-lit node (`_flat_lit`)
         self.near = near_buildings(run, self.views, NEAR_DISTANCE, min_count=LOD_MIN_BUILDINGS)
         self.far_drawn = self.far_roofs = self.far_dropped = 0
         self._aabbs = _aabbs(run.obstacles)
@@ -199,8 +187,6 @@ class ViewerApp:
         box = story_box(run, self.views[0])
         framed = span if box is None else min(span, 2.0 * float(np.linalg.norm(box[1] - box[0])))
         self.marker_radius = max(0.4, 0.01 * framed)
-        n_inst = sum(int(tb.violating.sum()) for tb in (run.tube, run.tube_final) if tb is not None)  # ellipsoids drawn
-        self._unit_sphere = geo.icosphere(1 if n_inst * 80 <= TUBE_TRIANGLE_BUDGET else 0)
 
         t0 = time.perf_counter()
         self.scene.set_up_direction("+z")
@@ -270,12 +256,17 @@ class ViewerApp:
         size = np.full(2, extent * 1.3 + 10.0)
         cell = geo.nice_step(float(max(size)), 20)
         center = 0.5 * (lo[:2] + hi[:2])
-        # The ground grid as 1-px line segments: viser's grid is a transparent plane whose fragment
+        # The ground grid as thin lines, not viser's grid: that is a transparent plane whose fragment
         # shader (lights, derivatives) runs on every ground pixel, a large part of each frame in
-        # software WebGL; lines cost only their pixels and share the trajectories' line program.
+        # software WebGL. Lines as unlit ground quads (GRID_LINE_FRACTION) cost only their pixels.
         z0 = float(min(0.0, lo[2]))
-        grid = self._segments("/ground", *geo.grid_segments(center, size, cell, 5, z0, (225, 228, 232),
-                                                            (190, 195, 205)), thickness=1.0)
+        seg, col = geo.grid_segments(center, size, cell, 5, z0, (225, 228, 232), (190, 195, 205))
+        if BAKED_LIGHT:  # thin unlit quads on the ground: as cheap as nothing in the browser test's page
+            gv, gf, gc = geo.ground_quads(seg, col, max(0.05, float(max(size)) / GRID_LINE_FRACTION))
+            grid = self.scene.add_glb("/ground", flat_lit_glb(gv, gf, gc, (0.0, 0.0, 1.0), ambient=GRID_LEVEL,
+                                                              diffuse=0.0), cast_shadow=False, receive_shadow=False)
+        else:
+            grid = self._segments("/ground", seg, col, thickness=1.0)
         self._layer("grid", "Ground grid").nodes.append(grid)
 
         # Buildings, with a level of detail: those near a plan (within NEAR_DISTANCE of any plan's
@@ -295,10 +286,8 @@ class ViewerApp:
                         continue
                     v, f = geo.extrude_many([run.obstacles[i].footprint for i in sel],
                                             [run.obstacles[i].z_min for i in sel], [run.obstacles[i].z_max for i in sel])
-                    node = scene.add_mesh_simple(
-                        f"/buildings/{view.key.replace(' ', '_')}/{'violated' if is_hit else 'clear'}", v, f,
-                        color=BUILDING_HIT if is_hit else BUILDING, flat_shading=True, material=MATERIAL,
-                        side="front", cast_shadow=False, receive_shadow=False)
+                    node = self._flat_lit(f"/buildings/{view.key.replace(' ', '_')}/{'violated' if is_hit else 'clear'}",
+                                          v, f, BUILDING_HIT if is_hit else BUILDING)
                     node.on_click(self._on_building_click)
                     buildings.per_plan.setdefault(view.key, []).append(node)
             far = self._far_mesh()
@@ -372,9 +361,8 @@ class ViewerApp:
                     meshes.append(geo.extrude(fp, z0 - 0.02, z1 + max(0.05, 0.003 * (z1 - z0))))
                 if meshes:
                     v, f = geo.merge(meshes)
-                    buf.per_iteration.setdefault(it.m, []).append(scene.add_mesh_simple(
-                        f"/replan/{it.m}/buffers", v, f, color=BUFFER, opacity=0.3, flat_shading=True,
-                        material=MATERIAL, side="front", cast_shadow=False, receive_shadow=False))
+                    buf.per_iteration.setdefault(it.m, []).append(
+                        self._flat_lit(f"/replan/{it.m}/buffers", v, f, BUFFER, opacity=0.3))
                 if len(it.tree_edges):
                     pts = geo.lift(it.tree_edges, it.altitude).astype(np.float32)
                     tree.per_iteration.setdefault(it.m, []).append(self._segments(
@@ -436,8 +424,7 @@ class ViewerApp:
         v, f = geo.merge([(v1, f1), (v2, f2)])
         if not len(f):
             return None
-        node = self.scene.add_mesh_simple("/buildings/far", v, f, color=BUILDING, flat_shading=True,
-                                          material=MATERIAL, side="front", cast_shadow=False, receive_shadow=False)
+        node = self._flat_lit("/buildings/far", v, f, BUILDING)
         node.on_click(self._on_building_click)
         return node
 
@@ -467,6 +454,22 @@ class ViewerApp:
             node = self.scene.add_label(f"/labels/{o.name}", o.name, anchor="bottom-center",
                                         position=(float(c[0]), float(c[1]), o.z_max + 0.5), font_screen_scale=0.9)
             (key_layer if o.name in matter else other).nodes.append(node)
+
+    def _flat_lit(self, name: str, vertices, faces, color, opacity: float = 1.0):
+        """A flat-shaded mesh whose lighting (BAKED_LIGHT: one key light plus ambient) is evaluated
+        once per face here and drawn unlit (`viewer/glb.py`): the buildings and the tube fill most of
+        the frame, and in software WebGL an unlit pixel is several times cheaper than a lit one.
+        Its triangle count is kept in `self.triangles[name]` (a GLB node does not expose its faces)."""
+        if not BAKED_LIGHT:
+            node = self.scene.add_mesh_simple(name, vertices, faces, color=color, opacity=None if opacity >= 1 else opacity,
+                                              flat_shading=True, material=MATERIAL, side="front", cast_shadow=False,
+                                              receive_shadow=False)
+        else:
+            data = flat_lit_glb(vertices, faces, color, BAKE_LIGHT_DIRECTION, ambient=BAKE_AMBIENT,
+                                diffuse=BAKE_DIFFUSE, opacity=opacity)
+            node = self.scene.add_glb(name, data, cast_shadow=False, receive_shadow=False)
+        self.triangles[name] = int(len(faces))
+        return node
 
     def _segments(self, name, seg, color, thickness: float):
         """Screen-space line segments (N, 2, 3) [m], always with per-point colours: every line
@@ -503,45 +506,46 @@ class ViewerApp:
         return self._segments(name, seg, color, thickness)
 
     def _tube_nodes(self, name: str, tube: Tube, color) -> list:
-        """The tube: its clear stretches as swept envelopes (`geo.tube_envelope`, one translucent
-        surface each), its violating ellipsoids as one opaque batched mesh.
+        """The tube as swept envelopes (`geo.tube_envelope`): each clear stretch one translucent
+        surface, each violating stretch (the ellipsoids inside a building) one opaque vermillion
+        surface.
 
         Hundreds of overlapping translucent ellipsoids blend each pixel many times over: in
-        software WebGL that overdraw was the largest share of a playback frame. An envelope is
-        drawn front side only, so a pixel blends about once. The violating ellipsoids stay
-        ellipsoids (they are what the story points at); one colour per batched mesh, since
-        per-instance opacities make three.js render them at well under 1 fps in software WebGL.
-        Each clear stretch reaches one sample into the violating ones next to it (no gap); rings
-        strided to MAX_TUBE_RINGS per tube.
+        software WebGL that overdraw was the largest share of a playback frame. The violating
+        ellipsoids, drawn as opaque instances in path order, still shaded each pixel several times
+        (consecutive ellipsoids overlap by most of their size): in the browser test's page they
+        cost more than any other layer (12.6 -> 21.6 fps without them, medians of 3). An envelope is
+        drawn front side only, so a pixel is shaded about once. Per-instance opacities are out too
+        (three.js renders them at well under 1 fps in software WebGL). Each stretch reaches one
+        sample into its neighbours (no gap); rings strided to MAX_TUBE_RINGS per tube.
         """
         ok = np.all(np.isfinite(tube.center), axis=1) & np.all(np.isfinite(tube.semi_axes), axis=1) \
             & np.all(np.isfinite(tube.quat_wxyz), axis=1) & np.all(tube.semi_axes > 0, axis=1)
         nodes = []
         n = len(tube)
         stride = max(1, int(math.ceil(n / MAX_TUBE_RINGS)))
-        for a, b in geo.runs(ok & ~tube.violating):
-            a, b = max(0, a - 1), min(n, b + 1)
-            while a < b and not ok[a]:
-                a += 1
-            while b > a and not ok[b - 1]:
-                b -= 1
-            if b - a < 2:
-                continue
-            k = a + geo.stride_index(b - a, stride)
-            v, f = geo.tube_envelope(tube.center[k], np.maximum(tube.semi_axes[k], 1e-3), tube.quat_wxyz[k],
-                                     sides=TUBE_SIDES)
-            nodes.append(self.scene.add_mesh_simple(
-                f"{name}/clear_{len(nodes)}", v, f, color=color, opacity=0.25, flat_shading=True, material=MATERIAL,
-                side="front", cast_shadow=False, receive_shadow=False))
-        idx, scales, quats = _tube_instances(tube, min_scale=1e-3)
-        sel = tube.violating[idx]
-        if np.any(sel):
-            v, f = self._unit_sphere
-            nodes.append(self.scene.add_batched_meshes_simple(
-                f"{name}/violating", v, f, batched_wxyzs=quats[sel].astype(np.float32),
-                batched_positions=tube.center[idx][sel].astype(np.float32),
-                batched_scales=scales[sel].astype(np.float32), batched_colors=_linear_rgb(VIOLATING), opacity=1.0,
-                lod="off", material=MATERIAL, cast_shadow=False, receive_shadow=False))
+        for violating in (False, True):
+            for a, b in geo.runs(ok & (tube.violating if violating else ~tube.violating)):
+                if not violating:
+                    a, b = max(0, a - 1), min(n, b + 1)
+                while a < b and not ok[a]:
+                    a += 1
+                while b > a and not ok[b - 1]:
+                    b -= 1
+                if b - a < 1:
+                    continue
+                k = a + geo.stride_index(b - a, stride)
+                if violating and len(k) < 2:  # a single violating sample: its own ellipsoid, as a short envelope
+                    k = np.array([k[0], k[0]])
+                elif len(k) < 2:
+                    continue
+                v, f = geo.tube_envelope(tube.center[k], np.maximum(tube.semi_axes[k], 1e-3), tube.quat_wxyz[k],
+                                         sides=TUBE_SIDES)
+                if violating:
+                    nodes.append(self._flat_lit(f"{name}/violating_{sum('/violating_' in nd.name for nd in nodes)}",
+                                                v, f, VIOLATING))
+                else:
+                    nodes.append(self._flat_lit(f"{name}/clear_{len(nodes)}", v, f, color, opacity=TUBE_OPACITY))
         return nodes
 
     # ---------------------------------------------------------------- plans

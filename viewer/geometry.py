@@ -262,6 +262,21 @@ def grid_segments(center, size, cell: float, section_every: int, z: float, cell_
     return np.asarray(segs, np.float32).reshape(-1, 2, 3), np.asarray(cols, np.uint8).reshape(-1, 2, 3)
 
 
+def ground_quads(segments: np.ndarray, colors: np.ndarray, width: float):
+    """Horizontal line segments (N, 2, 3) [m] as flat quads `width` [m] wide lying in their own
+    plane (z up): vertices (4N, 3), faces (2N, 3) counter-clockwise seen from above, per-face
+    colours (2N, 3) (each segment's first point's colour)."""
+    seg = np.asarray(segments, float).reshape(-1, 2, 3)
+    d = seg[:, 1] - seg[:, 0]
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)
+    side = np.column_stack([-d[:, 1], d[:, 0], np.zeros(len(d))]) * (0.5 * float(width))
+    v = np.stack([seg[:, 0] - side, seg[:, 1] - side, seg[:, 1] + side, seg[:, 0] + side], axis=1).reshape(-1, 3)
+    b = 4 * np.arange(len(seg))[:, None]
+    f = np.concatenate([b + [0, 1, 2], b + [0, 2, 3]], axis=1).reshape(-1, 3)
+    col = np.repeat(np.asarray(colors, np.uint8).reshape(-1, 2, 3)[:, 0], 2, axis=0)
+    return v, f.astype(np.uint32), col
+
+
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     """Rotation matrices (N, 3, 3) of unit quaternions (N, 4) in (w, x, y, z) order."""
     q = np.asarray(q, float)
