@@ -268,11 +268,11 @@ def replan(w: RunWriter, prep, result) -> None:
                "buffers": it.buffers, "buffered_footprints": [np.asarray(f) for f in it.buffered_footprints],
                "path": it.path, "cost": it.cost, "tree_edges": it.tree_edges, "clearance": it.clearance,
                "inner_iterations": it.inner_iterations, "inner_reason": it.inner_reason, "seconds": it.seconds}
-        if it.check is not None:
-            tb = it.check.tube
+        if it.tube is not None and it.scan is not None:
+            tb = it.tube
             msg["tube"] = {"t": tb.t, "center": tb.center, "semi_axes": tb.semi_axes, "quat_wxyz": tb.quat_wxyz,
-                           "violating": _violating(tb, it.check.scan)}
-            msg["safe"] = bool(it.check.scan.safe)
+                           "violating": _violating(tb, it.scan)}
+            msg["safe"] = bool(it.scan.safe)
         w.write("/sutm/replan/iteration", 0.0, msg, "sutm.ReplanIteration")
         edges = np.asarray(it.tree_edges).reshape(-1, 2)
         tree_pts = np.column_stack([edges, np.full(len(edges), z)]) if len(edges) else np.zeros((0, 3))

@@ -161,6 +161,7 @@ def _run_stages(prep: PreparedRun, writer: RunWriter, options: RunOptions, out: 
         out.extra["replan"] = replan_summary(result)
         if result.final is not None:
             out.extra["scan_replanned"] = record.scan_payload(result.final.scan)
+        del result  # out.replan holds it; verify_stages may replace it by a later round's
     verify_stages(prep, ev, writer, options, out)
     if out.replan is not None:
         record.replan(writer, prep, out.replan)
@@ -245,7 +246,7 @@ def verify_stages(prep: PreparedRun, ev: PlanEvaluator, writer: RunWriter, optio
                              mc=out.mc), result
 
     t0 = time.perf_counter()
-    result = out.replan
+    result, out.replan = out.replan, None  # held as `result` / `best_result` below, put back at the end
     v, result = verify(result)
     scale = 1.0
     rounds = [_round_record(0, scale, result, v)]
@@ -261,6 +262,9 @@ def verify_stages(prep: PreparedRun, ev: PlanEvaluator, writer: RunWriter, optio
     else:
         for r in range(1, s.planner.verification_rounds + 1):
             scale = next_scale(scale, v)
+            # only the best round's plan and Monte Carlo are kept: a 10 km flight's nominal, LC and
+            # MC statistics are ~0.3 GB a round, and memory must not grow with the rounds
+            v = result = None
             t1 = time.perf_counter()
             result = _replan(prep, ev, out.tube, scale)
             out.stage_seconds[f"replan round {r}"] = time.perf_counter() - t1

@@ -44,6 +44,8 @@ from .trajectory import (DesiredTrajectory, build_acceleration_limited_trajector
 
 if TYPE_CHECKING:  # types only: replan reaches nominal/LC/tube/scan solely through the evaluator
     from .evaluate import FlightCheck
+    from .scan import ScanResult
+    from .tube import TubeResult
 
 
 @dataclass(frozen=True)
@@ -265,7 +267,14 @@ def tracking_error(check: "FlightCheck") -> float:
 
 @dataclass(frozen=True)
 class OuterIteration:
-    """What one outer iteration of Algorithm 3 produced (for the MCAP and the viewer)."""
+    """What one outer iteration of Algorithm 3 produced (for the MCAP and the viewer).
+
+    tube, scan: this iteration's plan's beta-tube and its scan against the planner's obstacles
+    (None when no path was found). check: the whole `FlightCheck` (with its nominal and LC) only
+    while it can still become the returned plan (the last iteration's, the shortest clear one so
+    far), None for the others: a 10 km flight's nominal and LC are ~0.1 GB per iteration, and
+    memory must follow the flight, not flight x iterations x verification rounds.
+    """
 
     m: int
     buffers: np.ndarray  # (N_planner,) buffers used by this iteration's inner loop [m]
@@ -278,6 +287,16 @@ class OuterIteration:
     check: "FlightCheck | None"
     clearance: np.ndarray  # (N_planner,) [m]
     seconds: float
+    tube: "TubeResult | None" = None
+    scan: "ScanResult | None" = None
+
+
+def _release_checks(iterations: list[OuterIteration], *keep: "FlightCheck | None") -> None:
+    """Drop the whole FlightCheck (nominal, LC) of every iteration whose check is none of `keep`
+    (in place; tube and scan stay)."""
+    for j, it in enumerate(iterations):
+        if it.check is not None and not any(it.check is k for k in keep):
+            iterations[j] = dataclasses.replace(it, check=None)
 
 
 @dataclass(frozen=True)
@@ -437,7 +456,8 @@ def _replan_in(p: ReplanProblem, cor: Corridor, evaluator: Evaluator, build: Cal
         d = np.where(np.isfinite(check.scan.clearance), check.scan.clearance, np.inf)
         iterations.append(OuterIteration(m, buffers.copy(), planner.buffered_polygons(), np.asarray(path),
                                          float(planner.cost), planner.tree_edges(), rep.iterations, rep.reason,
-                                         check, d, time.perf_counter() - t0))
+                                         check, d, time.perf_counter() - t0, check.tube, check.scan))
+        _release_checks(iterations, last_check, best_safe)
         step = cfg.buffer_margin - d
         step = np.where(step < 0.0, cfg.shrink_factor * step, step)
         # the flown path departs from the planned polyline by the fillets/blends and the tracking
@@ -503,6 +523,7 @@ def _replan_in(p: ReplanProblem, cor: Corridor, evaluator: Evaluator, build: Cal
     if last_check is not None and not last_check.scan.safe and best_safe is not None:
         chosen, chosen_m = best_safe, best_safe_m  # the last path touched an obstacle: fall back to the shortest clear one
         reason += "; returning the shortest clear plan of an earlier iteration"
+    _release_checks(iterations, chosen)
     if chosen is not None:
         # the chosen plan's tube re-scanned against every obstacle, whatever the planner saw
         final = evaluator.rescan(chosen, obstacles)

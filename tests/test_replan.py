@@ -188,6 +188,7 @@ class FakeScan:
 class FakeCheck:
     desired: object
     scan: FakeScan
+    tube: object = None
 
     @property
     def waypoints(self):
@@ -277,11 +278,14 @@ def test_fake_evaluator_falls_back_to_the_shortest_clear_plan():
     ev = FakeEvaluator(script=lambda call, d: np.full_like(d, 5.0) if call <= 2 else np.full_like(d, -0.5))
     res = fake_replan(ev, outer_iterations=5)
     assert len(res.iterations) == 5 and "shortest clear plan" in res.reason
-    lengths = {it.m: it.cost for it in res.iterations if it.check is not None and it.check.scan.safe}
+    lengths = {it.m: it.cost for it in res.iterations if it.scan is not None and it.scan.safe}
     assert set(lengths) == {1, 2}
     assert lengths[2] < lengths[1]
     assert res.chosen_iteration == 2 and res.safe
     np.testing.assert_array_equal(res.final.waypoints, res.iterations[1].check.waypoints)
+    # only the returned plan's iteration keeps its whole check (nominal, LC); every one its tube and scan
+    assert [it.check is not None for it in res.iterations] == [False, True, False, False, False]
+    assert all(it.scan is not None for it in res.iterations)
     assert res.length == pytest.approx(lengths[2], rel=1e-12)
 
 
@@ -442,7 +446,7 @@ def test_a_buffer_released_by_another_route_is_not_released_again_after_a_regrow
     assert len(its) <= 7
     north = [bool(np.max(it.path[:, 1]) > 10.0) for it in its]
     assert north[:4] == [False, True, False, True]  # the cycle starts as described (south first)
-    assert not any(it.check.scan.safe for it in its[:4])
+    assert not any(it.scan.safe for it in its[:4])
     floors = res.info["buffer_floors"]
     assert sorted(j for f in floors.values() for j in f) == [1, 2]  # T and S, each floored once
     cfg = ReplanSettings()
