@@ -689,6 +689,31 @@ def test_near_buildings_is_a_superset_of_the_exact_neighbourhood():
     assert all(near[i] for i, o in enumerate(run.obstacles) if o.name in named)
 
 
+def test_arc_samples_cover_the_polyline_within_half_a_step():
+    """Equal arc-length samples, both ends kept, spacing <= step; every point of the polyline
+    (brute force: 200 points per segment) within step / 2 of a sample; dense input (a flown
+    trajectory) thinned to ~one point a step; degenerate inputs (one point, repeated points)."""
+    from scipy.spatial import cKDTree
+
+    from sutm.viewer.story import arc_samples
+
+    rng = np.random.default_rng(3)
+    poly = np.cumsum(rng.normal(0.0, 20.0, (40, 2)), axis=0)
+    poly[5] = poly[4]  # a zero-length segment
+    step = 15.0
+    pts = arc_samples(poly, step)
+    np.testing.assert_allclose(pts[[0, -1]], poly[[0, -1]], atol=1e-9)
+    assert np.all(np.linalg.norm(np.diff(pts, axis=0), axis=1) <= step + 1e-9)
+    s = np.linspace(0.0, 1.0, 200)[:, None, None]
+    dense = (poly[:-1] + s * np.diff(poly, axis=0)[None]).reshape(-1, 2)
+    assert cKDTree(pts).query(dense)[0].max() <= step / 2 + 1e-9
+    t = np.linspace(0.0, 100.0, 10_001)  # 6 m/s, 100 samples a second: 600 m
+    fine = np.column_stack([6.0 * t, np.zeros_like(t)])
+    assert len(arc_samples(fine, step)) == 41
+    assert arc_samples(poly[:1], step).shape == (1, 2)
+    assert len(arc_samples(np.repeat(poly[:1], 3, axis=0), step)) == 1
+
+
 def test_large_city_level_of_detail(tmp_path):
     """10,000 buildings: the distant ones in one static node, the scene's node count independent
     of the city's size (name labels aside, at most MAX_LABELS), every building drawn, picking

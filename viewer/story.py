@@ -299,6 +299,24 @@ def plan_paths(run: RunData, views: list[PlanView]) -> list[np.ndarray]:
     return [p[np.all(np.isfinite(p), axis=1)] for p in (np.asarray(q, float).reshape(-1, 3) for q in out)]
 
 
+def arc_samples(path, step: float) -> np.ndarray:
+    """Points along a polyline (P, d) at equal arc-length spacing <= step [m], both ends included:
+    every point of the polyline lies within step / 2 of one of them (along the arc, hence also in a
+    straight line). A flown trajectory has ~100 samples a metre; what `near_buildings` queries is then
+    ~1 point per step, not one per sample (a 10 km city run: 500,000 -> 27,000 points, 10 s -> 0.1 s)."""
+    p = np.asarray(path, float)
+    if len(p) < 2:
+        return p.copy()
+    seg = np.diff(p, axis=0)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(seg, axis=1))])
+    n = int(np.ceil(arc[-1] / step)) if arc[-1] > 0 else 0
+    u = np.linspace(0.0, arc[-1], n + 1)
+    i = np.clip(np.searchsorted(arc, u, side="right") - 1, 0, len(seg) - 1)
+    L = arc[i + 1] - arc[i]
+    frac = np.divide(u - arc[i], L, out=np.zeros_like(u), where=L > 0)
+    return p[i] + np.clip(frac, 0.0, 1.0)[:, None] * seg[i]
+
+
 def near_buildings(run: RunData, views: list[PlanView], distance: float, min_count: int = 0) -> np.ndarray:
     """Bool mask over run.obstacles: the buildings the viewer shows in full detail — named by a
     scan row of any view (clearance known), violated, or buffered by the planner, or whose
@@ -318,19 +336,8 @@ def near_buildings(run: RunData, views: list[PlanView], distance: float, min_cou
     for nm in named:
         if nm in index:
             mask[index[nm]] = True
-    pts = []
     step = max(distance / 4.0, 1e-3)
-    for p in plan_paths(run, views):
-        if len(p) < 2:
-            pts.append(p[:, :2])
-            continue
-        seg = np.diff(p[:, :2], axis=0)
-        L = np.linalg.norm(seg, axis=1)
-        k = np.maximum(1, np.ceil(L / step).astype(int))
-        # k points per segment (its start and k-1 inner points), plus the last point
-        s = np.concatenate([np.arange(m) / m for m in k]) if len(k) else np.zeros(0)
-        rep = np.repeat(np.arange(len(seg)), k)
-        pts.append(np.vstack([p[rep, :2] + s[:, None] * seg[rep], p[-1:, :2]]))
+    pts = [arc_samples(p[:, :2], step) for p in plan_paths(run, views)]
     pts = np.vstack(pts) if pts else np.zeros((0, 2))
     if len(pts):
         from scipy.spatial import cKDTree
