@@ -72,7 +72,6 @@ format-version metadata record.
 from __future__ import annotations
 
 import fnmatch
-import json
 import math
 import sys
 from dataclasses import dataclass
@@ -80,7 +79,7 @@ from pathlib import Path
 
 from . import runfile
 from .diff_values import Difference, Tolerance, TopicDiff, _compare, _Sink  # noqa: F401 - Difference: the API's
-from .runfile import PROFILE, RunFileError, one_line  # noqa: F401 - PROFILE re-exported
+from .runfile import PROFILE, RunFileError, decode_json, one_line  # noqa: F401 - PROFILE re-exported
 
 EXIT_EQUAL, EXIT_DIFFERENT, EXIT_UNREADABLE = 0, 1, 2
 
@@ -140,7 +139,7 @@ _one_line = one_line
 
 def _decode(run: RunFile, topic: str, i: int, data: bytes):
     try:
-        return json.loads(data)
+        return decode_json(data)
     except (ValueError, UnicodeDecodeError) as exc:
         raise DiffError(f"{run.path}: message {i} on {topic} is not valid JSON ({_one_line(exc)})") from None
 

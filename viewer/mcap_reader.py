@@ -12,12 +12,10 @@ size cap (`runfile.read_run` does every check; the viewer never imports `sutm.st
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import msgspec
 import numpy as np
 
 from sutm.pipeline import runfile  # the run-file contract; imports neither stages nor the pipeline
@@ -156,19 +154,6 @@ class RunData:
         return allp.min(axis=0), allp.max(axis=0)
 
 
-_DECODER = msgspec.json.Decoder()
-
-
-def decode_json(data: bytes):
-    """One message's JSON: msgspec's decoder (1.4x the standard library's on a 100,000-building
-    run's 190 MB), the standard library's for what strict JSON does not allow (NaN, Infinity:
-    written by older recorders); the same Python values either way."""
-    try:
-        return _DECODER.decode(data)
-    except msgspec.DecodeError:
-        return json.loads(data)
-
-
 def read_messages(path: Path) -> tuple[dict[str, list[dict]], str]:
     """All sutm data messages by topic (decoded JSON, in log-time order) and the format version,
     read and verified through the run-file contract (`sutm.pipeline.runfile.read_run`)."""
@@ -181,7 +166,7 @@ def read_messages(path: Path) -> tuple[dict[str, list[dict]], str]:
         for topic in DATA_TOPICS:
             msgs = contents.topics.get(topic)
             if msgs:
-                by_topic[topic] = [decode_json(data) for _t, data in sorted(msgs, key=lambda m: m[0])]
+                by_topic[topic] = [runfile.decode_json(data) for _t, data in sorted(msgs, key=lambda m: m[0])]
     except (ValueError, UnicodeDecodeError) as exc:
         raise RunFileError(f"{_one_line(path)}: corrupt sutm run (a message is not valid JSON: "
                            f"{_one_line(exc)})") from None
