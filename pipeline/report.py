@@ -178,7 +178,8 @@ def report_lines(summary: dict) -> list[list[str]]:
     rows += detail
     rp = summary.get("replan")
     if rp:
-        rows.append(["replan", f"{rp['outer_iterations']} outer iterations in {duration(rp.get('seconds'))}: "
+        n_it = rp['outer_iterations']
+        rows.append(["replan", f"{n_it} outer iteration{'' if n_it == 1 else 's'} in {duration(rp.get('seconds'))}: "
                      f"{one_line(rp.get('reason', ''), 200)}"])
         if _replanned(summary):
             if _finite(rp.get("length_m")):
