@@ -261,6 +261,24 @@ def lc_risk(t: np.ndarray, center: np.ndarray, cov: np.ndarray, halfspaces, wind
 FLUX_FLOOR = 1e-200  # [1/s] crossing densities below this are dropped (their integral is < 1e-190)
 
 
+def position_rate_jacobian(model, x: np.ndarray, ref: np.ndarray, params: np.ndarray) -> np.ndarray:
+    """(M, 3, n) position rows of the state Jacobian, d(r')/dX, at states x (M, n) with references
+    ref (M, n_ref): what `velocity_moments` takes as J. With a velocity state (`model.velocity_index`,
+    the inertial velocity: r' is that state) the rows are its selector, which is what the analytic
+    Jacobian gives there entry for entry, without M compiled calls (0.3 s a verification of a 10 km
+    flight); else the model's analytic Jacobian at each state."""
+    x = np.asarray(x, float)
+    M = len(x)
+    if model.velocity_index is not None:
+        J = np.zeros((M, 3, model.n_state))
+        J[:, [0, 1, 2], list(model.velocity_index)] = 1.0
+        return J
+    rows = list(model.position_index)
+    if M == 0:
+        return np.zeros((0, 3, model.n_state))
+    return np.array([model.jacobians(x[i], ref[i], params)[0][rows] for i in range(M)])
+
+
 def velocity_moments(P: np.ndarray, J: np.ndarray, position_index=(0, 1, 2)) -> tuple[np.ndarray, np.ndarray]:
     """(cov_pv (M,3,3) = Cov(dr, dr'), cov_vv (M,3,3) = Cov(dr')) for dr' = J dx: P (M,n,n) the LC
     covariance, J (M,3,n) the position rows of the state Jacobian A (for the quadrotor the selector of

@@ -43,7 +43,8 @@ from .lc import LCResult
 from .mc import MCResult, MCvsLC, compare_with_lc, run_monte_carlo
 from .models import VehicleModel
 from .nominal import NominalResult
-from .risk import EntryBound, obstacle_halfspaces, rice_entry_bound, runs_needed, velocity_moments
+from .risk import (EntryBound, obstacle_halfspaces, position_rate_jacobian, rice_entry_bound, runs_needed,
+                   velocity_moments)
 from .scan import ScanResult
 from .trajectory import DesiredTrajectory
 from .tube import TubeResult
@@ -102,7 +103,7 @@ def rice_figure(model: VehicleModel, params: np.ndarray, nominal: NominalResult,
             return None
     idx = np.asarray(tube.index, int)
     pos_rows = list(model.position_index)
-    J = np.array([model.jacobians(nominal.x[i], nominal.ref[i], params)[0][pos_rows] for i in idx])
+    J = position_rate_jacobian(model, nominal.x[idx], nominal.ref[idx], params)
     pos = nominal.x[:, pos_rows]
     vel = np.gradient(pos, nominal.t, axis=0)[idx] if len(nominal.t) > 1 else np.zeros((len(idx), 3))
     cpv, cvv = velocity_moments(lc.P[idx], J, model.position_index)

@@ -63,6 +63,33 @@ def test_metadata_is_consistent(model):
 
 
 @pytest.mark.parametrize("model", ALL, ids=IDS)
+def test_position_rate_rows_are_the_analytic_jacobians_and_for_a_velocity_state_its_selector(model):
+    """risk.position_rate_jacobian (the Rice bounds' J) equals the position rows of the analytic
+    df/dX entry for entry at random states; a model declaring velocity_index has r' = that state,
+    so those rows are its selector (the shortcut), and f's position rows are the velocity."""
+    from sutm.stages.risk import position_rate_jacobian
+
+    rng = np.random.default_rng(5)
+    xs, refs = [], []
+    for _ in range(6):
+        x, ref, p = model.example(rng)
+        xs.append(x)
+        refs.append(ref)
+    J = position_rate_jacobian(model, np.array(xs), np.array(refs), p)
+    rows = list(model.position_index)
+    for x, ref, Jk in zip(xs, refs, J):
+        A, _ = model.jacobians(x, ref, p)
+        assert np.array_equal(Jk, A[rows])
+        if model.velocity_index is not None:
+            sel = np.zeros((3, model.n_state))
+            sel[[0, 1, 2], list(model.velocity_index)] = 1.0
+            assert np.array_equal(A[rows], sel)
+            f = model.f(x, ref, rng.normal(0, 1, model.n_noise), p)
+            assert np.array_equal(f[rows], x[list(model.velocity_index)])
+    assert position_rate_jacobian(model, np.zeros((0, model.n_state)), np.zeros((0, N_REF)), p).shape == (0, 3, model.n_state)
+
+
+@pytest.mark.parametrize("model", ALL, ids=IDS)
 def test_dispatch_reaches_the_models_own_f(model):
     """model_eval's branch for this id calls this model's module (the one registry line)."""
     module = sys.modules[model.initial_state.__module__]

@@ -105,7 +105,7 @@ def scan_near(ev, tube, ctx, lb: np.ndarray | None = None):
 
 def _moments(model, params, t_out, x_out, ref_out, P_full, idx):
     """(vel_mean, cov_pv, cov_vv) at the tube instants idx, as worker.entry_bound forms them."""
-    from sutm.stages.risk import velocity_moments
+    from sutm.stages.risk import position_rate_jacobian, velocity_moments
 
     P = P_full[idx]
     if model.velocity_index is not None:
@@ -115,7 +115,7 @@ def _moments(model, params, t_out, x_out, ref_out, P_full, idx):
         vel = x_out[idx][:, vi]
         return vel, P[:, pi[:, None], vi[None, :]], P[:, vi[:, None], vi[None, :]]
     else:
-        J = np.array([model.jacobians(x_out[i], ref_out[i], params)[0][list(model.position_index)] for i in idx])
+        J = position_rate_jacobian(model, x_out[idx], ref_out[idx], params)
         vel = np.gradient(x_out[:, list(model.position_index)], t_out, axis=0)[idx]
     cpv, cvv = velocity_moments(P, J, model.position_index)
     return vel, cpv, cvv

@@ -136,17 +136,15 @@ def entry_bound(ev, check, halfspaces, names):
     """The Rice-formula whole-flight entry bound (stages/risk.py) of one evaluated flight: LC's
     position-velocity moments at the checked tube instants (the velocity states when the model has
     them, else the position rows of the model Jacobian)."""
-    from sutm.stages.risk import rice_entry_bound, velocity_moments
+    from sutm.stages.risk import position_rate_jacobian, rice_entry_bound, velocity_moments
 
     model, nom, lc, tube = ev.model, check.nominal, check.lc, check.tube
     idx = np.asarray(tube.index)
     P = lc.P[idx]
+    J = position_rate_jacobian(model, nom.x[idx], nom.ref[idx], ev.params)
     if model.velocity_index is not None:
-        J = np.zeros((len(idx), 3, model.n_state))
-        J[:, [0, 1, 2], list(model.velocity_index)] = 1.0
         vel = nom.x[idx][:, list(model.velocity_index)]
     else:
-        J = np.array([model.jacobians(nom.x[i], nom.ref[i], ev.params)[0][list(model.position_index)] for i in idx])
         vel = np.gradient(nom.x[:, list(model.position_index)], nom.t, axis=0)[idx]
     cpv, cvv = velocity_moments(P, J, model.position_index)
     return rice_entry_bound(tube.t, tube.center, tube.cov, vel, cpv, cvv, halfspaces, names)
