@@ -1,7 +1,7 @@
 """The work budget of a run: its size from the scenario alone, checked before anything runs.
 
-`estimate(s)` counts fine steps x states (nominal), LC steps, Monte Carlo run-steps, obstacle x
-checked-time pairs (scan) and the MCAP size; `check(s, label)` rejects what exceeds a cap with one
+`estimate(s)` counts fine steps x states (nominal), LC steps, Monte Carlo run-steps, checked-time x
+near-obstacle pairs (scan: the obstacles near the declared plan, `near_obstacles`) and the MCAP size; `check(s, label)` rejects what exceeds a cap with one
 line naming the fields to change (ScenarioError, exit 2; `sutm validate` and `sutm run` both call it).
 
 Calibration (measured on this 2-core machine, README "Performance"): Monte Carlo 34 ns per
@@ -15,13 +15,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from .runfile import MAX_RUN_BYTES
 
 MAX_FINE_STEPS = 2_000_000          # nominal/MC steps (duration / time.dt): 5.5 h at dt = 0.01 s
 MAX_STATE_VALUES = 30_000_000       # fine steps x states: the nominal's arrays stay < 250 MB each
 MAX_LC_STEPS = 200_000              # duration / time.lc_dt
 MAX_MC_RUN_STEPS = 50_000_000_000   # runs x fine steps: ~15 min of Monte Carlo on two cores
-MAX_SCAN_PAIRS = 200_000_000        # obstacles x checked times
+MAX_SCAN_PAIRS = 200_000_000        # checked times x obstacles near the flight (see near_obstacles)
 MAX_MCAP_BYTES = MAX_RUN_BYTES // 2  # estimated file size: readers refuse files above MAX_RUN_BYTES
 NOTE_SECONDS = 30.0                 # above this estimate (or NOTE_BYTES of output) a run says so
 NOTE_BYTES = 100_000_000
@@ -82,7 +84,52 @@ def estimate(s) -> Work:
     check = s.scan.check_interval or s.time.lc_dt
     checked = int(duration / check) + 1
     return Work(duration=duration, fine_steps=fine, states=MODELS[s.vehicle.type].n_state, lc_steps=lc,
-                mc_runs=int(s.monte_carlo.runs), scan_pairs=checked * len(s.obstacles), obstacles=len(s.obstacles))
+                mc_runs=int(s.monte_carlo.runs), scan_pairs=checked * near_obstacles(s), obstacles=len(s.obstacles))
+
+
+def near_width(s) -> float:
+    """[m] how far from the declared plan (horizontally) an obstacle can get per-time work: the
+    scan's near distance (per-obstacle results, the Rice bound's times x obstacles table), plus
+    the planning corridor's half-width when replanning is on (a repaired plan stays inside it)."""
+    from sutm.stages.replan import ReplanSettings
+    from sutm.stages.scan import NEAR
+
+    return float(NEAR) + (float(ReplanSettings().corridor) if s.planner.enabled else 0.0)
+
+
+def near_obstacles(s) -> int:
+    """How many obstacles come within `near_width(s)` of the declared plan's horizontal polyline
+    (their footprint's axis-aligned box, a rotated box's bounding circle's): the obstacles that can
+    cost anything per checked time. The scan, the Monte Carlo's containment test and the planner
+    reach the others only through the spatial index (`stages/spatial.py`), so a city's far
+    buildings cost nothing per time and the work budget does not count them."""
+    from sutm.stages.spatial import GridIndex
+
+    from .scenario.build import waypoints_3d
+    from .scenario.table import ObstacleTable
+
+    tab = ObstacleTable.from_models(s.obstacles)
+    n = len(tab)
+    if n == 0:
+        return 0
+    if np.any(tab.has_box == tab.has_poly):
+        return n  # a footprint neither or both ways (validation rejects it): count every obstacle
+    lo, hi = np.empty((n, 3)), np.empty((n, 3))
+    box = np.flatnonzero(tab.has_box)
+    r = 0.5 * np.hypot(tab.size[box, 0], tab.size[box, 1])
+    lo[box, :2], hi[box, :2] = tab.center[box] - r[:, None], tab.center[box] + r[:, None]
+    poly = np.flatnonzero(tab.has_poly)
+    if len(poly):
+        if np.any(tab.vcount[poly] < 3):
+            return n
+        # each polygon's vertices are one run of `vertices` (file order), boxes add none
+        lo[poly, :2] = np.minimum.reduceat(tab.vertices, tab.vstart[poly], axis=0)
+        hi[poly, :2] = np.maximum.reduceat(tab.vertices, tab.vstart[poly], axis=0)
+    lo[:, 2], hi[:, 2] = tab.base, tab.top
+    if not np.all(np.isfinite(lo) & np.isfinite(hi)):
+        return n  # (validated scenarios have none; count every obstacle rather than guess)
+    xy = waypoints_3d(s)[:, :2]
+    return int(len(GridIndex.build(lo, hi).corridor(xy, near_width(s))))
 
 
 def check(s, label: str) -> Work:
@@ -105,9 +152,10 @@ def check(s, label: str) -> Work:
                             f"run-steps (got {w.mc_runs:,} runs x {w.fine_steps:,} steps, ~{_dur(w.seconds())}); "
                             f"lower monte_carlo.runs (or --mc-runs) or raise time.dt")
     if w.scan_pairs > MAX_SCAN_PAIRS:
-        raise ScenarioError(label, "scan.check_interval", f"expected at most {MAX_SCAN_PAIRS:,} obstacle x "
-                            f"checked-time pairs (got {w.scan_pairs:,}); raise scan.check_interval or "
-                            f"remove obstacles")
+        raise ScenarioError(label, "scan.check_interval", f"expected at most {MAX_SCAN_PAIRS:,} checked-time x "
+                            f"near-obstacle pairs (got {w.scan_pairs:,}: obstacles within "
+                            f"{near_width(s):g} m of the declared plan); raise scan.check_interval, "
+                            f"shorten the plan or remove obstacles")
     if w.mcap_bytes() > MAX_MCAP_BYTES:
         raise ScenarioError(label, "time.lc_dt", f"expected a run file of at most {MAX_MCAP_BYTES / 1e6:.0f} MB "
                             f"(estimated {w.mcap_bytes() / 1e6:.0f} MB); raise time.lc_dt or shorten the plan")

@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -124,6 +125,41 @@ def test_budget_caps_and_the_estimate(tmp_path):
     s3, _ = load_scenario(_variant(tmp_path, "n", plan__speed=0.5), {"monte_carlo.runs": 50_000})
     w3 = budget.check(s3, "x")
     assert w3.worth_a_note() and "estimated" in w3.describe()
+
+
+def test_the_scan_budget_counts_the_obstacles_near_the_plan_not_the_city(tmp_path, monkeypatch):
+    """near_obstacles: a superset of the footprints within near_width of the declared plan (shapely's
+    exact polygon-to-polyline distance), a small part of a grid city; the cap's message names the
+    field and the width; without replanning the width is the scan's near distance alone."""
+    import shapely
+
+    from bench.citygen import write_city
+
+    path = write_city(tmp_path / "grid.yaml", 40, 40, flight_length=1500.0, runs=100, replan=True)
+    s, _ = load_scenario(path)
+    width = budget.near_width(s)
+    assert width == pytest.approx(400.0)
+    n = budget.near_obstacles(s)
+    line = shapely.LineString(np.asarray(s.plan.waypoints, float)[:, :2])
+    fps = [np.asarray(o.polygon, float) if o.polygon is not None else None for o in s.obstacles]
+    exact = np.array([shapely.Polygon(fp).distance(line) if fp is not None
+                      else shapely.Polygon(_box_corners(o.box)).distance(line) for fp, o in zip(fps, s.obstacles)])
+    assert int(np.sum(exact <= width)) <= n <= int(np.sum(exact <= width + 30.0))  # a superset, not much more
+    assert n < 0.5 * len(s.obstacles)
+    w = budget.check(s, "grid")
+    assert w.scan_pairs == n * (int(w.duration / (s.scan.check_interval or s.time.lc_dt)) + 1)
+    s_noreplan = s.model_copy(update={"planner": s.planner.model_copy(update={"enabled": False})})
+    assert budget.near_width(s_noreplan) == pytest.approx(150.0) and budget.near_obstacles(s_noreplan) < n
+    monkeypatch.setattr(budget, "MAX_SCAN_PAIRS", w.scan_pairs - 1)
+    with pytest.raises(ScenarioError, match=r"scan.check_interval: expected at most .* near-obstacle pairs .* within 400 m"):
+        budget.check(s, "grid")
+
+
+def _box_corners(box):
+    cx, cy = box.center
+    hx, hy = 0.5 * box.size[0], 0.5 * box.size[1]
+    c, sn = np.cos(box.yaw), np.sin(box.yaw)
+    return [(cx + c * x - sn * y, cy + sn * x + c * y) for x, y in ((-hx, -hy), (hx, -hy), (hx, hy), (-hx, hy))]
 
 
 def test_a_large_run_prints_its_estimate_before_starting(capsys, tmp_path):

@@ -88,6 +88,29 @@ def test_bundled_city_takes_the_fast_path_and_matches(tmp_path):
     check_same(SCENARIOS / "city.yaml")
 
 
+@pytest.mark.parametrize("overrides", [{"monte_carlo.runs": 200, "seed": 3}, {"monte_carlo.runs": -5},
+                                       {"seed": "x"}, {"monte_carlo.runs": 10, "obstacles": []}])
+def test_command_line_overrides_keep_the_fast_path_and_match_the_general_reader(tmp_path, overrides):
+    """`sutm run CITY --mc-runs N` (overrides) reads a large city on the fast path (columns) with the
+    same scenario, or the same one-line error, as the general reader given the same overrides."""
+    p = tmp_path / "c.yaml"
+    p.write_text(city_yaml(12, 12, runs=10))
+
+    def general_with(path):
+        text = sc.read_text(path)
+        return sc.parse_scenario(sc._apply_overrides(decode(text, str(path)), overrides), str(path)), text
+
+    fa, fb = outcome(lambda q: load_scenario(q, dict(overrides)), p), outcome(general_with, p)
+    assert fa[0] == fb[0], (fa, fb)
+    if fa[0] == "error":
+        assert fa[1] == fb[1]
+        return
+    same_scenario(fa[1], fb[1])
+    if "obstacles" not in overrides:
+        assert isinstance(fa[1].obstacles, ObstacleTable)
+        assert fa[1].monte_carlo.runs == overrides["monte_carlo.runs"] and fa[1].seed == overrides["seed"]
+
+
 def test_consistency_errors_are_reported_by_the_fast_path(tmp_path):
     """top <= base, a duplicate name, a non-convex polygon and a start inside a building are
     cross-checks: the fast path words them exactly like the general one."""

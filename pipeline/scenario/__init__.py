@@ -71,10 +71,27 @@ def parse_scenario(data: dict, label: str = "<scenario>") -> ScenarioFile:
     return _one_altitude_form(scn)
 
 
-def _parse_fast(text: str, label: str) -> ScenarioFile | None:
+def _apply_overrides(data, overrides: dict | None):
+    """Set each dotted field ({"monte_carlo.runs": 100}) in the decoded mapping (in place)."""
+    for dotted, value in (overrides or {}).items():
+        node = data if isinstance(data, dict) else {}
+        *parents, leaf = dotted.split(".")
+        for key in parents:
+            if not isinstance(node.get(key), dict):
+                node[key] = {}
+            node = node[key]
+        node[leaf] = value
+    return data
+
+
+def _parse_fast(text: str, label: str, overrides: dict | None = None) -> ScenarioFile | None:
     """The scenario through `fast.split` (the obstacle block as columns), or None when the fast
     path declines (then the general reader decides). Exact: the obstacles it accepts pass every
-    per-field rule, so the schema's first error, if any, is the rest's first error."""
+    per-field rule, so the schema's first error, if any, is the rest's first error. `overrides`
+    (fields outside the obstacle list) are set in the rest before validation, as the general
+    reader sets them."""
+    if any(d.split(".")[0] in ("obstacles", "origin", "buildings") for d in (overrides or {})):
+        return None
     got = fast.split(text)
     if got is None:
         return None
@@ -85,10 +102,11 @@ def _parse_fast(text: str, label: str) -> ScenarioFile | None:
         check_tree(data, label)
     except Exception:  # noqa: BLE001 - any problem in the rest: the general reader words it
         return None
-    if data.get("obstacles") != placeholder or total + nodes > MAX_NODES:
+    if not isinstance(data, dict) or data.get("obstacles") != placeholder or total + nodes > MAX_NODES:
         return None
     if "origin" in data or "buildings" in data:  # geodetic / GeoJSON: the general reader expands them
         return None
+    data = _apply_overrides(data, overrides)
     scn = _validate({**data, "obstacles": []}, label).model_copy(update={"obstacles": table})
     check_consistency(scn, label)
     return _one_altitude_form(scn)
@@ -101,22 +119,12 @@ def load_scenario(path: str | Path, overrides: dict | None = None) -> tuple[Scen
     `ObstacleTable` (`scenario.obstacles` is then that read-only sequence of `Obstacle`); any
     other file goes through the general reader. Both give the same scenario and the same errors.
     `overrides` ({"seed": 5, "monte_carlo.runs": 100}: dotted field -> value, the CLI's options) are
-    set in the decoded mapping before validation, so they obey exactly the file's rules (such a
-    run takes the general reader)."""
+    set in the decoded mapping before validation, so they obey exactly the file's rules (on either
+    path: `sutm run CITY --mc-runs 200` of a 100,000-building city reads it as fast as without)."""
     p = Path(path)
     label = str(p)
     text = read_text(p)
-    if not overrides:
-        scn = _parse_fast(text, label)
-        if scn is not None:
-            return scn, text
-    data = decode(text, label)
-    for dotted, value in (overrides or {}).items():
-        node = data if isinstance(data, dict) else {}
-        *parents, leaf = dotted.split(".")
-        for key in parents:
-            if not isinstance(node.get(key), dict):
-                node[key] = {}
-            node = node[key]
-        node[leaf] = value
-    return parse_scenario(data, label), text
+    scn = _parse_fast(text, label, overrides)
+    if scn is not None:
+        return scn, text
+    return parse_scenario(_apply_overrides(decode(text, label), overrides), label), text
