@@ -140,7 +140,7 @@ def validate(scenario: Path = typer.Argument(..., metavar="SCENARIO", help="scen
     def go():
         s, _, work = _load(scenario)
         typer.echo(f"{one_line(scenario, 300)}: OK ({s.vehicle.type}, {len(s.plan.waypoints)} waypoints, "
-                   f"{len(s.obstacles)} obstacles; {work.describe()})")
+                   f"{len(s.obstacles):,} obstacles; {work.describe()})")
 
     _guard(go)
 
