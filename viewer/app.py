@@ -215,12 +215,12 @@ class ViewerApp:
     def _frame_camera(self) -> None:
         """Frame the story — the critical building and the violating part of the declared tube —
         when there is one; else everything."""
-        box = story_box(self.run, self.views[0])
-        lo, hi = box if box is not None else (self.lo, self.hi)
-        direction = (-0.3, -0.8, 1.5) if self.run.obstacles else (-0.8, -1.0, 0.45)
-        if box is not None:
-            direction = (-0.3, -0.7, 1.8)  # steep: streets between tall buildings stay in view
-        pos, look = geo.camera_pose(lo, hi, CAMERA_FOV, direction=direction)
+        story = story_camera(self.run, self.views)
+        if story is not None:
+            pos, look = story
+        else:
+            direction = (-0.3, -0.8, 1.5) if self.run.obstacles else (-0.8, -1.0, 0.45)
+            pos, look = geo.camera_pose(self.lo, self.hi, CAMERA_FOV, direction=direction)
         self.camera_position, self.camera_look_at = pos, look
         server = self.target._viser_server if self.is_client else self.target
         cams = [server.initial_camera] + ([self.target.camera] if self.is_client else [])
@@ -972,6 +972,15 @@ def _duration(seconds) -> str:
     return f"{int(s // 60)} min {s % 60:.0f} s"
 
 
+def story_camera(run: RunData, views: list[PlanView]):
+    """(position, look_at) [m] framing the story of the first view (the critical building and the
+    violating part of its tube), or None when it has none."""
+    box = story_box(run, views[0]) if views else None
+    if box is None:
+        return None
+    return geo.camera_pose(box[0], box[1], CAMERA_FOV, direction=(-0.3, -0.7, 1.8))  # steep: streets stay in view
+
+
 class ViewerService:
     """A viser server that gives every browser tab its own ViewerApp of one run.
 
@@ -984,6 +993,15 @@ class ViewerService:
         self.run = run
         self.views: dict[int, ViewerApp] = {}
         self._lock = threading.Lock()
+        # a new tab opens on the story at once (its ViewerApp sets the same pose once built; a large
+        # city's app takes seconds, during which the page would show viser's default view)
+        story = story_camera(run, plan_views(run))
+        if story is not None:
+            cam = server.initial_camera
+            cam.fov = CAMERA_FOV
+            cam.look_at = tuple(map(float, story[1]))
+            cam.position = tuple(map(float, story[0]))
+            cam.up = (0.0, 0.0, 1.0)
         server.on_client_connect(self._connect)
         server.on_client_disconnect(self._disconnect)
 
