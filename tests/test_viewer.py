@@ -325,6 +325,29 @@ def server():
     s.stop()
 
 
+def test_the_service_points_the_initial_camera_at_the_story_before_any_tab(replan_run, server):
+    """ViewerService sets viser's initial camera (what a new tab renders before its own view is
+    built) to the story's pose: the critical building in view, the same pose the tab's app sets."""
+    from sutm.viewer.app import ViewerService, story_camera
+    from sutm.viewer.story import plan_views
+
+    run = load_run(replan_run[0])
+    views = plan_views(run)
+    crit = views[0].critical
+    assert crit is not None
+    svc = ViewerService(server, run)
+    try:
+        cam = np.array(server.initial_camera.position)
+        look = np.array(server.initial_camera.look_at)
+        pos, want = story_camera(run, views)
+        assert np.allclose(cam, pos) and np.allclose(look, want)
+        o = next(o for o in run.obstacles if o.name == crit["name"])
+        corners = np.column_stack([o.footprint, np.full(len(o.footprint), min(o.z_max, 50.0))])
+        assert _in_view(corners, cam, look, server.initial_camera.fov, 1.3)
+    finally:
+        svc.close()
+
+
 def test_scene_of_real_replanned_run(replan_run, server):
     from sutm.viewer.app import VIOLATING, ViewerApp
 
