@@ -122,6 +122,7 @@ def test_consistency_errors_are_reported_by_the_fast_path(tmp_path):
         "dent": "  - {name: b05, polygon: [[300.0, 0.0], [310.0, 0.0], [302.0, 2.0], [300.0, 10.0]], top: 5.0}",
         "bow": "  - {name: b05, polygon: [[0.0, 0.0], [10.0, 10.0], [10.0, 0.0], [0.0, 10.0]], top: 5.0}",
         "start": "  - {name: b05, box: {center: [-180.0, 0.0], size: [4.0, 4.0]}, top: 50.0}",
+        "thin": "  - {name: b05, box: {center: [150.0, 150.0], size: [0.0000001, 4.0]}, top: 50.0}",
     }
     for label, line in cases.items():
         text = "\n".join(lines[:k] + [line] + lines[k + 1:]) + "\n"
@@ -130,6 +131,8 @@ def test_consistency_errors_are_reported_by_the_fast_path(tmp_path):
         assert fast.split(text) is not None, label
         kind, msg = check_same(p)
         assert kind == "error", label
+        if label == "thin":
+            assert "box.size: expected each side at least 0.001 m" in msg
 
 
 ODD_NUMBERS = ["1e5", "1.0e5", "1.0e+5", "01", "-0", "+1.0", "1_0.0", ".5", "1.", "0x10", "1:30", ".inf",

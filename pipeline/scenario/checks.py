@@ -32,6 +32,8 @@ from .schema import ScenarioFile
 from .table import ObstacleTable, clearly_convex, polygon_groups
 from .vehicles import VEHICLES
 
+MIN_BOX_SIDE = 1e-3  # [m] a box footprint's sides: below this a face normal's length underflows (1e-320 m gave NaN normals)
+
 # start/goal closer than this to a building face count as touching it [m]; also the slack kept
 # between an accepted initial buffer and the start/goal (above the planner's own 1e-6 m + eps in
 # `InformedRRTStar.max_buffers`, so an accepted buffer is never clamped for these buildings)
@@ -129,6 +131,9 @@ def _check_one_obstacle(tab: ObstacleTable, i: int, first: dict, fail) -> None:
     base, top = float(tab.base[i]), float(tab.top[i])
     if not top > base:
         fail(f"{where}.top", f"expected top > base ({base:g} m) (got {top:g} m)")
+    if tab.has_box[i] and not np.all(tab.size[i] >= MIN_BOX_SIDE):
+        fail(f"{where}.box.size", f"expected each side at least {MIN_BOX_SIDE:g} m (got "
+             f"[{float(tab.size[i, 0]):g}, {float(tab.size[i, 1]):g}])")
     name = tab.names[i]
     if first[name] != i:
         fail(f"{where}.name", f"expected a unique name ({name!r} is also obstacles[{first[name]}])")
@@ -155,6 +160,7 @@ def check_obstacles(tab: ObstacleTable, fail) -> None:
         first.setdefault(name, i)
     n = len(tab)
     suspect = (tab.has_box == tab.has_poly) | ~(tab.top > tab.base)
+    suspect |= tab.has_box & ~np.all(tab.size >= MIN_BOX_SIDE, axis=1)
     suspect |= np.fromiter((first[nm] != i for i, nm in enumerate(tab.names)), dtype=bool, count=n)
     polys = np.flatnonzero(tab.has_poly & ~suspect)
     for _, idx, V in polygon_groups(tab, polys):
