@@ -15,8 +15,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
-
 from .runfile import MAX_RUN_BYTES
 
 MAX_FINE_STEPS = 2_000_000          # nominal/MC steps (duration / time.dt): 5.5 h at dt = 0.01 s
@@ -90,7 +88,8 @@ def estimate(s) -> Work:
 def near_width(s) -> float:
     """[m] how far from the declared plan (horizontally) an obstacle can get per-time work: the
     scan's near distance (per-obstacle results, the Rice bound's times x obstacles table), plus
-    the planning corridor's half-width when replanning is on (a repaired plan stays inside it)."""
+    the planning corridor's starting half-width when replanning is on (where a repaired plan stays
+    unless no path is found inside it)."""
     from sutm.stages.replan import ReplanSettings
     from sutm.stages.scan import NEAR
 
@@ -99,37 +98,19 @@ def near_width(s) -> float:
 
 def near_obstacles(s) -> int:
     """How many obstacles come within `near_width(s)` of the declared plan's horizontal polyline
-    (their footprint's axis-aligned box, a rotated box's bounding circle's): the obstacles that can
-    cost anything per checked time. The scan, the Monte Carlo's containment test and the planner
-    reach the others only through the spatial index (`stages/spatial.py`), so a city's far
-    buildings cost nothing per time and the work budget does not count them."""
-    from sutm.stages.spatial import GridIndex
+    (their footprint's axis-aligned box): the obstacles that can cost anything per checked time. The
+    scan, the Monte Carlo's containment test and the planner reach the others only through the
+    spatial index (`stages/spatial.py`), so a city's far buildings cost nothing per time and the
+    work budget does not count them. The query is the planner corridor's, on the index the run
+    itself uses (built here once, cached with the scenario's obstacle set)."""
+    from sutm.stages.spatial import obstacle_index
 
-    from .scenario.build import waypoints_3d
-    from .scenario.table import ObstacleTable
+    from .scenario.build import obstacle_set, waypoints_3d
 
-    tab = ObstacleTable.from_models(s.obstacles)
-    n = len(tab)
-    if n == 0:
+    if not len(s.obstacles):
         return 0
-    if np.any(tab.has_box == tab.has_poly):
-        return n  # a footprint neither or both ways (validation rejects it): count every obstacle
-    lo, hi = np.empty((n, 3)), np.empty((n, 3))
-    box = np.flatnonzero(tab.has_box)
-    r = 0.5 * np.hypot(tab.size[box, 0], tab.size[box, 1])
-    lo[box, :2], hi[box, :2] = tab.center[box] - r[:, None], tab.center[box] + r[:, None]
-    poly = np.flatnonzero(tab.has_poly)
-    if len(poly):
-        if np.any(tab.vcount[poly] < 3):
-            return n
-        # each polygon's vertices are one run of `vertices` (file order), boxes add none
-        lo[poly, :2] = np.minimum.reduceat(tab.vertices, tab.vstart[poly], axis=0)
-        hi[poly, :2] = np.maximum.reduceat(tab.vertices, tab.vstart[poly], axis=0)
-    lo[:, 2], hi[:, 2] = tab.base, tab.top
-    if not np.all(np.isfinite(lo) & np.isfinite(hi)):
-        return n  # (validated scenarios have none; count every obstacle rather than guess)
-    xy = waypoints_3d(s)[:, :2]
-    return int(len(GridIndex.build(lo, hi).corridor(xy, near_width(s))))
+    boxes = obstacle_index(obstacle_set(s)).boxes
+    return int(len(boxes.corridor(waypoints_3d(s)[:, :2], near_width(s))))
 
 
 def check(s, label: str) -> Work:
