@@ -225,9 +225,7 @@ class ViewerApp:
         server = self.target._viser_server if self.is_client else self.target
         cams = [server.initial_camera] + ([self.target.camera] if self.is_client else [])
         for cam in cams:
-            cam.fov = CAMERA_FOV
-            cam.look_at = tuple(map(float, look))
-            cam.position = tuple(map(float, pos))
+            _aim(cam, pos, look)
         server.initial_camera.up = (0.0, 0.0, 1.0)
         if self.is_client:
             self.target.camera.up_direction = (0.0, 0.0, 1.0)
@@ -522,6 +520,7 @@ class ViewerApp:
         ok = np.all(np.isfinite(tube.center), axis=1) & np.all(np.isfinite(tube.semi_axes), axis=1) \
             & np.all(np.isfinite(tube.quat_wxyz), axis=1) & np.all(tube.semi_axes > 0, axis=1)
         nodes = []
+        count = {False: 0, True: 0}  # stretches drawn, per kind (their node names)
         n = len(tube)
         stride = max(1, int(math.ceil(n / MAX_TUBE_RINGS)))
         for violating in (False, True):
@@ -541,11 +540,10 @@ class ViewerApp:
                     continue
                 v, f = geo.tube_envelope(tube.center[k], np.maximum(tube.semi_axes[k], 1e-3), tube.quat_wxyz[k],
                                          sides=TUBE_SIDES)
-                if violating:
-                    nodes.append(self._flat_lit(f"{name}/violating_{sum('/violating_' in nd.name for nd in nodes)}",
-                                                v, f, VIOLATING))
-                else:
-                    nodes.append(self._flat_lit(f"{name}/clear_{len(nodes)}", v, f, color, opacity=TUBE_OPACITY))
+                kind = "violating" if violating else "clear"
+                nodes.append(self._flat_lit(f"{name}/{kind}_{count[violating]}", v, f, VIOLATING if violating else color,
+                                            opacity=1.0 if violating else TUBE_OPACITY))
+                count[violating] += 1
         return nodes
 
     # ---------------------------------------------------------------- plans
@@ -972,6 +970,13 @@ def _duration(seconds) -> str:
     return f"{int(s // 60)} min {s % 60:.0f} s"
 
 
+def _aim(cam, position, look_at) -> None:
+    """Point a viser camera (a client's or the server's initial one) at look_at from position [m]."""
+    cam.fov = CAMERA_FOV
+    cam.look_at = tuple(map(float, look_at))
+    cam.position = tuple(map(float, position))
+
+
 def story_camera(run: RunData, views: list[PlanView]):
     """(position, look_at) [m] framing the story of the first view (the critical building and the
     violating part of its tube), or None when it has none."""
@@ -997,11 +1002,8 @@ class ViewerService:
         # city's app takes seconds, during which the page would show viser's default view)
         story = story_camera(run, plan_views(run))
         if story is not None:
-            cam = server.initial_camera
-            cam.fov = CAMERA_FOV
-            cam.look_at = tuple(map(float, story[1]))
-            cam.position = tuple(map(float, story[0]))
-            cam.up = (0.0, 0.0, 1.0)
+            _aim(server.initial_camera, *story)
+            server.initial_camera.up = (0.0, 0.0, 1.0)
         server.on_client_connect(self._connect)
         server.on_client_disconnect(self._disconnect)
 

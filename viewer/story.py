@@ -302,8 +302,9 @@ def plan_paths(run: RunData, views: list[PlanView]) -> list[np.ndarray]:
 def arc_samples(path, step: float) -> np.ndarray:
     """Points along a polyline (P, d) at equal arc-length spacing <= step [m], both ends included:
     every point of the polyline lies within step / 2 of one of them (along the arc, hence also in a
-    straight line). A flown trajectory has ~100 samples a metre; what `near_buildings` queries is then
-    ~1 point per step, not one per sample (a 10 km city run: 500,000 -> 27,000 points, 10 s -> 0.1 s)."""
+    straight line). A flown trajectory has ~17 samples a metre (6 m/s, 0.01 s); what `near_buildings`
+    queries is then ~1 point per step, not one per sample (the 10 km, 99,856-building run: 501,517
+    path samples; near_buildings 10.0 -> 1.4 s, the same mask)."""
     p = np.asarray(path, float)
     if len(p) < 2:
         return p.copy()
