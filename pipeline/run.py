@@ -229,9 +229,11 @@ def verify_stages(prep: PreparedRun, ev: PlanEvaluator, writer: RunWriter, optio
     advance = hook.start("verify", runs if fresh_mc else None, "runs")
     progress = advance
 
-    def verify(result):
+    def verify(result, may_stop: bool = False):
         """(verification, result with its final plan's TRUE tube and scan): a round's planner saw
-        an inflated tube, the verdict and the recorded final tube are the plan's own."""
+        an inflated tube, the verdict and the recorded final tube are the plan's own. may_stop: a
+        round that another may follow; its Monte Carlo stops once another round is certain
+        (`verification.round_decided`)."""
         if result is not None and result.final is not None:
             f = result.final
             tube = ev.tube(f.nominal, f.lc)
@@ -240,18 +242,19 @@ def verify_stages(prep: PreparedRun, ev: PlanEvaluator, writer: RunWriter, optio
                                          safe=bool(scan.safe))
             return verify_flight(prep.model, prep.params, prep.P0, f.nominal, f.lc, tube, scan, prep.obstacles,
                                  budget=budget, plan="replanned", runs=runs, seed=prep.seed,
-                                 progress=progress), result
+                                 progress=progress, stop_when_decided=may_stop), result
         return verify_flight(prep.model, prep.params, prep.P0, out.nominal, out.lc, out.tube, out.scan,
                              prep.obstacles, budget=budget, plan="declared", runs=runs, seed=prep.seed,
                              mc=out.mc), result
 
     t0 = time.perf_counter()
     result, out.replan = out.replan, None  # held as `result` / `best_result` below, put back at the end
-    v, result = verify(result)
+    last_round = s.planner.verification_rounds
+    v, result = verify(result, may_stop=last_round > 0)
     scale = 1.0
     rounds = [_round_record(0, scale, result, v)]
     record.verification(writer, 0.0, rounds[0])
-    best, best_result = v, result
+    best, best_result, best_round = v, result, 0
     if v.word == "SAFE" and not wants_another_round(v):
         stop = "verified SAFE"
     elif result is None or result.final is None:
@@ -273,17 +276,24 @@ def verify_stages(prep: PreparedRun, ev: PlanEvaluator, writer: RunWriter, optio
                 record.verification(writer, float(r), rounds[-1])
                 stop = f"round {r}: no plan with a clear tube at covariance scale {scale:.3g}"
                 break
-            v, result = verify(result)
+            v, result = verify(result, may_stop=r < last_round)
             rounds.append(_round_record(r, scale, result, v))
             record.verification(writer, float(r), rounds[-1])
             if better(v, best):
-                best, best_result = v, result
+                best, best_result, best_round = v, result, r
             if not wants_another_round(v):
                 stop = (f"round {r}: verified SAFE" if v.word == "SAFE"
                         else f"round {r}: the Monte Carlo shows no collision to plan around")
                 break
         else:
             stop = f"verification round limit ({s.planner.verification_rounds})"
+    if best is not None and best.mc is not None and best.mc.was_stopped:
+        # the plan returned had its Monte Carlo stopped early (a later round was planned but none
+        # did better): its verdict rests on the full campaign, whose first runs are the ones done
+        best, best_result = verify(best_result)
+        rounds[best_round] = {**_round_record(best_round, rounds[best_round]["covariance_scale"], best_result, best),
+                              "mc_completed": True}
+        stop += f"; round {best_round}'s plan, the best, had its Monte Carlo completed"
     out.stage_seconds["verification"] = time.perf_counter() - t0 - sum(
         sec for k, sec in out.stage_seconds.items() if k.startswith("replan round"))
     if best_result is not None:

@@ -57,6 +57,8 @@ def verification_summary(v, rounds: list[dict], stop_reason: str) -> dict:
         "history": [{"round": r["round"], "covariance_scale": r["covariance_scale"], "verdict": r.get("verdict"),
                      "upper95": (r.get("verification") or {}).get("upper95"),
                      "collision_probability": (r.get("verification") or {}).get("collision_probability"),
+                     "mc_runs": (r.get("verification") or {}).get("runs"),
+                     "mc_stopped_early": (r.get("verification") or {}).get("stopped_early", ""),
                      "replan_reason": (r.get("replan") or {}).get("reason"),
                      "length_m": (r.get("replan") or {}).get("length_m")} for r in rounds]}
     return d

@@ -74,6 +74,8 @@ from .mc_kernels import DIVERGED, _add_in_order, mc_batch_kernel
 from .rng import ZIG_FI, ZIG_KI, ZIG_WI
 
 CHUNK_RUNS = 64  # runs per chunk: the unit of parallel work; fixes the summation order
+STOP_BATCH_CHUNKS = 4  # with a stop rule, it is asked after every 4 chunks (256 runs): a fixed
+# count, so where a campaign stops depends on (seed, runs, rule) only, never on the thread count
 WILSON_Z = 1.959963984540054  # two-sided 95 %
 DIVERGE_SIGMA = 10.0  # k: a position farther than k sqrt(trace Sigma_LC) + DIVERGE_FLOOR from the nominal has diverged
 DIVERGE_FLOOR = 0.1  # [m]
@@ -188,7 +190,8 @@ class MCResult:
     that entered any obstacle at some fine step of the whole flight (each run once); diverged_runs
     and divergence_rule (see the module docstring); obstacle_names;
     state_names; position_index; dt [s] the Euler-Maruyama step; compare_channels: the model's
-    state names compared with LC (`VehicleModel.compare_channels`).
+    state names compared with LC (`VehicleModel.compare_channels`); runs_requested the runs asked
+    for (== runs unless a stop rule ended the campaign early, then `stopped_early` says why).
     """
 
     t: np.ndarray
@@ -213,6 +216,15 @@ class MCResult:
     any_collision_count: int = 0
     diverged_runs: int = 0
     divergence_rule: str = "non-finite state"
+    runs_requested: int = 0
+    stopped_early: str = ""
+
+    @property
+    def was_stopped(self) -> bool:
+        """True when the campaign stopped before `runs_requested` runs (its `stop` rule held):
+        every statistic is then over the first `runs` runs, which are exactly the first `runs` runs
+        of the full campaign."""
+        return bool(self.stopped_early)
 
     @property
     def n_diverged(self) -> int:
@@ -233,7 +245,8 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
                     obstacles: ObstacleSet, runs: int, seed: int, keep_samples: int,
                     progress: Callable[[int, int], None] | None = None, *,
                     prune: bool = True, batch_chunks: int | None = None, lc: LCResult | None = None,
-                    diverge_sigma: float = DIVERGE_SIGMA) -> MCResult:
+                    diverge_sigma: float = DIVERGE_SIGMA,
+                    stop: Callable[[int, int, int], str] | None = None) -> MCResult:
     """Monte Carlo of the nonlinear stochastic model along `nominal`'s desired trajectory.
 
     runs >= 2 runs of Euler-Maruyama at nominal.grid.dt from X(0) ~ N(nominal.x_fine[0], P0);
@@ -242,6 +255,11 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
     parallel call integrates (neither changes any result; both for tests and benchmarks).
     lc (on the nominal's output grid) enables the k-sigma divergence rule, k = diverge_sigma;
     without it only non-finite runs count as diverged.
+    stop(any_count, diverged, runs_done) -> reason (empty: go on) is asked after every
+    STOP_BATCH_CHUNKS chunks; a non-empty reason ends the campaign there, and the result is over
+    the runs done (`runs` < `runs_requested`, `stopped_early` the reason). The runs done are the
+    first runs of the full campaign, bit for bit, so a rule that stops only once the remaining runs
+    cannot change a decision leaves that decision as the full campaign would have made it.
     """
     if runs < 2:
         raise ValueError("Monte Carlo needs at least 2 runs")
@@ -269,7 +287,9 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
     lb_sorted = np.ascontiguousarray(np.take_along_axis(lb, lb_order, axis=1))
 
     n_chunks = -(-runs // CHUNK_RUNS)
-    if batch_chunks is None:
+    if stop is not None:
+        batch_chunks = STOP_BATCH_CHUNKS
+    elif batch_chunks is None:
         batch_chunks = max(16, 8 * nb.get_num_threads())
     batch_chunks = max(1, min(int(batch_chunks), n_chunks))
     T1 = np.zeros((K + 1, n))
@@ -288,6 +308,7 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
     BD = np.empty(batch_chunks, np.int64)
     TA = TD = 0
     seed_u = np.uint64(seed)
+    done, stopped = runs, ""
     for first in range(0, n_chunks, batch_chunks):
         nc = min(batch_chunks, n_chunks - first)
         for arr in (B1, B2, B3, B4, BV, BC, BA, BD):
@@ -309,6 +330,14 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
         TD += int(BD[:nc].sum())
         if progress is not None:
             progress(min((first + nc) * CHUNK_RUNS, runs), runs)
+        if stop is not None and first + nc < n_chunks:
+            stopped = stop(TA, TD, (first + nc) * CHUNK_RUNS)
+            if stopped:
+                done = (first + nc) * CHUNK_RUNS
+                if progress is not None:
+                    progress(runs, runs)
+                break
+    samples = samples[:done]
 
     N = TV.astype(float)
     Nc = np.maximum(N, 2.0)[:, None]
@@ -332,15 +361,16 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
     else:  # the obstacles no run can reach were never entered
         count = np.zeros(len(obstacles), np.int64)
         count[sel] = TC
-    frac = count / runs
-    lo, hi = wilson_interval(count, runs)
+    frac = count / done
+    lo, hi = wilson_interval(count, done)
     return MCResult(t=nominal.t.copy(), mean=mean, cov=cov, var_se=var_se, kurtosis=kurt, n_valid=TV,
-                    runs=int(runs), seed=int(seed), samples_position=samples, collision_count=count,
+                    runs=int(done), seed=int(seed), samples_position=samples, collision_count=count,
                     collision_fraction=frac, wilson_low=lo, wilson_high=hi,
                     obstacle_names=tuple(obstacles.names), state_names=tuple(model.state_names),
                     position_index=tuple(model.position_index), dt=float(g.dt),
                     compare_channels=tuple(model.compare_channels), any_collision_count=int(TA),
-                    diverged_runs=int(TD), divergence_rule=rule)
+                    diverged_runs=int(TD), divergence_rule=rule, runs_requested=int(runs),
+                    stopped_early=stopped)
 
 
 def divergence_radius2(lc: LCResult | None, K: int, k_sigma: float = DIVERGE_SIGMA) -> tuple[np.ndarray, str]:

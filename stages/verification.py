@@ -22,7 +22,10 @@ to survive an independent confirmation -- the planner is run again on tubes whos
 s_1 = 1 and s_{r+1} = s_r * max(u_r, MIN_GROWTH), u_r the largest 95 % upper limit of the MC/LC
 variance ratio over the position channels measured on round r's plan. The scaled tube contains
 the true one (s >= 1), so a plan whose scaled tube is clear has a clear true tube too; the
-verdict is always decided on the true tube and a fresh Monte Carlo of the new plan.
+verdict is always decided on the true tube and a fresh Monte Carlo of the new plan. A round that
+another may follow stops its Monte Carlo once another round is certain (`round_decided`): its
+decision is the full campaign's, its u_r is over the runs done (a wider upper limit: faster
+growth), and a stopped plan that is finally kept has its campaign completed (`pipeline/run.py`).
 
 Pure: no I/O. Units SI (m, s, m^2).
 """
@@ -43,8 +46,8 @@ from .lc import LCResult
 from .mc import MCResult, MCvsLC, compare_with_lc, run_monte_carlo
 from .models import VehicleModel
 from .nominal import NominalResult
-from .risk import (EntryBound, obstacle_halfspaces, position_rate_jacobian, rice_entry_bound, runs_needed,
-                   velocity_moments)
+from .risk import (EntryBound, cp_upper, obstacle_halfspaces, position_rate_jacobian, rice_entry_bound,
+                   runs_needed, velocity_moments)
 from .scan import ScanResult
 from .trajectory import DesiredTrajectory
 from .tube import TubeResult
@@ -207,16 +210,46 @@ def evidence(scan: ScanResult, budget: float, plan: str, mc: MCResult | None = N
                            mc_diverged=int(mc.diverged_runs), variance_ratio=ratio, propagation=propagation)
 
 
+def round_decided(runs: int, budget: float, margin: float = PLANNING_MARGIN) -> Callable[[int, int, int], str]:
+    """The Monte Carlo stop rule of a verification round that another round may follow: after
+    `done` of `runs` runs with `any_count` runs in a building and `diverged` diverged runs, a
+    non-empty reason once `wants_another_round` is certain to hold after all `runs` runs, whatever
+    the remaining runs show: a diverged run (blocks SAFE, code runs_diverged), or k = any_count +
+    diverged collisions with the 95 % upper bound cp_upper(k, runs) > margin * budget (the final
+    count is >= k, so the final bound is larger still: not SAFE, or SAFE too close to the budget).
+    The round's decision is then the full campaign's; only the statistics are over fewer runs."""
+
+    def rule(any_count: int, diverged: int, done: int) -> str:
+        k = int(any_count) + int(diverged)
+        if diverged > 0:
+            return (f"stopped after {done:,} of {runs:,} runs: {diverged} diverged, so this plan cannot be "
+                    f"verified and another round is planned whatever the remaining runs show")
+        if k > 0 and cp_upper(min(k, runs), runs) > margin * budget:
+            return (f"stopped after {done:,} of {runs:,} runs: {k} collided, so even with no collision in the "
+                    f"remaining runs the 95 % upper bound would be {cp_upper(min(k, runs), runs):.3g} > "
+                    f"{margin:g} x the budget {budget:.3g} and another round is planned")
+        return ""
+
+    return rule
+
+
 def verify_flight(model: VehicleModel, params: np.ndarray, P0: np.ndarray, nominal: NominalResult, lc: LCResult,
                   tube: TubeResult, scan: ScanResult, obstacles: ObstacleSet, *, budget: float, plan: str,
                   runs: int, seed: int, keep_samples: int = 0, mc: MCResult | None = None,
-                  progress: Callable[[int, int], None] | None = None) -> Verification:
+                  progress: Callable[[int, int], None] | None = None,
+                  stop_when_decided: bool = False) -> Verification:
     """Verify one flight (nominal, LC, tube, scan against ALL obstacles). `mc` (of this very flight,
     with the divergence rule against this `lc`) is reused if given; else `runs` >= 2 runs are made
-    with `seed`; runs < 2 and no `mc`: no Monte Carlo (UNVERIFIED at best)."""
+    with `seed`; runs < 2 and no `mc`: no Monte Carlo (UNVERIFIED at best).
+
+    stop_when_decided (a verification round that another round may follow, tube clear): the
+    Monte Carlo stops as soon as `round_decided` holds -- another round is then certain -- and the
+    evidence is over the runs done (the verdict says how many)."""
     reused = mc is not None
     if mc is None and runs >= 2:
-        mc = run_monte_carlo(model, params, nominal, P0, obstacles, runs, seed, keep_samples, progress, lc=lc)
+        stop = round_decided(runs, budget) if (stop_when_decided and scan.safe) else None
+        mc = run_monte_carlo(model, params, nominal, P0, obstacles, runs, seed, keep_samples, progress, lc=lc,
+                             stop=stop)
     comparison = compare_with_lc(mc, lc) if mc is not None else None
     from .sigma_point import SigmaPointResult  # the tube's propagation, named in the verdict's reasons
 
@@ -238,6 +271,9 @@ def verification_dict(v: Verification) -> dict:
         d["seed"] = int(v.mc.seed)
         d["mc_reused"] = bool(v.mc_reused)
         d["divergence_rule"] = v.mc.divergence_rule
+        if v.mc.was_stopped:
+            d["runs_requested"] = int(v.mc.runs_requested)
+            d["stopped_early"] = v.mc.stopped_early
         d["any_count"] = int(v.mc.any_collision_count)
         k = int(d.get("collision_count", 0))
         upper = d.get("upper95")

@@ -365,6 +365,34 @@ def test_deterministic_for_a_seed_regardless_of_threads_and_batching(short_quad)
     assert np.array_equal(ref.samples_position, longer.samples_position)
 
 
+def test_stopped_campaign_is_the_full_campaigns_first_runs(short_quad):
+    """A stop rule ends the campaign after a multiple of STOP_BATCH_CHUNKS chunks; the result is
+    then, bit for bit, the campaign of that many runs (the first runs of the full one), with
+    runs_requested and the rule's reason; a rule that never fires changes nothing."""
+    prep, nominal = short_quad
+    obstacles = ObstacleSet((Prism.box("b", (3.0, 0.3), (2.0, 0.4), 0.0, 30.0),))
+    kw = dict(seed=21, keep_samples=300)
+    seen = []
+
+    def rule(any_count, diverged, done):
+        seen.append((any_count, diverged, done))
+        return "enough" if any_count > 0 else ""
+
+    stopped = mc.run_monte_carlo(prep.model, prep.params, nominal, prep.P0, obstacles, runs=1000, stop=rule, **kw)
+    step = mc.STOP_BATCH_CHUNKS * mc.CHUNK_RUNS
+    assert [d for _, _, d in seen] == [step * (i + 1) for i in range(len(seen))]  # asked at fixed counts
+    assert stopped.was_stopped and stopped.stopped_early == "enough" and stopped.runs_requested == 1000
+    assert stopped.runs == seen[-1][2] < 1000 and stopped.any_collision_count == seen[-1][0] > 0
+    prefix = mc.run_monte_carlo(prep.model, prep.params, nominal, prep.P0, obstacles, runs=stopped.runs, **kw)
+    assert _same(stopped, prefix) and not prefix.was_stopped and prefix.runs_requested == prefix.runs
+    assert stopped.samples_position.shape[0] == min(300, stopped.runs)
+    assert np.array_equal(stopped.collision_fraction, prefix.collision_fraction)
+    never = mc.run_monte_carlo(prep.model, prep.params, nominal, prep.P0, obstacles, runs=1000,
+                               stop=lambda *a: "", **kw)
+    full = mc.run_monte_carlo(prep.model, prep.params, nominal, prep.P0, obstacles, runs=1000, **kw)
+    assert _same(never, full) and never.runs == 1000 and not never.was_stopped
+
+
 def test_any_building_count_is_the_whole_flight_union(short_quad):
     """A run counts once in the any-building count, however many buildings and steps: a box split
     into two halves (their union is exactly the box) gives an any-count equal to the whole box's

@@ -185,11 +185,54 @@ def test_mc_in_the_loop_rounds(tmp_path):
     assert [m.get("round") for m in msgs[:-1]] == [h["round"] for h in hist] and msgs[-1]["final"]
     assert s["verification"]["plan"] == "replanned"
     _assert_safe_is_backed(s)
+    # a round's Monte Carlo stops once another round is certain; never the last round's, never the
+    # kept plan's (completed if it was stopped), and the verdict is over every requested run
+    for h, nxt in zip(hist, hist[1:] + [None]):
+        if h["mc_stopped_early"]:
+            assert h["mc_runs"] < 3000 and nxt is not None and "another round" in h["mc_stopped_early"]
+        else:
+            assert h["mc_runs"] in (None, 3000)
+    assert s["verification"]["runs"] == 3000 and "stopped_early" not in s["verification"]
     ups = [h["upper95"] for h in hist if h["verdict"] is not None]
     assert s["verification"]["upper95"] == pytest.approx(min(ups)) or s["verdict"] == "SAFE"
     # the repaired plan written out is the kept round's
     rp = yaml.safe_load((tmp_path / "out" / "case_replanned.yaml").read_text())
     assert np.allclose(np.asarray(rp["plan"]["waypoints"]), np.asarray(s["replan"]["waypoints"])[:, :2], atol=1e-3)
+
+
+def test_round_stop_rule_fires_exactly_when_another_round_is_certain():
+    """Brute force against the verdict itself: after `done` of N runs with a collisions and d
+    diverged, `round_decided` fires iff EVERY completion of the campaign (the remaining runs
+    adding any number of collisions or divergences) makes `wants_another_round` true -- so a
+    stopped round's decision is the full campaign's. Completions are monotone in the counts, so the
+    one with no further event is the decisive one; a few others are checked too."""
+    from sutm.stages.verdict import VerdictEvidence, decide_verdict
+    from sutm.stages.verification import Verification, round_decided, wants_another_round
+
+    def wants(N, budget, a, d):
+        ev = VerdictEvidence(tube_clear=True, budget=budget, plan="replanned", mc_ran=True, mc_runs=N,
+                             mc_any_count=a, mc_obstacle_names=("b",), mc_obstacle_counts=(a,), mc_diverged=d)
+        return wants_another_round(Verification("replanned", decide_verdict(ev), ev, mc=object(), comparison=None,
+                                                mc_reused=False, rice=None))
+
+    fired = 0
+    for N in (300, 1000, 3000, 10_000):
+        for budget in (1e-3, 1e-2, 0.05):
+            rule = round_decided(N, budget)
+            for done in sorted(x for x in {256, 512, N // 2, N - 1} if x < N):
+                for a in range(0, 12):
+                    for d in (0, 1):
+                        if a + d > done:
+                            continue
+                        reason = rule(a, d, done)
+                        rest = N - done
+                        completions = {(a, d), (a + min(rest, 1), d), (a, d + min(rest, 1)), (a + rest // 2, d)}
+                        every = all(wants(N, budget, A, D) for A, D in completions)
+                        assert bool(reason) == wants(N, budget, a, d), (N, budget, done, a, d)
+                        if reason:
+                            fired += 1
+                            assert every and f"of {N:,} runs" in reason
+    assert fired > 50
 
 
 def test_no_mc_never_replans_for_verification(tmp_path):
