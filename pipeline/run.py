@@ -196,15 +196,17 @@ def mc_runs(prep: PreparedRun, options: RunOptions) -> int:
     return prep.scenario.monte_carlo.runs if options.mc_runs is None else options.mc_runs
 
 
-def _replan(prep: PreparedRun, ev, declared_tube, scale: float):
-    """Algorithm 3 on tubes of the position covariance times `scale` (1: the plain evaluator)."""
+def _replan(prep: PreparedRun, ev, declared_tube, scale: float, initial_buffers: np.ndarray | None = None):
+    """Algorithm 3 on tubes of the position covariance times `scale` (1: the plain evaluator),
+    starting from `initial_buffers` (N,) [m] if given (`replan.round_start_buffers`)."""
     from sutm.stages.verification import InflatedEvaluator
 
     evaluator = ev if scale == 1.0 else InflatedEvaluator(ev, scale)
     band = float(declared_tube.semi_axes.max(initial=0.0)) * float(np.sqrt(scale))
     try:
         return replan(replan_problem(prep), evaluator, trajectory_builder(prep), prep.obstacles,
-                      vertical_half_band=band, declared_xy=waypoints_3d(prep.scenario)[:, :2])
+                      vertical_half_band=band, declared_xy=waypoints_3d(prep.scenario)[:, :2],
+                      initial_buffers=initial_buffers)
     except ValueError as exc:
         raise StageError("replan", str(exc)) from None
 
@@ -217,6 +219,7 @@ def verify_stages(prep: PreparedRun, ev: PlanEvaluator, writer: RunWriter, optio
     repaired plan's tube is clear but its Monte Carlo rejects it, at most planner.verification_rounds.
     Every round is a message on /sutm/verification; the summary gets verdict, verdict_reasons,
     verification and verification_rounds."""
+    from sutm.stages.replan import round_start_buffers
     from sutm.stages.verification import better, next_scale, verify_flight, wants_another_round
 
     from .scenario.schema import risk_budget
@@ -265,11 +268,13 @@ def verify_stages(prep: PreparedRun, ev: PlanEvaluator, writer: RunWriter, optio
     else:
         for r in range(1, s.planner.verification_rounds + 1):
             scale = next_scale(scale, v)
+            # the round starts from the last round's settled buffers (from below: a larger tube)
+            start = round_start_buffers(result, len(prep.obstacles))
             # only the best round's plan and Monte Carlo are kept: a 10 km flight's nominal, LC and
             # MC statistics are ~0.3 GB a round, and memory must not grow with the rounds
             v = result = None
             t1 = time.perf_counter()
-            result = _replan(prep, ev, out.tube, scale)
+            result = _replan(prep, ev, out.tube, scale, start)
             out.stage_seconds[f"replan round {r}"] = time.perf_counter() - t1
             if result.final is None or not result.safe:
                 rounds.append(_round_record(r, scale, result, None))

@@ -371,7 +371,8 @@ def corridor_for(p: ReplanProblem, declared_xy, obstacles: ObstacleSet, width: f
 
 
 def replan(p: ReplanProblem, evaluator: Evaluator, build: Callable[[np.ndarray], DesiredTrajectory],
-           obstacles: ObstacleSet, vertical_half_band: float, declared_xy=None) -> ReplanResult:
+           obstacles: ObstacleSet, vertical_half_band: float, declared_xy=None,
+           initial_buffers: np.ndarray | None = None) -> ReplanResult:
     """Algorithm 3. `evaluator` propagates and scans a desired trajectory (`evaluate.PlanEvaluator`),
     `build` turns a 2-D path into one (`LevelTrajectoryBuilder`), `obstacles` are ALL the scenario's
     obstacles, `vertical_half_band` [m] the tube's vertical semi-axis (from the declared plan's
@@ -379,7 +380,12 @@ def replan(p: ReplanProblem, evaluator: Evaluator, build: Callable[[np.ndarray],
     declared plan, around which the planning corridor is laid (`corridor_for`; default: the
     segment start-goal). While the planner finds no path inside the corridor, its width doubles
     and Algorithm 3 starts again there (until the corridor is the whole of p.bounds); the result
-    is that of the last corridor, and `info["corridors"]` lists the widths tried [m]."""
+    is that of the last corridor, and `info["corridors"]` lists the widths tried [m].
+
+    initial_buffers (N,) [m] over ALL obstacles (NaN: settings.initial_buffer): the first outer
+    iteration's buffers, e.g. an earlier run's settled buffers grown to a larger tube (a
+    verification round, `round_start_buffers`). Only a start: the loop runs to the same
+    convergence rule, and the plan it returns is checked as always."""
     t_start = time.perf_counter()
     cfg = p.settings
     xy = np.vstack([p.start, p.goal]) if declared_xy is None else np.asarray(declared_xy, float)
@@ -389,7 +395,7 @@ def replan(p: ReplanProblem, evaluator: Evaluator, build: Callable[[np.ndarray],
     while True:
         cor = corridor_for(p, xy, obstacles, width, margin)
         tried.append(cor.width if not cor.whole else float("inf"))
-        res = _replan_in(p, cor, evaluator, build, obstacles, vertical_half_band)
+        res = _replan_in(p, cor, evaluator, build, obstacles, vertical_half_band, initial_buffers)
         if cor.whole or not res.reason.startswith("no path"):
             break
         width *= 2.0
@@ -398,8 +404,31 @@ def replan(p: ReplanProblem, evaluator: Evaluator, build: Callable[[np.ndarray],
     return dataclasses.replace(res, seconds=time.perf_counter() - t_start)
 
 
+def round_start_buffers(result: ReplanResult, n_obstacles: int) -> np.ndarray:
+    """(N,) start buffers [m] for a replan on a larger tube than the one `result` was planned on
+    (a verification round): the buffers of `result`'s returned iteration for the obstacles it
+    planned around, NaN (the default start) for the others.
+
+    A start from below: the larger tube contains the smaller one, so the settled buffers of the
+    smaller tube are too small where the path runs close, and the loop reaches the touching size
+    by exact growths (b - d + margin) instead of by damped shrinks from above, which the
+    planner's path-to-path noise keeps oscillating (the city's buffer b23 scaled by sqrt(growth):
+    8 outer iterations, at the limit in one run; from below: 2 and 3). Far obstacles keep their
+    released (0) buffers instead of the default start, so the path does not go round every block
+    of the corridor again. The 10 km city's rounds (scales 1.52, 2.30): 5 and 12 outer iterations
+    (converged) in 1.7 + 4.2 s, plans 10,000.8 and 10,000.4 m, against 11 and 12 (the second at
+    the limit) in 4.6 + 5.3 s and 10,000.2 / 10,132.5 m from the default start."""
+    out = np.full(n_obstacles, np.nan)
+    it = next((it for it in result.iterations if it.m == result.chosen_iteration), None)
+    if result.final is None or it is None or len(it.buffers) != len(result.planner_obstacles):
+        return out
+    out[np.asarray(result.planner_obstacles, int)] = it.buffers
+    return out
+
+
 def _replan_in(p: ReplanProblem, cor: Corridor, evaluator: Evaluator, build: Callable[[np.ndarray], DesiredTrajectory],
-               obstacles: ObstacleSet, vertical_half_band: float) -> ReplanResult:
+               obstacles: ObstacleSet, vertical_half_band: float,
+               initial_buffers: np.ndarray | None = None) -> ReplanResult:
     """Algorithm 3 inside one corridor (see `replan`)."""
     t_start = time.perf_counter()
     cfg = p.settings
@@ -419,7 +448,11 @@ def _replan_in(p: ReplanProblem, cor: Corridor, evaluator: Evaluator, build: Cal
     planner = make_planner(cfg.algorithm, p.start, p.goal, ((x0, y0), (x1, y1)), list(prisms),
                            np.zeros(len(prisms)), seed=p.seed, step=cfg.step)
     # an obstacle near the start or goal cannot take the full initial buffer (it would swallow them)
-    buffers = np.minimum(cfg.initial_buffer, planner.max_buffers())
+    start_b = np.full(len(prisms), cfg.initial_buffer)
+    if initial_buffers is not None and len(idx):
+        given = np.asarray(initial_buffers, float)[idx]
+        start_b = np.where(np.isfinite(given), given, start_b)
+    buffers = np.minimum(start_b, planner.max_buffers())
     planner.set_buffers(buffers)
     inner = Termination(max_iter=cfg.n_max, tol=cfg.tol, n_conv=cfg.n_conv)
     iterations: list[OuterIteration] = []

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 
@@ -454,3 +455,39 @@ def test_a_buffer_released_by_another_route_is_not_released_again_after_a_regrow
         for m, f in floors.items():
             if it.m >= m:
                 assert np.all(nxt.buffers[f] >= 3.0 + cfg.buffer_margin - 1e-9)
+
+
+def test_a_round_starts_from_the_last_rounds_settled_buffers():
+    """`round_start_buffers`: the returned iteration's buffers on the obstacles planned around, NaN
+    elsewhere (and all NaN without a plan); `replan(initial_buffers=...)` starts there (NaN: the
+    default), converges by the same rule, and from the settled buffers of a smaller tube reaches
+    the larger tube's plan in fewer outer iterations than from the default start."""
+    small = fake_replan(FakeEvaluator(radius=3.0))
+    assert small.safe and small.reason.startswith("converged")
+    n = len(fake_obstacles())
+    start = replan_mod.round_start_buffers(small, n)
+    chosen = next(it for it in small.iterations if it.m == small.chosen_iteration)
+    np.testing.assert_allclose(start[small.planner_obstacles], chosen.buffers)
+    assert np.all(np.isnan(np.delete(start, small.planner_obstacles)))
+    assert np.all(np.isnan(replan_mod.round_start_buffers(dataclasses.replace(small, final=None), n)))
+    # a tube of twice the radius: from the settled buffers against from the default start
+    cold = fake_replan(FakeEvaluator(radius=6.0))
+    warm = replan_mod.replan(*_fake_args(FakeEvaluator(radius=6.0)), vertical_half_band=2.0, initial_buffers=start)
+    np.testing.assert_allclose(warm.iterations[0].buffers, start[warm.planner_obstacles])  # none near start/goal
+    assert cold.safe and warm.safe and warm.reason.startswith("converged")
+    assert len(warm.iterations) < len(cold.iterations)
+    assert warm.length == pytest.approx(cold.length, rel=0.02)
+    # NaN entries take settings.initial_buffer
+    part = np.full(n, np.nan)
+    part[warm.planner_obstacles[0]] = 1.5
+    res = replan_mod.replan(*_fake_args(FakeEvaluator(radius=6.0)), vertical_half_band=2.0, initial_buffers=part)
+    b0 = res.iterations[0].buffers
+    assert b0[0] == pytest.approx(1.5) and np.all(b0[1:] <= 10.0 + 1e-12) and np.any(b0[1:] == 10.0)
+
+
+def _fake_args(evaluator, **settings):
+    settings = {"initial_buffer": 10.0, **settings}
+    cfg = ReplanSettings(algorithm="visibility_graph", step=60.0, **settings)
+    p = ReplanProblem(start=np.array([-200.0, 0.0]), goal=np.array([200.0, 0.0]), altitude=30.0,
+                      bounds=((-250.0, 250.0), (-150.0, 150.0)), settings=cfg, seed=3)
+    return p, evaluator, FAKE_BUILD, fake_obstacles()
