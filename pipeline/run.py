@@ -220,7 +220,7 @@ def verify_stages(prep: PreparedRun, ev: PlanEvaluator, writer: RunWriter, optio
     Every round is a message on /sutm/verification; the summary gets verdict, verdict_reasons,
     verification and verification_rounds."""
     from sutm.stages.replan import round_start_buffers
-    from sutm.stages.verification import better, next_scale, verify_flight, wants_another_round
+    from sutm.stages.verification import better, next_scale, verify_flight, wants_another_round, with_rice
 
     from .scenario.schema import risk_budget
 
@@ -231,6 +231,14 @@ def verify_stages(prep: PreparedRun, ev: PlanEvaluator, writer: RunWriter, optio
     fresh_mc = runs >= 2 and out.replan is not None and out.replan.final is not None  # else the declared MC is reused
     advance = hook.start("verify", runs if fresh_mc else None, "runs")
     progress = advance
+
+    def kept(v, result):
+        """v with its LC Rice figure: a round that ends the loop, or the plan finally kept (a
+        round that another follows leaves it out: 1.9 s a round on the 10 km city)."""
+        if v is None or result is None or result.final is None:
+            return v
+        f = result.final
+        return with_rice(v, prep.model, prep.params, f.nominal, f.lc, f.tube, f.scan, prep.obstacles)
 
     def verify(result, may_stop: bool = False):
         """(verification, result with its final plan's TRUE tube and scan): a round's planner saw
@@ -245,7 +253,7 @@ def verify_stages(prep: PreparedRun, ev: PlanEvaluator, writer: RunWriter, optio
                                          safe=bool(scan.safe))
             return verify_flight(prep.model, prep.params, prep.P0, f.nominal, f.lc, tube, scan, prep.obstacles,
                                  budget=budget, plan="replanned", runs=runs, seed=prep.seed,
-                                 progress=progress, stop_when_decided=may_stop), result
+                                 progress=progress, stop_when_decided=may_stop, rice=not may_stop), result
         return verify_flight(prep.model, prep.params, prep.P0, out.nominal, out.lc, out.tube, out.scan,
                              prep.obstacles, budget=budget, plan="declared", runs=runs, seed=prep.seed,
                              mc=out.mc), result
@@ -254,6 +262,8 @@ def verify_stages(prep: PreparedRun, ev: PlanEvaluator, writer: RunWriter, optio
     result, out.replan = out.replan, None  # held as `result` / `best_result` below, put back at the end
     last_round = s.planner.verification_rounds
     v, result = verify(result, may_stop=last_round > 0)
+    if not wants_another_round(v):
+        v = kept(v, result)
     scale = 1.0
     rounds = [_round_record(0, scale, result, v)]
     record.verification(writer, 0.0, rounds[0])
@@ -282,6 +292,8 @@ def verify_stages(prep: PreparedRun, ev: PlanEvaluator, writer: RunWriter, optio
                 stop = f"round {r}: no plan with a clear tube at covariance scale {scale:.3g}"
                 break
             v, result = verify(result, may_stop=r < last_round)
+            if not wants_another_round(v):
+                v = kept(v, result)
             rounds.append(_round_record(r, scale, result, v))
             record.verification(writer, float(r), rounds[-1])
             if better(v, best):
@@ -299,6 +311,7 @@ def verify_stages(prep: PreparedRun, ev: PlanEvaluator, writer: RunWriter, optio
         rounds[best_round] = {**_round_record(best_round, rounds[best_round]["covariance_scale"], best_result, best),
                               "mc_completed": True}
         stop += f"; round {best_round}'s plan, the best, had its Monte Carlo completed"
+    best = kept(best, best_result)
     out.stage_seconds["verification"] = time.perf_counter() - t0 - sum(
         sec for k, sec in out.stage_seconds.items() if k.startswith("replan round"))
     if best_result is not None:

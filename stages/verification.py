@@ -237,14 +237,15 @@ def verify_flight(model: VehicleModel, params: np.ndarray, P0: np.ndarray, nomin
                   tube: TubeResult, scan: ScanResult, obstacles: ObstacleSet, *, budget: float, plan: str,
                   runs: int, seed: int, keep_samples: int = 0, mc: MCResult | None = None,
                   progress: Callable[[int, int], None] | None = None,
-                  stop_when_decided: bool = False) -> Verification:
+                  stop_when_decided: bool = False, rice: bool = True) -> Verification:
     """Verify one flight (nominal, LC, tube, scan against ALL obstacles). `mc` (of this very flight,
     with the divergence rule against this `lc`) is reused if given; else `runs` >= 2 runs are made
     with `seed`; runs < 2 and no `mc`: no Monte Carlo (UNVERIFIED at best).
 
     stop_when_decided (a verification round that another round may follow, tube clear): the
     Monte Carlo stops as soon as `round_decided` holds -- another round is then certain -- and the
-    evidence is over the runs done (the verdict says how many)."""
+    evidence is over the runs done (the verdict says how many). rice=False leaves the LC Rice
+    figure out (None; `with_rice` adds it): a round whose plan will not be kept needs none."""
     reused = mc is not None
     if mc is None and runs >= 2:
         stop = round_decided(runs, budget) if (stop_when_decided and scan.safe) else None
@@ -256,9 +257,18 @@ def verify_flight(model: VehicleModel, params: np.ndarray, P0: np.ndarray, nomin
     ev = evidence(scan, budget, plan, mc, comparison,
                   propagation="sigma point" if isinstance(lc, SigmaPointResult) else "LC")
     verdict = decide_verdict(ev)
-    rice = rice_figure(model, params, nominal, lc, tube, obstacles, near=getattr(scan, "near", None))
+    bound = rice_figure(model, params, nominal, lc, tube, obstacles, near=getattr(scan, "near", None)) if rice else None
     return Verification(plan=plan, verdict=verdict, evidence=ev, mc=mc, comparison=comparison, mc_reused=reused,
-                        rice=rice)
+                        rice=bound)
+
+
+def with_rice(v: Verification, model: VehicleModel, params: np.ndarray, nominal: NominalResult, lc: LCResult,
+              tube: TubeResult, scan: ScanResult, obstacles: ObstacleSet) -> Verification:
+    """`v` with its flight's LC Rice figure (`rice_figure`), computed now if it was left out."""
+    if v.rice is not None or len(obstacles) == 0:
+        return v
+    return dataclasses.replace(v, rice=rice_figure(model, params, nominal, lc, tube, obstacles,
+                                                   near=getattr(scan, "near", None)))
 
 
 def verification_dict(v: Verification) -> dict:

@@ -183,6 +183,10 @@ def test_mc_in_the_loop_rounds(tmp_path):
         assert b["covariance_scale"] >= 1.25 * a["covariance_scale"] - 1e-12
     msgs = [json.loads(b) for _, b in read_run(tmp_path / "out" / "case.mcap").topics["/sutm/verification"]]
     assert [m.get("round") for m in msgs[:-1]] == [h["round"] for h in hist] and msgs[-1]["final"]
+    # the LC Rice figure is computed for the round that ends the loop and the plan kept, not for a
+    # round that another follows
+    assert all(m["verification"]["lc_risk"] is None for m in msgs[:-2])
+    assert msgs[-2]["verification"]["lc_risk"] is not None and msgs[-1]["verification"]["lc_risk"] is not None
     assert s["verification"]["plan"] == "replanned"
     _assert_safe_is_backed(s)
     # a round's Monte Carlo stops once another round is certain; never the last round's, never the
