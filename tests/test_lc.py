@@ -144,7 +144,7 @@ def test_coarse_batched_nominal_leaves_lc_within_1e_6(quad_prep):
     Pc = propagate_covariance_batch(m, params, xc, rc, P0, g.lc_dt)
     vf, vc = np.diagonal(Pf, axis1=2, axis2=3), np.diagonal(Pc, axis1=2, axis2=3)
     k = g.t_out >= 2.0
-    assert np.abs(vc / vf - 1)[:, k].max() <= 1e-6
+    assert np.abs(vc[:, k] / vf[:, k] - 1).max() <= 1e-6  # t >= 2 s: the exactly known start (0/0) left out
     with pytest.raises(ValueError, match="divide"):
         simulate_nominal_batch(m, params, desired, g, x0s, step=0.03)
 
