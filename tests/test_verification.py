@@ -239,6 +239,36 @@ def test_round_stop_rule_fires_exactly_when_another_round_is_certain():
     assert fired > 50
 
 
+def test_a_stopped_round_kept_as_the_best_has_its_monte_carlo_completed(tmp_path, monkeypatch):
+    """When the plan kept is a round whose Monte Carlo stopped early (here forced: `better` never
+    prefers a later round), its campaign is completed before the verdict: the verdict is over
+    every requested run, and the round's record is the completed one."""
+    from sutm.stages import verification as ver
+
+    monkeypatch.setattr(ver, "better", lambda a, b: b is None)
+    data = yaml.safe_load((SCENARIOS / "paper_three_obstacles.yaml").read_text())
+    data["name"] = "case"
+    data["beta"] = 0.9
+    data["risk"] = {"max_collision_probability": 1e-3}
+    data["planner"]["verification_rounds"] = 1
+    prep, _ = _prep_from(data, tmp_path)
+    s = run(prep, RunOptions(out_dir=tmp_path / "out", mc_runs=3000, figures=False))
+    hist = s["verification_rounds"]["history"]
+    assert len(hist) == 2 and hist[1]["mc_runs"] == 3000 and not hist[1]["mc_stopped_early"]
+    assert hist[0]["mc_runs"] == 3000 and not hist[0]["mc_stopped_early"]  # completed
+    assert "completed" in s["verification_rounds"]["stop_reason"]
+    v = s["verification"]
+    assert v["runs"] == 3000 and "stopped_early" not in v and v["lc_risk"] is not None
+    # the stopped campaign was a prefix of this one: the same seed, the first runs identical
+    msgs = [json.loads(b) for _, b in read_run(tmp_path / "out" / "case.mcap").topics["/sutm/verification"]]
+    first = msgs[0]["verification"]
+    assert first["runs"] < 3000 and first["runs_requested"] == 3000 and first["stopped_early"]
+    assert first["any_count"] <= v["any_count"]
+    # the plan kept and written out is round 0's
+    np.testing.assert_allclose(np.asarray(s["replan"]["waypoints"]), np.asarray(msgs[0]["replan"]["waypoints"]))
+    _assert_safe_is_backed(s)
+
+
 def test_no_mc_never_replans_for_verification(tmp_path):
     """A skipped Monte Carlo gives UNVERIFIED on the repaired plan, with no verification round."""
     res = runner.invoke(app, ["run", str(SCENARIOS / "paper_three_obstacles.yaml"), "--out", str(tmp_path),
