@@ -163,17 +163,23 @@ def test_clear_tube_but_monte_carlo_hits_is_never_safe(tmp_path):
     assert 0.0 < lr["any_building"] <= 1.0 and set(lr["per_obstacle"]) == {"beside"}
 
 
-def test_mc_in_the_loop_rounds(tmp_path):
-    """beta = 0.9 with a 1e-3 budget: the repaired plan's 90 % tube is clear but its Monte Carlo
-    hits; each further round scales the planner's covariance by >= 1.25, every round is on
-    /sutm/verification, the kept plan is the best round's, and a SAFE is backed."""
+def _rounds_case(tmp_path: Path, rounds: int) -> dict:
+    """paper_three_obstacles at beta = 0.9, budget 1e-3, 3,000 runs: the repaired plan's tube is
+    clear but its Monte Carlo hits (MC-in-the-loop rounds); the run's summary."""
     data = yaml.safe_load((SCENARIOS / "paper_three_obstacles.yaml").read_text())
     data["name"] = "case"
     data["beta"] = 0.9
     data["risk"] = {"max_collision_probability": 1e-3}
-    data["planner"]["verification_rounds"] = 2
+    data["planner"]["verification_rounds"] = rounds
     prep, _ = _prep_from(data, tmp_path)
-    s = run(prep, RunOptions(out_dir=tmp_path / "out", mc_runs=3000, figures=False))
+    return run(prep, RunOptions(out_dir=tmp_path / "out", mc_runs=3000, figures=False))
+
+
+def test_mc_in_the_loop_rounds(tmp_path):
+    """beta = 0.9 with a 1e-3 budget: the repaired plan's 90 % tube is clear but its Monte Carlo
+    hits; each further round scales the planner's covariance by >= 1.25, every round is on
+    /sutm/verification, the kept plan is the best round's, and a SAFE is backed."""
+    s = _rounds_case(tmp_path, rounds=2)
     vr = s["verification_rounds"]
     hist = vr["history"]
     assert hist[0]["round"] == 0 and hist[0]["covariance_scale"] == 1.0
@@ -246,13 +252,7 @@ def test_a_stopped_round_kept_as_the_best_has_its_monte_carlo_completed(tmp_path
     from sutm.stages import verification as ver
 
     monkeypatch.setattr(ver, "better", lambda a, b: b is None)
-    data = yaml.safe_load((SCENARIOS / "paper_three_obstacles.yaml").read_text())
-    data["name"] = "case"
-    data["beta"] = 0.9
-    data["risk"] = {"max_collision_probability": 1e-3}
-    data["planner"]["verification_rounds"] = 1
-    prep, _ = _prep_from(data, tmp_path)
-    s = run(prep, RunOptions(out_dir=tmp_path / "out", mc_runs=3000, figures=False))
+    s = _rounds_case(tmp_path, rounds=1)
     hist = s["verification_rounds"]["history"]
     assert len(hist) == 2 and hist[1]["mc_runs"] == 3000 and not hist[1]["mc_stopped_early"]
     assert hist[0]["mc_runs"] == 3000 and not hist[0]["mc_stopped_early"]  # completed
