@@ -33,13 +33,19 @@ on the thread count, the batch size or the scheduling (bit for bit, for one comp
 plus O(keep_samples x K), whatever `runs` is. Only the first `keep_samples` runs' positions are
 kept (on the output grid).
 
-Collision check: at every fine step (and at t = 0) each run's position is tested against every
-obstacle it has not yet entered; "inside" means all halfspaces A z <= b hold (closed prism).
-Pruning: l_j(i) = max_k (a_k . p_nom(i) - b_k) is a lower bound of the Euclidean distance of the
-nominal position from obstacle j (unit outward normals), so a run whose position deviation
-|d_pos| < l_j(i) cannot be inside j; with l_min(i) = min_j l_j(i) most steps cost one comparison,
-and the others visit the obstacles in ascending order of l_j and stop at the first one out of
-reach (so a step near a few buildings of a large city costs those few).
+Collision check: along every Euler-Maruyama step, the straight segment from the run's position
+before the step to the one after it is tested against every obstacle the run has not yet entered
+(and the position at t = 0); it meets the closed prism A z <= b when some point of it satisfies
+every halfspace (Cyrus-Beck clipping). A wall thinner than one step is crossed, never jumped
+over (testing the steps' ends only, a 1 mm wall that every run of a 40 m/s flight at dt = 0.1 s
+crosses was entered by 0.02 % of the runs).
+Pruning: l_j(B) = max_k (a_k . c_B - b_k) - r_B is a lower bound of the Euclidean distance of
+the nominal positions of block B (within the sphere c_B, r_B, which also holds the next block's
+first position) from obstacle j (unit outward normals), so a step whose two ends deviate from
+their nominals by less than l_j(B) cannot meet j (both ends lie outside the same face); with
+l_min(B) = min_j l_j(B) most steps cost two comparisons, and the others visit the obstacles in
+ascending order of l_j and stop at the first one out of reach (so a step near a few buildings of
+a large city costs those few).
 The fraction of runs that ever entered each obstacle gets a Wilson 95 % score interval.
 
 Whole flight, any building: a run that entered at least one obstacle at some fine step counts once
@@ -84,6 +90,22 @@ DIVERGE_FLOOR = 0.1  # [m]
 LB_BLOCK = 50  # fine steps per distance-lower-bound block
 
 
+def _block_spheres(pos: np.ndarray, block: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per block of `block` fine steps, a sphere (centre (B, 3), radius (B,)) [m] holding the
+    block's nominal positions AND the next block's first one: a step i -> i + 1 (i in block
+    i // block) has both ends inside its block's sphere, so the Monte Carlo's segment test can use
+    that block's bounds for the whole step."""
+    n_pts = pos.shape[0]
+    n_blocks = (n_pts + block - 1) // block
+    pad = n_blocks * block - n_pts
+    pts = np.concatenate([pos, np.repeat(pos[-1:], pad, axis=0)]).reshape(n_blocks, block, 3)
+    center = pts.mean(axis=1)
+    nxt = pos[np.minimum((np.arange(n_blocks) + 1) * block, n_pts - 1)]
+    radius = np.sqrt(np.maximum(((pts - center[:, None, :]) ** 2).sum(axis=2).max(axis=1),
+                                ((nxt - center) ** 2).sum(axis=1)))
+    return center, radius
+
+
 def _obstacle_arrays(obstacles: ObstacleSet, pos_nominal: np.ndarray, block: int = LB_BLOCK):
     """Packed halfspaces (faces (F,3), b (F,), offsets (N+1,)) and, per block of `block` fine
     steps, a lower bound on the nominal's distance to each obstacle l (B, N) [m] and its row
@@ -98,10 +120,7 @@ def _obstacle_arrays(obstacles: ObstacleSet, pos_nominal: np.ndarray, block: int
         return (np.zeros((0, 3)), np.zeros(0), np.zeros(1, np.int64), np.zeros((n_blocks, 0)),
                 np.full(n_blocks, np.inf))
     face_A, face_b, offsets = hs.A, hs.b, hs.offsets
-    pad = n_blocks * block - n_pts
-    pts = np.concatenate([pos_nominal, np.repeat(pos_nominal[-1:], pad, axis=0)]).reshape(n_blocks, block, 3)
-    center = pts.mean(axis=1)
-    radius = np.sqrt(((pts - center[:, None, :]) ** 2).sum(axis=2).max(axis=1))
+    center, radius = _block_spheres(pos_nominal, block)
     lb = np.empty((n_blocks, n_obs))
     step = max(1, 4096 // max(1, face_A.shape[0] // n_obs))  # obstacles per slice (bounded temporaries)
     for j0 in range(0, n_obs, step):
@@ -138,10 +157,7 @@ def reachable_obstacles(obstacles: ObstacleSet, pos_nominal: np.ndarray, div_r2:
 
     n_pts = pos_nominal.shape[0]
     n_blocks = (n_pts + block - 1) // block
-    pad = n_blocks * block - n_pts
-    pts = np.concatenate([pos_nominal, np.repeat(pos_nominal[-1:], pad, axis=0)]).reshape(n_blocks, block, 3)
-    center = pts.mean(axis=1)
-    radius = np.sqrt(((pts - center[:, None, :]) ** 2).sum(axis=2).max(axis=1))
+    center, radius = _block_spheres(pos_nominal, block)
     r_div = np.sqrt(div_r2)
     k0 = np.minimum(np.arange(n_blocks) * block // substeps, len(r_div) - 1)
     k1 = np.minimum(((np.arange(n_blocks) + 1) * block - 1) // substeps + 1, len(r_div) - 1)
@@ -211,7 +227,7 @@ class MCResult:
     state_names: tuple[str, ...]
     position_index: tuple[int, int, int]
     dt: float
-    collision_check: str = "every fine step"
+    collision_check: str = "every fine step, along the step's segment"
     compare_channels: tuple[str, ...] = ()
     any_collision_count: int = 0
     diverged_runs: int = 0

@@ -45,6 +45,51 @@ def _check_collisions(px, py, pz, dd, lb_row, order_row, face_A, face_b, obs_off
             hit[j] = True
 
 
+@nb.njit(cache=True, inline="always")
+def _check_segment(ax, ay, az, bx, by, bz, dd, lb_row, order_row, face_A, face_b, obs_off, hit, prune):
+    """Mark in `hit` every obstacle that the straight segment from a to b meets (closed prism:
+    some point a + t (b - a), 0 <= t <= 1, satisfies every A z <= b; Cyrus-Beck clipping of t
+    face by face). A run's position is tested along each Euler-Maruyama step, not only at the
+    steps' ends: a wall thinner than a step (a 1 mm box side at 40 m/s and dt = 0.1 s) is crossed,
+    never jumped over.
+
+    dd = the larger squared deviation of a and b from their nominal positions; with `prune`, the
+    obstacles are visited in the block's ascending order of their lower bound l, and the loop stops
+    once l > 0 and both deviations are < l: the block's bound keeps both ends outside the same
+    face, so the whole segment is outside (`mc._obstacle_arrays`: each block's sphere holds the
+    next block's first nominal position too, the end of the block's last step)."""
+    for q in range(order_row.shape[0]):
+        if prune:
+            l = lb_row[q]
+            if l > 0.0 and dd < l * l:
+                break
+        j = order_row[q]
+        if hit[j]:
+            continue
+        t0 = 0.0
+        t1 = 1.0
+        meets = True
+        for f in range(obs_off[j], obs_off[j + 1]):
+            sa = face_A[f, 0] * ax + face_A[f, 1] * ay + face_A[f, 2] * az - face_b[f]
+            sb = face_A[f, 0] * bx + face_A[f, 1] * by + face_A[f, 2] * bz - face_b[f]
+            if sa > 0.0:
+                if sb > 0.0:
+                    meets = False
+                    break
+                t = sa / (sa - sb)  # enters this face's halfspace at t
+                if t > t0:
+                    t0 = t
+            elif sb > 0.0:
+                t = sa / (sa - sb)  # leaves it at t
+                if t < t1:
+                    t1 = t
+            if t0 > t1:
+                meets = False
+                break
+        if meets:
+            hit[j] = True
+
+
 @nb.njit(cache=True, fastmath={"reassoc", "contract"})
 def _accumulate(DT, cnt, s1, s2, s3, s4):
     """s1 += sum_q d_q, s2 += upper triangle of sum_q d_q d_q^T (row by row), s3 += sum_q d_q^3,
@@ -147,19 +192,26 @@ def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first
                         for j in range(nw):
                             nn[j] = Z[q, s * nw + j] * inv_sqrt_dt
                         model_eval_inline(model_id, x, ref, nn, p, xdot, False, dummy, dummy, dummy)
+                        ax, ay, az = x[i0], x[i1], x[i2]
                         for a in range(n):
                             x[a] += dt * xdot[a]
                             X[q, a] = x[a]
                         if n_obs > 0:
+                            # the step's straight segment from (ax, ay, az) to the new position: both
+                            # ends' deviations from their nominals against block i's lower bounds
+                            dx = ax - x_fine[i, i0]
+                            dy = ay - x_fine[i, i1]
+                            dz = az - x_fine[i, i2]
+                            dd = dx * dx + dy * dy + dz * dz
                             dx = x[i0] - x_fine[i + 1, i0]
                             dy = x[i1] - x_fine[i + 1, i1]
                             dz = x[i2] - x_fine[i + 1, i2]
-                            dd = dx * dx + dy * dy + dz * dz
-                            lb_i = (i + 1) // lb_block
+                            dd = max(dd, dx * dx + dy * dy + dz * dz)
+                            lb_i = i // lb_block
                             lm = nom_lb_min[lb_i]
                             if (not prune) or lm <= 0.0 or dd >= lm * lm:
-                                _check_collisions(x[i0], x[i1], x[i2], dd, nom_lb[lb_i], lb_order[lb_i],
-                                                  face_A, face_b, obs_off, hit[q], prune)
+                                _check_segment(ax, ay, az, x[i0], x[i1], x[i2], dd, nom_lb[lb_i], lb_order[lb_i],
+                                               face_A, face_b, obs_off, hit[q], prune)
             io = k * substeps
             cnt = 0
             for q in range(nr):

@@ -323,6 +323,70 @@ def test_collision_pruning_is_exact(quad_prep):
     assert np.array_equal(a.cov, b.cov)
 
 
+def test_a_wall_thinner_than_a_step_is_crossed_not_jumped(quad_prep):
+    """Every run flies through a 1 mm wall across the path, placed between two fine steps (a step
+    is 5 cm here): every run enters it, as every run enters a 2 m thick one. Testing only the
+    steps' ends, about 1 mm / 5 cm of the runs would have been counted."""
+    prep = quad_prep
+    nominal = simulate_nominal(prep.model, prep.params, prep.desired, prep.grid)
+    pos = nominal.x_fine[:, list(prep.model.position_index)]
+    k = len(pos) // 2
+    step = pos[k + 1] - pos[k]
+    assert abs(step[0]) > 10 * max(abs(step[1]), abs(step[2])) and abs(step[0]) > 0.02  # cruising along x
+    x_wall = float(pos[k, 0] + 0.5 * step[0])
+    for thick in (0.001, 2.0):
+        obstacles = ObstacleSet((Prism.box("wall", (x_wall, 0.0), (thick, 400.0), -100.0, 300.0),))
+        for prune in (True, False):
+            r = mc.run_monte_carlo(prep.model, prep.params, nominal, prep.P0, obstacles, runs=200, seed=4,
+                                   keep_samples=0, prune=prune)
+            assert r.collision_count[0] == 200 and r.any_collision_count == 200, (thick, prune)
+
+
+def test_segment_test_matches_dense_sampling():
+    """`mc_kernels._check_segment` (Cyrus-Beck) against a dense point test along random segments
+    and random convex prisms (boxes, rotated boxes, triangles); grazing cases, where the closest
+    sample's depth is within the sampling resolution, are left out."""
+    from sutm.stages.geometry import pack_halfspaces
+    from sutm.stages.mc_kernels import _check_segment
+
+    rng = np.random.default_rng(5)
+    checked = hits = 0
+    for trial in range(400):
+        kind = trial % 3
+        cx, cy = rng.uniform(-3, 3, 2)
+        if kind == 0:
+            pr = Prism.box("o", (cx, cy), tuple(rng.uniform(0.05, 3.0, 2)), rng.uniform(-2, 0), rng.uniform(0.1, 3))
+        elif kind == 1:
+            ang = rng.uniform(0, np.pi)
+            u, v = np.array([np.cos(ang), np.sin(ang)]), np.array([-np.sin(ang), np.cos(ang)])
+            a, b = rng.uniform(0.01, 2.0, 2)
+            fp = [np.array([cx, cy]) + sa * a * u + sb * b * v for sa, sb in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
+            pr = Prism.polygon("o", [list(p) for p in fp], -1.0, 1.0)
+        else:
+            fp = rng.uniform(-3, 3, (3, 2))
+            e1, e2 = fp[1] - fp[0], fp[2] - fp[0]
+            area2 = e1[0] * e2[1] - e1[1] * e2[0]
+            if abs(area2) < 0.5:
+                continue
+            if area2 < 0:
+                fp = fp[::-1]
+            pr = Prism.polygon("o", fp.tolist(), -1.0, 1.0)
+        hs = pack_halfspaces(ObstacleSet((pr,)))
+        a, b = rng.uniform([-5, -5, -2], [5, 5, 2]), rng.uniform([-5, -5, -2], [5, 5, 2])
+        ts = np.linspace(0.0, 1.0, 20001)
+        pts = a[None] + ts[:, None] * (b - a)[None]
+        depth = (pts @ hs.A.T - hs.b[None]).max(axis=1)  # <= 0: inside
+        if abs(depth.min()) < 2e-3 * np.linalg.norm(b - a):
+            continue  # grazing: the sampling cannot tell
+        hit = np.zeros(1, np.bool_)
+        _check_segment(a[0], a[1], a[2], b[0], b[1], b[2], 0.0, np.zeros(1), np.zeros(1, np.int32), hs.A, hs.b,
+                       hs.offsets, hit, False)
+        assert bool(hit[0]) == bool(depth.min() <= 0.0), (trial, a, b)
+        checked += 1
+        hits += int(hit[0])
+    assert checked > 300 and hits >= 30 and checked - hits >= 30  # both outcomes well represented
+
+
 # ------------------------------------------------------------------------------------------
 # determinism, memory, interface
 # ------------------------------------------------------------------------------------------
