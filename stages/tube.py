@@ -90,6 +90,32 @@ def rotation_to_quat_wxyz(R: np.ndarray) -> np.ndarray:
     return q.reshape(shape + (4,))
 
 
+def covering_indices(mean: np.ndarray, cov: np.ndarray, c2: float, check_every: int) -> np.ndarray:
+    """The samples a tube checks: every `check_every`-th and the last, plus every sample between
+    two consecutive checked ones whose ellipsoids do not cover the straight segment between their
+    centres (|m_b - m_a| > r_a + r_b, r the smallest semi-axis c sqrt(lambda_min)).
+
+    Why: a coarse `scan.check_interval` at speed puts checked ellipsoids tens of metres apart, and a
+    wall between two of them was never tested (a 1 mm wall across a 40 m/s flight checked every
+    4 s came out clear). Where consecutive balls of radius r_a, r_b cover the segment, an obstacle
+    that crosses it meets one of the two ellipsoids; elsewhere the check falls back to every
+    sample there (the propagation's own resolution, the paper's). With check_every = 1 this is
+    every sample, unchanged."""
+    n = mean.shape[0]
+    idx = np.arange(0, n, check_every)
+    if idx[-1] != n - 1:
+        idx = np.append(idx, n - 1)
+    if check_every == 1 or len(idx) < 2:
+        return idx
+    lam = np.linalg.eigvalsh(0.5 * (cov[idx] + np.swapaxes(cov[idx], 1, 2)))[:, 0]
+    r = np.sqrt(c2 * np.maximum(lam, 0.0))
+    gap = np.linalg.norm(np.diff(mean[idx], axis=0), axis=1) > r[:-1] + r[1:]
+    if not np.any(gap):
+        return idx
+    fill = [np.arange(idx[j] + 1, idx[j + 1]) for j in np.flatnonzero(gap)]
+    return np.unique(np.concatenate([idx, *fill]))
+
+
 def compute_tube(
     t: np.ndarray,
     position_mean: np.ndarray,
@@ -97,7 +123,8 @@ def compute_tube(
     beta: float,
     check_every: int = 1,
 ) -> TubeResult:
-    """beta-ellipsoids at every `check_every`-th sample (the last sample always included).
+    """beta-ellipsoids at every `check_every`-th sample (the last sample always included), and at
+    every sample between two checked ones that leave a gap (`covering_indices`).
 
     t (N,) [s], position_mean (N,3) [m], position_cov (N,3,3) [m^2]. A zero covariance (t=0 with
     a known initial state) gives semi-axes 0 and the identity rotation. Rounding-level negative
@@ -121,9 +148,7 @@ def compute_tube(
         raise ValueError("tube inputs must be finite")
     c2 = beta_c2(beta, 3)
 
-    idx = np.arange(0, n, int(check_every))
-    if idx[-1] != n - 1:
-        idx = np.append(idx, n - 1)
+    idx = covering_indices(mean, cov, c2, int(check_every))
     S = cov[idx]
     S = 0.5 * (S + np.swapaxes(S, 1, 2))
     w, V = np.linalg.eigh(S)  # ascending eigenvalues, orthonormal eigenvector columns

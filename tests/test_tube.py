@@ -31,7 +31,7 @@ def test_tube_decomposition_and_subsampling():
     rng = np.random.default_rng(0)
     n = 23
     t = np.linspace(0.0, 2.2, n)
-    mean = rng.normal(size=(n, 3)) * 10
+    mean = np.cumsum(rng.normal(size=(n, 3)) * 0.01, axis=0)  # slow: the checked ellipsoids overlap
     cov = random_covs(rng, n)
     tube = compute_tube(t, mean, cov, 0.999, check_every=5)
     assert isinstance(tube, TubeResult)
@@ -53,6 +53,32 @@ def test_tube_decomposition_and_subsampling():
     np.testing.assert_allclose(Rq, R, atol=1e-12)
     assert np.all(tube.quat_wxyz[:, 0] >= 0)
     np.testing.assert_allclose(np.linalg.norm(tube.quat_wxyz, axis=1), 1.0, atol=1e-14)
+
+
+def test_a_coarse_check_interval_is_filled_where_the_tube_would_have_gaps():
+    """check_every > 1 keeps the stride where consecutive checked ellipsoids cover the segment
+    between their centres (|dm| <= r_a + r_b, r the smallest semi-axis) and checks every sample
+    where they do not; then a 1 mm wall across a 40 m/s flight checked every 4 s is found."""
+    from sutm.stages.geometry import ObstacleSet, Prism
+    from sutm.stages.scan import scan_tube
+
+    t = np.arange(0.0, 20.0 + 1e-9, 0.1)
+    sig = 0.3
+    cov = np.broadcast_to(sig**2 * np.eye(3), (len(t), 3, 3)).copy()
+    r = np.sqrt(beta_c2(0.999)) * sig
+    slow = np.c_[0.5 * t, np.zeros_like(t), 20.0 + 0 * t]  # 5 cm a sample: 40 samples = 2 m < 2 r
+    assert 2.0 < 2 * r
+    np.testing.assert_array_equal(compute_tube(t, slow, cov, 0.999, check_every=40).index, np.arange(0, len(t), 40))
+    fast = np.c_[40.0 * t, np.zeros_like(t), 20.0 + 0 * t]
+    # a slow start, then fast: only the fast part is filled
+    mixed = np.where((t < 10.0)[:, None], slow, fast - fast[100] + slow[100])
+    idx = compute_tube(t, mixed, cov, 0.999, check_every=40).index
+    assert set(np.arange(0, 100, 40)) <= set(idx) and set(range(100, len(t))) <= set(idx)
+    assert not set(range(1, 40)) & set(idx)
+    tube = compute_tube(t, fast, cov, 0.999, check_every=40)
+    np.testing.assert_array_equal(tube.index, np.arange(len(t)))
+    wall = ObstacleSet((Prism.box("wall", (18.123 + 40.0 * 0.05, 0.0), (0.001, 300.0), 0.0, 100.0),))
+    assert not scan_tube(tube, wall).safe
 
 
 def test_tube_every_sample_by_default_and_single_sample():
