@@ -62,6 +62,10 @@ CASES = [
     ("unknown std state", "initial.std", {"q": 1.0}, "initial.std.q", "unknown state"),
     ("bad vehicle type", "vehicle.type", "blimp", "vehicle", "quadrotor"),
     ("bool for number", "vehicle.mass", True, "vehicle.mass", "number"),
+    ("below the ground", "plan.waypoints.2", [110.0, 0.0, -0.5], "plan.waypoints[2]", "above the ground"),
+    ("budget above the cap", "risk", {"max_collision_probability": 0.5}, "risk.max_collision_probability",
+     "less than or equal to 0.1"),
+    ("default budget above the cap", "beta", 0.8, "risk.max_collision_probability", "1 - beta = 0.2"),
 ]
 
 
@@ -163,3 +167,15 @@ def test_summary_stores_numbers_not_rows():
     summary = summarize(prepare(s, text, "q.yaml"), out, "q.mcap")
     assert "report_lines" not in summary and summary["verdict"] == "SAFE"
     assert summary["duration_s"] > 0 and summary["scenario"] == "paper_quadrotor"
+
+
+def test_a_level_plan_below_the_ground_is_rejected():
+    """z is up and the ground is z = 0: plan.altitude -10 flew under the city's buildings (through
+    the ground, which no obstacle represents) and was scanned clear."""
+    d = yaml.safe_load((SCENARIOS / "city.yaml").read_text())
+    d["plan"]["altitude"] = -10.0
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(d, "x.yaml")
+    assert exc.value.field == "plan.altitude" and "above the ground" in str(exc.value)
+    d["plan"]["altitude"] = 0.0  # on the ground is allowed (the city's roofs are all above it)
+    parse_scenario(d, "x.yaml")

@@ -92,7 +92,7 @@ def test_declared_mc_is_reused_and_too_few_runs_is_unverified(tmp_path):
 
 def test_risk_budget_field(tmp_path):
     data = yaml.safe_load((SCENARIOS / "paper_quadrotor.yaml").read_text())
-    for bad in (0.0, 1.0, -0.1, "0.1", float("nan")):
+    for bad in (0.0, 1.0, 0.9, 0.1000001, -0.1, "0.1", float("nan")):
         data["risk"] = {"max_collision_probability": bad}
         path = tmp_path / "bad.yaml"
         path.write_text(yaml.safe_dump(data))

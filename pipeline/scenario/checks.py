@@ -28,7 +28,7 @@ from sutm.stages.models import MODELS
 from .build import corner_times, flight_altitude, obstacle_set, waypoints_3d
 from .errors import ScenarioError, format_path
 from .fields import MAX_COORD, MAX_DURATION, MAX_SPEED, MAX_STEPS
-from .schema import ScenarioFile
+from .schema import MAX_RISK_BUDGET, ScenarioFile
 from .table import ObstacleTable, clearly_convex, polygon_groups
 from .vehicles import VEHICLES
 
@@ -179,6 +179,10 @@ def check_consistency(s: ScenarioFile, label: str, obstacles: ObstacleSet | None
     model = MODELS[s.vehicle.type]
     if s.vehicle.mass < 1e-3:  # (> 0 is the schema's message; below a gram the accelerations overflow)
         fail("vehicle.mass", f"expected at least 0.001 kg (got {s.vehicle.mass:g})")
+    if s.risk.max_collision_probability is None and 1.0 - s.beta > MAX_RISK_BUDGET:
+        fail("risk.max_collision_probability",
+             f"expected a budget of at most {MAX_RISK_BUDGET:g} per flight: the default 1 - beta = {1.0 - s.beta:.3g} "
+             f"is larger (set risk.max_collision_probability, or beta >= {1.0 - MAX_RISK_BUDGET:g})")
     if s.monte_carlo.runs == 1:
         fail("monte_carlo.runs", "expected 0 (no Monte Carlo) or at least 2 runs (got 1)")
     wp = s.plan.waypoints
@@ -196,6 +200,15 @@ def check_consistency(s: ScenarioFile, label: str, obstacles: ObstacleSet | None
         fail("plan.altitude", "required when waypoints are [x, y]")
     if len(wp[0]) == 3 and s.plan.altitude is not None:
         fail("plan.altitude", "must be absent when waypoints are [x, y, z]")
+    # z is up and the ground is z = 0 (buildings stand on it): a plan below it flies through the
+    # ground, which no obstacle represents, and would be scanned as clear
+    if s.plan.altitude is not None and s.plan.altitude < 0.0:
+        fail("plan.altitude", f"expected a height above the ground, >= 0 m (z up, ground at z = 0) "
+                              f"(got {s.plan.altitude:g})")
+    for i, w in enumerate(wp):
+        if len(w) == 3 and w[2] < 0.0:
+            fail(f"plan.waypoints[{i}]", f"expected z >= 0 m, above the ground (z up, ground at z = 0) "
+                                         f"(got {w[2]:g})")
     if (s.plan.times is None) == (s.plan.speed is None):
         fail("plan", "expected exactly one of 'times' or 'speed'")
     pts = waypoints_3d(s)

@@ -152,10 +152,13 @@ class PlannerSettings(Strict):
         "covariance when the repaired plan's tube is clear but its Monte Carlo rejects it (0: never)")
 
 
+MAX_RISK_BUDGET = 0.1  # the largest whole-flight collision budget a SAFE may be about [1]
+
+
 class RiskSettings(Strict):
-    max_collision_probability: num(gt=0, lt=1) | None = Field(
+    max_collision_probability: num(gt=0, le=MAX_RISK_BUDGET) | None = Field(
         None, description="risk budget: probability per flight that the vehicle ever enters any building "
-        "[1] (default 1 - beta)")
+        f"[1] (default 1 - beta; at most {MAX_RISK_BUDGET:g}: a larger budget is no safety verdict)")
 
 
 class Propagation(Strict):
