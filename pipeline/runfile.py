@@ -415,8 +415,12 @@ def decode_json(data: bytes):
     """One message's JSON payload: msgspec's decoder (1.4x the standard library's on a
     100,000-building run's 190 MB), the standard library's for what strict JSON does not allow
     (NaN, Infinity: written by older recorders); the same Python values either way. Raises
-    ValueError (or UnicodeDecodeError) on a payload that is not JSON."""
+    ValueError (or UnicodeDecodeError) on a payload that is not JSON, or nested deeper than
+    either decoder recurses (a hostile file: RecursionError would otherwise escape)."""
     try:
-        return _DECODER.decode(data)
-    except msgspec.DecodeError:
-        return json.loads(data)
+        try:
+            return _DECODER.decode(data)
+        except msgspec.DecodeError:
+            return json.loads(data)
+    except RecursionError:
+        raise ValueError("JSON nested too deeply") from None

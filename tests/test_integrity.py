@@ -226,6 +226,39 @@ def test_bit_flipped_and_truncated_copies_are_refused(good_run, tmp_path):
         _both_refuse(p, good_run)
 
 
+def _rewrite(src: Path, dst: Path, payload) -> None:
+    """A valid MCAP (CRCs, index, summary rewritten by the mcap writer) with every message of src,
+    its data replaced by payload(topic, data)."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with open(src, "rb") as fin, open(dst, "wb") as fout:
+        r = make_reader(fin)
+        summ = r.get_summary()
+        w = Writer(fout)
+        w.start(profile="sutm", library="sutm")
+        sch = {sid: w.register_schema(sc.name, sc.encoding, sc.data) for sid, sc in summ.schemas.items()}
+        ch = {cid: w.register_channel(c.topic, c.message_encoding, sch[c.schema_id], c.metadata)
+              for cid, c in summ.channels.items()}
+        for _schema, channel, msg in r.iter_messages(log_time_order=False):
+            w.add_message(ch[channel.id], msg.log_time, payload(channel.topic, msg.data), msg.publish_time,
+                          msg.sequence)
+        w.finish()
+
+
+def test_well_formed_mcap_with_hostile_json_is_refused_in_one_line(good_run, tmp_path):
+    """Valid MCAP framing, hostile payloads: JSON nested 100,000 deep (RecursionError in both
+    decoders), not JSON at all, a number that overflows: one-line refusals, never a traceback."""
+    for name, bad in (("deep", b"[" * 100_000 + b"]" * 100_000), ("garbage", b"\x00\xffnot json"),
+                      ("huge", b'{"x": 1e999999}')):
+        p = tmp_path / f"{name}.mcap"
+        _rewrite(good_run, p, lambda topic, data: bad if topic == "/sutm/summary" else data)
+        if name != "huge":
+            _both_refuse(p, good_run)
+        r = _cli("diff", str(p), str(good_run))
+        assert r.returncode in (1, 2) and "Traceback" not in r.stderr + r.stdout, (name, r.stderr)
+
+
 def test_crc_mismatch_names_the_chunk(good_run, tmp_path):
     data = bytearray(good_run.read_bytes())
     data[len(data) // 3] ^= 0x10
