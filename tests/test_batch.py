@@ -78,6 +78,44 @@ def test_duplicate_ids_and_missing_base(tmp_path):
         read_inputs([_jsonl(tmp_path, [plan], "q.jsonl")], None)
 
 
+def test_an_invalid_base_stops_the_batch_in_one_line(tmp_path):
+    """A base scenario with a problem no plan can override (beta 0) is exit 2 before any plan,
+    not one ERROR row per plan; a vehicle problem is left to the plans' "vehicle" overrides."""
+    import yaml
+
+    from sutm.pipeline.scenario import ScenarioError
+
+    data = yaml.safe_load(CITY.read_text())
+    data["beta"] = 0.0
+    bad = tmp_path / "bad_base.yaml"
+    bad.write_text(yaml.safe_dump(data))
+    plans = _jsonl(tmp_path, [{"id": "a", "waypoints": [[-180, 0], [180, 0]], "speed": 6}])
+    with pytest.raises(ScenarioError) as e:
+        read_inputs([plans], bad)
+    assert e.value.field == "beta" and "\n" not in str(e.value)
+    data["beta"] = 0.999
+    data["vehicle"]["mass"] = -1.0  # a plan's "vehicle" may fix this one
+    veh = tmp_path / "veh_base.yaml"
+    veh.write_text(yaml.safe_dump(data))
+    assert len(read_inputs([plans], veh).plans) == 1
+
+
+@pytest.mark.parametrize("address, needle", [
+    ("garbage", "expected a Dask scheduler address"),
+    ("tcp://:8786", "expected a Dask scheduler address"),
+    ("tcp://127.0.0.1:99999", "expected a Dask scheduler address"),
+    ("tcp://127.0.0.1:1", "no Dask scheduler reachable"),
+])
+def test_a_bad_scheduler_address_fails_at_once_and_writes_nothing(tmp_path, address, needle):
+    plans = _jsonl(tmp_path, [{"id": "a", "waypoints": [[-180, 0], [180, 0]], "speed": 6}])
+    out = tmp_path / "out"
+    t0 = time.perf_counter()
+    with pytest.raises(BatchInputError, match="--scheduler") as e:
+        run_batch([plans], BatchOptions(out_dir=out, scheduler=address), base=CITY)
+    assert needle in str(e.value) and time.perf_counter() - t0 < 10.0
+    assert not out.exists()
+
+
 def test_start_time_parsing():
     assert parse_start_time("1970-01-01T00:01:00Z", "f", "x") == 60.0
     assert parse_start_time("1970-01-01T00:00:01.5Z", "f", "x") == 1.5

@@ -91,6 +91,12 @@ def run_batch(paths: list[Path], options: BatchOptions, base: Path | None = None
     out = Path(options.out_dir)
     if out.exists() and not out.is_dir():
         raise BatchInputError(str(out), "--out", "expected a directory (got a file)")
+    if options.scheduler:  # before anything is written: a bad address leaves no output behind
+        from .executors import check_scheduler_address
+
+        problem = check_scheduler_address(options.scheduler)
+        if problem:
+            raise BatchInputError("sutm batch", "--scheduler", problem)
     out.mkdir(parents=True, exist_ok=True)
     results = AppendLog(out / "results.jsonl")
     volumes = AppendLog(out / "volumes.jsonl")

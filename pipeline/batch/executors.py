@@ -112,6 +112,34 @@ class LocalExecutor:
                     os.environ[k] = v
 
 
+def check_scheduler_address(address: str, timeout: float = 5.0) -> str | None:
+    """None if `address` names a reachable Dask scheduler endpoint, else what is wrong (one line).
+
+    The address must parse as Dask's (`distributed.comm.parse_address`: scheme://location, tcp if
+    no scheme); for tcp/tls a host and port are required and a TCP connection to them is tried
+    for `timeout` [s] first, so an unreachable address fails at once and cleanly instead of
+    inside `distributed.Client` (an "internal error" after its 30 s, and a second traceback from
+    the half-built client at exit)."""
+    import socket
+
+    from distributed.comm.addressing import parse_address, parse_host_port
+
+    try:
+        scheme, loc = parse_address(address)
+        if scheme not in ("tcp", "tls"):
+            return None
+        host, port = parse_host_port(loc)
+    except (ValueError, TypeError) as exc:
+        return f"expected a Dask scheduler address such as tcp://HOST:8786 ({exc}) (got {address!r})"
+    if not host or not 0 < int(port) < 65536:
+        return f"expected a Dask scheduler address such as tcp://HOST:8786 (got {address!r})"
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout):
+            return None
+    except OSError as exc:
+        return f"no Dask scheduler reachable at {address} ({exc.strerror or exc})"
+
+
 class DaskExecutor:
     """Tasks on an existing Dask distributed cluster at `address` (e.g. tcp://127.0.0.1:8786)."""
 

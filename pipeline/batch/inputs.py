@@ -90,7 +90,19 @@ def parse_start_time(value, label: str, where: str) -> float:
 
 
 def _base(path: Path) -> BaseScenario:
+    """The base scenario, validated here once: a problem no plan can override (anything but the
+    vehicle, which a plan's "vehicle" may replace) stops the batch with one line (exit 2) instead
+    of turning every plan into the same ERROR row."""
+    import copy
+
+    from ..scenario import ScenarioError, parse_scenario
+
     data, text = _read_yaml(path)
+    try:
+        parse_scenario(copy.deepcopy(data), str(path))
+    except ScenarioError as exc:
+        if not exc.field.startswith("vehicle"):
+            raise
     key = hashlib.blake2b(json.dumps(data, sort_keys=True, default=str).encode(), digest_size=12).hexdigest()
     return BaseScenario(key=key, label=str(path), data=data)
 
