@@ -166,11 +166,11 @@ def decide_verdict(e: VerdictEvidence) -> Verdict:
                                 f"(95 %); {need:,} runs would be needed for the budget {_pct(budget)}"))
             else:
                 rate = k_hi / n
-                if rate < budget:
-                    m = _runs_at_rate(rate, budget)
+                m = _runs_at_rate(rate, budget) if rate < budget else None
+                if m is not None:
                     tail = f"at the observed rate about {m:,} runs would be needed to bound it below the budget"
                 else:
-                    tail = "the estimate is not below the budget, so more runs would not certify it"
+                    tail = "the estimate is not clearly below the budget, so more runs would not certify it"
                 reasons.append(("mc_upper_bound_exceeds_budget",
                                 f"{k_hi:,} of {n:,} runs collided{hit_txt} ({_pct(rate)}): the 95 % upper bound "
                                 f"{_pct(upper)} exceeds the budget {_pct(budget)} while the lower bound "
@@ -184,13 +184,18 @@ def decide_verdict(e: VerdictEvidence) -> Verdict:
     return Verdict(verdict, tuple(reasons), ver)
 
 
-def _runs_at_rate(rate: float, budget: float) -> int:
-    """Runs n with cp_upper(rate * n, n) <= budget (events growing with n at a fixed rate < budget)."""
+RUNS_AT_RATE_LIMIT = 10 ** 12  # beyond this many runs, "more runs" is no answer
+
+
+def _runs_at_rate(rate: float, budget: float) -> int | None:
+    """Runs n with cp_upper(rate * n, n) <= budget (events growing with n at a fixed rate < budget),
+    or None when none up to RUNS_AT_RATE_LIMIT does (a rate at, or within round-off of, the budget:
+    3 of 3,000 against 0.1 %)."""
     lo, hi = 1, 2
     while cp_upper(math.ceil(rate * hi), hi) > budget:
         hi *= 2
-        if hi > 10 ** 12:
-            return hi
+        if hi > RUNS_AT_RATE_LIMIT:
+            return None
     while lo < hi:
         mid = (lo + hi) // 2
         if cp_upper(math.ceil(rate * mid), mid) <= budget:

@@ -288,14 +288,16 @@ def verification_dict(v: Verification) -> dict:
         k = int(d.get("collision_count", 0))
         upper = d.get("upper95")
         if upper is not None and upper > budget and k / v.mc.runs < budget:
-            d["runs_needed"] = int(runs_needed(budget, 0) if k == 0 else _runs_needed_at_rate(k / v.mc.runs, budget))
+            need = runs_needed(budget, 0) if k == 0 else _runs_needed_at_rate(k / v.mc.runs, budget)
+            if need is not None:
+                d["runs_needed"] = int(need)
     else:
         d["runs_needed"] = int(runs_needed(budget, 0))
     d["lc_risk"] = lc_risk_dict(v)
     return d
 
 
-def _runs_needed_at_rate(rate: float, budget: float) -> int:
+def _runs_needed_at_rate(rate: float, budget: float) -> int | None:
     from .verdict import _runs_at_rate
 
     return _runs_at_rate(rate, budget)

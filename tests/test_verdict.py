@@ -149,3 +149,15 @@ def test_optimism_reason_names_the_selected_propagation():
     sp = dict(decide_verdict(VerdictEvidence(**common, propagation="sigma point")).reasons)["lc_optimistic"]
     assert lc.startswith("LC underestimates the y variance: MC/LC = 1.3")
     assert sp.startswith("sigma point underestimates the y variance: MC/sigma point = 1.3")
+
+
+def test_a_rate_at_the_budget_says_more_runs_cannot_certify_it():
+    """3 of 3,000 against a 0.1 % budget: 3/3000 is within round-off of the budget, no finite
+    number of runs bounds it below; the reason says so (it printed 2**40 runs) and no runs_needed
+    figure is given."""
+    from sutm.stages.verdict import _runs_at_rate
+
+    assert _runs_at_rate(3 / 3000, 1e-3) is None and _runs_at_rate(1 / 3000, 1e-3) > 3000
+    v = decide_verdict(ev(runs=3000, any_count=3, counts=(3, 0, 0)))
+    msg = dict(v.reasons)["mc_upper_bound_exceeds_budget"]
+    assert "more runs would not certify it" in msg and "1,099,511,627,776" not in msg
