@@ -179,3 +179,20 @@ def test_a_level_plan_below_the_ground_is_rejected():
     assert exc.value.field == "plan.altitude" and "above the ground" in str(exc.value)
     d["plan"]["altitude"] = 0.0  # on the ground is allowed (the city's roofs are all above it)
     parse_scenario(d, "x.yaml")
+
+
+def test_start_time_messages_show_the_value_once_and_an_unquoted_timestamp_is_read():
+    import datetime as dt
+
+    for bad, needle in (("2026-13-01T14:00:00Z", "RFC 3339"), ("2026-06-01T14:00:00+02:00", "ending in Z"),
+                        (dt.date(2026, 6, 1), "date and time"),
+                        (dt.datetime(2026, 6, 1, 14, tzinfo=dt.timezone(dt.timedelta(hours=2))), "ending in Z")):
+        with pytest.raises(ScenarioError) as exc:
+            parse_scenario(mutate(base(), "plan.start_time", bad), "x.yaml")
+        msg = str(exc.value)
+        assert exc.value.field == "plan.start_time" and needle in msg and msg.count("(got ") == 1, msg
+    # YAML reads an unquoted 2026-06-01T14:00:00Z as a datetime: taken as the text it was written as
+    d = base()
+    d["plan"]["start_time"] = yaml.safe_load("t: 2026-06-01T14:00:00.250Z")["t"]
+    s = parse_scenario(d, "x.yaml")
+    assert s.plan.start_time == "2026-06-01T14:00:00.250000Z"

@@ -155,7 +155,7 @@ def explain(err: dict) -> tuple[str | None, str]:
     if msg.startswith("Value error, "):
         msg = msg[len("Value error, "):]
     msg = msg.replace("Input should be", "expected").replace("Keys should be strings", "expected text keys")
-    return None, msg + got
+    return None, msg + ("" if "(got " in msg else got)  # a validator's own message may show the value
 
 
 # the names the single module used to export

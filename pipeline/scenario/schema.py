@@ -14,7 +14,7 @@ from pydantic import Discriminator, Field, Tag, field_serializer, field_validato
 from .fields import (MAX_DURATION, MAX_OBSTACLES, MAX_POLYGON_VERTICES, MAX_TIME, MAX_WAYPOINTS,
                      Coord, Length, Speed, Strict, Vec2, WindComponent, num, vec3)
 from .vehicles import VEHICLES, FixedWingVehicle, QuadrotorVehicle  # noqa: F401 - re-exported
-from sutm.pipeline.utm.schema import Buildings, Origin, check_start_time
+from sutm.pipeline.utm.schema import Buildings, Origin, check_start_time, coerce_start_time
 from sutm.stages.planner import PLANNER_NAMES
 from sutm.stages.replan import DEFAULTS as _RP
 from sutm.stages.verification import DEFAULT_VERIFICATION_ROUNDS
@@ -91,6 +91,11 @@ class Plan(Strict):
     end_at_rest: bool | None = Field(None, description="default: true for quadrotor, false for fixed-wing")
     start_time: Annotated[str, Field(max_length=64)] | None = Field(
         None, description="RFC 3339 UTC time of t = 0 (the operational intent's clock)")
+
+    @field_validator("start_time", mode="before")
+    @classmethod
+    def _start_time_text(cls, v):
+        return coerce_start_time(v)
 
     @field_validator("start_time")
     @classmethod

@@ -49,6 +49,19 @@ class Buildings(_Strict):
     default_height: Annotated[float, Field(gt=0.0, le=1000.0)] = Field(description="top when untagged [m]")
 
 
+def coerce_start_time(v):
+    """An unquoted YAML timestamp (`start_time: 2026-06-01T14:00:00Z`, which YAML reads as a
+    datetime) as the RFC 3339 text it was written as; anything else unchanged."""
+    if isinstance(v, _dt.datetime):
+        if v.tzinfo is None or v.utcoffset() != _dt.timedelta(0):
+            raise ValueError(f"expected a UTC time ending in Z (got {v.isoformat()!r})")
+        text = v.replace(tzinfo=None).isoformat()
+        return text + "Z"
+    if isinstance(v, _dt.date):
+        raise ValueError(f"expected a date and time in UTC such as 2026-06-01T14:00:00Z (got {v.isoformat()!r})")
+    return v
+
+
 def check_start_time(v: str | None) -> str | None:
     """RFC 3339 UTC ('Z' or +00:00) or None; ValueError otherwise."""
     if v is None:
@@ -71,6 +84,11 @@ class StartTimeMixin(BaseModel):
     """`plan.start_time` for the Plan model (field + validator)."""
 
     start_time: StartTime | None = Field(None, description="RFC 3339 UTC time of t = 0 (the intent's clock)")
+
+    @field_validator("start_time", mode="before")
+    @classmethod
+    def _start_time_text(cls, v):
+        return coerce_start_time(v)
 
     @field_validator("start_time")
     @classmethod
