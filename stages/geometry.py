@@ -20,6 +20,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+MIN_FOOTPRINT_SIZE = 1e-3  # [m] the smallest box side, and polygon thickness (2 area / perimeter), a scenario may give
+
 
 @runtime_checkable
 class Obstacle(Protocol):

@@ -151,6 +151,42 @@ def test_unparseable_json_is_one_line(tmp_path, text):
     assert "\n" not in str(ei.value)
 
 
+@pytest.mark.parametrize("text, needle", [
+    ('{"type": "FeatureCollection", "features": [NaN]}', "finite numbers"),
+    ("", "the file is empty"),
+    ("   \n", "the file is empty"),
+    ("not json", "expected valid JSON ("),
+])
+def test_unparseable_json_says_what_is_wrong(tmp_path, text, needle):
+    """Each JSON problem its own message (every one used to be blamed on NaN/Infinity)."""
+    p = tmp_path / "x.geojson"
+    p.write_text(text)
+    with pytest.raises(GeoJSONError) as ei:
+        load_buildings(p, FRAME, 10.0)
+    assert needle in str(ei.value) and ("NaN" not in str(ei.value) or "NaN" in text), str(ei.value)
+
+
+def test_ring_and_level_messages_are_sutm_words(tmp_path):
+    """A bow tie names the self-intersection and the vertex near it (not shapely's coordinates); a
+    ring of no area says so with its area (not shapely's 'Valid Geometry'); building:levels is a
+    number of storeys, not of metres."""
+    bow = _write(tmp_path, _fc([_feat([[SQ[0], SQ[2], SQ[1], SQ[3], SQ[0]]])]), "bow.geojson")
+    with pytest.raises(GeoJSONError, match=r"expected a simple ring \(got self-intersection near vertex \d\)$"):
+        load_buildings(bow, FRAME, 10.0)
+    a, b = SQ[0], SQ[1]
+    sliver = [a, b, [0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1]) + 1e-12], a]  # ~1e-6 m thick, area ~4e-6 m^2
+    tiny = _write(tmp_path, _fc([_feat([sliver])]), "tiny.geojson")
+    with pytest.raises(GeoJSONError, match=r"expected a footprint at least 0.001 m thick \(got .* m\)$") as ei:
+        load_buildings(tiny, FRAME, 10.0)
+    flat = _write(tmp_path, _fc([_feat([[a, b, [0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1])], a]])]), "flat.geojson")
+    with pytest.raises(GeoJSONError, match=r"expected a (ring with positive area|simple ring|footprint at least)") as ei:
+        load_buildings(flat, FRAME, 10.0)
+    assert "Valid Geometry" not in str(ei.value)
+    lev = _write(tmp_path, _fc([_feat([SQ], {"building:levels": -3})]), "lev.geojson")
+    with pytest.raises(GeoJSONError, match="expected a number of storeys in"):
+        load_buildings(lev, FRAME, 10.0)
+
+
 def test_a_million_vertices_is_rejected_fast(tmp_path):
     ring = [[-122.3331 + 1e-7 * (i % 1000), 47.6097 + 1e-7 * (i // 1000)] for i in range(1_000_000)]
     p = _write(tmp_path, _fc([_feat([ring + [ring[0]]])]))

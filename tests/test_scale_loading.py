@@ -123,6 +123,7 @@ def test_consistency_errors_are_reported_by_the_fast_path(tmp_path):
         "bow": "  - {name: b05, polygon: [[0.0, 0.0], [10.0, 10.0], [10.0, 0.0], [0.0, 10.0]], top: 5.0}",
         "start": "  - {name: b05, box: {center: [-180.0, 0.0], size: [4.0, 4.0]}, top: 50.0}",
         "thin": "  - {name: b05, box: {center: [150.0, 150.0], size: [0.0000001, 4.0]}, top: 50.0}",
+        "sliver": "  - {name: b05, polygon: [[150.0, 150.0], [250.0, 150.0], [200.0, 150.000000001]], top: 50.0}",
     }
     for label, line in cases.items():
         text = "\n".join(lines[:k] + [line] + lines[k + 1:]) + "\n"
@@ -133,6 +134,8 @@ def test_consistency_errors_are_reported_by_the_fast_path(tmp_path):
         assert kind == "error", label
         if label == "thin":
             assert "box.size: expected each side at least 0.001 m" in msg
+        if label == "sliver":  # 5e-10 m thick: convex, and accepted as a building before
+            assert "polygon: expected a footprint at least 0.001 m thick" in msg
 
 
 ODD_NUMBERS = ["1e5", "1.0e5", "1.0e+5", "01", "-0", "+1.0", "1_0.0", ".5", "1.", "0x10", "1:30", ".inf",

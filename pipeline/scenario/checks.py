@@ -21,7 +21,7 @@ import math
 
 import numpy as np
 
-from sutm.stages.geometry import ObstacleSet, convexity_problem
+from sutm.stages.geometry import MIN_FOOTPRINT_SIZE, ObstacleSet, convexity_problem
 from sutm.stages.geometry import self_intersection as _self_intersection  # noqa: F401 (tests use it)
 from sutm.stages.models import MODELS
 
@@ -32,7 +32,7 @@ from .schema import MAX_RISK_BUDGET, ScenarioFile
 from .table import ObstacleTable, clearly_convex, polygon_groups
 from .vehicles import VEHICLES
 
-MIN_BOX_SIDE = 1e-3  # [m] a box footprint's sides: below this a face normal's length underflows (1e-320 m gave NaN normals)
+MIN_BOX_SIDE = MIN_FOOTPRINT_SIZE  # [m] a box footprint's sides: below this a face normal's length underflows (1e-320 m gave NaN normals)
 
 # start/goal closer than this to a building face count as touching it [m]; also the slack kept
 # between an accepted initial buffer and the start/goal (above the planner's own 1e-6 m + eps in
@@ -122,6 +122,18 @@ def check_one_altitude(s: ScenarioFile, pts: np.ndarray, fail) -> None:
                                f"check this plan without replanning")
 
 
+def footprint_thickness(V: np.ndarray) -> np.ndarray:
+    """(G,) 2 area / perimeter [m] of the polygons V (G, K, 2): a thin footprint's width (a w x L
+    rectangle gives w L / (w + L) ~ w), the rule that keeps a sliver polygon to the 1 mm a box side
+    must have (a triangle 1e-7 m thick passed as a building)."""
+    V = np.asarray(V, float)
+    x, y = V[..., 0], V[..., 1]
+    area = 0.5 * np.abs(np.sum(x * np.roll(y, -1, axis=-1) - np.roll(x, -1, axis=-1) * y, axis=-1))
+    per = np.sum(np.linalg.norm(np.roll(V, -1, axis=-2) - V, axis=-1), axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(per > 0, 2.0 * area / np.where(per > 0, per, 1.0), 0.0)
+
+
 def _check_one_obstacle(tab: ObstacleTable, i: int, first: dict, fail) -> None:
     """Every rule for obstacle i, in order (the first broken one fails): exactly one footprint,
     top > base, a unique name, a simple convex polygon of >= 3 distinct vertices."""
@@ -148,6 +160,10 @@ def _check_one_obstacle(tab: ObstacleTable, i: int, first: dict, fail) -> None:
         problem = convexity_problem(v)  # the one validator (names crossing edges)
         if problem:
             fail(f"{where}.polygon", f"expected a convex footprint; it {problem}")
+        thick = float(footprint_thickness(v[None])[0])
+        if not thick >= MIN_BOX_SIDE:
+            fail(f"{where}.polygon", f"expected a footprint at least {MIN_BOX_SIDE:g} m thick, as a box's sides "
+                                     f"(got 2 area / perimeter = {thick:.3g} m)")
 
 
 def check_obstacles(tab: ObstacleTable, fail) -> None:
@@ -164,7 +180,7 @@ def check_obstacles(tab: ObstacleTable, fail) -> None:
     suspect |= np.fromiter((first[nm] != i for i, nm in enumerate(tab.names)), dtype=bool, count=n)
     polys = np.flatnonzero(tab.has_poly & ~suspect)
     for _, idx, V in polygon_groups(tab, polys):
-        suspect[idx[~clearly_convex(V)]] = True
+        suspect[idx[~clearly_convex(V) | ~(footprint_thickness(V) >= MIN_BOX_SIDE)]] = True
     for i in np.flatnonzero(suspect).tolist():
         _check_one_obstacle(tab, i, first, fail)
 

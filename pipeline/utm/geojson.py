@@ -26,6 +26,8 @@ import numpy as np
 import shapely
 from shapely.geometry import MultiPoint, Polygon
 
+from sutm.stages.geometry import MIN_FOOTPRINT_SIZE
+
 from ..files import InputFileError, read_regular
 from .geodesy import LocalFrame
 
@@ -65,6 +67,15 @@ def _shown(v) -> str:
     return s if len(s) <= 40 else s[:37] + "..."
 
 
+def _near_vertex(reason: str, xy: np.ndarray) -> int:
+    """Index of the ring vertex nearest the point in a shapely validity reason ('...[x y]')."""
+    try:
+        x, y = (float(a) for a in reason.split("[", 1)[1].rstrip("]").split()[:2])
+    except (ValueError, IndexError):
+        return 0
+    return int(np.argmin(np.hypot(xy[:-1, 0] - x, xy[:-1, 1] - y)))
+
+
 def _reject_constant(name):
     raise ValueError(f"non-finite number {name}")
 
@@ -84,11 +95,17 @@ def read_geojson(path: str | Path, label: str | None = None) -> dict:
     except RecursionError:
         raise GeoJSONError(label, "(json)", "expected a shallow JSON document (nesting too deep)") from None
     except ValueError as exc:
-        raise GeoJSONError(label, "(json)", f"expected valid JSON without NaN/Infinity "
-                                            f"({str(exc).splitlines()[0][:120]})") from None
+        detail = str(exc).splitlines()[0][:120] if str(exc) else type(exc).__name__
+        if not raw.strip():
+            what = "expected a GeoJSON document (the file is empty)"
+        elif detail.startswith("non-finite"):
+            what = "expected finite numbers (JSON has no NaN/Infinity)"
+        else:
+            what = "expected valid JSON"
+        raise GeoJSONError(label, "(json)", f"{what} ({detail})") from None
 
 
-def _number(v, label, field, lo, hi, lo_open=False):
+def _number(v, label, field, lo, hi, lo_open=False, unit="a number of metres"):
     """A finite number (or a numeric string, optionally ending in ' m') within [lo, hi]."""
     x = None
     if isinstance(v, (int, float)) and not isinstance(v, bool):
@@ -102,7 +119,7 @@ def _number(v, label, field, lo, hi, lo_open=False):
             x = float(m.group(1))
     if x is None or not math.isfinite(x) or x > hi or x < lo or (lo_open and x <= lo):
         brack = "(" if lo_open else "["
-        raise GeoJSONError(label, field, f"expected a number of metres in {brack}{lo:g}, {hi:g}] (got {_shown(v)})")
+        raise GeoJSONError(label, field, f"expected {unit} in {brack}{lo:g}, {hi:g}] (got {_shown(v)})")
     return x
 
 
@@ -240,7 +257,7 @@ def load_buildings(path: str | Path, frame: LocalFrame, default_height: float,
             which = "height"
         elif props.get("building:levels") is not None:
             top = LEVEL_HEIGHT * _number(props["building:levels"], label, f"{f}.properties.building:levels",
-                                         0.0, MAX_HEIGHT / LEVEL_HEIGHT, lo_open=True)
+                                         0.0, MAX_HEIGHT / LEVEL_HEIGHT, lo_open=True, unit="a number of storeys")
             which = "building:levels"
         else:
             top, which = float(default_height), "height"
@@ -266,9 +283,18 @@ def load_buildings(path: str | Path, frame: LocalFrame, default_height: float,
                 raise GeoJSONError(label, where, f"expected every vertex within {MAX_DISTANCE / 1000:g} km of "
                                                  f"the origin (got {far.max() / 1000:.4g} km)")
             ring = Polygon(xy[:-1])
-            if not ring.is_valid or ring.area <= 1e-6:
-                raise GeoJSONError(label, where, "expected a simple ring with positive area "
-                                                 f"({shapely.is_valid_reason(ring)})")
+            if not ring.is_valid:
+                reason = shapely.is_valid_reason(ring)
+                what = reason.split("[")[0].strip().lower() or "an invalid ring"
+                raise GeoJSONError(label, where, f"expected a simple ring (got {what}"
+                                                 + (f" near vertex {_near_vertex(reason, xy)}" if "[" in reason else "")
+                                                 + ")")
+            if ring.area <= 1e-6:
+                raise GeoJSONError(label, where, f"expected a ring with positive area (got {ring.area:.3g} m^2)")
+            thick = 2.0 * ring.area / ring.length
+            if not thick >= MIN_FOOTPRINT_SIZE:
+                raise GeoJSONError(label, where, f"expected a footprint at least {MIN_FOOTPRINT_SIZE:g} m thick "
+                                                 f"(got 2 area / perimeter = {thick:.3g} m)")
             parts.extend(convex_pieces(xy[:-1]))
         for j, v in enumerate(parts):
             name = f"feature{i}" if len(parts) == 1 else f"feature{i}.{j}"
