@@ -634,8 +634,15 @@ def polygons(draw):
 
 
 def _simple_and_convex(pts) -> bool:
+    """The footprint rule: simple, convex, and at least 1 mm thick (2 area / perimeter, computed
+    here by shapely, independently of the reader)."""
+    from shapely.geometry import Polygon
+
     v = np.asarray(pts, float)
-    return len(v) >= 3 and sc._self_intersection(v) is None and convexity_problem(v) is None
+    if not (len(v) >= 3 and sc._self_intersection(v) is None and convexity_problem(v) is None):
+        return False
+    poly = Polygon(v)
+    return 2.0 * poly.area / poly.length >= 1e-3
 
 
 def _prop_polygon(pts):
