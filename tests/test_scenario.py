@@ -196,3 +196,26 @@ def test_start_time_messages_show_the_value_once_and_an_unquoted_timestamp_is_re
     d["plan"]["start_time"] = yaml.safe_load("t: 2026-06-01T14:00:00.250Z")["t"]
     s = parse_scenario(d, "x.yaml")
     assert s.plan.start_time == "2026-06-01T14:00:00.250000Z"
+
+
+@pytest.mark.parametrize("text, value", [("6_0", 60), ("1:30", 90), ("010", 8), ("0b11", 3), ("1_000.5", 1000.5)])
+def test_yaml_1_1_only_numbers_are_rejected_not_misread(tmp_path, text, value):
+    """speed: 6_0 was read as 60 m/s and 1:30 as 90 (YAML 1.1's digit separators and base 60):
+    such a plain scalar is now a one-line error naming the field and what YAML 1.1 makes of it."""
+    src = (SCENARIOS / "paper_quadrotor.yaml").read_text()
+    p = tmp_path / "odd.yaml"
+    p.write_text(src.replace("mass: 1.5", f"mass: {text}") if "mass: 1.5" in src else src + f"\nseed: {text}\n")
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario(p)
+    msg = str(exc.value)
+    assert exc.value.field in ("vehicle.mass", "seed") and f"YAML 1.1 reads as {value!r}" in msg and "\n" not in msg
+
+
+def test_yaml_1_2_exponent_floats_are_numbers(tmp_path):
+    """6e1 is the float 60 in YAML 1.2 (YAML 1.1 has no such float: it was the text '6e1')."""
+    src = (SCENARIOS / "paper_quadrotor.yaml").read_text()
+    assert "mass: 1.5" in src
+    p = tmp_path / "exp.yaml"
+    p.write_text(src.replace("mass: 1.5", "mass: 15e-1"))
+    s, _ = load_scenario(p)
+    assert s.vehicle.mass == 1.5

@@ -10,6 +10,7 @@ walk (`check_tree`).
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import yaml
@@ -39,8 +40,18 @@ class _Loader(_LOADER_BASE):
                             node.start_mark) from None
 
 
+# YAML 1.2 (core schema) reads 6e1 as the float 60; PyYAML's YAML 1.1 rules read it as the text '6e1'
+_FLOAT_12 = re.compile(r"^[-+]?[0-9]+[eE][-+]?[0-9]+$")
+_Loader.add_implicit_resolver("tag:yaml.org,2002:float", _FLOAT_12, list("-+0123456789"))
+
 _RESOLVER = yaml.resolver.Resolver()
 _INT_TAG = "tag:yaml.org,2002:int"
+_FLOAT_TAG = "tag:yaml.org,2002:float"
+# plain scalars that YAML 1.1 (PyYAML) reads as numbers but YAML 1.2 as text, or as another
+# number: digit separators (6_0 -> 60), base 60 (1:30 -> 90), leading-zero octal (010 -> 8),
+# binary (0b11 -> 3). A user who wrote one almost never meant what YAML 1.1 makes of it.
+_YAML11_NUMBER = re.compile(r"^[-+]?(?:[0-9][0-9_]*_[0-9_]*(?:\.[0-9_]*)?|\.?[0-9_]*_[0-9_]*"
+                            r"|[0-9][0-9_]*(?::[0-5]?[0-9])+(?:\.[0-9_]*)?|0[0-7_]+|0b[01_]+)$")
 
 
 class _Fail(Exception):
@@ -111,6 +122,10 @@ def _scan_yaml(text: str, find: tuple[int, int] | None = None):
                 if tag in (_INT_TAG, "!!int") and len(ev.value) > MAX_INT_DIGITS:
                     raise _Fail(path, f"expected a number of at most {MAX_INT_DIGITS} digits "
                                       f"(got {len(ev.value)} characters)")
+                if (ev.implicit[0] and not ev.style and tag in (_INT_TAG, _FLOAT_TAG)
+                        and _YAML11_NUMBER.match(ev.value)):
+                    raise _Fail(path, f"expected a plain decimal number, or text in quotes (got {ev.value}, which "
+                                      f"YAML 1.1 reads as {yaml.safe_load(ev.value)!r}: write that, or quote it)")
                 if ev.anchor is not None:
                     anchor_size[ev.anchor] = 1
             else:  # collection start
