@@ -174,6 +174,15 @@ def run(
     from .run import RunOptions, prepare
     from .run import run as run_pipeline
 
+    if view_after:  # a viewer address that cannot work fails now, not after the whole run
+        from sutm.viewer.app import check_address
+        from sutm.viewer.mcap_reader import ViewerError
+
+        try:
+            check_address(host, port)
+        except ViewerError as exc:
+            _fail(2, f"error: --host/--port: {exc}")
+
     def go():
         s, text, work = _load(scenario, _overrides(seed, mc_runs))
         if not quiet and work.worth_a_note(no_mc=no_mc):

@@ -256,6 +256,11 @@ def test_cli_view_errors_are_one_line_exit_2(quad_run, tmp_path):
         assert len(lines) == 1 and needle in lines[0] and lines[0].startswith("sutm: error: "), r.stderr
     r = _cli("view", str(quad_run[0]), "--host", "203.0.113.7")  # TEST-NET-3: not a local address
     assert r.returncode == 2 and "cannot listen" in r.stderr
+    # `run --view` checks the address before the run: nothing is simulated or written
+    out = tmp_path / "never"
+    r = _cli("run", str(SCENARIOS / "paper_quadrotor.yaml"), "--out", str(out), "--view", "--host", "bad host!!", "-q")
+    assert r.returncode == 2 and "cannot resolve host" in r.stderr and r.stderr.count("\n") == 1, r.stderr
+    assert not out.exists()
 
 
 def test_viewer_never_imports_stages(quad_run):
