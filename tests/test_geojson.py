@@ -187,6 +187,25 @@ def test_ring_and_level_messages_are_sutm_words(tmp_path):
         load_buildings(lev, FRAME, 10.0)
 
 
+def test_duplicate_keys_and_holes_outside_their_ring_are_rejected(tmp_path):
+    """JSON keeps the last of two equal keys silently ("height" twice); a hole must lie inside its
+    exterior ring (one 5,958 km away was accepted); a hole inside is fine (filled: conservative)."""
+    p = tmp_path / "dup.geojson"
+    p.write_text('{"type": "FeatureCollection", "features": [{"type": "Feature", "properties": '
+                 '{"height": 5, "height": 50}, "geometry": {"type": "Polygon", "coordinates": '
+                 + json.dumps([SQ]) + "}}]}")
+    with pytest.raises(GeoJSONError, match="expected each key once per object .*'height'"):
+        load_buildings(p, FRAME, 10.0)
+    far = [[x + 50.0, y] for x, y in SQ]
+    out = _write(tmp_path, _fc([_feat([SQ, far])]), "out.geojson")
+    with pytest.raises(GeoJSONError, match=r"coordinates\[1\]: expected an interior ring \(hole\) inside"):
+        load_buildings(out, FRAME, 10.0)
+    c = [0.5 * (SQ[0][0] + SQ[2][0]), 0.5 * (SQ[0][1] + SQ[2][1])]
+    d = 2e-5
+    inner = [[c[0] - d, c[1] - d], [c[0] + d, c[1] - d], [c[0] + d, c[1] + d], [c[0] - d, c[1] + d], [c[0] - d, c[1] - d]]
+    assert load_buildings(_write(tmp_path, _fc([_feat([SQ, inner])]), "in.geojson"), FRAME, 10.0)
+
+
 def test_a_million_vertices_is_rejected_fast(tmp_path):
     ring = [[-122.3331 + 1e-7 * (i % 1000), 47.6097 + 1e-7 * (i // 1000)] for i in range(1_000_000)]
     p = _write(tmp_path, _fc([_feat([ring + [ring[0]]])]))

@@ -80,6 +80,17 @@ def _reject_constant(name):
     raise ValueError(f"non-finite number {name}")
 
 
+def _no_duplicate_keys(pairs):
+    """object_pairs_hook: a JSON object with a key twice is an error (the standard library keeps the
+    last silently; YAML scenarios reject duplicates too)."""
+    d = {}
+    for k, v in pairs:
+        if k in d:
+            raise ValueError(f"duplicate key {k!r} in one JSON object")
+        d[k] = v
+    return d
+
+
 def read_geojson(path: str | Path, label: str | None = None) -> dict:
     """Bounded read of a GeoJSON file (size, UTF-8, NaN/inf, nesting); returns the decoded object."""
     label = str(path) if label is None else label
@@ -88,7 +99,7 @@ def read_geojson(path: str | Path, label: str | None = None) -> dict:
     except InputFileError as exc:
         raise GeoJSONError(label, "(file)", str(exc)) from None
     try:
-        return json.loads(raw.decode("utf-8"), parse_constant=_reject_constant)
+        return json.loads(raw.decode("utf-8"), parse_constant=_reject_constant, object_pairs_hook=_no_duplicate_keys)
     except UnicodeDecodeError as exc:
         raise GeoJSONError(label, "(file)", f"expected UTF-8 text (got byte 0x{raw[exc.start]:02x} "
                                             f"at offset {exc.start})") from None
@@ -100,6 +111,8 @@ def read_geojson(path: str | Path, label: str | None = None) -> dict:
             what = "expected a GeoJSON document (the file is empty)"
         elif detail.startswith("non-finite"):
             what = "expected finite numbers (JSON has no NaN/Infinity)"
+        elif detail.startswith("duplicate key"):
+            what = "expected each key once per object"
         else:
             what = "expected valid JSON"
         raise GeoJSONError(label, "(json)", f"{what} ({detail})") from None
@@ -295,6 +308,11 @@ def load_buildings(path: str | Path, frame: LocalFrame, default_height: float,
             if not thick >= MIN_FOOTPRINT_SIZE:
                 raise GeoJSONError(label, where, f"expected a footprint at least {MIN_FOOTPRINT_SIZE:g} m thick "
                                                  f"(got 2 area / perimeter = {thick:.3g} m)")
+            for h, hole in enumerate(rings[1:], 1):  # holes are filled (conservative), but must be holes
+                hxy = frame.to_enu(hole[:, 1], hole[:, 0])[:, :2]
+                hwhere = where[:-3] + f"[{h}]"
+                if not (np.all(np.isfinite(hxy)) and ring.buffer(1e-6).contains(MultiPoint(hxy))):
+                    raise GeoJSONError(label, hwhere, "expected an interior ring (hole) inside its exterior ring")
             parts.extend(convex_pieces(xy[:-1]))
         for j, v in enumerate(parts):
             name = f"feature{i}" if len(parts) == 1 else f"feature{i}.{j}"
