@@ -219,3 +219,16 @@ def test_yaml_1_2_exponent_floats_are_numbers(tmp_path):
     p.write_text(src.replace("mass: 1.5", "mass: 15e-1"))
     s, _ = load_scenario(p)
     assert s.vehicle.mass == 1.5
+
+
+@pytest.mark.parametrize("ch", ["\u200b", "\u00ad", "\u200d", "\u2060", "\ufeff", "\u200e"])
+def test_obstacle_names_with_invisible_format_characters_are_rejected(ch):
+    """'b\\u200b01' printed as b01 in a verdict: a name with an invisible format character is a
+    one-line error; visible non-ASCII names stay allowed."""
+    d = yaml.safe_load((SCENARIOS / "city.yaml").read_text())
+    d["obstacles"][0]["name"] = f"b{ch}01"
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(d, "x.yaml")
+    assert exc.value.field == "obstacles[0].name" and "invisible" in str(exc.value)
+    d["obstacles"][0]["name"] = "bâtiment-é"
+    parse_scenario(d, "x.yaml")

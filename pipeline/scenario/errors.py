@@ -139,7 +139,8 @@ def explain(err: dict) -> tuple[str | None, str]:
         if loc and loc[-1] == "name" and len(loc) == 1:
             return None, "expected letters, digits, _ . - only, starting with a letter or digit" + got
         if ctx.get("pattern") == OBSTACLE_NAME_PATTERN:
-            return None, "expected printable characters without '/', control, separator or bidi characters" + got
+            return None, ("expected printable characters without '/', control, separator, bidi or invisible "
+                          "format characters (zero-width space, soft hyphen, ...)" + got)
         return None, f"expected text matching {ctx.get('pattern')}" + got
     bound = {"greater_than": ("gt", "greater than"), "greater_than_equal": ("ge", "greater than or equal to"),
              "less_than": ("lt", "less than"), "less_than_equal": ("le", "less than or equal to")}.get(typ)

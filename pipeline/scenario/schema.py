@@ -110,7 +110,11 @@ class BoxFootprint(Strict):
 
 
 # no "/", no C0/C1 controls, no line/paragraph separators, no bidi overrides or isolates
-OBSTACLE_NAME_PATTERN = r"^[^/\x00-\x1f\x7f-\x9f\u2028\u2029\u202a-\u202e\u2066-\u2069]+$"
+# no '/', control characters, line/paragraph separators, bidi controls, nor the invisible format
+# characters (soft hyphen, zero-width space/joiners, LRM/RLM, word joiner, BOM) that let 'b\u200b01'
+# pass for 'b01' in a verdict
+OBSTACLE_NAME_PATTERN = (r"^[^/\x00-\x1f\x7f-\x9f\u00ad\u200b-\u200f\u2028\u2029\u202a-\u202e\u2060-\u2064"
+                         r"\u2066-\u2069\ufeff]+$")
 
 
 class Obstacle(Strict):
