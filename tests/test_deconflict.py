@@ -174,3 +174,23 @@ def test_cli_bad_intent_is_one_line_exit_2(tmp_path, text):
     assert res.exit_code == 2, res.output
     lines = [ln for ln in res.output.splitlines() if ln.strip()]
     assert len(lines) == 1 and "i1_intent.json" in lines[0], res.output
+
+
+def test_self_intersecting_or_antimeridian_outlines_are_rejected():
+    """A bow-tie outline was 'repaired' by buffer(0), which can drop a lobe (a conflict missed); an
+    outline across the antimeridian flattens into a polygon round the globe. Both are one-line
+    errors naming the vertices; a plain box stays valid."""
+    import copy
+
+    doc = box_intent(FRAMES[0], -10.0, 10.0, -10.0, 10.0)
+    verts = doc["volumes"][0]["volume"]["outline_polygon"]["vertices"]
+    bow = copy.deepcopy(doc)
+    v = bow["volumes"][0]["volume"]["outline_polygon"]["vertices"]
+    v[1], v[2] = v[2], v[1]
+    assert "simple outline" in validate_intent(bow)
+    wrap = copy.deepcopy(doc)
+    w = wrap["volumes"][0]["volume"]["outline_polygon"]["vertices"]
+    for p, lng in zip(w, (179.9999, -179.9999, -179.9999, 179.9999)):
+        p["lng"] = lng
+    assert "antimeridian" in validate_intent(wrap)
+    assert validate_intent(doc) is None and len(verts) == 4

@@ -234,6 +234,16 @@ def _volume_problem(v, f: str) -> str | None:
         ll = [(p["lat"], p["lng"]) for p in verts]
         if len(set(ll)) != len(ll):
             return f"{f}.volume.outline_polygon.vertices: expected no repeated vertex (the last must not repeat the first)"
+        lngs = [p["lng"] for p in verts]
+        if max(lngs) - min(lngs) > 180.0:
+            return (f"{f}.volume.outline_polygon.vertices: expected an outline that does not cross the antimeridian "
+                    f"(longitudes from {min(lngs):g} to {max(lngs):g})")
+        import shapely
+
+        ring = shapely.Polygon([(p["lng"], p["lat"]) for p in verts])
+        if not ring.is_valid or not ring.area > 0.0:
+            return (f"{f}.volume.outline_polygon.vertices: expected a simple outline of positive area (edges that "
+                    f"cross make the overlap test meaningless)")
     else:
         circ = vol["outline_circle"]
         ok = (isinstance(circ, dict) and isinstance(circ.get("center"), dict) and isinstance(circ.get("radius"), dict)
