@@ -66,6 +66,23 @@ def _check_segment(ax, ay, az, bx, by, bz, dd, lb_row, order_row, face_A, face_b
         j = order_row[q]
         if hit[j]:
             continue
+        # first the end point, as a point test: b inside every face is a hit; a face that b and a
+        # are both outside of is a miss (the common case near a building: one extra dot product)
+        crossing = False
+        inside = True
+        for f in range(obs_off[j], obs_off[j + 1]):
+            sb = face_A[f, 0] * bx + face_A[f, 1] * by + face_A[f, 2] * bz - face_b[f]
+            if sb > 0.0:
+                inside = False
+                sa = face_A[f, 0] * ax + face_A[f, 1] * ay + face_A[f, 2] * az - face_b[f]
+                crossing = sa <= 0.0
+                break
+        if inside:
+            hit[j] = True
+            continue
+        if not crossing:
+            continue
+        # b is outside a face that a is inside of: clip the segment against every face
         t0 = 0.0
         t1 = 1.0
         meets = True
@@ -152,6 +169,7 @@ def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first
         Z = np.empty((nr, max(n, nz)))
         ST = np.empty((nr, 4), np.uint64)
         hit = np.zeros((nr, max(n_obs, 1)), np.bool_)
+        dev2 = np.zeros(nr)  # |position - nominal|^2 of each run at its current step [m^2]
         alive = np.ones(nr, np.bool_)
         DT = np.empty((n, nr))  # deviations of the chunk's runs at the current output time
         x = np.empty(n)
@@ -172,7 +190,8 @@ def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first
                 dx = X[q, i0] - x_fine[0, i0]
                 dy = X[q, i1] - x_fine[0, i1]
                 dz = X[q, i2] - x_fine[0, i2]
-                _check_collisions(X[q, i0], X[q, i1], X[q, i2], dx * dx + dy * dy + dz * dz, nom_lb[0],
+                dev2[q] = dx * dx + dy * dy + dz * dz
+                _check_collisions(X[q, i0], X[q, i1], X[q, i2], dev2[q], nom_lb[0],
                                   lb_order[0], face_A, face_b, obs_off, hit[q], prune)
         for k in range(K + 1):
             if k > 0:
@@ -198,15 +217,14 @@ def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first
                             X[q, a] = x[a]
                         if n_obs > 0:
                             # the step's straight segment from (ax, ay, az) to the new position: both
-                            # ends' deviations from their nominals against block i's lower bounds
-                            dx = ax - x_fine[i, i0]
-                            dy = ay - x_fine[i, i1]
-                            dz = az - x_fine[i, i2]
-                            dd = dx * dx + dy * dy + dz * dz
+                            # ends' deviations from their nominals (the start's is the last step's
+                            # end's, kept in dev2) against block i's lower bounds
                             dx = x[i0] - x_fine[i + 1, i0]
                             dy = x[i1] - x_fine[i + 1, i1]
                             dz = x[i2] - x_fine[i + 1, i2]
-                            dd = max(dd, dx * dx + dy * dy + dz * dz)
+                            d1 = dx * dx + dy * dy + dz * dz
+                            dd = max(dev2[q], d1)
+                            dev2[q] = d1
                             lb_i = i // lb_block
                             lm = nom_lb_min[lb_i]
                             if (not prune) or lm <= 0.0 or dd >= lm * lm:
