@@ -297,7 +297,7 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
     kernel_obstacles = obstacles if sel is None else ObstacleSet(prisms=tuple(obstacles.prisms[i] for i in sel))
     face_A, face_b, obs_off, lb, lb_min = _obstacle_arrays(kernel_obstacles, x_fine[:, pos_idx])
     n_obs = len(kernel_obstacles)
-    # per block, the obstacles in ascending order of their lower bound (`mc_kernels._check_collisions` stops at
+    # per block, the obstacles in ascending order of their lower bound (`mc_kernels._check_segment` stops at
     # the first one the run's deviation provably cannot reach); a stable sort keeps ties in index order
     lb_order = np.ascontiguousarray(np.argsort(lb, axis=1, kind="stable").astype(np.int32))
     lb_sorted = np.ascontiguousarray(np.take_along_axis(lb, lb_order, axis=1))

@@ -21,31 +21,6 @@ DIVERGED = 1e30  # a run whose deviation from the nominal exceeds this (any unit
 # ---------------------------------------------------------------------------------------------
 
 @nb.njit(cache=True, inline="always")
-def _check_collisions(px, py, pz, dd, lb_row, order_row, face_A, face_b, obs_off, hit, prune):
-    """Mark in `hit` every obstacle that the position (px, py, pz) lies in (|d_pos|^2 = dd).
-
-    With `prune`, the obstacles are visited in the block's ascending order of their distance lower
-    bound l (`order_row`, `lb_row` sorted alike): once l > 0 and |d_pos| < l, this obstacle and every
-    later one (larger l) provably cannot contain the position, so the loop stops -- a step costs
-    the obstacles that are near, not all of them."""
-    for q in range(order_row.shape[0]):
-        if prune:
-            l = lb_row[q]
-            if l > 0.0 and dd < l * l:
-                break
-        j = order_row[q]
-        if hit[j]:
-            continue
-        inside = True
-        for f in range(obs_off[j], obs_off[j + 1]):
-            if face_A[f, 0] * px + face_A[f, 1] * py + face_A[f, 2] * pz > face_b[f]:
-                inside = False
-                break
-        if inside:
-            hit[j] = True
-
-
-@nb.njit(cache=True, inline="always")
 def _check_segment(ax, ay, az, bx, by, bz, dd, lb_row, order_row, face_A, face_b, obs_off, hit, prune):
     """Mark in `hit` every obstacle that the straight segment from a to b meets (closed prism:
     some point a + t (b - a), 0 <= t <= 1, satisfies every A z <= b; Cyrus-Beck clipping of t
@@ -191,8 +166,9 @@ def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first
                 dy = X[q, i1] - x_fine[0, i1]
                 dz = X[q, i2] - x_fine[0, i2]
                 dev2[q] = dx * dx + dy * dy + dz * dz
-                _check_collisions(X[q, i0], X[q, i1], X[q, i2], dev2[q], nom_lb[0],
-                                  lb_order[0], face_A, face_b, obs_off, hit[q], prune)
+                # the start point: a segment of length zero
+                _check_segment(X[q, i0], X[q, i1], X[q, i2], X[q, i0], X[q, i1], X[q, i2], dev2[q], nom_lb[0],
+                               lb_order[0], face_A, face_b, obs_off, hit[q], prune)
         for k in range(K + 1):
             if k > 0:
                 for q in range(nr):
