@@ -116,6 +116,23 @@ def test_a_bad_scheduler_address_fails_at_once_and_writes_nothing(tmp_path, addr
     assert not out.exists()
 
 
+def test_batch_rows_use_the_scenarios_risk_budget(tmp_path):
+    """The row's verdict is about the base's risk.max_collision_probability, not 1 - beta: with beta
+    0.5 and a 0.1 % budget, a street plan that ~6 % of the runs fly into b23 was SAFE against 0.5."""
+    import yaml
+
+    data = yaml.safe_load(CITY.read_text())
+    data["beta"] = 0.5
+    data["risk"] = {"max_collision_probability": 1e-3}
+    base = tmp_path / "strict.yaml"
+    base.write_text(yaml.safe_dump(data))
+    plans = _jsonl(tmp_path, [{"id": "d1", "waypoints": [[-180, 0], [180, 0]], "speed": 6.0}])
+    run_batch([plans], BatchOptions(out_dir=tmp_path / "out", workers=1, mc_runs=400, conflicts=False), base=base)
+    row = _rows(tmp_path / "out" / "results.jsonl")["d1"]
+    assert row["verification"]["budget"] == pytest.approx(1e-3)
+    assert row["verdict"] != "SAFE" and row["verification"]["collision_count"] > 0
+
+
 def test_start_time_parsing():
     assert parse_start_time("1970-01-01T00:01:00Z", "f", "x") == 60.0
     assert parse_start_time("1970-01-01T00:00:01.5Z", "f", "x") == 1.5

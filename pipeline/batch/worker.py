@@ -235,11 +235,13 @@ def _row(spec: PlanSpec, s, desired, scan, bound, mc, seed: int, names=None) -> 
     """The result row; `names` are the obstacles of `bound` (default: the scan's, the same set)."""
     from sutm.stages.verdict import VerdictEvidence, decide_verdict, tube_violations
 
+    from ..scenario.schema import risk_budget
+
     clear = np.where(np.isfinite(scan.clearance), scan.clearance, np.inf)
     k = int(np.argmin(clear)) if len(clear) else -1
     found = k >= 0 and bool(np.isfinite(clear[k]))
     viol = tube_violations(scan.names, scan.first_violation_t, scan.last_violation_t)
-    ev = VerdictEvidence(tube_clear=bool(scan.safe), budget=1.0 - float(s.beta), tube_violations=viol,
+    ev = VerdictEvidence(tube_clear=bool(scan.safe), budget=risk_budget(s), tube_violations=viol,
                          mc_ran=mc is not None, mc_runs=int(mc.runs) if mc is not None else 0,
                          mc_obstacle_names=tuple(mc.obstacle_names) if mc is not None else (),
                          mc_obstacle_counts=tuple(int(c) for c in mc.collision_count) if mc is not None else (),
