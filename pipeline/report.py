@@ -70,9 +70,14 @@ def _plan_findings(scan: dict | None) -> tuple[str, list[list[str]]]:
         rows.append([f"  {one_line(o['name'], 80)}", detail])
         if _finite(o.get("min_ratio")):
             rows.append(["", _ratio_words(o["min_ratio"])])
+    ground = scan.get("ground_violation_s")
+    if ground:
+        rows.append(["  ground (z = 0)", f"tube reaches below it t = {ground[0]:.1f}-{ground[1]:.1f} s"])
+        if not bad:
+            return "UNSAFE: the tube reaches below the ground", rows
     if bad:
         names = ", ".join(one_line(o["name"], 40) for o in bad[:3]) + (" ..." if len(bad) > 3 else "")
-        return f"UNSAFE near {names}", rows
+        return f"UNSAFE near {names}" + (" and the ground" if ground else ""), rows
     finite = [o for o in obs if _finite(o.get("clearance"))]
     if finite:
         o = min(finite, key=lambda o: o["clearance"])

@@ -21,7 +21,7 @@ from sutm.stages.sigma_point import SigmaPointSettings
 from sutm.stages.nominal import NominalResult
 from sutm.stages.replan import (AccelerationLimitedBuilder, FilletedBuilder, LevelTrajectoryBuilder,  # noqa: F401
                                 ReplanProblem, ReplanSettings, replan)
-from sutm.stages.trajectory import turn_radius
+from sutm.stages.trajectory import ground_window, turn_radius
 
 from . import record
 from .mcap_io import RunWriter, json_bytes, write_bytes_new
@@ -127,7 +127,8 @@ def _run_stages(prep: PreparedRun, writer: RunWriter, options: RunOptions, out: 
         advance = hook.start("mc", runs, "runs")
         t0 = time.perf_counter()
         mcr = run_monte_carlo(prep.model, prep.params, nominal, prep.P0, prep.obstacles, runs, prep.seed,
-                              s.monte_carlo.keep_samples, progress=advance, lc=lc)
+                              s.monte_carlo.keep_samples, progress=advance, lc=lc,
+                              ground_window=ground_window(prep.desired))
         out.stage_seconds["mc"] = time.perf_counter() - t0
         hook.end("mc")
         _check_finite("mc", mcr.t, mcr.cov, "the Monte Carlo covariance")
@@ -148,7 +149,12 @@ def _run_stages(prep: PreparedRun, writer: RunWriter, options: RunOptions, out: 
     out.tube, out.scan = tube, scan
     record.tube_and_scan(writer, prep, tube, scan)
     out.extra["scan"] = record.scan_payload(scan)
-    out.extra["declared_plan_verdict"] = "SAFE" if scan.safe else "UNSAFE"  # the declared plan's tube
+    from sutm.stages.tube import ground_violation
+
+    below = ground_violation(tube, ground_window(prep.desired))
+    if below is not None:  # the ground is an obstacle too (the replanner plans in 2-D: it cannot help)
+        out.extra["scan"]["ground_violation_s"] = [below[0], below[1]]
+    out.extra["declared_plan_verdict"] = "SAFE" if scan.safe and below is None else "UNSAFE"  # the declared plan's tube
 
     if not scan.safe and s.planner.enabled and not options.no_replan:
         t0 = time.perf_counter()
@@ -253,10 +259,11 @@ def verify_stages(prep: PreparedRun, ev: PlanEvaluator, writer: RunWriter, optio
                                          safe=bool(scan.safe))
             return verify_flight(prep.model, prep.params, prep.P0, f.nominal, f.lc, tube, scan, prep.obstacles,
                                  budget=budget, plan="replanned", runs=runs, seed=prep.seed,
-                                 progress=progress, stop_when_decided=may_stop, rice=not may_stop), result
+                                 progress=progress, stop_when_decided=may_stop, rice=not may_stop,
+                                 ground_window=ground_window(f.desired)), result
         return verify_flight(prep.model, prep.params, prep.P0, out.nominal, out.lc, out.tube, out.scan,
                              prep.obstacles, budget=budget, plan="declared", runs=runs, seed=prep.seed,
-                             mc=out.mc), result
+                             mc=out.mc, ground_window=ground_window(prep.desired)), result
 
     t0 = time.perf_counter()
     result, out.replan = out.replan, None  # held as `result` / `best_result` below, put back at the end

@@ -207,7 +207,9 @@ class MCResult:
     and divergence_rule (see the module docstring); obstacle_names;
     state_names; position_index; dt [s] the Euler-Maruyama step; compare_channels: the model's
     state names compared with LC (`VehicleModel.compare_channels`); runs_requested the runs asked
-    for (== runs unless a stop rule ended the campaign early, then `stopped_early` says why).
+    for (== runs unless a stop rule ended the campaign early, then `stopped_early` says why);
+    ground_count runs that went below the ground z = 0 within ground_window [s] (None: the ground
+    was not checked), also counted in any_collision_count.
     """
 
     t: np.ndarray
@@ -234,6 +236,8 @@ class MCResult:
     divergence_rule: str = "non-finite state"
     runs_requested: int = 0
     stopped_early: str = ""
+    ground_count: int = 0
+    ground_window: tuple[float, float] | None = None
 
     @property
     def was_stopped(self) -> bool:
@@ -262,7 +266,8 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
                     progress: Callable[[int, int], None] | None = None, *,
                     prune: bool = True, batch_chunks: int | None = None, lc: LCResult | None = None,
                     diverge_sigma: float = DIVERGE_SIGMA,
-                    stop: Callable[[int, int, int], str] | None = None) -> MCResult:
+                    stop: Callable[[int, int, int], str] | None = None,
+                    ground_window: tuple[float, float] | None = None) -> MCResult:
     """Monte Carlo of the nonlinear stochastic model along `nominal`'s desired trajectory.
 
     runs >= 2 runs of Euler-Maruyama at nominal.grid.dt from X(0) ~ N(nominal.x_fine[0], P0);
@@ -276,6 +281,8 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
     the runs done (`runs` < `runs_requested`, `stopped_early` the reason). The runs done are the
     first runs of the full campaign, bit for bit, so a rule that stops only once the remaining runs
     cannot change a decision leaves that decision as the full campaign would have made it.
+    ground_window (t0, t1) [s] (`trajectory.ground_window`): a run below z = 0 at a fine step in it
+    has met the ground (`ground_count`, and once in `any_collision_count`); None: not checked.
     """
     if runs < 2:
         raise ValueError("Monte Carlo needs at least 2 runs")
@@ -322,12 +329,19 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
     BC = np.empty((batch_chunks, n_obs), np.int64)
     BA = np.empty(batch_chunks, np.int64)
     BD = np.empty(batch_chunks, np.int64)
-    TA = TD = 0
+    BG = np.empty(batch_chunks, np.int64)
+    TA = TD = TG = 0
+    if ground_window is None:
+        g_lo, g_hi = 0, 0
+    else:
+        t_first = float(nominal.t[0])  # fine step i is at t_first + i dt
+        g_lo = max(0, int(math.ceil((float(ground_window[0]) - t_first) / g.dt - 1e-9)))
+        g_hi = min(x_fine.shape[0], int(math.floor((float(ground_window[1]) - t_first) / g.dt + 1e-9)) + 1)
     seed_u = np.uint64(seed)
     done, stopped = runs, ""
     for first in range(0, n_chunks, batch_chunks):
         nc = min(batch_chunks, n_chunks - first)
-        for arr in (B1, B2, B3, B4, BV, BC, BA, BD):
+        for arr in (B1, B2, B3, B4, BV, BC, BA, BD, BG):
             arr.fill(0)
         # dynamic scheduling (one chunk at a time) balances threads slowed by other processes;
         # every chunk writes only its own slots, so the schedule cannot change a result
@@ -335,7 +349,7 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
             mc_batch_kernel(model.tag, params, x_fine, ref_fine, g.lc_substeps, g.dt, S0, seed_u,
                             first, nc, CHUNK_RUNS, runs, pos_idx, model.n_noise, ZIG_KI, ZIG_WI, ZIG_FI, face_A, face_b,
                             obs_off, lb_sorted, lb_order, lb_min, LB_BLOCK, prune, div_r2, samples, B1, B2, B3, B4, BV, BC,
-                            BA, BD)
+                            BA, BD, g_lo, g_hi, BG)
         _add_in_order(T1, B1, nc)
         _add_in_order(T2, B2, nc)
         _add_in_order(T3, B3, nc)
@@ -344,6 +358,7 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
         TC += BC[:nc].sum(axis=0)
         TA += int(BA[:nc].sum())
         TD += int(BD[:nc].sum())
+        TG += int(BG[:nc].sum())
         if progress is not None:
             progress(min((first + nc) * CHUNK_RUNS, runs), runs)
         if stop is not None and first + nc < n_chunks:
@@ -386,7 +401,8 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
                     position_index=tuple(model.position_index), dt=float(g.dt),
                     compare_channels=tuple(model.compare_channels), any_collision_count=int(TA),
                     diverged_runs=int(TD), divergence_rule=rule, runs_requested=int(runs),
-                    stopped_early=stopped)
+                    stopped_early=stopped, ground_count=int(TG),
+                    ground_window=None if ground_window is None else (float(ground_window[0]), float(ground_window[1])))
 
 
 def divergence_radius2(lc: LCResult | None, K: int, k_sigma: float = DIVERGE_SIGMA) -> tuple[np.ndarray, str]:

@@ -116,8 +116,12 @@ def _accumulate(DT, cnt, s1, s2, s3, s4):
 def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first_chunk, n_chunks,
                     chunk_runs, runs_total, pos_idx, n_noise, ki, wi, fi, face_A, face_b, obs_off, nom_lb,
                     lb_order, nom_lb_min, lb_block, prune, div_r2, samples, S1, S2, S3, S4, n_valid, coll, coll_any,
-                    n_div):
+                    n_div, ground_lo, ground_hi, coll_ground):
     """Integrate chunks first_chunk .. first_chunk + n_chunks - 1 (in parallel).
+
+    The ground: a run whose position at a fine step i in [ground_lo, ground_hi) is below z = 0
+    (z up; pos_idx[2]) has met it (coll_ground[c]; counted in coll_any[c] too). A step's segment
+    can only reach below 0 through an end below 0, so the ends are the exact test.
 
     Per chunk c (local index) writes S1[c] (K+1, n), S2[c] (K+1, n(n+1)/2) upper triangle row by
     row, S3[c], S4[c] (K+1, n) sums of d, d d^T, d^3, d^4; n_valid[c] (K+1,) contributing runs;
@@ -144,6 +148,7 @@ def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first
         Z = np.empty((nr, max(n, nz)))
         ST = np.empty((nr, 4), np.uint64)
         hit = np.zeros((nr, max(n_obs, 1)), np.bool_)
+        grounded = np.zeros(nr, np.bool_)
         dev2 = np.zeros(nr)  # |position - nominal|^2 of each run at its current step [m^2]
         alive = np.ones(nr, np.bool_)
         DT = np.empty((n, nr))  # deviations of the chunk's runs at the current output time
@@ -161,6 +166,8 @@ def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first
                 for b in range(n):
                     acc += S0[a, b] * Z[q, b]
                 X[q, a] = acc
+            if ground_lo <= 0 < ground_hi and X[q, i2] < 0.0:
+                grounded[q] = True
             if n_obs > 0:
                 dx = X[q, i0] - x_fine[0, i0]
                 dy = X[q, i1] - x_fine[0, i1]
@@ -191,6 +198,8 @@ def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first
                         for a in range(n):
                             x[a] += dt * xdot[a]
                             X[q, a] = x[a]
+                        if x[i2] < 0.0 and ground_lo <= i + 1 < ground_hi:
+                            grounded[q] = True
                         if n_obs > 0:
                             # the step's straight segment from (ax, ay, az) to the new position: both
                             # ends' deviations from their nominals (the start's is the last step's
@@ -238,7 +247,9 @@ def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first
                     samples[r, k, 2] = X[q, i2]
             _accumulate(DT, cnt, S1[c, k], S2[c, k], S3[c, k], S4[c, k])
         for q in range(nr):
-            any_hit = False
+            any_hit = grounded[q]
+            if grounded[q]:
+                coll_ground[c] += 1
             for j in range(n_obs):
                 if hit[q, j]:
                     coll[c, j] += 1

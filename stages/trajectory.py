@@ -56,6 +56,23 @@ class DesiredTrajectory:
         return ref
 
 
+def ground_window(desired: DesiredTrajectory) -> tuple[float, float]:
+    """(t0, t1) [s]: the times at which the ground (z = 0, z up) is an obstacle for this plan.
+
+    The whole flight, except a take-off leg (first waypoint at z <= 0: until the first corner)
+    and a landing leg (last waypoint at z <= 0: from the last corner on), where being at the
+    ground is the plan (ground contact and ground effect are outside the vehicle models)."""
+    wp = np.asarray(desired.waypoints, float)
+    tc = np.asarray(desired.corner_times, float)
+    t0, t1 = float(desired.t_start), float(desired.t_end)
+    if len(wp) >= 2 and wp.shape[1] == 3:
+        if wp[0, 2] <= 0.0:
+            t0 = max(t0, float(tc[1]))
+        if wp[-1, 2] <= 0.0:
+            t1 = min(t1, float(tc[-2]))
+    return t0, t1
+
+
 def build_desired_trajectory(waypoints: np.ndarray, corner_times: np.ndarray, blend_time: float,
                              start_at_rest: bool, end_at_rest: bool) -> DesiredTrajectory:
     """Build the blended trajectory of a plan: waypoints (N+1,3) [m], corner_times (N+1,) [s]

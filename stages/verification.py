@@ -51,7 +51,7 @@ from .risk import (EntryBound, cp_upper, obstacle_halfspaces, position_rate_jaco
 from .scan import ScanResult
 from .trajectory import DesiredTrajectory
 from .tube import TubeResult
-from .verdict import Verdict, VerdictEvidence, decide_verdict, tube_violations, variance_ratio
+from .verdict import TubeViolation, Verdict, VerdictEvidence, decide_verdict, tube_violations, variance_ratio
 
 DEFAULT_VERIFICATION_ROUNDS = 3  # planner.verification_rounds: Algorithm 3 runs after the first verification
 MIN_GROWTH = 1.25  # the covariance scale grows by at least this factor per verification round
@@ -193,20 +193,30 @@ def _rice_windowed(tube: TubeResult, vel, cpv, cvv, hs, obstacles: ObstacleSet) 
                       obstacle_names=tuple(obstacles.names))
 
 
+GROUND = "ground"  # the name the ground (z = 0) has in the verdict's violations and counts
+
+
 def evidence(scan: ScanResult, budget: float, plan: str, mc: MCResult | None = None,
-             comparison: MCvsLC | None = None, propagation: str = "LC") -> VerdictEvidence:
-    """The verdict's evidence from a scan (against every obstacle) and, if run, the Monte Carlo."""
+             comparison: MCvsLC | None = None, propagation: str = "LC",
+             ground: tuple[float, float] | None = None) -> VerdictEvidence:
+    """The verdict's evidence from a scan (against every obstacle) and, if run, the Monte Carlo.
+    ground: (first, last) time [s] at which the tube reaches below z = 0 (`tube.ground_violation`),
+    a violation like a building's; the Monte Carlo's ground count is a building count "ground"."""
     viol = tube_violations(scan.names, scan.first_violation_t, scan.last_violation_t)
+    if ground is not None:
+        viol = viol + (TubeViolation(GROUND, float(ground[0]), float(ground[1])),)
+    clear = bool(scan.safe) and ground is None
     if mc is None:
-        return VerdictEvidence(tube_clear=bool(scan.safe), budget=float(budget), plan=plan, tube_violations=viol)
+        return VerdictEvidence(tube_clear=clear, budget=float(budget), plan=plan, tube_violations=viol)
     ratio = {}
     if comparison is not None:
         ratio = variance_ratio(comparison.channels, comparison.rel_dev, comparison.ci_half, comparison.t,
                                comparison.settle_time)
-    return VerdictEvidence(tube_clear=bool(scan.safe), budget=float(budget), plan=plan, tube_violations=viol,
+    names = tuple(mc.obstacle_names) + ((GROUND,) if mc.ground_window is not None else ())
+    counts = tuple(int(c) for c in mc.collision_count) + ((int(mc.ground_count),) if mc.ground_window is not None else ())
+    return VerdictEvidence(tube_clear=clear, budget=float(budget), plan=plan, tube_violations=viol,
                            mc_ran=True, mc_runs=int(mc.runs), mc_any_count=int(mc.any_collision_count),
-                           mc_obstacle_names=tuple(mc.obstacle_names),
-                           mc_obstacle_counts=tuple(int(c) for c in mc.collision_count),
+                           mc_obstacle_names=names, mc_obstacle_counts=counts,
                            mc_diverged=int(mc.diverged_runs), variance_ratio=ratio, propagation=propagation)
 
 
@@ -237,7 +247,8 @@ def verify_flight(model: VehicleModel, params: np.ndarray, P0: np.ndarray, nomin
                   tube: TubeResult, scan: ScanResult, obstacles: ObstacleSet, *, budget: float, plan: str,
                   runs: int, seed: int, keep_samples: int = 0, mc: MCResult | None = None,
                   progress: Callable[[int, int], None] | None = None,
-                  stop_when_decided: bool = False, rice: bool = True) -> Verification:
+                  stop_when_decided: bool = False, rice: bool = True,
+                  ground_window: tuple[float, float] | None = None) -> Verification:
     """Verify one flight (nominal, LC, tube, scan against ALL obstacles). `mc` (of this very flight,
     with the divergence rule against this `lc`) is reused if given; else `runs` >= 2 runs are made
     with `seed`; runs < 2 and no `mc`: no Monte Carlo (UNVERIFIED at best).
@@ -245,17 +256,22 @@ def verify_flight(model: VehicleModel, params: np.ndarray, P0: np.ndarray, nomin
     stop_when_decided (a verification round that another round may follow, tube clear): the
     Monte Carlo stops as soon as `round_decided` holds -- another round is then certain -- and the
     evidence is over the runs done (the verdict says how many). rice=False leaves the LC Rice
-    figure out (None; `with_rice` adds it): a round whose plan will not be kept needs none."""
+    figure out (None; `with_rice` adds it): a round whose plan will not be kept needs none.
+    ground_window (`trajectory.ground_window`): the times at which the ground z = 0 is an obstacle
+    for the tube and the Monte Carlo (None: not checked)."""
+    from .tube import ground_violation
+
     reused = mc is not None
+    ground = ground_violation(tube, ground_window) if ground_window is not None else None
     if mc is None and runs >= 2:
-        stop = round_decided(runs, budget) if (stop_when_decided and scan.safe) else None
+        stop = round_decided(runs, budget) if (stop_when_decided and scan.safe and ground is None) else None
         mc = run_monte_carlo(model, params, nominal, P0, obstacles, runs, seed, keep_samples, progress, lc=lc,
-                             stop=stop)
+                             stop=stop, ground_window=ground_window)
     comparison = compare_with_lc(mc, lc) if mc is not None else None
     from .sigma_point import SigmaPointResult  # the tube's propagation, named in the verdict's reasons
 
     ev = evidence(scan, budget, plan, mc, comparison,
-                  propagation="sigma point" if isinstance(lc, SigmaPointResult) else "LC")
+                  propagation="sigma point" if isinstance(lc, SigmaPointResult) else "LC", ground=ground)
     verdict = decide_verdict(ev)
     bound = rice_figure(model, params, nominal, lc, tube, obstacles, near=getattr(scan, "near", None)) if rice else None
     return Verification(plan=plan, verdict=verdict, evidence=ev, mc=mc, comparison=comparison, mc_reused=reused,

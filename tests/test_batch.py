@@ -133,6 +133,26 @@ def test_batch_rows_use_the_scenarios_risk_budget(tmp_path):
     assert row["verdict"] != "SAFE" and row["verification"]["collision_count"] > 0
 
 
+def test_batch_rows_treat_the_ground_as_an_obstacle(tmp_path):
+    """A plan 1.5 m above the ground in the city's gusts: the tube reaches below z = 0, so the row
+    is UNSAFE naming the ground, with and without the Monte Carlo (which counts the runs there)."""
+    import yaml
+
+    data = yaml.safe_load(CITY.read_text())
+    base = tmp_path / "base.yaml"
+    base.write_text(yaml.safe_dump(data))
+    plans = _jsonl(tmp_path, [{"id": "low", "waypoints": [[-180, 30], [180, 30]], "speed": 6.0, "altitude": 1.5},
+                              {"id": "high", "waypoints": [[-180, 30], [180, 30]], "speed": 6.0, "altitude": 60.0}])
+    for runs, out in ((0, "a"), (300, "b")):
+        run_batch([plans], BatchOptions(out_dir=tmp_path / out, workers=1, mc_runs=runs, conflicts=False), base=base)
+        rows = _rows(tmp_path / out / "results.jsonl")
+        low, high = rows["low"], rows["high"]
+        assert low["verdict"] == "UNSAFE" and any("ground" in r["message"] for r in low["verdict_reasons"]), low
+        assert high["verdict"] != "UNSAFE" or not any("ground" in r["message"] for r in high["verdict_reasons"])
+        if runs:
+            assert low["verification"]["per_obstacle"]["ground"]["count"] > 0
+
+
 def test_start_time_parsing():
     assert parse_start_time("1970-01-01T00:01:00Z", "f", "x") == 60.0
     assert parse_start_time("1970-01-01T00:00:01.5Z", "f", "x") == 1.5

@@ -624,3 +624,23 @@ def test_plot_mc_vs_lc_writes_a_png(short_quad, tmp_path):
     data = out.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
     assert not list(out.parent.glob("*.tmp"))
+
+
+def test_ground_count_within_the_window(quad_prep):
+    """The paper quadrotor takes off from and lands on the ground (z = 0): with the whole flight as
+    the ground window some runs go below z = 0 there and count (once, in the any count too); with
+    take-off and landing left out (cruise at 20 m) none do; without a window nothing is counted."""
+    from sutm.stages.trajectory import ground_window
+
+    prep = quad_prep
+    nominal = simulate_nominal(prep.model, prep.params, prep.desired, prep.grid)
+    kw = dict(runs=400, seed=2, keep_samples=0)
+    empty = ObstacleSet(prisms=())
+    whole = mc.run_monte_carlo(prep.model, prep.params, nominal, prep.P0, empty,
+                               ground_window=(0.0, float(nominal.t[-1])), **kw)
+    cruise = mc.run_monte_carlo(prep.model, prep.params, nominal, prep.P0, empty,
+                                ground_window=ground_window(prep.desired), **kw)
+    none = mc.run_monte_carlo(prep.model, prep.params, nominal, prep.P0, empty, **kw)
+    assert 0 < whole.ground_count <= 400 and whole.any_collision_count == whole.ground_count
+    assert cruise.ground_count == 0 and cruise.ground_window == (10.0, 30.0)
+    assert none.ground_count == 0 and none.ground_window is None and _same(none, cruise)

@@ -373,3 +373,48 @@ def test_windowed_rice_bound_equals_the_full_bound():
     assert full.per_obstacle.max() > 1e-6  # some buildings matter
     assert np.all(np.abs(win.per_obstacle - full.per_obstacle) <= 1e-150 + 1e-12 * full.per_obstacle)
     assert win.any == pytest.approx(full.any, rel=1e-12, abs=1e-150)
+
+
+LOW_FLIGHT = """
+name: low
+vehicle: {type: quadrotor, mass: 1.5, air_density: 1.225, reference_area: 0.1, drag_coefficient: 1.0,
+          gains: {k_q: 1.0, k_a: 1.0, lambda_q: 1.0}}
+wind: {mean: [-4.0, 0.0, 0.0], gusts: {mil_f_8785c: {altitude: 40.0, w20: 12.0}}}
+initial: {std: {x: 0.3, y: 0.3, z: 0.3}}
+plan: {altitude: ALT, waypoints: [[-180.0, 0.0], [180.0, 0.0]], speed: 6.0, blend_time: 3.0}
+obstacles: []
+beta: 0.999
+monte_carlo: {runs: 3000, keep_samples: 0}
+seed: 0
+"""
+
+
+@pytest.mark.parametrize("altitude", [1.5, 30.0])
+def test_the_ground_is_an_obstacle(tmp_path, altitude):
+    """A FALSE SAFE found by an independent hunt: a level flight 1.5 m above the ground in gusts,
+    no buildings, was SAFE while ~1 % of the runs went below z = 0. The ground is now an obstacle
+    for the tube (its lowest point) and the Monte Carlo (a run below z = 0): UNSAFE, naming the
+    ground. At 30 m nothing changes: SAFE with no ground count."""
+    p = tmp_path / "low.yaml"
+    p.write_text(LOW_FLIGHT.replace("ALT", str(altitude)))
+    s0, text = load_scenario(p)
+    s = run(prepare(s0, text, str(p)), RunOptions(out_dir=tmp_path / "out", figures=False))
+    v = s["verification"]
+    if altitude < 10:
+        assert s["verdict"] == "UNSAFE" and s["declared_plan_verdict"] == "UNSAFE"
+        assert "tube_violated" in _codes(s) and "ground" in dict((r["code"], r["message"])
+                                                                for r in s["verdict_reasons"])["tube_violated"]
+        assert v["per_obstacle"]["ground"]["count"] > 0 and v["collision_count"] >= v["per_obstacle"]["ground"]["count"]
+        assert s["scan"]["ground_violation_s"][0] < s["scan"]["ground_violation_s"][1]
+    else:
+        assert s["verdict"] == "SAFE" and "ground" not in v["per_obstacle"] and "ground_violation_s" not in s["scan"]
+        _assert_safe_is_backed(s, 2995)
+
+
+def test_ground_window_leaves_out_take_off_and_landing():
+    from sutm.stages.trajectory import ground_window
+
+    quad = prepared("paper_quadrotor.yaml")  # [0,0,0] -> climb -> cruise at 20 m -> land at [120,0,0]
+    assert ground_window(quad.desired) == (10.0, 30.0)
+    city = prepared("city.yaml")  # level at 40 m: the whole flight
+    assert ground_window(city.desired) == (city.desired.t_start, city.desired.t_end)

@@ -246,7 +246,7 @@ def _finish(spec, ctx, s, desired, prop, opts, elapsed_before: float):
     except Exception as exc:  # noqa: BLE001 - one bad plan never stops the fleet
         return (W._error_row(spec, "internal", f"{type(exc).__name__}: {exc}",
                              elapsed_before + time.perf_counter() - t1), None, None)
-    row = W._row(spec, s, desired, scan, bound, None, seed, names=ctx.obstacles.names)
+    row = W._row(spec, s, desired, scan, bound, None, seed, names=ctx.obstacles.names, tube=tube)
     row["lc_risk"]["far_bound"] = float(bound.far.sum())
     row["seconds"] = elapsed_before + time.perf_counter() - t1
     return row, vols, intent

@@ -183,7 +183,10 @@ def screen_plan(spec: PlanSpec, bases: dict[str, BaseScenario], opts: ScreenOpti
             from sutm.stages.checks import check_finite
             from sutm.stages.mc import run_monte_carlo
 
-            mc = run_monte_carlo(ev.model, ev.params, check.nominal, P0, ctx.obstacles, int(opts.mc_runs), seed, 0)
+            from sutm.stages.trajectory import ground_window
+
+            mc = run_monte_carlo(ev.model, ev.params, check.nominal, P0, ctx.obstacles, int(opts.mc_runs), seed, 0,
+                                 ground_window=ground_window(desired))
             check_finite("mc", mc.t, mc.cov, "the Monte Carlo covariance")
         from sutm.stages.volumes import tube_volumes
 
@@ -194,7 +197,7 @@ def screen_plan(spec: PlanSpec, bases: dict[str, BaseScenario], opts: ScreenOpti
         return _error_row(spec, exc.stage, exc.message, time.perf_counter() - t_start, exc.t), None, None
     except Exception as exc:  # noqa: BLE001 - one bad plan never stops the fleet
         return _error_row(spec, "internal", f"{type(exc).__name__}: {exc}", time.perf_counter() - t_start), None, None
-    row = _row(spec, s, desired, check.scan, bound, mc, seed)
+    row = _row(spec, s, desired, check.scan, bound, mc, seed, tube=check.tube)
     row["seconds"] = time.perf_counter() - t_start
     return row, vols, intent
 
@@ -231,9 +234,13 @@ def _intent(s, spec: PlanSpec, tube) -> dict | None:
     return build_intent(tube.t, tube.center, tube.cov, tube.beta, s.origin.frame, t0, sutm=info)
 
 
-def _row(spec: PlanSpec, s, desired, scan, bound, mc, seed: int, names=None) -> dict:
-    """The result row; `names` are the obstacles of `bound` (default: the scan's, the same set)."""
-    from sutm.stages.verdict import VerdictEvidence, decide_verdict, tube_violations
+def _row(spec: PlanSpec, s, desired, scan, bound, mc, seed: int, names=None, tube=None) -> dict:
+    """The result row; `names` are the obstacles of `bound` (default: the scan's, the same set);
+    `tube` (the scanned one) for the ground check (`tube.ground_violation`)."""
+    from sutm.stages.trajectory import ground_window
+    from sutm.stages.tube import ground_violation
+    from sutm.stages.verdict import TubeViolation, VerdictEvidence, decide_verdict, tube_violations
+    from sutm.stages.verification import GROUND
 
     from ..scenario.schema import risk_budget
 
@@ -241,10 +248,16 @@ def _row(spec: PlanSpec, s, desired, scan, bound, mc, seed: int, names=None) -> 
     k = int(np.argmin(clear)) if len(clear) else -1
     found = k >= 0 and bool(np.isfinite(clear[k]))
     viol = tube_violations(scan.names, scan.first_violation_t, scan.last_violation_t)
-    ev = VerdictEvidence(tube_clear=bool(scan.safe), budget=risk_budget(s), tube_violations=viol,
+    below = ground_violation(tube, ground_window(desired)) if tube is not None else None
+    if below is not None:
+        viol = viol + (TubeViolation(GROUND, below[0], below[1]),)
+    grounded = mc is not None and mc.ground_window is not None
+    ev = VerdictEvidence(tube_clear=bool(scan.safe) and below is None, budget=risk_budget(s), tube_violations=viol,
                          mc_ran=mc is not None, mc_runs=int(mc.runs) if mc is not None else 0,
-                         mc_obstacle_names=tuple(mc.obstacle_names) if mc is not None else (),
-                         mc_obstacle_counts=tuple(int(c) for c in mc.collision_count) if mc is not None else (),
+                         mc_obstacle_names=(tuple(mc.obstacle_names) + ((GROUND,) if grounded else ()))
+                         if mc is not None else (),
+                         mc_obstacle_counts=(tuple(int(c) for c in mc.collision_count)
+                                             + ((int(mc.ground_count),) if grounded else ())) if mc is not None else (),
                          mc_diverged=int(mc.n_diverged) if mc is not None else 0)
     v = decide_verdict(ev)
     names = scan.names if names is None else names
