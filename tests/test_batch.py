@@ -209,6 +209,27 @@ def test_screen_plan_with_monte_carlo_gives_clopper_pearson_figures(tmp_path):
     assert row["verdict"] == "UNVERIFIED" and "mc_too_few_runs" in {r["code"] for r in row["verdict_reasons"]}
 
 
+def test_batch_monte_carlo_uses_the_k_sigma_divergence_rule(tmp_path, monkeypatch):
+    """A batch row's Monte Carlo stops runs by the same k-sigma rule against the plan's LC as
+    `sutm run` (it knew only non-finite states), so a diverging run blocks SAFE there too."""
+    from sutm.stages import mc as mc_mod
+
+    seen = []
+    real = mc_mod.run_monte_carlo
+
+    def spy(*a, **kw):
+        r = real(*a, **kw)
+        seen.append(r)
+        return r
+
+    monkeypatch.setattr(mc_mod, "run_monte_carlo", spy)
+    plans = [{"id": "north", "waypoints": [[-180.0, 60.0], [-60.0, 60.0]], "speed": 6.0}]
+    inp = read_inputs([_jsonl(tmp_path, plans)], CITY)
+    screen_plan(inp.plans[0], inp.bases, ScreenOptions(mc_runs=64))
+    assert len(seen) == 1 and "sqrt(trace Sigma_LC(t))" in seen[0].divergence_rule
+    assert seen[0].ground_window is not None
+
+
 def test_numerical_fault_is_an_error_row_naming_stage_and_time(tmp_path, monkeypatch):
     from sutm.stages.checks import NumericalFault
     from sutm.stages.evaluate import PlanEvaluator

@@ -186,7 +186,7 @@ def screen_plan(spec: PlanSpec, bases: dict[str, BaseScenario], opts: ScreenOpti
             from sutm.stages.trajectory import ground_window
 
             mc = run_monte_carlo(ev.model, ev.params, check.nominal, P0, ctx.obstacles, int(opts.mc_runs), seed, 0,
-                                 ground_window=ground_window(desired))
+                                 lc=check.lc, ground_window=ground_window(desired))  # the k-sigma rule, as `sutm run`
             check_finite("mc", mc.t, mc.cov, "the Monte Carlo covariance")
         from sutm.stages.volumes import tube_volumes
 
