@@ -551,6 +551,7 @@ def replanned_scenario_yaml(prep: PreparedRun, result) -> str:
                     if k in ("blend_time", "start_at_rest", "end_at_rest", "start_time")}
     if isinstance(data.get("buildings"), dict):  # issue 16: the GeoJSON path was relative to the source
         data["buildings"]["geojson"] = str((Path(prep.source).parent / data["buildings"]["geojson"]).resolve())
+    data["plan"]["corners"] = "planner"  # the corners the verified trajectory flew (`desired_for`)
     data["plan"]["altitude"] = float(wp[0, 2])
     data["plan"]["waypoints"] = [[round(float(x), 4), round(float(y), 4)] for x, y in wp[:, :2]]
     lengths = np.linalg.norm(np.diff(wp, axis=0), axis=1)

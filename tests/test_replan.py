@@ -491,3 +491,34 @@ def _fake_args(evaluator, **settings):
     p = ReplanProblem(start=np.array([-200.0, 0.0]), goal=np.array([200.0, 0.0]), altitude=30.0,
                       bounds=((-250.0, 250.0), (-150.0, 150.0)), settings=cfg, seed=3)
     return p, evaluator, FAKE_BUILD, fake_obstacles()
+
+
+@pytest.mark.parametrize("name", ["city.yaml", "city_fw_14.yaml"])
+def test_the_replanned_file_flies_the_verified_trajectory(tmp_path, name):
+    """<name>_replanned.yaml says plan.corners: planner, so reading it back builds the very desired
+    trajectory the replanner flew and the verification checked (fixed-wing fillet arcs, quadrotor
+    windows widened to max_acceleration), not a blended one (5.8 cm apart on city_fw_14's corners)."""
+    res = runner.invoke(app, ["run", str(SCENARIOS / name), "--out", str(tmp_path), "--mc-runs", "0", "-q",
+                              "--no-figures"])
+    assert res.exit_code == 0, res.output
+    stem = name[:-5]
+    path = tmp_path / f"{stem}_replanned.yaml"
+    s, text = load_scenario(path)
+    assert s.plan.corners == "planner"
+    again = prepare(s, text, str(path))
+    s0, t0 = load_scenario(SCENARIOS / name)
+    verified = trajectory_builder(prepare(s0, t0, name))(np.asarray(s.plan.waypoints, float))
+    tt = np.linspace(verified.t_start, verified.t_end, 4000)
+    assert np.abs(verified.sample(tt) - again.desired.sample(tt)).max() < 1e-9
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    np.testing.assert_allclose(np.asarray(summary["replan"]["waypoints"])[:, :2], s.plan.waypoints, atol=1e-4)
+
+
+def test_planner_corners_need_a_level_plan_at_one_speed():
+    d = yaml.safe_load((SCENARIOS / "paper_quadrotor.yaml").read_text())  # 3-D waypoints, times
+    d["plan"]["corners"] = "planner"
+    from sutm.pipeline.scenario import ScenarioError, parse_scenario
+
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(d, "x.yaml")
+    assert exc.value.field == "plan.corners"

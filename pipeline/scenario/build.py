@@ -16,7 +16,8 @@ from sutm.stages.geometry import ObstacleSet, Prism
 from sutm.stages.models import MODELS, VehicleModel
 from sutm.stages.models.dryden import mil_f_8785c_low_altitude
 from sutm.stages.nominal import TimeGrid
-from sutm.stages.trajectory import DesiredTrajectory, build_desired_trajectory, corner_times_from_speed
+from sutm.stages.trajectory import (DesiredTrajectory, build_acceleration_limited_trajectory, build_desired_trajectory,
+                                   build_filleted_trajectory, corner_times_from_speed, turn_radius)
 
 from .schema import GustsDirect, ScenarioFile
 from .table import ObstacleTable, box_footprints, counter_clockwise, polygon_groups
@@ -106,9 +107,19 @@ def rest_flags(s: ScenarioFile) -> tuple[bool, bool]:
 
 
 def desired_for(s: ScenarioFile) -> DesiredTrajectory:
-    """The declared plan as a blended desired trajectory."""
+    """The declared plan as a desired trajectory: blended corners (plan.corners 'blend'), or the
+    replanner's corners ('planner': quadrotor blend windows widened so |r_des''| <= max_acceleration,
+    fixed-wing fillet arcs of radius V^2 / (g tan max_bank)), the trajectory that `replan` flies and
+    verifies for the same waypoints and speed."""
     start_rest, end_rest = rest_flags(s)
-    return build_desired_trajectory(waypoints_3d(s), corner_times(s), s.plan.blend_time, start_rest, end_rest)
+    wp, ct = waypoints_3d(s), corner_times(s)
+    if getattr(s.plan, "corners", "blend") == "planner":
+        if s.vehicle.type == "fixed_wing":
+            speed = float(np.sum(np.linalg.norm(np.diff(wp, axis=0), axis=1)) / (ct[-1] - ct[0]))
+            return build_filleted_trajectory(wp, speed, turn_radius(speed, s.vehicle.max_bank, s.vehicle.gravity)).trajectory
+        return build_acceleration_limited_trajectory(wp, ct, s.plan.blend_time, start_rest, end_rest,
+                                                     float(s.vehicle.max_acceleration))
+    return build_desired_trajectory(wp, ct, s.plan.blend_time, start_rest, end_rest)
 
 
 def initial_covariance(s: ScenarioFile, model: VehicleModel, params: np.ndarray, x0: np.ndarray,

@@ -227,6 +227,9 @@ def check_consistency(s: ScenarioFile, label: str, obstacles: ObstacleSet | None
                                          f"(got {w[2]:g})")
     if (s.plan.times is None) == (s.plan.speed is None):
         fail("plan", "expected exactly one of 'times' or 'speed'")
+    if s.plan.corners == "planner" and (len(wp[0]) != 2 or not isinstance(s.plan.speed, (int, float))):
+        fail("plan.corners", "expected 'planner' corners only on a level plan ([x, y] waypoints with plan.altitude) "
+                             "flown at one plan.speed, as the replanner writes it")
     pts = waypoints_3d(s)
     legs = np.linalg.norm(np.diff(pts, axis=0), axis=1)
     if np.any(legs <= 1e-6):

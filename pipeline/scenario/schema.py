@@ -87,6 +87,10 @@ class Plan(Strict):
                            Annotated[Annotated[list[Speed], Field(max_length=MAX_WAYPOINTS)], Tag("list")]],
                      Discriminator(_number_or_list)] | None = Field(None, description="ground speed per leg [m/s]")
     blend_time: num(ge=1e-3, le=3600.0) = Field(2.0, description="corner blend window [s]")
+    corners: Literal["blend", "planner"] = Field(
+        "blend", description="how corners are flown: 'blend' (blend_time windows, the paper's) or 'planner' (the "
+        "replanner's: quadrotor windows widened to vehicle.max_acceleration, fixed-wing fillet arcs of its turn "
+        "radius; what <name>_replanned.yaml says, so the file flies the trajectory that was verified)")
     start_at_rest: bool | None = Field(None, description="default: true for quadrotor, false for fixed-wing")
     end_at_rest: bool | None = Field(None, description="default: true for quadrotor, false for fixed-wing")
     start_time: Annotated[str, Field(max_length=64)] | None = Field(

@@ -92,7 +92,8 @@ def check_plan(s, pts: np.ndarray, ct: np.ndarray, fail) -> None:
             j = int(np.argmax(steep))
             fail(f"plan.waypoints[{j + 1}]", "expected the fixed-wing's blended turn at this waypoint flatter "
                                              "than ~78 deg (the controller is singular at +-90 deg pitch)")
-    check_corners(s, pts, ct, fail)
+    if s.plan.corners != "planner":  # fillet arcs keep the bank limit by construction
+        check_corners(s, pts, ct, fail)
 
 
 def check_corners(s, pts: np.ndarray, ct: np.ndarray, fail) -> None:
