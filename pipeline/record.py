@@ -238,24 +238,38 @@ def _near(scan) -> np.ndarray:
     return np.arange(len(scan.names)) if near is None else np.flatnonzero(near)
 
 
-def tube_and_scan(w: RunWriter, prep, tube, scan, topic_suffix: str = "") -> None:
+def tube_and_scan(w: RunWriter, prep, tube, scan, topic_suffix: str = "", ground=None) -> None:
     violating = _violating(tube, scan)
     _blocks(w, "/sutm/tube" + topic_suffix, "sutm.TubeSeries", tube.t, center=tube.center,
             semi_axes=tube.semi_axes, quat_wxyz=tube.quat_wxyz, cov=tube.cov.reshape(len(tube.t), -1),
             violating=violating)
-    w.write("/sutm/scan" + topic_suffix, float(tube.t[-1]), scan_payload(scan), "sutm.ScanResult")
+    w.write("/sutm/scan" + topic_suffix, float(tube.t[-1]), scan_payload(scan, ground), "sutm.ScanResult")
     colors = np.where(violating[:, None], VIOLATION_RGBA, TUBE_RGBA)
     spheres = fg.spheres(tube.center, tube.quat_wxyz, 2.0 * tube.semi_axes, colors)
     w.write("/scene/tube" + topic_suffix, 0.0, fg.scene_update([fg.entity(0.0, "tube", spheres=spheres)]),
             "foxglove.SceneUpdate")
 
 
-def scan_payload(scan) -> dict:
-    return {"c2": scan.c2, "safe": bool(scan.safe), "obstacles": [
+def ground_of(tube, desired) -> tuple[float, float] | None:
+    """(first, last) checked time [s] at which `tube` reaches below the ground z = 0 within the
+    plan's ground window (`tube.ground_violation`, `trajectory.ground_window`), or None."""
+    from sutm.stages.trajectory import ground_window
+    from sutm.stages.tube import ground_violation
+
+    return ground_violation(tube, ground_window(desired))
+
+
+def scan_payload(scan, ground: tuple[float, float] | None = None) -> dict:
+    """The scan of one plan as JSON; `ground` (`ground_of`): the tube also reaches below the
+    ground then, so the plan's tube is not safe (`ground_violation_s` [s])."""
+    d = {"c2": scan.c2, "safe": bool(scan.safe) and ground is None, "obstacles": [
         {"name": n, "min_ratio": float(scan.min_ratio[i]), "clearance": float(scan.clearance[i]),
          "clearance_t": float(scan.clearance_t[i]),
          "first_violation_t": float(scan.first_violation_t[i]), "last_violation_t": float(scan.last_violation_t[i])}
         for i, n in ((int(i), scan.names[i]) for i in _near(scan))]}
+    if ground is not None:
+        d["ground_violation_s"] = [float(ground[0]), float(ground[1])]
+    return d
 
 
 def replan(w: RunWriter, prep, result) -> None:
@@ -299,7 +313,7 @@ def replan(w: RunWriter, prep, result) -> None:
         res["waypoints"] = f.waypoints
         res["verdict"] = "SAFE" if result.safe else "UNSAFE"
         nominal(w, prep, f.nominal, "/sutm/nominal_final")
-        tube_and_scan(w, prep, f.tube, f.scan, topic_suffix="_final")
+        tube_and_scan(w, prep, f.tube, f.scan, topic_suffix="_final", ground=ground_of(f.tube, f.desired))
         pos = f.nominal.x[:, list(prep.model.position_index)]
         w.write("/scene/paths_final", 0.0, fg.scene_update(
             [fg.entity(0.0, "path/repaired", lines=[fg.line(pos, REPAIRED_RGBA, 3.0)])]), "foxglove.SceneUpdate")

@@ -147,14 +147,10 @@ def _run_stages(prep: PreparedRun, writer: RunWriter, options: RunOptions, out: 
     out.stage_seconds["tube+scan"] = time.perf_counter() - t0
     hook.end("tube+scan")
     out.tube, out.scan = tube, scan
-    record.tube_and_scan(writer, prep, tube, scan)
-    out.extra["scan"] = record.scan_payload(scan)
-    from sutm.stages.tube import ground_violation
-
-    below = ground_violation(tube, ground_window(prep.desired))
-    if below is not None:  # the ground is an obstacle too (the replanner plans in 2-D: it cannot help)
-        out.extra["scan"]["ground_violation_s"] = [below[0], below[1]]
-    out.extra["declared_plan_verdict"] = "SAFE" if scan.safe and below is None else "UNSAFE"  # the declared plan's tube
+    below = record.ground_of(tube, prep.desired)  # the ground is an obstacle too (2-D replanning cannot help)
+    record.tube_and_scan(writer, prep, tube, scan, ground=below)
+    out.extra["scan"] = record.scan_payload(scan, below)
+    out.extra["declared_plan_verdict"] = "SAFE" if out.extra["scan"]["safe"] else "UNSAFE"  # the declared plan's tube
 
     if not scan.safe and s.planner.enabled and not options.no_replan:
         t0 = time.perf_counter()
@@ -166,7 +162,8 @@ def _run_stages(prep: PreparedRun, writer: RunWriter, options: RunOptions, out: 
         out.replan = result
         out.extra["replan"] = replan_summary(result)
         if result.final is not None:
-            out.extra["scan_replanned"] = record.scan_payload(result.final.scan)
+            out.extra["scan_replanned"] = record.scan_payload(
+                result.final.scan, record.ground_of(result.final.tube, result.final.desired))
         del result  # out.replan holds it; verify_stages may replace it by a later round's
     verify_stages(prep, ev, writer, options, out)
     if out.replan is not None:
@@ -325,7 +322,8 @@ def verify_stages(prep: PreparedRun, ev: PlanEvaluator, writer: RunWriter, optio
         out.replan = best_result
         out.extra["replan"] = replan_summary(best_result)
         if best_result.final is not None:
-            out.extra["scan_replanned"] = record.scan_payload(best_result.final.scan)
+            f = best_result.final
+            out.extra["scan_replanned"] = record.scan_payload(f.scan, record.ground_of(f.tube, f.desired))
     hook.end("verify")
     out.verification = best
     if best is not None and best.mc is not None and best_result is not None and best_result.final is not None \

@@ -405,7 +405,11 @@ def test_the_ground_is_an_obstacle(tmp_path, altitude):
         assert "tube_violated" in _codes(s) and "ground" in dict((r["code"], r["message"])
                                                                 for r in s["verdict_reasons"])["tube_violated"]
         assert v["per_obstacle"]["ground"]["count"] > 0 and v["collision_count"] >= v["per_obstacle"]["ground"]["count"]
-        assert s["scan"]["ground_violation_s"][0] < s["scan"]["ground_violation_s"][1]
+        assert s["scan"]["ground_violation_s"][0] < s["scan"]["ground_violation_s"][1] and not s["scan"]["safe"]
+        # the recorded scan says so too, so the viewer does not call the declared tube clear
+        (_, raw), = read_run(tmp_path / "out" / "low.mcap").topics["/sutm/scan"]
+        rec = json.loads(raw)
+        assert rec["safe"] is False and rec["ground_violation_s"] == s["scan"]["ground_violation_s"]
     else:
         assert s["verdict"] == "SAFE" and "ground" not in v["per_obstacle"] and "ground_violation_s" not in s["scan"]
         _assert_safe_is_backed(s, 2995)
