@@ -237,28 +237,18 @@ def _intent(s, spec: PlanSpec, tube) -> dict | None:
 def _row(spec: PlanSpec, s, desired, scan, bound, mc, seed: int, names=None, tube=None) -> dict:
     """The result row; `names` are the obstacles of `bound` (default: the scan's, the same set);
     `tube` (the scanned one) for the ground check (`tube.ground_violation`)."""
-    from sutm.stages.trajectory import ground_window
-    from sutm.stages.tube import ground_violation
-    from sutm.stages.verdict import TubeViolation, VerdictEvidence, decide_verdict, tube_violations
-    from sutm.stages.verification import GROUND
+    from sutm.stages.verdict import decide_verdict
+    from sutm.stages.verification import evidence
 
+    from ..record import ground_of
     from ..scenario.schema import risk_budget
 
     clear = np.where(np.isfinite(scan.clearance), scan.clearance, np.inf)
     k = int(np.argmin(clear)) if len(clear) else -1
     found = k >= 0 and bool(np.isfinite(clear[k]))
-    viol = tube_violations(scan.names, scan.first_violation_t, scan.last_violation_t)
-    below = ground_violation(tube, ground_window(desired)) if tube is not None else None
-    if below is not None:
-        viol = viol + (TubeViolation(GROUND, below[0], below[1]),)
-    grounded = mc is not None and mc.ground_window is not None
-    ev = VerdictEvidence(tube_clear=bool(scan.safe) and below is None, budget=risk_budget(s), tube_violations=viol,
-                         mc_ran=mc is not None, mc_runs=int(mc.runs) if mc is not None else 0,
-                         mc_obstacle_names=(tuple(mc.obstacle_names) + ((GROUND,) if grounded else ()))
-                         if mc is not None else (),
-                         mc_obstacle_counts=(tuple(int(c) for c in mc.collision_count)
-                                             + ((int(mc.ground_count),) if grounded else ())) if mc is not None else (),
-                         mc_diverged=int(mc.n_diverged) if mc is not None else 0)
+    # the same evidence as `sutm run`'s (verification.evidence): the ground, and the Monte Carlo's
+    # whole-flight count of runs that met any building or the ground
+    ev = evidence(scan, risk_budget(s), "declared", mc, ground=ground_of(tube, desired) if tube is not None else None)
     v = decide_verdict(ev)
     names = scan.names if names is None else names
     o = int(np.argmax(bound.per_obstacle)) if len(bound.per_obstacle) else -1
@@ -271,7 +261,7 @@ def _row(spec: PlanSpec, s, desired, scan, bound, mc, seed: int, names=None, tub
         "min_clearance_m": float(clear[k]) if found else None,
         "critical_obstacle": scan.names[k] if found else None,
         "critical_t_s": float(scan.clearance_t[k]) if found else None,
-        "violations": [{"obstacle": x.obstacle, "first_t_s": x.t_first, "last_t_s": x.t_last} for x in viol],
+        "violations": [{"obstacle": x.obstacle, "first_t_s": x.t_first, "last_t_s": x.t_last} for x in ev.tube_violations],
         "lc_risk": {"entry_bound_any": float(bound.any),
                     "entry_bound_max_obstacle": names[o] if o >= 0 and bound.per_obstacle[o] > 0 else None,
                     "entry_bound_max": float(bound.per_obstacle[o]) if o >= 0 else 0.0,
