@@ -21,13 +21,14 @@ from sutm.stages.sigma_point import SigmaPointSettings
 from sutm.stages.nominal import NominalResult
 from sutm.stages.replan import (AccelerationLimitedBuilder, FilletedBuilder, LevelTrajectoryBuilder,  # noqa: F401
                                 ReplanProblem, ReplanSettings, replan)
-from sutm.stages.trajectory import ground_window, turn_radius
+from sutm.stages.trajectory import ground_window
 
 from . import record
 from .mcap_io import RunWriter, json_bytes, write_bytes_new
 from .runfile import one_line
-from .scenario import ScenarioFile, corner_times, waypoints_3d
-from .scenario.build import PreparedRun, desired_for, initial_covariance, prepare  # noqa: F401 - moved there
+from .scenario import ScenarioFile, waypoints_3d
+from .scenario.build import (PreparedRun, corner_builder, desired_for, initial_covariance, mean_speed,  # noqa: F401
+                             prepare)
 from .summary import summarize
 
 
@@ -388,25 +389,12 @@ def replan_settings(s: ScenarioFile) -> ReplanSettings:
 
 def trajectory_builder(prep: PreparedRun):
     """2-D path -> desired trajectory at the declared altitude, at planner.speed (default: the
-    declared plan's mean ground speed). Fixed-wing: fillet arcs of radius V^2 / (g tan max_bank) at
-    every corner (`FilletedBuilder`); quadrotor: the declared blend and rest conditions with every
-    window widened so that |r_des''| <= vehicle.max_acceleration (`AccelerationLimitedBuilder`)."""
+    declared plan's mean ground speed), with the replanner's corners (`scenario.build.corner_builder`:
+    fixed-wing fillet arcs, quadrotor windows widened to vehicle.max_acceleration)."""
     s = prep.scenario
     if s.plan.altitude is None:
         raise StageError("replan", "replanning needs a constant-altitude plan ([x, y] waypoints with plan.altitude)")
-    wp = waypoints_3d(s)
-    length = float(np.sum(np.linalg.norm(np.diff(wp, axis=0), axis=1)))
-    duration = float(corner_times(s)[-1] - corner_times(s)[0])
-    speed = float(s.planner.speed or length / duration)
-    if s.vehicle.type == "fixed_wing":
-        return FilletedBuilder(altitude=float(s.plan.altitude), speed=speed,
-                               radius=turn_radius(speed, s.vehicle.max_bank, s.vehicle.gravity))
-    desired = prep.desired
-    start_rest = bool(np.allclose(desired.v_before, 0.0))
-    end_rest = bool(np.allclose(desired.v_before + desired.dv.sum(axis=0), 0.0))
-    return AccelerationLimitedBuilder(altitude=float(s.plan.altitude), speed=speed, blend_time=s.plan.blend_time,
-                                      start_at_rest=start_rest, end_at_rest=end_rest,
-                                      max_acceleration=float(s.vehicle.max_acceleration))
+    return corner_builder(s, float(s.planner.speed or mean_speed(s)))
 
 
 def replan_summary(result) -> dict:

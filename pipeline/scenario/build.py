@@ -16,8 +16,7 @@ from sutm.stages.geometry import ObstacleSet, Prism
 from sutm.stages.models import MODELS, VehicleModel
 from sutm.stages.models.dryden import mil_f_8785c_low_altitude
 from sutm.stages.nominal import TimeGrid
-from sutm.stages.trajectory import (DesiredTrajectory, build_acceleration_limited_trajectory, build_desired_trajectory,
-                                   build_filleted_trajectory, corner_times_from_speed, turn_radius)
+from sutm.stages.trajectory import DesiredTrajectory, build_desired_trajectory, corner_times_from_speed, turn_radius
 
 from .schema import GustsDirect, ScenarioFile
 from .table import ObstacleTable, box_footprints, counter_clockwise, polygon_groups
@@ -106,20 +105,35 @@ def rest_flags(s: ScenarioFile) -> tuple[bool, bool]:
             s.plan.end_at_rest if s.plan.end_at_rest is not None else default)
 
 
+def mean_speed(s: ScenarioFile) -> float:
+    """The declared plan's mean ground speed [m/s]: its polyline length over its corner-time span."""
+    wp, ct = waypoints_3d(s), corner_times(s)
+    return float(np.sum(np.linalg.norm(np.diff(wp, axis=0), axis=1)) / (ct[-1] - ct[0]))
+
+
+def corner_builder(s: ScenarioFile, speed: float):
+    """The replanner's 2-D path -> desired trajectory at plan.altitude and `speed` [m/s]: fixed-wing
+    fillet arcs of radius V^2 / (g tan max_bank) at every corner (`replan.FilletedBuilder`);
+    quadrotor the plan's blend and rest conditions with every window widened so that |r_des''| <=
+    vehicle.max_acceleration (`replan.AccelerationLimitedBuilder`)."""
+    from sutm.stages.replan import AccelerationLimitedBuilder, FilletedBuilder
+
+    alt = float(s.plan.altitude)
+    if s.vehicle.type == "fixed_wing":
+        return FilletedBuilder(altitude=alt, speed=speed, radius=turn_radius(speed, s.vehicle.max_bank, s.vehicle.gravity))
+    start_rest, end_rest = rest_flags(s)
+    return AccelerationLimitedBuilder(altitude=alt, speed=speed, blend_time=s.plan.blend_time, start_at_rest=start_rest,
+                                      end_at_rest=end_rest, max_acceleration=float(s.vehicle.max_acceleration))
+
+
 def desired_for(s: ScenarioFile) -> DesiredTrajectory:
     """The declared plan as a desired trajectory: blended corners (plan.corners 'blend'), or the
-    replanner's corners ('planner': quadrotor blend windows widened so |r_des''| <= max_acceleration,
-    fixed-wing fillet arcs of radius V^2 / (g tan max_bank)), the trajectory that `replan` flies and
-    verifies for the same waypoints and speed."""
+    replanner's (`corner_builder` at the plan's speed; 'planner', what <name>_replanned.yaml
+    says): the trajectory `replan` flew and verified for the same waypoints and speed."""
+    if s.plan.corners == "planner":
+        return corner_builder(s, mean_speed(s))(waypoints_3d(s)[:, :2])
     start_rest, end_rest = rest_flags(s)
-    wp, ct = waypoints_3d(s), corner_times(s)
-    if getattr(s.plan, "corners", "blend") == "planner":
-        if s.vehicle.type == "fixed_wing":
-            speed = float(np.sum(np.linalg.norm(np.diff(wp, axis=0), axis=1)) / (ct[-1] - ct[0]))
-            return build_filleted_trajectory(wp, speed, turn_radius(speed, s.vehicle.max_bank, s.vehicle.gravity)).trajectory
-        return build_acceleration_limited_trajectory(wp, ct, s.plan.blend_time, start_rest, end_rest,
-                                                     float(s.vehicle.max_acceleration))
-    return build_desired_trajectory(wp, ct, s.plan.blend_time, start_rest, end_rest)
+    return build_desired_trajectory(waypoints_3d(s), corner_times(s), s.plan.blend_time, start_rest, end_rest)
 
 
 def initial_covariance(s: ScenarioFile, model: VehicleModel, params: np.ndarray, x0: np.ndarray,
