@@ -20,7 +20,9 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-MIN_FOOTPRINT_SIZE = 1e-3  # [m] the smallest box side, and polygon thickness (2 area / perimeter), a scenario may give
+# [m] the smallest box side, and polygon thickness (2 area / perimeter), a scenario may give: below
+# it a face normal's length underflows (a 1e-320 m box side gave NaN normals)
+MIN_FOOTPRINT_SIZE = 1e-3
 
 
 @runtime_checkable

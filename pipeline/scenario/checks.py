@@ -32,7 +32,6 @@ from .schema import MAX_RISK_BUDGET, ScenarioFile
 from .table import ObstacleTable, clearly_convex, polygon_groups
 from .vehicles import VEHICLES
 
-MIN_BOX_SIDE = MIN_FOOTPRINT_SIZE  # [m] a box footprint's sides: below this a face normal's length underflows (1e-320 m gave NaN normals)
 
 # start/goal closer than this to a building face count as touching it [m]; also the slack kept
 # between an accepted initial buffer and the start/goal (above the planner's own 1e-6 m + eps in
@@ -143,8 +142,8 @@ def _check_one_obstacle(tab: ObstacleTable, i: int, first: dict, fail) -> None:
     base, top = float(tab.base[i]), float(tab.top[i])
     if not top > base:
         fail(f"{where}.top", f"expected top > base ({base:g} m) (got {top:g} m)")
-    if tab.has_box[i] and not np.all(tab.size[i] >= MIN_BOX_SIDE):
-        fail(f"{where}.box.size", f"expected each side at least {MIN_BOX_SIDE:g} m (got "
+    if tab.has_box[i] and not np.all(tab.size[i] >= MIN_FOOTPRINT_SIZE):
+        fail(f"{where}.box.size", f"expected each side at least {MIN_FOOTPRINT_SIZE:g} m (got "
              f"[{float(tab.size[i, 0]):g}, {float(tab.size[i, 1]):g}])")
     name = tab.names[i]
     if first[name] != i:
@@ -161,8 +160,8 @@ def _check_one_obstacle(tab: ObstacleTable, i: int, first: dict, fail) -> None:
         if problem:
             fail(f"{where}.polygon", f"expected a convex footprint; it {problem}")
         thick = float(footprint_thickness(v[None])[0])
-        if not thick >= MIN_BOX_SIDE:
-            fail(f"{where}.polygon", f"expected a footprint at least {MIN_BOX_SIDE:g} m thick, as a box's sides "
+        if not thick >= MIN_FOOTPRINT_SIZE:
+            fail(f"{where}.polygon", f"expected a footprint at least {MIN_FOOTPRINT_SIZE:g} m thick, as a box's sides "
                                      f"(got 2 area / perimeter = {thick:.3g} m)")
 
 
@@ -176,11 +175,11 @@ def check_obstacles(tab: ObstacleTable, fail) -> None:
         first.setdefault(name, i)
     n = len(tab)
     suspect = (tab.has_box == tab.has_poly) | ~(tab.top > tab.base)
-    suspect |= tab.has_box & ~np.all(tab.size >= MIN_BOX_SIDE, axis=1)
+    suspect |= tab.has_box & ~np.all(tab.size >= MIN_FOOTPRINT_SIZE, axis=1)
     suspect |= np.fromiter((first[nm] != i for i, nm in enumerate(tab.names)), dtype=bool, count=n)
     polys = np.flatnonzero(tab.has_poly & ~suspect)
     for _, idx, V in polygon_groups(tab, polys):
-        suspect[idx[~clearly_convex(V) | ~(footprint_thickness(V) >= MIN_BOX_SIDE)]] = True
+        suspect[idx[~clearly_convex(V) | ~(footprint_thickness(V) >= MIN_FOOTPRINT_SIZE)]] = True
     for i in np.flatnonzero(suspect).tolist():
         _check_one_obstacle(tab, i, first, fail)
 
