@@ -415,9 +415,11 @@ def round_start_buffers(result: ReplanResult, n_obstacles: int) -> np.ndarray:
     planner's path-to-path noise keeps oscillating (the city's buffer b23 scaled by sqrt(growth):
     8 outer iterations, at the limit in one run; from below: 2 and 3). Far obstacles keep their
     released (0) buffers instead of the default start, so the path does not go round every block
-    of the corridor again. The 10 km city's rounds (scales 1.52, 2.30): 5 and 12 outer iterations
-    (converged) in 1.7 + 4.2 s, plans 10,000.8 and 10,000.4 m, against 11 and 12 (the second at
-    the limit) in 4.6 + 5.3 s and 10,000.2 / 10,132.5 m from the default start."""
+    of the corridor again. The 10 km city's rounds (scales 1.52, 2.30; measured once, in one session,
+    with a script outside the repo): 5 and 12 outer iterations (converged) in 1.7-1.8 + 4.2-4.3 s,
+    plans 10,000.8 and 10,000.4 m, against 11 and 12 (the second at the limit) in 4.6 + 5.3 s and
+    10,000.2 / 10,132.5 m from the default start. `python -m bench large` shows the effect in its
+    whole-run row (one round, 4.0 s of replanning over all rounds)."""
     out = np.full(n_obstacles, np.nan)
     it = next((it for it in result.iterations if it.m == result.chosen_iteration), None)
     if result.final is None or it is None or len(it.buffers) != len(result.planner_obstacles):
