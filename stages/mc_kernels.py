@@ -185,6 +185,13 @@ def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first
                 for s in range(substeps):
                     i = base + s
                     ref = ref_fine[i]
+                    # per step, not per run: the nominal end point and block i's bounds
+                    nx1, ny1, nz1 = x_fine[i + 1, i0], x_fine[i + 1, i1], x_fine[i + 1, i2]
+                    lb_i = i // lb_block
+                    lm = nom_lb_min[lb_i]
+                    check_all = (not prune) or lm <= 0.0
+                    lm2 = lm * lm
+                    in_ground = ground_lo <= i + 1 < ground_hi
                     for q in range(nr):
                         if not alive[q]:
                             continue
@@ -198,21 +205,19 @@ def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first
                         for a in range(n):
                             x[a] += dt * xdot[a]
                             X[q, a] = x[a]
-                        if x[i2] < 0.0 and ground_lo <= i + 1 < ground_hi:
+                        if in_ground and x[i2] < 0.0:
                             grounded[q] = True
                         if n_obs > 0:
                             # the step's straight segment from (ax, ay, az) to the new position: both
                             # ends' deviations from their nominals (the start's is the last step's
                             # end's, kept in dev2) against block i's lower bounds
-                            dx = x[i0] - x_fine[i + 1, i0]
-                            dy = x[i1] - x_fine[i + 1, i1]
-                            dz = x[i2] - x_fine[i + 1, i2]
+                            dx = x[i0] - nx1
+                            dy = x[i1] - ny1
+                            dz = x[i2] - nz1
                             d1 = dx * dx + dy * dy + dz * dz
                             dd = max(dev2[q], d1)
                             dev2[q] = d1
-                            lb_i = i // lb_block
-                            lm = nom_lb_min[lb_i]
-                            if (not prune) or lm <= 0.0 or dd >= lm * lm:
+                            if check_all or dd >= lm2:
                                 _check_segment(ax, ay, az, x[i0], x[i1], x[i2], dd, nom_lb[lb_i], lb_order[lb_i],
                                                face_A, face_b, obs_off, hit[q], prune)
             io = k * substeps

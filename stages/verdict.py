@@ -213,10 +213,13 @@ def _runs_at_rate(rate: float, budget: float) -> int | None:
 def tube_violations(names, first_t, last_t) -> tuple[TubeViolation, ...]:
     """TubeViolation per obstacle with a finite first violation time, e.g. from ScanResult's
     names, first_violation_t, last_violation_t [s] (NaN = no violation)."""
-    first = np.asarray(first_t, float)
-    last = np.asarray(last_t, float)
-    return tuple(TubeViolation(str(n), float(a), float(b)) for n, a, b in zip(names, first, last)
-                 if np.isfinite(a))
+    first = np.asarray(first_t, float).reshape(-1)
+    last = np.asarray(last_t, float).reshape(-1)
+    names = list(names)
+    if len(names) != len(first) or len(last) != len(first):
+        raise ValueError(f"tube_violations: {len(names)} names, {len(first)} first and {len(last)} last times")
+    # only the violated obstacles are visited (a city has 100,000 names and a handful of violations)
+    return tuple(TubeViolation(str(names[i]), float(first[i]), float(last[i])) for i in np.flatnonzero(np.isfinite(first)))
 
 
 def variance_ratio(channels, rel_dev, ci_half, t=None, settle_time: float = 0.0,

@@ -150,14 +150,44 @@ def _near_windows(center, c, r, reach):
     return near_t, when
 
 
-RICE_BATCH = 16  # obstacles per windowed batch
+RICE_BATCH = 16  # at most this many obstacles per windowed batch
+RICE_CALL_COST = 200  # the fixed cost of one batch (~0.4 ms of numpy calls) in (checked time x obstacle) pairs (~2 us each)
+
+
+def rice_batches(lo: np.ndarray, hi: np.ndarray, order: np.ndarray, max_size: int = RICE_BATCH,
+                 call_cost: float = RICE_CALL_COST) -> list[np.ndarray]:
+    """Obstacles (in `order`) grouped into batches whose union window [min lo, max hi] (checked
+    time indices) is computed at once, greedily: the next obstacle joins the current batch when
+    that costs fewer (time x obstacle) pairs than a batch of its own (its window plus call_cost),
+    the batch's new cost being its union window times its size. Obstacles never near (hi < lo)
+    are left out. A long street flight's buildings come in order of their closest approach:
+    16 of them per batch spanned ~4x each one's own window; this keeps the union close to it."""
+    out: list[np.ndarray] = []
+    cur: list[int] = []
+    c_lo = c_hi = 0
+    for k in (int(i) for i in order):
+        a, b = int(lo[k]), int(hi[k])
+        if b < a:
+            continue
+        if cur:
+            u_lo, u_hi = min(c_lo, a), max(c_hi, b)
+            joined = (u_hi - u_lo + 1) * (len(cur) + 1) - (c_hi - c_lo + 1) * len(cur)
+            if len(cur) < max_size and joined <= (b - a + 1) + call_cost:
+                cur.append(k)
+                c_lo, c_hi = u_lo, u_hi
+                continue
+            out.append(np.array(cur, dtype=np.int64))
+        cur, c_lo, c_hi = [k], a, b
+    if cur:
+        out.append(np.array(cur, dtype=np.int64))
+    return out
 RICE_FAR_SIGMA = 40.0  # beyond this many sigma (+ RICE_FAR_SLACK) an obstacle's crossing density underflows to 0
 RICE_FAR_SLACK = 10.0  # [m]
 
 
 def _rice_windowed(tube: TubeResult, vel, cpv, cvv, hs, obstacles: ObstacleSet) -> EntryBound:
-    """The Rice bound of many obstacles near a long flight: obstacles in batches of RICE_BATCH
-    (ordered by their time of closest approach), each batch on the checked times where one of them
+    """The Rice bound of many obstacles near a long flight: obstacles in batches (`rice_batches`,
+    in order of their time of closest approach), each batch on the checked times where one of them
     is within RICE_FAR_SIGMA sigma_max(t) + RICE_FAR_SLACK of its bounding sphere (plus one time on
     either side; from t_0 when that includes the start). Elsewhere the terms are negligible (the
     Gaussian densities are below exp(-800); what the whole-flight bound adds there was measured
@@ -176,11 +206,8 @@ def _rice_windowed(tube: TubeResult, vel, cpv, cvv, hs, obstacles: ObstacleSet) 
     per = np.zeros(K)
     init = np.zeros(K)
     rate = np.zeros((M, K))
-    for a in range(0, K, RICE_BATCH):
-        ids = order[a:a + RICE_BATCH]
+    for ids in rice_batches(near_t[:, 0], near_t[:, 1], order):  # never within reach: every density is 0
         lo, hi = int(near_t[ids, 0].min()), int(near_t[ids, 1].max())
-        if hi < lo:
-            continue  # never within reach: every density is 0
         lo = 0 if lo <= 1 else lo - 1
         hi = min(hi + 1, M - 1)
         w = slice(lo, hi + 1)

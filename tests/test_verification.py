@@ -422,3 +422,26 @@ def test_ground_window_leaves_out_take_off_and_landing():
     assert ground_window(quad.desired) == (10.0, 30.0)
     city = prepared("city.yaml")  # level at 40 m: the whole flight
     assert ground_window(city.desired) == (city.desired.t_start, city.desired.t_end)
+
+
+def test_rice_batches_cover_each_near_obstacle_once():
+    """`rice_batches` groups the obstacles that come near (hi >= lo) into batches of at most
+    max_size, each obstacle in exactly one, in the given order; distant ones (hi < lo) in none.
+    Joining is greedy on (time x obstacle) pairs: obstacles whose windows coincide share a batch,
+    obstacles far apart in time get their own (a union window would cost more than a call)."""
+    from sutm.stages.verification import rice_batches
+
+    rng = np.random.default_rng(3)
+    lo = rng.integers(0, 5000, 400)
+    hi = lo + rng.integers(-50, 300, 400)
+    order = np.argsort(lo, kind="stable")
+    batches = rice_batches(lo, hi, order, max_size=7, call_cost=200)
+    flat = np.concatenate(batches)
+    assert sorted(flat.tolist()) == sorted(np.flatnonzero(hi >= lo).tolist())
+    assert all(1 <= len(b) <= 7 for b in batches)
+    pos = {int(k): i for i, k in enumerate(order)}
+    assert [pos[int(k)] for k in flat] == sorted(pos[int(k)] for k in flat)  # the given order kept
+    same = rice_batches(np.zeros(5, int), np.full(5, 100), np.arange(5), max_size=16, call_cost=200)
+    assert [b.tolist() for b in same] == [[0, 1, 2, 3, 4]]
+    apart = rice_batches(np.array([0, 10_000]), np.array([100, 10_100]), np.arange(2), call_cost=200)
+    assert [b.tolist() for b in apart] == [[0], [1]]
