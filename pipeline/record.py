@@ -295,12 +295,14 @@ def replan(w: RunWriter, prep, result) -> None:
         if len(it.path):
             ents.append(fg.entity(0.0, "replan/path", fg.metadata(iteration=int(it.m), cost_m=it.cost), lines=[
                 fg.line(np.column_stack([it.path, np.full(len(it.path), z)]), REPAIRED_RGBA, 3.0)]))
-        for i, fp in enumerate(it.buffered_footprints):
-            pr = prep.obstacles.prisms[result.planner_obstacles[i]]
+        prisms = [prep.obstacles.prisms[j] for j in result.planner_obstacles[:len(it.buffered_footprints)]]
+        tris = fg.prisms_triangles([(fp, pr.z_min, pr.z_max) for fp, pr in zip(it.buffered_footprints, prisms)],
+                                   [BUFFER_RGBA] * len(prisms))  # one encoding pass per iteration
+        for i, (pr, tri) in enumerate(zip(prisms, tris)):
             ents.append(fg.entity(0.0, f"replan/buffer/{pr.name}",
                                   fg.metadata(name=pr.name, buffer_m=float(it.buffers[i]),
                                               clearance_m=float(it.clearance[i])),
-                                  triangles=[fg.prism_triangles(np.asarray(fp), pr.z_min, pr.z_max, BUFFER_RGBA)]))
+                                  triangles=[tri]))
         update = fg.scene_update(ents)
         w.write(f"/scene/replan/m{int(it.m):02d}", 0.0, update, "foxglove.SceneUpdate")
         if it is result.iterations[-1]:

@@ -244,17 +244,20 @@ def verify_stages(prep: PreparedRun, ev: PlanEvaluator, writer: RunWriter, optio
         f = result.final
         return with_rice(v, prep.model, prep.params, f.nominal, f.lc, f.tube, f.scan, prep.obstacles)
 
-    def verify(result, may_stop: bool = False):
+    def verify(result, may_stop: bool = False, scale: float = 1.0):
         """(verification, result with its final plan's TRUE tube and scan): a round's planner saw
-        an inflated tube, the verdict and the recorded final tube are the plan's own. may_stop: a
-        round that another may follow; its Monte Carlo stops once another round is certain
-        (`verification.round_decided`)."""
+        an inflated tube (scale > 1), the verdict and the recorded final tube are the plan's own;
+        at scale 1 the planner's final tube is the plan's own and was scanned against every
+        obstacle (`replan`'s rescan), so it is kept. may_stop: a round that another may follow;
+        its Monte Carlo stops once another round is certain (`verification.round_decided`)."""
         if result is not None and result.final is not None:
             f = result.final
-            tube = ev.tube(f.nominal, f.lc)
-            scan = ev.scan(tube, prep.obstacles)
-            result = dataclasses.replace(result, final=FlightCheck(f.desired, f.nominal, f.lc, tube, scan),
-                                         safe=bool(scan.safe))
+            tube, scan = f.tube, f.scan
+            if scale != 1.0 or len(f.scan.names) != len(prep.obstacles):
+                tube = ev.tube(f.nominal, f.lc)
+                scan = ev.scan(tube, prep.obstacles)
+                result = dataclasses.replace(result, final=FlightCheck(f.desired, f.nominal, f.lc, tube, scan),
+                                             safe=bool(scan.safe))
             return verify_flight(prep.model, prep.params, prep.P0, f.nominal, f.lc, tube, scan, prep.obstacles,
                                  budget=budget, plan="replanned", runs=runs, seed=prep.seed,
                                  progress=progress, stop_when_decided=may_stop, rice=not may_stop,
@@ -296,7 +299,7 @@ def verify_stages(prep: PreparedRun, ev: PlanEvaluator, writer: RunWriter, optio
                 record.verification(writer, float(r), rounds[-1])
                 stop = f"round {r}: no plan with a clear tube at covariance scale {scale:.3g}"
                 break
-            v, result = verify(result, may_stop=r < last_round)
+            v, result = verify(result, may_stop=r < last_round, scale=scale)
             if not wants_another_round(v):
                 v = kept(v, result)
             rounds.append(_round_record(r, scale, result, v))
