@@ -250,13 +250,20 @@ def tube_and_scan(w: RunWriter, prep, tube, scan, topic_suffix: str = "", ground
             "foxglove.SceneUpdate")
 
 
-def ground_of(tube, desired) -> tuple[float, float] | None:
-    """(first, last) checked time [s] at which `tube` reaches below the ground z = 0 within the
-    plan's ground window (`tube.ground_violation`, `trajectory.ground_window`), or None."""
+def _ground_level(prep) -> float:
+    from .scenario.build import ground_level
+
+    return ground_level(prep.scenario)
+
+
+def ground_of(tube, desired, level: float = 0.0) -> tuple[float, float] | None:
+    """(first, last) checked time [s] at which `tube` reaches below the ground, z = level [m] (the
+    vehicle's radius, `scenario.build.ground_level`), within the plan's ground window
+    (`tube.ground_violation`, `trajectory.ground_window`), or None."""
     from sutm.stages.trajectory import ground_window
     from sutm.stages.tube import ground_violation
 
-    return ground_violation(tube, ground_window(desired))
+    return ground_violation(tube, ground_window(desired, level))
 
 
 def scan_payload(scan, ground: tuple[float, float] | None = None) -> dict:
@@ -315,7 +322,7 @@ def replan(w: RunWriter, prep, result) -> None:
         res["waypoints"] = f.waypoints
         res["verdict"] = "SAFE" if result.safe else "UNSAFE"
         nominal(w, prep, f.nominal, "/sutm/nominal_final")
-        tube_and_scan(w, prep, f.tube, f.scan, topic_suffix="_final", ground=ground_of(f.tube, f.desired))
+        tube_and_scan(w, prep, f.tube, f.scan, topic_suffix="_final", ground=ground_of(f.tube, f.desired, _ground_level(prep)))
         pos = f.nominal.x[:, list(prep.model.position_index)]
         w.write("/scene/paths_final", 0.0, fg.scene_update(
             [fg.entity(0.0, "path/repaired", lines=[fg.line(pos, REPAIRED_RGBA, 3.0)])]), "foxglove.SceneUpdate")

@@ -233,8 +233,11 @@ def _style(text: str, verdict: str, color: bool) -> str:
 
 
 def _rows(summary: dict, color: bool = False) -> list[tuple[str, str]]:
-    rows = [("scenario", f"{one_line(summary.get('scenario', '?'), 80)} ({summary.get('vehicle', '?')}, "
-                         f"seed {summary.get('seed', '?')})")]
+    radius = summary.get("vehicle_radius_m")
+    size = (f"radius {radius:g} m" if _finite(radius) and radius > 0 else "a point: vehicle.radius 0") \
+        if radius is not None else None
+    rows = [("scenario", f"{one_line(summary.get('scenario', '?'), 80)} ({summary.get('vehicle', '?')}"
+                         f"{', ' + size if size else ''}, seed {summary.get('seed', '?')})")]
     if _finite(summary.get("duration_s")):
         rows.append(("flight", f"{summary['duration_s']:.1f} s"))
     for stage, sec in summary.get("stage_seconds", {}).items():

@@ -27,8 +27,8 @@ from . import record
 from .mcap_io import RunWriter, json_bytes, write_bytes_new
 from .runfile import one_line
 from .scenario import ScenarioFile, waypoints_3d
-from .scenario.build import (PreparedRun, corner_builder, desired_for, initial_covariance, mean_speed,  # noqa: F401
-                             prepare)
+from .scenario.build import (PreparedRun, corner_builder, desired_for, ground_level, initial_covariance,  # noqa: F401
+                             mean_speed, prepare)
 from .summary import summarize
 
 
@@ -129,7 +129,7 @@ def _run_stages(prep: PreparedRun, writer: RunWriter, options: RunOptions, out: 
         t0 = time.perf_counter()
         mcr = run_monte_carlo(prep.model, prep.params, nominal, prep.P0, prep.obstacles, runs, prep.seed,
                               s.monte_carlo.keep_samples, progress=advance, lc=lc,
-                              ground_window=ground_window(prep.desired))
+                              ground_window=ground_window(prep.desired, ground_level(prep.scenario)))
         out.stage_seconds["mc"] = time.perf_counter() - t0
         hook.end("mc")
         _check_finite("mc", mcr.t, mcr.cov, "the Monte Carlo covariance")
@@ -148,7 +148,7 @@ def _run_stages(prep: PreparedRun, writer: RunWriter, options: RunOptions, out: 
     out.stage_seconds["tube+scan"] = time.perf_counter() - t0
     hook.end("tube+scan")
     out.tube, out.scan = tube, scan
-    below = record.ground_of(tube, prep.desired)  # the ground is an obstacle too (2-D replanning cannot help)
+    below = record.ground_of(tube, prep.desired, ground_level(s))  # the ground is an obstacle too (2-D replanning cannot help)
     record.tube_and_scan(writer, prep, tube, scan, ground=below)
     out.extra["scan"] = record.scan_payload(scan, below)
     out.extra["declared_plan_verdict"] = "SAFE" if out.extra["scan"]["safe"] else "UNSAFE"  # the declared plan's tube
@@ -164,7 +164,7 @@ def _run_stages(prep: PreparedRun, writer: RunWriter, options: RunOptions, out: 
         out.extra["replan"] = replan_summary(result)
         if result.final is not None:
             out.extra["scan_replanned"] = record.scan_payload(
-                result.final.scan, record.ground_of(result.final.tube, result.final.desired))
+                result.final.scan, record.ground_of(result.final.tube, result.final.desired, ground_level(s)))
         del result  # out.replan holds it; verify_stages may replace it by a later round's
     verify_stages(prep, ev, writer, options, out)
     if out.replan is not None:
@@ -261,10 +261,10 @@ def verify_stages(prep: PreparedRun, ev: PlanEvaluator, writer: RunWriter, optio
             return verify_flight(prep.model, prep.params, prep.P0, f.nominal, f.lc, tube, scan, prep.obstacles,
                                  budget=budget, plan="replanned", runs=runs, seed=prep.seed,
                                  progress=progress, stop_when_decided=may_stop, rice=not may_stop,
-                                 ground_window=ground_window(f.desired)), result
+                                 ground_window=ground_window(f.desired, ground_level(prep.scenario))), result
         return verify_flight(prep.model, prep.params, prep.P0, out.nominal, out.lc, out.tube, out.scan,
                              prep.obstacles, budget=budget, plan="declared", runs=runs, seed=prep.seed,
-                             mc=out.mc, ground_window=ground_window(prep.desired)), result
+                             mc=out.mc, ground_window=ground_window(prep.desired, ground_level(prep.scenario))), result
 
     t0 = time.perf_counter()
     result, out.replan = out.replan, None  # held as `result` / `best_result` below, put back at the end
@@ -327,7 +327,7 @@ def verify_stages(prep: PreparedRun, ev: PlanEvaluator, writer: RunWriter, optio
         out.extra["replan"] = replan_summary(best_result)
         if best_result.final is not None:
             f = best_result.final
-            out.extra["scan_replanned"] = record.scan_payload(f.scan, record.ground_of(f.tube, f.desired))
+            out.extra["scan_replanned"] = record.scan_payload(f.scan, record.ground_of(f.tube, f.desired, ground_level(s)))
     hook.end("verify")
     out.verification = best
     if best is not None and best.mc is not None and best_result is not None and best_result.final is not None \

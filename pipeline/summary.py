@@ -19,6 +19,7 @@ def summarize(prep, out, mcap_path: Path) -> dict:
         "scenario": s.name,
         "source": prep.source,
         "vehicle": s.vehicle.type,
+        "vehicle_radius_m": float(getattr(s.vehicle, "radius", 0.0)),  # buildings grown by it, ground at z = it
         "seed": prep.seed,
         "mcap": str(mcap_path),
         "duration_s": float(prep.grid.t_out[-1]),

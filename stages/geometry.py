@@ -275,6 +275,22 @@ def offset_polygon(vertices: np.ndarray, d: float) -> np.ndarray | None:
     return offset_halfplanes(n, b + d, d >= 0.0, scale=max(float(np.ptp(v[:, 0])), float(np.ptp(v[:, 1])), 1.0))
 
 
+def offset_polygons(V: np.ndarray, d: float) -> np.ndarray:
+    """`offset_polygon` of many CCW convex polygons of K vertices each, V (G,K,2) [m], by d >= 0
+    in one pass: (G,K,2), vertex k the meeting point of edges k-1 and k pushed out by d (the
+    mitred offset {x : n_k . x <= b_k + d}; an outward offset keeps every edge)."""
+    V = np.asarray(V, dtype=float)
+    if d < 0:
+        raise ValueError("offset_polygons: d must be >= 0 (an inward offset may drop edges)")
+    G, K = V.shape[:2]
+    e = np.roll(V, -1, axis=1) - V
+    ln = np.hypot(e[..., 0], e[..., 1])
+    n = np.stack([e[..., 1] / ln, -e[..., 0] / ln], axis=2)  # as polygon_halfplanes
+    b = n[..., 0] * V[..., 0] + n[..., 1] * V[..., 1] + d
+    prev = (np.arange(G)[:, None] * K + (np.arange(K) - 1) % K).reshape(-1)
+    return offset_halfplanes(n.reshape(-1, 2), b.reshape(-1), True, prev=prev).reshape(G, K, 2)
+
+
 def offset_halfplanes(n: np.ndarray, b: np.ndarray, keep_edges: bool, scale: float = 1.0,
                       prev: np.ndarray | None = None) -> np.ndarray | None:
     """Vertices of the convex polygon {z : n_k . z <= b_k} (unit normals (K,2) in CCW edge order).

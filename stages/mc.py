@@ -208,8 +208,8 @@ class MCResult:
     state_names; position_index; dt [s] the Euler-Maruyama step; compare_channels: the model's
     state names compared with LC (`VehicleModel.compare_channels`); runs_requested the runs asked
     for (== runs unless a stop rule ended the campaign early, then `stopped_early` says why);
-    ground_count runs that went below the ground z = 0 within ground_window [s] (None: the ground
-    was not checked), also counted in any_collision_count.
+    ground_count runs that went below the ground, z = ground_level [m] (the vehicle's radius),
+    within ground_window [s] (None: the ground was not checked), also counted in any_collision_count.
     """
 
     t: np.ndarray
@@ -238,6 +238,7 @@ class MCResult:
     stopped_early: str = ""
     ground_count: int = 0
     ground_window: tuple[float, float] | None = None
+    ground_level: float = 0.0
 
     @property
     def was_stopped(self) -> bool:
@@ -267,7 +268,7 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
                     prune: bool = True, batch_chunks: int | None = None, lc: LCResult | None = None,
                     diverge_sigma: float = DIVERGE_SIGMA,
                     stop: Callable[[int, int, int], str] | None = None,
-                    ground_window: tuple[float, float] | None = None) -> MCResult:
+                    ground_window=None) -> MCResult:
     """Monte Carlo of the nonlinear stochastic model along `nominal`'s desired trajectory.
 
     runs >= 2 runs of Euler-Maruyama at nominal.grid.dt from X(0) ~ N(nominal.x_fine[0], P0);
@@ -281,8 +282,8 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
     the runs done (`runs` < `runs_requested`, `stopped_early` the reason). The runs done are the
     first runs of the full campaign, bit for bit, so a rule that stops only once the remaining runs
     cannot change a decision leaves that decision as the full campaign would have made it.
-    ground_window (t0, t1) [s] (`trajectory.ground_window`): a run below z = 0 at a fine step in it
-    has met the ground (`ground_count`, and once in `any_collision_count`); None: not checked.
+    ground_window (t0, t1[, level]) [s, s, m] (`trajectory.GroundWindow`): a run below z = level
+    (0 if absent) at a fine step in it has met the ground (`ground_count`, and once in `any_collision_count`); None: not checked.
     """
     if runs < 2:
         raise ValueError("Monte Carlo needs at least 2 runs")
@@ -331,9 +332,11 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
     BD = np.empty(batch_chunks, np.int64)
     BG = np.empty(batch_chunks, np.int64)
     TA = TD = TG = 0
+    g_z = 0.0
     if ground_window is None:
         g_lo, g_hi = 0, 0
     else:
+        g_z = float(ground_window[2]) if len(ground_window) > 2 else 0.0  # GroundWindow.level [m]
         t_first = float(nominal.t[0])  # fine step i is at t_first + i dt
         g_lo = max(0, int(math.ceil((float(ground_window[0]) - t_first) / g.dt - 1e-9)))
         g_hi = min(x_fine.shape[0], int(math.floor((float(ground_window[1]) - t_first) / g.dt + 1e-9)) + 1)
@@ -349,7 +352,7 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
             mc_batch_kernel(model.tag, params, x_fine, ref_fine, g.lc_substeps, g.dt, S0, seed_u,
                             first, nc, CHUNK_RUNS, runs, pos_idx, model.n_noise, ZIG_KI, ZIG_WI, ZIG_FI, face_A, face_b,
                             obs_off, lb_sorted, lb_order, lb_min, LB_BLOCK, prune, div_r2, samples, B1, B2, B3, B4, BV, BC,
-                            BA, BD, g_lo, g_hi, BG)
+                            BA, BD, g_lo, g_hi, g_z, BG)
         _add_in_order(T1, B1, nc)
         _add_in_order(T2, B2, nc)
         _add_in_order(T3, B3, nc)
@@ -402,7 +405,8 @@ def run_monte_carlo(model: VehicleModel, params: np.ndarray, nominal: NominalRes
                     compare_channels=tuple(model.compare_channels), any_collision_count=int(TA),
                     diverged_runs=int(TD), divergence_rule=rule, runs_requested=int(runs),
                     stopped_early=stopped, ground_count=int(TG),
-                    ground_window=None if ground_window is None else (float(ground_window[0]), float(ground_window[1])))
+                    ground_window=None if ground_window is None else (float(ground_window[0]), float(ground_window[1])),
+                    ground_level=g_z)
 
 
 def divergence_radius2(lc: LCResult | None, K: int, k_sigma: float = DIVERGE_SIGMA) -> tuple[np.ndarray, str]:

@@ -116,12 +116,12 @@ def _accumulate(DT, cnt, s1, s2, s3, s4):
 def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first_chunk, n_chunks,
                     chunk_runs, runs_total, pos_idx, n_noise, ki, wi, fi, face_A, face_b, obs_off, nom_lb,
                     lb_order, nom_lb_min, lb_block, prune, div_r2, samples, S1, S2, S3, S4, n_valid, coll, coll_any,
-                    n_div, ground_lo, ground_hi, coll_ground):
+                    n_div, ground_lo, ground_hi, ground_z, coll_ground):
     """Integrate chunks first_chunk .. first_chunk + n_chunks - 1 (in parallel).
 
-    The ground: a run whose position at a fine step i in [ground_lo, ground_hi) is below z = 0
-    (z up; pos_idx[2]) has met it (coll_ground[c]; counted in coll_any[c] too). A step's segment
-    can only reach below 0 through an end below 0, so the ends are the exact test.
+    The ground: a run whose position at a fine step i in [ground_lo, ground_hi) is below z =
+    ground_z [m] (z up; pos_idx[2]; the vehicle's radius) has met it (coll_ground[c]; counted in coll_any[c] too). A step's segment
+    can only reach below ground_z through an end below it, so the ends are the exact test.
 
     Per chunk c (local index) writes S1[c] (K+1, n), S2[c] (K+1, n(n+1)/2) upper triangle row by
     row, S3[c], S4[c] (K+1, n) sums of d, d d^T, d^3, d^4; n_valid[c] (K+1,) contributing runs;
@@ -166,7 +166,7 @@ def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first
                 for b in range(n):
                     acc += S0[a, b] * Z[q, b]
                 X[q, a] = acc
-            if ground_lo <= 0 < ground_hi and X[q, i2] < 0.0:
+            if ground_lo <= 0 < ground_hi and X[q, i2] < ground_z:
                 grounded[q] = True
             if n_obs > 0:
                 dx = X[q, i0] - x_fine[0, i0]
@@ -205,7 +205,7 @@ def mc_batch_kernel(model_id, p, x_fine, ref_fine, substeps, dt, S0, seed, first
                         for a in range(n):
                             x[a] += dt * xdot[a]
                             X[q, a] = x[a]
-                        if in_ground and x[i2] < 0.0:
+                        if in_ground and x[i2] < ground_z:
                             grounded[q] = True
                         if n_obs > 0:
                             # the step's straight segment from (ax, ay, az) to the new position: both

@@ -16,7 +16,9 @@ vehicle starts from rest there (the start window begins at 0); world frame z up,
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba as nb
 import numpy as np
@@ -56,12 +58,27 @@ class DesiredTrajectory:
         return ref
 
 
-def ground_window(desired: DesiredTrajectory) -> tuple[float, float]:
-    """(t0, t1) [s]: the times at which the ground (z = 0, z up) is an obstacle for this plan.
+class GroundWindow(NamedTuple):
+    """When and where the ground is an obstacle: times t0..t1 [s]; a position reference below
+    z = level [m] (z up; the vehicle's radius, 0 for a point vehicle) touches the ground."""
+
+    t0: float
+    t1: float
+    level: float = 0.0
+
+
+def ground_window(desired: DesiredTrajectory, level: float = 0.0) -> GroundWindow:
+    """The times at which the ground is an obstacle for this plan, for a vehicle whose position
+    reference touches the ground below z = level [m] (`GroundWindow`).
 
     The whole flight, except a take-off leg (first waypoint at z <= 0: until the first corner)
     and a landing leg (last waypoint at z <= 0: from the last corner on), where being at the
-    ground is the plan (ground contact and ground effect are outside the vehicle models)."""
+    ground is the plan (ground contact and ground effect are outside the vehicle models). A plan
+    declares ground contact by a waypoint at z <= 0, whatever the level: a level flight below the
+    level is not a landing, it is an airframe in the ground."""
+    level = float(level)
+    if not (math.isfinite(level) and level >= 0.0):
+        raise ValueError(f"ground level must be finite and >= 0, got {level}")
     wp = np.asarray(desired.waypoints, float)
     tc = np.asarray(desired.corner_times, float)
     t0, t1 = float(desired.t_start), float(desired.t_end)
@@ -70,7 +87,7 @@ def ground_window(desired: DesiredTrajectory) -> tuple[float, float]:
             t0 = max(t0, float(tc[1]))
         if wp[-1, 2] <= 0.0:
             t1 = min(t1, float(tc[-2]))
-    return t0, t1
+    return GroundWindow(t0, t1, level)
 
 
 def build_desired_trajectory(waypoints: np.ndarray, corner_times: np.ndarray, blend_time: float,

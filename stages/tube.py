@@ -177,13 +177,15 @@ def compute_tube(
     )
 
 
-def ground_violation(tube: TubeResult, window: tuple[float, float]) -> tuple[float, float] | None:
-    """(first, last) checked time [s] within `window` (`trajectory.ground_window`) at which the
-    beta-ellipsoid reaches below the ground z = 0 (its lowest point, centre_z - c sqrt(Sigma_zz),
-    below 0; z up), or None. The ground is the one obstacle no scenario lists."""
+def ground_violation(tube: TubeResult, window) -> tuple[float, float] | None:
+    """(first, last) checked time [s] within `window` (`trajectory.GroundWindow`: t0, t1 [s] and
+    the ground level [m], 0 if absent) at which the beta-ellipsoid reaches below the ground (its
+    lowest point, centre_z - c sqrt(Sigma_zz), below the level; z up), or None. The ground is the
+    one obstacle no scenario lists."""
     t = np.asarray(tube.t, float)
+    level = float(window[2]) if len(window) > 2 else 0.0
     low = tube.center[:, 2] - np.sqrt(tube.c2 * np.maximum(tube.cov[:, 2, 2], 0.0))
-    bad = np.flatnonzero((low < 0.0) & (t >= window[0] - 1e-9) & (t <= window[1] + 1e-9))
+    bad = np.flatnonzero((low < level) & (t >= window[0] - 1e-9) & (t <= window[1] + 1e-9))
     if not len(bad):
         return None
     return float(t[bad[0]]), float(t[bad[-1]])

@@ -419,9 +419,12 @@ def test_ground_window_leaves_out_take_off_and_landing():
     from sutm.stages.trajectory import ground_window
 
     quad = prepared("paper_quadrotor.yaml")  # [0,0,0] -> climb -> cruise at 20 m -> land at [120,0,0]
-    assert ground_window(quad.desired) == (10.0, 30.0)
+    assert ground_window(quad.desired) == (10.0, 30.0, 0.0)
     city = prepared("city.yaml")  # level at 40 m: the whole flight
-    assert ground_window(city.desired) == (city.desired.t_start, city.desired.t_end)
+    assert ground_window(city.desired) == (city.desired.t_start, city.desired.t_end, 0.0)
+    assert ground_window(quad.desired, 0.4).level == 0.4  # a vehicle of radius 0.4 m touches below z = 0.4 m
+    with pytest.raises(ValueError):
+        ground_window(quad.desired, -1.0)
 
 
 def test_rice_batches_cover_each_near_obstacle_once():

@@ -185,12 +185,18 @@ def screen_plan(spec: PlanSpec, bases: dict[str, BaseScenario], opts: ScreenOpti
 
             from sutm.stages.trajectory import ground_window
 
+            from ..scenario.build import ground_level
+
             mc = run_monte_carlo(ev.model, ev.params, check.nominal, P0, ctx.obstacles, int(opts.mc_runs), seed, 0,
-                                 lc=check.lc, ground_window=ground_window(desired))  # the k-sigma rule, as `sutm run`
+                                 lc=check.lc, ground_window=ground_window(desired, ground_level(s)))  # the k-sigma rule, as `sutm run`
             check_finite("mc", mc.t, mc.cov, "the Monte Carlo covariance")
         from sutm.stages.volumes import tube_volumes
 
-        vols = (tube_volumes(check.tube.t, check.tube.center, check.tube.cov, float(np.sqrt(check.tube.c2)))
+        from ..scenario.build import vehicle_radius
+        from ..utm.intent import intent_config_for
+
+        vols = (tube_volumes(check.tube.t, check.tube.center, check.tube.cov, float(np.sqrt(check.tube.c2)),
+                             intent_config_for(vehicle_radius(s)).volume_config())
                 if opts.volumes else None)
         intent = _intent(s, spec, check.tube) if opts.intents else None
     except NumericalFault as exc:
@@ -221,7 +227,8 @@ def _intent(s, spec: PlanSpec, tube) -> dict | None:
 
     if getattr(s, "origin", None) is None:
         return None
-    from ..utm.intent import build_intent
+    from ..scenario.build import vehicle_radius
+    from ..utm.intent import build_intent, intent_config_for
     from ..utm.schema import start_datetime
 
     if spec.start_time is not None:
@@ -231,7 +238,8 @@ def _intent(s, spec: PlanSpec, tube) -> dict | None:
     info = {"provenance": {"tool": "sutm batch", "plan_id": spec.id, "source": spec.source,
                            "method": "linear covariance (Berning et al. 2020) beta-tube"},
             "verdict": "screening (see results.jsonl)"}
-    return build_intent(tube.t, tube.center, tube.cov, tube.beta, s.origin.frame, t0, sutm=info)
+    return build_intent(tube.t, tube.center, tube.cov, tube.beta, s.origin.frame, t0,
+                        intent_config_for(vehicle_radius(s)), sutm=info)
 
 
 def _row(spec: PlanSpec, s, desired, scan, bound, mc, seed: int, names=None, tube=None) -> dict:
@@ -241,6 +249,7 @@ def _row(spec: PlanSpec, s, desired, scan, bound, mc, seed: int, names=None, tub
     from sutm.stages.verification import evidence
 
     from ..record import ground_of
+    from ..scenario.build import ground_level
     from ..scenario.schema import risk_budget
 
     clear = np.where(np.isfinite(scan.clearance), scan.clearance, np.inf)
@@ -248,7 +257,7 @@ def _row(spec: PlanSpec, s, desired, scan, bound, mc, seed: int, names=None, tub
     found = k >= 0 and bool(np.isfinite(clear[k]))
     # the same evidence as `sutm run`'s (verification.evidence): the ground, and the Monte Carlo's
     # whole-flight count of runs that met any building or the ground
-    ev = evidence(scan, risk_budget(s), "declared", mc, ground=ground_of(tube, desired) if tube is not None else None)
+    ev = evidence(scan, risk_budget(s), "declared", mc, ground=ground_of(tube, desired, ground_level(s)) if tube is not None else None)
     v = decide_verdict(ev)
     names = scan.names if names is None else names
     o = int(np.argmax(bound.per_obstacle)) if len(bound.per_obstacle) else -1

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-from sutm.stages.geometry import ObstacleSet, Prism
+from sutm.stages.geometry import ObstacleSet, Prism, offset_polygons
 from sutm.stages.models import MODELS, VehicleModel
 from sutm.stages.models.dryden import mil_f_8785c_low_altitude
 from sutm.stages.nominal import TimeGrid
@@ -69,23 +69,42 @@ def obstacle_set(s: ScenarioFile) -> ObstacleSet:
     matmul, bit-identical to `Prism.box`; polygons oriented counter-clockwise as `Prism.polygon`
     does (their convexity was checked by `checks`). Footprints are views of shared arrays."""
     tab = ObstacleTable.from_models(s.obstacles)
-    if "obstacle_set" not in tab.cache:
-        tab.cache["obstacle_set"] = _build_obstacle_set(tab)
-    return tab.cache["obstacle_set"]
+    r = vehicle_radius(s)
+    key = ("obstacle_set", r)
+    if key not in tab.cache:
+        tab.cache[key] = _build_obstacle_set(tab, r)
+    return tab.cache[key]
 
 
-def _build_obstacle_set(tab: ObstacleTable) -> ObstacleSet:
+def vehicle_radius(s: ScenarioFile) -> float:
+    """vehicle.radius [m]: the airframe's bounding radius about the position reference. Every
+    obstacle of `obstacle_set` is grown by it and the ground is at z = radius (`ground_level`)."""
+    return float(getattr(s.vehicle, "radius", 0.0))
+
+
+def ground_level(s: ScenarioFile) -> float:
+    """The height [m] (z up) below which the vehicle's position reference means ground contact:
+    its radius (the airframe's lowest point then touches z = 0)."""
+    return vehicle_radius(s)
+
+
+def _build_obstacle_set(tab: ObstacleTable, grow: float = 0.0) -> ObstacleSet:
+    """Prisms of the table, every face pushed out by `grow` >= 0 [m] (`Prism.grown`: boxes stay
+    boxes with half sizes + grow, polygons get the mitred offset, z_min - grow and z_max + grow):
+    the set of positions at which a vehicle of radius `grow` could touch the building lies inside."""
     n = len(tab)
     if n == 0:
         return ObstacleSet(prisms=())
     prisms: list = [None] * n
-    base, top = tab.base.tolist(), tab.top.tolist()
+    base_a, top_a = (tab.base - grow, tab.top + grow) if grow > 0 else (tab.base, tab.top)
+    base, top = base_a.tolist(), top_a.tolist()
     boxes = np.flatnonzero(tab.has_box)
     if len(boxes):
-        fp = box_footprints(tab.center[boxes], tab.size[boxes], tab.yaw[boxes])
-        zb, zt = tab.base[boxes], tab.top[boxes]
+        size = tab.size[boxes] + 2.0 * grow if grow > 0 else tab.size[boxes]
+        fp = box_footprints(tab.center[boxes], size, tab.yaw[boxes])
+        zb, zt = base_a[boxes], top_a[boxes]
         ctr = np.column_stack([tab.center[boxes], 0.5 * (zb + zt)])
-        half = np.column_stack([0.5 * tab.size[boxes], 0.5 * (zt - zb)])
+        half = np.column_stack([0.5 * size, 0.5 * (zt - zb)])
         yaw = tab.yaw[boxes].tolist()
         for q, i in enumerate(boxes.tolist()):
             prisms[i] = Prism(name=tab.names[i], footprint=fp[q], z_min=base[i], z_max=top[i], is_box=True,
@@ -93,6 +112,8 @@ def _build_obstacle_set(tab: ObstacleTable) -> ObstacleSet:
     polys = np.flatnonzero(~tab.has_box)
     for _, idx, V in polygon_groups(tab, polys):
         W = counter_clockwise(V)
+        if grow > 0:
+            W = offset_polygons(W, grow)
         for q, i in enumerate(idx.tolist()):
             prisms[i] = Prism(name=tab.names[i], footprint=W[q], z_min=base[i], z_max=top[i])
     return ObstacleSet(prisms=tuple(prisms))

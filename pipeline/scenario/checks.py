@@ -74,6 +74,8 @@ def check_endpoints(s: ScenarioFile, pts: np.ndarray, obstacles: ObstacleSet, fa
     """Start and goal strictly outside every building; with replanning, farther than initial_buffer."""
     ends = np.array([0, len(pts) - 1])
     names = ("start", "goal")
+    radius = float(getattr(s.vehicle, "radius", 0.0))
+    grown = f"; every building grown by vehicle.radius {radius:g} m" if radius > 0 else ""
     slack = footprint_slack(obstacles, pts[ends])                      # (2, N)
     z_min = np.array([pr.z_min for pr in obstacles.prisms])
     z_max = np.array([pr.z_max for pr in obstacles.prisms])
@@ -93,7 +95,7 @@ def check_endpoints(s: ScenarioFile, pts: np.ndarray, obstacles: ObstacleSet, fa
                 where = "on a wall of"
             fail(f"plan.waypoints[{ends[j]}]",
                  f"expected the {names[j]} outside every obstacle (got {_fmt(pts[ends[j]])}: {where} "
-                 f"{pr.name!r}, z = {pr.z_min:g} to {pr.z_max:g} m, distance {max(d, 0.0):.3g} m)")
+                 f"{pr.name!r}, z = {pr.z_min:g} to {pr.z_max:g} m, distance {max(d, 0.0):.3g} m{grown})")
     alt = flight_altitude(s)
     if not s.planner.enabled or alt is None:
         return

@@ -40,6 +40,19 @@ def num(ge=None, gt=None, le=None, lt=None):
     return Annotated[float, Field(ge=ge, gt=gt, le=le, lt=lt)]
 
 
+MAX_VEHICLE_RADIUS = 50.0  # [m]: larger than any small UAS (a 25 m wingspan is 12.5 m)
+
+
+class VehicleBase(Strict):
+    """Fields every vehicle schema has."""
+
+    radius: num(ge=0, le=MAX_VEHICLE_RADIUS) = Field(
+        0.0, description="radius of a sphere about the position reference that holds the whole airframe, "
+        "propellers and wing tips included [m]. Every obstacle is grown by it (faces pushed out, as the "
+        "planner's buffers are) and the ground is at z = radius, so the tube, the Monte Carlo and the "
+        "planner keep the airframe, not just its centre, clear. 0: a point vehicle, as in the paper")
+
+
 Coord = num(ge=-MAX_COORD, le=MAX_COORD)
 Length = num(gt=0, le=MAX_COORD)
 Vec2 = Annotated[list[Coord], Field(min_length=2, max_length=2)]

@@ -29,6 +29,7 @@ If the vertex total would exceed OiMaxVertices (10,000) the segments are lengthe
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
 import math
 from dataclasses import dataclass
@@ -66,6 +67,16 @@ class IntentConfig:
         return VolumeConfig(margin_m=self.margin_m, sides=self.sides, max_segment_s=self.max_segment_s,
                             max_segment_m=self.max_segment_m, max_edge_m=self.max_edge_m, v_min=self.v_min,
                             max_time_pad_s=self.max_time_pad_s, clock_margin_s=self.clock_margin_s)
+
+
+GEODESY_MARGIN_M = 0.5  # geodesy and rounding part of the margin [m]
+
+
+def intent_config_for(vehicle_radius: float, base: IntentConfig = IntentConfig()) -> IntentConfig:
+    """`base` with its margin at least the vehicle's radius + GEODESY_MARGIN_M [m] (the default
+    1 m assumes a 0.5 m half-size): a larger airframe pads its volumes by its own size."""
+    m = float(vehicle_radius) + GEODESY_MARGIN_M
+    return dataclasses.replace(base, margin_m=m) if m > base.margin_m else base
 
 
 def rfc3339(t: _dt.datetime, up: bool = False) -> str:

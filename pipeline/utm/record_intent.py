@@ -18,7 +18,7 @@ import numpy as np
 
 from sutm.pipeline import foxglove as fg
 
-from .intent import IntentConfig, build_intent
+from .intent import IntentConfig, build_intent, intent_config_for
 from .schema import start_datetime
 
 GEOJSON_SCHEMA = {"title": "foxglove.GeoJSON", "type": "object", "properties": {"geojson": {"type": "string"}}}
@@ -59,8 +59,10 @@ def intent_for_run(prep, out, cfg: IntentConfig = IntentConfig()) -> dict | None
     mc = out.extra.get("monte_carlo")
     if mc is not None:
         info["monte_carlo_runs"] = mc.get("runs")
+    from ..scenario.build import vehicle_radius
+
     return build_intent(tube.t, tube.center, tube.cov, tube.beta, s.origin.frame,
-                        start_datetime(s.plan.start_time), cfg, info)
+                        start_datetime(s.plan.start_time), intent_config_for(vehicle_radius(s), cfg), info)
 
 
 def _local_outline(frame, vol):

@@ -12,7 +12,7 @@ from pydantic import Field
 from sutm.stages.models import fixedwing
 from sutm.stages.trajectory import build_desired_trajectory, corner_feasibility
 
-from ..fields import AirDensity, Gain, Mass, Strict, num
+from ..fields import AirDensity, Gain, Mass, Strict, num, VehicleBase
 
 
 class FixedWingGains(Strict):
@@ -28,7 +28,7 @@ class FixedWingGains(Strict):
         [0.5, 0.5], description="lateral loop Lambda_f diagonal [1/s]")
 
 
-class FixedWingVehicle(Strict):
+class FixedWingVehicle(VehicleBase):
     type: Literal["fixed_wing"]
     mass: Mass = Field(description="vehicle mass [kg]")
     air_density: AirDensity = Field(1.225, description="air density rho [kg/m^3]")

@@ -9,7 +9,7 @@ from pydantic import Field, field_validator
 
 from sutm.stages.models import quadrotor
 
-from ..fields import AirDensity, Mass, Strict, num, vec3
+from ..fields import AirDensity, Mass, Strict, num, vec3, VehicleBase
 
 
 class QuadrotorGains(Strict):
@@ -30,7 +30,7 @@ class QuadrotorGains(Strict):
         return vec3(v, 0.0, 1e3, False, "gain")
 
 
-class QuadrotorVehicle(Strict):
+class QuadrotorVehicle(VehicleBase):
     type: Literal["quadrotor"]
     mass: Mass = Field(description="vehicle mass [kg]")
     air_density: AirDensity = Field(1.225, description="air density rho [kg/m^3]")
