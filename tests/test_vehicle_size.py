@@ -140,6 +140,23 @@ def test_the_ground_is_at_the_vehicle_radius(tmp_path):
     assert out[None]["scan"]["safe"] and "ground" not in out[None]["verification"]["per_obstacle"]
     assert "ground_violation_s" in out[1.0]["scan"] and out[1.0]["verdict"] == "UNSAFE"
     assert out[1.0]["verification"]["per_obstacle"]["ground"]["count"] == 64
+    assert out[None]["vehicle_radius_m"] == 0.0 and out[1.0]["vehicle_radius_m"] == 1.0
+    # the viewer (MCAP only) says the vehicle has a size and that the buildings are drawn grown
+    import viser
+
+    from sutm.viewer.app import ViewerApp
+    from sutm.viewer.mcap_reader import load_run
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        for r, said in ((None, False), (1.0, True)):
+            app = ViewerApp(server, load_run(Path(out[r]["mcap"])))
+            try:
+                assert ("vehicle radius 1.00 m" in app._info_markdown()) == said
+            finally:
+                app.close()
+    finally:
+        server.stop()
 
 
 def test_the_radius_is_validated(tmp_path):

@@ -725,6 +725,9 @@ class ViewerApp:
         head = f"**{s.get('vehicle', '?')}**, β = {s.get('beta', '?')}"
         if run.summary and run.summary.get("duration_s") is not None:
             head += f", {_fmt(float(run.summary['duration_s']), ' s', 1)} flight"
+        radius = (run.summary or {}).get("vehicle_radius_m")
+        if isinstance(radius, (int, float)) and radius > 0:
+            head += f", vehicle radius {_fmt(float(radius), ' m', 2)} (buildings shown grown by it)"
         if run.mc_summary:
             head += f", {run.mc_summary.get('runs', '?')} MC runs"
         lines = [head]
