@@ -276,9 +276,16 @@ def verify_stages(prep: PreparedRun, ev: PlanEvaluator, writer: RunWriter, optio
     rounds = [_round_record(0, scale, result, v)]
     record.verification(writer, 0.0, rounds[0])
     best, best_result, best_round = v, result, 0
+    # a declared plan whose tube is clear but whose Monte Carlo collides is planned around too (the
+    # rounds then start from the planner's default buffers): the tube alone did not need a repair
+    # (constant-altitude plans only, as any replanning; and only for runs that met a building or
+    # diverged: a 2-D plan at the same altitude cannot take a flight away from the ground)
+    declared_rounds = (result is None and s.planner.enabled and not options.no_replan and last_round > 0
+                       and s.plan.altitude is not None and wants_another_round(v) and v.mc is not None
+                       and (int(np.sum(v.mc.collision_count)) > 0 or int(v.mc.diverged_runs) > 0))
     if v.word == "SAFE" and not wants_another_round(v):
         stop = "verified SAFE"
-    elif result is None or result.final is None:
+    elif (result is None or result.final is None) and not declared_rounds:
         stop = "no repaired plan: the verdict is about the declared plan"
     elif not wants_another_round(v):
         stop = ("no Monte Carlo: nothing to plan around" if v.mc is None
@@ -287,7 +294,7 @@ def verify_stages(prep: PreparedRun, ev: PlanEvaluator, writer: RunWriter, optio
         for r in range(1, s.planner.verification_rounds + 1):
             scale = next_scale(scale, v)
             # the round starts from the last round's settled buffers (from below: a larger tube)
-            start = round_start_buffers(result, len(prep.obstacles))
+            start = round_start_buffers(result, len(prep.obstacles)) if result is not None else None
             # only the best round's plan and Monte Carlo are kept: a 10 km flight's nominal, LC and
             # MC statistics are ~0.3 GB a round, and memory must not grow with the rounds
             v = result = None

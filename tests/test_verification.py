@@ -448,3 +448,59 @@ def test_rice_batches_cover_each_near_obstacle_once():
     assert [b.tolist() for b in same] == [[0, 1, 2, 3, 4]]
     apart = rice_batches(np.array([0, 10_000]), np.array([100, 10_100]), np.arange(2), call_cost=200)
     assert [b.tolist() for b in apart] == [[0], [1]]
+
+
+def _wall_pass(tmp_path: Path, runs: int) -> Path:
+    """A straight 300 m pass along a 200 m wall whose face is 3 % beyond the declared tube's
+    largest lateral semi-axis: the tube is clear at every instant, but over the whole pass about
+    0.5 % of the Monte Carlo runs touch the wall (LC also underestimates the lateral variance)."""
+    base = {
+        "name": "pass", "vehicle": {"type": "quadrotor", "mass": 1.5, "air_density": 1.225, "reference_area": 0.1,
+                                    "drag_coefficient": 1.0, "gains": {"k_q": 1.0, "k_a": 1.0, "lambda_q": 1.0}},
+        "wind": {"mean": [0.0, 0.0, 0.0], "gusts": {"mil_f_8785c": {"altitude": 40.0, "w20": 12.0}}},
+        "initial": {"std": {"x": 0.3, "y": 0.3, "z": 0.3}},
+        "plan": {"altitude": 40.0, "waypoints": [[-150.0, 0.0], [150.0, 0.0]], "speed": 6.0, "blend_time": 3.0},
+        "obstacles": [], "beta": 0.999, "monte_carlo": {"runs": runs, "keep_samples": 0},
+        "planner": {"enabled": True, "bounds": [[-200, 200], [-100, 100]]}, "seed": 3}
+    prep, _ = _prep_from(base, tmp_path, "free")
+    ev = plan_evaluator(prep)
+    nom = ev.simulate(prep.desired)
+    tube = ev.tube(nom, ev.propagate(nom))
+    face = 1.03 * float((np.sqrt(tube.c2) * np.sqrt(tube.cov[:, 1, 1])).max())
+    base["obstacles"] = [{"name": "wall", "box": {"center": [0.0, face + 5.0], "size": [200.0, 10.0]},
+                          "base": 0.0, "top": 80.0}]
+    p = tmp_path / "pass.yaml"
+    p.write_text(yaml.safe_dump(base, sort_keys=False))
+    return p
+
+
+def test_a_clear_declared_tube_with_colliding_runs_is_planned_around(tmp_path):
+    """The declared plan's tube is clear but its Monte Carlo collides (here: UNSAFE, the lower
+    bound above the budget). With replanning enabled the MC-in-the-loop rounds now start from the
+    declared plan too (before, only after a replanning, so such a plan stayed as it was): round 1
+    plans around the wall on a tube of twice the covariance, its runs stay clear, and that plan is
+    the one the verdict is about. With --no-replan the declared plan is the verdict's, unrepaired."""
+    p = _wall_pass(tmp_path, 2000)
+    s0, text = load_scenario(p)
+    s = run(prepare(s0, text, str(p)), RunOptions(out_dir=tmp_path / "out", figures=False))
+    assert s["scan"]["safe"] and s["declared_plan_verdict"] == "SAFE"  # the declared tube alone is clear
+    hist = s["verification_rounds"]["history"]
+    assert hist[0]["round"] == 0 and hist[0]["verdict"] == "UNSAFE" and hist[0]["collision_probability"] > 0.001
+    assert len(hist) >= 2 and hist[1]["covariance_scale"] > 1.0 and hist[1]["length_m"] is not None
+    assert s["verification"]["plan"] == "replanned" and s["verdict"] != "UNSAFE"
+    assert s["verification"]["collision_count"] < 0.001 * 2000
+    assert s["scan_replanned"]["safe"] and (tmp_path / "out" / "pass_replanned.yaml").exists()
+    fixed = run(prepare(s0, text, str(p)), RunOptions(out_dir=tmp_path / "fixed", figures=False, no_replan=True))
+    assert fixed["verdict"] == "UNSAFE" and fixed["verification"]["plan"] == "declared"
+    assert fixed["verification_rounds"]["rounds"] == 0
+
+
+def test_a_flight_that_only_meets_the_ground_is_not_planned_around(tmp_path):
+    """Rounds from the declared plan only for runs that met a building (or diverged): a 2-D plan
+    at the same altitude cannot take a flight away from the ground, so a low flight over an empty
+    field with replanning enabled is left as it is (UNSAFE on the ground), with no rounds."""
+    p = tmp_path / "low.yaml"
+    p.write_text(LOW_FLIGHT.replace("ALT", "1.5").replace("obstacles: []", "obstacles: []\nplanner: {enabled: true}"))
+    s0, text = load_scenario(p)
+    s = run(prepare(s0, text, str(p)), RunOptions(out_dir=tmp_path / "out", figures=False, mc_runs=400))
+    assert s["verdict"] == "UNSAFE" and s["verification_rounds"]["rounds"] == 0
