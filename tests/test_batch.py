@@ -290,6 +290,47 @@ def test_batch_resume_and_torn_line(tmp_path):
     assert json.loads((out / "batch.json").read_text())["total"] == 12
 
 
+def test_resume_never_reuses_a_row_made_from_other_inputs(tmp_path):
+    """Found in a hostile review: re-running into the same DIR skipped every plan id already there,
+    so a plan edited to fly through a building kept its old row (a stale SAFE or UNVERIFIED).
+    Rows now carry the SHA-256 of their inputs (plan, base, start time, --mc-runs, --seed); only a
+    matching row is reused, a changed plan is screened again, the files are compacted to one row
+    per plan, and the conflict check ignores the stale plan's old volumes."""
+    from sutm.pipeline.batch.report import summary_lines
+
+    plans = _day(6, seed=7)
+    src = _jsonl(tmp_path, plans)
+    out = tmp_path / "out"
+    run_batch([src], BatchOptions(out_dir=out, workers=1), base=CITY)
+    first = _rows(out / "results.jsonl")
+    assert all(len(r["input_sha256"]) == 64 for r in first.values())
+    # the same inputs: everything reused
+    again = run_batch([src], BatchOptions(out_dir=out, workers=1), base=CITY)
+    assert again.skipped == 6 and again.done == 0 and again.rescreened == 0
+    # plan 0 now flies straight through building b23 (the city's pushed-in block)
+    edited = [dict(p) for p in plans]
+    edited[0] = {k: v for k, v in edited[0].items() if k not in ("waypoints", "altitude", "speed", "times")}
+    edited[0].update(waypoints=[[-150.0, 0.0], [150.0, 0.0]], altitude=40.0, speed=6.0)
+    src2 = _jsonl(tmp_path, edited, "edited.jsonl")
+    rep = run_batch([src2], BatchOptions(out_dir=out, workers=1), base=CITY)
+    assert rep.done == 1 and rep.skipped == 5 and rep.rescreened == 1
+    rows = _rows(out / "results.jsonl")
+    pid = plans[0]["id"]
+    assert rows[pid]["verdict"] == "UNSAFE" and rows[pid]["input_sha256"] != first[pid]["input_sha256"]
+    lines = (out / "results.jsonl").read_text().splitlines()
+    assert len(lines) == 6 and len({json.loads(x)["id"] for x in lines}) == 6  # compacted: one row per plan
+    vol_ids = [json.loads(x)["id"] for x in (out / "volumes.jsonl").read_text().splitlines()]
+    assert len(vol_ids) == len(set(vol_ids))
+    assert any("screened again" in line for line in summary_lines(rep))
+    # another --mc-runs is another input: every plan is screened again
+    rep2 = run_batch([src2], BatchOptions(out_dir=out, workers=1, mc_runs=64, conflicts=False), base=CITY)
+    assert rep2.done == 6 and rep2.rescreened == 6
+    # and the check with conflicts afterwards ignores the volumes of the screening-only rows
+    rep3 = run_batch([src2], BatchOptions(out_dir=out, workers=1, mc_runs=64), base=CITY)
+    assert rep3.done == 0 and rep3.conflicts_missing == sum(
+        1 for r in _rows(out / "results.jsonl").values() if r["verdict"] != "ERROR")
+
+
 def test_no_conflicts_builds_no_volumes_and_a_later_check_names_the_plans_left_out(tmp_path):
     """--no-conflicts skips the volumes (only the conflict check reads them): the rows are the same
     as with them, volumes.jsonl holds nothing; a later run with the check into the same DIR skips

@@ -43,6 +43,7 @@ class BatchOptions:
 class BatchReport:
     total: int = 0
     skipped: int = 0
+    rescreened: int = 0               # plans whose row in DIR was for other inputs (changed plan, base or options)
     done: int = 0
     counts: dict = field(default_factory=dict)
     seconds: float = 0.0
@@ -101,11 +102,15 @@ def run_batch(paths: list[Path], options: BatchOptions, base: Path | None = None
     results = AppendLog(out / "results.jsonl")
     volumes = AppendLog(out / "volumes.jsonl")
     rep = BatchReport(total=len(inputs.plans), results=str(out / "results.jsonl"))
-    todo = [p for p in inputs.plans if p.id not in results.rows]
+    sopts = ScreenOptions(mc_runs=int(options.mc_runs), seed=int(options.seed), volumes=bool(options.conflicts))
+    fps = {p.id: plan_fingerprint(p, sopts) for p in inputs.plans}
+    # resume: a row is reused only if it was made from these very inputs (a changed plan, base,
+    # start time, --mc-runs or --seed screens the plan again: a stale SAFE must never be reported)
+    todo = [p for p in inputs.plans if results.rows.get(p.id, {}).get(INPUT_KEY) != fps[p.id]]
     rep.skipped = rep.total - len(todo)
+    rep.rescreened = sum(1 for p in todo if p.id in results.rows)
     workers = options.workers or os.cpu_count() or 1
     size = options.chunk or max(10, min(200, -(-len(todo) // (8 * workers)) if todo else 10))
-    sopts = ScreenOptions(mc_runs=int(options.mc_runs), seed=int(options.seed), volumes=bool(options.conflicts))
     tasks = _chunks(todo, inputs, size, sopts)
     if options.scheduler:
         from .executors import DaskExecutor
@@ -120,7 +125,10 @@ def run_batch(paths: list[Path], options: BatchOptions, base: Path | None = None
     t_first, n_first = None, 0
     try:
         for _index, rows, extras, stats in ex.run_tasks(screen_chunk, tasks, _split, _lost):
-            volumes.append([volumes_row(r["id"], e[0]) for r, e in zip(rows, extras) if e is not None and e[0] is not None])
+            for r in rows:
+                r[INPUT_KEY] = fps.get(r["id"])
+            volumes.append([{**volumes_row(r["id"], e[0]), INPUT_KEY: r[INPUT_KEY]}
+                            for r, e in zip(rows, extras) if e is not None and e[0] is not None])
             _write_intents(out, rows, extras)
             results.append(rows)
             rep.done += len(rows)
@@ -132,6 +140,9 @@ def run_batch(paths: list[Path], options: BatchOptions, base: Path | None = None
                 rep.worker_first_rss_mb.setdefault(pid, stats["peak_rss_mb"])
             if progress is not None:
                 progress(rep.done, len(todo), time.perf_counter() - t0)
+        if rep.rescreened:  # one row per plan in the files again (the new rows replace the stale ones)
+            results.compact()
+            volumes.compact()
     finally:
         ex.close()
         results.close()
@@ -141,7 +152,8 @@ def run_batch(paths: list[Path], options: BatchOptions, base: Path | None = None
     if t_first is not None and rep.done > n_first:
         rep.steady_rate = (rep.done - n_first) / max(time.perf_counter() - t_first, 1e-9)
     rep.restarts = ex.restarts
-    rows = [results.rows[p.id] for p in inputs.plans if p.id in results.rows]
+    rows = [results.rows[p.id] for p in inputs.plans
+            if p.id in results.rows and results.rows[p.id].get(INPUT_KEY) == fps[p.id]]
     for r in rows:
         rep.counts[r["verdict"]] = rep.counts.get(r["verdict"], 0) + 1
     ranked = sorted((r for r in rows if r.get("min_clearance_m") is not None), key=lambda r: r["min_clearance_m"])
@@ -156,16 +168,33 @@ def run_batch(paths: list[Path], options: BatchOptions, base: Path | None = None
     return rep
 
 
+INPUT_KEY = "input_sha256"  # the row's fingerprint of what it was screened from (`plan_fingerprint`)
+
+
+def plan_fingerprint(p, sopts) -> str:
+    """SHA-256 of everything a plan's row depends on: its data, its base (a content hash), its
+    start time and the batch's --mc-runs and --seed (the plan's seed derives from them)."""
+    import hashlib
+
+    blob = json.dumps({"id": p.id, "data": p.data, "base": p.base, "start_time": p.start_time,
+                       "mc_runs": int(sopts.mc_runs), "seed": int(sopts.seed)},
+                      sort_keys=True, default=repr, allow_nan=True)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
 def write_conflicts(out: Path, inputs: BatchInputs, rows: dict, vol_rows: dict) -> tuple[int, int]:
     """Fleet conflicts among the plans that have volumes; DIR/conflicts.jsonl written atomically.
     Returns (conflicting pairs, screened plans without volumes: rows an earlier --no-conflicts run
-    into the same DIR wrote, left out of the check)."""
+    into the same DIR wrote, left out of the check). A volumes row counts only if it was made from
+    the same inputs as the plan's row (their fingerprints match)."""
     from .conflicts import find_conflicts, volume_table
 
     items = []
     missing = 0
     for p in inputs.plans:
         v = vol_rows.get(p.id)
+        if v is not None and p.id in rows and v.get(INPUT_KEY) != rows[p.id].get(INPUT_KEY):
+            v = None  # volumes of an earlier version of the plan
         screened = p.id in rows and rows[p.id].get("verdict") != "ERROR"
         if v is not None and screened:
             items.append((p.id, float(p.start_time or 0.0), v))

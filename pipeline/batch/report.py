@@ -37,8 +37,12 @@ class Progress:
 
 
 def summary_lines(rep) -> list[str]:
+    again = getattr(rep, "rescreened", 0)
     lines = [f"sutm batch: {rep.total} plans ({rep.skipped} already in {rep.results}, skipped), "
              f"{rep.done} screened on {rep.executor} in {rep.seconds:.1f} s ({rep.rate:.1f} plans/s)"]
+    if again:
+        lines.append(f"  {again} of them screened again: their rows in the output directory were for other "
+                     f"inputs (a changed plan, base, start time, --mc-runs or --seed)")
     if rep.restarts:
         lines.append(f"  worker processes lost and replaced: {rep.restarts}")
     order = ["SAFE", "UNVERIFIED", "UNSAFE", "ERROR"]

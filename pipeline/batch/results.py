@@ -5,7 +5,8 @@ Every row is one `write` of one complete line to a file opened with O_APPEND, so
 wholly there or not at all (POSIX appends of one buffer are not interleaved); the file is fsynced
 after every task. A line torn by a crash (no final newline, or not JSON) is cut off when the file
 is next opened, and its plan is screened again. Re-running with the same output directory skips
-every plan whose row is already there.
+every plan whose row is already there and was made from the same inputs (`plan_fingerprint`); a
+plan whose inputs changed is screened again and the file is then compacted to one row per plan.
 """
 
 from __future__ import annotations
@@ -62,6 +63,19 @@ class AppendLog:
         os.fsync(self.fd)
         for r in rows:
             self.rows[r["id"]] = r
+
+    def compact(self) -> None:
+        """Rewrite the file atomically with one row per id, the last one (a plan screened again
+        after its inputs changed appended a second row; readers of the file see only the new one)."""
+        if self.fd >= 0:
+            os.close(self.fd)
+            self.fd = -1
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        with open(tmp, "wb") as fh:
+            fh.write(b"".join(encode(r) + b"\n" for r in self.rows.values()))
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, self.path)
 
     def close(self) -> None:
         if self.fd >= 0:
