@@ -164,6 +164,22 @@ def _verification_row(ver: dict) -> list[str] | None:
     return ["verification", "; ".join(parts)] if parts else None
 
 
+def _declared_mc_verdict(summary: dict) -> str | None:
+    """'UNSAFE by its Monte Carlo (0.5 % of runs collided)' when the verification rounds started
+    from the declared plan (round 0 verified it, no replanning before) and a later round's plan is
+    the verdict's: the declared plan's tube was clear, but its own verdict was not SAFE."""
+    hist = (summary.get("verification_rounds") or {}).get("history") or []
+    ver = summary.get("verification") or {}
+    if len(hist) < 2 or ver.get("plan") != "replanned":
+        return None
+    h0 = hist[0]
+    if h0.get("replan_reason") is not None or h0.get("length_m") is not None or not h0.get("verdict"):
+        return None
+    cp = h0.get("collision_probability")
+    rate = f" ({100 * cp:.3g} % of runs collided)" if _finite(cp) else ""
+    return f"{h0['verdict']} by its Monte Carlo{rate}; tube"
+
+
 def report_lines(summary: dict) -> list[list[str]]:
     """Rows for the terminal table: the Monte Carlo check, then each plan's findings."""
     rows = []
@@ -178,6 +194,9 @@ def report_lines(summary: dict) -> list[list[str]]:
     declared = summary.get("declared_plan_verdict") or (summary.get("verdict") if not summary.get("replan") else None)
     if declared is None and summary.get("scan"):
         declared = "SAFE" if summary["scan"].get("safe") else "UNSAFE"
+    own = _declared_mc_verdict(summary)
+    if own is not None:  # the rounds started from the declared plan: its tube was clear, its Monte Carlo was not
+        declared = own
     if declared is not None or status:
         rows.append(["declared plan", _join(declared, status)])
     rows += detail

@@ -257,6 +257,133 @@ def test_plan_against_a_geodetic_base_gets_a_valid_intent(tmp_path):
     assert len(intent["volumes"]) == len(vols)  # the same volumes, in WGS84
 
 
+def _geo_copy(tmp_path: Path, name: str = "geo") -> Path:
+    """A copy of geodetic_city.yaml with its GeoJSON in <dir>/data/, returned as the base path."""
+    import shutil
+
+    d = tmp_path / name
+    (d / "data").mkdir(parents=True)
+    shutil.copy(ROOT / "scenarios" / "geodetic_city.yaml", d / "geodetic_city.yaml")
+    shutil.copy(ROOT / "scenarios" / "data" / "downtown.geojson", d / "data" / "downtown.geojson")
+    return d / "geodetic_city.yaml"
+
+
+def _add_block_on_path(geojson: Path) -> None:
+    """A 60 m block at local x = -145..-135, y = -15..-5 (the plans' path y = -10), in lat/lng."""
+    from sutm.pipeline.scenario import load_scenario
+
+    s, _ = load_scenario(geojson.parent.parent / "geodetic_city.yaml")
+    frame = s.origin.frame
+    ring = []
+    for x, y in ((-145, -15), (-135, -15), (-135, -5), (-145, -5), (-145, -15)):
+        lat, lng, _h = frame.to_geodetic(np.array([float(x), float(y), 0.0]))
+        ring.append([float(lng), float(lat)])
+    doc = json.loads(geojson.read_text())
+    doc["features"].append({"type": "Feature", "properties": {"building": "yes", "height": 60.0},
+                            "geometry": {"type": "Polygon", "coordinates": [ring]}})
+    geojson.write_text(json.dumps(doc))
+
+
+def test_a_geojson_base_is_part_of_its_key_and_read_beside_the_base(tmp_path):
+    """Found in a hostile review (two false SAFEs): a base's key hashed only its YAML, which
+    names the GeoJSON file but not what is in it, so a resumed batch (and a Dask worker's base
+    cache) kept rows made before a building was added on the path; and a plan with its own
+    "vehicle" re-parsed the base with the plans file as its label, so it read a GeoJSON of the
+    same name beside the plans file. The base's buildings are now inlined as obstacles when the
+    base is read: the key covers them and every plan flies against the base's own city."""
+    import shutil
+
+    base = _geo_copy(tmp_path)
+    plans_dir = tmp_path / "plans"
+    (plans_dir / "data").mkdir(parents=True)
+    shutil.copy(base.parent / "data" / "downtown.geojson", plans_dir / "data" / "downtown.geojson")  # stale copy
+    plans = [{"id": "g1", "waypoints": [[-180.0, -10.0], [-100.0, -10.0]], "speed": 8.0},
+             {"id": "g2", "waypoints": [[-180.0, -10.0], [-100.0, -10.0]], "speed": 8.0, "vehicle": {"radius": 0.3}}]
+    src = _jsonl(plans_dir, plans)
+    out = tmp_path / "out"
+    before = read_inputs([src], base)
+    (b0,) = before.bases.values()
+    assert "buildings" not in b0.data and len(b0.data["obstacles"]) == 30  # inlined
+    first = run_batch([src], BatchOptions(out_dir=out, workers=1, conflicts=False), base=base)
+    assert first.counts.get("UNSAFE", 0) == 0  # the path is clear in the original city
+    _add_block_on_path(base.parent / "data" / "downtown.geojson")
+    (b1,) = read_inputs([src], base).bases.values()
+    assert b1.key != b0.key
+    rep = run_batch([src], BatchOptions(out_dir=out, workers=1, conflicts=False), base=base)
+    assert rep.rescreened == 2 and rep.skipped == 0
+    rows = _rows(out / "results.jsonl")
+    assert rows["g1"]["verdict"] == "UNSAFE" and rows["g1"]["critical_obstacle"] == "feature28"
+    assert rows["g2"]["verdict"] == "UNSAFE" and rows["g2"]["critical_obstacle"] == "feature28"  # not the stale copy
+
+
+def test_default_screening_volumes_are_padded_by_the_vehicle_radius(tmp_path):
+    """The task-batched screening path built volumes with the 1 m margin whatever vehicle.radius:
+    two simultaneous passes 13 m apart with 5 m airframes did not conflict without --mc-runs and
+    did with it. Both paths now pad by max(1 m, radius + 0.5 m) (`worker.plan_volumes`)."""
+    import yaml as _yaml
+
+    d = _yaml.safe_load(CITY.read_text())
+    d["vehicle"]["radius"] = 5.0
+    d["obstacles"] = []
+    base = tmp_path / "base_r5.yaml"
+    base.write_text(_yaml.safe_dump(d, sort_keys=False))
+    plans = [{"id": "a", "waypoints": [[-150.0, -150.0], [150.0, -150.0]], "speed": 6.0},
+             {"id": "b", "waypoints": [[-150.0, -137.0], [150.0, -137.0]], "speed": 6.0}]
+    src = _jsonl(tmp_path, plans)
+    fast = run_batch([src], BatchOptions(out_dir=tmp_path / "fast", workers=1), base=base)
+    ref = run_batch([src], BatchOptions(out_dir=tmp_path / "ref", workers=1, mc_runs=2), base=base)
+    assert fast.conflicts == ref.conflicts == 1
+    d["vehicle"]["radius"] = 0.0
+    base.write_text(_yaml.safe_dump(d, sort_keys=False))
+    assert run_batch([src], BatchOptions(out_dir=tmp_path / "r0", workers=1), base=base).conflicts == 0
+
+
+def test_batch_directory_hazards(tmp_path):
+    """A re-screened plan that now has no intent loses its old intent file; a foreign results.jsonl
+    is refused, never truncated; a results.jsonl that is a directory is an input error; a second
+    batch cannot write into a directory whose lock another holds; a torn results line leaves one
+    volumes row per plan."""
+    import fcntl
+
+    from sutm.pipeline.batch.inputs import BatchInputError
+
+    base = _geo_copy(tmp_path)
+    out = tmp_path / "out"
+    good = [{"id": "g1", "waypoints": [[-180.0, -10.0], [-100.0, -10.0]], "speed": 8.0}]
+    run_batch([_jsonl(tmp_path, good)], BatchOptions(out_dir=out, workers=1), base=base)
+    assert (out / "intents" / "g1_intent.json").exists()
+    bad = [{**good[0], "speed": -8.0}]
+    run_batch([_jsonl(tmp_path, bad, "bad.jsonl")], BatchOptions(out_dir=out, workers=1), base=base)
+    assert _rows(out / "results.jsonl")["g1"]["verdict"] == "ERROR" and not (out / "intents" / "g1_intent.json").exists()
+    # torn last results line: the plan is screened again, one volumes row per plan remains
+    src = _jsonl(tmp_path, _day(4, seed=2), "day.jsonl")
+    out2 = tmp_path / "out2"
+    run_batch([src], BatchOptions(out_dir=out2, workers=1), base=CITY)
+    lines = (out2 / "results.jsonl").read_bytes().splitlines(keepends=True)
+    (out2 / "results.jsonl").write_bytes(b"".join(lines[:-1]) + lines[-1][:30])
+    run_batch([src], BatchOptions(out_dir=out2, workers=1), base=CITY)
+    ids = [json.loads(x)["id"] for x in (out2 / "volumes.jsonl").read_text().splitlines()]
+    assert len(ids) == len(set(ids))
+    # a foreign file is refused and left as it was
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    text = "name,value\na,1\nb,2\n"
+    (foreign / "results.jsonl").write_text(text)
+    with pytest.raises(BatchInputError, match="not a batch output file"):
+        run_batch([src], BatchOptions(out_dir=foreign, workers=1), base=CITY)
+    assert (foreign / "results.jsonl").read_text() == text
+    odd = tmp_path / "odd"
+    (odd / "results.jsonl").mkdir(parents=True)
+    with pytest.raises(BatchInputError, match="regular file"):
+        run_batch([src], BatchOptions(out_dir=odd, workers=1), base=CITY)
+    # another batch holds the directory's lock
+    with open(out2 / ".sutm-batch.lock", "a") as fh:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(BatchInputError, match="no other sutm batch"):
+            run_batch([src], BatchOptions(out_dir=out2, workers=1), base=CITY)
+    assert run_batch([src], BatchOptions(out_dir=out2, workers=1), base=CITY).skipped == 4  # released
+
+
 def test_bad_plan_values_become_error_rows(tmp_path):
     plans = [{"id": "neg", "waypoints": [[-180.0, 0.0], [180.0, 0.0]], "speed": -6.0},
              {"id": "inside", "waypoints": [[-30.0, 21.75], [180.0, 0.0]], "speed": 6.0},

@@ -99,6 +99,7 @@ def run_batch(paths: list[Path], options: BatchOptions, base: Path | None = None
         if problem:
             raise BatchInputError("sutm batch", "--scheduler", problem)
     out.mkdir(parents=True, exist_ok=True)
+    lock = _lock_directory(out)  # held until the process ends or the batch returns
     results = AppendLog(out / "results.jsonl")
     volumes = AppendLog(out / "volumes.jsonl")
     rep = BatchReport(total=len(inputs.plans), results=str(out / "results.jsonl"))
@@ -140,9 +141,9 @@ def run_batch(paths: list[Path], options: BatchOptions, base: Path | None = None
                 rep.worker_first_rss_mb.setdefault(pid, stats["peak_rss_mb"])
             if progress is not None:
                 progress(rep.done, len(todo), time.perf_counter() - t0)
-        if rep.rescreened:  # one row per plan in the files again (the new rows replace the stale ones)
-            results.compact()
-            volumes.compact()
+        for log in (results, volumes):  # one row per plan in the files again (new rows replace stale ones)
+            if log.duplicates:
+                log.compact()
     finally:
         ex.close()
         results.close()
@@ -165,7 +166,26 @@ def run_batch(paths: list[Path], options: BatchOptions, base: Path | None = None
         rep.conflict_seconds = time.perf_counter() - tc
         rep.conflicts_file = str(out / "conflicts.jsonl")
     _write_json_atomic(out / "batch.json", rep.__dict__)
+    lock.close()
     return rep
+
+
+def _lock_directory(out: Path):
+    """An exclusive advisory lock on DIR/.sutm-batch.lock (fcntl.flock, released when the file
+    closes or the process ends): a second batch writing into the same directory at the same time
+    would interleave its rows with this one's and drop them when either compacts the files."""
+    import fcntl
+
+    from .inputs import BatchInputError
+
+    fh = open(out / ".sutm-batch.lock", "a")
+    try:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.close()
+        raise BatchInputError(str(out), "--out", "expected a directory no other sutm batch is writing to "
+                              "(another batch holds its lock; wait for it or use another --out)") from None
+    return fh
 
 
 INPUT_KEY = "input_sha256"  # the row's fingerprint of what it was screened from (`plan_fingerprint`)
@@ -221,10 +241,12 @@ def _write_intents(out: Path, rows: list[dict], extras: list) -> None:
     """DIR/intents/<id>_intent.json of every plan that has one (written before its result row, so a
     plan whose row is there has its intent too)."""
     for r, e in zip(rows, extras):
+        path = out / "intents" / f"{r['id'].replace(':', '_')}_intent.json"
         if e is not None and e[1] is not None:
-            d = out / "intents"
-            d.mkdir(exist_ok=True)
-            _write_text_atomic(d / f"{r['id'].replace(':', '_')}_intent.json", json.dumps(e[1], indent=1) + "\n")
+            path.parent.mkdir(exist_ok=True)
+            _write_text_atomic(path, json.dumps(e[1], indent=1) + "\n")
+        elif path.exists():  # an earlier version of the plan had one; this one has none (an ERROR row)
+            path.unlink()
 
 
 def _write_text_atomic(path: Path, text: str) -> None:

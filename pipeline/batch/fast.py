@@ -215,7 +215,6 @@ def _finish(spec, ctx, s, desired, prop, opts, elapsed_before: float):
     from sutm.stages.checks import LC_FULL_REL_TOL, PSD_REL_TOL, NumericalFault, check_finite, check_psd
     from sutm.stages.risk_near import rice_entry_bound_near
     from sutm.stages.tube import compute_tube
-    from sutm.stages.volumes import tube_volumes
     from . import worker as W
 
     t1 = time.perf_counter()
@@ -239,7 +238,7 @@ def _finish(spec, ctx, s, desired, prop, opts, elapsed_before: float):
         vel, cpv, cvv = _moments(ev.model, ev.params, t_out, x_out, ref_out, P, np.asarray(tube.index))
         bound = rice_entry_bound_near(tube.t, tube.center, tube.cov, vel, cpv, cvv, ctx.risk, ctx.obstacles.names,
                                       distance=sep)
-        vols = tube_volumes(tube.t, tube.center, tube.cov, float(np.sqrt(tube.c2))) if opts.volumes else None
+        vols = W.plan_volumes(s, tube) if opts.volumes else None
         intent = W._intent(s, spec, tube) if opts.intents else None
     except NumericalFault as exc:
         return W._error_row(spec, exc.stage, exc.message, elapsed_before + time.perf_counter() - t1, exc.t), None, None

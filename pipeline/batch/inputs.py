@@ -98,13 +98,42 @@ def _base(path: Path) -> BaseScenario:
     from ..scenario import ScenarioError, parse_scenario
 
     data, text = _read_yaml(path)
+    scn = None
     try:
-        parse_scenario(copy.deepcopy(data), str(path))
+        scn = parse_scenario(copy.deepcopy(data), str(path))
     except ScenarioError as exc:
         if not exc.field.startswith("vehicle"):
             raise
-    key = hashlib.blake2b(json.dumps(data, sort_keys=True, default=str).encode(), digest_size=12).hexdigest()
+    extra = b""
+    if isinstance(data.get("buildings"), dict):
+        data, extra = _inline_buildings(data, path, scn)
+    key = hashlib.blake2b(json.dumps(data, sort_keys=True, default=str).encode() + extra,
+                          digest_size=12).hexdigest()
     return BaseScenario(key=key, label=str(path), data=data)
+
+
+def _inline_buildings(data: dict, path: Path, scn) -> tuple[dict, bytes]:
+    """A base's GeoJSON buildings (`buildings.geojson`, relative to the base file) as plain
+    `obstacles` entries of its mapping, so that its key covers what the buildings are, not only
+    the file's name (an edited GeoJSON must not let a resume or a worker's cache reuse rows or
+    bases made with the old one), every plan reads them as the base did (a plan's own "vehicle"
+    re-parses the base with the plans file as its label, which moved the relative path), and
+    workers need no access to the file. With a base that did not parse (a vehicle a plan
+    replaces), the path is made absolute and the file's SHA-256 goes into the key instead."""
+    b = data["buildings"]
+    n_own = len(data.get("obstacles") or [])
+    if scn is not None:
+        out = {k: v for k, v in data.items() if k != "buildings"}
+        out["obstacles"] = list(data.get("obstacles") or []) + [o.model_dump(exclude_none=True)
+                                                                 for o in scn.obstacles[n_own:]]
+        return out, b""
+    gj = Path(str(b.get("geojson", "")))
+    gj = gj if gj.is_absolute() else path.parent / gj
+    try:
+        digest = hashlib.sha256(gj.read_bytes()).digest()
+    except OSError:
+        digest = b"unreadable"
+    return {**data, "buildings": {**b, "geojson": str(gj.resolve())}}, digest
 
 
 def _jsonl(path: Path, base: BaseScenario, out: BatchInputs, seen: set[str]) -> None:

@@ -24,27 +24,46 @@ class AppendLog:
     """A JSON-lines file of rows keyed by `id`, opened for appending after cutting a torn tail."""
 
     def __init__(self, path: Path):
+        from .inputs import BatchInputError
+
         self.path = Path(path)
         self.rows: dict[str, dict] = {}
+        self.duplicates = 0  # rows whose id an earlier row of the file has (`compact` removes them)
+        if self.path.is_symlink() or (self.path.exists() and not self.path.is_file()):
+            raise BatchInputError(str(self.path), "(file)", "expected a regular file of batch rows, or none "
+                                  "(use a fresh --out directory)")
         if self.path.exists():
             self._load()
         flags = os.O_WRONLY | os.O_APPEND | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
         self.fd = os.open(self.path, flags, 0o644)
 
     def _load(self) -> None:
+        """Read the rows; a torn LAST line (a crash mid-write) is cut off. Anything else that is
+        not a row -- a line in the middle that is not a JSON object with a string id -- is not a
+        crash's trace but another file: refused, never truncated."""
+        from .inputs import BatchInputError
+
         data = self.path.read_bytes()
         good = 0
         pos = 0
+        line = 0
         while pos < len(data):
             end = data.find(b"\n", pos)
             if end < 0:
                 break  # torn last line
+            line += 1
             try:
                 row = json.loads(data[pos:end])
             except ValueError:
-                break
-            if isinstance(row, dict) and isinstance(row.get("id"), str):
-                self.rows[row["id"]] = row
+                row = None
+            if not (isinstance(row, dict) and isinstance(row.get("id"), str)):
+                if end + 1 >= len(data) and row is None:
+                    break  # a torn last line that happens to end in a newline
+                raise BatchInputError(str(self.path), f"line {line}", "expected a sutm batch row (a JSON object "
+                                      "with a string id); this is not a batch output file: use a fresh --out")
+            if row["id"] in self.rows:
+                self.duplicates += 1
+            self.rows[row["id"]] = row
             pos = good = end + 1
         if good < len(data):
             with open(self.path, "r+b") as fh:
@@ -62,6 +81,8 @@ class AppendLog:
             raise OSError(f"short write to {self.path} ({n} of {len(buf)} bytes)")
         os.fsync(self.fd)
         for r in rows:
+            if r["id"] in self.rows:
+                self.duplicates += 1
             self.rows[r["id"]] = r
 
     def compact(self) -> None:
@@ -76,6 +97,7 @@ class AppendLog:
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, self.path)
+        self.duplicates = 0
 
     def close(self) -> None:
         if self.fd >= 0:

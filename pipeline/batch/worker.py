@@ -190,14 +190,7 @@ def screen_plan(spec: PlanSpec, bases: dict[str, BaseScenario], opts: ScreenOpti
             mc = run_monte_carlo(ev.model, ev.params, check.nominal, P0, ctx.obstacles, int(opts.mc_runs), seed, 0,
                                  lc=check.lc, ground_window=ground_window(desired, ground_level(s)))  # the k-sigma rule, as `sutm run`
             check_finite("mc", mc.t, mc.cov, "the Monte Carlo covariance")
-        from sutm.stages.volumes import tube_volumes
-
-        from ..scenario.build import vehicle_radius
-        from ..utm.intent import intent_config_for
-
-        vols = (tube_volumes(check.tube.t, check.tube.center, check.tube.cov, float(np.sqrt(check.tube.c2)),
-                             intent_config_for(vehicle_radius(s)).volume_config())
-                if opts.volumes else None)
+        vols = plan_volumes(s, check.tube) if opts.volumes else None
         intent = _intent(s, spec, check.tube) if opts.intents else None
     except NumericalFault as exc:
         return _error_row(spec, exc.stage, exc.message, time.perf_counter() - t_start, exc.t), None, None
@@ -219,6 +212,18 @@ def _make_context(s, label: str) -> _BaseContext:
     hs = obstacle_halfspaces(prep.obstacles.prisms)
     return _BaseContext(scenario=s, obstacles=prep.obstacles, halfspaces=hs, evaluator=plan_evaluator(prep),
                         risk=risk_tables(prep.obstacles.prisms))
+
+
+def plan_volumes(s, tube):
+    """The plan's space-time volumes for the fleet conflict check (`volumes.tube_volumes` at the
+    tube's c), padded as its operational intent is: max(1 m, vehicle.radius + 0.5 m)."""
+    from sutm.stages.volumes import tube_volumes
+
+    from ..scenario.build import vehicle_radius
+    from ..utm.intent import intent_config_for
+
+    return tube_volumes(tube.t, tube.center, tube.cov, float(np.sqrt(tube.c2)),
+                        intent_config_for(vehicle_radius(s)).volume_config())
 
 
 def _intent(s, spec: PlanSpec, tube) -> dict | None:
