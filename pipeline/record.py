@@ -46,7 +46,7 @@ Scene topics (Foxglove schemas, frame "world", z up):
   /scene/tube         foxglove.SceneUpdate: beta-ellipsoids (spheres; violating ones red)
   /scene/mc_samples   foxglove.SceneUpdate: kept Monte Carlo sample trajectories (thinned like /tf)
   /scene/replan/mNN   foxglove.SceneUpdate of outer iteration NN: RRT tree (line list), best
-                      path, buffered obstacles; /scene/replan: the last iteration's
+                      path, the obstacles it buffered (buffer > 0); /scene/replan: the last iteration's
   /scene/ellipsoid    foxglove.SceneUpdate per checked time of the verdict's plan: one entity
                       "ellipsoid/current" (replaced at every time), the current beta-ellipsoid
   /tf                 foxglove.FrameTransform world -> "vehicle" along the nominal of the plan the
@@ -302,10 +302,14 @@ def replan(w: RunWriter, prep, result) -> None:
         if len(it.path):
             ents.append(fg.entity(0.0, "replan/path", fg.metadata(iteration=int(it.m), cost_m=it.cost), lines=[
                 fg.line(np.column_stack([it.path, np.full(len(it.path), z)]), REPAIRED_RGBA, 3.0)]))
-        prisms = [prep.obstacles.prisms[j] for j in result.planner_obstacles[:len(it.buffered_footprints)]]
-        tris = fg.prisms_triangles([(fp, pr.z_min, pr.z_max) for fp, pr in zip(it.buffered_footprints, prisms)],
+        # the buffered prisms the planner grew (buffer > 0); a zero buffer is the building itself,
+        # already in the scene (the 10 km city's corridor: 1,177 planner obstacles, 1-8 buffered;
+        # every obstacle's buffer and clearance are on /sutm/replan/iteration)
+        grown = [i for i in range(len(it.buffered_footprints)) if float(it.buffers[i]) > 0.0]
+        prisms = [prep.obstacles.prisms[result.planner_obstacles[i]] for i in grown]
+        tris = fg.prisms_triangles([(it.buffered_footprints[i], pr.z_min, pr.z_max) for i, pr in zip(grown, prisms)],
                                    [BUFFER_RGBA] * len(prisms))  # one encoding pass per iteration
-        for i, (pr, tri) in enumerate(zip(prisms, tris)):
+        for i, pr, tri in zip(grown, prisms, tris):
             ents.append(fg.entity(0.0, f"replan/buffer/{pr.name}",
                                   fg.metadata(name=pr.name, buffer_m=float(it.buffers[i]),
                                               clearance_m=float(it.clearance[i])),
