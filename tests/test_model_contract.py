@@ -164,3 +164,14 @@ def test_nominal_tracks_a_straight_leg(model):
     cruise = (nom.t_fine >= 0.6 * t_end) & (nom.t_fine <= 0.85 * t_end)
     assert err[cruise].max() <= 5.0, err[cruise].max()
     assert np.ptp(err[cruise]) <= 0.05, np.ptp(err[cruise])
+
+
+def test_every_vehicle_schema_has_the_airframe_radius():
+    """Every registered vehicle's scenario schema derives from fields.VehicleBase, so each has
+    `radius` (the size the obstacles and the ground are grown by), default 0 (a point)."""
+    from sutm.pipeline.scenario.fields import VehicleBase
+    from sutm.pipeline.scenario.vehicles import VEHICLES
+
+    for name, v in VEHICLES.items():
+        assert issubclass(v.model, VehicleBase), name
+        assert v.model.model_fields["radius"].default == 0.0
