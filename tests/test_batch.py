@@ -449,6 +449,19 @@ def test_resume_never_reuses_a_row_made_from_other_inputs(tmp_path):
     vol_ids = [json.loads(x)["id"] for x in (out / "volumes.jsonl").read_text().splitlines()]
     assert len(vol_ids) == len(set(vol_ids))
     assert any("screened again" in line for line in summary_lines(rep))
+    # rows made by other code (an upgrade, a local fix) are screened again too
+    import sutm.pipeline.batch as batch_mod
+
+    real = batch_mod.code_digest
+    try:
+        batch_mod.code_digest = lambda: "another sutm"
+        other = run_batch([src2], BatchOptions(out_dir=tmp_path / "other", workers=1), base=CITY)
+        assert other.done == 6
+        again_other = run_batch([src2], BatchOptions(out_dir=tmp_path / "other", workers=1), base=CITY)
+        assert again_other.skipped == 6
+    finally:
+        batch_mod.code_digest = real
+    assert run_batch([src2], BatchOptions(out_dir=tmp_path / "other", workers=1), base=CITY).rescreened == 6
     # another --mc-runs is another input: every plan is screened again
     rep2 = run_batch([src2], BatchOptions(out_dir=out, workers=1, mc_runs=64, conflicts=False), base=CITY)
     assert rep2.done == 6 and rep2.rescreened == 6

@@ -14,6 +14,7 @@ has an origin, `intents/<id>_intent.json` (each plan's F3548 operational intent)
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import time
@@ -193,13 +194,32 @@ INPUT_KEY = "input_sha256"  # the row's fingerprint of what it was screened from
 
 def plan_fingerprint(p, sopts) -> str:
     """SHA-256 of everything a plan's row depends on: its data, its base (a content hash), its
-    start time and the batch's --mc-runs and --seed (the plan's seed derives from them)."""
+    start time, the batch's --mc-runs and --seed (the plan's seed derives from them) and the
+    code that screens it (`code_digest`: rows made by another sutm are screened again)."""
     import hashlib
 
     blob = json.dumps({"id": p.id, "data": p.data, "base": p.base, "start_time": p.start_time,
-                       "mc_runs": int(sopts.mc_runs), "seed": int(sopts.seed)},
+                       "mc_runs": int(sopts.mc_runs), "seed": int(sopts.seed), "code": code_digest()},
                       sort_keys=True, default=repr, allow_nan=True)
     return hashlib.sha256(blob.encode()).hexdigest()
+
+
+@functools.lru_cache(maxsize=1)
+def code_digest() -> str:
+    """SHA-256 of sutm's stages and pipeline sources (every .py file, path and bytes): what a
+    screened row was computed by. Any change of the code, an upgrade or a local edit, changes it
+    (conservative: a comment does too). About 170 files, read once per process."""
+    import hashlib
+
+    import sutm.pipeline
+    import sutm.stages
+
+    h = hashlib.sha256()
+    for pkg in (sutm.stages, sutm.pipeline):
+        root = Path(pkg.__file__).resolve().parent
+        for f in sorted(root.rglob("*.py")):
+            h.update(f.relative_to(root.parent).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()
 
 
 def write_conflicts(out: Path, inputs: BatchInputs, rows: dict, vol_rows: dict) -> tuple[int, int]:
