@@ -17,7 +17,7 @@ import typer
 
 from .runfile import one_line
 
-_INT = re.compile(r"^[+-]?[0-9]{1,400}$")
+_INT = re.compile(r"[+-]?[0-9]{1,400}")  # fullmatch: "$" would also match before a final newline
 
 # plain (click-style) help: `--out DIR`, flags without a `<bool>` type column; -h and --help
 app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode=None,
@@ -107,7 +107,7 @@ def _overrides(seed: Optional[str], mc_runs: Optional[str]) -> dict[str, tuple[s
         if text is None:
             continue
         t = text.strip()
-        if not _INT.match(t):
+        if not _INT.fullmatch(t):
             raise ScenarioError("command line", option, f"expected an integer (got {text!r})")
         out[field] = (option, int(t))
     return out

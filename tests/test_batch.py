@@ -910,3 +910,15 @@ def test_hull_superset_keeps_every_hull_vertex():
             assert verts <= kept, (trial, verts - kept)
             # and the hull of what is kept is the hull of the group
             assert shapely.equals_exact(shapely.convex_hull(shapely.multipoints(q[keep[s0:s0 + n]])), hull, 0.0)
+
+
+def test_a_plan_id_with_a_final_newline_is_rejected(tmp_path):
+    """Found by the fuzz suite: the id check used re.match with '$', which also matches before a
+    final newline, so "p1\\n" was an id (it broke the summary table and would have named an intent
+    file with a newline). The whole id must match now."""
+    from sutm.pipeline.batch.inputs import BatchInputError
+
+    src = _jsonl(tmp_path, [{"id": "p1\n", "waypoints": [[-180.0, 0.0], [180.0, 0.0]], "speed": 6.0}])
+    with pytest.raises(BatchInputError, match="id"):
+        read_inputs([src], CITY)
+    assert not (tmp_path / "out").exists()

@@ -942,3 +942,14 @@ def test_cli_run_with_a_hostile_file_writes_nothing(scratch):
 def test_bundled_scenarios_still_validate():
     for name, text in BUNDLED_TEXT.items():
         assert outcome_of_data(copy.deepcopy(BUNDLED[name]), name) is None
+
+
+def test_a_key_with_a_final_newline_is_quoted_in_the_field_path():
+    """The example hypothesis found: an unknown key 'zz\\n' was printed raw ('$' matched before its
+    newline, so it passed for an identifier); it is now quoted like any odd key, so the one-line
+    error stays one line and names the key exactly."""
+    assert fmt(("zz\n",)) == "['zz\\n']" and fmt(("plan", "zz\n")) == "plan['zz\\n']"
+    data = copy.deepcopy(BUNDLED[NAMES[0]])
+    data["zz\n"] = 1
+    exc = outcome_of_data(data)
+    assert exc is not None and exc.field == "['zz\\n']" and "\n" not in str(exc)

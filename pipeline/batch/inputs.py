@@ -29,7 +29,7 @@ MAX_LINE_BYTES = 2**20          # one plan line [bytes]
 MAX_PLANS = 1_000_000           # plans in one batch
 MAX_SCENARIO_FILES = 100_000    # scenario files from the command line and directories
 PLAN_KEYS = frozenset({"id", "waypoints", "speed", "times", "altitude", "blend_time", "start_time", "vehicle"})
-ID_PATTERN = re.compile(r"^[A-Za-z0-9_.:-]{1,128}$")
+ID_PATTERN = re.compile(r"[A-Za-z0-9_.:-]{1,128}")  # fullmatch: "$" also matches before a final newline
 
 
 class BatchInputError(ScenarioError):
@@ -164,7 +164,7 @@ def _jsonl(path: Path, base: BaseScenario, out: BatchInputs, seen: set[str]) -> 
                 raise BatchInputError(label, f"{where}: {unknown[0]}",
                                       f"expected one of {', '.join(sorted(PLAN_KEYS))} (unknown field)")
             pid = obj.get("id")
-            if not isinstance(pid, str) or not ID_PATTERN.match(pid):
+            if not isinstance(pid, str) or not ID_PATTERN.fullmatch(pid):
                 raise BatchInputError(label, f"{where}: id", f"expected 1-128 characters of A-Z a-z 0-9 _ . : - (got {pid!r})")
             if pid in seen:
                 raise BatchInputError(label, f"{where}: id", f"expected a unique id (got {pid!r} again)")
@@ -216,7 +216,7 @@ def read_inputs(paths: list[Path], base: Path | None = None) -> BatchInputs:
             continue
         data, _text = _read_yaml(f)
         name = data.get("name") if isinstance(data.get("name"), str) else f.stem
-        pid = name if ID_PATTERN.match(name) else f.stem
+        pid = name if ID_PATTERN.fullmatch(name) else f.stem
         if pid in seen:
             pid = f"{pid}@{len(out.plans)}"
         seen.add(pid)

@@ -14,7 +14,7 @@ from pydantic import BaseModel
 
 _MSG_LIMIT = 300
 _FIELD_LIMIT = 160
-_IDENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+_IDENT = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")  # fullmatch: "$" also matches before a final newline
 
 
 def _one_line(text: str, limit: int) -> str:
@@ -51,7 +51,7 @@ def format_path(loc) -> str:
             continue  # pydantic's marker for "the key of the previous item"
         if isinstance(item, int) and not isinstance(item, bool):
             parts.append(f"[{item}]")
-        elif isinstance(item, str) and _IDENT.match(item) and len(item) <= 60:
+        elif isinstance(item, str) and _IDENT.fullmatch(item) and len(item) <= 60:
             parts.append(("." if parts else "") + item)
         else:
             shown = repr(item)

@@ -107,7 +107,7 @@ def _shown(v) -> str:
 
 def _key(parent: str, k) -> str:
     """parent.k, or parent['k'] for odd keys (the scenario loader's convention)."""
-    if isinstance(k, str) and re.match(r"^[A-Za-z_][A-Za-z0-9_]*$", k) and len(k) <= 60:
+    if isinstance(k, str) and re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", k) and len(k) <= 60:
         return f"{parent}.{k}"
     shown = repr(k)
     return f"{parent}[{shown[:40] + '...' if len(shown) > 40 else shown}]"
