@@ -2,12 +2,20 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
+from hypothesis import settings as _hypothesis_settings
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"
+
+# Property tests draw the same examples on every run (derandomize: a CI run must not go red on an
+# input no earlier run tried); SUTM_FUZZ_RANDOM=1 draws fresh ones, to hunt for new failures.
+_hypothesis_settings.register_profile("sutm", derandomize=True)
+_hypothesis_settings.register_profile("sutm-random", derandomize=False)
+_hypothesis_settings.load_profile("sutm-random" if os.environ.get("SUTM_FUZZ_RANDOM") == "1" else "sutm")
 
 
 def load_refgen():
