@@ -14,12 +14,14 @@ import numpy as np
 
 def summarize(prep, out, mcap_path: Path) -> dict:
     """The summary mapping of a run (JSON-ready; no preformatted text)."""
+    from .scenario.build import vehicle_radius
+
     s = prep.scenario
     summary = {
         "scenario": s.name,
         "source": prep.source,
         "vehicle": s.vehicle.type,
-        "vehicle_radius_m": float(getattr(s.vehicle, "radius", 0.0)),  # buildings grown by it, ground at z = it
+        "vehicle_radius_m": vehicle_radius(s),  # buildings grown by it, ground at z = it
         "seed": prep.seed,
         "mcap": str(mcap_path),
         "duration_s": float(prep.grid.t_out[-1]),

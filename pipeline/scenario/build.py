@@ -79,7 +79,7 @@ def obstacle_set(s: ScenarioFile) -> ObstacleSet:
 def vehicle_radius(s: ScenarioFile) -> float:
     """vehicle.radius [m]: the airframe's bounding radius about the position reference. Every
     obstacle of `obstacle_set` is grown by it and the ground is at z = radius (`ground_level`)."""
-    return float(getattr(s.vehicle, "radius", 0.0))
+    return float(s.vehicle.radius)  # every vehicle schema has it (fields.VehicleBase)
 
 
 def ground_level(s: ScenarioFile) -> float:

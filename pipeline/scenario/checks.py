@@ -25,7 +25,7 @@ from sutm.stages.geometry import MIN_FOOTPRINT_SIZE, ObstacleSet, convexity_prob
 from sutm.stages.geometry import self_intersection as _self_intersection  # noqa: F401 (tests use it)
 from sutm.stages.models import MODELS
 
-from .build import corner_times, flight_altitude, obstacle_set, waypoints_3d
+from .build import corner_times, flight_altitude, obstacle_set, vehicle_radius, waypoints_3d
 from .errors import ScenarioError, format_path
 from .fields import MAX_COORD, MAX_DURATION, MAX_SPEED, MAX_STEPS
 from .schema import MAX_RISK_BUDGET, ScenarioFile
@@ -74,7 +74,7 @@ def check_endpoints(s: ScenarioFile, pts: np.ndarray, obstacles: ObstacleSet, fa
     """Start and goal strictly outside every building; with replanning, farther than initial_buffer."""
     ends = np.array([0, len(pts) - 1])
     names = ("start", "goal")
-    radius = float(getattr(s.vehicle, "radius", 0.0))
+    radius = vehicle_radius(s)
     grown = f"; every building grown by vehicle.radius {radius:g} m" if radius > 0 else ""
     slack = footprint_slack(obstacles, pts[ends])                      # (2, N)
     z_min = np.array([pr.z_min for pr in obstacles.prisms])
